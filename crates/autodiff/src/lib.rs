@@ -1,0 +1,1 @@
+//! facefit-autodiff (see the crate description).

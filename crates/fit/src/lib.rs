@@ -1,0 +1,1 @@
+//! facefit-fit (see the crate description).

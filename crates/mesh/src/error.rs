@@ -1,0 +1,42 @@
+//! The typed error of the mesh crate: every variant names the file and, where it applies,
+//! the line or element that was wrong and what was expected.
+
+use std::path::PathBuf;
+
+/// An error reading, writing or checking a mesh.
+#[derive(Debug, thiserror::Error)]
+pub enum MeshError {
+    /// The file could not be opened, read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The operating-system error.
+        source: std::io::Error,
+    },
+    /// The file's content is malformed.
+    #[error("{path}:{line}: {message}")]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line number for text formats; 0 when unknown; for binary PLY the
+        /// message names the element instead.
+        line: usize,
+        /// What was wrong and what was expected.
+        message: String,
+    },
+    /// The mesh is well formed but not what the caller required (vertex count, face list).
+    #[error("{path}: {message}")]
+    Mismatch {
+        /// The file (or a description of the in-memory source).
+        path: PathBuf,
+        /// What differs and what was expected.
+        message: String,
+    },
+    /// The file extension names no format we read or write.
+    #[error("{path}: unknown mesh format (expected .obj or .ply)")]
+    UnknownFormat {
+        /// The file.
+        path: PathBuf,
+    },
+}

@@ -1,0 +1,68 @@
+//! Face connectivity shared by every mesh of one topology: polygon faces in CSR layout
+//! (`face_offsets`, `face_vertices`), optional per-corner UV indices, and material groups.
+
+/// A run of consecutive faces that share one material (`usemtl` in OBJ).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct MaterialGroup {
+    /// Material name as written in the file.
+    pub name: String,
+    /// First face index of the run.
+    pub first_face: usize,
+    /// Number of faces in the run.
+    pub n_faces: usize,
+}
+
+/// Polygon connectivity of a mesh with mixed face sizes (quads and triangles for ICT).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Topology {
+    /// `[F + 1]`: face `f` has corners `face_offsets[f]..face_offsets[f + 1]`.
+    pub face_offsets: Vec<usize>,
+    /// `[C]`: 0-based vertex index of each corner (C = total corners).
+    pub face_vertices: Vec<u32>,
+    /// `[T]` of `[u, v]`: texture coordinates; empty when the mesh has none.
+    pub uvs: Vec<[f64; 2]>,
+    /// `[C]`: 0-based UV index of each corner; empty when the mesh has no UVs.
+    pub face_uvs: Vec<u32>,
+    /// Material groups in face order; empty when the mesh has none.
+    pub groups: Vec<MaterialGroup>,
+}
+
+impl Topology {
+    /// Number of faces `F`.
+    pub fn n_faces(&self) -> usize {
+        self.face_offsets.len().saturating_sub(1)
+    }
+
+    /// Corner vertex indices of face `f`.
+    pub fn face(&self, f: usize) -> &[u32] {
+        &self.face_vertices[self.face_offsets[f]..self.face_offsets[f + 1]]
+    }
+
+    /// Iterator over all faces as slices of vertex indices.
+    pub fn faces(&self) -> impl Iterator<Item = &[u32]> + '_ {
+        self.face_offsets
+            .windows(2)
+            .map(move |w| &self.face_vertices[w[0]..w[1]])
+    }
+
+    /// Builds a topology from a list of polygons (no UVs, no groups).
+    pub fn from_polygons<P: AsRef<[u32]>>(polygons: &[P]) -> Self {
+        let mut face_offsets = Vec::with_capacity(polygons.len() + 1);
+        let mut face_vertices = Vec::new();
+        face_offsets.push(0);
+        for p in polygons {
+            face_vertices.extend_from_slice(p.as_ref());
+            face_offsets.push(face_vertices.len());
+        }
+        Topology {
+            face_offsets,
+            face_vertices,
+            ..Default::default()
+        }
+    }
+
+    /// True when both have the same faces (same vertex indices in the same order).
+    pub fn same_faces(&self, other: &Topology) -> bool {
+        self.face_offsets == other.face_offsets && self.face_vertices == other.face_vertices
+    }
+}

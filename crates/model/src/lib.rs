@@ -1,0 +1,1 @@
+//! facefit-model (see the crate description).

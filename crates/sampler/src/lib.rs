@@ -1,0 +1,1 @@
+//! facefit-sampler (see the crate description).
