@@ -1,0 +1,72 @@
+//! Test support only: finds the real ICT-FaceKit `FaceXModel/` folder for tests and
+//! benchmarks.
+//!
+//! Order: `$FACEFIT_ICT_DIR` if set; else `<workspace>/target/ict/FaceXModel`, unpacked on
+//! first use from `<workspace>/../shared/ict-facekit/FaceXModel.tar.xz` (read-only; never
+//! written to). Unpacking goes to a temporary sibling folder that is renamed into place, so
+//! concurrent test binaries and an interrupted unpack never see a half-written folder.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+/// The workspace root (two levels above this crate's manifest).
+pub fn workspace_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .ancestors()
+        .nth(2)
+        .expect("crate lives at <root>/crates/testdata")
+        .to_path_buf()
+}
+
+/// The shared data folder beside the checkout (`<root>/../shared`).
+pub fn shared_dir() -> PathBuf {
+    workspace_root().join("..").join("shared")
+}
+
+/// The ICT `FaceXModel/` folder, unpacked once per machine (cached under `target/ict`).
+///
+/// Panics with a message saying what is missing: tests cannot run without the data.
+pub fn ict_dir() -> PathBuf {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        if let Some(dir) = std::env::var_os("FACEFIT_ICT_DIR") {
+            return PathBuf::from(dir);
+        }
+        let cache = workspace_root().join("target").join("ict");
+        let dir = cache.join("FaceXModel");
+        if dir.join("vertex_indices.json").is_file() {
+            return dir;
+        }
+        let archive = shared_dir().join("ict-facekit").join("FaceXModel.tar.xz");
+        assert!(
+            archive.is_file(),
+            "ICT data not found: set FACEFIT_ICT_DIR or provide {}",
+            archive.display()
+        );
+        std::fs::create_dir_all(&cache).expect("create target/ict");
+        let tmp = cache.join(format!("unpack-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir_all(&tmp).expect("create unpack folder");
+        let status = Command::new("tar")
+            .arg("-xJf")
+            .arg(&archive)
+            .arg("-C")
+            .arg(&tmp)
+            .status()
+            .expect("run tar");
+        assert!(status.success(), "tar -xJf {} failed", archive.display());
+        // Another process may have won the race; either way the folder is complete.
+        if std::fs::rename(tmp.join("FaceXModel"), &dir).is_err() {
+            assert!(dir.join("vertex_indices.json").is_file());
+        }
+        let _ = std::fs::remove_dir_all(&tmp);
+        dir
+    })
+    .clone()
+}
+
+/// The ICT licence file, which must travel with any copy or derivative of the data.
+pub fn ict_license() -> PathBuf {
+    shared_dir().join("ict-facekit").join("LICENSE")
+}
