@@ -1,0 +1,276 @@
+//! The [`Graph`] trait: one set of ops over two evaluators, the recording [`crate::Tape`]
+//! and the inference [`crate::NoTape`]. Code written once against `G: Graph` runs with
+//! gradients (on a tape) or without (recording nothing).
+//!
+//! Shapes are `[rows, cols]`, column-major. The point layout `[3M, N]` keeps point `p`'s
+//! xyz at rows `3p..3p + 3` of each column; see [`crate::ops`] modules for the maths of
+//! each family. Shape mismatches are programmer errors and panic with the op's name.
+
+use faer::sparse::SparseRowMatRef;
+
+use crate::ops::{dense, elementwise, geometry, reduce, rigid, shape, sparse};
+use crate::tape::{BackwardFn, Var};
+use crate::{SparseMatrix, Tensor};
+
+/// An evaluator of array ops; see the module docs.
+pub trait Graph {
+    /// A handle to a value: [`Var`] on a tape, the [`Tensor`] itself without one.
+    type Var: Clone;
+
+    /// A leaf whose gradient is wanted.
+    fn param(&mut self, value: Tensor) -> Self::Var;
+
+    /// A leaf with no gradient.
+    fn constant(&mut self, value: Tensor) -> Self::Var;
+
+    /// The value behind a handle.
+    fn value<'a>(&'a self, v: &'a Self::Var) -> &'a Tensor;
+
+    /// Adds an op's output `value` computed from `inputs`. `backward` builds the op's
+    /// backward rule from the inputs' tape handles (in the order given); it is called
+    /// only by a recording graph and only when some input leads to a param. This is the
+    /// extension point for ops defined outside this crate.
+    fn record<F>(&mut self, value: Tensor, inputs: &[&Self::Var], backward: F) -> Self::Var
+    where
+        F: FnOnce(&[Var]) -> BackwardFn;
+
+    /// `(rows, cols)` of a value.
+    fn shape(&self, v: &Self::Var) -> (usize, usize) {
+        self.value(v).shape()
+    }
+
+    // ---- dense -------------------------------------------------------------------
+
+    /// `A·B`: `[m, k] × [k, n] → [m, n]` on faer's GEMM.
+    fn matmul(&mut self, a: &Self::Var, b: &Self::Var) -> Self::Var {
+        dense::matmul(self, a, b)
+    }
+
+    /// `Xᵀ`: `[r, c] → [c, r]`.
+    fn transpose(&mut self, x: &Self::Var) -> Self::Var {
+        dense::transpose(self, x)
+    }
+
+    // ---- sparse ------------------------------------------------------------------
+
+    /// `S·X` for a constant sparse `S: [r, c]` and `X: [c, m]` → `[r, m]`.
+    fn sparse_matmul(&mut self, s: &SparseMatrix, x: &Self::Var) -> Self::Var {
+        sparse::sparse_matmul(self, s, x, 1)
+    }
+
+    /// `(S ⊗ I₃)·X`: the stencil `S: [r, c]` applied to points `X: [3c, m]` → `[3r, m]`.
+    fn sparse_matmul_vec3(&mut self, s: &SparseMatrix, x: &Self::Var) -> Self::Var {
+        sparse::sparse_matmul(self, s, x, 3)
+    }
+
+    // ---- element-wise ------------------------------------------------------------
+
+    /// `a + b`, same shapes.
+    fn add(&mut self, a: &Self::Var, b: &Self::Var) -> Self::Var {
+        elementwise::add(self, a, b)
+    }
+
+    /// `a − b`, same shapes.
+    fn sub(&mut self, a: &Self::Var, b: &Self::Var) -> Self::Var {
+        elementwise::sub(self, a, b)
+    }
+
+    /// `a ⊙ b` (element-wise product), same shapes.
+    fn mul(&mut self, a: &Self::Var, b: &Self::Var) -> Self::Var {
+        elementwise::mul(self, a, b)
+    }
+
+    /// `c·x` for a constant `c`.
+    fn scale(&mut self, x: &Self::Var, c: f64) -> Self::Var {
+        elementwise::scale(self, x, c)
+    }
+
+    /// `s·x` for a scalar node `s: [1, 1]` (also the product of two scalars).
+    fn scale_by(&mut self, x: &Self::Var, s: &Self::Var) -> Self::Var {
+        elementwise::scale_by(self, x, s)
+    }
+
+    /// `X + c·1ᵀ`: adds the column `c: [n, 1]` to every column of `X: [n, m]`.
+    fn add_col(&mut self, x: &Self::Var, c: &Self::Var) -> Self::Var {
+        elementwise::add_col(self, x, c)
+    }
+
+    /// `x²` element-wise.
+    fn square(&mut self, x: &Self::Var) -> Self::Var {
+        elementwise::square(self, x)
+    }
+
+    /// `√(x + eps)` element-wise (`eps > 0` keeps the derivative finite at 0).
+    fn sqrt_eps(&mut self, x: &Self::Var, eps: f64) -> Self::Var {
+        elementwise::sqrt_eps(self, x, eps)
+    }
+
+    /// `f(x)` element-wise, with `df` its derivative `f′`.
+    fn map<F, DF>(&mut self, x: &Self::Var, f: F, df: DF) -> Self::Var
+    where
+        F: Fn(f64) -> f64 + Sync,
+        DF: Fn(f64) -> f64 + Send + Sync + 'static,
+    {
+        elementwise::map_with(self, x, f, df)
+    }
+
+    /// The quartic barrier `(lo − x)₊⁴ + (x − hi)₊⁴` element-wise: zero on `[lo, hi]`.
+    fn barrier4(&mut self, x: &Self::Var, lo: f64, hi: f64) -> Self::Var {
+        elementwise::barrier4(self, x, lo, hi)
+    }
+
+    // ---- reductions --------------------------------------------------------------
+
+    /// `Σ x` over all elements → `[1, 1]`.
+    fn sum(&mut self, x: &Self::Var) -> Self::Var {
+        reduce::sum(self, x)
+    }
+
+    /// `Σ x²` over all elements → `[1, 1]`.
+    fn sum_squares(&mut self, x: &Self::Var) -> Self::Var {
+        reduce::sum_squares(self, x)
+    }
+
+    /// `Σᵢⱼ wᵢ xᵢⱼ²` for `X: [r, c]` and one weight per row (`row_weights.len() == r`)
+    /// → `[1, 1]`.
+    fn weighted_sum_squares(&mut self, x: &Self::Var, row_weights: &[f64]) -> Self::Var {
+        reduce::weighted_sum_squares(self, x, row_weights)
+    }
+
+    /// `⟨a, b⟩ = Σ aᵢⱼ bᵢⱼ`, same shapes → `[1, 1]`.
+    fn inner(&mut self, a: &Self::Var, b: &Self::Var) -> Self::Var {
+        reduce::inner(self, a, b)
+    }
+
+    /// Sum of each row: `[r, c] → [r, 1]`.
+    fn row_sums(&mut self, x: &Self::Var) -> Self::Var {
+        reduce::row_sums(self, x)
+    }
+
+    /// Sum of each column: `[r, c] → [1, c]`.
+    fn col_sums(&mut self, x: &Self::Var) -> Self::Var {
+        reduce::col_sums(self, x)
+    }
+
+    // ---- layout ------------------------------------------------------------------
+
+    /// The same column-major elements seen as `[rows, cols]` (no copy).
+    fn reshape(&mut self, x: &Self::Var, rows: usize, cols: usize) -> Self::Var {
+        shape::reshape(self, x, rows, cols)
+    }
+
+    /// Rows `start..start + len`: `[r, c] → [len, c]`.
+    fn rows(&mut self, x: &Self::Var, start: usize, len: usize) -> Self::Var {
+        shape::rows(self, x, start, len)
+    }
+
+    /// Columns `start..start + len`: `[r, c] → [r, len]`.
+    fn cols(&mut self, x: &Self::Var, start: usize, len: usize) -> Self::Var {
+        shape::cols(self, x, start, len)
+    }
+
+    /// Stacks parts with equal column counts vertically: `[r₁, c], [r₂, c], … → [Σr, c]`.
+    fn concat_rows(&mut self, parts: &[&Self::Var]) -> Self::Var {
+        shape::concat_rows(self, parts)
+    }
+
+    /// Places parts with equal row counts side by side: `[r, c₁], [r, c₂], … → [r, Σc]`.
+    fn concat_cols(&mut self, parts: &[&Self::Var]) -> Self::Var {
+        shape::concat_cols(self, parts)
+    }
+
+    /// `Y[l, :] = X[idx[l], :]`: `[r, c] → [idx.len(), c]`; indices may repeat.
+    fn gather_rows(&mut self, x: &Self::Var, idx: &[u32]) -> Self::Var {
+        shape::gather(self, x, idx, 1)
+    }
+
+    /// Adjoint of [`Graph::gather_rows`]: `Y[i, :] = Σ_{l: idx[l] = i} X[l, :]`,
+    /// `[idx.len(), c] → [n_rows, c]`.
+    fn scatter_add_rows(&mut self, x: &Self::Var, idx: &[u32], n_rows: usize) -> Self::Var {
+        shape::scatter_add(self, x, idx, n_rows, 1)
+    }
+
+    /// Gathers points, keeping xyz triples: `[3V, N] → [3·idx.len(), N]`, point `l` of the
+    /// result is point `idx[l]` of `X`.
+    fn gather_vec3(&mut self, x: &Self::Var, idx: &[u32]) -> Self::Var {
+        shape::gather(self, x, idx, 3)
+    }
+
+    /// Adjoint of [`Graph::gather_vec3`]: `[3·idx.len(), N] → [3·n_points, N]`, adding
+    /// point `l` into point `idx[l]`.
+    fn scatter_add_vec3(&mut self, x: &Self::Var, idx: &[u32], n_points: usize) -> Self::Var {
+        shape::scatter_add(self, x, idx, n_points, 3)
+    }
+
+    // ---- geometry on [3M, N] points ----------------------------------------------
+
+    /// Per-point cross product `a × b`: `[3M, N] × [3M, N] → [3M, N]`.
+    fn cross3(&mut self, a: &Self::Var, b: &Self::Var) -> Self::Var {
+        geometry::cross3(self, a, b)
+    }
+
+    /// Per-point dot product `a·b`: `[3M, N] × [3M, N] → [M, N]`.
+    fn dot3(&mut self, a: &Self::Var, b: &Self::Var) -> Self::Var {
+        geometry::dot3(self, a, b)
+    }
+
+    /// Per-point squared norm `‖a‖²`: `[3M, N] → [M, N]`.
+    fn norm_sq3(&mut self, a: &Self::Var) -> Self::Var {
+        geometry::norm_sq3(self, a)
+    }
+
+    /// Per-point `a / √(‖a‖² + eps)`: `[3M, N] → [3M, N]`.
+    fn normalize3(&mut self, a: &Self::Var, eps: f64) -> Self::Var {
+        geometry::normalize3(self, a, eps)
+    }
+
+    /// Per-point scaling `s_p · x_p`: `[3M, N] × [M, N] → [3M, N]`.
+    fn scale_points(&mut self, x: &Self::Var, s: &Self::Var) -> Self::Var {
+        geometry::scale_points(self, x, s)
+    }
+
+    /// Adds column `j`'s offset `t[:, j]` to every point of column `j`:
+    /// `[3V, N] + [3, N] → [3V, N]`.
+    fn add_translation(&mut self, x: &Self::Var, t: &Self::Var) -> Self::Var {
+        geometry::add_translation(self, x, t)
+    }
+
+    // ---- rotations, chains, skinning (see crate::ops::rigid for conventions) ------
+
+    /// Rotation matrices from Euler angles, `R = Rx(a)·Ry(b)·Rz(c)` on column vectors,
+    /// radians: `[3J, N] → [9J, N]` (each 3×3 row-major).
+    fn euler_to_rotation(&mut self, angles: &Self::Var) -> Self::Var {
+        rigid::euler_to_rotation(self, angles)
+    }
+
+    /// Global rigid transforms of a joint tree: local rotations `[9J, N]` about rest joint
+    /// positions `[3J, N]`, `L_j = [R_j | t_j − R_j t_j]`, composed `G_j = G_parent ∘ L_j`
+    /// → `[12J, N]` (`[R | t]` per joint). `parents[j]` must come before `j`.
+    fn rigid_chain(
+        &mut self,
+        rotations: &Self::Var,
+        joints: &Self::Var,
+        parents: &[Option<usize>],
+    ) -> Self::Var {
+        rigid::rigid_chain(self, rotations, joints, parents)
+    }
+
+    /// Linear blend skinning `y_v = Σ_j w_vj (R_j x_v + t_j)`: transforms `[12J, N]`,
+    /// rest points `[3V, N]`, constant weights `W: [V, J]` → `[3V, N]`.
+    fn skin(
+        &mut self,
+        transforms: &Self::Var,
+        rest: &Self::Var,
+        weights: &SparseMatrix,
+    ) -> Self::Var {
+        rigid::skin(self, transforms, rest, weights)
+    }
+}
+
+/// Converts a faer CSR matrix for use with [`Graph::sparse_matmul`] (see
+/// [`SparseMatrix::from_faer`]).
+impl From<SparseRowMatRef<'_, usize, f64>> for SparseMatrix {
+    fn from(m: SparseRowMatRef<'_, usize, f64>) -> Self {
+        SparseMatrix::from_faer(m)
+    }
+}

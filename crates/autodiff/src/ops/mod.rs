@@ -1,0 +1,98 @@
+//! The ops, one module per family. Each op is a forward kernel on [`Tensor`]s plus a
+//! hand-written backward rule recorded through [`crate::Graph::record`]; the public entry
+//! points are the provided methods of [`crate::Graph`].
+//!
+//! This module holds the element-wise loop drivers the families share: they go parallel
+//! (rayon, fixed chunks) only for arrays large enough to repay the split.
+
+pub mod dense;
+pub mod elementwise;
+pub mod geometry;
+pub mod reduce;
+pub mod rigid;
+pub mod shape;
+pub mod sparse;
+
+use faer::Par;
+use rayon::prelude::*;
+
+use crate::Tensor;
+
+/// Below this many elements a loop runs on the calling thread.
+const PAR_MIN: usize = 1 << 16;
+/// Elements per rayon task.
+const CHUNK: usize = 1 << 14;
+
+/// faer's parallelism for a product of `flops` multiply-adds: threads only when worth it.
+pub(crate) fn gemm_par(flops: usize) -> Par {
+    if flops >= 1 << 18 {
+        Par::rayon(0)
+    } else {
+        Par::Seq
+    }
+}
+
+/// `out[i] = f(x[i])`.
+pub(crate) fn map(x: &Tensor, f: impl Fn(f64) -> f64 + Sync) -> Tensor {
+    let mut out = vec![0.0; x.len()];
+    zip_for_each(&mut out, x.as_slice(), |o, a| *o = f(a));
+    Tensor::from_vec(x.rows(), x.cols(), out)
+}
+
+/// `out[i] = f(a[i], b[i])`.
+pub(crate) fn zip_map(a: &Tensor, b: &Tensor, f: impl Fn(f64, f64) -> f64 + Sync) -> Tensor {
+    debug_assert_eq!(a.shape(), b.shape());
+    let mut out = vec![0.0; a.len()];
+    zip3_for_each(&mut out, a.as_slice(), b.as_slice(), |o, x, y| *o = f(x, y));
+    Tensor::from_vec(a.rows(), a.cols(), out)
+}
+
+/// `f(&mut out[i], a[i])` for every `i`.
+pub(crate) fn zip_for_each(out: &mut [f64], a: &[f64], f: impl Fn(&mut f64, f64) + Sync) {
+    debug_assert_eq!(out.len(), a.len());
+    if out.len() < PAR_MIN {
+        out.iter_mut().zip(a).for_each(|(o, &x)| f(o, x));
+    } else {
+        out.par_chunks_mut(CHUNK)
+            .zip(a.par_chunks(CHUNK))
+            .for_each(|(o, a)| o.iter_mut().zip(a).for_each(|(o, &x)| f(o, x)));
+    }
+}
+
+/// `f(&mut out[i], a[i], b[i])` for every `i`.
+pub(crate) fn zip3_for_each(
+    out: &mut [f64],
+    a: &[f64],
+    b: &[f64],
+    f: impl Fn(&mut f64, f64, f64) + Sync,
+) {
+    debug_assert!(out.len() == a.len() && a.len() == b.len());
+    let run = |o: &mut [f64], a: &[f64], b: &[f64]| {
+        for ((o, &x), &y) in o.iter_mut().zip(a).zip(b) {
+            f(o, x, y);
+        }
+    };
+    if out.len() < PAR_MIN {
+        run(out, a, b);
+    } else {
+        out.par_chunks_mut(CHUNK)
+            .zip(a.par_chunks(CHUNK))
+            .zip(b.par_chunks(CHUNK))
+            .for_each(|((o, a), b)| run(o, a, b));
+    }
+}
+
+/// Runs `f(j, column_j)` over the columns of a column-major buffer with `rows` rows, in
+/// parallel when the buffer is large.
+pub(crate) fn for_each_col(out: &mut [f64], rows: usize, f: impl Fn(usize, &mut [f64]) + Sync) {
+    if rows == 0 {
+        return;
+    }
+    if out.len() < PAR_MIN {
+        out.chunks_mut(rows).enumerate().for_each(|(j, c)| f(j, c));
+    } else {
+        out.par_chunks_mut(rows)
+            .enumerate()
+            .for_each(|(j, c)| f(j, c));
+    }
+}

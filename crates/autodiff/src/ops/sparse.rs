@@ -1,0 +1,238 @@
+//! Products with a constant sparse matrix `S: [r, c]` (CSR, `f64`).
+//!
+//! - `sparse_matmul(S, X)`: `Y = S·X` for `X: [c, m]`, `Y: [r, m]`.
+//! - `sparse_matmul_vec3(S, X)`: `Y = (S ⊗ I₃)·X` for points in the `[3c, m]` layout
+//!   (row `3u + d` holds coordinate `d` of point `u`), `Y: [3r, m]`: the same stencil
+//!   applied to x, y and z without expanding `S` to three times its entries.
+//!
+//! Backward: `∂L/∂X += Sᵀ·∂L/∂Y`, with `Sᵀ` built once (also CSR) when the matrix is made.
+//! Rows are independent, so products run in parallel over columns and row blocks.
+
+use std::sync::Arc;
+
+use faer::sparse::SparseRowMatRef;
+use rayon::prelude::*;
+
+use crate::{Graph, Tensor};
+
+/// Why a sparse matrix could not be built.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SparseError {
+    /// An entry lies outside the stated shape.
+    #[error("entry {entry} at ({row}, {col}) lies outside a [{nrows}, {ncols}] matrix")]
+    OutOfBounds {
+        /// Position of the entry in the input list.
+        entry: usize,
+        /// Its row.
+        row: usize,
+        /// Its column.
+        col: usize,
+        /// Rows of the matrix.
+        nrows: usize,
+        /// Columns of the matrix.
+        ncols: usize,
+    },
+    /// An entry is NaN or infinite.
+    #[error("entry {entry} at ({row}, {col}) is not finite")]
+    NotFinite {
+        /// Position of the entry in the input list.
+        entry: usize,
+        /// Its row.
+        row: usize,
+        /// Its column.
+        col: usize,
+    },
+}
+
+#[derive(Debug)]
+struct Csr {
+    nrows: usize,
+    ncols: usize,
+    row_ptr: Vec<usize>,
+    col_idx: Vec<usize>,
+    val: Vec<f64>,
+}
+
+impl Csr {
+    /// Builds from in-range triplets; duplicates are summed, columns sorted per row.
+    fn from_sorted_triplets(nrows: usize, ncols: usize, mut t: Vec<(usize, usize, f64)>) -> Self {
+        t.sort_by_key(|&(r, c, _)| (r, c));
+        let mut row_ptr = vec![0; nrows + 1];
+        let mut col_idx = Vec::with_capacity(t.len());
+        let mut val: Vec<f64> = Vec::with_capacity(t.len());
+        let mut last = None;
+        for (r, c, v) in t {
+            if last == Some((r, c)) {
+                *val.last_mut().expect("a previous entry exists") += v;
+            } else {
+                col_idx.push(c);
+                val.push(v);
+                row_ptr[r + 1] += 1;
+                last = Some((r, c));
+            }
+        }
+        for i in 0..nrows {
+            row_ptr[i + 1] += row_ptr[i];
+        }
+        Self {
+            nrows,
+            ncols,
+            row_ptr,
+            col_idx,
+            val,
+        }
+    }
+
+    fn transpose(&self) -> Self {
+        let mut t = Vec::with_capacity(self.val.len());
+        for i in 0..self.nrows {
+            for k in self.row_ptr[i]..self.row_ptr[i + 1] {
+                t.push((self.col_idx[k], i, self.val[k]));
+            }
+        }
+        Self::from_sorted_triplets(self.ncols, self.nrows, t)
+    }
+
+    /// `out += (S ⊗ I_block)·x` for one column (`x: [block·ncols]`, `out: [block·nrows]`).
+    fn apply_col(&self, block: usize, x: &[f64], out: &mut [f64], first_row: usize) {
+        for (l, o) in out.chunks_mut(block).enumerate() {
+            let i = first_row + l;
+            for k in self.row_ptr[i]..self.row_ptr[i + 1] {
+                let (c, w) = (self.col_idx[k], self.val[k]);
+                o.iter_mut()
+                    .zip(&x[block * c..block * (c + 1)])
+                    .for_each(|(o, x)| *o += w * x);
+            }
+        }
+    }
+
+    /// `out += (S ⊗ I_block)·X` for every column of `X` (`out` column-major).
+    fn apply(&self, block: usize, x: &Tensor, out: &mut [f64]) {
+        const ROWS_PER_TASK: usize = 4096;
+        let out_rows = block * self.nrows;
+        if out_rows == 0 {
+            return;
+        }
+        out.par_chunks_mut(out_rows).enumerate().for_each(|(j, o)| {
+            let xc = x.col(j);
+            o.par_chunks_mut(block * ROWS_PER_TASK)
+                .enumerate()
+                .for_each(|(t, o)| self.apply_col(block, xc, o, t * ROWS_PER_TASK));
+        });
+    }
+}
+
+/// A constant sparse matrix `[nrows, ncols]` in CSR form, with its transpose kept for
+/// backward. Cloning shares the storage.
+#[derive(Clone, Debug)]
+pub struct SparseMatrix {
+    inner: Arc<(Csr, Csr)>,
+}
+
+impl SparseMatrix {
+    /// Builds `[nrows, ncols]` from `(row, col, value)` entries; duplicates are summed.
+    ///
+    /// # Errors
+    /// [`SparseError`] when an entry lies outside the shape or is not finite.
+    pub fn from_triplets(
+        nrows: usize,
+        ncols: usize,
+        triplets: &[(usize, usize, f64)],
+    ) -> Result<Self, SparseError> {
+        for (entry, &(row, col, v)) in triplets.iter().enumerate() {
+            if row >= nrows || col >= ncols {
+                return Err(SparseError::OutOfBounds {
+                    entry,
+                    row,
+                    col,
+                    nrows,
+                    ncols,
+                });
+            }
+            if !v.is_finite() {
+                return Err(SparseError::NotFinite { entry, row, col });
+            }
+        }
+        let fwd = Csr::from_sorted_triplets(nrows, ncols, triplets.to_vec());
+        let tr = fwd.transpose();
+        Ok(Self {
+            inner: Arc::new((fwd, tr)),
+        })
+    }
+
+    /// Copies a faer CSR matrix (its explicit entries; duplicates are summed).
+    pub fn from_faer(m: SparseRowMatRef<'_, usize, f64>) -> Self {
+        let mut t = Vec::new();
+        for i in 0..m.nrows() {
+            for (c, &v) in m.col_idx_of_row(i).zip(m.val_of_row(i)) {
+                t.push((i, c, v));
+            }
+        }
+        let fwd = Csr::from_sorted_triplets(m.nrows(), m.ncols(), t);
+        let tr = fwd.transpose();
+        Self {
+            inner: Arc::new((fwd, tr)),
+        }
+    }
+
+    /// Number of rows.
+    pub fn nrows(&self) -> usize {
+        self.inner.0.nrows
+    }
+
+    /// Number of columns.
+    pub fn ncols(&self) -> usize {
+        self.inner.0.ncols
+    }
+
+    /// Number of stored entries.
+    pub fn nnz(&self) -> usize {
+        self.inner.0.val.len()
+    }
+
+    /// Row `i` as (column indices ascending, values).
+    pub fn row(&self, i: usize) -> (&[usize], &[f64]) {
+        let s = &self.inner.0;
+        let r = s.row_ptr[i]..s.row_ptr[i + 1];
+        (&s.col_idx[r.clone()], &s.val[r])
+    }
+
+    /// `(S ⊗ I_block)·X` as a new tensor.
+    pub(crate) fn apply(&self, block: usize, x: &Tensor) -> Tensor {
+        let mut out = vec![0.0; block * self.nrows() * x.cols()];
+        self.inner.0.apply(block, x, &mut out);
+        Tensor::from_vec(block * self.nrows(), x.cols(), out)
+    }
+
+    /// `out += (Sᵀ ⊗ I_block)·Y`.
+    pub(crate) fn apply_transpose_into(&self, block: usize, y: &Tensor, out: &mut Tensor) {
+        self.inner.1.apply(block, y, out.as_mut_slice());
+    }
+}
+
+pub(crate) fn sparse_matmul<G: Graph + ?Sized>(
+    g: &mut G,
+    s: &SparseMatrix,
+    x: &G::Var,
+    block: usize,
+) -> G::Var {
+    let xv = g.value(x);
+    assert_eq!(
+        xv.rows(),
+        block * s.ncols(),
+        "sparse_matmul: [{}, {}] sparse (blocks of {block}) against {:?}",
+        s.nrows(),
+        s.ncols(),
+        xv.shape()
+    );
+    let out = s.apply(block, xv);
+    g.record(out, &[x], |v| {
+        let x = v[0];
+        let s = s.clone();
+        Box::new(move |ctx| {
+            let dy = ctx.grad_output();
+            let (dx, _) = ctx.grad_mut(x);
+            s.apply_transpose_into(block, dy, dx);
+        })
+    })
+}
