@@ -158,3 +158,81 @@ pub fn random_tensor(rows: usize, cols: usize, seed: u64) -> Tensor {
         (z >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
     })
 }
+
+/// A cheaper check for large inputs: compares the directional derivative along one
+/// random direction `d` (all inputs at once), `⟨∇ℓ, d⟩`, with the central difference
+/// `(ℓ(x + h d) − ℓ(x − h d)) / 2h`, `ℓ = ⟨R, f(x)⟩`. Two forward passes whatever the
+/// size, so it reaches the parallel code paths that small inputs do not.
+///
+/// # Errors
+/// A [`GradientMismatch`] with `input` = `inputs.len()` and entry `(0, 0)` when
+/// `|analytic − numeric| > rtol · max(|numeric|, 10⁻⁸)`.
+pub fn check_directional_derivative<F>(
+    f: F,
+    inputs: &[Tensor],
+    cfg: GradCheck,
+) -> Result<(), GradientMismatch>
+where
+    F: Fn(&mut Tape, &[Var]) -> Var,
+{
+    let mut tape = Tape::new();
+    let vars: Vec<Var> = inputs.iter().map(|x| tape.param(x.clone())).collect();
+    let out = f(&mut tape, &vars);
+    let (rows, cols) = out.shape();
+    let projection = random_tensor(rows, cols, cfg.seed);
+    let grads = tape.backward_with(out, projection.clone());
+    let directions: Vec<Tensor> = inputs
+        .iter()
+        .enumerate()
+        .map(|(k, x)| {
+            random_tensor(
+                x.rows(),
+                x.cols(),
+                cfg.seed ^ (k as u64 + 1).wrapping_mul(0x9E37),
+            )
+        })
+        .collect();
+    let analytic: f64 = vars
+        .iter()
+        .zip(&directions)
+        .filter_map(|(v, d)| grads.wrt(*v).map(|g| dot(g, d)))
+        .sum();
+    let projected = |sign: f64| -> f64 {
+        let mut tape = Tape::new();
+        let vars: Vec<Var> = inputs
+            .iter()
+            .zip(&directions)
+            .map(|(x, d)| {
+                let moved: Vec<f64> = x
+                    .as_slice()
+                    .iter()
+                    .zip(d.as_slice())
+                    .map(|(x, d)| x + sign * cfg.step * d)
+                    .collect();
+                tape.constant(Tensor::from_vec(x.rows(), x.cols(), moved))
+            })
+            .collect();
+        let out = f(&mut tape, &vars);
+        dot(tape.value(&out), &projection)
+    };
+    let numeric = (projected(1.0) - projected(-1.0)) / (2.0 * cfg.step);
+    let tolerance = cfg.rtol * numeric.abs().max(1e-8);
+    if (analytic - numeric).abs() > tolerance || !analytic.is_finite() {
+        return Err(GradientMismatch {
+            input: inputs.len(),
+            entry: (0, 0),
+            analytic,
+            numeric,
+            tolerance,
+        });
+    }
+    Ok(())
+}
+
+fn dot(a: &Tensor, b: &Tensor) -> f64 {
+    a.as_slice()
+        .iter()
+        .zip(b.as_slice())
+        .map(|(a, b)| a * b)
+        .sum()
+}

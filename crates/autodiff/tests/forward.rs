@@ -1,0 +1,362 @@
+//! Forward values against independent references, the conventions, the no-gradient
+//! path, and the tape's bookkeeping.
+
+use approx::assert_relative_eq;
+use facefit_autodiff::gradcheck::random_tensor;
+use facefit_autodiff::{Graph, NoTape, SparseError, SparseMatrix, Tape, Tensor};
+
+fn mat3(r: &Tensor, joint: usize, col: usize) -> [[f64; 3]; 3] {
+    let mut m = [[0.0; 3]; 3];
+    for (i, row) in m.iter_mut().enumerate() {
+        for (k, e) in row.iter_mut().enumerate() {
+            *e = r.get(9 * joint + 3 * i + k, col);
+        }
+    }
+    m
+}
+
+fn mul(a: [[f64; 3]; 3], b: [[f64; 3]; 3]) -> [[f64; 3]; 3] {
+    let mut c = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            c[i][j] = (0..3).map(|k| a[i][k] * b[k][j]).sum();
+        }
+    }
+    c
+}
+
+fn det(m: [[f64; 3]; 3]) -> f64 {
+    m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+}
+
+#[test]
+fn matmul_matches_the_naive_triple_loop() {
+    let (a, b) = (random_tensor(7, 5, 1), random_tensor(5, 3, 2));
+    let mut g = NoTape;
+    let c = g.matmul(&a, &b);
+    for i in 0..7 {
+        for j in 0..3 {
+            let want: f64 = (0..5).map(|k| a.get(i, k) * b.get(k, j)).sum();
+            assert_relative_eq!(c.get(i, j), want, max_relative = 1e-14);
+        }
+    }
+}
+
+#[test]
+fn sparse_products_match_dense_ones() {
+    // S = [[1, 0, 2], [0, 0, 0], [0, 3, 0]] with a duplicate entry summed: (0, 2) = 1.5 + 0.5.
+    let s =
+        SparseMatrix::from_triplets(3, 3, &[(0, 0, 1.0), (0, 2, 1.5), (2, 1, 3.0), (0, 2, 0.5)])
+            .unwrap();
+    assert_eq!(s.nnz(), 3);
+    let x = random_tensor(3, 2, 3);
+    let mut g = NoTape;
+    let y = g.sparse_matmul(&s, &x);
+    for j in 0..2 {
+        assert_relative_eq!(
+            y.get(0, j),
+            x.get(0, j) + 2.0 * x.get(2, j),
+            max_relative = 1e-14
+        );
+        assert_eq!(y.get(1, j), 0.0);
+        assert_relative_eq!(y.get(2, j), 3.0 * x.get(1, j), max_relative = 1e-14);
+    }
+    // The vec3 form applies the same stencil to each coordinate of each point.
+    let p = random_tensor(9, 2, 4);
+    let q = g.sparse_matmul_vec3(&s, &p);
+    for j in 0..2 {
+        for d in 0..3 {
+            assert_relative_eq!(
+                q.get(d, j),
+                p.get(d, j) + 2.0 * p.get(6 + d, j),
+                max_relative = 1e-14
+            );
+            assert_relative_eq!(q.get(6 + d, j), 3.0 * p.get(3 + d, j), max_relative = 1e-14);
+        }
+    }
+}
+
+#[test]
+fn sparse_from_faer_keeps_the_entries() {
+    use faer::sparse::{SparseRowMat, Triplet};
+    let m = SparseRowMat::<usize, f64>::try_new_from_triplets(
+        2,
+        3,
+        &[
+            Triplet::new(0, 1, 2.0),
+            Triplet::new(1, 0, -1.0),
+            Triplet::new(1, 2, 4.0),
+        ],
+    )
+    .unwrap();
+    let s = SparseMatrix::from_faer(m.as_ref());
+    assert_eq!((s.nrows(), s.ncols(), s.nnz()), (2, 3, 3));
+    assert_eq!(s.row(1), (&[0, 2][..], &[-1.0, 4.0][..]));
+}
+
+#[test]
+fn sparse_rejects_entries_outside_the_shape() {
+    let err = SparseMatrix::from_triplets(2, 2, &[(0, 0, 1.0), (2, 1, 1.0)]).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            SparseError::OutOfBounds {
+                entry: 1,
+                row: 2,
+                ..
+            }
+        ),
+        "{err}"
+    );
+    let err = SparseMatrix::from_triplets(2, 2, &[(0, 0, f64::NAN)]).unwrap_err();
+    assert!(
+        matches!(err, SparseError::NotFinite { entry: 0, .. }),
+        "{err}"
+    );
+}
+
+#[test]
+fn rotations_are_orthonormal_with_unit_determinant() {
+    let angles = random_tensor(3 * 5, 4, 7);
+    let mut g = NoTape;
+    let r = g.euler_to_rotation(&angles);
+    for j in 0..5 {
+        for c in 0..4 {
+            let m = mat3(&r, j, c);
+            let mut mt = m;
+            for (i, row) in mt.iter_mut().enumerate() {
+                for (k, e) in row.iter_mut().enumerate() {
+                    *e = m[k][i];
+                }
+            }
+            let id = mul(m, mt);
+            for (i, row) in id.iter().enumerate() {
+                for (k, e) in row.iter().enumerate() {
+                    assert_relative_eq!(*e, if i == k { 1.0 } else { 0.0 }, epsilon = 1e-14);
+                }
+            }
+            assert_relative_eq!(det(m), 1.0, epsilon = 1e-14);
+        }
+    }
+}
+
+#[test]
+fn euler_convention_is_rx_ry_rz_on_column_vectors() {
+    let (a, b, c): (f64, f64, f64) = (0.3, -0.7, 1.1);
+    let rx = [
+        [1.0, 0.0, 0.0],
+        [0.0, a.cos(), -a.sin()],
+        [0.0, a.sin(), a.cos()],
+    ];
+    let ry = [
+        [b.cos(), 0.0, b.sin()],
+        [0.0, 1.0, 0.0],
+        [-b.sin(), 0.0, b.cos()],
+    ];
+    let rz = [
+        [c.cos(), -c.sin(), 0.0],
+        [c.sin(), c.cos(), 0.0],
+        [0.0, 0.0, 1.0],
+    ];
+    let want = mul(mul(rx, ry), rz);
+    let mut g = NoTape;
+    let r = g.euler_to_rotation(&Tensor::from_vec(3, 1, vec![a, b, c]));
+    let got = mat3(&r, 0, 0);
+    for i in 0..3 {
+        for k in 0..3 {
+            assert_relative_eq!(got[i][k], want[i][k], epsilon = 1e-15);
+        }
+    }
+    // A quarter turn about z takes x to y (right-handed, column vectors).
+    let r = g.euler_to_rotation(&Tensor::from_vec(
+        3,
+        1,
+        vec![0.0, 0.0, std::f64::consts::FRAC_PI_2],
+    ));
+    let m = mat3(&r, 0, 0);
+    assert_relative_eq!(m[1][0], 1.0, epsilon = 1e-15);
+    assert_relative_eq!(m[0][0], 0.0, epsilon = 1e-15);
+}
+
+/// Applies joint `j`'s `[R | t]` from a `[12J, N]` column to a point.
+fn apply(tr: &Tensor, j: usize, col: usize, x: [f64; 3]) -> [f64; 3] {
+    let e = |k: usize| tr.get(12 * j + k, col);
+    [0, 1, 2].map(|r| e(3 * r) * x[0] + e(3 * r + 1) * x[1] + e(3 * r + 2) * x[2] + e(9 + r))
+}
+
+#[test]
+fn rigid_chain_rotates_children_about_their_joints() {
+    // Root at (0, 0, 1) rotated a quarter turn about z; child at (1, 0, 1), unrotated.
+    let parents = [None, Some(0)];
+    let mut angles = vec![0.0; 6];
+    angles[2] = std::f64::consts::FRAC_PI_2;
+    let joints = Tensor::from_vec(6, 1, vec![0.0, 0.0, 1.0, 1.0, 0.0, 1.0]);
+    let mut g = NoTape;
+    let r = g.euler_to_rotation(&Tensor::from_vec(6, 1, angles));
+    let tr = g.rigid_chain(&r, &joints, &parents);
+    // Each joint's rest position maps to its posed position: the root stays put (it
+    // rotates about itself), the child swings about the root from +x to +y.
+    let root = apply(&tr, 0, 0, [0.0, 0.0, 1.0]);
+    let child = apply(&tr, 1, 0, [1.0, 0.0, 1.0]);
+    for (got, want) in root
+        .iter()
+        .zip([0.0, 0.0, 1.0])
+        .chain(child.iter().zip([0.0, 1.0, 1.0]))
+    {
+        assert_relative_eq!(*got, want, epsilon = 1e-15);
+    }
+    // Zero angles give identity transforms whatever the joint positions.
+    let r0 = g.euler_to_rotation(&Tensor::zeros(6, 1));
+    let id = g.rigid_chain(&r0, &random_tensor(6, 1, 3), &parents);
+    for j in 0..2 {
+        let x = [0.3, -0.2, 0.9];
+        let y = apply(&id, j, 0, x);
+        for k in 0..3 {
+            assert_relative_eq!(y[k], x[k], epsilon = 1e-15);
+        }
+    }
+}
+
+#[test]
+fn skin_with_one_shared_transform_applies_it() {
+    // Weights rows sum to 1, so blending copies of one transform gives that transform.
+    let w = SparseMatrix::from_triplets(
+        3,
+        2,
+        &[(0, 0, 0.25), (0, 1, 0.75), (1, 1, 1.0), (2, 0, 1.0)],
+    )
+    .unwrap();
+    let one = random_tensor(12, 1, 5);
+    let mut both = one.as_slice().to_vec();
+    both.extend_from_slice(one.as_slice());
+    let transforms = Tensor::from_vec(24, 1, both);
+    let rest = random_tensor(9, 1, 6);
+    let mut g = NoTape;
+    let posed = g.skin(&transforms, &rest, &w);
+    for v in 0..3 {
+        let x = [0, 1, 2].map(|k| rest.get(3 * v + k, 0));
+        let want = apply(&transforms, 0, 0, x);
+        for k in 0..3 {
+            assert_relative_eq!(posed.get(3 * v + k, 0), want[k], max_relative = 1e-13);
+        }
+    }
+}
+
+#[test]
+fn gather_and_scatter_are_adjoint() {
+    // ⟨gather(x), y⟩ = ⟨x, scatter(y)⟩ for any x, y: scatter-add is gather's transpose.
+    let idx = [2, 0, 2, 1];
+    let (x, y) = (random_tensor(9, 2, 1), random_tensor(12, 2, 2));
+    let mut g = NoTape;
+    let gx = g.gather_vec3(&x, &idx);
+    let sy = g.scatter_add_vec3(&y, &idx, 3);
+    let lhs = g.inner(&gx, &y).item();
+    let rhs = g.inner(&x, &sy).item();
+    assert_relative_eq!(lhs, rhs, max_relative = 1e-14);
+    assert_eq!(gx.get(0, 1), x.get(6, 1));
+}
+
+#[test]
+fn normalize_gives_unit_vectors() {
+    let mut g = NoTape;
+    let n = g.normalize3(&random_tensor(12, 3, 8), 0.0);
+    let sq = g.norm_sq3(&n);
+    for &s in sq.as_slice() {
+        assert_relative_eq!(s, 1.0, epsilon = 1e-14);
+    }
+}
+
+/// A small composed model, written once for any graph.
+fn model<G: Graph>(g: &mut G, inputs: &[Tensor], weights: &SparseMatrix) -> G::Var {
+    let parents = [None, Some(0), Some(0), Some(0)];
+    let angles = g.param(inputs[0].clone());
+    let joints = g.param(inputs[1].clone());
+    let rest = g.param(inputs[2].clone());
+    let r = g.euler_to_rotation(&angles);
+    let tr = g.rigid_chain(&r, &joints, &parents);
+    let y = g.skin(&tr, &rest, weights);
+    let n = g.normalize3(&y, 1e-9);
+    let b = g.barrier4(&n, -0.5, 0.5);
+    g.sum(&b)
+}
+
+#[test]
+fn no_tape_computes_the_same_values_and_stores_nothing() {
+    let w = SparseMatrix::from_triplets(
+        4,
+        4,
+        &[
+            (0, 0, 1.0),
+            (1, 1, 0.5),
+            (1, 0, 0.5),
+            (2, 2, 1.0),
+            (3, 3, 1.0),
+        ],
+    )
+    .unwrap();
+    let inputs = [
+        random_tensor(12, 3, 1),
+        random_tensor(12, 3, 2),
+        random_tensor(12, 3, 3),
+    ];
+    let mut tape = Tape::new();
+    let on_tape = model(&mut tape, &inputs, &w);
+    let mut none = NoTape;
+    let off_tape = model(&mut none, &inputs, &w);
+    assert_eq!(tape.value(&on_tape).as_slice(), off_tape.as_slice());
+    // NoTape has no storage at all: nothing can be recorded.
+    assert_eq!(std::mem::size_of::<NoTape>(), 0);
+    // 3 params + 6 ops.
+    assert_eq!(tape.len(), 9);
+}
+
+#[test]
+fn constants_get_no_gradient_and_unrelated_params_get_none() {
+    let mut t = Tape::new();
+    let a = t.param(random_tensor(3, 3, 1));
+    let unused = t.param(random_tensor(2, 2, 2));
+    let c = t.constant(random_tensor(3, 3, 3));
+    let p = t.matmul(&c, &a);
+    let loss = t.sum_squares(&p);
+    let grads = t.backward(loss);
+    assert!(grads.wrt(a).is_some());
+    assert!(grads.wrt(c).is_none());
+    assert!(grads.wrt(unused).is_none());
+}
+
+#[test]
+fn reshape_shares_storage() {
+    let mut g = NoTape;
+    let x = random_tensor(6, 4, 1);
+    let y = g.reshape(&x, 3, 8);
+    assert_eq!(y.shape(), (3, 8));
+    assert!(std::ptr::eq(x.as_slice().as_ptr(), y.as_slice().as_ptr()));
+}
+
+#[test]
+#[should_panic(expected = "matmul: inner dimensions differ")]
+fn matmul_shape_mismatch_names_the_op() {
+    let mut g = NoTape;
+    g.matmul(&Tensor::zeros(2, 3), &Tensor::zeros(2, 3));
+}
+
+#[test]
+#[should_panic(expected = "parent 2 does not come before it")]
+fn rigid_chain_rejects_parents_out_of_order() {
+    let mut g = NoTape;
+    g.rigid_chain(
+        &Tensor::zeros(27, 1),
+        &Tensor::zeros(9, 1),
+        &[None, Some(2), Some(0)],
+    );
+}
+
+#[test]
+#[should_panic(expected = "the loss must be [1, 1]")]
+fn backward_needs_a_scalar_loss() {
+    let mut t = Tape::new();
+    let a = t.param(Tensor::zeros(2, 1));
+    t.backward(a);
+}
