@@ -6,9 +6,11 @@
 //! a vertex: every reader and writer here keeps it exactly.
 
 mod error;
+mod subdiv;
 mod topology;
 
 pub use error::MeshError;
+pub use subdiv::{SubdivFeatures, Subdivider, subdivide};
 pub use topology::{MaterialGroup, Topology};
 
 /// A polygon mesh: positions plus a shared [`Topology`].
