@@ -6,16 +6,22 @@
 //! written to). Unpacking goes to a temporary sibling folder that is renamed into place, so
 //! concurrent test binaries and an interrupted unpack never see a half-written folder.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 use std::sync::OnceLock;
 
-/// The workspace root (two levels above this crate's manifest).
+/// The workspace root: the nearest folder above the running test's crate (the
+/// `CARGO_MANIFEST_DIR` cargo sets at run time, else the current folder) that holds
+/// `Cargo.lock`.
 pub fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
+    let start = std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(PathBuf::from)
+        .or_else(|| std::env::current_dir().ok())
+        .unwrap_or_else(|| PathBuf::from("."));
+    start
         .ancestors()
-        .nth(2)
-        .expect("crate lives at <root>/crates/testdata")
+        .find(|d| d.join("Cargo.lock").is_file())
+        .unwrap_or(&start)
         .to_path_buf()
 }
 

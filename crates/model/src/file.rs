@@ -1,0 +1,368 @@
+//! The model file: one `.npz` archive that `numpy.load` opens, holding every array of a
+//! [`FaceModel`] plus a `metadata_json` byte array (UTF-8 JSON: format, version, units,
+//! Euler convention, names). Documented in `data_schema/model.md`.
+//!
+//! Arrays (C order): `template [V,3] f8`, `identity_basis [K,V,3]`, `expression_basis
+//! [E,V,3]`, `joint_regressor [J,V]`, `joint_limits [J,3,2]` (radians), `skin_weights
+//! [V,5]` (`f8`, or `f4` on read), `landmarks [68] i8`, `face_offsets [F+1] i8`,
+//! `face_vertices [C] i4`, `uvs [T,2] f8`, `face_uvs [C] i4`. Files are written to a
+//! temporary file in the target folder and renamed into place.
+
+use crate::skeleton::{JOINT_NAMES, JOINT_PARENTS, N_INFLUENCES, N_JOINTS, Skeleton};
+use crate::{FaceModel, ModelError, Region};
+use facefit_mesh::{MaterialGroup, Topology};
+use faer::Mat;
+use npyz::WriterBuilder;
+use npyz::npz::{NpzArchive, NpzWriter};
+use std::io::{BufWriter, Read, Seek, Write};
+use std::path::Path;
+
+/// Format name stored in the metadata.
+pub const FORMAT: &str = "facefit-model";
+/// Format version stored in the metadata.
+pub const VERSION: u32 = 1;
+/// The Euler convention, stated as stored in every model file.
+pub const EULER_CONVENTION: &str =
+    "R = Rx(a) * Ry(b) * Rz(c), radians, column vectors, right-handed, model axes";
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct Metadata {
+    format: String,
+    version: u32,
+    units: String,
+    euler_convention: String,
+    joint_names: Vec<String>,
+    joint_parents: Vec<Option<usize>>,
+    skin_influences: Vec<String>,
+    expression_names: Vec<String>,
+    regions: Vec<Region>,
+    material_groups: Vec<(String, usize, usize)>,
+    #[serde(default)]
+    mtllib: Option<String>,
+    notes: Vec<String>,
+}
+
+fn influence_names() -> Vec<String> {
+    std::iter::once("base")
+        .chain(JOINT_NAMES)
+        .map(String::from)
+        .collect()
+}
+
+/// Writes `model` to `path` atomically.
+pub fn save(model: &FaceModel, path: &Path) -> Result<(), ModelError> {
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let tmp = tempfile::NamedTempFile::new_in(dir).map_err(|e| ModelError::io(path, e))?;
+    {
+        let mut npz = NpzWriter::new(BufWriter::new(tmp.as_file()));
+        write_all(model, &mut npz).map_err(|e| ModelError::io(path, e))?;
+        npz.zip_writer()
+            .finish()
+            .map_err(|e| ModelError::io(path, e.into()))?
+            .flush()
+            .map_err(|e| ModelError::io(path, e))?;
+    }
+    tmp.persist(path)
+        .map_err(|e| ModelError::io(path, e.error))?;
+    Ok(())
+}
+
+fn array<W: Write + Seek, T: npyz::AutoSerialize>(
+    npz: &mut NpzWriter<W>,
+    name: &str,
+    shape: &[usize],
+    data: impl IntoIterator<Item = T>,
+) -> std::io::Result<()> {
+    let opts =
+        zip::write::FileOptions::default().compression_method(zip::CompressionMethod::Deflated);
+    let shape: Vec<u64> = shape.iter().map(|&s| s as u64).collect();
+    let mut w = npz
+        .array::<T>(name, opts)?
+        .default_dtype()
+        .shape(&shape)
+        .begin_nd()?;
+    w.extend(data)?;
+    w.finish()
+}
+
+fn write_all<W: Write + Seek>(m: &FaceModel, npz: &mut NpzWriter<W>) -> std::io::Result<()> {
+    let v = m.n_vertices();
+    let t = &m.topology;
+    array(
+        npz,
+        "template",
+        &[v, 3],
+        m.template.iter().flatten().copied(),
+    )?;
+    for (name, basis) in [
+        ("identity_basis", &m.identity_basis),
+        ("expression_basis", &m.expression_basis),
+    ] {
+        let k = basis.ncols();
+        array(
+            npz,
+            name,
+            &[k, v, 3],
+            (0..k).flat_map(|c| basis.col(c).iter().copied().collect::<Vec<_>>()),
+        )?;
+    }
+    let mut reg = vec![0.0; N_JOINTS * v];
+    for (j, row) in m.skeleton.regressor.iter().enumerate() {
+        for &(i, w) in row {
+            reg[j * v + i as usize] = w;
+        }
+    }
+    array(npz, "joint_regressor", &[N_JOINTS, v], reg)?;
+    array(
+        npz,
+        "joint_limits",
+        &[N_JOINTS, 3, 2],
+        m.skeleton.limits.iter().flatten().flatten().copied(),
+    )?;
+    array(
+        npz,
+        "skin_weights",
+        &[v, N_INFLUENCES],
+        m.skin_weights.iter().flatten().copied(),
+    )?;
+    array(
+        npz,
+        "landmarks",
+        &[m.landmarks.len()],
+        m.landmarks.iter().map(|&i| i as i64),
+    )?;
+    array(
+        npz,
+        "face_offsets",
+        &[t.face_offsets.len()],
+        t.face_offsets.iter().map(|&i| i as i64),
+    )?;
+    array(
+        npz,
+        "face_vertices",
+        &[t.face_vertices.len()],
+        t.face_vertices.iter().map(|&i| i as i32),
+    )?;
+    array(
+        npz,
+        "uvs",
+        &[t.uvs.len(), 2],
+        t.uvs.iter().flatten().copied(),
+    )?;
+    array(
+        npz,
+        "face_uvs",
+        &[t.face_uvs.len()],
+        t.face_uvs.iter().map(|&i| i as i32),
+    )?;
+    let meta = Metadata {
+        format: FORMAT.into(),
+        version: VERSION,
+        units: "cm".into(),
+        euler_convention: EULER_CONVENTION.into(),
+        joint_names: JOINT_NAMES.iter().map(|s| s.to_string()).collect(),
+        joint_parents: JOINT_PARENTS.to_vec(),
+        skin_influences: influence_names(),
+        expression_names: m.expression_names.clone(),
+        regions: m.regions.clone(),
+        material_groups: t
+            .groups
+            .iter()
+            .map(|g| (g.name.clone(), g.first_face, g.n_faces))
+            .collect(),
+        mtllib: t.mtllib.clone(),
+        notes: m.notes.clone(),
+    };
+    let json = serde_json::to_vec_pretty(&meta).map_err(std::io::Error::other)?;
+    array(npz, "metadata_json", &[json.len()], json)
+}
+
+struct Reader<'p, R: Read + Seek> {
+    npz: NpzArchive<R>,
+    path: &'p Path,
+}
+
+impl<R: Read + Seek> Reader<'_, R> {
+    fn bad(&self, field: &str, message: impl Into<String>) -> ModelError {
+        ModelError::invalid(self.path, field, message)
+    }
+
+    /// Reads array `name` as `T`, converting from `alt` storage when the file used it, and
+    /// checks its shape.
+    fn read<T: npyz::Deserialize, A: npyz::Deserialize + Into<T>>(
+        &mut self,
+        name: &str,
+        shape: &[Option<usize>],
+    ) -> Result<(Vec<T>, Vec<usize>), ModelError> {
+        let path = self.path;
+        let file = entry(&mut self.npz, path, name)?;
+        let got: Vec<usize> = file.shape().iter().map(|&s| s as usize).collect();
+        let ok = got.len() == shape.len()
+            && got
+                .iter()
+                .zip(shape)
+                .all(|(g, s)| s.is_none_or(|s| s == *g));
+        if !ok {
+            return Err(ModelError::invalid(
+                path,
+                name,
+                format!("shape {got:?}, expected {shape:?} (None = any)"),
+            ));
+        }
+        let data = match file.into_vec::<T>() {
+            Ok(d) => d,
+            Err(_) => entry(&mut self.npz, path, name)?
+                .into_vec::<A>()
+                .map_err(|e| ModelError::invalid(path, name, format!("unreadable data: {e}")))?
+                .into_iter()
+                .map(Into::into)
+                .collect(),
+        };
+        Ok((data, got))
+    }
+}
+
+fn entry<'a, R: Read + Seek>(
+    npz: &'a mut NpzArchive<R>,
+    path: &Path,
+    name: &str,
+) -> Result<npyz::NpyFile<zip::read::ZipFile<'a>>, ModelError> {
+    npz.by_name(name)
+        .map_err(|e| ModelError::invalid(path, name, e.to_string()))?
+        .ok_or_else(|| ModelError::invalid(path, name, "array missing from the model file"))
+}
+
+/// Reads a model file written by [`save`] (or by numpy following `data_schema/model.md`).
+pub fn load(path: &Path) -> Result<FaceModel, ModelError> {
+    let npz = NpzArchive::open(path).map_err(|e| ModelError::io(path, e))?;
+    let mut r = Reader { npz, path };
+    let (meta_bytes, _) = r.read::<u8, u8>("metadata_json", &[None])?;
+    let meta: Metadata =
+        serde_json::from_slice(&meta_bytes).map_err(|e| r.bad("metadata_json", e.to_string()))?;
+    if meta.format != FORMAT || meta.version != VERSION {
+        return Err(r.bad(
+            "metadata_json",
+            format!(
+                "format {} v{}, expected {FORMAT} v{VERSION}",
+                meta.format, meta.version
+            ),
+        ));
+    }
+    if meta.joint_names != JOINT_NAMES || meta.skin_influences != influence_names() {
+        return Err(r.bad(
+            "metadata_json.joint_names",
+            format!("expected joints {JOINT_NAMES:?}"),
+        ));
+    }
+    let (template, s) = r.read::<f64, f32>("template", &[None, Some(3)])?;
+    let v = s[0];
+    let mut basis = |name: &str| -> Result<Mat<f64>, ModelError> {
+        let (d, s) = r.read::<f64, f32>(name, &[None, Some(v), Some(3)])?;
+        Ok(Mat::from_fn(3 * v, s[0], |row, col| d[col * 3 * v + row]))
+    };
+    let identity_basis = basis("identity_basis")?;
+    let expression_basis = basis("expression_basis")?;
+    let (reg, _) = r.read::<f64, f32>("joint_regressor", &[Some(N_JOINTS), Some(v)])?;
+    let regressor = std::array::from_fn(|j| {
+        (0..v)
+            .filter(|&i| reg[j * v + i] != 0.0)
+            .map(|i| (i as u32, reg[j * v + i]))
+            .collect()
+    });
+    let (lim, _) = r.read::<f64, f32>("joint_limits", &[Some(N_JOINTS), Some(3), Some(2)])?;
+    let limits = std::array::from_fn(|j| {
+        std::array::from_fn(|a| [lim[j * 6 + a * 2], lim[j * 6 + a * 2 + 1]])
+    });
+    let (sw, _) = r.read::<f64, f32>("skin_weights", &[Some(v), Some(N_INFLUENCES)])?;
+    let (landmarks, _) = r.read::<i64, i32>("landmarks", &[None])?;
+    let (face_offsets, _) = r.read::<i64, i32>("face_offsets", &[None])?;
+    let (face_vertices, _) = r.read::<i32, i32>("face_vertices", &[None])?;
+    let (uvs, _) = r.read::<f64, f32>("uvs", &[None, Some(2)])?;
+    let (face_uvs, _) = r.read::<i32, i32>("face_uvs", &[None])?;
+    let to_u32 = |name: &str, x: Vec<i64>| -> Result<Vec<u32>, ModelError> {
+        x.into_iter()
+            .map(|i| {
+                u32::try_from(i)
+                    .map_err(|_| ModelError::invalid(path, name, format!("index {i} out of range")))
+            })
+            .collect()
+    };
+    let face_offsets: Vec<usize> = to_u32("face_offsets", face_offsets)?
+        .into_iter()
+        .map(|i| i as usize)
+        .collect();
+    let corners = face_vertices.len();
+    if face_offsets.first() != Some(&0)
+        || face_offsets.last() != Some(&corners)
+        || face_offsets.windows(2).any(|w| w[1] < w[0] + 3)
+    {
+        return Err(ModelError::invalid(
+            path,
+            "face_offsets",
+            "must start at 0, end at len(face_vertices), and give faces of ≥ 3 corners",
+        ));
+    }
+    if !face_uvs.is_empty() && face_uvs.len() != corners {
+        return Err(ModelError::invalid(
+            path,
+            "face_uvs",
+            format!(
+                "{} entries, expected {corners} (one per corner) or 0",
+                face_uvs.len()
+            ),
+        ));
+    }
+    let n_uv = uvs.len() / 2;
+    let face_uvs = to_u32("face_uvs", face_uvs.into_iter().map(i64::from).collect())?;
+    if face_uvs.iter().any(|&i| i as usize >= n_uv) {
+        return Err(ModelError::invalid(
+            path,
+            "face_uvs",
+            format!("index ≥ number of uvs ({n_uv})"),
+        ));
+    }
+    let topology = Topology {
+        face_offsets,
+        face_vertices: to_u32(
+            "face_vertices",
+            face_vertices.into_iter().map(i64::from).collect(),
+        )?,
+        uvs: uvs.chunks_exact(2).map(|p| [p[0], p[1]]).collect(),
+        face_uvs,
+        groups: meta
+            .material_groups
+            .iter()
+            .map(|(name, first_face, n_faces)| MaterialGroup {
+                name: name.clone(),
+                first_face: *first_face,
+                n_faces: *n_faces,
+            })
+            .collect(),
+        mtllib: meta.mtllib.clone(),
+    };
+    let model = FaceModel {
+        topology,
+        template: template
+            .chunks_exact(3)
+            .map(|p| [p[0], p[1], p[2]])
+            .collect(),
+        identity_basis,
+        expression_basis,
+        expression_names: meta.expression_names,
+        skeleton: Skeleton { limits, regressor },
+        skin_weights: sw
+            .chunks_exact(N_INFLUENCES)
+            .map(|w| std::array::from_fn(|i| w[i]))
+            .collect(),
+        landmarks: to_u32("landmarks", landmarks)?,
+        regions: meta.regions,
+        notes: meta.notes,
+    };
+    model
+        .validate()
+        .map_err(|m| ModelError::invalid(path, "model", m))?;
+    Ok(model)
+}
