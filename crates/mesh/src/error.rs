@@ -33,6 +33,15 @@ pub enum MeshError {
         /// What differs and what was expected.
         message: String,
     },
+    /// A vertex of an in-memory mesh has a NaN or infinite coordinate (readers report this
+    /// as [`MeshError::Parse`] with the line instead).
+    #[error("vertex {vertex_idx} has a non-finite coordinate {position:?}")]
+    NonFinite {
+        /// 0-based index of the first offending vertex.
+        vertex_idx: usize,
+        /// Its position.
+        position: [f64; 3],
+    },
     /// The file extension names no format we read or write.
     #[error("{path}: unknown mesh format (expected .obj or .ply)")]
     UnknownFormat {

@@ -5,11 +5,23 @@
 //! per-corner texture coordinates and material groups. The vertex order is the identity of
 //! a vertex: every reader and writer here keeps it exactly.
 
+pub mod edges;
 mod error;
+mod io;
+pub mod laplacian;
+pub mod normals;
+pub mod obj;
+pub mod ply;
 mod subdiv;
 mod topology;
 
+pub use edges::Edges;
 pub use error::MeshError;
+pub use io::{MeshFormat, check_topology, read_mesh, write_atomic, write_mesh};
+pub use laplacian::{apply_laplacian, cotangent_laplacian, uniform_laplacian};
+pub use normals::{face_vector_areas, vertex_normals};
+pub use obj::{parse_obj, read_obj, write_obj};
+pub use ply::{PlyEncoding, parse_ply, read_ply, write_ply};
 pub use subdiv::{SubdivFeatures, Subdivider, subdivide};
 pub use topology::{MaterialGroup, Topology};
 

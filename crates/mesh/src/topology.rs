@@ -25,12 +25,29 @@ pub struct Topology {
     pub face_uvs: Vec<u32>,
     /// Material groups in face order; empty when the mesh has none.
     pub groups: Vec<MaterialGroup>,
+    /// Material library named by the file (`mtllib` in OBJ), kept so that a written file
+    /// points at the same `.mtl`; `None` when the file named none.
+    pub mtllib: Option<String>,
 }
 
 impl Topology {
     /// Number of faces `F`.
     pub fn n_faces(&self) -> usize {
         self.face_offsets.len().saturating_sub(1)
+    }
+
+    /// Number of corners `C` (the sum of all face sizes).
+    pub fn n_corners(&self) -> usize {
+        self.face_vertices.len()
+    }
+
+    /// The smallest vertex count these faces fit: the largest referenced vertex index + 1
+    /// (0 without faces).
+    pub fn n_referenced_vertices(&self) -> usize {
+        self.face_vertices
+            .iter()
+            .max()
+            .map_or(0, |&v| v as usize + 1)
     }
 
     /// Corner vertex indices of face `f`.

@@ -1,0 +1,214 @@
+//! PLY reading and writing: round trips in all encodings, foreign layouts, hostile input.
+
+mod fixtures;
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use facefit_mesh::{MeshError, PlyEncoding, parse_ply, read_obj, write_ply};
+use fixtures::*;
+
+const ENCODINGS: [PlyEncoding; 3] = [
+    PlyEncoding::Ascii,
+    PlyEncoding::BinaryLittleEndian,
+    PlyEncoding::BinaryBigEndian,
+];
+
+fn to_ply(mesh: &facefit_mesh::Mesh, encoding: PlyEncoding) -> Vec<u8> {
+    let mut bytes = Vec::new();
+    write_ply(&mut bytes, mesh, encoding).unwrap();
+    bytes
+}
+
+fn parse(bytes: &[u8]) -> Result<facefit_mesh::Mesh, MeshError> {
+    parse_ply(bytes, Path::new("test.ply"))
+}
+
+/// Asserts a parse error naming `test.ply` with every needle in the message.
+fn assert_error(bytes: &[u8], needles: &[&str]) {
+    let err = parse(bytes).expect_err("must fail");
+    let shown = err.to_string();
+    assert!(matches!(err, MeshError::Parse { .. }), "{shown}");
+    assert!(shown.starts_with("test.ply:"), "{shown}");
+    for n in needles {
+        assert!(shown.contains(n), "'{n}' not in: {shown}");
+    }
+}
+
+#[test]
+fn ict_neutral_round_trips_in_every_encoding() {
+    let mesh = read_obj(ict_neutral_path()).unwrap();
+    for encoding in ENCODINGS {
+        let back = parse(&to_ply(&mesh, encoding)).unwrap();
+        assert_positions_bit_exact(&mesh, &back);
+        assert_eq!(back.topology.face_offsets, mesh.topology.face_offsets);
+        assert_eq!(back.topology.face_vertices, mesh.topology.face_vertices);
+        // UVs are written per corner, so only the values per corner survive.
+        assert_corner_uvs_bit_exact(&mesh, &back);
+        assert_eq!(back.topology.groups, mesh.topology.groups);
+        assert_eq!(back.topology.mtllib, mesh.topology.mtllib);
+    }
+}
+
+#[test]
+fn mesh_without_uvs_round_trips_exactly() {
+    let mesh = cube();
+    for encoding in ENCODINGS {
+        let back = parse(&to_ply(&mesh, encoding)).unwrap();
+        assert_exact(&mesh, &back);
+    }
+}
+
+#[test]
+fn reads_float_vertices_int_indices_and_vertex_uvs() {
+    let text = "ply\nformat ascii 1.0\ncomment made by hand\nelement vertex 3\n\
+        property float x\nproperty float y\nproperty float z\nproperty float s\nproperty float t\n\
+        property uchar red\nelement face 1\nproperty list uchar int vertex_index\n\
+        element edge 1\nproperty int vertex1\nproperty int vertex2\nend_header\n\
+        0 0 0 0 0 255\n1.5 0 0 1 0 0\n0 0.1 0 0 1 7\n3 0 1 2\n0 1\n";
+    let mesh = parse(text.as_bytes()).unwrap();
+    assert_eq!(mesh.positions[1], [1.5, 0.0, 0.0]);
+    // A float widens exactly: 0.1f32 as f64, not 0.1.
+    assert_eq!(mesh.positions[2][1], f64::from(0.1f32));
+    assert_eq!(mesh.topology.face(0), &[0, 1, 2]);
+    assert_eq!(mesh.topology.uvs, vec![[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]);
+    assert_eq!(mesh.topology.face_uvs, vec![0, 1, 2]);
+}
+
+#[test]
+fn reads_binary_big_endian_written_by_hand() {
+    let mut bytes = b"ply\nformat binary_big_endian 1.0\nelement vertex 3\nproperty double x\n\
+        property double y\nproperty double z\nelement face 1\n\
+        property list uchar uint vertex_indices\nend_header\n"
+        .to_vec();
+    for p in [[0.0f64, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.25]] {
+        for x in p {
+            bytes.extend_from_slice(&x.to_be_bytes());
+        }
+    }
+    bytes.push(3);
+    for v in [0u32, 1, 2] {
+        bytes.extend_from_slice(&v.to_be_bytes());
+    }
+    let mesh = parse(&bytes).unwrap();
+    assert_eq!(mesh.positions[2], [0.0, 1.0, 0.25]);
+    assert_eq!(mesh.topology.face(0), &[0, 1, 2]);
+}
+
+#[test]
+fn truncated_binary_names_the_element_and_index() {
+    let mesh = read_obj(ict_neutral_path()).unwrap();
+    let bytes = to_ply(&mesh, PlyEncoding::BinaryLittleEndian);
+    // Cut inside the face data: the guard passes (each face needs ≥ 1 byte), the reader
+    // runs out of data.
+    let cut = &bytes[..bytes.len() - 1000];
+    assert_error(
+        cut,
+        &["element 'face' ", "of 26384", "unexpected end of data"],
+    );
+    // Cut inside the vertices: the fixed vertex size already exceeds the data left.
+    let header_len = bytes
+        .windows(11)
+        .position(|w| w == b"end_header\n")
+        .unwrap()
+        + 11;
+    let cut = &bytes[..header_len + 24 * 100 + 5];
+    assert_error(cut, &["element 'vertex' claims 26719 items"]);
+}
+
+#[test]
+fn truncated_ascii_names_the_element_and_line() {
+    let bytes = to_ply(&cube(), PlyEncoding::Ascii);
+    let text = String::from_utf8(bytes).unwrap();
+    let header_lines = text.lines().position(|l| l == "end_header").unwrap() + 1;
+    // Keep the 8 vertex lines and 3 of the 6 face lines: enough bytes for the size guard
+    // (2 per property), so the reader itself meets the end of the file at face 3.
+    let keep: Vec<&str> = text.lines().take(header_lines + 8 + 3).collect();
+    let cut = format!("{}\n", keep.join("\n"));
+    let line = header_lines + 8 + 4;
+    assert_error(
+        cut.as_bytes(),
+        &[
+            &format!(":{line}:"),
+            "element 'face' 3",
+            "unexpected end of file",
+        ],
+    );
+}
+
+#[test]
+fn hostile_vertex_count_fails_fast_without_allocating() {
+    let mut bytes = b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000000\n\
+        property double x\nproperty double y\nproperty double z\nend_header\n"
+        .to_vec();
+    bytes.extend_from_slice(&[0u8; 48]);
+    let start = Instant::now();
+    let err = parse(&bytes).unwrap_err();
+    assert!(
+        start.elapsed() < Duration::from_millis(100),
+        "{:?}",
+        start.elapsed()
+    );
+    let shown = err.to_string();
+    assert!(matches!(err, MeshError::Parse { line: 3, .. }), "{shown}");
+    assert!(
+        shown.contains("element 'vertex' claims 1000000000000 items"),
+        "{shown}"
+    );
+    // Same in ASCII, and for a count that does not fit 64 bits.
+    let ascii = b"ply\nformat ascii 1.0\nelement vertex 1000000000000\nproperty float x\n\
+        property float y\nproperty float z\nend_header\n0 0 0\n";
+    assert_error(ascii, &["claims 1000000000000 items"]);
+    let huge = b"ply\nformat ascii 1.0\nelement vertex 99999999999999999999999\nend_header\n";
+    assert_error(huge, &["no valid count"]);
+    // Elements without properties cannot be used to loop forever either.
+    let empty = b"ply\nformat binary_little_endian 1.0\nelement junk 1000000000000\nend_header\n";
+    assert_error(empty, &["element 'junk' claims"]);
+}
+
+#[test]
+fn bad_headers_and_data_are_rejected() {
+    assert_error(b"plx\n", &["not a PLY file"]);
+    assert_error(
+        b"ply\nformat ascii 1.0\nelement vertex 1\n",
+        &["no 'end_header'"],
+    );
+    assert_error(
+        b"ply\nformat ascii 1.0\nelement vertex 1\nproperty quad x\nend_header\n0\n",
+        &["unknown property type"],
+    );
+    let inf = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n\
+        property float z\nend_header\n0 1e999 0\n";
+    assert_error(inf, &[":8:", "element 'vertex' 0", "non-finite"]);
+    let mut nan = b"ply\nformat binary_little_endian 1.0\nelement vertex 2\nproperty double x\n\
+        property double y\nproperty double z\nend_header\n"
+        .to_vec();
+    for x in [0.0, 0.0, 0.0, 1.0, f64::NAN, 0.0] {
+        nan.extend_from_slice(&f64::to_le_bytes(x));
+    }
+    assert_error(
+        &nan,
+        &[
+            "element 'vertex' 1 of 2",
+            "vertex 1 has a non-finite coordinate",
+        ],
+    );
+    let out_of_range = b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n\
+        property float y\nproperty float z\nelement face 2\nproperty list uchar int vertex_indices\n\
+        end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n3 0 1 3\n";
+    assert_error(
+        out_of_range,
+        &[":14:", "element 'face' 1", "vertex index 3 out of range"],
+    );
+    let negative = b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n\
+        property float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\n\
+        end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 -1 2\n";
+    assert_error(negative, &[":13:", "vertex index -1"]);
+    let float_indices = b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n\
+        property float y\nproperty float z\nelement face 1\nproperty list uchar float vertex_indices\n\
+        end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n";
+    assert_error(float_indices, &["integer list"]);
+    let no_z = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n\
+        end_header\n0 0\n";
+    assert_error(no_z, &["missing property x, y or z"]);
+}
