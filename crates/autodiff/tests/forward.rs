@@ -238,8 +238,8 @@ fn skin_with_one_shared_transform_applies_it() {
     for v in 0..3 {
         let x = [0, 1, 2].map(|k| rest.get(3 * v + k, 0));
         let want = apply(&transforms, 0, 0, x);
-        for k in 0..3 {
-            assert_relative_eq!(posed.get(3 * v + k, 0), want[k], max_relative = 1e-13);
+        for (k, want) in want.iter().enumerate() {
+            assert_relative_eq!(posed.get(3 * v + k, 0), *want, max_relative = 1e-13);
         }
     }
 }

@@ -103,5 +103,8 @@ fn directional_check_rejects_a_wrong_derivative() {
         &[random_tensor(100_000, 1, 5)],
         cfg,
     );
-    assert!(result.is_err(), "a 1e-4 relative error passed the directional check");
+    assert!(
+        result.is_err(),
+        "a 1e-4 relative error passed the directional check"
+    );
 }

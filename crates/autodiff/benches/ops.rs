@@ -1,0 +1,155 @@
+//! The trainer's heaviest ops at the reference problem's size (V = 26,719 vertices,
+//! N = 101 scans, K = 53 components, 4 joints), forward + backward, next to faer's raw
+//! GEMMs in the same run. Throughput is reported in flops (read "Gitem/s" as GFLOP/s,
+//! counting one multiply-add as 2 flops).
+//!
+//! Run: `cargo bench -p facefit-autodiff --bench ops`
+
+use divan::Bencher;
+use divan::counter::ItemsCount;
+use facefit_autodiff::gradcheck::random_tensor;
+use facefit_autodiff::{Graph, SparseMatrix, Tape, Tensor};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Par};
+
+const V: usize = 26_719;
+const N: usize = 101;
+const K: usize = 53;
+const J: usize = 4;
+
+fn main() {
+    divan::main();
+}
+
+/// Flops of one `[3V, K] × [K, N]` product.
+const GEMM_FLOPS: usize = 2 * 3 * V * K * N;
+
+/// faer's own product, `C = A·B`: the floor a tape matmul's forward can reach.
+#[divan::bench(sample_count = 10, sample_size = 1)]
+fn faer_matmul_forward(bencher: Bencher) {
+    let (a, b) = (random_tensor(3 * V, K, 1), random_tensor(K, N, 2));
+    let mut c = Tensor::zeros(3 * V, N);
+    bencher
+        .counter(ItemsCount::new(GEMM_FLOPS))
+        .bench_local(|| {
+            matmul(
+                c.as_mat_mut(),
+                Accum::Replace,
+                a.as_mat(),
+                b.as_mat(),
+                1.0,
+                Par::rayon(0),
+            );
+        });
+}
+
+/// faer's three products of a forward + backward (`A·B`, `dC·Bᵀ`, `Aᵀ·dC`): the floor of
+/// the tape's `matmul` with both inputs as params.
+#[divan::bench(sample_count = 10, sample_size = 1)]
+fn faer_matmul_three_gemms(bencher: Bencher) {
+    let (a, b, dc) = (
+        random_tensor(3 * V, K, 1),
+        random_tensor(K, N, 2),
+        random_tensor(3 * V, N, 3),
+    );
+    let (mut c, mut da, mut db) = (
+        Tensor::zeros(3 * V, N),
+        Tensor::zeros(3 * V, K),
+        Tensor::zeros(K, N),
+    );
+    bencher
+        .counter(ItemsCount::new(3 * GEMM_FLOPS))
+        .bench_local(|| {
+            let par = Par::rayon(0);
+            matmul(
+                c.as_mat_mut(),
+                Accum::Replace,
+                a.as_mat(),
+                b.as_mat(),
+                1.0,
+                par,
+            );
+            matmul(
+                da.as_mat_mut(),
+                Accum::Replace,
+                dc.as_mat(),
+                b.as_mat().transpose(),
+                1.0,
+                par,
+            );
+            matmul(
+                db.as_mat_mut(),
+                Accum::Replace,
+                a.as_mat().transpose(),
+                dc.as_mat(),
+                1.0,
+                par,
+            );
+        });
+}
+
+/// The tape's `matmul`, both inputs params: record, then a VJP sweep with a given seed.
+#[divan::bench(sample_count = 10, sample_size = 1)]
+fn tape_matmul_forward_backward(bencher: Bencher) {
+    let (a, b, dc) = (
+        random_tensor(3 * V, K, 1),
+        random_tensor(K, N, 2),
+        random_tensor(3 * V, N, 3),
+    );
+    bencher
+        .counter(ItemsCount::new(3 * GEMM_FLOPS))
+        .bench_local(|| {
+            let mut tape = Tape::new();
+            let (pa, pb) = (tape.param(a.clone()), tape.param(b.clone()));
+            let c = tape.matmul(&pa, &pb);
+            divan::black_box(tape.backward_with(c, dc.clone()));
+        });
+}
+
+/// Skin weights as in the face model: each vertex bound to the root and one child.
+fn weights() -> SparseMatrix {
+    let mut t = Vec::with_capacity(2 * V);
+    for v in 0..V {
+        t.push((v, 0, 0.7));
+        t.push((v, 1 + v % (J - 1), 0.3));
+    }
+    SparseMatrix::from_triplets(V, J, &t).expect("entries are in range")
+}
+
+/// Flops of skinning (per vertex and column: blend 2×12 multiply-adds, apply 9 + 3), for
+/// the forward pass only; backward does about twice as much.
+const SKIN_FLOPS: usize = V * N * (2 * 2 * 12 + 2 * 9 + 3);
+
+#[divan::bench(sample_count = 10, sample_size = 1)]
+fn tape_skin_forward(bencher: Bencher) {
+    let (w, tr, rest) = (
+        weights(),
+        random_tensor(12 * J, N, 1),
+        random_tensor(3 * V, N, 2),
+    );
+    bencher
+        .counter(ItemsCount::new(SKIN_FLOPS))
+        .bench_local(|| {
+            let mut tape = Tape::new();
+            let (t, x) = (tape.param(tr.clone()), tape.param(rest.clone()));
+            divan::black_box(tape.skin(&t, &x, &w));
+        });
+}
+
+#[divan::bench(sample_count = 10, sample_size = 1)]
+fn tape_skin_forward_backward(bencher: Bencher) {
+    let (w, tr, rest, dy) = (
+        weights(),
+        random_tensor(12 * J, N, 1),
+        random_tensor(3 * V, N, 2),
+        random_tensor(3 * V, N, 3),
+    );
+    bencher
+        .counter(ItemsCount::new(3 * SKIN_FLOPS))
+        .bench_local(|| {
+            let mut tape = Tape::new();
+            let (t, x) = (tape.param(tr.clone()), tape.param(rest.clone()));
+            let y = tape.skin(&t, &x, &w);
+            divan::black_box(tape.backward_with(y, dy.clone()));
+        });
+}
