@@ -659,7 +659,7 @@ fn catmark_level(t: &LevelTopology, edges: &Edges) -> (Csr, SubdivFeatures) {
         let wf = w / fv.len() as f64;
         row.extend(fv.iter().map(|&u| (u, wf)));
     };
-    let csr = Csr::build(n_v + n_e + n_f, n_v, |i, row| {
+    let csr = Csr::build(n_v + n_e + n_f, n_v, |i, row, _| {
         if i < n_v {
             let v = i as u32;
             match rules[i] {
@@ -703,7 +703,7 @@ fn catmark_level(t: &LevelTopology, edges: &Edges) -> (Csr, SubdivFeatures) {
 fn linear_level(t: &LevelTopology, edges: &Edges) -> Csr {
     let n_v = t.n_vertices;
     let n_e = edges.vertices.len();
-    Csr::build(n_v + n_e + t.n_faces(), n_v, |i, row| {
+    Csr::build(n_v + n_e + t.n_faces(), n_v, |i, row, _| {
         if i < n_v {
             row.push((i as u32, 1.0));
         } else if i < n_v + n_e {
@@ -736,11 +736,12 @@ impl Csr {
         }
     }
 
-    /// Builds rows in parallel: `fill(i, row)` pushes `(column, weight)` pairs for row `i`
-    /// in any order, with repeats; they are sorted and summed here.
+    /// Builds rows in parallel: `fill(i, row, scratch)` pushes `(column, weight)` pairs for
+    /// row `i` in any order, with repeats; they are sorted and summed here. `scratch` is a
+    /// per-task buffer the closure may use (empty at first, left as the closure leaves it).
     fn build<F>(n_rows: usize, n_cols: usize, fill: F) -> Csr
     where
-        F: Fn(usize, &mut Vec<(u32, f64)>) + Sync,
+        F: Fn(usize, &mut Vec<(u32, f64)>, &mut Vec<f64>) + Sync,
     {
         let chunks: Vec<(Vec<usize>, Vec<u32>, Vec<f64>)> = (0..n_rows.div_ceil(ROWS_PER_TASK))
             .into_par_iter()
@@ -750,9 +751,10 @@ impl Csr {
                 let mut cols = Vec::new();
                 let mut vals = Vec::new();
                 let mut row = Vec::new();
+                let mut scratch = Vec::new();
                 for i in rows {
                     row.clear();
-                    fill(i, &mut row);
+                    fill(i, &mut row, &mut scratch);
                     row.sort_unstable_by_key(|&(c, _)| c);
                     let start = cols.len();
                     for &(c, w) in &row {
@@ -792,19 +794,30 @@ impl Csr {
         self.row_ptr.len() - 1
     }
 
-    /// `self · rhs`.
+    /// `self · rhs`. Each row sums its products in a dense per-task accumulator (all
+    /// weights are positive, so a zero marks an untouched column), which keeps the sort down
+    /// to the row's distinct columns.
     fn compose(&self, rhs: &Csr) -> Csr {
-        Csr::build(self.n_rows(), rhs.n_cols, |i, row| {
+        Csr::build(self.n_rows(), rhs.n_cols, |i, row, dense| {
+            if dense.is_empty() {
+                dense.resize(rhs.n_cols, 0.0);
+            }
+            let mut touched = Vec::with_capacity(64);
             for k in self.row_ptr[i]..self.row_ptr[i + 1] {
                 let (j, w) = (self.cols[k] as usize, self.vals[k]);
                 let r = rhs.row_ptr[j]..rhs.row_ptr[j + 1];
-                row.extend(
-                    rhs.cols[r.clone()]
-                        .iter()
-                        .zip(&rhs.vals[r])
-                        .map(|(&c, &v)| (c, w * v)),
-                );
+                for (&c, &v) in rhs.cols[r.clone()].iter().zip(&rhs.vals[r]) {
+                    let slot = &mut dense[c as usize];
+                    if *slot == 0.0 {
+                        touched.push(c);
+                    }
+                    *slot += w * v;
+                }
             }
+            row.extend(touched.iter().map(|&c| {
+                let v = std::mem::take(&mut dense[c as usize]);
+                (c, v)
+            }));
         })
     }
 
@@ -862,21 +875,71 @@ impl<'a> CsrRef<'a> {
             n_rows * width,
             "stencil output must be [{n_rows}, {width}] row-major"
         );
-        if width == 0 {
-            return;
+        match width {
+            0 => {}
+            1 => self.apply_fixed::<1>(input, out),
+            2 => self.apply_fixed::<2>(input, out),
+            3 => self.apply_fixed::<3>(input, out),
+            _ => self.apply_blocked(input, width, out),
         }
-        out.par_chunks_mut(ROWS_PER_TASK * width)
+    }
+
+    /// Narrow rows: the whole output row lives in registers.
+    fn apply_fixed<const W: usize>(&self, input: &[f64], out: &mut [f64]) {
+        out.par_chunks_mut(ROWS_PER_TASK * W)
             .enumerate()
             .for_each(|(task, chunk)| {
                 let row0 = task * ROWS_PER_TASK;
+                for (r, y) in chunk.chunks_exact_mut(W).enumerate() {
+                    let i = row0 + r;
+                    let range = self.row_ptr[i]..self.row_ptr[i + 1];
+                    let mut acc = [0.0; W];
+                    for (&j, &w) in self.cols[range.clone()].iter().zip(&self.vals[range]) {
+                        let x: &[f64; W] = input[j * W..(j + 1) * W].try_into().expect("W");
+                        for d in 0..W {
+                            acc[d] += w * x[d];
+                        }
+                    }
+                    y.copy_from_slice(&acc);
+                }
+            });
+    }
+
+    /// Wide rows (batches): blocks of `LANES` columns are accumulated in registers over the
+    /// row's stencil entries, so each output value is stored once and each gathered input
+    /// value loaded once.
+    fn apply_blocked(&self, input: &[f64], width: usize, out: &mut [f64]) {
+        const LANES: usize = 16;
+        let rows_per_task = (ROWS_PER_TASK * 3 / width).max(16);
+        out.par_chunks_mut(rows_per_task * width)
+            .enumerate()
+            .for_each(|(task, chunk)| {
+                let row0 = task * rows_per_task;
                 for (r, y) in chunk.chunks_exact_mut(width).enumerate() {
                     let i = row0 + r;
                     let range = self.row_ptr[i]..self.row_ptr[i + 1];
-                    y.fill(0.0);
-                    for (&j, &w) in self.cols[range.clone()].iter().zip(&self.vals[range]) {
-                        let x = &input[j * width..(j + 1) * width];
-                        for (yv, xv) in y.iter_mut().zip(x) {
-                            *yv += w * xv;
+                    let (cols, vals) = (&self.cols[range.clone()], &self.vals[range]);
+                    let mut start = 0;
+                    while start + LANES <= width {
+                        let mut acc = [0.0; LANES];
+                        for (&j, &w) in cols.iter().zip(vals) {
+                            let o = j * width + start;
+                            let x: &[f64; LANES] = input[o..o + LANES].try_into().expect("LANES");
+                            for l in 0..LANES {
+                                acc[l] += w * x[l];
+                            }
+                        }
+                        y[start..start + LANES].copy_from_slice(&acc);
+                        start += LANES;
+                    }
+                    if start < width {
+                        let tail = &mut y[start..];
+                        tail.fill(0.0);
+                        for (&j, &w) in cols.iter().zip(vals) {
+                            let x = &input[j * width + start..(j + 1) * width];
+                            for (yv, xv) in tail.iter_mut().zip(x) {
+                                *yv += w * xv;
+                            }
                         }
                     }
                 }

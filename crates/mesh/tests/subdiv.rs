@@ -289,7 +289,7 @@ proptest! {
     }
 
     #[test]
-    fn batch_product_equals_per_mesh_products(meshes in prop::collection::vec(points(MIXED_V), 1..5)) {
+    fn batch_product_equals_per_mesh_products(meshes in prop::collection::vec(points(MIXED_V), 1..9)) {
         let s = Subdivider::new(&mixed(), 2, MIXED_V).unwrap();
         let n = meshes.len();
         // [V, 3N] row-major: vertex j holds (x, y, z) of mesh 0, then mesh 1, ...
