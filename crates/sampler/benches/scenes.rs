@@ -1,0 +1,3 @@
+//! Scene sampling benchmark (filled in with the scene module).
+
+fn main() {}

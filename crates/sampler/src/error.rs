@@ -1,0 +1,122 @@
+//! The crate's one error type. Every error that comes from user input names the file it
+//! came from (when it came from a file) and the field inside it, as a JSON-pointer-like
+//! path such as `components[3].covariance` or `entries[12].weights.mouthSmile_L`, so a
+//! person can find the offending value without reading code.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+/// Errors of the sampler crate.
+#[derive(Debug, thiserror::Error)]
+pub enum SamplerError {
+    /// A value in an input (prior, expression library, asset manifest, configuration, scene
+    /// spec) breaks the contract documented in `data_schema/`.
+    #[error("{}: {field}: {message}", FileLabel(.file.as_deref()))]
+    Invalid {
+        /// File the value came from; `None` for in-memory values.
+        file: Option<PathBuf>,
+        /// Path of the offending field inside the document, e.g. `components[3].covariance`.
+        field: String,
+        /// What was expected and what was found.
+        message: String,
+    },
+    /// Reading or writing a file failed.
+    #[error("{}: {source}", .file.display())]
+    Io {
+        /// The file.
+        file: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A document is not valid JSON or does not have the documented shape.
+    #[error("{}: {source}", FileLabel(.file.as_deref()))]
+    Json {
+        /// File the document came from; `None` for in-memory strings.
+        file: Option<PathBuf>,
+        /// The parser's error (it carries line and column).
+        #[source]
+        source: serde_json::Error,
+    },
+    /// EM could not proceed, e.g. a component's covariance became singular.
+    #[error("Gaussian-mixture fit failed: {0}")]
+    Fit(String),
+}
+
+impl SamplerError {
+    /// An [`SamplerError::Invalid`] for an in-memory value.
+    pub fn invalid(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self::Invalid {
+            file: None,
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+
+    /// Attaches `file` to an error that does not name one yet.
+    #[must_use]
+    pub fn in_file(self, path: &Path) -> Self {
+        match self {
+            Self::Invalid {
+                file: None,
+                field,
+                message,
+            } => Self::Invalid {
+                file: Some(path.to_path_buf()),
+                field,
+                message,
+            },
+            Self::Json { file: None, source } => Self::Json {
+                file: Some(path.to_path_buf()),
+                source,
+            },
+            other => other,
+        }
+    }
+
+    /// The field path for [`SamplerError::Invalid`], `None` otherwise.
+    pub fn field(&self) -> Option<&str> {
+        match self {
+            Self::Invalid { field, .. } => Some(field),
+            _ => None,
+        }
+    }
+}
+
+/// Result alias of the crate.
+pub type Result<T, E = SamplerError> = std::result::Result<T, E>;
+
+struct FileLabel<'a>(Option<&'a Path>);
+
+impl fmt::Display for FileLabel<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self.0 {
+            Some(path) => write!(f, "{}", path.display()),
+            None => f.write_str("<in memory>"),
+        }
+    }
+}
+
+/// Reads a JSON document from `path` into `T`, naming the file in every error.
+pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|source| SamplerError::Io {
+        file: path.to_path_buf(),
+        source,
+    })?;
+    serde_json::from_str(&text).map_err(|source| SamplerError::Json {
+        file: Some(path.to_path_buf()),
+        source,
+    })
+}
+
+/// Writes `value` as pretty JSON to `path`.
+pub(crate) fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
+    let text = serde_json::to_string_pretty(value).map_err(|source| SamplerError::Json {
+        file: Some(path.to_path_buf()),
+        source,
+    })?;
+    std::fs::write(path, text + "\n").map_err(|source| SamplerError::Io {
+        file: path.to_path_buf(),
+        source,
+    })
+}

@@ -1,0 +1,324 @@
+//! Properties of the EM fit and of sampling from the identity prior.
+
+mod support;
+
+use facefit_sampler::{
+    CovarianceMatrix, CovarianceType, GmmConfig, IdentityPrior, PriorComponent, PriorSampler,
+    SamplerError, fit, select_by_bic,
+};
+use faer::Mat;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// EM's lower bound (log-likelihood of the parameters before each M-step) never decreases.
+/// With reg_covar = 0 each M-step is the exact maximiser, so the sequence is monotone up to
+/// rounding; random data (no cluster structure) makes EM take many small steps.
+#[test]
+fn em_never_lowers_the_log_likelihood() {
+    for (seed, covariance_type) in [(1, CovarianceType::Full), (2, CovarianceType::Diag)] {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let x = Mat::from_fn(2_000, 5, |_, _| rand::RngExt::random::<f64>(&mut rng));
+        let config = GmmConfig {
+            n_components: 4,
+            covariance_type,
+            reg_covar: 0.0,
+            tol: 0.0,
+            max_iter: 60,
+            n_init: 2,
+            seed,
+            ..GmmConfig::default()
+        };
+        let (_, report) = fit(x.as_ref(), &config).unwrap();
+        for history in &report.lower_bounds {
+            assert!(
+                history.len() > 5,
+                "EM stopped after {} iterations",
+                history.len()
+            );
+            for (t, w) in history.windows(2).enumerate() {
+                assert!(
+                    w[1] >= w[0] - 1e-10 * w[0].abs().max(1.0),
+                    "{covariance_type:?}: lower bound fell at iteration {}: {} -> {}",
+                    t + 1,
+                    w[0],
+                    w[1]
+                );
+            }
+        }
+    }
+}
+
+/// On a well-separated mixture EM recovers each mean within a few standard errors: with
+/// N_c ≈ 600 samples per component and unit-scale covariances the error of a mean
+/// coordinate is ≈ 1/√600 ≈ 0.04, so 0.25 is > 5 standard errors.
+#[test]
+fn recovers_means_of_a_well_separated_mixture() {
+    let (x, truth) = support::mixture_data(3_000, 4, 4, 6.0, 7);
+    for covariance_type in [CovarianceType::Full, CovarianceType::Diag] {
+        let config = GmmConfig {
+            n_components: 4,
+            covariance_type,
+            n_init: 3,
+            seed: 3,
+            ..GmmConfig::default()
+        };
+        let (mixture, report) = fit(x.as_ref(), &config).unwrap();
+        assert!(report.converged);
+        for (c, mean) in truth.means.iter().enumerate() {
+            let best = (0..4)
+                .map(|k| {
+                    (0..4)
+                        .map(|j| (mixture.means[(k, j)] - mean[j]).abs())
+                        .fold(0.0, f64::max)
+                })
+                .fold(f64::INFINITY, f64::min);
+            assert!(
+                best < 0.25,
+                "{covariance_type:?}: mean {c} missed by {best}"
+            );
+        }
+        // Weights too: each within 5 binomial standard errors √(w(1−w)/N).
+        for w in &truth.weights {
+            let se = (w * (1.0 - w) / 3_000.0).sqrt();
+            let best = mixture
+                .weights
+                .iter()
+                .map(|v| (v - w).abs())
+                .fold(f64::INFINITY, f64::min);
+            assert!(best < 5.0 * se, "weight {w} missed by {best}");
+        }
+    }
+}
+
+/// BIC picks the true number of components on well-separated data.
+#[test]
+fn bic_selects_the_true_component_count() {
+    let (x, _) = support::mixture_data(2_000, 3, 3, 8.0, 11);
+    let config = GmmConfig {
+        n_init: 2,
+        seed: 5,
+        ..GmmConfig::default()
+    };
+    let selection = select_by_bic(x.as_ref(), 1..=5, &config).unwrap();
+    assert_eq!(selection.table.len(), 5);
+    assert_eq!(selection.best_n_components, 3, "{:?}", selection.table);
+}
+
+fn prior_3d() -> IdentityPrior {
+    IdentityPrior {
+        version: 1,
+        dim: 3,
+        covariance_type: CovarianceType::Full,
+        sigma: Some(1.0),
+        components: vec![
+            PriorComponent {
+                weight: 0.3,
+                mean: vec![1.0, -2.0, 0.5],
+                covariance: CovarianceMatrix::Full(vec![
+                    vec![1.0, 0.3, 0.0],
+                    vec![0.3, 0.5, -0.1],
+                    vec![0.0, -0.1, 0.8],
+                ]),
+            },
+            PriorComponent {
+                weight: 0.7,
+                mean: vec![-1.0, 0.0, 2.0],
+                covariance: CovarianceMatrix::Full(vec![
+                    vec![0.4, 0.0, 0.1],
+                    vec![0.0, 2.0, 0.5],
+                    vec![0.1, 0.5, 1.0],
+                ]),
+            },
+        ],
+        fit: None,
+    }
+}
+
+/// The sample mean and covariance of 100,000 draws (σ = 1) agree with the mixture's
+/// analytic moments m = Σ w_c μ_c and Σ w_c (Σ_c + μ_c μ_cᵀ) − m mᵀ within 5 standard
+/// errors. The standard error of each mean coordinate is √(Σ_ii / N); that of each
+/// covariance entry is the sample standard deviation of (x_i − m_i)(x_j − m_j) over √N.
+#[test]
+fn samples_match_the_analytic_mixture_moments() {
+    let prior = prior_3d();
+    let sampler = PriorSampler::new(&prior).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(42);
+    let n = 100_000;
+    let draws: Vec<Vec<f64>> = (0..n).map(|_| sampler.sample(&mut rng)).collect();
+    let m = prior.mixture_mean();
+    let cov = prior.mixture_covariance(1.0);
+    for i in 0..3 {
+        let mean_i = draws.iter().map(|d| d[i]).sum::<f64>() / n as f64;
+        let se = (cov[i][i] / n as f64).sqrt();
+        assert!(
+            (mean_i - m[i]).abs() < 5.0 * se,
+            "mean[{i}] = {mean_i}, want {} ± {}",
+            m[i],
+            5.0 * se
+        );
+        for j in 0..3 {
+            let prods: Vec<f64> = draws
+                .iter()
+                .map(|d| (d[i] - m[i]) * (d[j] - m[j]))
+                .collect();
+            let c = prods.iter().sum::<f64>() / n as f64;
+            let var = prods.iter().map(|p| (p - c).powi(2)).sum::<f64>() / (n as f64 - 1.0);
+            let se = (var / n as f64).sqrt();
+            assert!(
+                (c - cov[i][j]).abs() < 5.0 * se,
+                "cov[{i}][{j}] = {c}, want {} ± {}",
+                cov[i][j],
+                5.0 * se
+            );
+        }
+    }
+}
+
+#[test]
+fn same_seed_gives_same_samples_and_different_seeds_differ() {
+    let sampler = PriorSampler::new(&prior_3d())
+        .unwrap()
+        .with_sigma(0.8)
+        .unwrap();
+    let draw = |seed| {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..10)
+            .map(|_| sampler.sample(&mut rng))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(draw(9), draw(9));
+    assert_ne!(draw(9), draw(10));
+}
+
+/// Scaling by σ scales the spread about each component mean: the covariance of a
+/// one-component prior's draws is σ²Σ.
+#[test]
+fn sigma_scales_the_component_covariance() {
+    let prior = IdentityPrior {
+        components: vec![prior_3d().components[0].clone()],
+        ..prior_3d()
+    };
+    let prior = IdentityPrior {
+        components: vec![PriorComponent {
+            weight: 1.0,
+            ..prior.components[0].clone()
+        }],
+        ..prior
+    };
+    let sampler = PriorSampler::new(&prior).unwrap().with_sigma(0.5).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let n = 50_000;
+    let v = (0..n)
+        .map(|_| (sampler.sample(&mut rng)[0] - 1.0).powi(2))
+        .sum::<f64>()
+        / n as f64;
+    // σ²Σ_00 = 0.25; the standard error of a variance estimate is ≈ σ²Σ_00·√(2/N).
+    approx::assert_abs_diff_eq!(v, 0.25, epsilon = 5.0 * 0.25 * (2.0 / n as f64).sqrt());
+}
+
+fn field_of(err: SamplerError) -> String {
+    err.field().expect("an Invalid error").to_string()
+}
+
+#[test]
+fn invalid_priors_name_the_field() {
+    let mut p = prior_3d();
+    p.components[1].covariance = CovarianceMatrix::Full(vec![
+        vec![1.0, 2.0, 0.0],
+        vec![2.0, 1.0, 0.0],
+        vec![0.0, 0.0, 1.0],
+    ]);
+    let err = p.validate().unwrap_err();
+    assert!(err.to_string().contains("positive definite"), "{err}");
+    assert_eq!(field_of(err), "components[1].covariance");
+
+    let mut p = prior_3d();
+    if let CovarianceMatrix::Full(rows) = &mut p.components[0].covariance {
+        rows[0][1] = 0.31;
+    }
+    assert_eq!(
+        field_of(p.validate().unwrap_err()),
+        "components[0].covariance"
+    );
+
+    let mut p = prior_3d();
+    p.components[0].weight = 0.5;
+    assert_eq!(field_of(p.validate().unwrap_err()), "components[*].weight");
+
+    let mut p = prior_3d();
+    p.components[1].mean.pop();
+    assert_eq!(field_of(p.validate().unwrap_err()), "components[1].mean");
+
+    let mut p = prior_3d();
+    p.components[0].covariance = CovarianceMatrix::Diag(vec![1.0; 3]);
+    assert_eq!(
+        field_of(p.validate().unwrap_err()),
+        "components[0].covariance"
+    );
+
+    let err = prior_3d().check_dim(53).unwrap_err();
+    assert!(err.to_string().contains("53"), "{err}");
+    assert_eq!(field_of(err), "dim");
+}
+
+#[test]
+fn prior_file_errors_name_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("prior.json");
+    let mut p = prior_3d();
+    p.components[1].covariance = CovarianceMatrix::Full(vec![
+        vec![-1.0, 0.0, 0.0],
+        vec![0.0, 1.0, 0.0],
+        vec![0.0, 0.0, 1.0],
+    ]);
+    p.to_json_file(&path).unwrap();
+    let err = IdentityPrior::from_json_file(&path)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("prior.json") && err.contains("components[1].covariance"),
+        "{err}"
+    );
+
+    std::fs::write(&path, "{\"version\": 1").unwrap();
+    let err = IdentityPrior::from_json_file(&path)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("prior.json"), "{err}");
+}
+
+/// A fitted mixture exported as a prior round-trips through JSON and validates.
+#[test]
+fn fitted_prior_round_trips_through_json() {
+    let (x, _) = support::mixture_data(1_000, 3, 2, 5.0, 3);
+    for covariance_type in [CovarianceType::Full, CovarianceType::Diag] {
+        let config = GmmConfig {
+            n_components: 2,
+            covariance_type,
+            ..GmmConfig::default()
+        };
+        let (mixture, _) = fit(x.as_ref(), &config).unwrap();
+        let prior = mixture.to_prior(Some(0.8), None);
+        prior.validate().unwrap();
+        let text = serde_json::to_string(&prior).unwrap();
+        let back: IdentityPrior = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, prior);
+    }
+}
+
+#[test]
+fn fit_rejects_bad_input() {
+    let x = Mat::from_fn(
+        10,
+        2,
+        |i, j| if (i, j) == (3, 1) { f64::NAN } else { i as f64 },
+    );
+    let err = fit(x.as_ref(), &GmmConfig::default()).unwrap_err();
+    assert_eq!(field_of(err), "data[3][1]");
+    let x = Mat::from_fn(3, 2, |i, _| i as f64);
+    let config = GmmConfig {
+        n_components: 4,
+        ..GmmConfig::default()
+    };
+    assert_eq!(field_of(fit(x.as_ref(), &config).unwrap_err()), "data");
+}
