@@ -1,0 +1,68 @@
+//! `facefit pose`: evaluates `F(θ, Φ)` for the parameters in a JSON file and writes the
+//! posed control mesh (OBJ or PLY), optionally with a picture.
+
+use crate::picture::{self, View};
+use anyhow::{Context, Result};
+use facefit_mesh::Mesh;
+use facefit_model::{Evaluator, PoseParams};
+use std::path::PathBuf;
+
+/// Arguments of `facefit pose`.
+#[derive(clap::Args, Debug)]
+#[command(
+    after_help = "Example:\n  echo '{\"expression\": {\"mouthSmile_L\": 0.8, \"mouthSmile_R\": 0.8}, \"pose\": {\"jaw\": [0.2, 0, 0]}}' > p.json\n  facefit pose --model base.npz --params p.json --out smile.obj --picture smile.png\n\nParameters (data_schema/pose_params.schema.json): identity [K], expression {name: w},\npose {neck|jaw|eye_l|eye_r: [x, y, z] radians}, translation [x, y, z] cm; absent = 0."
+)]
+pub struct Args {
+    /// Model file (.npz).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Pose parameters (JSON); absent = all zero (the template).
+    #[arg(long)]
+    pub params: Option<PathBuf>,
+    /// Output mesh (.obj or .ply).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Also write a front + side picture (PNG).
+    #[arg(long)]
+    pub picture: Option<PathBuf>,
+}
+
+/// Poses and writes the mesh.
+pub fn run(args: Args) -> Result<()> {
+    let model = facefit_model::file::load(&args.model)?;
+    let params: PoseParams = match &args.params {
+        Some(p) => crate::read_json(p)?,
+        None => PoseParams::default(),
+    };
+    let ev = Evaluator::<f64>::new(&model);
+    let theta = ev.theta(&model, &params).map_err(|m| {
+        anyhow::anyhow!(
+            "{}: {m}",
+            args.params
+                .as_ref()
+                .map_or("params".into(), |p| p.display().to_string())
+        )
+    })?;
+    let x = ev.pose(&theta);
+    let mesh = Mesh {
+        positions: facefit_model::forward::to_points(&x),
+        topology: model.topology.clone(),
+    };
+    facefit_mesh::write_mesh(&args.out, &mesh)
+        .with_context(|| format!("writing {}", args.out.display()))?;
+    if let Some(p) = &args.picture {
+        let grey = vec![[0.75, 0.62, 0.55]; mesh.n_vertices()];
+        picture::save_png(
+            &picture::render(
+                &mesh.positions,
+                &super::import_ict::visible_shell(&model),
+                &grey,
+                &[View::Front, View::Side],
+                512,
+            ),
+            p,
+        )?;
+    }
+    crate::say(&format!("wrote {}", args.out.display()));
+    Ok(())
+}
