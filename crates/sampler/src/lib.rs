@@ -7,15 +7,37 @@
 //! the model crate; it never prints and never touches the file system except in the
 //! explicit `*_json_file` helpers. Scene `i` of seed `s` depends only on `(s, i)`.
 
+pub mod assets;
+pub mod camera;
 pub mod error;
+pub mod expression;
 pub mod gmm;
+pub mod pose;
 pub mod prior;
+pub mod scene;
+pub mod truncated;
 
+pub use assets::{
+    Asset, AssetChoice, AssetConfig, AssetManifest, FaceTexture, GroomChoice, HairColour,
+    HairColourConfig, HairLibrary, SHARED_HDRI_NAMES,
+};
+pub use camera::{
+    Camera, CameraConfig, Illumination, LightingConfig, RenderDevice, RenderSettings,
+};
 pub use error::{Result, SamplerError};
+pub use expression::{ExpressionEntry, ExpressionLibrary};
 pub use gmm::{
     BicRow, BicSelection, CovarianceType, Covariances, FitReport, GaussianMixture, GmmConfig,
     InitMethod, em_step, fit, select_by_bic,
 };
+pub use pose::{
+    AngleDistribution, EyelidConfig, EyelidCorrection, JOINT_NAMES, Pose, PoseConfig, sample_pose,
+};
 pub use prior::{
     CovarianceMatrix, IdentityPrior, PriorComponent, PriorFitSummary, PriorSampler, SEED_SIGMA,
 };
+pub use scene::{
+    ExpressionChoice, Libraries, LibraryFiles, ModelRef, SCENE_VERSION, SamplerConfig,
+    SceneSampler, SceneSpec, sample_scene, sample_scenes,
+};
+pub use truncated::TruncatedNormal;
