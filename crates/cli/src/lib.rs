@@ -8,10 +8,11 @@ pub mod picture;
 use anyhow::{Context, Result};
 use std::path::Path;
 
-/// Prints a line for the user (the one place the binaries print results).
-#[allow(clippy::print_stdout)]
+/// Prints a line for the user (the one place the binaries print results). A closed pipe
+/// (`facefit info m.npz | head`) is not an error.
 pub fn say(text: &str) {
-    println!("{text}");
+    use std::io::Write;
+    let _ = writeln!(std::io::stdout().lock(), "{text}");
 }
 
 /// Reads and parses a JSON file; errors name the file, line and column.
@@ -27,7 +28,8 @@ pub fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
     write_atomic(path, text.as_bytes())
 }
 
-/// Writes bytes atomically.
+/// Writes bytes atomically (temporary file in the same folder, then rename), creating the
+/// folder if needed.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
     let dir = path
@@ -36,11 +38,6 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         .unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir)
         .with_context(|| format!("{}: cannot create folder", dir.display()))?;
-    let mut tmp = tempfile::NamedTempFile::new_in(dir)
-        .with_context(|| format!("{}: cannot create", path.display()))?;
-    tmp.write_all(bytes)
-        .with_context(|| format!("{}: cannot write", path.display()))?;
-    tmp.persist(path)
-        .with_context(|| format!("{}: cannot rename into place", path.display()))?;
+    facefit_mesh::write_atomic(path, |w| w.write_all(bytes))?;
     Ok(())
 }

@@ -156,18 +156,9 @@ fn normalise(a: [f64; 3]) -> [f64; 3] {
 
 /// Writes a PNG atomically (temporary file in the same folder, then rename).
 pub fn save_png(img: &RgbImage, path: &std::path::Path) -> anyhow::Result<()> {
-    use anyhow::Context;
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(std::path::Path::new("."));
-    let tmp = tempfile::Builder::new()
-        .suffix(".png")
-        .tempfile_in(dir)
-        .with_context(|| format!("{}: cannot create", path.display()))?;
-    img.save_with_format(tmp.path(), image::ImageFormat::Png)
-        .with_context(|| format!("{}: cannot write PNG", path.display()))?;
-    tmp.persist(path)
-        .with_context(|| format!("{}: cannot rename into place", path.display()))?;
+    facefit_mesh::write_atomic(path, |w| {
+        img.write_to(w, image::ImageFormat::Png)
+            .map_err(std::io::Error::other)
+    })?;
     Ok(())
 }

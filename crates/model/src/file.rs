@@ -14,7 +14,7 @@ use facefit_mesh::{MaterialGroup, Topology};
 use faer::Mat;
 use npyz::WriterBuilder;
 use npyz::npz::{NpzArchive, NpzWriter};
-use std::io::{BufWriter, Read, Seek, Write};
+use std::io::{Read, Seek, Write};
 use std::path::Path;
 
 /// Format name stored in the metadata.
@@ -49,24 +49,28 @@ fn influence_names() -> Vec<String> {
         .collect()
 }
 
-/// Writes `model` to `path` atomically.
+/// Storage precision of the float arrays in a model file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Precision {
+    /// `f8`: exact (the default).
+    F64,
+    /// `f4`: half the size, about 7 significant digits (1e-6 cm on a face).
+    F32,
+}
+
+/// Writes `model` to `path` atomically, in `f8`.
 pub fn save(model: &FaceModel, path: &Path) -> Result<(), ModelError> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let tmp = tempfile::NamedTempFile::new_in(dir).map_err(|e| ModelError::io(path, e))?;
-    {
-        let mut npz = NpzWriter::new(BufWriter::new(tmp.as_file()));
-        write_all(model, &mut npz).map_err(|e| ModelError::io(path, e))?;
-        npz.zip_writer()
-            .finish()
-            .map_err(|e| ModelError::io(path, e.into()))?
-            .flush()
-            .map_err(|e| ModelError::io(path, e))?;
-    }
-    tmp.persist(path)
-        .map_err(|e| ModelError::io(path, e.error))?;
+    save_as(model, path, Precision::F64)
+}
+
+/// Writes `model` to `path` atomically with float arrays in `precision`.
+pub fn save_as(model: &FaceModel, path: &Path, precision: Precision) -> Result<(), ModelError> {
+    facefit_mesh::write_atomic(path, |w| {
+        let mut npz = NpzWriter::new(w);
+        write_all(model, &mut npz, precision)?;
+        npz.zip_writer().finish()?;
+        Ok(())
+    })?;
     Ok(())
 }
 
@@ -88,26 +92,35 @@ fn array<W: Write + Seek, T: npyz::AutoSerialize>(
     w.finish()
 }
 
-fn write_all<W: Write + Seek>(m: &FaceModel, npz: &mut NpzWriter<W>) -> std::io::Result<()> {
+fn floats<W: Write + Seek>(
+    npz: &mut NpzWriter<W>,
+    name: &str,
+    shape: &[usize],
+    data: impl IntoIterator<Item = f64>,
+    precision: Precision,
+) -> std::io::Result<()> {
+    match precision {
+        Precision::F64 => array(npz, name, shape, data),
+        Precision::F32 => array(npz, name, shape, data.into_iter().map(|x| x as f32)),
+    }
+}
+
+fn write_all<W: Write + Seek>(
+    m: &FaceModel,
+    npz: &mut NpzWriter<W>,
+    precision: Precision,
+) -> std::io::Result<()> {
     let v = m.n_vertices();
     let t = &m.topology;
-    array(
-        npz,
-        "template",
-        &[v, 3],
-        m.template.iter().flatten().copied(),
-    )?;
+    let template = m.template.iter().flatten().copied();
+    floats(npz, "template", &[v, 3], template, precision)?;
     for (name, basis) in [
         ("identity_basis", &m.identity_basis),
         ("expression_basis", &m.expression_basis),
     ] {
         let k = basis.ncols();
-        array(
-            npz,
-            name,
-            &[k, v, 3],
-            (0..k).flat_map(|c| basis.col(c).iter().copied().collect::<Vec<_>>()),
-        )?;
+        let data = (0..k).flat_map(|c| basis.col(c).iter().copied().collect::<Vec<_>>());
+        floats(npz, name, &[k, v, 3], data, precision)?;
     }
     let mut reg = vec![0.0; N_JOINTS * v];
     for (j, row) in m.skeleton.regressor.iter().enumerate() {

@@ -19,6 +19,8 @@ enum Command {
     Info(cmd::info::Args),
     /// Evaluate the model for given parameters and write the mesh.
     Pose(cmd::pose::Args),
+    /// Catmull-Clark subdivision of a mesh (the surface Blender renders).
+    Subdivide(cmd::subdivide::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -27,6 +29,7 @@ fn main() -> std::process::ExitCode {
         Command::ImportIct(a) => cmd::import_ict::run(a),
         Command::Info(a) => cmd::info::run(a),
         Command::Pose(a) => cmd::pose::run(a),
+        Command::Subdivide(a) => cmd::subdivide::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -21,6 +21,9 @@ pub struct Args {
     /// Keep the first K of ICT's 100 identity modes.
     #[arg(long, default_value_t = 100)]
     pub identity_components: usize,
+    /// Store float arrays as f32 (half the size; about 1e-6 cm error on a face).
+    #[arg(long)]
+    pub f32: bool,
     /// Skin-weight picture (PNG); default: the output path with `_skin.png`.
     #[arg(long)]
     pub picture: Option<PathBuf>,
@@ -41,7 +44,12 @@ pub fn run(args: Args) -> Result<()> {
     let t0 = std::time::Instant::now();
     let (model, report) = ict::import(&args.dir, args.identity_components)
         .with_context(|| format!("importing {}", args.dir.display()))?;
-    file::save(&model, &args.out)?;
+    let precision = if args.f32 {
+        file::Precision::F32
+    } else {
+        file::Precision::F64
+    };
+    file::save_as(&model, &args.out, precision)?;
     let picture = args
         .picture
         .clone()

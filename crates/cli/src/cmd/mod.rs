@@ -3,3 +3,4 @@
 pub mod import_ict;
 pub mod info;
 pub mod pose;
+pub mod subdivide;

@@ -1,0 +1,182 @@
+//! End-to-end tests of `facefit import-ict`, `info`, `pose` and `subdivide` on the real
+//! ICT data: outputs agree with the library, and bad input gives clear errors without
+//! touching earlier outputs.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+fn facefit(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_facefit"))
+        .args(args)
+        .output()
+        .expect("run facefit")
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
+/// One import (K = 10) shared by the tests of this binary.
+fn model() -> &'static (tempfile::TempDir, PathBuf) {
+    static M: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
+    M.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("base.npz");
+        let ict = facefit_testdata::ict_dir();
+        let o = facefit(&[
+            "import-ict",
+            p(&ict),
+            "--out",
+            p(&out),
+            "--identity-components",
+            "10",
+        ]);
+        assert!(o.status.success(), "import-ict failed: {}", text(&o));
+        let t = text(&o);
+        assert!(
+            t.contains("V = 26719") && t.contains("K = 10") && t.contains("E = 53"),
+            "{t}"
+        );
+        (dir, out)
+    })
+}
+
+#[test]
+fn import_writes_model_report_and_picture() {
+    let (dir, m) = model();
+    let img = image::open(dir.path().join("base_skin.png"))
+        .unwrap()
+        .to_rgb8();
+    assert_eq!((img.width(), img.height()), (1024, 512));
+    // The picture is not blank: many non-white pixels in both views.
+    let painted = |x0: u32| {
+        (x0..x0 + 512)
+            .flat_map(|x| (0..512).map(move |y| (x, y)))
+            .filter(|&(x, y)| img.get_pixel(x, y).0 != [255; 3])
+            .count()
+    };
+    assert!(painted(0) > 30_000 && painted(512) > 30_000);
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("base_rig.json")).unwrap())
+            .unwrap();
+    assert!(report["jaw_angle_deg"].as_f64().unwrap() > 5.0);
+    let o = facefit(&["info", p(m)]);
+    assert!(o.status.success());
+    let t = text(&o);
+    assert!(
+        t.contains("25836 quads, 548 triangles") && t.contains("eye_l") && t.contains("jawOpen"),
+        "{t}"
+    );
+}
+
+#[test]
+fn pose_matches_the_library_forward_pass() {
+    let (dir, m) = model();
+    let params = dir.path().join("p.json");
+    std::fs::write(
+        &params,
+        r#"{"identity": [1.0, -0.5], "expression": {"jawOpen": 0.4},
+            "pose": {"neck": [0.1, 0.2, 0.0], "eye_r": [0.0, 0.3, 0.0]}, "translation": [1, 2, 3]}"#,
+    )
+    .unwrap();
+    let model = facefit_model::file::load(m).unwrap();
+    let ev = facefit_model::Evaluator::<f64>::new(&model);
+    let pp: facefit_model::PoseParams =
+        serde_json::from_str(&std::fs::read_to_string(&params).unwrap()).unwrap();
+    let want = facefit_model::forward::to_points(&ev.pose(&ev.theta(&model, &pp).unwrap()));
+    for ext in ["obj", "ply"] {
+        let out = dir.path().join(format!("posed.{ext}"));
+        let o = facefit(&[
+            "pose",
+            "--model",
+            p(m),
+            "--params",
+            p(&params),
+            "--out",
+            p(&out),
+        ]);
+        assert!(o.status.success(), "{}", text(&o));
+        let mesh = facefit_mesh::read_mesh(&out).unwrap();
+        // OBJ and PLY both store enough digits for an exact round trip.
+        assert_eq!(mesh.positions, want, "{ext}");
+        assert!(mesh.topology.same_faces(&model.topology));
+    }
+}
+
+#[test]
+fn bad_params_fail_clearly_and_keep_the_old_output() {
+    let (dir, m) = model();
+    let out = dir.path().join("keep.obj");
+    std::fs::write(&out, "previous output\n").unwrap();
+    for (body, expect) in [
+        (
+            r#"{"expression": {"notAShape": 1.0}}"#,
+            "expression.notAShape",
+        ),
+        (r#"{"pose": {"knee": [0, 0, 0]}}"#, "pose.knee"),
+        (r#"{"identiti": [1]}"#, "unknown field"),
+        (r#"{"identity": [1, 2"#, "line 1"),
+        (r#"{"identity": [0,0,0,0,0,0,0,0,0,0,0,1]}"#, "K = 10"),
+    ] {
+        let params = dir.path().join("bad.json");
+        std::fs::write(&params, body).unwrap();
+        let o = facefit(&[
+            "pose",
+            "--model",
+            p(m),
+            "--params",
+            p(&params),
+            "--out",
+            p(&out),
+        ]);
+        assert!(!o.status.success());
+        let t = text(&o);
+        assert!(
+            t.contains(expect) && t.contains("bad.json"),
+            "expected {expect:?} and the file name in: {t}"
+        );
+        assert!(!t.contains("panicked"), "{t}");
+        assert_eq!(std::fs::read_to_string(&out).unwrap(), "previous output\n");
+    }
+    let o = facefit(&["info", p(&dir.path().join("missing.npz"))]);
+    assert!(!o.status.success() && text(&o).contains("missing.npz"));
+    let not_a_model = dir.path().join("not_a_model.npz");
+    std::fs::write(&not_a_model, b"PK\x03\x04 definitely not a zip").unwrap();
+    let o = facefit(&["info", p(&not_a_model)]);
+    let t = text(&o);
+    assert!(
+        !o.status.success() && t.contains("not_a_model.npz") && !t.contains("panicked"),
+        "{t}"
+    );
+}
+
+#[test]
+fn subdivide_gives_blenders_counts_and_rejects_bad_meshes() {
+    let (dir, _) = model();
+    let ict = facefit_testdata::ict_dir();
+    let out = dir.path().join("level1.ply");
+    let neutral = ict.join("generic_neutral_mesh.obj");
+    let o = facefit(&["subdivide", "--levels", "1", p(&neutral), p(&out)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let mesh = facefit_mesh::read_mesh(&out).unwrap();
+    assert_eq!(
+        (mesh.n_vertices(), mesh.topology.n_faces()),
+        (106_117, 104_988)
+    );
+    let bad = dir.path().join("bad.obj");
+    std::fs::write(&bad, "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 7\n").unwrap();
+    let target = dir.path().join("x.obj");
+    let o = facefit(&["subdivide", p(&bad), p(&target)]);
+    let t = text(&o);
+    assert!(!o.status.success() && t.contains("bad.obj:4"), "{t}");
+    assert!(!target.exists());
+}
