@@ -1,1 +1,64 @@
-//! facefit-fit (see the crate description).
+//! Learning identity blend shapes (seed §1.1, eq. 3): the lifted problem
+//! `min_{Φ, θ^1…θ^N} Σ_k ℓ(V^k, F(θ^k, Φ))` over all scans at once, with gradients from the
+//! array-level reverse-mode tape of `facefit-autodiff`, Adam, a closed-form initialisation
+//! and the gauge fix that makes the learned subspace PCA-like.
+//!
+//! Modules: [`problem`] (constants, forward pass and every loss term), [`init`] (rigid
+//! alignment and PCA of the un-posed residuals), [`adam`], [`trainer`] (the loop,
+//! stopping, checkpoints), [`gauge`], [`config`] (the TOML recipe), [`synth`] (synthetic
+//! scans with ground truth), [`evaluate`] (least-squares fits, references, error
+//! statistics) and [`linalg`].
+
+pub mod adam;
+pub mod config;
+mod error;
+pub mod evaluate;
+pub mod gauge;
+pub mod init;
+pub mod linalg;
+pub mod problem;
+pub mod synth;
+pub mod trainer;
+
+pub use adam::{AdamConfig, AdamState};
+pub use config::{LearningRates, Schedule, TrainConfig, Weights};
+pub use error::FitError;
+pub use problem::{Basis, Params, Problem};
+pub use trainer::{StepReport, Trainer};
+/// The tensor type of the parameters (re-exported for callers).
+pub use facefit_autodiff::Tensor;
+
+/// Reads scans (OBJ or PLY) and checks each against the model's topology and for finite
+/// coordinates; the error names the file.
+pub fn read_scans(model: &facefit_model::FaceModel, paths: &[std::path::PathBuf]) -> Result<Vec<Vec<[f64; 3]>>, FitError> {
+    use rayon::prelude::*;
+    paths
+        .par_iter()
+        .map(|p| {
+            let mesh = facefit_mesh::read_mesh(p)?;
+            facefit_mesh::check_topology(&mesh, &model.topology, p)?;
+            if let Some(v) = mesh.positions.iter().position(|x| !x.iter().all(|c| c.is_finite())) {
+                return Err(FitError::Input(format!("{}: vertex {v} has a non-finite coordinate", p.display())));
+            }
+            if mesh.n_vertices() != model.n_vertices() {
+                return Err(FitError::Input(format!("{}: {} vertices, the model has {}", p.display(), mesh.n_vertices(), model.n_vertices())));
+            }
+            Ok(mesh.positions)
+        })
+        .collect()
+}
+
+/// The mesh files (`.obj`, `.ply`) of a folder, sorted by name; errors name the folder when
+/// it is missing or holds none.
+pub fn scan_files(dir: &std::path::Path) -> Result<Vec<std::path::PathBuf>, FitError> {
+    let rd = std::fs::read_dir(dir).map_err(|e| FitError::Input(format!("{}: {e}", dir.display())))?;
+    let mut out: Vec<_> = rd
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| matches!(p.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase).as_deref(), Some("obj" | "ply")))
+        .collect();
+    out.sort();
+    if out.is_empty() {
+        return Err(FitError::Input(format!("{}: no .obj or .ply scans in the folder", dir.display())));
+    }
+    Ok(out)
+}

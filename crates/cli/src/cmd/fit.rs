@@ -1,0 +1,57 @@
+//! `facefit fit`: per-scan parameters `θ^k` with the model's identity basis fixed — the
+//! same initialisation and loss as training with `Φ` frozen — and the vertex error of
+//! each fit.
+
+use super::train::{optimise, prepare, write_params};
+use anyhow::Result;
+use facefit_fit::problem::{Basis, Problem};
+use std::path::PathBuf;
+
+/// Arguments of `facefit fit`.
+#[derive(clap::Args, Debug)]
+#[command(after_help = "Example:\n  facefit fit --model run/model.npz --scans scans/ --out params.json")]
+pub struct Args {
+    /// Model file (.npz).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Folder of registered scans.
+    #[arg(long)]
+    pub scans: PathBuf,
+    /// Output parameters (JSON).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Recipe (TOML).
+    #[arg(long, default_value = "fit/default.toml")]
+    pub config: PathBuf,
+    /// Override the recipe's max_iters.
+    #[arg(long)]
+    pub max_iters: Option<usize>,
+}
+
+/// Fits and prints the errors.
+pub fn run(args: Args) -> Result<()> {
+    let (model, mut config, files, scans) = prepare(&args.model, &args.scans, &args.config)?;
+    if let Some(m) = args.max_iters {
+        config.max_iters = m;
+    }
+    let problem = Problem::new(&model, &scans, None, &config.surface_region)?;
+    let basis = facefit_fit::Tensor::from_mat(model.identity_basis.as_ref());
+    let params = facefit_fit::init::initialise_fixed(&problem, &basis, config.init_rounds)?;
+    let mut trainer = facefit_fit::Trainer::new(problem, config, params, Basis::Frozen);
+    let work = std::env::temp_dir().join(format!("facefit-fit-{}", std::process::id()));
+    let finished = optimise(&mut trainer, &work, None, "fit")?;
+    let _ = std::fs::remove_dir_all(&work);
+    if !finished {
+        return Ok(());
+    }
+    let stats = write_params(&trainer, &files, &args.out)?;
+    for (f, s) in files.iter().zip(&stats) {
+        crate::say(&format!("{}: RMS {:.3} mm, mean {:.3} mm, max {:.3} mm", f.display(), s.rms_mm, s.mean_mm, s.max_mm));
+    }
+    let n = stats.len() as f64;
+    let rms = (stats.iter().map(|s| s.rms_mm * s.rms_mm).sum::<f64>() / n).sqrt();
+    let mean = stats.iter().map(|s| s.mean_mm).sum::<f64>() / n;
+    let max = stats.iter().fold(0.0f64, |m, s| m.max(s.max_mm));
+    crate::say(&format!("overall: RMS {rms:.3} mm, mean {mean:.3} mm, max {max:.3} mm over {} scans; wrote {}", stats.len(), args.out.display()));
+    Ok(())
+}

@@ -1,0 +1,120 @@
+//! `facefit synth`: registered scans drawn from a model with known ground truth (see
+//! `facefit_fit::synth`), written as `scan_0000.ply …` plus `truth.json`
+//! (`data_schema/synth_truth.schema.json`).
+
+use anyhow::{Context, Result};
+use facefit_fit::synth::{SynthOptions, synth_scan};
+use facefit_mesh::Mesh;
+use facefit_model::{Evaluator, PoseParams};
+use rayon::prelude::*;
+use std::path::PathBuf;
+
+/// Arguments of `facefit synth`.
+#[derive(clap::Args, Debug)]
+#[command(after_help = "Example:\n  facefit synth --model base.npz --count 101 --seed 1 --out scans/\n  facefit synth --model base.npz --count 50 --seed 2 --neutral --out heldout/")]
+pub struct Args {
+    /// Model file (.npz).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Number of scans.
+    #[arg(long)]
+    pub count: usize,
+    /// Seed; scan i draws from stream i of this seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Mesh format.
+    #[arg(long, default_value = "ply", value_parser = ["ply", "obj"])]
+    pub format: String,
+    /// Gaussian noise per coordinate (mm).
+    #[arg(long, default_value_t = 0.5)]
+    pub noise_mm: f64,
+    /// Upper bound of each active expression weight.
+    #[arg(long, default_value_t = 0.3)]
+    pub expression_intensity: f64,
+    /// Active expressions per scan.
+    #[arg(long, default_value_t = 3)]
+    pub active_expressions: usize,
+    /// Neck angles uniform in ±this per axis (degrees).
+    #[arg(long, default_value_t = 10.0)]
+    pub neck_deg: f64,
+    /// Jaw opening uniform in [0, this] (degrees).
+    #[arg(long, default_value_t = 3.0)]
+    pub jaw_deg: f64,
+    /// Eye pitch and yaw uniform in ±this (degrees).
+    #[arg(long, default_value_t = 5.0)]
+    pub eye_deg: f64,
+    /// Translation uniform in ±this per axis (cm).
+    #[arg(long, default_value_t = 1.0)]
+    pub translation_cm: f64,
+    /// Neutral identities: no pose, expression, translation or noise.
+    #[arg(long)]
+    pub neutral: bool,
+}
+
+/// One scan's entry in `truth.json`.
+#[derive(serde::Serialize, serde::Deserialize, Debug, Clone)]
+pub struct TruthScan {
+    /// File name inside the folder.
+    pub file: String,
+    /// Ground-truth parameters.
+    pub params: PoseParams,
+}
+
+/// `truth.json`.
+#[derive(serde::Serialize, serde::Deserialize, Debug, Clone)]
+pub struct Truth {
+    /// `"facefit-synth-truth"`.
+    pub format: String,
+    /// 1.
+    pub version: u32,
+    /// Model the scans were drawn from.
+    pub model: String,
+    /// Units of lengths.
+    pub units: String,
+    /// How the scans were drawn.
+    pub options: SynthOptions,
+    /// One entry per scan.
+    pub scans: Vec<TruthScan>,
+}
+
+/// Draws and writes the scans.
+pub fn run(args: Args) -> Result<()> {
+    let model = facefit_model::file::load(&args.model)?;
+    let ev = Evaluator::<f64>::new(&model);
+    let opts = SynthOptions {
+        seed: args.seed,
+        noise_mm: args.noise_mm,
+        expression_intensity: args.expression_intensity,
+        active_expressions: args.active_expressions,
+        neck_deg: args.neck_deg,
+        jaw_deg: args.jaw_deg,
+        eye_deg: args.eye_deg,
+        translation_cm: args.translation_cm,
+        neutral: args.neutral,
+    };
+    std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
+    let scans: Vec<TruthScan> = (0..args.count)
+        .into_par_iter()
+        .map(|i| {
+            let s = synth_scan(&model, &ev, &opts, i as u64);
+            let file = format!("scan_{i:04}.{}", args.format);
+            let mesh = Mesh { positions: s.positions, topology: model.topology.clone() };
+            facefit_mesh::write_mesh(args.out.join(&file), &mesh)?;
+            Ok(TruthScan { file, params: s.params })
+        })
+        .collect::<Result<_>>()?;
+    let truth = Truth {
+        format: "facefit-synth-truth".into(),
+        version: 1,
+        model: args.model.display().to_string(),
+        units: "cm".into(),
+        options: opts,
+        scans,
+    };
+    crate::write_json(&args.out.join("truth.json"), &truth)?;
+    crate::say(&format!("wrote {} scans and truth.json to {}", args.count, args.out.display()));
+    Ok(())
+}

@@ -1,0 +1,168 @@
+//! The training recipe (`fit/default.toml`): every loss weight, the Adam settings per
+//! parameter group, the learning-rate schedule and the stopping rule. Unknown keys are
+//! rejected (`deny_unknown_fields`) and negative weights are rejected naming the key.
+
+use crate::FitError;
+use crate::adam::AdamConfig;
+use std::path::Path;
+
+/// Weights of the loss terms (see [`crate::loss`] for each term's formula).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Weights {
+    /// Vertex data term, mean squared distance in mm².
+    pub vertex: f64,
+    /// Normal data term, mean squared difference of unit vertex normals.
+    pub normal: f64,
+    /// Quartic barrier keeping expression weights `β` in `[0, 1]`.
+    pub expression_barrier: f64,
+    /// Quartic barrier keeping joint angles inside their limits (radians⁴).
+    pub pose_barrier: f64,
+    /// Least squares on the identity coefficients `α` (mean of `α²`).
+    pub identity_l2: f64,
+    /// Least squares on the basis `Φ` (mean of `φ²`, mm²).
+    pub basis_l2: f64,
+    /// Laplacian smoothness `‖L φ_k‖²` (mean, mm²).
+    pub smoothness: f64,
+    /// Edge lengths of the identity meshes against the template's (squared lengths, mm⁴).
+    pub edge_length: f64,
+    /// Curvature: Laplacian of the identity meshes against the template's (mm²).
+    pub curvature: f64,
+    /// Degenerate faces: squared shortfall of a fan triangle's doubled area below a
+    /// fraction of the template's.
+    pub degenerate: f64,
+}
+
+/// Learning rate per parameter group (model units per step: cm, radians, unit weights).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LearningRates {
+    /// Identity basis `Φ` (cm).
+    pub basis: f64,
+    /// Identity coefficients `α`.
+    pub identity: f64,
+    /// Expression weights `β`.
+    pub expression: f64,
+    /// Joint angles `γ` (radians).
+    pub pose: f64,
+    /// Translation `τ` (cm).
+    pub translation: f64,
+}
+
+/// Learning-rate schedule over the iterations.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Schedule {
+    /// `lr · (f + (1 − f)·½(1 + cos(π t / T)))`, `f = final_fraction`.
+    Cosine,
+    /// The base rate throughout.
+    Constant,
+}
+
+/// The whole training recipe.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Loss weights.
+    pub weights: Weights,
+    /// Adam moments and epsilon.
+    pub adam: AdamConfig,
+    /// Base learning rates per group.
+    pub learning_rates: LearningRates,
+    /// Schedule shape.
+    pub schedule: Schedule,
+    /// Learning rate at the last iteration as a fraction of the base rate.
+    pub final_fraction: f64,
+    /// Maximum number of Adam iterations.
+    pub max_iters: usize,
+    /// Stop when the relative decrease of the loss over `patience` iterations is below this.
+    pub tolerance: f64,
+    /// Iterations over which the relative decrease is measured.
+    pub patience: usize,
+    /// Alternating rounds of the initialisation (pose by Kabsch, then PCA and expression
+    /// least squares).
+    pub init_rounds: usize,
+    /// Name of the region whose faces carry the normal and mesh-quality terms.
+    pub surface_region: String,
+    /// Checkpoint every this many iterations (0 = only at the end or on a signal).
+    pub checkpoint_every: usize,
+}
+
+impl TrainConfig {
+    /// The recipe in `fit/default.toml`, compiled in.
+    pub fn default_recipe() -> Self {
+        Self::parse(include_str!("../../../fit/default.toml"), Path::new("fit/default.toml"))
+            .expect("fit/default.toml is valid")
+    }
+
+    /// Reads and validates a TOML recipe; errors name the file and key.
+    pub fn load(path: &Path) -> Result<Self, FitError> {
+        let text = std::fs::read_to_string(path).map_err(|e| FitError::Config {
+            path: path.into(),
+            message: e.to_string(),
+        })?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses and validates TOML text; `path` names it in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<Self, FitError> {
+        let cfg: TrainConfig = toml::from_str(text).map_err(|e| FitError::Config {
+            path: path.into(),
+            message: e.to_string().trim().replace('\n', " "),
+        })?;
+        cfg.validate().map_err(|message| FitError::Config {
+            path: path.into(),
+            message,
+        })?;
+        Ok(cfg)
+    }
+
+    /// Rejects negative or non-finite weights and rates, naming the key.
+    pub fn validate(&self) -> Result<(), String> {
+        let w = &self.weights;
+        let lr = &self.learning_rates;
+        let keys = [
+            ("weights.vertex", w.vertex),
+            ("weights.normal", w.normal),
+            ("weights.expression_barrier", w.expression_barrier),
+            ("weights.pose_barrier", w.pose_barrier),
+            ("weights.identity_l2", w.identity_l2),
+            ("weights.basis_l2", w.basis_l2),
+            ("weights.smoothness", w.smoothness),
+            ("weights.edge_length", w.edge_length),
+            ("weights.curvature", w.curvature),
+            ("weights.degenerate", w.degenerate),
+            ("learning_rates.basis", lr.basis),
+            ("learning_rates.identity", lr.identity),
+            ("learning_rates.expression", lr.expression),
+            ("learning_rates.pose", lr.pose),
+            ("learning_rates.translation", lr.translation),
+            ("final_fraction", self.final_fraction),
+            ("tolerance", self.tolerance),
+            ("adam.eps", self.adam.eps),
+        ];
+        for (k, v) in keys {
+            if !v.is_finite() || v < 0.0 {
+                return Err(format!("{k} = {v}: must be a finite number ≥ 0"));
+            }
+        }
+        for (k, v) in [("adam.beta1", self.adam.beta1), ("adam.beta2", self.adam.beta2)] {
+            if !(0.0..1.0).contains(&v) {
+                return Err(format!("{k} = {v}: must lie in [0, 1)"));
+            }
+        }
+        Ok(())
+    }
+
+    /// The schedule's factor at iteration `t` of `max_iters`.
+    pub fn lr_factor(&self, t: usize) -> f64 {
+        match self.schedule {
+            Schedule::Constant => 1.0,
+            Schedule::Cosine => {
+                let f = self.final_fraction;
+                let x = t as f64 / self.max_iters.max(1) as f64;
+                f + (1.0 - f) * 0.5 * (1.0 + (std::f64::consts::PI * x.min(1.0)).cos())
+            }
+        }
+    }
+}

@@ -1,0 +1,497 @@
+//! The lifted training problem: constants built once from the base model and the scans,
+//! the parameters `Φ, α, β, γ, τ`, the forward pass `F(θ, Φ)` written on the autodiff
+//! [`Graph`], and the loss `Σ_k ℓ(V^k, F(θ^k, Φ))` over all scans at once (one column per
+//! scan).
+//!
+//! Forward, per scan column: `S = V̄0 + Φα` (identity mesh), joints `t = J S`,
+//! `X = S + Ψβ`, rotations `R_j = Rx·Ry·Rz(γ_j)`, chain `G_j = G_parent ∘ (R_j about t_j)`,
+//! `V = Σ_i w_vi G_i X_v + τ` with the static base frame as influence 0.
+//!
+//! Loss terms (each multiplied by its weight in [`crate::Weights`]):
+//! - vertex: `100·Σ‖V − V^k‖² / (N·V)` (mm², on the data vertices);
+//! - normal: `Σ‖n(V) − n(V^k)‖² / (N·V_s)` with `n` the area-weighted unit vertex normal
+//!   over the fan triangles of the surface region's faces;
+//! - barriers: `Σ (−β)₊⁴ + (β−1)₊⁴` and `Σ (lo−γ)₊⁴ + (γ−hi)₊⁴`, per scan;
+//! - `Σα² / (N·K)` and `100·Σφ² / (V·K)`;
+//! - smoothness `100·Σ‖L φ_k‖² / (V·K)`, `L` the uniform Laplacian;
+//! - edge length `10⁴·Σ(‖e(S)‖² − ‖e(V̄0)‖²)² / (N·E)` on the surface edges;
+//! - curvature `100·Σ‖L_s S − L_s V̄0‖² / (N·V_s)`;
+//! - degenerate faces `Σ (1 − ‖c(S)‖² / (0.01‖c(V̄0)‖²))₊² / (N·T)`, `c` a fan triangle's
+//!   doubled vector area: zero unless a triangle shrinks below 10% of its template area.
+//!
+//! The surface region (normals and mesh quality) is the config's `surface_region`
+//! (`face` by default: 9,409 of ICT's 26,719 vertices): it is what is seen, and it keeps
+//! the tape's memory near 2 GB at the reference size.
+
+use crate::{FitError, Weights};
+use facefit_autodiff::{Graph, SparseMatrix, Tensor};
+use facefit_model::FaceModel;
+use facefit_model::skeleton::{JOINT_PARENTS, N_INFLUENCES, N_JOINTS};
+
+/// Number of pose angles per scan, `3J`.
+pub const N_POSE: usize = 3 * N_JOINTS;
+
+/// The per-scan parameters and the basis, as dense tensors (columns = scans).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Params {
+    /// `Φ`, `[3V, K]` (cm per unit coefficient).
+    pub basis: Tensor,
+    /// `α`, `[K, N]`.
+    pub identity: Tensor,
+    /// `β`, `[E, N]`.
+    pub expression: Tensor,
+    /// `γ`, `[3J, N]` Euler angles (radians), row `3j + axis`.
+    pub pose: Tensor,
+    /// `τ`, `[3, N]` (cm).
+    pub translation: Tensor,
+}
+
+impl Params {
+    /// The tensors in group order `[Φ, α, β, γ, τ]`.
+    pub fn groups(&self) -> [&Tensor; 5] {
+        [
+            &self.basis,
+            &self.identity,
+            &self.expression,
+            &self.pose,
+            &self.translation,
+        ]
+    }
+    /// Mutable tensors in group order.
+    pub fn groups_mut(&mut self) -> [&mut Tensor; 5] {
+        [
+            &mut self.basis,
+            &mut self.identity,
+            &mut self.expression,
+            &mut self.pose,
+            &mut self.translation,
+        ]
+    }
+    /// Number of scans `N`.
+    pub fn n_scans(&self) -> usize {
+        self.identity.cols()
+    }
+}
+
+/// Group names, in the order of [`Params::groups`].
+pub const GROUP_NAMES: [&str; 5] = ["basis", "identity", "expression", "pose", "translation"];
+
+/// Connectivity of the surface region, in local vertex indices.
+#[derive(Clone, Debug)]
+pub struct Surface {
+    /// Global index of each local vertex.
+    pub vertices: Vec<u32>,
+    /// Fan triangles `(p0, pk, pk+1)` of the region's faces: corner lists `[3][T]`.
+    pub triangles: [Vec<u32>; 3],
+    /// Unique edges: endpoint lists `[2][E]`.
+    pub edges: [Vec<u32>; 2],
+    /// Uniform Laplacian of the region, `[V_s, V_s]`.
+    pub laplacian: SparseMatrix,
+    /// `−L_s V̄0`, `[3V_s, 1]`.
+    pub neg_template_laplacian: Tensor,
+    /// `−‖e(V̄0)‖²` per edge, `[E, 1]`.
+    pub neg_template_edges: Tensor,
+    /// `1 / (0.01‖c(V̄0)‖²)` per triangle and scan, `[T, N]`.
+    pub inv_min_area_sq: Tensor,
+}
+
+/// Everything constant during training.
+#[derive(Clone, Debug)]
+pub struct Problem {
+    /// The base model (template, expressions, rig).
+    pub model: FaceModel,
+    /// `V̄0`, `[3V, 1]`.
+    pub template: Tensor,
+    /// `Ψ`, `[3V, E]`.
+    pub expression_basis: Tensor,
+    /// Joint regressor `J`, `[J, V]`.
+    pub regressor: SparseMatrix,
+    /// Skin weights `[V, 5]` over `[base, neck, jaw, eye_l, eye_r]`.
+    pub skin: SparseMatrix,
+    /// Uniform Laplacian of the whole mesh, `[V, V]`.
+    pub laplacian: SparseMatrix,
+    /// The scans `V^k`, `[3V, N]` (cm).
+    pub scans: Tensor,
+    /// Per-row weight of the vertex term (1 on data vertices, 0 elsewhere), `[3V]`.
+    pub data_rows: Vec<f64>,
+    /// Number of data vertices.
+    pub n_data_vertices: usize,
+    /// Normal and mesh-quality region.
+    pub surface: Surface,
+    /// Unit vertex normals of the scans on the surface, `[3V_s, N]`.
+    pub scan_normals: Tensor,
+}
+
+/// The base frame's transform `[R | t] = [I | 0]`, per scan.
+fn base_frame(n: usize) -> Tensor {
+    let id = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0];
+    Tensor::from_fn(12, n, |r, _| id[r])
+}
+
+fn region_range(model: &FaceModel, name: &str) -> Result<std::ops::RangeInclusive<u32>, FitError> {
+    model
+        .regions
+        .iter()
+        .find(|r| r.name == name)
+        .map(|r| r.first..=r.last)
+        .ok_or_else(|| {
+            FitError::Input(format!(
+                "region {name:?} is not in the model (it has {:?})",
+                model.regions.iter().map(|r| &r.name).collect::<Vec<_>>()
+            ))
+        })
+}
+
+impl Problem {
+    /// Builds the constants. `scans` are `[N]` meshes of `[V]` points in the model's
+    /// topology; `data_region` restricts the vertex term (None = every vertex);
+    /// `surface_region` names the region of the normal and mesh-quality terms.
+    pub fn new(
+        model: &FaceModel,
+        scans: &[Vec<[f64; 3]>],
+        data_region: Option<&str>,
+        surface_region: &str,
+    ) -> Result<Self, FitError> {
+        let nv = model.n_vertices();
+        let n = scans.len();
+        if n == 0 {
+            return Err(FitError::Input("no scans".into()));
+        }
+        if let Some(i) = scans.iter().position(|s| s.len() != nv) {
+            return Err(FitError::Input(format!(
+                "scan {i} has {} vertices, the model has {nv}",
+                scans[i].len()
+            )));
+        }
+        let template = Tensor::from_vec(3 * nv, 1, model.template.iter().flatten().copied().collect());
+        let expression_basis = Tensor::from_mat(model.expression_basis.as_ref());
+        let mut trip = Vec::new();
+        for (j, row) in model.skeleton.regressor.iter().enumerate() {
+            let mut r: Vec<(usize, usize, f64)> = row.iter().map(|&(v, w)| (j, v as usize, w)).collect();
+            r.sort_by_key(|t| t.1);
+            trip.extend(r);
+        }
+        let regressor = SparseMatrix::from_triplets(N_JOINTS, nv, &trip).map_err(|e| FitError::Input(e.to_string()))?;
+        let mut trip = Vec::new();
+        for (v, w) in model.skin_weights.iter().enumerate() {
+            for (i, &x) in w.iter().enumerate() {
+                if x != 0.0 {
+                    trip.push((v, i, x));
+                }
+            }
+        }
+        let skin = SparseMatrix::from_triplets(nv, N_INFLUENCES, &trip).map_err(|e| FitError::Input(e.to_string()))?;
+        let laplacian = SparseMatrix::from_faer(facefit_mesh::uniform_laplacian(nv, &model.topology).as_ref());
+        let scans_t = Tensor::from_fn(3 * nv, n, |r, c| scans[c][r / 3][r % 3]);
+        let (data_rows, n_data_vertices) = match data_region {
+            None => (vec![1.0; 3 * nv], nv),
+            Some(name) => {
+                let range = region_range(model, name)?;
+                let rows: Vec<f64> = (0..3 * nv).map(|r| f64::from(range.contains(&((r / 3) as u32)))).collect();
+                let count = range.count();
+                (rows, count)
+            }
+        };
+        let surface = Surface::new(model, surface_region, n)?;
+        let mut problem = Problem {
+            model: model.clone(),
+            template,
+            expression_basis,
+            regressor,
+            skin,
+            laplacian,
+            scans: scans_t,
+            data_rows,
+            n_data_vertices,
+            surface,
+            scan_normals: Tensor::zeros(0, 0),
+        };
+        let mut g = facefit_autodiff::NoTape;
+        let scans_c = problem.scans.clone();
+        problem.scan_normals = problem.surface.normals(&mut g, &scans_c);
+        Ok(problem)
+    }
+
+    /// Number of vertices `V`.
+    pub fn n_vertices(&self) -> usize {
+        self.template.rows() / 3
+    }
+    /// Number of scans `N`.
+    pub fn n_scans(&self) -> usize {
+        self.scans.cols()
+    }
+}
+
+impl Surface {
+    fn new(model: &FaceModel, region: &str, n_scans: usize) -> Result<Self, FitError> {
+        let range = region_range(model, region)?;
+        let faces: Vec<&[u32]> = model.topology.faces().filter(|f| f.iter().all(|v| range.contains(v))).collect();
+        let mut vertices: Vec<u32> = faces.iter().flat_map(|f| f.iter().copied()).collect();
+        vertices.sort_unstable();
+        vertices.dedup();
+        let mut local = vec![u32::MAX; model.n_vertices()];
+        for (i, &v) in vertices.iter().enumerate() {
+            local[v as usize] = i as u32;
+        }
+        let local_faces: Vec<Vec<u32>> = faces.iter().map(|f| f.iter().map(|&v| local[v as usize]).collect()).collect();
+        let topo = facefit_mesh::Topology::from_polygons(&local_faces);
+        let mut triangles: [Vec<u32>; 3] = Default::default();
+        for f in &local_faces {
+            for w in f[1..].windows(2) {
+                triangles[0].push(f[0]);
+                triangles[1].push(w[0]);
+                triangles[2].push(w[1]);
+            }
+        }
+        let e = facefit_mesh::Edges::new(&topo);
+        let edges: [Vec<u32>; 2] = [e.edges.iter().map(|x| x[0]).collect(), e.edges.iter().map(|x| x[1]).collect()];
+        let ns = vertices.len();
+        let lap = facefit_mesh::uniform_laplacian(ns, &topo);
+        let laplacian = SparseMatrix::from_faer(lap.as_ref());
+        let pts: Vec<[f64; 3]> = vertices.iter().map(|&v| model.template[v as usize]).collect();
+        let lx = facefit_mesh::apply_laplacian(&lap, &pts);
+        let neg_template_laplacian = Tensor::from_vec(3 * ns, 1, lx.iter().flatten().map(|x| -x).collect());
+        let sq = |a: [f64; 3]| a[0] * a[0] + a[1] * a[1] + a[2] * a[2];
+        let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+        let neg_template_edges = Tensor::from_vec(
+            edges[0].len(),
+            1,
+            (0..edges[0].len()).map(|i| -sq(sub(pts[edges[0][i] as usize], pts[edges[1][i] as usize]))).collect(),
+        );
+        let n_tri = triangles[0].len();
+        let inv: Vec<f64> = (0..n_tri)
+            .map(|t| {
+                let [a, b, c] = [0, 1, 2].map(|k| pts[triangles[k][t] as usize]);
+                let (u, v) = (sub(b, a), sub(c, a));
+                let cr = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+                1.0 / (0.01 * sq(cr)).max(1e-12)
+            })
+            .collect();
+        let inv_min_area_sq = Tensor::from_fn(n_tri, n_scans, |r, _| inv[r]);
+        Ok(Surface {
+            vertices,
+            triangles,
+            edges,
+            laplacian,
+            neg_template_laplacian,
+            neg_template_edges,
+            inv_min_area_sq,
+        })
+    }
+
+    /// Doubled vector areas `c = (b − a) × (c − a)` of the fan triangles, `[3T, N]`, for
+    /// local points `[3V_s, N]`.
+    pub fn triangle_normals<G: Graph>(&self, g: &mut G, local: &G::Var) -> G::Var {
+        let a = g.gather_vec3(local, &self.triangles[0]);
+        let b = g.gather_vec3(local, &self.triangles[1]);
+        let c = g.gather_vec3(local, &self.triangles[2]);
+        let u = g.sub(&b, &a);
+        let v = g.sub(&c, &a);
+        g.cross3(&u, &v)
+    }
+
+    /// Unit area-weighted vertex normals of the surface, `[3V_s, N]`, for full-mesh
+    /// points `[3V, N]`.
+    pub fn normals<G: Graph>(&self, g: &mut G, points: &G::Var) -> G::Var {
+        let local = g.gather_vec3(points, &self.vertices);
+        self.normals_local(g, &local)
+    }
+
+    fn normals_local<G: Graph>(&self, g: &mut G, local: &G::Var) -> G::Var {
+        let ns = self.vertices.len();
+        let c = self.triangle_normals(g, local);
+        let s0 = g.scatter_add_vec3(&c, &self.triangles[0], ns);
+        let s1 = g.scatter_add_vec3(&c, &self.triangles[1], ns);
+        let s2 = g.scatter_add_vec3(&c, &self.triangles[2], ns);
+        let s = g.add(&s0, &s1);
+        let s = g.add(&s, &s2);
+        g.normalize3(&s, 1e-20)
+    }
+}
+
+/// Graph handles of the five parameter groups.
+#[derive(Clone, Debug)]
+pub struct Vars<V> {
+    /// `Φ`.
+    pub basis: V,
+    /// `α`.
+    pub identity: V,
+    /// `β`.
+    pub expression: V,
+    /// `γ`.
+    pub pose: V,
+    /// `τ`.
+    pub translation: V,
+}
+
+/// Which groups carry gradients.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Basis {
+    /// `Φ` is learned (training).
+    Learned,
+    /// `Φ` is fixed (per-scan fitting).
+    Frozen,
+}
+
+impl<V: Clone> Vars<V> {
+    /// Puts the parameters on a graph; `Φ` is a constant when `basis` is
+    /// [`Basis::Frozen`].
+    pub fn on<G: Graph<Var = V>>(g: &mut G, p: &Params, basis: Basis) -> Self {
+        Vars {
+            basis: match basis {
+                Basis::Learned => g.param(p.basis.clone()),
+                Basis::Frozen => g.constant(p.basis.clone()),
+            },
+            identity: g.param(p.identity.clone()),
+            expression: g.param(p.expression.clone()),
+            pose: g.param(p.pose.clone()),
+            translation: g.param(p.translation.clone()),
+        }
+    }
+}
+
+/// Outputs of the forward pass.
+pub struct Forward<V> {
+    /// Identity meshes `S = V̄0 + Φα`, `[3V, N]`.
+    pub identity: V,
+    /// Posed meshes `F(θ, Φ)`, `[3V, N]`.
+    pub posed: V,
+}
+
+/// The forward pass `F(θ, Φ)` for every scan column.
+pub fn forward<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>) -> Forward<G::Var> {
+    let n = g.shape(&v.identity).1;
+    let template = g.constant(p.template.clone());
+    let phi_alpha = g.matmul(&v.basis, &v.identity);
+    let identity = g.add_col(&phi_alpha, &template);
+    let joints = g.sparse_matmul_vec3(&p.regressor, &identity);
+    let psi = g.constant(p.expression_basis.clone());
+    let psi_beta = g.matmul(&psi, &v.expression);
+    let rest = g.add(&identity, &psi_beta);
+    let rot = g.euler_to_rotation(&v.pose);
+    let chain = g.rigid_chain(&rot, &joints, &JOINT_PARENTS);
+    let base = g.constant(base_frame(n));
+    let frames = g.concat_rows(&[&base, &chain]);
+    let skinned = g.skin(&frames, &rest, &p.skin);
+    let posed = g.add_translation(&skinned, &v.translation);
+    Forward { identity, posed }
+}
+
+/// The loss: its total and each weighted term's graph value, named.
+pub struct Loss<V> {
+    /// Weighted sum of the terms, `[1, 1]`.
+    pub total: V,
+    /// `(name, weighted term)`.
+    pub terms: Vec<(&'static str, V)>,
+    /// The forward pass.
+    pub forward: Forward<V>,
+}
+
+/// Builds every term of the loss on `g` (see the module docs for the formulas).
+pub fn loss<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>, w: &Weights, basis: Basis) -> Loss<G::Var> {
+    let fw = forward(g, p, v);
+    let n = p.n_scans() as f64;
+    let nv = p.n_vertices() as f64;
+    let k = g.shape(&v.basis).1.max(1) as f64;
+    let s = &p.surface;
+    let ns = s.vertices.len() as f64;
+    let mut terms: Vec<(&'static str, G::Var)> = Vec::new();
+    let mut push = |g: &mut G, name: &'static str, x: G::Var, scale: f64| {
+        if scale != 0.0 {
+            let y = g.scale(&x, scale);
+            terms.push((name, y));
+        }
+    };
+
+    if w.vertex != 0.0 {
+        let scans = g.constant(p.scans.clone());
+        let d = g.sub(&fw.posed, &scans);
+        let e = g.weighted_sum_squares(&d, &p.data_rows);
+        push(g, "vertex", e, w.vertex * 100.0 / (n * p.n_data_vertices as f64));
+    }
+    if w.normal != 0.0 {
+        let nrm = s.normals(g, &fw.posed);
+        let target = g.constant(p.scan_normals.clone());
+        let d = g.sub(&nrm, &target);
+        let e = g.sum_squares(&d);
+        push(g, "normal", e, w.normal / (n * ns));
+    }
+    if w.expression_barrier != 0.0 {
+        let b = g.barrier4(&v.expression, 0.0, 1.0);
+        let e = g.sum(&b);
+        push(g, "expression_barrier", e, w.expression_barrier / n);
+    }
+    if w.pose_barrier != 0.0 {
+        let mut parts = Vec::new();
+        for j in 0..N_JOINTS {
+            for a in 0..3 {
+                let [lo, hi] = p.model.skeleton.limits[j][a];
+                let row = g.rows(&v.pose, 3 * j + a, 1);
+                let b = g.barrier4(&row, lo, hi);
+                parts.push(g.sum(&b));
+            }
+        }
+        let mut e = parts[0].clone();
+        for x in &parts[1..] {
+            e = g.add(&e, x);
+        }
+        push(g, "pose_barrier", e, w.pose_barrier / n);
+    }
+    if w.identity_l2 != 0.0 {
+        let e = g.sum_squares(&v.identity);
+        push(g, "identity_l2", e, w.identity_l2 / (n * k));
+    }
+    if basis == Basis::Learned {
+        if w.basis_l2 != 0.0 {
+            let e = g.sum_squares(&v.basis);
+            push(g, "basis_l2", e, w.basis_l2 * 100.0 / (nv * k));
+        }
+        if w.smoothness != 0.0 {
+            let l = g.sparse_matmul_vec3(&p.laplacian, &v.basis);
+            let e = g.sum_squares(&l);
+            push(g, "smoothness", e, w.smoothness * 100.0 / (nv * k));
+        }
+    }
+    if w.edge_length != 0.0 || w.curvature != 0.0 || w.degenerate != 0.0 {
+        let local = g.gather_vec3(&fw.identity, &s.vertices);
+        if w.edge_length != 0.0 {
+            let a = g.gather_vec3(&local, &s.edges[0]);
+            let b = g.gather_vec3(&local, &s.edges[1]);
+            let d = g.sub(&a, &b);
+            let l2 = g.norm_sq3(&d);
+            let t = g.constant(s.neg_template_edges.clone());
+            let diff = g.add_col(&l2, &t);
+            let e = g.sum_squares(&diff);
+            push(g, "edge_length", e, w.edge_length * 1e4 / (n * s.edges[0].len().max(1) as f64));
+        }
+        if w.curvature != 0.0 {
+            let l = g.sparse_matmul_vec3(&s.laplacian, &local);
+            let t = g.constant(s.neg_template_laplacian.clone());
+            let diff = g.add_col(&l, &t);
+            let e = g.sum_squares(&diff);
+            push(g, "curvature", e, w.curvature * 100.0 / (n * ns));
+        }
+        if w.degenerate != 0.0 {
+            let c = s.triangle_normals(g, &local);
+            let q = g.norm_sq3(&c);
+            let inv = g.constant(s.inv_min_area_sq.clone());
+            let r = g.mul(&q, &inv);
+            let pen = g.map(
+                &r,
+                |x| if x < 1.0 { (1.0 - x) * (1.0 - x) } else { 0.0 },
+                |x| if x < 1.0 { -2.0 * (1.0 - x) } else { 0.0 },
+            );
+            let e = g.sum(&pen);
+            push(g, "degenerate", e, w.degenerate / (n * s.triangles[0].len().max(1) as f64));
+        }
+    }
+    if terms.is_empty() {
+        let z = g.constant(Tensor::scalar(0.0));
+        terms.push(("none", z));
+    }
+    let mut total = terms[0].1.clone();
+    for (_, x) in &terms[1..] {
+        total = g.add(&total, x);
+    }
+    Loss { total, terms, forward: fw }
+}

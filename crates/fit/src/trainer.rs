@@ -1,0 +1,192 @@
+//! The optimisation loop: one full-batch tape per iteration (forward, backward), Adam per
+//! parameter group with the scheduled learning rate, stopping on the iteration limit or
+//! when the loss's relative decrease over `patience` iterations falls below `tolerance`.
+//! The whole state (parameters, Adam moments, iteration, loss history) round-trips
+//! through [`Trainer::checkpoint`] / [`Trainer::restore`], so a resumed run ends where an
+//! uninterrupted one would.
+
+use crate::adam::AdamState;
+use crate::problem::{Basis, GROUP_NAMES, Params, Problem, Vars, loss};
+use crate::{FitError, TrainConfig};
+use facefit_autodiff::{Graph, NoTape, Tape, Tensor};
+use std::time::Instant;
+
+/// What one iteration measured.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StepReport {
+    /// Iteration index (0-based) of the step just taken.
+    pub iteration: usize,
+    /// Total loss before the update.
+    pub loss: f64,
+    /// Each weighted term before the update.
+    pub terms: Vec<(String, f64)>,
+    /// Learning-rate factor of the schedule.
+    pub lr_factor: f64,
+    /// Wall-clock seconds of the step.
+    pub seconds: f64,
+}
+
+/// Trainer state: problem, recipe, parameters and optimiser moments.
+pub struct Trainer {
+    /// The constants.
+    pub problem: Problem,
+    /// The recipe.
+    pub config: TrainConfig,
+    /// Current parameters.
+    pub params: Params,
+    /// Adam moments per group.
+    pub adam: Vec<AdamState>,
+    /// Number of iterations taken.
+    pub iteration: usize,
+    /// Loss per iteration taken.
+    pub history: Vec<f64>,
+    /// Whether `Φ` is learned.
+    pub basis: Basis,
+}
+
+impl Trainer {
+    /// A trainer starting at `params`.
+    pub fn new(problem: Problem, config: TrainConfig, params: Params, basis: Basis) -> Self {
+        let adam = params.groups().iter().map(|t| AdamState::new(t.rows(), t.cols())).collect();
+        Trainer { problem, config, params, adam, iteration: 0, history: Vec::new(), basis }
+    }
+
+    /// Whether the run is over (iteration limit or converged).
+    pub fn done(&self) -> bool {
+        if self.iteration >= self.config.max_iters {
+            return true;
+        }
+        let p = self.config.patience;
+        if p > 0 && self.history.len() > p {
+            let (old, new) = (self.history[self.history.len() - 1 - p], self.history[self.history.len() - 1]);
+            return (old - new) / old.abs().max(1e-300) < self.config.tolerance;
+        }
+        false
+    }
+
+    /// Evaluates every term at the current parameters, without gradients.
+    pub fn evaluate(&self) -> Vec<(String, f64)> {
+        let mut g = NoTape;
+        let v = Vars::on(&mut g, &self.params, self.basis);
+        let l = loss(&mut g, &self.problem, &v, &self.config.weights, self.basis);
+        let mut out: Vec<(String, f64)> = l.terms.iter().map(|(n, x)| (n.to_string(), x.item())).collect();
+        out.push(("total".into(), l.total.item()));
+        out
+    }
+
+    /// Posed meshes `F(θ, Φ)` at the current parameters, `[3V, N]`.
+    pub fn posed(&self) -> Tensor {
+        let mut g = NoTape;
+        let v = Vars::on(&mut g, &self.params, self.basis);
+        crate::problem::forward(&mut g, &self.problem, &v).posed
+    }
+
+    /// One iteration. A non-finite loss leaves the parameters untouched and returns
+    /// [`FitError::NonFinite`].
+    pub fn step(&mut self) -> Result<StepReport, FitError> {
+        let start = Instant::now();
+        let mut tape = Tape::new();
+        let v = Vars::on(&mut tape, &self.params, self.basis);
+        let l = loss(&mut tape, &self.problem, &v, &self.config.weights, self.basis);
+        let terms: Vec<(String, f64)> = l.terms.iter().map(|(n, x)| (n.to_string(), tape.value(x).item())).collect();
+        let total = tape.value(&l.total).item();
+        if !total.is_finite() {
+            let term = terms.iter().find(|t| !t.1.is_finite()).map_or("total".to_string(), |t| t.0.clone());
+            return Err(FitError::NonFinite { iteration: self.iteration, term });
+        }
+        let grads = tape.backward(l.total);
+        let handles = [&v.basis, &v.identity, &v.expression, &v.pose, &v.translation];
+        let lrs = &self.config.learning_rates;
+        let base = [lrs.basis, lrs.identity, lrs.expression, lrs.pose, lrs.translation];
+        let factor = self.config.lr_factor(self.iteration);
+        let cfg = self.config.adam;
+        for (((x, h), state), lr) in self.params.groups_mut().into_iter().zip(handles).zip(&mut self.adam).zip(base) {
+            if let Some(g) = grads.wrt(*h) {
+                if g.as_slice().iter().any(|x| !x.is_finite()) {
+                    return Err(FitError::NonFinite { iteration: self.iteration, term: "gradient".into() });
+                }
+                state.step(&cfg, lr * factor, x, g);
+            }
+        }
+        drop(grads);
+        drop(tape);
+        let report = StepReport { iteration: self.iteration, loss: total, terms, lr_factor: factor, seconds: start.elapsed().as_secs_f64() };
+        self.iteration += 1;
+        self.history.push(total);
+        Ok(report)
+    }
+
+    /// The full state as bytes: a JSON header line then little-endian `f64` arrays.
+    pub fn checkpoint(&self) -> Vec<u8> {
+        let mut arrays: Vec<(String, &Tensor)> = Vec::new();
+        for (name, t) in GROUP_NAMES.iter().zip(self.params.groups()) {
+            arrays.push((name.to_string(), t));
+        }
+        for (name, s) in GROUP_NAMES.iter().zip(&self.adam) {
+            arrays.push((format!("{name}.m"), &s.m));
+            arrays.push((format!("{name}.v"), &s.v));
+        }
+        let header = serde_json::json!({
+            "format": "facefit-checkpoint",
+            "version": 1,
+            "iteration": self.iteration,
+            "history": self.history,
+            "adam_t": self.adam.iter().map(|s| s.t).collect::<Vec<_>>(),
+            "arrays": arrays.iter().map(|(n, t)| (n.clone(), [t.rows(), t.cols()])).collect::<Vec<_>>(),
+        });
+        let mut out = serde_json::to_vec(&header).expect("header serialises");
+        out.push(b'\n');
+        for (_, t) in &arrays {
+            for x in t.as_slice() {
+                out.extend_from_slice(&x.to_le_bytes());
+            }
+        }
+        out
+    }
+
+    /// Restores a [`Trainer::checkpoint`]; `path` names it in errors.
+    pub fn restore(&mut self, bytes: &[u8], path: &std::path::Path) -> Result<(), FitError> {
+        let bad = |message: String| FitError::Checkpoint { path: path.into(), message };
+        let nl = bytes.iter().position(|&b| b == b'\n').ok_or_else(|| bad("no header".into()))?;
+        let header: serde_json::Value = serde_json::from_slice(&bytes[..nl]).map_err(|e| bad(e.to_string()))?;
+        if header["format"] != "facefit-checkpoint" {
+            return Err(bad("not a facefit checkpoint".into()));
+        }
+        let shapes: Vec<(String, [usize; 2])> = serde_json::from_value(header["arrays"].clone()).map_err(|e| bad(e.to_string()))?;
+        let mut off = nl + 1;
+        let mut tensors = Vec::new();
+        for (name, [r, c]) in &shapes {
+            let len = r * c * 8;
+            let chunk = bytes.get(off..off + len).ok_or_else(|| bad(format!("{name}: truncated")))?;
+            off += len;
+            let data = chunk.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes"))).collect();
+            tensors.push(Tensor::from_vec(*r, *c, data));
+        }
+        if tensors.len() != 15 {
+            return Err(bad(format!("{} arrays, expected 15", tensors.len())));
+        }
+        for (i, x) in self.params.groups().iter().enumerate() {
+            if x.shape() != tensors[i].shape() {
+                return Err(bad(format!("{}: shape {:?}, the problem needs {:?}", GROUP_NAMES[i], tensors[i].shape(), x.shape())));
+            }
+        }
+        let ts: Vec<u64> = serde_json::from_value(header["adam_t"].clone()).map_err(|e| bad(e.to_string()))?;
+        let mut it = tensors.into_iter();
+        for x in self.params.groups_mut() {
+            *x = it.next().expect("15 arrays");
+        }
+        for (s, t) in self.adam.iter_mut().zip(ts) {
+            s.m = it.next().expect("15 arrays");
+            s.v = it.next().expect("15 arrays");
+            s.t = t;
+        }
+        self.iteration = serde_json::from_value(header["iteration"].clone()).map_err(|e| bad(e.to_string()))?;
+        self.history = serde_json::from_value(header["history"].clone()).map_err(|e| bad(e.to_string()))?;
+        Ok(())
+    }
+}
+
+/// The value of a graph handle on the tape (for callers that keep their own tapes).
+pub fn value_of<G: Graph>(g: &G, v: &G::Var) -> f64 {
+    g.value(v).item()
+}
