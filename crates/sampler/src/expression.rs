@@ -103,7 +103,7 @@ const COMBINATIONS: &[(&str, &[(&str, f64)])] = &[
 impl ExpressionLibrary {
     /// A default library for a model with `expression_names`: `neutral`, every blendshape
     /// alone at [`DEFAULT_INTENSITIES`] (named `NAME@0.25` …), except the `eyeLook*`
-    /// shapes (gaze comes from the eye joints), the [`COMBINATIONS`] whose shapes all
+    /// shapes (gaze comes from the eye joints), the named combinations (smile, broad_smile, blink, surprise, frown, squint, disgust, kiss) whose shapes all
     /// exist, and `jaw_drop` (no blendshape, jaw rotated 0.15 rad about x).
     pub fn default_for(expression_names: &[String]) -> Self {
         let mut entries = vec![ExpressionEntry {

@@ -135,7 +135,7 @@ impl Covariances {
 /// A fitted mixture: p(x) = Σ_c w_c N(x; μ_c, Σ_c).
 #[derive(Clone, Debug, PartialEq)]
 pub struct GaussianMixture {
-    /// [C] mixing weights, summing to 1.
+    /// `[C]` mixing weights, summing to 1.
     pub weights: Vec<f64>,
     /// [C, D] component means, in the data's units.
     pub means: Mat<f64>,
@@ -658,7 +658,7 @@ fn assign(x: MatRef<'_, f64>, x_norms: &[f64], centres: MatRef<'_, f64>) -> (Vec
     (labels, dists)
 }
 
-/// Lloyd's k-means from k-means++ seeds; returns the labels of every row ([N] in 0..k).
+/// Lloyd's k-means from k-means++ seeds; returns the labels of every row (`[N]` in 0..k).
 /// Stops when the labels no longer change or the summed squared centre shift falls below
 /// `tol` × (mean per-feature variance), as sklearn's `KMeans(algorithm="lloyd")`.
 pub fn kmeans_labels(

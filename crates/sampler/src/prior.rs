@@ -53,9 +53,9 @@ pub struct IdentityPrior {
 pub struct PriorComponent {
     /// Mixing weight w_c ∈ [0, 1].
     pub weight: f64,
-    /// [K] mean μ_c, identity-coefficient units.
+    /// `[K]` mean μ_c, identity-coefficient units.
     pub mean: Vec<f64>,
-    /// Σ_c: [K][K] rows (full) or [K] variances (diag).
+    /// Σ_c: `[K]``[K]` rows (full) or `[K]` variances (diag).
     pub covariance: CovarianceMatrix,
 }
 
@@ -63,9 +63,9 @@ pub struct PriorComponent {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(untagged)]
 pub enum CovarianceMatrix {
-    /// [K][K], row-major, symmetric positive definite.
+    /// `[K]``[K]`, row-major, symmetric positive definite.
     Full(Vec<Vec<f64>>),
-    /// [K] positive variances.
+    /// `[K]` positive variances.
     Diag(Vec<f64>),
 }
 
@@ -137,12 +137,12 @@ impl IdentityPrior {
         Ok(())
     }
 
-    /// Mixing weights [C].
+    /// Mixing weights `[C]`.
     pub fn weights(&self) -> Vec<f64> {
         self.components.iter().map(|c| c.weight).collect()
     }
 
-    /// Mean of the mixture, Σ_c w_c μ_c, [K].
+    /// Mean of the mixture, Σ_c w_c μ_c, `[K]`.
     pub fn mixture_mean(&self) -> Vec<f64> {
         let mut m = vec![0.0; self.dim];
         for c in &self.components {
@@ -154,7 +154,7 @@ impl IdentityPrior {
     }
 
     /// Covariance of the mixture scaled by σ² on the components:
-    /// Σ_c w_c (σ² Σ_c + μ_c μ_cᵀ) − m mᵀ, [K][K].
+    /// Σ_c w_c (σ² Σ_c + μ_c μ_cᵀ) − m mᵀ, `[K]``[K]`.
     pub fn mixture_covariance(&self, sigma: f64) -> Vec<Vec<f64>> {
         let k = self.dim;
         let m = self.mixture_mean();
@@ -193,7 +193,7 @@ pub struct PriorSampler {
     cumulative_weights: Vec<f64>,
     means: Vec<Vec<f64>>,
     /// Per component: lower Cholesky factor [K×K row-major] (full) or standard deviations
-    /// [K] (diag).
+    /// `[K]` (diag).
     factors: Vec<Vec<f64>>,
     covariance_type: CovarianceType,
 }
@@ -287,7 +287,7 @@ impl PriorSampler {
         self.sigma
     }
 
-    /// Draws one α [K] ~ Σ_c w_c N(μ_c, σ² Σ_c). Consumes one uniform and K normals.
+    /// Draws one α `[K]` ~ Σ_c w_c N(μ_c, σ² Σ_c). Consumes one uniform and K normals.
     pub fn sample<R: Rng + ?Sized>(&self, rng: &mut R) -> Vec<f64> {
         let u: f64 = rng.random();
         let c = self

@@ -194,7 +194,7 @@ pub struct SceneSpec {
     pub seed: u64,
     /// The model.
     pub model: ModelRef,
-    /// Identity coefficients α, [K], unit scale.
+    /// Identity coefficients α, `[K]`, unit scale.
     pub identity: Vec<f64>,
     /// The expression entry drawn.
     pub expression: ExpressionChoice,
