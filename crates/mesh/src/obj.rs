@@ -243,10 +243,50 @@ impl<'a> Line<'a> {
     }
 }
 
+/// Index of the first `\n` at or after `start`, or `bytes.len()`.
+///
+/// Looks at eight bytes per step: `x = w ^ 0x0a…0a` has a zero byte where `w` has a
+/// line feed, and `(x − 0x01…01) & !x & 0x80…80` marks the lowest zero byte exactly
+/// (bits above it may be false positives, which `trailing_zeros` never looks at).
+#[inline]
+fn find_newline(bytes: &[u8], start: usize) -> usize {
+    const ONES: u64 = 0x0101_0101_0101_0101;
+    const HIGHS: u64 = 0x8080_8080_8080_8080;
+    const LFS: u64 = 0x0a0a_0a0a_0a0a_0a0a;
+    let mut i = start;
+    while let Some(chunk) = bytes.get(i..i + 8) {
+        let mut word = [0u8; 8];
+        word.copy_from_slice(chunk);
+        let x = u64::from_le_bytes(word) ^ LFS;
+        let hits = x.wrapping_sub(ONES) & !x & HIGHS;
+        if hits != 0 {
+            return i + (hits.trailing_zeros() / 8) as usize;
+        }
+        i += 8;
+    }
+    bytes[i.min(bytes.len())..]
+        .iter()
+        .position(|&b| b == b'\n')
+        .map_or(bytes.len(), |k| i + k)
+}
+
 /// Parses one float token; `None` when it is not exactly one decimal number.
 #[inline]
 fn parse_f64(token: &[u8]) -> Option<f64> {
     fast_float2::parse::<f64, _>(token).ok()
+}
+
+/// Splits a face corner `v[/[vt][/vn]]` at its slashes.
+#[inline]
+fn split_corner(token: &[u8]) -> (&[u8], Option<&[u8]>, Option<&[u8]>) {
+    let Some(a) = token.iter().position(|&b| b == b'/') else {
+        return (token, None, None);
+    };
+    let rest = &token[a + 1..];
+    match rest.iter().position(|&b| b == b'/') {
+        Some(b) => (&token[..a], Some(&rest[..b]), Some(&rest[b + 1..])),
+        None => (&token[..a], Some(rest), None),
+    }
 }
 
 /// Parses a signed decimal integer that fills `token` (`None` on overflow or bad syntax).
@@ -329,10 +369,7 @@ impl<'p> ObjParser<'p> {
         self.positions.reserve(bytes.len() / 100);
         let mut start = 0;
         while start < bytes.len() {
-            let end = bytes[start..]
-                .iter()
-                .position(|&b| b == b'\n')
-                .map_or(bytes.len(), |k| start + k);
+            let end = find_newline(bytes, start);
             self.line_no += 1;
             self.statement(&bytes[start..end])?;
             start = end + 1;
@@ -368,40 +405,65 @@ impl<'p> ObjParser<'p> {
         String::from_utf8(bytes.to_vec()).map_err(|_| self.error("name is not valid UTF-8"))
     }
 
-    fn number(&self, token: Option<&[u8]>, what: &str) -> Result<f64, MeshError> {
-        let token =
-            token.ok_or_else(|| self.error(format!("expected {what}, found end of line")))?;
-        let value = parse_f64(token).ok_or_else(|| {
-            self.error(format!(
-                "expected {what}, found '{}'",
-                String::from_utf8_lossy(token)
-            ))
-        })?;
-        if !value.is_finite() {
+    /// Parses the next coordinate of `line`; `what` names it in errors and is only called
+    /// on error, so that the hot path formats nothing.
+    ///
+    /// The number is read in place (longest decimal prefix) and must end at white space or
+    /// the end of the line, which makes it exactly `str::parse` of the token.
+    #[inline]
+    fn number(&self, line: &mut Line<'_>, what: impl Fn() -> String) -> Result<f64, MeshError> {
+        line.skip_space();
+        let rest = &line.bytes[line.pos..];
+        if rest.is_empty() {
+            return Err(self.error(format!("expected {}, found end of line", what())));
+        }
+        if let Ok((value, n)) = fast_float2::parse_partial::<f64, _>(rest)
+            && rest.get(n).is_none_or(|&b| is_space(b))
+        {
+            if value.is_finite() {
+                line.pos += n;
+                return Ok(value);
+            }
             return Err(self.error(format!(
-                "{what} is not finite ('{}')",
-                String::from_utf8_lossy(token)
+                "{} is not finite ('{}')",
+                what(),
+                String::from_utf8_lossy(&rest[..n])
             )));
         }
-        Ok(value)
+        let token = line.token().unwrap_or_default();
+        match parse_f64(token) {
+            Some(_) => Err(self.error(format!(
+                "{} is not finite ('{}')",
+                what(),
+                String::from_utf8_lossy(token)
+            ))),
+            None => Err(self.error(format!(
+                "expected {}, found '{}'",
+                what(),
+                String::from_utf8_lossy(token)
+            ))),
+        }
     }
 
     fn vertex(&mut self, line: &mut Line<'_>) -> Result<(), MeshError> {
         let idx = self.positions.len();
-        let what = |axis: &str| format!("coordinate {axis} of vertex {idx}");
-        let x = self.number(line.token(), &what("x"))?;
-        let y = self.number(line.token(), &what("y"))?;
-        let z = self.number(line.token(), &what("z"))?;
+        let what = |axis: &'static str| move || format!("coordinate {axis} of vertex {idx}");
+        let x = self.number(line, what("x"))?;
+        let y = self.number(line, what("y"))?;
+        let z = self.number(line, what("z"))?;
         self.positions.push([x, y, z]);
         Ok(())
     }
 
     fn texcoord(&mut self, line: &mut Line<'_>) -> Result<(), MeshError> {
         let idx = self.uvs.len();
-        let u = self.number(line.token(), &format!("coordinate u of UV {idx}"))?;
-        let v = match line.token() {
-            Some(t) => self.number(Some(t), &format!("coordinate v of UV {idx}"))?,
-            None => 0.0,
+        let what = |axis: &'static str| move || format!("coordinate {axis} of UV {idx}");
+        let u = self.number(line, what("u"))?;
+        line.skip_space();
+        let v = if line.pos < line.bytes.len() {
+            self.number(line, what("v"))?
+        } else {
+            0.0
         };
         self.uvs.push([u, v]);
         Ok(())
@@ -433,9 +495,7 @@ impl<'p> ObjParser<'p> {
     fn face(&mut self, line: &mut Line<'_>) -> Result<(), MeshError> {
         let first_corner = self.face_vertices.len();
         while let Some(token) = line.token() {
-            let mut parts = token.splitn(3, |&b| b == b'/');
-            let v_part = parts.next().unwrap_or_default();
-            let vt_part = parts.next();
+            let (v_part, vt_part, vn_part) = split_corner(token);
             let (path, line_no) = (self.path, self.line_no);
             let bad = || MeshError::Parse {
                 path: path.to_path_buf(),
@@ -461,7 +521,7 @@ impl<'p> ObjParser<'p> {
                 }
                 _ => None,
             };
-            if let Some(vn) = parts.next()
+            if let Some(vn) = vn_part
                 && !vn.is_empty()
                 && parse_i64(vn).is_none()
             {

@@ -560,7 +560,9 @@ fn guard_header(bytes: &[u8]) -> Result<GuardInfo, (usize, String)> {
         // ASCII: at least one digit and one separator per property, and a line break.
         let per_element = if binary { *fixed } else { 2 * n_props }.max(1);
         needed += u128::from(*count) * u128::from(per_element);
-        if needed > remaining || usize::try_from(*count).is_err() {
+        // The last ASCII line may lack its line break.
+        let slack = u128::from(!binary);
+        if needed > remaining + slack || usize::try_from(*count).is_err() {
             return Err((
                 *line,
                 format!(

@@ -76,6 +76,15 @@ fn reads_float_vertices_int_indices_and_vertex_uvs() {
 }
 
 #[test]
+fn ascii_without_a_final_line_break_is_read() {
+    let text = "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n\
+        property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n\
+        0 0 0\n1 0 0\n0 1 0\n3 0 1 2";
+    let mesh = parse(text.as_bytes()).unwrap();
+    assert_eq!(mesh.topology.face(0), &[0, 1, 2]);
+}
+
+#[test]
 fn reads_binary_big_endian_written_by_hand() {
     let mut bytes = b"ply\nformat binary_big_endian 1.0\nelement vertex 3\nproperty double x\n\
         property double y\nproperty double z\nelement face 1\n\
