@@ -59,6 +59,16 @@ pub enum Schedule {
     Constant,
 }
 
+/// Initialisation strategy (see [`crate::init`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Init {
+    /// Register with the base model's identity basis, then PCA.
+    Base,
+    /// Rigid alignment and PCA only.
+    Pca,
+}
+
 /// The whole training recipe.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -82,6 +92,11 @@ pub struct TrainConfig {
     /// Alternating rounds of the initialisation (pose by Kabsch, then PCA and expression
     /// least squares).
     pub init_rounds: usize,
+    /// How Φ and θ start: `base` (register with the base model's identity basis, then PCA
+    /// of the un-posed residuals) or `pca` (rigid alignment and PCA alone).
+    pub init: Init,
+    /// Umbrella-smoothing steps applied to the un-posed residuals before PCA (denoising).
+    pub init_smoothing: usize,
     /// Name of the region whose faces carry the normal and mesh-quality terms.
     pub surface_region: String,
     /// Checkpoint every this many iterations (0 = only at the end or on a signal).

@@ -21,7 +21,7 @@ pub mod synth;
 pub mod trainer;
 
 pub use adam::{AdamConfig, AdamState};
-pub use config::{LearningRates, Schedule, TrainConfig, Weights};
+pub use config::{Init, LearningRates, Schedule, TrainConfig, Weights};
 pub use error::FitError;
 pub use problem::{Basis, Params, Problem};
 pub use trainer::{StepReport, Trainer};

@@ -272,7 +272,10 @@ pub fn run(args: Args) -> Result<()> {
         }
         None => {
             let start = std::time::Instant::now();
-            let params = facefit_fit::init::initialise(&problem, k, config.init_rounds)?;
+            let params = match config.init {
+                facefit_fit::Init::Base => facefit_fit::init::initialise_with_base(&problem, k, config.init_rounds, config.init_smoothing)?,
+                facefit_fit::Init::Pca => facefit_fit::init::initialise(&problem, k, config.init_rounds)?,
+            };
             let t = Trainer::new(problem, config.clone(), params, Basis::Learned);
             crate::say(&format!("initialised in {:.1} s; loss {:.5}", start.elapsed().as_secs_f64(), t.evaluate().last().map_or(0.0, |x| x.1)));
             // A fresh run starts a fresh log.

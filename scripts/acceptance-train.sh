@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Acceptance run of issue 4: bash scripts/acceptance-train.sh [WORKDIR]
+# Imports (or reuses) the ICT base model, draws 101 training scans (noise 0.5 mm, small
+# expressions, neck ±10°) and 50 held-out neutral identities, trains K = 53 and prints the
+# held-out RMS vertex error against the clean-PCA, oracle and mean-face references and the
+# neck-angle error.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+W=${1:-/tmp/facefit-acceptance}
+F=./target/release/facefit
+export MALLOC_MMAP_THRESHOLD_=2000000000 MALLOC_TRIM_THRESHOLD_=8000000000
+cargo build --release -p facefit-cli
+mkdir -p "$W"
+if [ ! -f "$W/base.npz" ]; then
+  if [ -f /tmp/ff/base.npz ]; then cp /tmp/ff/base.npz "$W/base.npz"
+  else $F import-ict target/ict/FaceXModel --out "$W/base.npz"; fi
+fi
+[ -f "$W/train/truth.json" ] || $F synth --model "$W/base.npz" --count 101 --seed 1 --noise-mm 0.5 --expression-intensity 0.3 --neck-deg 10 --out "$W/train"
+[ -f "$W/heldout/truth.json" ] || $F synth --model "$W/base.npz" --count 50 --seed 2 --neutral --out "$W/heldout"
+start=$(date +%s)
+$F train --model "$W/base.npz" --scans "$W/train" --components 53 --config fit/default.toml --out "$W/run"
+echo "train wall time: $(( $(date +%s) - start )) s"
+$F evaluate --model "$W/run/model.npz" --base "$W/base.npz" --train-truth "$W/train/truth.json" \
+  --heldout "$W/heldout" --params "$W/run/params.json" --out "$W/run/acceptance.json"
