@@ -21,6 +21,16 @@ enum Command {
     Pose(cmd::pose::Args),
     /// Catmull-Clark subdivision of a mesh (the surface Blender renders).
     Subdivide(cmd::subdivide::Args),
+    /// Fit a Gaussian-mixture prior over identity coefficients.
+    Gmm(cmd::gmm::Args),
+    /// Draw registered scans from a model, with ground truth.
+    Synth(cmd::synth::Args),
+    /// Learn the identity basis from registered scans.
+    Train(cmd::train::Args),
+    /// Fit per-scan parameters with the identity basis fixed.
+    Fit(cmd::fit::Args),
+    /// Held-out error of a learned basis against the PCA, oracle and mean-face references.
+    Evaluate(cmd::train::EvaluateArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -30,6 +40,11 @@ fn main() -> std::process::ExitCode {
         Command::Info(a) => cmd::info::run(a),
         Command::Pose(a) => cmd::pose::run(a),
         Command::Subdivide(a) => cmd::subdivide::run(a),
+        Command::Gmm(a) => cmd::gmm::run(a),
+        Command::Synth(a) => cmd::synth::run(a),
+        Command::Train(a) => cmd::train::run(a),
+        Command::Fit(a) => cmd::fit::run(a),
+        Command::Evaluate(a) => cmd::train::evaluate(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

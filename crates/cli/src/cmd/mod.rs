@@ -1,6 +1,10 @@
 //! One module per subcommand: each has an `Args` (clap) and a `run`.
 
+pub mod fit;
+pub mod gmm;
 pub mod import_ict;
 pub mod info;
 pub mod pose;
 pub mod subdivide;
+pub mod synth;
+pub mod train;

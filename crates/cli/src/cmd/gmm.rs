@@ -1,0 +1,210 @@
+//! `facefit gmm`: a Gaussian-mixture prior over identity coefficients α (EM with k-means
+//! initialisation, restarts, a covariance floor; BIC selection with `--components auto`).
+
+use anyhow::{Context, Result, bail};
+use facefit_sampler::{CovarianceType, GmmConfig, PriorFitSummary};
+use faer::Mat;
+use std::path::{Path, PathBuf};
+
+/// Arguments of `facefit gmm`.
+#[derive(clap::Args, Debug)]
+#[command(
+    after_help = "Examples:\n  facefit gmm --coeffs run/params.json --components 4 --out prior.json\n  facefit gmm --coeffs alpha.npy --components auto --max-components 8 --out prior.json\n\nCoefficients: a .npy array [N, K] (f8 or f4), or JSON: [[...], ...], [{\"identity\": [...]}, ...],\nor {\"scans\": [{\"identity\": [...]}, ...]} (the per-scan parameters facefit train writes)."
+)]
+pub struct Args {
+    /// Identity coefficients: .npy [N, K] or JSON (see below).
+    #[arg(long)]
+    pub coeffs: PathBuf,
+    /// Number of components C, or `auto` to pick C by BIC over 1..=max-components.
+    #[arg(long, default_value = "1")]
+    pub components: String,
+    /// Upper end of the BIC search with `--components auto`.
+    #[arg(long, default_value_t = 8)]
+    pub max_components: usize,
+    /// Covariance shape.
+    #[arg(long, value_enum, default_value_t = Covariance::Full)]
+    pub covariance: Covariance,
+    /// EM restarts; the best lower bound is kept.
+    #[arg(long, default_value_t = 5)]
+    pub n_init: usize,
+    /// Added to each covariance diagonal (squared coefficient units).
+    #[arg(long, default_value_t = 1e-6)]
+    pub reg_covar: f64,
+    /// Convergence tolerance on the mean log-likelihood per sample (nats).
+    #[arg(long, default_value_t = 1e-3)]
+    pub tol: f64,
+    /// EM iteration cap per restart.
+    #[arg(long, default_value_t = 200)]
+    pub max_iter: usize,
+    /// Sampling scale σ stored in the prior (draws use σ²Σ; the seed paper uses 0.8).
+    #[arg(long, default_value_t = 0.8)]
+    pub sigma: f64,
+    /// Seed of the initialisation.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output prior (JSON, data_schema/prior.schema.json).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// Covariance shape of each component.
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+pub enum Covariance {
+    /// Full D×D covariances.
+    Full,
+    /// Diagonal covariances.
+    Diag,
+}
+
+/// Fits and writes the prior.
+pub fn run(args: Args) -> Result<()> {
+    let data = read_coefficients(&args.coeffs)?;
+    let (n, d) = (data.nrows(), data.ncols());
+    let mut config = GmmConfig {
+        covariance_type: match args.covariance {
+            Covariance::Full => CovarianceType::Full,
+            Covariance::Diag => CovarianceType::Diag,
+        },
+        n_init: args.n_init,
+        max_iter: args.max_iter,
+        tol: args.tol,
+        reg_covar: args.reg_covar,
+        seed: args.seed,
+        ..GmmConfig::default()
+    };
+    let (gmm, report) = if args.components == "auto" {
+        let sel =
+            facefit_sampler::select_by_bic(data.as_ref(), 1..=args.max_components.max(1), &config)
+                .with_context(|| format!("fitting {}", args.coeffs.display()))?;
+        let mut table = String::from("  C          BIC   mean log-lik   iters  converged\n");
+        for r in &sel.table {
+            let mark = if r.n_components == sel.best_n_components {
+                "  <- best"
+            } else {
+                ""
+            };
+            table += &format!(
+                "  {:<3} {:>12.2} {:>14.4} {:>7} {:>10}{mark}\n",
+                r.n_components, r.bic, r.mean_log_likelihood, r.n_iter, r.converged
+            );
+        }
+        crate::say(table.trim_end());
+        (sel.best, sel.best_report)
+    } else {
+        config.n_components = args.components.parse().with_context(|| {
+            format!(
+                "--components {}: expected a count or `auto`",
+                args.components
+            )
+        })?;
+        facefit_sampler::fit(data.as_ref(), &config)
+            .with_context(|| format!("fitting {}", args.coeffs.display()))?
+    };
+    let summary = PriorFitSummary {
+        n_samples: n,
+        mean_log_likelihood: report.mean_log_likelihood,
+        bic: gmm.bic(data.as_ref())?,
+        n_iter: report.n_iter,
+        converged: report.converged,
+        reg_covar: config.reg_covar,
+        n_init: config.n_init,
+    };
+    let prior = gmm.to_prior(Some(args.sigma), Some(summary));
+    prior.validate()?;
+    prior.to_json_file(&args.out)?;
+    crate::say(&format!(
+        "{} samples × {} dims → {} component(s), mean log-likelihood {:.4} nats, {} EM iterations ({}), {:.2} s; wrote {}",
+        n,
+        d,
+        gmm.n_components(),
+        report.mean_log_likelihood,
+        report.n_iter,
+        if report.converged {
+            "converged"
+        } else {
+            "NOT converged"
+        },
+        report.init_seconds + report.em_seconds,
+        args.out.display()
+    ));
+    Ok(())
+}
+
+/// Reads coefficients `[N, K]` from `.npy` or JSON; errors name the file and entry.
+pub fn read_coefficients(path: &Path) -> Result<Mat<f64>> {
+    let is_npy = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("npy"));
+    let rows: Vec<Vec<f64>> = if is_npy {
+        let bytes =
+            std::fs::read(path).with_context(|| format!("{}: cannot read", path.display()))?;
+        let npy = npyz::NpyFile::new(&bytes[..])
+            .with_context(|| format!("{}: not a .npy file", path.display()))?;
+        let shape = npy.shape().to_vec();
+        if shape.len() != 2 {
+            bail!("{}: shape {shape:?}, expected [N, K]", path.display());
+        }
+        let k = shape[1] as usize;
+        let flat: Vec<f64> = match npy.into_vec::<f64>() {
+            Ok(v) => v,
+            Err(_) => npyz::NpyFile::new(&bytes[..])?
+                .into_vec::<f32>()
+                .with_context(|| format!("{}: expected float64 or float32 data", path.display()))?
+                .into_iter()
+                .map(f64::from)
+                .collect(),
+        };
+        if npy_is_fortran(&bytes) {
+            bail!(
+                "{}: Fortran-ordered arrays are not supported; save with np.ascontiguousarray",
+                path.display()
+            );
+        }
+        flat.chunks(k.max(1)).map(<[f64]>::to_vec).collect()
+    } else {
+        let v: serde_json::Value = crate::read_json(path)?;
+        let entries = match &v {
+            serde_json::Value::Object(o) => o
+                .get("scans")
+                .and_then(|s| s.as_array())
+                .cloned()
+                .unwrap_or_default(),
+            serde_json::Value::Array(a) => a.clone(),
+            _ => vec![],
+        };
+        entries
+            .iter()
+            .enumerate()
+            .map(|(i, e)| {
+                let arr = e.get("identity").unwrap_or(e);
+                arr.as_array()
+                    .and_then(|a| a.iter().map(|x| x.as_f64()).collect::<Option<Vec<f64>>>())
+                    .with_context(|| format!("{}: entry {i}: expected an array of numbers or an object with \"identity\"", path.display()))
+            })
+            .collect::<Result<_>>()?
+    };
+    let n = rows.len();
+    if n == 0 {
+        bail!("{}: no coefficient rows", path.display());
+    }
+    let k = rows[0].len();
+    if let Some((i, r)) = rows.iter().enumerate().find(|(_, r)| r.len() != k) {
+        bail!(
+            "{}: row {i} has {} coefficients, row 0 has {k}",
+            path.display(),
+            r.len()
+        );
+    }
+    if let Some(i) = rows.iter().position(|r| r.iter().any(|x| !x.is_finite())) {
+        bail!(
+            "{}: row {i} holds a NaN or infinite coefficient",
+            path.display()
+        );
+    }
+    Ok(Mat::from_fn(n, k, |r, c| rows[r][c]))
+}
+
+fn npy_is_fortran(bytes: &[u8]) -> bool {
+    let head = &bytes[..bytes.len().min(256)];
+    String::from_utf8_lossy(head).contains("'fortran_order': True")
+}

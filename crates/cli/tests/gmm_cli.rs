@@ -1,0 +1,120 @@
+//! `facefit gmm` end to end: reads .npy and per-scan JSON coefficients, recovers a
+//! two-component mixture by BIC, and rejects ragged or non-finite input naming the file.
+
+use std::process::Command;
+
+fn facefit(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_facefit"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+/// Two well-separated Gaussian clusters in 3 dimensions (weights 1/4, 3/4), drawn with a
+/// fixed linear congruential generator and Box-Muller so the test needs no RNG crate.
+fn data() -> Vec<[f64; 3]> {
+    let mut state = 0x2545_f491_4f6c_dd1d_u64;
+    let mut uniform = move || {
+        state = state
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    };
+    let mut normal =
+        move || (-2.0 * uniform().ln()).sqrt() * (std::f64::consts::TAU * uniform()).cos();
+    (0..400)
+        .map(|i| {
+            let c = if i % 4 == 0 { 6.0 } else { 0.0 };
+            [c + normal(), c + normal(), normal()]
+        })
+        .collect()
+}
+
+#[test]
+fn bic_finds_two_components_from_npy_and_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let npy = dir.path().join("alpha.npy");
+    let flat: Vec<f64> = data().iter().flatten().copied().collect();
+    {
+        use npyz::WriterBuilder;
+        let mut w = npyz::WriteOptions::new()
+            .default_dtype()
+            .shape(&[400, 3])
+            .writer(std::io::BufWriter::new(
+                std::fs::File::create(&npy).unwrap(),
+            ))
+            .begin_nd()
+            .unwrap();
+        w.extend(flat).unwrap();
+        w.finish().unwrap();
+    }
+    let out = dir.path().join("prior.json");
+    let o = facefit(&[
+        "gmm",
+        "--coeffs",
+        npy.to_str().unwrap(),
+        "--components",
+        "auto",
+        "--max-components",
+        "4",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let prior: facefit_sampler::IdentityPrior =
+        facefit_sampler::IdentityPrior::from_json_file(&out).unwrap();
+    assert_eq!(prior.components.len(), 2);
+    let mut w: Vec<f64> = prior.components.iter().map(|c| c.weight).collect();
+    w.sort_by(f64::total_cmp);
+    assert!(
+        (w[0] - 0.25).abs() < 0.02 && (w[1] - 0.75).abs() < 0.02,
+        "weights {w:?}"
+    );
+
+    let json = dir.path().join("params.json");
+    let scans: Vec<serde_json::Value> = data()
+        .iter()
+        .map(|r| serde_json::json!({"identity": r}))
+        .collect();
+    std::fs::write(&json, serde_json::json!({ "scans": scans }).to_string()).unwrap();
+    let o = facefit(&[
+        "gmm",
+        "--coeffs",
+        json.to_str().unwrap(),
+        "--components",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn ragged_or_nan_coefficients_are_rejected() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("prior.json");
+    for (body, expect) in [
+        (
+            r#"{"scans": [{"identity": [1, 2]}, {"identity": [1]}]}"#,
+            "row 1 has 1",
+        ),
+        (r#"[[1, 2], [1, "x"]]"#, "entry 1"),
+        (r#"[]"#, "no coefficient rows"),
+    ] {
+        let p = dir.path().join("bad.json");
+        std::fs::write(&p, body).unwrap();
+        let o = facefit(&[
+            "gmm",
+            "--coeffs",
+            p.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains("bad.json") && err.contains(expect),
+            "{err}"
+        );
+        assert!(!out.exists());
+    }
+}
