@@ -8,3 +8,6 @@ pub mod pose;
 pub mod subdivide;
 pub mod synth;
 pub mod train;
+pub mod synth;
+pub mod train;
+pub mod fit;
