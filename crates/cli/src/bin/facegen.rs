@@ -1,1 +1,35 @@
-fn main() {}
+//! `facegen`: sample synthetic-face scenes and render them with ground truth.
+
+use clap::{Parser, Subcommand};
+use facefit_cli::cmd;
+
+/// Generate labelled synthetic face images from a face model.
+#[derive(Parser, Debug)]
+#[command(name = "facegen", version, about, long_about = None, after_help = "Quick start:\n  scripts/setup-render.sh\n  facegen render --scenes scenes/ --out renders/ --preview")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Render scene specs with Blender Cycles, writing images and ground truth.
+    Render(cmd::render::Args),
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Render(a) => cmd::render::run(a),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            #[allow(clippy::print_stderr)]
+            {
+                eprintln!("error: {e:#}");
+            }
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -11,3 +11,4 @@ pub mod train;
 pub mod synth;
 pub mod train;
 pub mod fit;
+pub mod render;

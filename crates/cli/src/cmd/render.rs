@@ -1,0 +1,767 @@
+//! `facegen render`: renders scene specs with Blender Cycles (`scripts/render.py`, run by
+//! the `bpy` module of a project venv) and writes the ground truth of every image.
+//!
+//! For each scene spec `DIR/NAME.json` the output folder `OUT/NAME/` receives `image.png`,
+//! `passes.exr` (depth, normal, position, material index), `segmentation.png` and, last,
+//! `annotation.json`: a scene counts as done exactly when its annotation exists, so a
+//! re-run (after a crash or Ctrl-C) renders only what is missing. Every file is written
+//! under a temporary name and renamed into place. The labels are computed here, from the
+//! model and the spec alone (see [`labels`]), so the same spec always gives the same labels;
+//! Blender only reports, per landmark, the first opaque surface hit by the ray through it
+//! (a deterministic ray cast against the rendered, subdivided surface), which decides the
+//! visibility flag.
+//!
+//! Render jobs (`data_schema/render_job.schema.json`) are the fully resolved input of
+//! render.py: paths, materials, camera and settings, nothing left to decide. Jobs go to `W`
+//! long-lived Blender workers ([`worker`]) so Blender starts once per worker, not per image.
+
+pub mod labels;
+pub mod worker;
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
+
+use anyhow::{Context, Result, anyhow, bail};
+use facefit_model::FaceModel;
+use facefit_sampler::{RenderDevice, SceneSpec};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::{Value, json};
+
+use labels::{FaceLabels, Landmark, PinholeCamera, PointDef, Shader};
+
+/// A landmark is visible when the first opaque surface along its camera ray lies within
+/// this distance of it (cm): 2 mm.
+pub const VISIBILITY_TOLERANCE_CM: f64 = 0.2;
+/// Annotation format version.
+pub const ANNOTATION_VERSION: u32 = 1;
+/// Render job format version.
+pub const JOB_VERSION: u32 = 1;
+
+/// Where Cycles renders.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Device {
+    /// CPU.
+    Cpu,
+    /// NVIDIA CUDA.
+    Cuda,
+    /// NVIDIA OptiX.
+    Optix,
+}
+
+impl Device {
+    fn name(self) -> &'static str {
+        match self {
+            Device::Cpu => "cpu",
+            Device::Cuda => "cuda",
+            Device::Optix => "optix",
+        }
+    }
+}
+
+/// Arguments of `facegen render`.
+#[derive(clap::Args, Debug)]
+#[command(
+    after_help = "Example:\n  scripts/setup-render.sh\n  facegen render --scenes scenes/ --out renders/ --workers 2\n  facegen render --scenes scenes/ --out renders/ --shard 3/10   # or SLURM_ARRAY_TASK_ID\n\nOutputs per scene (OUT/NAME/): image.png, passes.exr, segmentation.png, annotation.json\n(data_schema/annotation.schema.json, written last). See docs/rendering.md."
+)]
+pub struct Args {
+    /// Folder of scene specs (`*.json`, data_schema/scene.schema.json).
+    #[arg(long)]
+    pub scenes: PathBuf,
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Image width in pixels (the height keeps the spec's aspect ratio).
+    #[arg(long)]
+    pub resolution: Option<u32>,
+    /// Path-tracing samples per pixel (overrides the spec).
+    #[arg(long)]
+    pub samples: Option<u32>,
+    /// Cycles device (overrides the spec; the spec's `gpu` means cuda).
+    #[arg(long, value_enum)]
+    pub device: Option<Device>,
+    /// Render only shard i of N (0-based, scenes in name order, scene k goes to k mod N).
+    /// Without it: SLURM_ARRAY_TASK_ID / SLURM_ARRAY_TASK_COUNT, or JOB_COMPLETION_INDEX
+    /// (Kubernetes Indexed Job) with --shard-count or FACEGEN_SHARD_COUNT.
+    #[arg(long)]
+    pub shard: Option<String>,
+    /// Number of shards for an index taken from JOB_COMPLETION_INDEX.
+    #[arg(long)]
+    pub shard_count: Option<usize>,
+    /// Number of long-lived Blender worker processes.
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
+    /// Blender's Python (else FACEFIT_BLENDER_PYTHON, else <repo>/.venv/bin/python).
+    #[arg(long)]
+    pub python: Option<PathBuf>,
+    /// render.py (default <repo>/scripts/render.py).
+    #[arg(long)]
+    pub script: Option<PathBuf>,
+    /// Model file (default: each spec's `model.path`).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Folder of HDR panoramas `ID.hdr`, used when a spec's `hdri_path` does not exist
+    /// (default <repo>/../shared/hdri).
+    #[arg(long)]
+    pub hdri_dir: Option<PathBuf>,
+    /// Catmull-Clark levels at render time.
+    #[arg(long, default_value_t = 3)]
+    pub subdivision_levels: usize,
+    /// Preview: at most 64 pixels wide, at most 16 samples, no denoising.
+    #[arg(long)]
+    pub preview: bool,
+}
+
+fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// The Blender interpreter: flag, then FACEFIT_BLENDER_PYTHON, then <repo>/.venv.
+pub fn find_python(flag: Option<&Path>) -> Result<PathBuf> {
+    let (path, from) = match (flag, std::env::var_os("FACEFIT_BLENDER_PYTHON")) {
+        (Some(p), _) => (p.to_path_buf(), "--python"),
+        (None, Some(p)) => (PathBuf::from(p), "FACEFIT_BLENDER_PYTHON"),
+        (None, None) => (repo_root().join(".venv/bin/python"), "the default"),
+    };
+    if !path.exists() {
+        bail!(
+            "Blender's Python not found at {} ({from}): run scripts/setup-render.sh",
+            path.display()
+        );
+    }
+    Ok(path)
+}
+
+/// Shard `(i, n)` from the flag or the environment (Slurm array, Kubernetes Indexed Job).
+pub fn resolve_shard(flag: Option<&str>, count: Option<usize>) -> Result<(usize, usize)> {
+    let parse = |s: &str, what: &str| -> Result<usize> {
+        s.trim()
+            .parse()
+            .with_context(|| format!("{what}: '{s}' is not a whole number"))
+    };
+    let (i, n) = if let Some(s) = flag {
+        let (i, n) = s
+            .split_once('/')
+            .with_context(|| format!("--shard '{s}': expected i/N, for example 0/4"))?;
+        (parse(i, "--shard")?, parse(n, "--shard")?)
+    } else if let Ok(i) = std::env::var("SLURM_ARRAY_TASK_ID") {
+        let n = match std::env::var("SLURM_ARRAY_TASK_COUNT") {
+            Ok(n) => parse(&n, "SLURM_ARRAY_TASK_COUNT")?,
+            Err(_) => count.context("SLURM_ARRAY_TASK_ID is set but not SLURM_ARRAY_TASK_COUNT")?,
+        };
+        (parse(&i, "SLURM_ARRAY_TASK_ID")?, n)
+    } else if let Ok(i) = std::env::var("JOB_COMPLETION_INDEX") {
+        let n = match (count, std::env::var("FACEGEN_SHARD_COUNT")) {
+            (Some(n), _) => n,
+            (None, Ok(n)) => parse(&n, "FACEGEN_SHARD_COUNT")?,
+            (None, Err(_)) => {
+                bail!("JOB_COMPLETION_INDEX is set: give --shard-count or FACEGEN_SHARD_COUNT")
+            }
+        };
+        (parse(&i, "JOB_COMPLETION_INDEX")?, n)
+    } else {
+        (0, 1)
+    };
+    if n == 0 || i >= n {
+        bail!("shard {i}/{n}: need 0 <= i < N");
+    }
+    Ok((i, n))
+}
+
+/// Per model: labels, stencils and the topology file the workers read.
+struct ModelData {
+    model: FaceModel,
+    labels: FaceLabels,
+    points: Vec<PointDef>,
+    topology_file: PathBuf,
+}
+
+fn load_model(path: &Path, levels: usize, work: &Path, key: usize) -> Result<ModelData> {
+    let model = facefit_model::file::load(path)
+        .with_context(|| format!("loading model {}", path.display()))?;
+    let labels = labels::face_labels(&model);
+    let points =
+        labels::point_defs(&model, levels).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    let topology_file = work.join(format!("topology-{key}.json"));
+    let topo = &model.topology;
+    crate::write_json(
+        &topology_file,
+        &json!({
+            "n_vertices": model.n_vertices(),
+            "face_offsets": topo.face_offsets,
+            "face_vertices": topo.face_vertices,
+            "face_material": labels.face_material,
+        }),
+    )?;
+    Ok(ModelData {
+        model,
+        labels,
+        points,
+        topology_file,
+    })
+}
+
+/// Resolves `p` (from a spec in `base`): absolute, else relative to the spec's folder,
+/// else relative to the working directory.
+fn resolve(base: &Path, p: &str) -> PathBuf {
+    let p = Path::new(p);
+    if p.is_absolute() {
+        return p.to_path_buf();
+    }
+    let b = base.join(p);
+    if b.exists() { b } else { p.to_path_buf() }
+}
+
+/// A built-in asset (no file): an empty path or one starting with `builtin:`.
+fn builtin(path: &str) -> bool {
+    path.is_empty() || path.starts_with("builtin:")
+}
+
+fn iris_colour(id: &str) -> [f64; 3] {
+    let id = id.to_ascii_lowercase();
+    let table = [
+        ("blue", [0.18, 0.32, 0.52]),
+        ("green", [0.18, 0.32, 0.14]),
+        ("hazel", [0.33, 0.22, 0.08]),
+        ("grey", [0.38, 0.40, 0.43]),
+        ("gray", [0.38, 0.40, 0.43]),
+        ("amber", [0.45, 0.28, 0.06]),
+    ];
+    table
+        .iter()
+        .find(|(k, _)| id.contains(k))
+        .map_or([0.22, 0.10, 0.04], |(_, c)| *c)
+}
+
+/// The job's materials: one per (shader, class) pair of the model, parameters from the
+/// spec's assets where it names them, else the defaults documented here.
+fn materials(pairs: &[(Shader, u8)], spec: &SceneSpec, base: &Path) -> Result<Vec<Value>> {
+    let tex = &spec.assets.texture.diffuse;
+    let diffuse = if builtin(tex) {
+        Value::Null
+    } else {
+        let p = resolve(base, tex);
+        if !p.is_file() {
+            bail!(
+                "texture '{}' not found: {}",
+                spec.assets.texture.id,
+                p.display()
+            );
+        }
+        json!(p.canonicalize()?.display().to_string())
+    };
+    let iris = iris_colour(&spec.assets.eye_colour.id);
+    Ok(pairs
+        .iter()
+        .map(|&(shader, class)| {
+            let class_name = labels::CLASSES[class as usize].1;
+            let mut m = match shader {
+                Shader::Skin => json!({"base_color": [0.80, 0.57, 0.47], "roughness": 0.45,
+                    "subsurface_weight": 1.0, "subsurface_radius_m": [0.0048, 0.0018, 0.0010],
+                    "subsurface_scale": 1.0, "diffuse_texture": diffuse}),
+                Shader::Mouth => json!({"base_color": [0.45, 0.12, 0.12], "roughness": 0.3,
+                    "subsurface_weight": 0.5, "subsurface_radius_m": [0.003, 0.001, 0.001],
+                    "subsurface_scale": 1.0}),
+                Shader::Teeth => json!({"base_color": [0.85, 0.82, 0.72], "roughness": 0.3}),
+                Shader::Sclera => json!({"base_color": [0.85, 0.82, 0.78], "roughness": 0.25}),
+                Shader::Cornea => json!({"base_color": [1.0, 1.0, 1.0], "roughness": 0.0,
+                    "transmission_weight": 1.0, "ior": 1.376, "probe_passes_through": true}),
+                Shader::Iris => json!({"base_color": iris, "roughness": 0.5}),
+                Shader::Pupil => json!({"base_color": [0.01, 0.01, 0.01], "roughness": 0.5}),
+                Shader::Eyelashes => json!({"base_color": [0.02, 0.015, 0.01], "roughness": 0.6}),
+            };
+            m["name"] = json!(format!("{shader:?}.{class_name}").to_lowercase());
+            m["class_id"] = json!(class);
+            m
+        })
+        .collect())
+}
+
+/// One scene ready for Blender.
+struct Prepared {
+    name: String,
+    spec_path: PathBuf,
+    dir: PathBuf,
+    job_path: PathBuf,
+    camera: PinholeCamera,
+    landmarks: Vec<Landmark>,
+    spec_json: Value,
+    job: Value,
+}
+
+fn hdri_path(spec: &SceneSpec, base: &Path, dir: &Path) -> Result<PathBuf> {
+    let given = resolve(base, &spec.illumination.hdri_path);
+    if given.is_file() {
+        return Ok(given);
+    }
+    let by_id = dir.join(format!("{}.hdr", spec.illumination.hdri_id));
+    if by_id.is_file() {
+        return Ok(by_id);
+    }
+    bail!(
+        "HDRI '{}' not found: {} (nor {})",
+        spec.illumination.hdri_id,
+        given.display(),
+        by_id.display()
+    )
+}
+
+fn render_resolution(args: &Args, spec: &SceneSpec) -> [u32; 2] {
+    let [w, h] = spec.render.resolution;
+    let [w, h] = match args.resolution {
+        Some(r) => [
+            r,
+            ((f64::from(r) * f64::from(h) / f64::from(w)).round() as u32).max(1),
+        ],
+        None => [w, h],
+    };
+    if args.preview && w.max(h) > 64 {
+        let s = 64.0 / f64::from(w.max(h));
+        [
+            ((f64::from(w) * s).round() as u32).max(1),
+            ((f64::from(h) * s).round() as u32).max(1),
+        ]
+    } else {
+        [w, h]
+    }
+}
+
+fn prepare(
+    args: &Args,
+    spec_path: &Path,
+    dir: &Path,
+    models: &mut HashMap<PathBuf, ModelData>,
+    work: &Path,
+    hdri_dir: &Path,
+) -> Result<Prepared> {
+    let spec_json: Value = crate::read_json(spec_path)?;
+    let spec: SceneSpec = serde_json::from_value(spec_json.clone())
+        .with_context(|| format!("{}: not a valid scene spec", spec_path.display()))?;
+    let base = spec_path.parent().unwrap_or(Path::new("."));
+    let model_path = match &args.model {
+        Some(m) => m.clone(),
+        None => resolve(base, &spec.model.path),
+    };
+    if !models.contains_key(&model_path) {
+        let data = load_model(&model_path, args.subdivision_levels, work, models.len())?;
+        models.insert(model_path.clone(), data);
+    }
+    let md = &models[&model_path];
+    let mesh_path = resolve(base, &spec.mesh);
+    let mesh = facefit_mesh::read_mesh(&mesh_path)
+        .with_context(|| format!("reading the posed mesh {}", mesh_path.display()))?;
+    facefit_mesh::check_topology(&mesh, &md.model.topology, &mesh_path).with_context(|| {
+        format!(
+            "mesh {} does not match the model {}",
+            mesh_path.display(),
+            model_path.display()
+        )
+    })?;
+    mesh.check_finite()
+        .with_context(|| format!("mesh {}", mesh_path.display()))?;
+    let hdri = hdri_path(&spec, base, hdri_dir)?;
+
+    let resolution = render_resolution(args, &spec);
+    let cam = &spec.camera;
+    let f_px = cam.focal_length_mm / cam.sensor_width_mm * f64::from(resolution[0]);
+    let (r, t) = (
+        cam.world_to_camera_rotation,
+        cam.world_to_camera_translation_cm,
+    );
+    let camera = PinholeCamera {
+        intrinsics_px: [
+            [f_px, 0.0, f64::from(resolution[0]) / 2.0],
+            [0.0, f_px, f64::from(resolution[1]) / 2.0],
+            [0.0, 0.0, 1.0],
+        ],
+        world_to_camera_cm: [
+            [r[0][0], r[0][1], r[0][2], t[0]],
+            [r[1][0], r[1][1], r[1][2], t[1]],
+            [r[2][0], r[2][1], r[2][2], t[2]],
+            [0.0, 0.0, 0.0, 1.0],
+        ],
+        resolution,
+    };
+    let positions = labels::evaluate(&md.points, &mesh.positions);
+    let landmarks: Vec<Landmark> = md
+        .points
+        .iter()
+        .zip(&positions)
+        .map(|(d, &p)| {
+            let (c, pixel) = camera.project(p);
+            Landmark {
+                name: d.name.clone(),
+                vertices: d.vertices.clone(),
+                position_cm: p,
+                pixel,
+                depth_cm: c[2],
+                visible: false,
+            }
+        })
+        .collect();
+
+    let samples = args.samples.unwrap_or(spec.render.samples);
+    let (samples, denoise) = if args.preview {
+        (samples.min(16), false)
+    } else {
+        (samples, spec.render.denoise)
+    };
+    let device = args.device.map_or(
+        match spec.render.device {
+            RenderDevice::Cpu => "cpu",
+            RenderDevice::Gpu => "cuda",
+        },
+        Device::name,
+    );
+    let abs = |p: &Path| -> Result<String> {
+        Ok(std::path::absolute(p)
+            .with_context(|| p.display().to_string())?
+            .display()
+            .to_string())
+    };
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let job = json!({
+        "version": JOB_VERSION,
+        "scene": spec_path.file_stem().map(|s| s.to_string_lossy().to_string()),
+        "mesh": abs(&mesh_path)?,
+        "topology": abs(&md.topology_file)?,
+        "subdivision_levels": args.subdivision_levels,
+        "materials": materials(&md.labels.materials, &spec, base)?,
+        "camera": {
+            "focal_length_mm": cam.focal_length_mm,
+            "sensor_width_mm": cam.sensor_width_mm,
+            "resolution": resolution,
+            "world_to_camera_rotation": r,
+            "world_to_camera_translation_cm": t,
+        },
+        "world": {
+            "hdri": abs(&hdri)?,
+            "rotation_rad": spec.illumination.rotation_rad,
+            "intensity": spec.illumination.intensity,
+        },
+        "render": {
+            "samples": samples,
+            "device": device,
+            "denoise": denoise,
+            "seed": (spec.index % (1 << 31)) as i64,
+        },
+        "outputs": {
+            "image": abs(&dir.join(".image.tmp.png"))?,
+            "passes": abs(&dir.join(".passes.tmp.exr"))?,
+        },
+        "probes": positions,
+    });
+    let job_path = dir.join(".job.json");
+    crate::write_json(&job_path, &job)?;
+    Ok(Prepared {
+        name: spec_path
+            .file_stem()
+            .map(|s| s.to_string_lossy().to_string())
+            .unwrap_or_default(),
+        spec_path: spec_path.to_path_buf(),
+        dir: dir.to_path_buf(),
+        job_path,
+        camera,
+        landmarks,
+        spec_json,
+        job,
+    })
+}
+
+/// Named channels of an EXR file, `LAYER.CHANNEL` (`ViewLayer.Position.X`), `[w·h]` row-major
+/// from the top row; with the data window size.
+pub fn read_exr_channels(path: &Path) -> Result<(HashMap<String, Vec<f32>>, [usize; 2])> {
+    use exr::prelude::*;
+    let image = read()
+        .no_deep_data()
+        .largest_resolution_level()
+        .all_channels()
+        .all_layers()
+        .all_attributes()
+        .from_file(path)
+        .with_context(|| format!("reading {}", path.display()))?;
+    let mut out = HashMap::new();
+    let mut size = [0, 0];
+    for layer in &image.layer_data {
+        size = [layer.size.0, layer.size.1];
+        let prefix = layer.attributes.layer_name.as_ref().map(|t| t.to_string());
+        for ch in &layer.channel_data.list {
+            let name = match &prefix {
+                Some(p) => format!("{p}.{}", ch.name),
+                None => ch.name.to_string(),
+            };
+            out.insert(name, ch.sample_data.values_as_f32().collect());
+        }
+    }
+    Ok((out, size))
+}
+
+/// The channel whose name ends with `suffix`.
+pub fn channel<'a>(channels: &'a HashMap<String, Vec<f32>>, suffix: &str) -> Option<&'a [f32]> {
+    channels
+        .iter()
+        .find(|(k, _)| k.ends_with(suffix))
+        .map(|(_, v)| v.as_slice())
+}
+
+fn finish(p: &Prepared, result: &Value) -> Result<Value> {
+    if result["ok"].as_bool() != Some(true) {
+        bail!("{}", result["error"].as_str().unwrap_or("render failed"));
+    }
+    let [w, h] = p.camera.resolution;
+    if result["resolution"] != json!([w, h]) {
+        bail!(
+            "Blender rendered {} but the labels are for {w}x{h}",
+            result["resolution"]
+        );
+    }
+    let passes_tmp = p.dir.join(".passes.tmp.exr");
+    let (channels, size) = read_exr_channels(&passes_tmp)?;
+    if size != [w as usize, h as usize] {
+        bail!(
+            "{}: {size:?} pixels, expected {w}x{h}",
+            passes_tmp.display()
+        );
+    }
+    let index = channel(&channels, "Material Index.X")
+        .or_else(|| channel(&channels, "IndexMA.X"))
+        .context("passes.exr has no material index pass")?;
+    let seg: Vec<u8> = index
+        .iter()
+        .map(|&v| v.round().clamp(0.0, 255.0) as u8)
+        .collect();
+    let seg_img = image::GrayImage::from_raw(w, h, seg).context("segmentation size")?;
+    let mut png = Vec::new();
+    seg_img
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .context("encoding segmentation.png")?;
+    crate::write_atomic(&p.dir.join("segmentation.png"), &png)?;
+
+    let probes = result["probes"]
+        .as_array()
+        .context("result has no probes")?;
+    let mut landmarks = p.landmarks.clone();
+    for (lm, hit) in landmarks.iter_mut().zip(probes) {
+        let inside = lm.depth_cm > 0.0
+            && (0.0..f64::from(w)).contains(&lm.pixel[0])
+            && (0.0..f64::from(h)).contains(&lm.pixel[1]);
+        let near = hit.as_array().is_some_and(|a| {
+            let d2: f64 = a
+                .iter()
+                .zip(lm.position_cm)
+                .map(|(x, y)| (x.as_f64().unwrap_or(f64::NAN) - y).powi(2))
+                .sum();
+            d2.sqrt() <= VISIBILITY_TOLERANCE_CM
+        });
+        lm.visible = inside && near;
+    }
+    for (tmp, name) in [
+        (".image.tmp.png", "image.png"),
+        (".passes.tmp.exr", "passes.exr"),
+    ] {
+        std::fs::rename(p.dir.join(tmp), p.dir.join(name))
+            .with_context(|| format!("renaming {} into place", p.dir.join(tmp).display()))?;
+    }
+    let classes: serde_json::Map<String, Value> = labels::CLASSES
+        .iter()
+        .map(|(id, n)| ((*n).to_string(), json!(id)))
+        .collect();
+    let annotation = json!({
+        "version": ANNOTATION_VERSION,
+        "scene": p.name,
+        "spec": p.spec_path.display().to_string(),
+        "image": "image.png",
+        "segmentation": "segmentation.png",
+        "segmentation_classes": classes,
+        "depth": {"path": "passes.exr", "channel": "ViewLayer.Depth.Z",
+                  "unit": "m, along the camera axis"},
+        "normal": {"path": "passes.exr", "channels": ["ViewLayer.Normal.X", "ViewLayer.Normal.Y", "ViewLayer.Normal.Z"],
+                   "frame": "world, Blender axes (x, -z_model, y_model)"},
+        "position": {"path": "passes.exr", "channels": ["ViewLayer.Position.X", "ViewLayer.Position.Y", "ViewLayer.Position.Z"],
+                     "frame": "world, Blender axes, m: model_cm = (x, z, -y) * 100"},
+        "resolution": [w, h],
+        "pixel_convention": "x right, y down, origin at the top-left corner of pixel (0, 0); pixel centres at +0.5",
+        "camera": {
+            "intrinsics_px": p.camera.intrinsics_px,
+            "world_to_camera_cm": p.camera.world_to_camera_cm,
+            "focal_length_mm": p.job["camera"]["focal_length_mm"],
+            "sensor_width_mm": p.job["camera"]["sensor_width_mm"],
+        },
+        "subdivision_levels": p.job["subdivision_levels"],
+        "visibility_tolerance_cm": VISIBILITY_TOLERANCE_CM,
+        "landmarks": landmarks,
+        "render": p.job["render"],
+        "hair": "not rendered: no groom files are read yet (hair colour kept in scene_parameters)",
+        "scene_parameters": p.spec_json,
+    });
+    crate::write_json(&p.dir.join("annotation.json"), &annotation)?;
+    let _ = std::fs::remove_file(&p.job_path);
+    Ok(result["timings"].clone())
+}
+
+fn now_s() -> f64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+/// Renders every scene of the shard that is not done yet.
+pub fn run(args: Args) -> Result<()> {
+    let python = find_python(args.python.as_deref())?;
+    let script = args
+        .script
+        .clone()
+        .unwrap_or_else(|| repo_root().join("scripts/render.py"));
+    if !script.is_file() {
+        bail!("render script not found: {}", script.display());
+    }
+    let hdri_dir = args
+        .hdri_dir
+        .clone()
+        .unwrap_or_else(|| repo_root().join("../shared/hdri"));
+    let (shard, n_shards) = resolve_shard(args.shard.as_deref(), args.shard_count)?;
+    let mut specs: Vec<PathBuf> = std::fs::read_dir(&args.scenes)
+        .with_context(|| format!("reading {}", args.scenes.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "json"))
+        .collect();
+    specs.sort();
+    let specs: Vec<PathBuf> = specs
+        .into_iter()
+        .enumerate()
+        .filter(|(k, _)| k % n_shards == shard)
+        .map(|(_, p)| p)
+        .collect();
+    let work = args.out.join(".facegen");
+    std::fs::create_dir_all(&work).with_context(|| format!("creating {}", work.display()))?;
+    let log_path = args.out.join(format!(
+        "render-log-{}-shard{shard}of{n_shards}.jsonl",
+        now_s() as u64
+    ));
+    let mut log = std::fs::File::create(&log_path)
+        .with_context(|| format!("creating {}", log_path.display()))?;
+    let mut write_log = |v: Value| {
+        use std::io::Write;
+        let _ = writeln!(log, "{v}");
+    };
+
+    let todo: Vec<(PathBuf, PathBuf)> = specs
+        .iter()
+        .filter_map(|s| {
+            let name = s.file_stem()?.to_string_lossy().to_string();
+            let dir = args.out.join(&name);
+            if dir.join("annotation.json").is_file() {
+                None
+            } else {
+                Some((s.clone(), dir))
+            }
+        })
+        .collect();
+    let n_skipped = specs.len() - todo.len();
+    write_log(
+        json!({"event": "start", "time": now_s(), "scenes": specs.len(),
+        "already_done": n_skipped, "shard": [shard, n_shards], "workers": args.workers}),
+    );
+
+    let bar = ProgressBar::new(todo.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} scenes  {elapsed_precise} elapsed, ETA {eta}  {msg}",
+        )
+        .expect("valid template"),
+    );
+    let started = Instant::now();
+    let mut failures = 0usize;
+    let mut models = HashMap::new();
+
+    let (job_tx, job_rx) = mpsc::channel::<usize>();
+    let job_rx = Arc::new(Mutex::new(job_rx));
+    let (res_tx, res_rx) = mpsc::channel::<(usize, Result<Value>)>();
+    let mut prepared: Vec<Option<Prepared>> = Vec::new();
+    let mut in_flight = 0usize;
+    for (spec_path, dir) in &todo {
+        match prepare(&args, spec_path, dir, &mut models, &work, &hdri_dir) {
+            Ok(p) => {
+                prepared.push(Some(p));
+                job_tx.send(prepared.len() - 1).expect("receiver alive");
+                in_flight += 1;
+            }
+            Err(e) => {
+                failures += 1;
+                let msg = format!("{e:#}");
+                bar.println(format!("failed {}: {msg}", spec_path.display()));
+                write_log(
+                    json!({"event": "failed", "time": now_s(), "scene": spec_path, "error": msg}),
+                );
+                bar.inc(1);
+            }
+        }
+    }
+    drop(job_tx);
+    let jobs: Arc<Vec<PathBuf>> = Arc::new(
+        prepared
+            .iter()
+            .map(|p| p.as_ref().map(|p| p.job_path.clone()).unwrap_or_default())
+            .collect(),
+    );
+    let mut threads = Vec::new();
+    for _ in 0..args.workers.max(1).min(in_flight.max(1)) {
+        let (rx, tx, jobs) = (job_rx.clone(), res_tx.clone(), jobs.clone());
+        let mut w = worker::Worker::new(&python, &script);
+        threads.push(std::thread::spawn(move || {
+            loop {
+                let next = rx.lock().expect("job queue").recv();
+                let Ok(k) = next else { break };
+                let r = w.render(&jobs[k]);
+                if tx.send((k, r)).is_err() {
+                    break;
+                }
+            }
+        }));
+    }
+    drop(res_tx);
+    let mut n_done = 0usize;
+    for (k, r) in res_rx {
+        let p = prepared[k].take().expect("one result per job");
+        match r.and_then(|v| finish(&p, &v)) {
+            Ok(timings) => {
+                n_done += 1;
+                write_log(
+                    json!({"event": "done", "time": now_s(), "scene": p.spec_path, "timings": timings}),
+                );
+            }
+            Err(e) => {
+                failures += 1;
+                let msg = format!("{e:#}");
+                bar.println(format!("failed {}: {msg}", p.spec_path.display()));
+                write_log(
+                    json!({"event": "failed", "time": now_s(), "scene": p.spec_path, "error": msg}),
+                );
+            }
+        }
+        let hours = started.elapsed().as_secs_f64() / 3600.0;
+        bar.set_message(format!(
+            "{:.0} images/hour",
+            n_done as f64 / hours.max(1e-9)
+        ));
+        bar.inc(1);
+    }
+    for t in threads {
+        let _ = t.join();
+    }
+    bar.finish_and_clear();
+    write_log(
+        json!({"event": "end", "time": now_s(), "rendered": n_done, "failed": failures,
+        "already_done": n_skipped}),
+    );
+    crate::say(&format!(
+        "rendered {n_done}, already done {n_skipped}, failed {failures} (log {})",
+        log_path.display()
+    ));
+    if failures > 0 {
+        bail!("{failures} scene(s) failed; see {}", log_path.display());
+    }
+    Ok(())
+}

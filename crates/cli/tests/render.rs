@@ -1,0 +1,316 @@
+//! End-to-end tests of `facegen render` on the real ICT model with real Blender (bpy from
+//! the project venv, `scripts/setup-render.sh`). With FACEFIT_SKIP_BLENDER=1 they pass
+//! without Blender; without the venv they fail and say how to create it.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use facefit_cli::cmd::render::{channel, read_exr_channels};
+use serde_json::{Value, json};
+
+fn skip() -> bool {
+    std::env::var("FACEFIT_SKIP_BLENDER").is_ok_and(|v| v == "1")
+}
+
+fn venv_python() -> PathBuf {
+    let p = facefit_testdata::workspace_root().join(".venv/bin/python");
+    assert!(
+        p.exists(),
+        "Blender's Python not found at {}: run scripts/setup-render.sh (or set FACEFIT_SKIP_BLENDER=1)",
+        p.display()
+    );
+    p
+}
+
+/// The ICT model imported once, with the facefit binary.
+fn model() -> &'static Path {
+    static MODEL: OnceLock<PathBuf> = OnceLock::new();
+    MODEL.get_or_init(|| {
+        let dir = facefit_testdata::workspace_root().join("target/render-test");
+        std::fs::create_dir_all(&dir).unwrap();
+        let out = dir.join("base.npz");
+        if !out.exists() {
+            let st = Command::new(env!("CARGO_BIN_EXE_facefit"))
+                .arg("import-ict")
+                .arg(facefit_testdata::ict_dir())
+                .arg("--out")
+                .arg(&out)
+                .status()
+                .unwrap();
+            assert!(st.success(), "facefit import-ict failed");
+        }
+        out
+    })
+}
+
+/// A frontal scene spec (data_schema/scene.schema.json) with its posed mesh in `dir`.
+fn write_scene(dir: &Path, name: &str, index: u64, hdri: &str, width: u32) -> PathBuf {
+    let mesh = dir.join(format!("{name}.ply"));
+    let params = dir.join(format!("{name}.params.json"));
+    std::fs::write(
+        &params,
+        json!({"expression": {"mouthSmile_L": 0.5, "mouthSmile_R": 0.5},
+               "pose": {"neck": [0.0, 0.15, 0.0], "eye_l": [0.0, 0.2, 0.0], "eye_r": [0.0, 0.2, 0.0]}})
+        .to_string(),
+    )
+    .unwrap();
+    let st = Command::new(env!("CARGO_BIN_EXE_facefit"))
+        .args(["pose", "--model"])
+        .arg(model())
+        .arg("--params")
+        .arg(&params)
+        .arg("--out")
+        .arg(&mesh)
+        .status()
+        .unwrap();
+    assert!(st.success());
+    // Camera 45 cm in front of the face (+z), 85 mm on a 36 mm sensor: the face fills the
+    // frame, so a pixel is well under 2 mm at 256 px.
+    let (d, f, sw) = (45.0, 85.0, 36.0);
+    let fpx = f / sw * f64::from(width);
+    let spec = json!({
+        "version": 1, "index": index, "seed": 7,
+        "model": {"path": model().display().to_string()},
+        "identity": [], "expression": {"name": "smile", "library_index": 0},
+        "expression_weights": {"mouthSmile_L": 0.5, "mouthSmile_R": 0.5},
+        "pose": {"joints": {"neck": [0.0, 0.15, 0.0], "jaw": [0.0, 0.0, 0.0],
+                            "eye_l": [0.0, 0.2, 0.0], "eye_r": [0.0, 0.2, 0.0]},
+                 "translation_cm": [0.0, 0.0, 0.0]},
+        "eyelid_correction": {"applied": false, "gaze_pitch": 0.0, "added_weights": {}},
+        "assets": {
+            "texture": {"id": "plain", "diffuse": "", "displacement_coarse": "", "displacement_fine": ""},
+            "eye_colour": {"id": "blue", "path": ""},
+            "mouth": {"id": "plain", "path": ""}, "teeth": {"id": "plain", "path": ""},
+            "tongue": {"id": "plain", "path": ""},
+            "scalp": null,
+            "eyebrows": {"id": "none", "path": "", "mirrored": false},
+            "beard": null,
+            "eyelashes": {"id": "none", "path": "", "mirrored": false},
+            "hair_colour": {"melanin": 0.6, "melanin_redness": 0.2, "grey_fraction": 0.0}
+        },
+        "illumination": {"hdri_id": hdri, "hdri_path": format!("/nonexistent/{hdri}.hdr"),
+                         "rotation_rad": 0.3, "intensity": 1.0},
+        "camera": {
+            "focal_length_mm": f, "sensor_width_mm": sw, "resolution": [width, width],
+            "intrinsics_px": [[fpx, 0.0, f64::from(width) / 2.0], [0.0, fpx, f64::from(width) / 2.0], [0.0, 0.0, 1.0]],
+            "distance_cm": d, "yaw": 0.0, "pitch": 0.0,
+            "position_cm": [0.0, 2.0, d], "target_cm": [0.0, 2.0, 0.0],
+            "world_to_camera_rotation": [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]],
+            "world_to_camera_translation_cm": [0.0, 2.0, d]
+        },
+        "render": {"resolution": [width, width], "samples": 4, "device": "cpu", "denoise": false},
+        "mesh": format!("{name}.ply")
+    });
+    let path = dir.join("scenes").join(format!("{name}.json"));
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    std::fs::rename(&mesh, dir.join("scenes").join(format!("{name}.ply"))).unwrap();
+    std::fs::write(&path, serde_json::to_string_pretty(&spec).unwrap()).unwrap();
+    path
+}
+
+fn facegen(scenes: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_facegen"))
+        .arg("render")
+        .arg("--scenes")
+        .arg(scenes)
+        .arg("--out")
+        .arg(out)
+        .arg("--python")
+        .arg(venv_python())
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+fn read(p: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
+fn validate(schema: &str, file: &Path) {
+    let schema = facefit_testdata::workspace_root()
+        .join("data_schema")
+        .join(schema);
+    let code = "import json,sys,jsonschema; jsonschema.validate(json.load(open(sys.argv[2])), json.load(open(sys.argv[1])))";
+    let st = Command::new(venv_python())
+        .args(["-c", code])
+        .arg(&schema)
+        .arg(file)
+        .status()
+        .unwrap();
+    assert!(
+        st.success(),
+        "{} does not validate against {}",
+        file.display(),
+        schema.display()
+    );
+}
+
+#[test]
+fn preview_render_end_to_end_with_schemas() {
+    if skip() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    write_scene(tmp.path(), "a", 0, "studio", 256);
+    let out = tmp.path().join("out");
+    let o = facegen(
+        &tmp.path().join("scenes"),
+        &out,
+        &["--preview", "--subdivision-levels", "2"],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let dir = out.join("a");
+    for f in [
+        "image.png",
+        "passes.exr",
+        "segmentation.png",
+        "annotation.json",
+    ] {
+        assert!(dir.join(f).is_file(), "missing {f}");
+    }
+    let ann = read(&dir.join("annotation.json"));
+    assert_eq!(ann["resolution"], json!([64, 64]));
+    assert_eq!(ann["landmarks"].as_array().unwrap().len(), 70);
+    validate("annotation.schema.json", &dir.join("annotation.json"));
+    validate("scene.schema.json", &tmp.path().join("scenes/a.json"));
+}
+
+#[test]
+fn labels_agree_with_pixels_and_are_reproducible() {
+    if skip() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    write_scene(tmp.path(), "a", 3, "studio", 256);
+    let out = tmp.path().join("out");
+    let o = facegen(
+        &tmp.path().join("scenes"),
+        &out,
+        &["--samples", "1", "--subdivision-levels", "2"],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ann = read(&out.join("a/annotation.json"));
+    let (ch, [w, h]) = read_exr_channels(&out.join("a/passes.exr")).unwrap();
+    let pos = ["Position.X", "Position.Y", "Position.Z"].map(|c| channel(&ch, c).unwrap());
+    let seg = image::open(out.join("a/segmentation.png"))
+        .unwrap()
+        .into_luma8();
+    let mut n_visible = 0;
+    for lm in ann["landmarks"].as_array().unwrap() {
+        let px = lm["pixel"].as_array().unwrap();
+        let (x, y) = (
+            px[0].as_f64().unwrap() as usize,
+            px[1].as_f64().unwrap() as usize,
+        );
+        let name = lm["name"].as_str().unwrap();
+        if name.starts_with("pupil") {
+            // Eye classes around the projected pupils: 3 right eye, 4 left eye.
+            let want = if name == "pupil_r" { 3 } else { 4 };
+            assert_eq!(
+                seg.get_pixel(x as u32, y as u32)[0],
+                want,
+                "{name} at ({x}, {y})"
+            );
+            continue;
+        }
+        if !lm["visible"].as_bool().unwrap() {
+            continue;
+        }
+        n_visible += 1;
+        let i = y * w + x;
+        // Blender axes (m) back to model axes (cm).
+        let b = [pos[0][i], pos[1][i], pos[2][i]].map(f64::from);
+        let m = [b[0] * 100.0, b[2] * 100.0, -b[1] * 100.0];
+        let p: Vec<f64> = lm["position_cm"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        let d = ((m[0] - p[0]).powi(2) + (m[1] - p[1]).powi(2) + (m[2] - p[2]).powi(2)).sqrt();
+        // The pass holds one (jittered) sample per pixel: allow 2 mm plus the slope over
+        // half a pixel of this framing (≈ 0.3 mm per pixel at 45 cm, 85 mm, 256 px).
+        assert!(
+            d < 0.2 + 0.1,
+            "{name}: position pass {m:?} is {d} cm from {p:?}"
+        );
+    }
+    assert!(n_visible > 40, "only {n_visible} landmarks visible");
+    assert!(h == 256);
+    // Same spec -> same labels.
+    let out2 = tmp.path().join("out2");
+    let o = facegen(
+        &tmp.path().join("scenes"),
+        &out2,
+        &["--samples", "1", "--subdivision-levels", "2"],
+    );
+    assert!(o.status.success());
+    let ann2 = read(&out2.join("a/annotation.json"));
+    assert_eq!(ann["landmarks"], ann2["landmarks"]);
+}
+
+#[test]
+fn resumes_and_isolates_failures() {
+    if skip() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    write_scene(tmp.path(), "a", 0, "studio", 64);
+    write_scene(tmp.path(), "b", 1, "forest", 64);
+    write_scene(tmp.path(), "c_missing_hdri", 2, "no_such_hdri", 64);
+    write_scene(tmp.path(), "d_bad_mesh", 3, "studio", 64);
+    // A mesh that does not match the model: one triangle.
+    std::fs::write(
+        tmp.path().join("scenes/d_bad_mesh.ply"),
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty double x\nproperty double y\nproperty double z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n",
+    )
+    .unwrap();
+    let scenes = tmp.path().join("scenes");
+    let out = tmp.path().join("out");
+    // One scene done before the batch: it must not be rendered again.
+    std::fs::create_dir_all(out.join("a")).unwrap();
+    std::fs::write(out.join("a/annotation.json"), "{\"done\": true}").unwrap();
+    let o = facegen(
+        &scenes,
+        &out,
+        &["--preview", "--subdivision-levels", "1", "--workers", "2"],
+    );
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(stderr.contains("2 scene(s) failed"), "{stderr}");
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains("rendered 1, already done 1, failed 2"),
+        "{stdout}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(out.join("a/annotation.json")).unwrap(),
+        "{\"done\": true}"
+    );
+    assert!(out.join("b/annotation.json").is_file());
+    let logs: String = std::fs::read_dir(&out)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".jsonl"))
+        .map(|e| std::fs::read_to_string(e.path()).unwrap())
+        .collect();
+    assert!(logs.contains("HDRI 'no_such_hdri' not found"), "{logs}");
+    assert!(logs.contains("does not match the model"), "{logs}");
+    // Re-run: nothing left but the two bad scenes.
+    let o = facegen(&scenes, &out, &["--preview", "--subdivision-levels", "1"]);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("rendered 0, already done 2, failed 2"));
+}
+
+#[test]
+fn missing_venv_says_what_to_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
+        .args(["render", "--scenes", ".", "--out"])
+        .arg(tmp.path())
+        .args(["--python", "/nonexistent/python"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("run scripts/setup-render.sh"));
+}
