@@ -1,0 +1,199 @@
+//! Checks on a small hand-made model (a 6 × 6 grid "face" with a rig): the whole loss's
+//! gradients against finite differences, the tape's forward pass against the model's
+//! reference evaluator, and synthetic scans' determinism.
+
+use facefit_autodiff::gradcheck::{GradCheck, check_gradients_with};
+use facefit_autodiff::{Graph, NoTape, Tensor};
+use facefit_fit::problem::{Basis, N_POSE, Params, Problem, Vars, forward, loss};
+use facefit_fit::synth::{SynthOptions, synth_scan};
+use facefit_fit::{TrainConfig, Weights};
+use facefit_mesh::Topology;
+use facefit_model::forward::Theta;
+use facefit_model::skeleton::Skeleton;
+use facefit_model::{Evaluator, FaceModel, Region};
+use faer::Mat;
+
+fn rnd(seed: &mut u64) -> f64 {
+    *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    ((*seed >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+}
+
+/// A gently curved 6 × 6 grid of quads; influences blend from base (bottom row) to neck,
+/// with the jaw on the lower-middle vertices and the eyes on two upper ones.
+fn small_model(k: usize, e: usize) -> FaceModel {
+    let n = 6;
+    let mut template = Vec::new();
+    for i in 0..n {
+        for j in 0..n {
+            let (x, y) = (j as f64 - 2.5, i as f64 - 2.5);
+            template.push([x, y, 0.1 * (x * x + y * y).sqrt() + 0.05 * x * y]);
+        }
+    }
+    let mut quads = Vec::new();
+    for i in 0..n - 1 {
+        for j in 0..n - 1 {
+            let v = (i * n + j) as u32;
+            quads.push(vec![v, v + 1, v + n as u32 + 1, v + n as u32]);
+        }
+    }
+    let nv = n * n;
+    let mut s = 7u64;
+    let identity_basis = Mat::from_fn(3 * nv, k, |_, _| 0.3 * rnd(&mut s));
+    let expression_basis = Mat::from_fn(3 * nv, e, |_, _| 0.2 * rnd(&mut s));
+    let skin_weights = (0..nv)
+        .map(|v| {
+            let row = v / n;
+            let mut w = [0.0; 5];
+            let base = if row == 0 { 0.7 } else if row == 1 { 0.3 } else { 0.0 };
+            w[0] = base;
+            let rest = 1.0 - base;
+            if (1..3).contains(&row) && (2..4).contains(&(v % n)) {
+                w[2] = 0.6 * rest;
+                w[1] = 0.4 * rest;
+            } else if v == 4 * n + 1 {
+                w[3] = rest;
+            } else if v == 4 * n + 4 {
+                w[4] = rest;
+            } else {
+                w[1] = rest;
+            }
+            w
+        })
+        .collect();
+    let regressor = [
+        vec![(2, 0.5), (3, 0.5)],
+        vec![(8, 0.5), (9, 0.5)],
+        vec![(25, 1.0)],
+        vec![(28, 1.0)],
+    ];
+    FaceModel {
+        topology: Topology::from_polygons(&quads),
+        template,
+        identity_basis,
+        expression_basis,
+        expression_names: (0..e).map(|i| format!("expr{i}")).collect(),
+        skeleton: Skeleton { limits: Skeleton::default_limits(), regressor },
+        skin_weights,
+        landmarks: vec![],
+        regions: vec![Region { name: "face".into(), first: 0, last: nv as u32 - 1 }],
+        notes: vec![],
+    }
+}
+
+fn random_params(model: &FaceModel, k: usize, n: usize, seed: u64) -> Params {
+    let mut s = seed;
+    let nv = model.n_vertices();
+    let e = model.n_expressions();
+    Params {
+        basis: Tensor::from_fn(3 * nv, k, |_, _| 0.3 * rnd(&mut s)),
+        identity: Tensor::from_fn(k, n, |_, _| rnd(&mut s)),
+        // Some weights outside [0, 1] so that the barrier is active (away from its kinks).
+        expression: Tensor::from_fn(e, n, |i, j| if (i + j) % 3 == 0 { 1.2 } else { 0.5 + 0.6 * rnd(&mut s) }),
+        pose: Tensor::from_fn(N_POSE, n, |r, c| if r == 3 && c == 0 { -0.3 } else { 0.3 * rnd(&mut s) }),
+        translation: Tensor::from_fn(3, n, |_, _| rnd(&mut s)),
+    }
+}
+
+fn all_on() -> Weights {
+    Weights {
+        vertex: 1.0,
+        normal: 0.5,
+        expression_barrier: 10.0,
+        pose_barrier: 10.0,
+        identity_l2: 0.1,
+        basis_l2: 0.1,
+        smoothness: 0.1,
+        edge_length: 0.01,
+        curvature: 0.1,
+        degenerate: 1.0,
+    }
+}
+
+fn scans_from(model: &FaceModel, p: &Params) -> Vec<Vec<[f64; 3]>> {
+    let ev = Evaluator::<f64>::new(model);
+    (0..p.n_scans())
+        .map(|c| {
+            let t = theta_of(p, c);
+            facefit_model::forward::to_points(&ev.pose(&t))
+        })
+        .collect()
+}
+
+fn theta_of(p: &Params, c: usize) -> Theta<f64> {
+    Theta {
+        identity: (0..p.identity.rows()).map(|i| p.identity.get(i, c)).collect(),
+        expression: (0..p.expression.rows()).map(|i| p.expression.get(i, c)).collect(),
+        pose: std::array::from_fn(|j| std::array::from_fn(|a| p.pose.get(3 * j + a, c))),
+        translation: std::array::from_fn(|a| p.translation.get(a, c)),
+    }
+}
+
+#[test]
+fn tape_forward_matches_the_model_evaluator() {
+    let (k, e, n) = (3, 2, 4);
+    let model = small_model(k, e);
+    let mut p = random_params(&model, k, n, 11);
+    p.basis = Tensor::from_mat(model.identity_basis.as_ref());
+    let scans = scans_from(&model, &p);
+    let problem = Problem::new(&model, &scans, None, "face").unwrap();
+    let mut g = NoTape;
+    let v = Vars::on(&mut g, &p, Basis::Learned);
+    let fw = forward(&mut g, &problem, &v);
+    let posed = g.value(&fw.posed);
+    for c in 0..n {
+        for (r, want) in scans[c].iter().flatten().enumerate() {
+            assert!((posed.get(r, c) - want).abs() < 1e-12, "scan {c} row {r}: {} vs {want}", posed.get(r, c));
+        }
+    }
+}
+
+#[test]
+fn whole_loss_gradients_match_finite_differences() {
+    let (k, e, n) = (2, 2, 3);
+    let model = small_model(k, e);
+    let truth = random_params(&model, k, n, 3);
+    let mut scans = scans_from(&model, &truth);
+    let mut s = 99u64;
+    for p in scans.iter_mut().flatten() {
+        for x in p.iter_mut() {
+            *x += 0.05 * rnd(&mut s);
+        }
+    }
+    let problem = Problem::new(&model, &scans, None, "face").unwrap();
+    let start = random_params(&model, k, n, 5);
+    let w = all_on();
+    let inputs: Vec<Tensor> = start.groups().iter().map(|t| (*t).clone()).collect();
+    let f = |tape: &mut facefit_autodiff::Tape, x: &[facefit_autodiff::Var]| {
+        let v = Vars { basis: x[0], identity: x[1], expression: x[2], pose: x[3], translation: x[4] };
+        loss(tape, &problem, &v, &w, Basis::Learned).total
+    };
+    check_gradients_with(f, &inputs, GradCheck { rtol: 1e-5, ..GradCheck::default() }).unwrap();
+}
+
+#[test]
+fn synth_is_deterministic_per_seed_and_index() {
+    let model = small_model(3, 2);
+    let ev = Evaluator::<f64>::new(&model);
+    let opts = SynthOptions { seed: 42, ..SynthOptions::default() };
+    let a = synth_scan(&model, &ev, &opts, 3);
+    let b = synth_scan(&model, &ev, &opts, 3);
+    assert_eq!(a, b);
+    let c = synth_scan(&model, &ev, &opts, 4);
+    assert_ne!(a.positions, c.positions);
+    let neutral = synth_scan(&model, &ev, &SynthOptions { neutral: true, ..opts }, 3);
+    assert!(neutral.params.expression.is_empty());
+    assert!(neutral.params.pose.values().all(|p| p.iter().all(|x| *x == 0.0)));
+}
+
+#[test]
+fn config_rejects_unknown_keys_and_negative_weights_naming_them() {
+    let text = include_str!("../../../fit/default.toml");
+    let path = std::path::Path::new("recipe.toml");
+    assert!(TrainConfig::parse(text, path).is_ok());
+    let bad = text.replace("vertex = 1.0", "vertex = -1.0");
+    let e = TrainConfig::parse(&bad, path).unwrap_err().to_string();
+    assert!(e.contains("recipe.toml") && e.contains("weights.vertex"), "{e}");
+    let bad = format!("{text}\nbogus_key = 1\n");
+    let e = TrainConfig::parse(&bad, path).unwrap_err().to_string();
+    assert!(e.contains("recipe.toml") && e.contains("bogus_key"), "{e}");
+}
