@@ -106,8 +106,11 @@ pub struct TrainConfig {
 impl TrainConfig {
     /// The recipe in `fit/default.toml`, compiled in.
     pub fn default_recipe() -> Self {
-        Self::parse(include_str!("../../../fit/default.toml"), Path::new("fit/default.toml"))
-            .expect("fit/default.toml is valid")
+        Self::parse(
+            include_str!("../../../fit/default.toml"),
+            Path::new("fit/default.toml"),
+        )
+        .expect("fit/default.toml is valid")
     }
 
     /// Reads and validates a TOML recipe; errors name the file and key.
@@ -161,7 +164,10 @@ impl TrainConfig {
                 return Err(format!("{k} = {v}: must be a finite number ≥ 0"));
             }
         }
-        for (k, v) in [("adam.beta1", self.adam.beta1), ("adam.beta2", self.adam.beta2)] {
+        for (k, v) in [
+            ("adam.beta1", self.adam.beta1),
+            ("adam.beta2", self.adam.beta2),
+        ] {
             if !(0.0..1.0).contains(&v) {
                 return Err(format!("{k} = {v}: must lie in [0, 1)"));
             }

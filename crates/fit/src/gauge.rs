@@ -11,13 +11,23 @@ use crate::linalg::{a_b, at_b};
 use faer::{Mat, MatRef, Side};
 
 /// Re-expresses `(Φ [D, K], A [K, N])` in the gauge of the module docs.
-pub fn fix_gauge(phi: MatRef<'_, f64>, a: MatRef<'_, f64>) -> Result<(Mat<f64>, Mat<f64>), FitError> {
+pub fn fix_gauge(
+    phi: MatRef<'_, f64>,
+    a: MatRef<'_, f64>,
+) -> Result<(Mat<f64>, Mat<f64>), FitError> {
     let (k, n) = (a.nrows(), a.ncols());
-    let mean: Vec<f64> = (0..k).map(|i| (0..n).map(|j| a[(i, j)]).sum::<f64>() / n as f64).collect();
+    let mean: Vec<f64> = (0..k)
+        .map(|i| (0..n).map(|j| a[(i, j)]).sum::<f64>() / n as f64)
+        .collect();
     let c = Mat::from_fn(k, k, |i, j| {
-        (0..n).map(|s| (a[(i, s)] - mean[i]) * (a[(j, s)] - mean[j])).sum::<f64>() / (n as f64 - 1.0).max(1.0)
+        (0..n)
+            .map(|s| (a[(i, s)] - mean[i]) * (a[(j, s)] - mean[j]))
+            .sum::<f64>()
+            / (n as f64 - 1.0).max(1.0)
     });
-    let eig = c.self_adjoint_eigen(Side::Lower).map_err(|e| FitError::LinAlg(format!("{e:?}")))?;
+    let eig = c
+        .self_adjoint_eigen(Side::Lower)
+        .map_err(|e| FitError::LinAlg(format!("{e:?}")))?;
     let d = eig.S().column_vector();
     let q = eig.U();
     let floor = 1e-12 * (0..k).map(|i| d[i]).fold(0.0f64, f64::max).max(1e-300);
@@ -28,7 +38,9 @@ pub fn fix_gauge(phi: MatRef<'_, f64>, a: MatRef<'_, f64>) -> Result<(Mat<f64>, 
     let phi_w = a_b(phi, m_inv.as_ref());
     let a_w = a_b(m.as_ref(), a);
     let g = at_b(phi_w.as_ref(), phi_w.as_ref());
-    let eig = g.self_adjoint_eigen(Side::Lower).map_err(|e| FitError::LinAlg(format!("{e:?}")))?;
+    let eig = g
+        .self_adjoint_eigen(Side::Lower)
+        .map_err(|e| FitError::LinAlg(format!("{e:?}")))?;
     let u = eig.U();
     let p = Mat::from_fn(k, k, |i, j| u[(i, k - 1 - j)]);
     let phi_out = a_b(phi_w.as_ref(), p.as_ref());
@@ -45,7 +57,9 @@ mod tests {
         let (d, k, n) = (30, 4, 50);
         let mut s = 12345u64;
         let mut rnd = || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((s >> 11) as f64 / (1u64 << 53) as f64) - 0.5
         };
         let phi = Mat::from_fn(d, k, |_, _| rnd());
@@ -62,12 +76,20 @@ mod tests {
             let mi: f64 = (0..n).map(|s| a2[(i, s)]).sum::<f64>() / n as f64;
             for j in 0..k {
                 let mj: f64 = (0..n).map(|s| a2[(j, s)]).sum::<f64>() / n as f64;
-                let c: f64 = (0..n).map(|s| (a2[(i, s)] - mi) * (a2[(j, s)] - mj)).sum::<f64>() / (n - 1) as f64;
+                let c: f64 = (0..n)
+                    .map(|s| (a2[(i, s)] - mi) * (a2[(j, s)] - mj))
+                    .sum::<f64>()
+                    / (n - 1) as f64;
                 let want = if i == j { 1.0 } else { 0.0 };
                 assert!((c - want).abs() < 1e-10, "cov[{i},{j}] = {c}");
             }
         }
-        let norms: Vec<f64> = (0..k).map(|j| p2.col(j).iter().map(|x| x * x).sum()).collect();
-        assert!(norms.windows(2).all(|w| w[0] >= w[1]), "ordered by variance: {norms:?}");
+        let norms: Vec<f64> = (0..k)
+            .map(|j| p2.col(j).iter().map(|x| x * x).sum())
+            .collect();
+        assert!(
+            norms.windows(2).all(|w| w[0] >= w[1]),
+            "ordered by variance: {norms:?}"
+        );
     }
 }

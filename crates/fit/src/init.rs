@@ -42,7 +42,9 @@ fn align(
     neck: Option<([f64; 3], [f64; 3])>,
 ) -> ([[f64; 3]; N_JOINTS], [f64; 3]) {
     let limits = &problem.model.skeleton.limits;
-    let clamp = |j: usize, e: [f64; 3]| std::array::from_fn(|a| e[a].clamp(limits[j][a][0], limits[j][a][1]));
+    let clamp = |j: usize, e: [f64; 3]| {
+        std::array::from_fn(|a| e[a].clamp(limits[j][a][0], limits[j][a][1]))
+    };
     let mut pose = [[0.0; 3]; N_JOINTS];
     let mut tau = [0.0; 3];
     let pick = |pts: &[[f64; 3]], idx: &[usize]| idx.iter().map(|&i| pts[i]).collect::<Vec<_>>();
@@ -97,14 +99,16 @@ fn mat_t_vec(m: &[[f64; 3]; 3], x: [f64; 3]) -> [f64; 3] {
 }
 
 fn solve3(a: [[f64; 3]; 3], b: [f64; 3]) -> [f64; 3] {
-    let det = a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1]) - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+    let det = a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
+        - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
         + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0]);
     let col = |k: usize| {
         let mut m = a;
         for i in 0..3 {
             m[i][k] = b[i];
         }
-        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
             + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
     };
     [col(0) / det, col(1) / det, col(2) / det]
@@ -128,11 +132,27 @@ fn unpose_all(
     let res: Vec<_> = (0..n)
         .into_par_iter()
         .map(|s| {
-            let scan: Vec<[f64; 3]> = problem.scans.col(s).chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect();
-            let ident: Vec<[f64; 3]> = (0..nv).map(|v| std::array::from_fn(|c| m.template[v][c] + identity[(3 * v + c, s)])).collect();
-            let rest: Vec<[f64; 3]> = (0..nv).map(|v| std::array::from_fn(|c| ident[v][c] + expr[(3 * v + c, s)])).collect();
+            let scan: Vec<[f64; 3]> = problem
+                .scans
+                .col(s)
+                .chunks_exact(3)
+                .map(|p| [p[0], p[1], p[2]])
+                .collect();
+            let ident: Vec<[f64; 3]> = (0..nv)
+                .map(|v| std::array::from_fn(|c| m.template[v][c] + identity[(3 * v + c, s)]))
+                .collect();
+            let rest: Vec<[f64; 3]> = (0..nv)
+                .map(|v| std::array::from_fn(|c| ident[v][c] + expr[(3 * v + c, s)]))
+                .collect();
             let joints = m.skeleton.joint_positions(&ident);
-            let (g, t) = align(problem, dominated, &rest, &joints, &scan, neck.map(|(p, t)| (p[s][0], t[s])));
+            let (g, t) = align(
+                problem,
+                dominated,
+                &rest,
+                &joints,
+                &scan,
+                neck.map(|(p, t)| (p[s][0], t[s])),
+            );
             let frames = rigid_transforms(&g, &joints);
             let mut r = vec![0.0; 3 * nv];
             for v in 0..nv {
@@ -159,7 +179,11 @@ fn unpose_all(
         })
         .collect();
     let r = Mat::from_fn(3 * nv, n, |i, j| res[j].2[i]);
-    (r, res.iter().map(|x| x.0).collect(), res.iter().map(|x| x.1).collect())
+    (
+        r,
+        res.iter().map(|x| x.0).collect(),
+        res.iter().map(|x| x.1).collect(),
+    )
 }
 
 /// The six linearised rigid motions of the head in the rest frame, `[3V, 6]`: rotations
@@ -177,7 +201,11 @@ fn rigid_fields(problem: &Problem) -> Mat<f64> {
         let d: [f64; 3] = std::array::from_fn(|i| m.template[v][i] - t[i]);
         let mut e = [0.0; 3];
         e[j] = 1.0;
-        let cr = [e[1] * d[2] - e[2] * d[1], e[2] * d[0] - e[0] * d[2], e[0] * d[1] - e[1] * d[0]];
+        let cr = [
+            e[1] * d[2] - e[2] * d[1],
+            e[2] * d[0] - e[0] * d[2],
+            e[0] * d[1] - e[1] * d[0],
+        ];
         s * cr[c]
     })
 }
@@ -199,7 +227,11 @@ pub fn initialise(problem: &Problem, k: usize, rounds: usize) -> Result<Params, 
     let m = &problem.model;
     let (nv, n, e) = (m.n_vertices(), problem.n_scans(), m.n_expressions());
     let dominated: Vec<Vec<usize>> = (0..N_JOINTS)
-        .map(|j| (0..nv).filter(|&v| m.skin_weights[v][j + 1] > 0.9).collect())
+        .map(|j| {
+            (0..nv)
+                .filter(|&v| m.skin_weights[v][j + 1] > 0.9)
+                .collect()
+        })
         .collect();
     let psi = problem.expression_basis.as_mat();
     let fields = rigid_fields(problem);
@@ -212,11 +244,20 @@ pub fn initialise(problem: &Problem, k: usize, rounds: usize) -> Result<Params, 
     let proj = |x: &Mat<f64>| -> Result<Mat<f64>, FitError> {
         let c = lstsq(fields.as_ref(), x.as_ref(), 0.0)?;
         let f = a_b(fields.as_ref(), c.as_ref());
-        Ok(Mat::from_fn(x.nrows(), x.ncols(), |i, j| x[(i, j)] - f[(i, j)]))
+        Ok(Mat::from_fn(x.nrows(), x.ncols(), |i, j| {
+            x[(i, j)] - f[(i, j)]
+        }))
     };
     for _ in 0..rounds.max(1) {
         let neck = have_neck.then_some((pose.as_slice(), tau.as_slice()));
-        let (r, p, t) = unpose_all(problem, &dominated, phi.as_ref(), alpha.as_ref(), beta.as_ref(), neck);
+        let (r, p, t) = unpose_all(
+            problem,
+            &dominated,
+            phi.as_ref(),
+            alpha.as_ref(),
+            beta.as_ref(),
+            neck,
+        );
         pose = p;
         tau = t;
         let mut g = Mat::<f64>::zeros(6, n);
@@ -245,7 +286,8 @@ pub fn initialise(problem: &Problem, k: usize, rounds: usize) -> Result<Params, 
             if angle > 1e-12 {
                 let r_new = mat3(&euler_to_matrix(pose[s][0]), &axis_angle(w, angle));
                 let eul = matrix_to_euler(&r_new);
-                pose[s][0] = std::array::from_fn(|a| eul[a].clamp(limits[0][a][0], limits[0][a][1]));
+                pose[s][0] =
+                    std::array::from_fn(|a| eul[a].clamp(limits[0][a][0], limits[0][a][1]));
             }
             for c in 0..3 {
                 tau[s][c] += g[(3 + c, s)];
@@ -254,14 +296,23 @@ pub fn initialise(problem: &Problem, k: usize, rounds: usize) -> Result<Params, 
         have_neck = true;
     }
     // Final basis: PCA of the un-posed residuals without the rigid constraint.
-    let (r, p, t) = unpose_all(problem, &dominated, phi.as_ref(), alpha.as_ref(), beta.as_ref(), Some((&pose, &tau)));
+    let (r, p, t) = unpose_all(
+        problem,
+        &dominated,
+        phi.as_ref(),
+        alpha.as_ref(),
+        beta.as_ref(),
+        Some((&pose, &tau)),
+    );
     pose = p;
     tau = t;
     for _ in 0..2 {
         let expr = a_b(psi, beta.as_ref());
         let x = Mat::from_fn(3 * nv, n, |i, j| r[(i, j)] - expr[(i, j)]);
         phi = pca(x.as_ref(), k)?.0;
-        let both = Mat::from_fn(3 * nv, k + e, |i, j| if j < k { phi[(i, j)] } else { psi[(i, j - k)] });
+        let both = Mat::from_fn(3 * nv, k + e, |i, j| {
+            if j < k { phi[(i, j)] } else { psi[(i, j - k)] }
+        });
         let c = lstsq(both.as_ref(), r.as_ref(), 1e-6)?;
         beta = Mat::from_fn(e, n, |i, j| c[(k + i, j)].clamp(0.0, 1.0));
         let expr = a_b(psi, beta.as_ref());
@@ -279,13 +330,21 @@ pub fn initialise(problem: &Problem, k: usize, rounds: usize) -> Result<Params, 
 
 /// Initial per-scan parameters for a fixed basis `Φ` (per-scan fitting): the same rounds
 /// with step (3) skipped.
-pub fn initialise_fixed(problem: &Problem, basis: &Tensor, rounds: usize) -> Result<Params, FitError> {
+pub fn initialise_fixed(
+    problem: &Problem,
+    basis: &Tensor,
+    rounds: usize,
+) -> Result<Params, FitError> {
     let m = &problem.model;
     let (nv, n, e) = (m.n_vertices(), problem.n_scans(), m.n_expressions());
     let k = basis.cols();
     let phi = basis.as_mat();
     let dominated: Vec<Vec<usize>> = (0..N_JOINTS)
-        .map(|j| (0..nv).filter(|&v| m.skin_weights[v][j + 1] > 0.9).collect())
+        .map(|j| {
+            (0..nv)
+                .filter(|&v| m.skin_weights[v][j + 1] > 0.9)
+                .collect()
+        })
         .collect();
     let psi = problem.expression_basis.as_mat();
     let fields = rigid_fields(problem);
@@ -297,7 +356,14 @@ pub fn initialise_fixed(problem: &Problem, basis: &Tensor, rounds: usize) -> Res
     let limits = &m.skeleton.limits;
     for _ in 0..rounds.max(1) {
         let neck = have_neck.then_some((pose.as_slice(), tau.as_slice()));
-        let (r, p, t) = unpose_all(problem, &dominated, phi, alpha.as_ref(), beta.as_ref(), neck);
+        let (r, p, t) = unpose_all(
+            problem,
+            &dominated,
+            phi,
+            alpha.as_ref(),
+            beta.as_ref(),
+            neck,
+        );
         pose = p;
         tau = t;
         // The basis spans the identities, so the rigid fields' coefficients are the
@@ -320,7 +386,8 @@ pub fn initialise_fixed(problem: &Problem, basis: &Tensor, rounds: usize) -> Res
             if angle > 1e-12 {
                 let r_new = mat3(&euler_to_matrix(pose[s][0]), &axis_angle(w, angle));
                 let eul = matrix_to_euler(&r_new);
-                pose[s][0] = std::array::from_fn(|a| eul[a].clamp(limits[0][a][0], limits[0][a][1]));
+                pose[s][0] =
+                    std::array::from_fn(|a| eul[a].clamp(limits[0][a][0], limits[0][a][1]));
             }
             for cc in 0..3 {
                 tau[s][cc] += c[(k + e + 3 + cc, s)];
@@ -329,10 +396,19 @@ pub fn initialise_fixed(problem: &Problem, basis: &Tensor, rounds: usize) -> Res
         have_neck = true;
     }
     // Jaw and eyes once more for the final rest estimate, then α and β.
-    let (r, p, t) = unpose_all(problem, &dominated, phi, alpha.as_ref(), beta.as_ref(), Some((&pose, &tau)));
+    let (r, p, t) = unpose_all(
+        problem,
+        &dominated,
+        phi,
+        alpha.as_ref(),
+        beta.as_ref(),
+        Some((&pose, &tau)),
+    );
     pose = p;
     tau = t;
-    let both = Mat::from_fn(3 * nv, k + e, |i, j| if j < k { phi[(i, j)] } else { psi[(i, j - k)] });
+    let both = Mat::from_fn(3 * nv, k + e, |i, j| {
+        if j < k { phi[(i, j)] } else { psi[(i, j - k)] }
+    });
     let c = lstsq(both.as_ref(), r.as_ref(), 1e-6)?;
     beta = Mat::from_fn(e, n, |i, j| c[(k + i, j)].clamp(0.0, 1.0));
     let expr = a_b(psi, beta.as_ref());
@@ -349,17 +425,37 @@ pub fn initialise_fixed(problem: &Problem, basis: &Tensor, rounds: usize) -> Res
 
 /// Initial parameters with `k` components registered through the base model's own
 /// identity basis (module docs, "Registration through the base model").
-pub fn initialise_with_base(problem: &Problem, k: usize, rounds: usize, smoothing: usize) -> Result<Params, FitError> {
+pub fn initialise_with_base(
+    problem: &Problem,
+    k: usize,
+    rounds: usize,
+    smoothing: usize,
+) -> Result<Params, FitError> {
     let m = &problem.model;
     let (nv, n) = (m.n_vertices(), problem.n_scans());
     let base = Tensor::from_mat(m.identity_basis.as_ref());
     let reg = initialise_fixed(problem, &base, rounds)?;
     let dominated: Vec<Vec<usize>> = (0..N_JOINTS)
-        .map(|j| (0..nv).filter(|&v| m.skin_weights[v][j + 1] > 0.9).collect())
+        .map(|j| {
+            (0..nv)
+                .filter(|&v| m.skin_weights[v][j + 1] > 0.9)
+                .collect()
+        })
         .collect();
-    let pose: Vec<[[f64; 3]; N_JOINTS]> = (0..n).map(|s| std::array::from_fn(|j| std::array::from_fn(|a| reg.pose.get(3 * j + a, s)))).collect();
-    let tau: Vec<[f64; 3]> = (0..n).map(|s| std::array::from_fn(|c| reg.translation.get(c, s))).collect();
-    let (r, _, _) = unpose_all(problem, &dominated, base.as_mat(), reg.identity.as_mat(), reg.expression.as_mat(), Some((&pose, &tau)));
+    let pose: Vec<[[f64; 3]; N_JOINTS]> = (0..n)
+        .map(|s| std::array::from_fn(|j| std::array::from_fn(|a| reg.pose.get(3 * j + a, s))))
+        .collect();
+    let tau: Vec<[f64; 3]> = (0..n)
+        .map(|s| std::array::from_fn(|c| reg.translation.get(c, s)))
+        .collect();
+    let (r, _, _) = unpose_all(
+        problem,
+        &dominated,
+        base.as_mat(),
+        reg.identity.as_mat(),
+        reg.expression.as_mat(),
+        Some((&pose, &tau)),
+    );
     let expr = a_b(problem.expression_basis.as_mat(), reg.expression.as_mat());
     let mut x = Mat::from_fn(3 * nv, n, |i, j| r[(i, j)] - expr[(i, j)]);
     smooth(m, &mut x, smoothing);
@@ -388,7 +484,10 @@ fn smooth(m: &facefit_model::FaceModel, x: &mut Mat<f64>, iters: usize) {
         nbr[b as usize].push(a);
     }
     x.par_col_iter_mut().for_each(|col| {
-        let col = col.try_as_col_major_mut().expect("owned columns are contiguous").as_slice_mut();
+        let col = col
+            .try_as_col_major_mut()
+            .expect("owned columns are contiguous")
+            .as_slice_mut();
         let mut cur: Vec<f64> = col.to_vec();
         let mut next = cur.clone();
         for _ in 0..iters {
@@ -398,7 +497,8 @@ fn smooth(m: &facefit_model::FaceModel, x: &mut Mat<f64>, iters: usize) {
                 }
                 let inv = 1.0 / nbr[v].len() as f64;
                 for c in 0..3 {
-                    let mean: f64 = nbr[v].iter().map(|&u| cur[3 * u as usize + c]).sum::<f64>() * inv;
+                    let mean: f64 =
+                        nbr[v].iter().map(|&u| cur[3 * u as usize + c]).sum::<f64>() * inv;
                     next[3 * v + c] = 0.5 * (cur[3 * v + c] + mean);
                 }
             }

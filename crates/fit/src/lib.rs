@@ -23,25 +23,40 @@ pub mod trainer;
 pub use adam::{AdamConfig, AdamState};
 pub use config::{Init, LearningRates, Schedule, TrainConfig, Weights};
 pub use error::FitError;
-pub use problem::{Basis, Params, Problem};
-pub use trainer::{StepReport, Trainer};
 /// The tensor type of the parameters (re-exported for callers).
 pub use facefit_autodiff::Tensor;
+pub use problem::{Basis, Params, Problem};
+pub use trainer::{StepReport, Trainer};
 
 /// Reads scans (OBJ or PLY) and checks each against the model's topology and for finite
 /// coordinates; the error names the file.
-pub fn read_scans(model: &facefit_model::FaceModel, paths: &[std::path::PathBuf]) -> Result<Vec<Vec<[f64; 3]>>, FitError> {
+pub fn read_scans(
+    model: &facefit_model::FaceModel,
+    paths: &[std::path::PathBuf],
+) -> Result<Vec<Vec<[f64; 3]>>, FitError> {
     use rayon::prelude::*;
     paths
         .par_iter()
         .map(|p| {
             let mesh = facefit_mesh::read_mesh(p)?;
             facefit_mesh::check_topology(&mesh, &model.topology, p)?;
-            if let Some(v) = mesh.positions.iter().position(|x| !x.iter().all(|c| c.is_finite())) {
-                return Err(FitError::Input(format!("{}: vertex {v} has a non-finite coordinate", p.display())));
+            if let Some(v) = mesh
+                .positions
+                .iter()
+                .position(|x| !x.iter().all(|c| c.is_finite()))
+            {
+                return Err(FitError::Input(format!(
+                    "{}: vertex {v} has a non-finite coordinate",
+                    p.display()
+                )));
             }
             if mesh.n_vertices() != model.n_vertices() {
-                return Err(FitError::Input(format!("{}: {} vertices, the model has {}", p.display(), mesh.n_vertices(), model.n_vertices())));
+                return Err(FitError::Input(format!(
+                    "{}: {} vertices, the model has {}",
+                    p.display(),
+                    mesh.n_vertices(),
+                    model.n_vertices()
+                )));
             }
             Ok(mesh.positions)
         })
@@ -51,14 +66,26 @@ pub fn read_scans(model: &facefit_model::FaceModel, paths: &[std::path::PathBuf]
 /// The mesh files (`.obj`, `.ply`) of a folder, sorted by name; errors name the folder when
 /// it is missing or holds none.
 pub fn scan_files(dir: &std::path::Path) -> Result<Vec<std::path::PathBuf>, FitError> {
-    let rd = std::fs::read_dir(dir).map_err(|e| FitError::Input(format!("{}: {e}", dir.display())))?;
+    let rd =
+        std::fs::read_dir(dir).map_err(|e| FitError::Input(format!("{}: {e}", dir.display())))?;
     let mut out: Vec<_> = rd
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| matches!(p.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase).as_deref(), Some("obj" | "ply")))
+        .filter(|p| {
+            matches!(
+                p.extension()
+                    .and_then(|e| e.to_str())
+                    .map(str::to_ascii_lowercase)
+                    .as_deref(),
+                Some("obj" | "ply")
+            )
+        })
         .collect();
     out.sort();
     if out.is_empty() {
-        return Err(FitError::Input(format!("{}: no .obj or .ply scans in the folder", dir.display())));
+        return Err(FitError::Input(format!(
+            "{}: no .obj or .ply scans in the folder",
+            dir.display()
+        )));
     }
     Ok(out)
 }

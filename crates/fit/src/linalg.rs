@@ -13,7 +13,14 @@ use faer::{Mat, MatRef, Par, Side};
 /// `AᵀB` with faer's GEMM.
 pub fn at_b(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
     let mut out = Mat::<f64>::zeros(a.ncols(), b.ncols());
-    faer::linalg::matmul::matmul(out.as_mut(), faer::Accum::Replace, a.transpose(), b, 1.0, Par::rayon(0));
+    faer::linalg::matmul::matmul(
+        out.as_mut(),
+        faer::Accum::Replace,
+        a.transpose(),
+        b,
+        1.0,
+        Par::rayon(0),
+    );
     out
 }
 
@@ -29,7 +36,9 @@ pub fn pca(r: MatRef<'_, f64>, k: usize) -> Result<(Mat<f64>, Mat<f64>), FitErro
     let n = r.ncols();
     let k = k.min(n);
     let gram = at_b(r, r);
-    let eig = gram.self_adjoint_eigen(Side::Lower).map_err(|e| FitError::LinAlg(format!("{e:?}")))?;
+    let eig = gram
+        .self_adjoint_eigen(Side::Lower)
+        .map_err(|e| FitError::LinAlg(format!("{e:?}")))?;
     let s = eig.S().column_vector();
     let u = eig.U();
     // Eigenvalues ascend: take the last k, largest first.
@@ -57,11 +66,16 @@ pub fn lstsq(b: MatRef<'_, f64>, y: MatRef<'_, f64>, ridge: f64) -> Result<Mat<f
         return Ok(Mat::zeros(0, y.ncols()));
     }
     let mut btb = at_b(b, b);
-    let scale = (0..m).map(|i| btb[(i, i)]).fold(0.0f64, f64::max).max(1e-300);
+    let scale = (0..m)
+        .map(|i| btb[(i, i)])
+        .fold(0.0f64, f64::max)
+        .max(1e-300);
     for i in 0..m {
         btb[(i, i)] += ridge + 1e-12 * scale;
     }
     let bty = at_b(b, y);
-    let llt = btb.llt(Side::Lower).map_err(|e| FitError::LinAlg(format!("normal equations: {e:?}")))?;
+    let llt = btb
+        .llt(Side::Lower)
+        .map_err(|e| FitError::LinAlg(format!("normal equations: {e:?}")))?;
     Ok(llt.solve(&bty))
 }

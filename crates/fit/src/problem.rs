@@ -163,15 +163,21 @@ impl Problem {
                 scans[i].len()
             )));
         }
-        let template = Tensor::from_vec(3 * nv, 1, model.template.iter().flatten().copied().collect());
+        let template = Tensor::from_vec(
+            3 * nv,
+            1,
+            model.template.iter().flatten().copied().collect(),
+        );
         let expression_basis = Tensor::from_mat(model.expression_basis.as_ref());
         let mut trip = Vec::new();
         for (j, row) in model.skeleton.regressor.iter().enumerate() {
-            let mut r: Vec<(usize, usize, f64)> = row.iter().map(|&(v, w)| (j, v as usize, w)).collect();
+            let mut r: Vec<(usize, usize, f64)> =
+                row.iter().map(|&(v, w)| (j, v as usize, w)).collect();
             r.sort_by_key(|t| t.1);
             trip.extend(r);
         }
-        let regressor = SparseMatrix::from_triplets(N_JOINTS, nv, &trip).map_err(|e| FitError::Input(e.to_string()))?;
+        let regressor = SparseMatrix::from_triplets(N_JOINTS, nv, &trip)
+            .map_err(|e| FitError::Input(e.to_string()))?;
         let mut trip = Vec::new();
         for (v, w) in model.skin_weights.iter().enumerate() {
             for (i, &x) in w.iter().enumerate() {
@@ -180,14 +186,18 @@ impl Problem {
                 }
             }
         }
-        let skin = SparseMatrix::from_triplets(nv, N_INFLUENCES, &trip).map_err(|e| FitError::Input(e.to_string()))?;
-        let laplacian = SparseMatrix::from_faer(facefit_mesh::uniform_laplacian(nv, &model.topology).as_ref());
+        let skin = SparseMatrix::from_triplets(nv, N_INFLUENCES, &trip)
+            .map_err(|e| FitError::Input(e.to_string()))?;
+        let laplacian =
+            SparseMatrix::from_faer(facefit_mesh::uniform_laplacian(nv, &model.topology).as_ref());
         let scans_t = Tensor::from_fn(3 * nv, n, |r, c| scans[c][r / 3][r % 3]);
         let (data_rows, n_data_vertices) = match data_region {
             None => (vec![1.0; 3 * nv], nv),
             Some(name) => {
                 let range = region_range(model, name)?;
-                let rows: Vec<f64> = (0..3 * nv).map(|r| f64::from(range.contains(&((r / 3) as u32)))).collect();
+                let rows: Vec<f64> = (0..3 * nv)
+                    .map(|r| f64::from(range.contains(&((r / 3) as u32))))
+                    .collect();
                 let count = range.count();
                 (rows, count)
             }
@@ -225,7 +235,11 @@ impl Problem {
 impl Surface {
     fn new(model: &FaceModel, region: &str, n_scans: usize) -> Result<Self, FitError> {
         let range = region_range(model, region)?;
-        let faces: Vec<&[u32]> = model.topology.faces().filter(|f| f.iter().all(|v| range.contains(v))).collect();
+        let faces: Vec<&[u32]> = model
+            .topology
+            .faces()
+            .filter(|f| f.iter().all(|v| range.contains(v)))
+            .collect();
         let mut vertices: Vec<u32> = faces.iter().flat_map(|f| f.iter().copied()).collect();
         vertices.sort_unstable();
         vertices.dedup();
@@ -233,7 +247,10 @@ impl Surface {
         for (i, &v) in vertices.iter().enumerate() {
             local[v as usize] = i as u32;
         }
-        let local_faces: Vec<Vec<u32>> = faces.iter().map(|f| f.iter().map(|&v| local[v as usize]).collect()).collect();
+        let local_faces: Vec<Vec<u32>> = faces
+            .iter()
+            .map(|f| f.iter().map(|&v| local[v as usize]).collect())
+            .collect();
         let topo = facefit_mesh::Topology::from_polygons(&local_faces);
         let mut triangles: [Vec<u32>; 3] = Default::default();
         for f in &local_faces {
@@ -244,26 +261,39 @@ impl Surface {
             }
         }
         let e = facefit_mesh::Edges::new(&topo);
-        let edges: [Vec<u32>; 2] = [e.edges.iter().map(|x| x[0]).collect(), e.edges.iter().map(|x| x[1]).collect()];
+        let edges: [Vec<u32>; 2] = [
+            e.edges.iter().map(|x| x[0]).collect(),
+            e.edges.iter().map(|x| x[1]).collect(),
+        ];
         let ns = vertices.len();
         let lap = facefit_mesh::uniform_laplacian(ns, &topo);
         let laplacian = SparseMatrix::from_faer(lap.as_ref());
-        let pts: Vec<[f64; 3]> = vertices.iter().map(|&v| model.template[v as usize]).collect();
+        let pts: Vec<[f64; 3]> = vertices
+            .iter()
+            .map(|&v| model.template[v as usize])
+            .collect();
         let lx = facefit_mesh::apply_laplacian(&lap, &pts);
-        let neg_template_laplacian = Tensor::from_vec(3 * ns, 1, lx.iter().flatten().map(|x| -x).collect());
+        let neg_template_laplacian =
+            Tensor::from_vec(3 * ns, 1, lx.iter().flatten().map(|x| -x).collect());
         let sq = |a: [f64; 3]| a[0] * a[0] + a[1] * a[1] + a[2] * a[2];
         let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
         let neg_template_edges = Tensor::from_vec(
             edges[0].len(),
             1,
-            (0..edges[0].len()).map(|i| -sq(sub(pts[edges[0][i] as usize], pts[edges[1][i] as usize]))).collect(),
+            (0..edges[0].len())
+                .map(|i| -sq(sub(pts[edges[0][i] as usize], pts[edges[1][i] as usize])))
+                .collect(),
         );
         let n_tri = triangles[0].len();
         let inv: Vec<f64> = (0..n_tri)
             .map(|t| {
                 let [a, b, c] = [0, 1, 2].map(|k| pts[triangles[k][t] as usize]);
                 let (u, v) = (sub(b, a), sub(c, a));
-                let cr = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+                let cr = [
+                    u[1] * v[2] - u[2] * v[1],
+                    u[2] * v[0] - u[0] * v[2],
+                    u[0] * v[1] - u[1] * v[0],
+                ];
                 1.0 / (0.01 * sq(cr)).max(1e-12)
             })
             .collect();
@@ -388,7 +418,13 @@ pub struct Loss<V> {
 }
 
 /// Builds every term of the loss on `g` (see the module docs for the formulas).
-pub fn loss<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>, w: &Weights, basis: Basis) -> Loss<G::Var> {
+pub fn loss<G: Graph>(
+    g: &mut G,
+    p: &Problem,
+    v: &Vars<G::Var>,
+    w: &Weights,
+    basis: Basis,
+) -> Loss<G::Var> {
     let fw = forward(g, p, v);
     let n = p.n_scans() as f64;
     let nv = p.n_vertices() as f64;
@@ -407,7 +443,12 @@ pub fn loss<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>, w: &Weights, bas
         let scans = g.constant(p.scans.clone());
         let d = g.sub(&fw.posed, &scans);
         let e = g.weighted_sum_squares(&d, &p.data_rows);
-        push(g, "vertex", e, w.vertex * 100.0 / (n * p.n_data_vertices as f64));
+        push(
+            g,
+            "vertex",
+            e,
+            w.vertex * 100.0 / (n * p.n_data_vertices as f64),
+        );
     }
     if w.normal != 0.0 {
         let nrm = s.normals(g, &fw.posed);
@@ -462,7 +503,12 @@ pub fn loss<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>, w: &Weights, bas
             let t = g.constant(s.neg_template_edges.clone());
             let diff = g.add_col(&l2, &t);
             let e = g.sum_squares(&diff);
-            push(g, "edge_length", e, w.edge_length * 1e4 / (n * s.edges[0].len().max(1) as f64));
+            push(
+                g,
+                "edge_length",
+                e,
+                w.edge_length * 1e4 / (n * s.edges[0].len().max(1) as f64),
+            );
         }
         if w.curvature != 0.0 {
             let l = g.sparse_matmul_vec3(&s.laplacian, &local);
@@ -482,7 +528,12 @@ pub fn loss<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>, w: &Weights, bas
                 |x| if x < 1.0 { -2.0 * (1.0 - x) } else { 0.0 },
             );
             let e = g.sum(&pen);
-            push(g, "degenerate", e, w.degenerate / (n * s.triangles[0].len().max(1) as f64));
+            push(
+                g,
+                "degenerate",
+                e,
+                w.degenerate / (n * s.triangles[0].len().max(1) as f64),
+            );
         }
     }
     if terms.is_empty() {
@@ -493,5 +544,9 @@ pub fn loss<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>, w: &Weights, bas
     for (_, x) in &terms[1..] {
         total = g.add(&total, x);
     }
-    Loss { total, terms, forward: fw }
+    Loss {
+        total,
+        terms,
+        forward: fw,
+    }
 }

@@ -63,7 +63,12 @@ pub struct SynthScan {
 }
 
 /// Draws scan `index` (see the module docs).
-pub fn synth_scan(model: &FaceModel, ev: &Evaluator<f64>, opts: &SynthOptions, index: u64) -> SynthScan {
+pub fn synth_scan(
+    model: &FaceModel,
+    ev: &Evaluator<f64>,
+    opts: &SynthOptions,
+    index: u64,
+) -> SynthScan {
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     rng.set_stream(index);
     let (k, e) = (model.n_identity(), model.n_expressions());
@@ -77,11 +82,16 @@ pub fn synth_scan(model: &FaceModel, ev: &Evaluator<f64>, opts: &SynthOptions, i
             theta.expression[j] = rng.random_range(0.0..=opts.expression_intensity.max(0.0));
         }
         let lim = &model.skeleton.limits;
-        let mut draw = |rng: &mut ChaCha8Rng, joint: usize, axis: usize, lo_deg: f64, hi_deg: f64| {
-            let [lo, hi] = lim[joint][axis];
-            let x: f64 = if hi_deg > lo_deg { rng.random_range(lo_deg.to_radians()..hi_deg.to_radians()) } else { lo_deg.to_radians() };
-            theta.pose[joint][axis] = x.clamp(lo, hi);
-        };
+        let mut draw =
+            |rng: &mut ChaCha8Rng, joint: usize, axis: usize, lo_deg: f64, hi_deg: f64| {
+                let [lo, hi] = lim[joint][axis];
+                let x: f64 = if hi_deg > lo_deg {
+                    rng.random_range(lo_deg.to_radians()..hi_deg.to_radians())
+                } else {
+                    lo_deg.to_radians()
+                };
+                theta.pose[joint][axis] = x.clamp(lo, hi);
+            };
         for a in 0..3 {
             draw(&mut rng, NECK, a, -opts.neck_deg, opts.neck_deg);
         }
@@ -92,16 +102,28 @@ pub fn synth_scan(model: &FaceModel, ev: &Evaluator<f64>, opts: &SynthOptions, i
         }
         let t = opts.translation_cm.max(0.0);
         for c in 0..3 {
-            theta.translation[c] = if t > 0.0 { rng.random_range(-t..t) } else { 0.0 };
+            theta.translation[c] = if t > 0.0 {
+                rng.random_range(-t..t)
+            } else {
+                0.0
+            };
         }
     }
     let x = ev.pose(&theta);
-    let sigma = if opts.neutral { 0.0 } else { opts.noise_mm / 10.0 };
+    let sigma = if opts.neutral {
+        0.0
+    } else {
+        opts.noise_mm / 10.0
+    };
     let positions = x
         .chunks_exact(3)
         .map(|p| {
             std::array::from_fn(|c| {
-                let n: f64 = if sigma > 0.0 { rng.sample::<f64, _>(StandardNormal) * sigma } else { 0.0 };
+                let n: f64 = if sigma > 0.0 {
+                    rng.sample::<f64, _>(StandardNormal) * sigma
+                } else {
+                    0.0
+                };
                 p[c] + n
             })
         })
@@ -113,9 +135,16 @@ pub fn synth_scan(model: &FaceModel, ev: &Evaluator<f64>, opts: &SynthOptions, i
         .filter(|(_, w)| **w != 0.0)
         .map(|(j, &w)| (model.expression_names[j].clone(), w))
         .collect();
-    let pose: BTreeMap<String, [f64; 3]> = (0..N_JOINTS).map(|j| (JOINT_NAMES[j].to_string(), theta.pose[j])).collect();
+    let pose: BTreeMap<String, [f64; 3]> = (0..N_JOINTS)
+        .map(|j| (JOINT_NAMES[j].to_string(), theta.pose[j]))
+        .collect();
     SynthScan {
-        params: PoseParams { identity: theta.identity, expression, pose, translation: theta.translation },
+        params: PoseParams {
+            identity: theta.identity,
+            expression,
+            pose,
+            translation: theta.translation,
+        },
         positions,
     }
 }

@@ -47,8 +47,20 @@ pub struct Trainer {
 impl Trainer {
     /// A trainer starting at `params`.
     pub fn new(problem: Problem, config: TrainConfig, params: Params, basis: Basis) -> Self {
-        let adam = params.groups().iter().map(|t| AdamState::new(t.rows(), t.cols())).collect();
-        Trainer { problem, config, params, adam, iteration: 0, history: Vec::new(), basis }
+        let adam = params
+            .groups()
+            .iter()
+            .map(|t| AdamState::new(t.rows(), t.cols()))
+            .collect();
+        Trainer {
+            problem,
+            config,
+            params,
+            adam,
+            iteration: 0,
+            history: Vec::new(),
+            basis,
+        }
     }
 
     /// Whether the run is over (iteration limit or converged).
@@ -58,7 +70,10 @@ impl Trainer {
         }
         let p = self.config.patience;
         if p > 0 && self.history.len() > p {
-            let (old, new) = (self.history[self.history.len() - 1 - p], self.history[self.history.len() - 1]);
+            let (old, new) = (
+                self.history[self.history.len() - 1 - p],
+                self.history[self.history.len() - 1],
+            );
             return (old - new) / old.abs().max(1e-300) < self.config.tolerance;
         }
         false
@@ -69,7 +84,11 @@ impl Trainer {
         let mut g = NoTape;
         let v = Vars::on(&mut g, &self.params, self.basis);
         let l = loss(&mut g, &self.problem, &v, &self.config.weights, self.basis);
-        let mut out: Vec<(String, f64)> = l.terms.iter().map(|(n, x)| (n.to_string(), x.item())).collect();
+        let mut out: Vec<(String, f64)> = l
+            .terms
+            .iter()
+            .map(|(n, x)| (n.to_string(), x.item()))
+            .collect();
         out.push(("total".into(), l.total.item()));
         out
     }
@@ -87,30 +106,74 @@ impl Trainer {
         let start = Instant::now();
         let mut tape = Tape::new();
         let v = Vars::on(&mut tape, &self.params, self.basis);
-        let l = loss(&mut tape, &self.problem, &v, &self.config.weights, self.basis);
-        let terms: Vec<(String, f64)> = l.terms.iter().map(|(n, x)| (n.to_string(), tape.value(x).item())).collect();
+        let l = loss(
+            &mut tape,
+            &self.problem,
+            &v,
+            &self.config.weights,
+            self.basis,
+        );
+        let terms: Vec<(String, f64)> = l
+            .terms
+            .iter()
+            .map(|(n, x)| (n.to_string(), tape.value(x).item()))
+            .collect();
         let total = tape.value(&l.total).item();
         if !total.is_finite() {
-            let term = terms.iter().find(|t| !t.1.is_finite()).map_or("total".to_string(), |t| t.0.clone());
-            return Err(FitError::NonFinite { iteration: self.iteration, term });
+            let term = terms
+                .iter()
+                .find(|t| !t.1.is_finite())
+                .map_or("total".to_string(), |t| t.0.clone());
+            return Err(FitError::NonFinite {
+                iteration: self.iteration,
+                term,
+            });
         }
         let grads = tape.backward(l.total);
-        let handles = [&v.basis, &v.identity, &v.expression, &v.pose, &v.translation];
+        let handles = [
+            &v.basis,
+            &v.identity,
+            &v.expression,
+            &v.pose,
+            &v.translation,
+        ];
         let lrs = &self.config.learning_rates;
-        let base = [lrs.basis, lrs.identity, lrs.expression, lrs.pose, lrs.translation];
+        let base = [
+            lrs.basis,
+            lrs.identity,
+            lrs.expression,
+            lrs.pose,
+            lrs.translation,
+        ];
         let factor = self.config.lr_factor(self.iteration);
         let cfg = self.config.adam;
-        for (((x, h), state), lr) in self.params.groups_mut().into_iter().zip(handles).zip(&mut self.adam).zip(base) {
+        for (((x, h), state), lr) in self
+            .params
+            .groups_mut()
+            .into_iter()
+            .zip(handles)
+            .zip(&mut self.adam)
+            .zip(base)
+        {
             if let Some(g) = grads.wrt(*h) {
                 if g.as_slice().iter().any(|x| !x.is_finite()) {
-                    return Err(FitError::NonFinite { iteration: self.iteration, term: "gradient".into() });
+                    return Err(FitError::NonFinite {
+                        iteration: self.iteration,
+                        term: "gradient".into(),
+                    });
                 }
                 state.step(&cfg, lr * factor, x, g);
             }
         }
         drop(grads);
         drop(tape);
-        let report = StepReport { iteration: self.iteration, loss: total, terms, lr_factor: factor, seconds: start.elapsed().as_secs_f64() };
+        let report = StepReport {
+            iteration: self.iteration,
+            loss: total,
+            terms,
+            lr_factor: factor,
+            seconds: start.elapsed().as_secs_f64(),
+        };
         self.iteration += 1;
         self.history.push(total);
         Ok(report)
@@ -146,20 +209,33 @@ impl Trainer {
 
     /// Restores a [`Trainer::checkpoint`]; `path` names it in errors.
     pub fn restore(&mut self, bytes: &[u8], path: &std::path::Path) -> Result<(), FitError> {
-        let bad = |message: String| FitError::Checkpoint { path: path.into(), message };
-        let nl = bytes.iter().position(|&b| b == b'\n').ok_or_else(|| bad("no header".into()))?;
-        let header: serde_json::Value = serde_json::from_slice(&bytes[..nl]).map_err(|e| bad(e.to_string()))?;
+        let bad = |message: String| FitError::Checkpoint {
+            path: path.into(),
+            message,
+        };
+        let nl = bytes
+            .iter()
+            .position(|&b| b == b'\n')
+            .ok_or_else(|| bad("no header".into()))?;
+        let header: serde_json::Value =
+            serde_json::from_slice(&bytes[..nl]).map_err(|e| bad(e.to_string()))?;
         if header["format"] != "facefit-checkpoint" {
             return Err(bad("not a facefit checkpoint".into()));
         }
-        let shapes: Vec<(String, [usize; 2])> = serde_json::from_value(header["arrays"].clone()).map_err(|e| bad(e.to_string()))?;
+        let shapes: Vec<(String, [usize; 2])> =
+            serde_json::from_value(header["arrays"].clone()).map_err(|e| bad(e.to_string()))?;
         let mut off = nl + 1;
         let mut tensors = Vec::new();
         for (name, [r, c]) in &shapes {
             let len = r * c * 8;
-            let chunk = bytes.get(off..off + len).ok_or_else(|| bad(format!("{name}: truncated")))?;
+            let chunk = bytes
+                .get(off..off + len)
+                .ok_or_else(|| bad(format!("{name}: truncated")))?;
             off += len;
-            let data = chunk.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes"))).collect();
+            let data = chunk
+                .chunks_exact(8)
+                .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
+                .collect();
             tensors.push(Tensor::from_vec(*r, *c, data));
         }
         if tensors.len() != 15 {
@@ -167,10 +243,16 @@ impl Trainer {
         }
         for (i, x) in self.params.groups().iter().enumerate() {
             if x.shape() != tensors[i].shape() {
-                return Err(bad(format!("{}: shape {:?}, the problem needs {:?}", GROUP_NAMES[i], tensors[i].shape(), x.shape())));
+                return Err(bad(format!(
+                    "{}: shape {:?}, the problem needs {:?}",
+                    GROUP_NAMES[i],
+                    tensors[i].shape(),
+                    x.shape()
+                )));
             }
         }
-        let ts: Vec<u64> = serde_json::from_value(header["adam_t"].clone()).map_err(|e| bad(e.to_string()))?;
+        let ts: Vec<u64> =
+            serde_json::from_value(header["adam_t"].clone()).map_err(|e| bad(e.to_string()))?;
         let mut it = tensors.into_iter();
         for x in self.params.groups_mut() {
             *x = it.next().expect("15 arrays");
@@ -180,8 +262,10 @@ impl Trainer {
             s.v = it.next().expect("15 arrays");
             s.t = t;
         }
-        self.iteration = serde_json::from_value(header["iteration"].clone()).map_err(|e| bad(e.to_string()))?;
-        self.history = serde_json::from_value(header["history"].clone()).map_err(|e| bad(e.to_string()))?;
+        self.iteration =
+            serde_json::from_value(header["iteration"].clone()).map_err(|e| bad(e.to_string()))?;
+        self.history =
+            serde_json::from_value(header["history"].clone()).map_err(|e| bad(e.to_string()))?;
         Ok(())
     }
 }

@@ -14,7 +14,9 @@ use facefit_model::{Evaluator, FaceModel, Region};
 use faer::Mat;
 
 fn rnd(seed: &mut u64) -> f64 {
-    *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    *seed = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
     ((*seed >> 11) as f64 / (1u64 << 53) as f64) - 0.5
 }
 
@@ -44,7 +46,13 @@ fn small_model(k: usize, e: usize) -> FaceModel {
         .map(|v| {
             let row = v / n;
             let mut w = [0.0; 5];
-            let base = if row == 0 { 0.7 } else if row == 1 { 0.3 } else { 0.0 };
+            let base = if row == 0 {
+                0.7
+            } else if row == 1 {
+                0.3
+            } else {
+                0.0
+            };
             w[0] = base;
             let rest = 1.0 - base;
             if (1..3).contains(&row) && (2..4).contains(&(v % n)) {
@@ -72,10 +80,17 @@ fn small_model(k: usize, e: usize) -> FaceModel {
         identity_basis,
         expression_basis,
         expression_names: (0..e).map(|i| format!("expr{i}")).collect(),
-        skeleton: Skeleton { limits: Skeleton::default_limits(), regressor },
+        skeleton: Skeleton {
+            limits: Skeleton::default_limits(),
+            regressor,
+        },
         skin_weights,
         landmarks: vec![],
-        regions: vec![Region { name: "face".into(), first: 0, last: nv as u32 - 1 }],
+        regions: vec![Region {
+            name: "face".into(),
+            first: 0,
+            last: nv as u32 - 1,
+        }],
         notes: vec![],
     }
 }
@@ -88,8 +103,20 @@ fn random_params(model: &FaceModel, k: usize, n: usize, seed: u64) -> Params {
         basis: Tensor::from_fn(3 * nv, k, |_, _| 0.3 * rnd(&mut s)),
         identity: Tensor::from_fn(k, n, |_, _| rnd(&mut s)),
         // Some weights outside [0, 1] so that the barrier is active (away from its kinks).
-        expression: Tensor::from_fn(e, n, |i, j| if (i + j) % 3 == 0 { 1.2 } else { 0.5 + 0.6 * rnd(&mut s) }),
-        pose: Tensor::from_fn(N_POSE, n, |r, c| if r == 3 && c == 0 { -0.3 } else { 0.3 * rnd(&mut s) }),
+        expression: Tensor::from_fn(e, n, |i, j| {
+            if (i + j) % 3 == 0 {
+                1.2
+            } else {
+                0.5 + 0.6 * rnd(&mut s)
+            }
+        }),
+        pose: Tensor::from_fn(N_POSE, n, |r, c| {
+            if r == 3 && c == 0 {
+                -0.3
+            } else {
+                0.3 * rnd(&mut s)
+            }
+        }),
         translation: Tensor::from_fn(3, n, |_, _| rnd(&mut s)),
     }
 }
@@ -121,8 +148,12 @@ fn scans_from(model: &FaceModel, p: &Params) -> Vec<Vec<[f64; 3]>> {
 
 fn theta_of(p: &Params, c: usize) -> Theta<f64> {
     Theta {
-        identity: (0..p.identity.rows()).map(|i| p.identity.get(i, c)).collect(),
-        expression: (0..p.expression.rows()).map(|i| p.expression.get(i, c)).collect(),
+        identity: (0..p.identity.rows())
+            .map(|i| p.identity.get(i, c))
+            .collect(),
+        expression: (0..p.expression.rows())
+            .map(|i| p.expression.get(i, c))
+            .collect(),
         pose: std::array::from_fn(|j| std::array::from_fn(|a| p.pose.get(3 * j + a, c))),
         translation: std::array::from_fn(|a| p.translation.get(a, c)),
     }
@@ -142,7 +173,11 @@ fn tape_forward_matches_the_model_evaluator() {
     let posed = g.value(&fw.posed);
     for c in 0..n {
         for (r, want) in scans[c].iter().flatten().enumerate() {
-            assert!((posed.get(r, c) - want).abs() < 1e-12, "scan {c} row {r}: {} vs {want}", posed.get(r, c));
+            assert!(
+                (posed.get(r, c) - want).abs() < 1e-12,
+                "scan {c} row {r}: {} vs {want}",
+                posed.get(r, c)
+            );
         }
     }
 }
@@ -164,25 +199,56 @@ fn whole_loss_gradients_match_finite_differences() {
     let w = all_on();
     let inputs: Vec<Tensor> = start.groups().iter().map(|t| (*t).clone()).collect();
     let f = |tape: &mut facefit_autodiff::Tape, x: &[facefit_autodiff::Var]| {
-        let v = Vars { basis: x[0], identity: x[1], expression: x[2], pose: x[3], translation: x[4] };
+        let v = Vars {
+            basis: x[0],
+            identity: x[1],
+            expression: x[2],
+            pose: x[3],
+            translation: x[4],
+        };
         loss(tape, &problem, &v, &w, Basis::Learned).total
     };
-    check_gradients_with(f, &inputs, GradCheck { rtol: 1e-5, ..GradCheck::default() }).unwrap();
+    check_gradients_with(
+        f,
+        &inputs,
+        GradCheck {
+            rtol: 1e-5,
+            ..GradCheck::default()
+        },
+    )
+    .unwrap();
 }
 
 #[test]
 fn synth_is_deterministic_per_seed_and_index() {
     let model = small_model(3, 2);
     let ev = Evaluator::<f64>::new(&model);
-    let opts = SynthOptions { seed: 42, ..SynthOptions::default() };
+    let opts = SynthOptions {
+        seed: 42,
+        ..SynthOptions::default()
+    };
     let a = synth_scan(&model, &ev, &opts, 3);
     let b = synth_scan(&model, &ev, &opts, 3);
     assert_eq!(a, b);
     let c = synth_scan(&model, &ev, &opts, 4);
     assert_ne!(a.positions, c.positions);
-    let neutral = synth_scan(&model, &ev, &SynthOptions { neutral: true, ..opts }, 3);
+    let neutral = synth_scan(
+        &model,
+        &ev,
+        &SynthOptions {
+            neutral: true,
+            ..opts
+        },
+        3,
+    );
     assert!(neutral.params.expression.is_empty());
-    assert!(neutral.params.pose.values().all(|p| p.iter().all(|x| *x == 0.0)));
+    assert!(
+        neutral
+            .params
+            .pose
+            .values()
+            .all(|p| p.iter().all(|x| *x == 0.0))
+    );
 }
 
 #[test]
@@ -192,7 +258,10 @@ fn config_rejects_unknown_keys_and_negative_weights_naming_them() {
     assert!(TrainConfig::parse(text, path).is_ok());
     let bad = text.replace("vertex = 1.0", "vertex = -1.0");
     let e = TrainConfig::parse(&bad, path).unwrap_err().to_string();
-    assert!(e.contains("recipe.toml") && e.contains("weights.vertex"), "{e}");
+    assert!(
+        e.contains("recipe.toml") && e.contains("weights.vertex"),
+        "{e}"
+    );
     let bad = format!("{text}\nbogus_key = 1\n");
     let e = TrainConfig::parse(&bad, path).unwrap_err().to_string();
     assert!(e.contains("recipe.toml") && e.contains("bogus_key"), "{e}");

@@ -9,7 +9,9 @@ use std::path::PathBuf;
 
 /// Arguments of `facefit fit`.
 #[derive(clap::Args, Debug)]
-#[command(after_help = "Example:\n  facefit fit --model run/model.npz --scans scans/ --out params.json")]
+#[command(
+    after_help = "Example:\n  facefit fit --model run/model.npz --scans scans/ --out params.json"
+)]
 pub struct Args {
     /// Model file (.npz).
     #[arg(long)]
@@ -46,12 +48,22 @@ pub fn run(args: Args) -> Result<()> {
     }
     let stats = write_params(&trainer, &files, &args.out)?;
     for (f, s) in files.iter().zip(&stats) {
-        crate::say(&format!("{}: RMS {:.3} mm, mean {:.3} mm, max {:.3} mm", f.display(), s.rms_mm, s.mean_mm, s.max_mm));
+        crate::say(&format!(
+            "{}: RMS {:.3} mm, mean {:.3} mm, max {:.3} mm",
+            f.display(),
+            s.rms_mm,
+            s.mean_mm,
+            s.max_mm
+        ));
     }
     let n = stats.len() as f64;
     let rms = (stats.iter().map(|s| s.rms_mm * s.rms_mm).sum::<f64>() / n).sqrt();
     let mean = stats.iter().map(|s| s.mean_mm).sum::<f64>() / n;
     let max = stats.iter().fold(0.0f64, |m, s| m.max(s.max_mm));
-    crate::say(&format!("overall: RMS {rms:.3} mm, mean {mean:.3} mm, max {max:.3} mm over {} scans; wrote {}", stats.len(), args.out.display()));
+    crate::say(&format!(
+        "overall: RMS {rms:.3} mm, mean {mean:.3} mm, max {max:.3} mm over {} scans; wrote {}",
+        stats.len(),
+        args.out.display()
+    ));
     Ok(())
 }

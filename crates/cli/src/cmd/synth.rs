@@ -11,7 +11,9 @@ use std::path::PathBuf;
 
 /// Arguments of `facefit synth`.
 #[derive(clap::Args, Debug)]
-#[command(after_help = "Example:\n  facefit synth --model base.npz --count 101 --seed 1 --out scans/\n  facefit synth --model base.npz --count 50 --seed 2 --neutral --out heldout/")]
+#[command(
+    after_help = "Example:\n  facefit synth --model base.npz --count 101 --seed 1 --out scans/\n  facefit synth --model base.npz --count 50 --seed 2 --neutral --out heldout/"
+)]
 pub struct Args {
     /// Model file (.npz).
     #[arg(long)]
@@ -95,15 +97,22 @@ pub fn run(args: Args) -> Result<()> {
         translation_cm: args.translation_cm,
         neutral: args.neutral,
     };
-    std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("{}: cannot create", args.out.display()))?;
     let scans: Vec<TruthScan> = (0..args.count)
         .into_par_iter()
         .map(|i| {
             let s = synth_scan(&model, &ev, &opts, i as u64);
             let file = format!("scan_{i:04}.{}", args.format);
-            let mesh = Mesh { positions: s.positions, topology: model.topology.clone() };
+            let mesh = Mesh {
+                positions: s.positions,
+                topology: model.topology.clone(),
+            };
             facefit_mesh::write_mesh(args.out.join(&file), &mesh)?;
-            Ok(TruthScan { file, params: s.params })
+            Ok(TruthScan {
+                file,
+                params: s.params,
+            })
         })
         .collect::<Result<_>>()?;
     let truth = Truth {
@@ -115,6 +124,10 @@ pub fn run(args: Args) -> Result<()> {
         scans,
     };
     crate::write_json(&args.out.join("truth.json"), &truth)?;
-    crate::say(&format!("wrote {} scans and truth.json to {}", args.count, args.out.display()));
+    crate::say(&format!(
+        "wrote {} scans and truth.json to {}",
+        args.count,
+        args.out.display()
+    ));
     Ok(())
 }

@@ -21,7 +21,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Arguments of `facefit train`.
 #[derive(clap::Args, Debug)]
-#[command(after_help = "Example:\n  facefit train --model base.npz --scans scans/ --components 53 --config fit/default.toml --out run/\n  (Ctrl-C writes run/checkpoint.bin; continue with --resume run/)")]
+#[command(
+    after_help = "Example:\n  facefit train --model base.npz --scans scans/ --components 53 --config fit/default.toml --out run/\n  (Ctrl-C writes run/checkpoint.bin; continue with --resume run/)"
+)]
 pub struct Args {
     /// Base model (.npz): template, expressions and rig are kept; the identity basis is learned.
     #[arg(long)]
@@ -79,7 +81,12 @@ pub fn prepare(
     model_path: &Path,
     scans_dir: &Path,
     config_path: &Path,
-) -> Result<(facefit_model::FaceModel, TrainConfig, Vec<PathBuf>, Vec<Vec<[f64; 3]>>)> {
+) -> Result<(
+    facefit_model::FaceModel,
+    TrainConfig,
+    Vec<PathBuf>,
+    Vec<Vec<[f64; 3]>>,
+)> {
     let config = TrainConfig::load(config_path)?;
     let model = facefit_model::file::load(model_path)?;
     let files = facefit_fit::scan_files(scans_dir)?;
@@ -88,7 +95,11 @@ pub fn prepare(
 }
 
 fn zero_params(problem: &Problem, k: usize) -> Params {
-    let (nv, n, e) = (problem.n_vertices(), problem.n_scans(), problem.model.n_expressions());
+    let (nv, n, e) = (
+        problem.n_vertices(),
+        problem.n_scans(),
+        problem.model.n_expressions(),
+    );
     use facefit_fit::Tensor;
     Params {
         basis: Tensor::zeros(3 * nv, k),
@@ -101,7 +112,12 @@ fn zero_params(problem: &Problem, k: usize) -> Params {
 
 /// Runs Adam to the end with a progress bar, the JSONL log and checkpoints. Returns false
 /// when interrupted (checkpoint written).
-pub fn optimise(trainer: &mut Trainer, out: &Path, stop_after: Option<usize>, label: &str) -> Result<bool> {
+pub fn optimise(
+    trainer: &mut Trainer,
+    out: &Path,
+    stop_after: Option<usize>,
+    label: &str,
+) -> Result<bool> {
     std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
     let stop = Arc::new(AtomicBool::new(false));
     {
@@ -119,8 +135,10 @@ pub fn optimise(trainer: &mut Trainer, out: &Path, stop_after: Option<usize>, la
     let total = trainer.config.max_iters as u64;
     let bar = indicatif::ProgressBar::new(total);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{prefix} [{elapsed_precise}] {bar:30} {pos}/{len} ETA {eta} {msg}")
-            .expect("template"),
+        indicatif::ProgressStyle::with_template(
+            "{prefix} [{elapsed_precise}] {bar:30} {pos}/{len} ETA {eta} {msg}",
+        )
+        .expect("template"),
     );
     bar.set_prefix(label.to_string());
     bar.set_position(trainer.iteration as u64);
@@ -129,7 +147,11 @@ pub fn optimise(trainer: &mut Trainer, out: &Path, stop_after: Option<usize>, la
         if stop.load(Ordering::SeqCst) || stop_after.is_some_and(|s| taken >= s) {
             crate::write_atomic(&ckpt, &trainer.checkpoint())?;
             bar.abandon_with_message("interrupted");
-            crate::say(&format!("interrupted at iteration {}: checkpoint {}", trainer.iteration, ckpt.display()));
+            crate::say(&format!(
+                "interrupted at iteration {}: checkpoint {}",
+                trainer.iteration,
+                ckpt.display()
+            ));
             return Ok(false);
         }
         let report = match trainer.step() {
@@ -152,7 +174,10 @@ pub fn optimise(trainer: &mut Trainer, out: &Path, stop_after: Option<usize>, la
             line["terms"][n] = serde_json::json!(v);
         }
         writeln!(log, "{line}").with_context(|| format!("{}: cannot write", log_path.display()))?;
-        bar.set_message(format!("loss {:.5} ({:.2} s/it)", report.loss, report.seconds));
+        bar.set_message(format!(
+            "loss {:.5} ({:.2} s/it)",
+            report.loss, report.seconds
+        ));
         bar.inc(1);
         let every = trainer.config.checkpoint_every;
         if every > 0 && trainer.iteration % every == 0 {
@@ -165,7 +190,11 @@ pub fn optimise(trainer: &mut Trainer, out: &Path, stop_after: Option<usize>, la
 }
 
 /// Writes `params.json` for the trainer's scans; returns the per-scan errors.
-pub fn write_params(trainer: &Trainer, files: &[PathBuf], path: &Path) -> Result<Vec<facefit_fit::evaluate::ErrorStats>> {
+pub fn write_params(
+    trainer: &Trainer,
+    files: &[PathBuf],
+    path: &Path,
+) -> Result<Vec<facefit_fit::evaluate::ErrorStats>> {
     let posed = trainer.posed();
     let mut entries = Vec::new();
     let mut stats = Vec::new();
@@ -173,12 +202,22 @@ pub fn write_params(trainer: &Trainer, files: &[PathBuf], path: &Path) -> Result
         let e = error_stats(posed.col(s), trainer.problem.scans.col(s));
         stats.push(e);
         entries.push(ScanEntry {
-            file: f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+            file: f
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
             params: scan_params(&trainer.problem.model, &trainer.params, s),
             error: e,
         });
     }
-    crate::write_json(path, &ScanParamsFile { format: "facefit-scan-params".into(), version: 1, scans: entries })?;
+    crate::write_json(
+        path,
+        &ScanParamsFile {
+            format: "facefit-scan-params".into(),
+            version: 1,
+            scans: entries,
+        },
+    )?;
     Ok(stats)
 }
 
@@ -201,7 +240,9 @@ fn loss_curve(log: &Path, out: &Path) -> Result<()> {
         img.put_pixel(m, y, Rgb([0, 0, 0]));
     }
     if losses.len() >= 2 {
-        let (lo, hi) = losses.iter().fold((f64::MAX, f64::MIN), |(a, b), &x| (a.min(x), b.max(x)));
+        let (lo, hi) = losses
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(a, b), &x| (a.min(x), b.max(x)));
         let span = (hi - lo).max(1e-12);
         let px = |i: usize, y: f64| {
             let x = m as f64 + (w - 2 * m) as f64 * i as f64 / (losses.len() - 1) as f64;
@@ -244,7 +285,13 @@ fn error_picture(trainer: &Trainer, out: &Path) -> Result<f64> {
     let scale = sorted[(sorted.len() * 99) / 100].max(1e-9);
     let colours: Vec<[f64; 3]> = err.iter().map(|e| picture::heat(e / scale)).collect();
     let model = &trainer.problem.model;
-    let img = picture::render(&model.template, &super::import_ict::visible_shell(model), &colours, &[View::Front, View::Side], 512);
+    let img = picture::render(
+        &model.template,
+        &super::import_ict::visible_shell(model),
+        &colours,
+        &[View::Front, View::Side],
+        512,
+    );
     picture::save_png(&img, out)?;
     Ok(scale)
 }
@@ -257,27 +304,51 @@ pub fn run(args: Args) -> Result<()> {
     }
     let k = args.components;
     if k == 0 || k > scans.len() {
-        bail!("--components {k}: must be between 1 and the number of scans ({})", scans.len());
+        bail!(
+            "--components {k}: must be between 1 and the number of scans ({})",
+            scans.len()
+        );
     }
-    let problem = Problem::new(&model, &scans, args.region.as_deref(), &config.surface_region)?;
+    let problem = Problem::new(
+        &model,
+        &scans,
+        args.region.as_deref(),
+        &config.surface_region,
+    )?;
     let mut trainer = match &args.resume {
         Some(dir) => {
             let path = dir.join("checkpoint.bin");
-            let bytes = std::fs::read(&path).with_context(|| format!("{}: cannot read", path.display()))?;
+            let bytes =
+                std::fs::read(&path).with_context(|| format!("{}: cannot read", path.display()))?;
             let params = zero_params(&problem, k);
             let mut t = Trainer::new(problem, config.clone(), params, Basis::Learned);
             t.restore(&bytes, &path)?;
-            crate::say(&format!("resumed {} at iteration {}", path.display(), t.iteration));
+            crate::say(&format!(
+                "resumed {} at iteration {}",
+                path.display(),
+                t.iteration
+            ));
             t
         }
         None => {
             let start = std::time::Instant::now();
             let params = match config.init {
-                facefit_fit::Init::Base => facefit_fit::init::initialise_with_base(&problem, k, config.init_rounds, config.init_smoothing)?,
-                facefit_fit::Init::Pca => facefit_fit::init::initialise(&problem, k, config.init_rounds)?,
+                facefit_fit::Init::Base => facefit_fit::init::initialise_with_base(
+                    &problem,
+                    k,
+                    config.init_rounds,
+                    config.init_smoothing,
+                )?,
+                facefit_fit::Init::Pca => {
+                    facefit_fit::init::initialise(&problem, k, config.init_rounds)?
+                }
             };
             let t = Trainer::new(problem, config.clone(), params, Basis::Learned);
-            crate::say(&format!("initialised in {:.1} s; loss {:.5}", start.elapsed().as_secs_f64(), t.evaluate().last().map_or(0.0, |x| x.1)));
+            crate::say(&format!(
+                "initialised in {:.1} s; loss {:.5}",
+                start.elapsed().as_secs_f64(),
+                t.evaluate().last().map_or(0.0, |x| x.1)
+            ));
             // A fresh run starts a fresh log.
             let _ = std::fs::remove_file(args.out.join("train_log.jsonl"));
             t
@@ -288,12 +359,19 @@ pub fn run(args: Args) -> Result<()> {
         return Ok(());
     }
     // Gauge fix, then write everything.
-    let (phi, alpha) = facefit_fit::gauge::fix_gauge(trainer.params.basis.as_mat(), trainer.params.identity.as_mat())?;
+    let (phi, alpha) = facefit_fit::gauge::fix_gauge(
+        trainer.params.basis.as_mat(),
+        trainer.params.identity.as_mat(),
+    )?;
     trainer.params.basis = facefit_fit::Tensor::from_mat(phi.as_ref());
     trainer.params.identity = facefit_fit::Tensor::from_mat(alpha.as_ref());
     let mut learned = model.clone();
     learned.identity_basis = Mat::from_fn(phi.nrows(), phi.ncols(), |i, j| phi[(i, j)]);
-    learned.notes.push(format!("identity basis learned by facefit train from {} scans in {}, K = {k}", files.len(), args.scans.display()));
+    learned.notes.push(format!(
+        "identity basis learned by facefit train from {} scans in {}, K = {k}",
+        files.len(),
+        args.scans.display()
+    ));
     facefit_model::file::save(&learned, &args.out.join("model.npz"))?;
     let stats = write_params(&trainer, &files, &args.out.join("params.json"))?;
     let report = args.out.join("report");
@@ -312,7 +390,9 @@ pub fn run(args: Args) -> Result<()> {
 
 /// Arguments of `facefit evaluate`.
 #[derive(clap::Args, Debug)]
-#[command(after_help = "Example:\n  facefit evaluate --model run/model.npz --base base.npz --train-truth scans/truth.json --heldout heldout/ --params run/params.json")]
+#[command(
+    after_help = "Example:\n  facefit evaluate --model run/model.npz --base base.npz --train-truth scans/truth.json --heldout heldout/ --params run/params.json"
+)]
 pub struct EvaluateArgs {
     /// Learned model (.npz).
     #[arg(long)]
@@ -343,15 +423,33 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
     let held = facefit_fit::read_scans(&base, &files)?;
     let k = learned.n_identity();
     let mean = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
-    let alphas: Vec<Vec<f64>> = truth.scans.iter().map(|s| s.params.identity.clone()).collect();
+    let alphas: Vec<Vec<f64>> = truth
+        .scans
+        .iter()
+        .map(|s| s.params.identity.clone())
+        .collect();
     let clean = clean_pca_basis(&base, &alphas, k)?;
     let oracle = base.identity_basis.subcols(0, k.min(base.n_identity()));
-    let r_learned = mean(&fit_rms_mm(&base.template, learned.identity_basis.as_ref(), &held)?);
+    let r_learned = mean(&fit_rms_mm(
+        &base.template,
+        learned.identity_basis.as_ref(),
+        &held,
+    )?);
     let r_clean = mean(&fit_rms_mm(&base.template, clean.as_ref(), &held)?);
     let r_oracle = mean(&fit_rms_mm(&base.template, oracle, &held)?);
-    let r_mean = mean(&fit_rms_mm(&base.template, Mat::<f64>::zeros(3 * base.n_vertices(), 0).as_ref(), &held)?);
-    crate::say(&format!("held-out identities: {} (K = {k}); RMS vertex error of the least-squares fit, mm:", held.len()));
-    crate::say(&format!("  learned basis   {r_learned:.3}  ({:+.1}% vs clean PCA)", 100.0 * (r_learned / r_clean - 1.0)));
+    let r_mean = mean(&fit_rms_mm(
+        &base.template,
+        Mat::<f64>::zeros(3 * base.n_vertices(), 0).as_ref(),
+        &held,
+    )?);
+    crate::say(&format!(
+        "held-out identities: {} (K = {k}); RMS vertex error of the least-squares fit, mm:",
+        held.len()
+    ));
+    crate::say(&format!(
+        "  learned basis   {r_learned:.3}  ({:+.1}% vs clean PCA)",
+        100.0 * (r_learned / r_clean - 1.0)
+    ));
     crate::say(&format!("  clean PCA       {r_clean:.3}"));
     crate::say(&format!("  ICT first {k}    {r_oracle:.3}"));
     crate::say(&format!("  mean face       {r_mean:.3}"));
@@ -360,15 +458,25 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
         let fitted: ScanParamsFile = crate::read_json(p)?;
         let mut errs = Vec::new();
         for e in &fitted.scans {
-            let t = truth.scans.iter().find(|t| t.file == e.file).with_context(|| format!("{}: {} not in truth.json", p.display(), e.file))?;
-            let (a, b) = (e.params.pose.get("neck").copied().unwrap_or_default(), t.params.pose.get("neck").copied().unwrap_or_default());
+            let t = truth
+                .scans
+                .iter()
+                .find(|t| t.file == e.file)
+                .with_context(|| format!("{}: {} not in truth.json", p.display(), e.file))?;
+            let (a, b) = (
+                e.params.pose.get("neck").copied().unwrap_or_default(),
+                t.params.pose.get("neck").copied().unwrap_or_default(),
+            );
             for c in 0..3 {
                 errs.push((a[c] - b[c]).abs().to_degrees());
             }
         }
         let max = errs.iter().fold(0.0f64, |m, x| m.max(*x));
         let rms = mean(&errs);
-        crate::say(&format!("  neck angles: max error {max:.3}°, RMS {rms:.3}° over {} scans", fitted.scans.len()));
+        crate::say(&format!(
+            "  neck angles: max error {max:.3}°, RMS {rms:.3}° over {} scans",
+            fitted.scans.len()
+        ));
         neck = serde_json::json!({"max_deg": max, "rms_deg": rms});
     }
     if let Some(out) = &args.out {

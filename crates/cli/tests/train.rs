@@ -1,0 +1,270 @@
+//! End-to-end tests of `facefit synth`, `train`, `evaluate` and `fit` on the real ICT model,
+//! scaled down for CI (a base model with K = 20 modes, 8 scans, K = 4, 2 Adam iterations),
+//! and bad input that must fail before any work, naming the file.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn facefit() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_facefit"))
+}
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// The base model, imported once per test process (the ICT folder is unpacked by the
+/// facefit-testdata crate into target/ict).
+fn base(dir: &Path) -> PathBuf {
+    let ict = std::env::var_os("FACEFIT_ICT_DIR")
+        .map_or_else(|| root().join("target/ict/FaceXModel"), PathBuf::from);
+    assert!(
+        ict.is_dir(),
+        "{}: ICT folder missing (run cargo test -p facefit-testdata first)",
+        ict.display()
+    );
+    let out = dir.join("base.npz");
+    let st = facefit()
+        .args(["import-ict"])
+        .arg(&ict)
+        .arg("--out")
+        .arg(&out)
+        .args(["--identity-components", "20"])
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    out
+}
+
+fn run(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(out.status.success(), "{text}");
+    text
+}
+
+fn fails(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    assert!(!out.status.success());
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+#[test]
+fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let model = base(d);
+    let config = root().join("fit/default.toml");
+    run(facefit()
+        .args(["synth", "--count", "8", "--seed", "1", "--model"])
+        .arg(&model)
+        .arg("--out")
+        .arg(d.join("train")));
+    run(facefit()
+        .args([
+            "synth",
+            "--count",
+            "4",
+            "--seed",
+            "2",
+            "--neutral",
+            "--model",
+        ])
+        .arg(&model)
+        .arg("--out")
+        .arg(d.join("held")));
+    // Determinism: the same seed gives the same bytes.
+    run(facefit()
+        .args(["synth", "--count", "1", "--seed", "1", "--model"])
+        .arg(&model)
+        .arg("--out")
+        .arg(d.join("again")));
+    assert_eq!(
+        std::fs::read(d.join("train/scan_0000.ply")).unwrap(),
+        std::fs::read(d.join("again/scan_0000.ply")).unwrap()
+    );
+
+    let train = |out: &str| {
+        let mut c = facefit();
+        c.args(["train", "--components", "4", "--max-iters", "2", "--model"])
+            .arg(&model)
+            .arg("--scans")
+            .arg(d.join("train"))
+            .arg("--config")
+            .arg(&config)
+            .arg("--out")
+            .arg(d.join(out));
+        c
+    };
+    run(&mut train("run"));
+    for f in [
+        "model.npz",
+        "params.json",
+        "train_log.jsonl",
+        "checkpoint.bin",
+        "report/loss.png",
+        "report/error.png",
+    ] {
+        assert!(d.join("run").join(f).is_file(), "{f} missing");
+    }
+    let json = d.join("eval.json");
+    run(facefit()
+        .args(["evaluate", "--model"])
+        .arg(d.join("run/model.npz"))
+        .arg("--base")
+        .arg(&model)
+        .arg("--train-truth")
+        .arg(d.join("train/truth.json"))
+        .arg("--heldout")
+        .arg(d.join("held"))
+        .arg("--params")
+        .arg(d.join("run/params.json"))
+        .arg("--out")
+        .arg(&json));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let (learned, mean) = (
+        v["learned_mm"].as_f64().unwrap(),
+        v["mean_face_mm"].as_f64().unwrap(),
+    );
+    assert!(
+        learned < 0.9 * mean,
+        "learned {learned} mm vs mean face {mean} mm"
+    );
+    assert!(v["neck"]["max_deg"].as_f64().unwrap() < 1.0, "{v}");
+
+    // Interrupt after one iteration, resume: ends with the same parameters.
+    let stop = run(train("split").arg("--stop-after").arg("1"));
+    assert!(stop.contains("interrupted"), "{stop}");
+    run(train("split").arg("--resume").arg(d.join("split")));
+    assert_eq!(
+        std::fs::read(d.join("run/params.json")).unwrap(),
+        std::fs::read(d.join("split/params.json")).unwrap()
+    );
+
+    let fit_out = run(facefit()
+        .args(["fit", "--max-iters", "1", "--model"])
+        .arg(d.join("run/model.npz"))
+        .arg("--scans")
+        .arg(d.join("held"))
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(d.join("fit.json")));
+    assert!(fit_out.contains("overall: RMS"), "{fit_out}");
+
+    // Bad input, each named.
+    let empty = d.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let e = fails(
+        facefit()
+            .args(["train", "--components", "2", "--model"])
+            .arg(&model)
+            .arg("--scans")
+            .arg(&empty)
+            .arg("--config")
+            .arg(&config)
+            .arg("--out")
+            .arg(d.join("x")),
+    );
+    assert!(e.contains("empty") && e.contains("no .obj or .ply"), "{e}");
+    let e = fails(
+        facefit()
+            .args(["train", "--components", "2", "--model"])
+            .arg(&model)
+            .arg("--scans")
+            .arg(d.join("missing"))
+            .arg("--config")
+            .arg(&config)
+            .arg("--out")
+            .arg(d.join("x")),
+    );
+    assert!(e.contains("missing"), "{e}");
+    let text = std::fs::read_to_string(&config).unwrap();
+    for (name, bad, want) in [
+        (
+            "neg.toml",
+            text.replace("normal = 0.05", "normal = -0.05"),
+            "weights.normal",
+        ),
+        (
+            "unknown.toml",
+            format!("{text}\nlearnin_rate = 1\n"),
+            "learnin_rate",
+        ),
+    ] {
+        let p = d.join(name);
+        std::fs::write(&p, bad).unwrap();
+        let e = fails(
+            facefit()
+                .args(["train", "--components", "2", "--model"])
+                .arg(&model)
+                .arg("--scans")
+                .arg(d.join("train"))
+                .arg("--config")
+                .arg(&p)
+                .arg("--out")
+                .arg(d.join("x")),
+        );
+        assert!(e.contains(name) && e.contains(want), "{e}");
+    }
+    let bad_scans = d.join("bad");
+    std::fs::create_dir_all(&bad_scans).unwrap();
+    std::fs::copy(d.join("train/scan_0000.ply"), bad_scans.join("a.ply")).unwrap();
+    std::fs::write(
+        bad_scans.join("b.obj"),
+        "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",
+    )
+    .unwrap();
+    let e = fails(
+        facefit()
+            .args(["train", "--components", "1", "--model"])
+            .arg(&model)
+            .arg("--scans")
+            .arg(&bad_scans)
+            .arg("--config")
+            .arg(&config)
+            .arg("--out")
+            .arg(d.join("x")),
+    );
+    assert!(e.contains("b.obj") && e.contains("vertices"), "{e}");
+    std::fs::remove_file(bad_scans.join("b.obj")).unwrap();
+    let obj = d.join("nan.obj");
+    run(facefit()
+        .args(["synth", "--count", "1", "--format", "obj", "--model"])
+        .arg(&model)
+        .arg("--out")
+        .arg(d.join("objs")));
+    let t = std::fs::read_to_string(d.join("objs/scan_0000.obj")).unwrap();
+    let pos = t.find("\nv ").unwrap() + 3;
+    std::fs::write(
+        &obj,
+        format!(
+            "{}nan{}",
+            &t[..pos],
+            &t[pos + t[pos..].find(' ').unwrap()..]
+        ),
+    )
+    .unwrap();
+    std::fs::rename(&obj, bad_scans.join("nan.obj")).unwrap();
+    let e = fails(
+        facefit()
+            .args(["train", "--components", "1", "--model"])
+            .arg(&model)
+            .arg("--scans")
+            .arg(&bad_scans)
+            .arg("--config")
+            .arg(&config)
+            .arg("--out")
+            .arg(d.join("x")),
+    );
+    assert!(e.contains("nan.obj"), "{e}");
+}
