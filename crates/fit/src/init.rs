@@ -114,6 +114,9 @@ fn solve3(a: [[f64; 3]; 3], b: [f64; 3]) -> [f64; 3] {
     [col(0) / det, col(1) / det, col(2) / det]
 }
 
+/// Euler angles of the four joints of one scan (radians).
+type JointAngles = [[f64; 3]; N_JOINTS];
+
 /// Un-posed residuals `x − V̄0` of every scan `[3V, N]` and the poses used, for the rest
 /// estimate `V̄0 + Φα + Ψβ`; `neck` keeps given neck angles and translations instead of
 /// re-estimating them by Kabsch.
@@ -123,8 +126,8 @@ fn unpose_all(
     phi: MatRef<'_, f64>,
     alpha: MatRef<'_, f64>,
     beta: MatRef<'_, f64>,
-    neck: Option<(&[[[f64; 3]; N_JOINTS]], &[[f64; 3]])>,
-) -> (Mat<f64>, Vec<[[f64; 3]; N_JOINTS]>, Vec<[f64; 3]>) {
+    neck: Option<(&[JointAngles], &[[f64; 3]])>,
+) -> (Mat<f64>, Vec<JointAngles>, Vec<[f64; 3]>) {
     let m = &problem.model;
     let (nv, n) = (m.n_vertices(), problem.n_scans());
     let identity = a_b(phi, alpha);
@@ -161,9 +164,9 @@ fn unpose_all(
                 let mut b = t;
                 for (i, f) in frames.iter().enumerate() {
                     if w[i] != 0.0 {
-                        for row in 0..3 {
-                            for col in 0..3 {
-                                a[row][col] += w[i] * f.rotation[row][col];
+                        for (row, arow) in a.iter_mut().enumerate() {
+                            for (col, x) in arow.iter_mut().enumerate() {
+                                *x += w[i] * f.rotation[row][col];
                             }
                             b[row] += w[i] * f.translation[row];
                         }

@@ -171,8 +171,8 @@ fn tape_forward_matches_the_model_evaluator() {
     let v = Vars::on(&mut g, &p, Basis::Learned);
     let fw = forward(&mut g, &problem, &v);
     let posed = g.value(&fw.posed);
-    for c in 0..n {
-        for (r, want) in scans[c].iter().flatten().enumerate() {
+    for (c, scan) in scans.iter().enumerate() {
+        for (r, want) in scan.iter().flatten().enumerate() {
             assert!(
                 (posed.get(r, c) - want).abs() < 1e-12,
                 "scan {c} row {r}: {} vs {want}",
