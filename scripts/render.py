@@ -311,17 +311,17 @@ def set_render(scene, render_job, resolution, preview):
 
 def probe(scene, camera, points_cm, skip_materials):
     """First opaque hit of the ray from the camera centre through each point, in model cm
-    (None when the ray hits nothing); hits on materials in `skip_materials` (transparent
+    (None when the ray hits nothing), and the hit face's unit normal (model axes); hits on materials in `skip_materials` (transparent
     layers such as the cornea) are passed through."""
     depsgraph = bpy.context.evaluated_depsgraph_get()
     origin = np.asarray(camera.matrix_world.translation, dtype=np.float64)
-    hits = []
+    hits, normals = [], []
     for p in to_blender(points_cm):
         d = p - origin
         d /= np.linalg.norm(d)
-        start, result = origin.copy(), None
+        start, result, normal = origin.copy(), None, None
         for _ in range(8):
-            ok, loc, _normal, index, obj, _m = scene.ray_cast(depsgraph, start.tolist(), d.tolist())
+            ok, loc, hit_normal, index, obj, _m = scene.ray_cast(depsgraph, start.tolist(), d.tolist())
             if not ok:
                 break
             evaluated = obj.evaluated_get(depsgraph).data
@@ -330,9 +330,11 @@ def probe(scene, camera, points_cm, skip_materials):
                 start = np.asarray(loc) + d * 1e-5
                 continue
             result = to_model(np.asarray(loc)[None])[0].tolist()
+            normal = (to_model(np.asarray(hit_normal)[None])[0] * CM_TO_M).tolist()
             break
         hits.append(result)
-    return hits
+        normals.append(normal)
+    return hits, normals
 
 
 def write_outputs(scene, outputs):
@@ -375,7 +377,7 @@ def render_job(job_path, preview):
     width, height = set_render(scene, job["render"], job["camera"]["resolution"], preview)
     t1 = time.perf_counter()
     skip = {i for i, m in enumerate(job["materials"]) if m.get("probe_passes_through")}
-    hits = probe(scene, camera, job.get("probes", []), skip)
+    hits, normals = probe(scene, camera, job.get("probes", []), skip)
     t2 = time.perf_counter()
     bpy.ops.render.render(write_still=False)
     t3 = time.perf_counter()
@@ -386,6 +388,7 @@ def render_job(job_path, preview):
         "resolution": [width, height],
         "samples": scene.cycles.samples,
         "probes": hits,
+        "probe_normals": normals,
         "timings": {
             "build_s": t1 - t0,
             "probe_s": t2 - t1,

@@ -35,6 +35,10 @@ use labels::{FaceLabels, Landmark, PinholeCamera, PointDef, Shader};
 /// A landmark is visible when the first opaque surface along its camera ray lies within
 /// this distance of it (cm): 2 mm.
 pub const VISIBILITY_TOLERANCE_CM: f64 = 0.2;
+/// A landmark is visible only where its surface faces the camera by more than this
+/// cosine between the face normal and the camera ray (cos 70°): at grazing incidence a
+/// pixel covers centimetres of surface and the label cannot be pinned to one pixel.
+pub const VISIBILITY_MIN_COSINE: f64 = 0.342;
 /// Annotation format version.
 pub const ANNOTATION_VERSION: u32 = 1;
 /// Render job format version.
@@ -542,8 +546,24 @@ fn finish(p: &Prepared, result: &Value) -> Result<Value> {
     let probes = result["probes"]
         .as_array()
         .context("result has no probes")?;
+    let normals = result["probe_normals"]
+        .as_array()
+        .context("result has no probe normals")?;
+    let m = &p.camera.world_to_camera_cm;
+    // Camera centre c = −Rᵀt.
+    let centre = [0, 1, 2].map(|k| -(m[0][k] * m[0][3] + m[1][k] * m[1][3] + m[2][k] * m[2][3]));
     let mut landmarks = p.landmarks.clone();
-    for (lm, hit) in landmarks.iter_mut().zip(probes) {
+    for ((lm, hit), normal) in landmarks.iter_mut().zip(probes).zip(normals) {
+        let ray = [0, 1, 2].map(|k| lm.position_cm[k] - centre[k]);
+        let len = ray.iter().map(|v| v * v).sum::<f64>().sqrt();
+        let facing = normal.as_array().is_some_and(|n| {
+            let c: f64 = n
+                .iter()
+                .zip(ray)
+                .map(|(a, r)| a.as_f64().unwrap_or(0.0) * r / len)
+                .sum();
+            c.abs() >= VISIBILITY_MIN_COSINE
+        });
         let inside = lm.depth_cm > 0.0
             && (0.0..f64::from(w)).contains(&lm.pixel[0])
             && (0.0..f64::from(h)).contains(&lm.pixel[1]);
@@ -555,7 +575,7 @@ fn finish(p: &Prepared, result: &Value) -> Result<Value> {
                 .sum();
             d2.sqrt() <= VISIBILITY_TOLERANCE_CM
         });
-        lm.visible = inside && near;
+        lm.visible = inside && near && facing;
     }
     for (tmp, name) in [
         (".image.tmp.png", "image.png"),
@@ -591,6 +611,7 @@ fn finish(p: &Prepared, result: &Value) -> Result<Value> {
         },
         "subdivision_levels": p.job["subdivision_levels"],
         "visibility_tolerance_cm": VISIBILITY_TOLERANCE_CM,
+        "visibility_min_cosine": VISIBILITY_MIN_COSINE,
         "landmarks": landmarks,
         "render": p.job["render"],
         "hair": "not rendered: no groom files are read yet (hair colour kept in scene_parameters)",
