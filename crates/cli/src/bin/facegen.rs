@@ -5,7 +5,7 @@ use facefit_cli::cmd;
 
 /// Generate labelled synthetic face images from a face model.
 #[derive(Parser, Debug)]
-#[command(name = "facegen", version, about, long_about = None, after_help = "Quick start:\n  scripts/setup-render.sh\n  facegen render --scenes scenes/ --out renders/ --preview")]
+#[command(name = "facegen", version, about, long_about = None, after_help = "Quick start:\n  facegen sample --model base.npz --count 4 --seed 1 --out scenes/\n  scripts/setup-render.sh\n  facegen render --scenes scenes/ --out renders/ --preview")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -13,6 +13,8 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Sample scene specs (identity, expression, pose, gaze, assets, lighting, camera).
+    Sample(cmd::sample::Args),
     /// Render scene specs with Blender Cycles, writing images and ground truth.
     Render(cmd::render::Args),
 }
@@ -20,6 +22,7 @@ enum Command {
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Sample(a) => cmd::sample::run(a),
         Command::Render(a) => cmd::render::run(a),
     };
     match result {

@@ -474,9 +474,12 @@ fn prepare(
     })
 }
 
+/// EXR channels by full name.
+pub type Channels = HashMap<String, Vec<f32>>;
+
 /// Named channels of an EXR file, `LAYER.CHANNEL` (`ViewLayer.Position.X`), `[w·h]` row-major
 /// from the top row; with the data window size.
-pub fn read_exr_channels(path: &Path) -> Result<(HashMap<String, Vec<f32>>, [usize; 2])> {
+pub fn read_exr_channels(path: &Path) -> Result<(Channels, [usize; 2])> {
     use exr::prelude::*;
     let image = read()
         .no_deep_data()

@@ -87,7 +87,7 @@ pub struct FaceLabels {
     pub materials: Vec<(Shader, u8)>,
 }
 
-fn region_of<'a>(model: &'a FaceModel, v: u32) -> &'a str {
+fn region_of(model: &FaceModel, v: u32) -> &str {
     // Most specific first: sub-regions overlap their parents.
     const ORDER: [&str; 20] = [
         "sclera_l",
