@@ -15,6 +15,12 @@ pub fn say(text: &str) {
     let _ = writeln!(std::io::stdout().lock(), "{text}");
 }
 
+/// The repository root the binaries were built from (for defaults such as
+/// `<repo>/../shared/hdri` and `<repo>/.venv`).
+pub fn repo_root() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
 /// Reads and parses a JSON file; errors name the file, line and column.
 pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     let text = std::fs::read_to_string(path)
@@ -26,6 +32,17 @@ pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
 pub fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
     let text = serde_json::to_string_pretty(value)?;
     write_atomic(path, text.as_bytes())
+}
+
+/// Writes one of many small JSON files: atomic (rename) but not synced, see
+/// [`facefit_mesh::Durability::RenameOnly`]; the folder must exist.
+pub fn write_json_unsynced<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
+    use std::io::Write;
+    let text = serde_json::to_vec_pretty(value)?;
+    facefit_mesh::write_atomic_with(path, facefit_mesh::Durability::RenameOnly, |w| {
+        w.write_all(&text)
+    })?;
+    Ok(())
 }
 
 /// Writes bytes atomically (temporary file in the same folder, then rename), creating the

@@ -104,6 +104,30 @@ pub fn write_atomic<F>(path: impl AsRef<Path>, write: F) -> Result<(), MeshError
 where
     F: FnOnce(&mut BufWriter<File>) -> io::Result<()>,
 {
+    write_atomic_with(path, Durability::Synced, write)
+}
+
+/// How far [`write_atomic_with`] makes a write durable before the rename.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Durability {
+    /// Flush and `fsync` the data before the rename: the file survives a power loss
+    /// (models, meshes, checkpoints).
+    Synced,
+    /// Rename without `fsync`: still never half-written for readers or after a crash of
+    /// the process, but a power loss may lose it. For many small files (100,000 scene
+    /// specs), where a sync per file costs more than the work.
+    RenameOnly,
+}
+
+/// [`write_atomic`] with an explicit [`Durability`].
+pub fn write_atomic_with<F>(
+    path: impl AsRef<Path>,
+    durability: Durability,
+    write: F,
+) -> Result<(), MeshError>
+where
+    F: FnOnce(&mut BufWriter<File>) -> io::Result<()>,
+{
     let path = path.as_ref();
     let io_err = |source: io::Error| MeshError::Io {
         path: path.to_path_buf(),
@@ -143,7 +167,9 @@ where
     let mut writer = BufWriter::new(file);
     write(&mut writer).map_err(io_err)?;
     let file = writer.into_inner().map_err(|e| io_err(e.into_error()))?;
-    file.sync_all().map_err(io_err)?;
+    if durability == Durability::Synced {
+        file.sync_all().map_err(io_err)?;
+    }
     drop(file);
     let mut guard = guard;
     std::fs::rename(&guard.path, path).map_err(io_err)?;

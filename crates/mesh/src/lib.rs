@@ -17,7 +17,9 @@ mod topology;
 
 pub use edges::Edges;
 pub use error::MeshError;
-pub use io::{MeshFormat, check_topology, read_mesh, write_atomic, write_mesh};
+pub use io::{
+    Durability, MeshFormat, check_topology, read_mesh, write_atomic, write_atomic_with, write_mesh,
+};
 pub use laplacian::{apply_laplacian, cotangent_laplacian, uniform_laplacian};
 pub use normals::{face_vector_areas, vertex_normals};
 pub use obj::{parse_obj, read_obj, write_obj};

@@ -19,14 +19,6 @@ enum Command {
     Info(cmd::info::Args),
     /// Evaluate the model for given parameters and write the mesh.
     Pose(cmd::pose::Args),
-    /// Draw registered scans from a model, with ground truth.
-    Synth(cmd::synth::Args),
-    /// Learn the identity basis from registered scans.
-    Train(cmd::train::Args),
-    /// Fit per-scan parameters with the identity basis fixed.
-    Fit(cmd::fit::Args),
-    /// Held-out error of a learned basis against the PCA, oracle and mean-face references.
-    Evaluate(cmd::train::EvaluateArgs),
     /// Catmull-Clark subdivision of a mesh (the surface Blender renders).
     Subdivide(cmd::subdivide::Args),
     /// Fit a Gaussian-mixture prior over identity coefficients.
@@ -47,10 +39,6 @@ fn main() -> std::process::ExitCode {
         Command::ImportIct(a) => cmd::import_ict::run(a),
         Command::Info(a) => cmd::info::run(a),
         Command::Pose(a) => cmd::pose::run(a),
-        Command::Synth(a) => cmd::synth::run(a),
-        Command::Train(a) => cmd::train::run(a),
-        Command::Fit(a) => cmd::fit::run(a),
-        Command::Evaluate(a) => cmd::train::evaluate(a),
         Command::Subdivide(a) => cmd::subdivide::run(a),
         Command::Gmm(a) => cmd::gmm::run(a),
         Command::Synth(a) => cmd::synth::run(a),

@@ -1,0 +1,249 @@
+//! `facegen sample`: scene specs (JSON, one per image) and the posed control mesh each one
+//! needs. Scene `i` depends only on `(seed, i)`, so any slice (`--start`, `--count`) can be
+//! sampled on any machine and agrees.
+
+use anyhow::{Context, Result, bail};
+use facefit_model::forward::{Theta, to_points};
+use facefit_model::skeleton::{EYE_L, JAW, JOINT_NAMES, NECK};
+use facefit_model::{Evaluator, FaceModel};
+use facefit_sampler::{
+    Asset, AssetManifest, FaceTexture, HairLibrary, Libraries, ModelRef, SamplerConfig,
+    SceneSampler, SceneSpec,
+};
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+
+/// Arguments of `facegen sample`.
+#[derive(clap::Args, Debug)]
+#[command(
+    after_help = "Examples:\n  facegen sample --model base.npz --count 100 --seed 7 --out scenes/\n  facegen sample --model run/model.npz --prior prior.json --expressions lib.json \\\n      --assets assets/manifest.json --start 1000 --count 1000 --seed 7 --out scenes/\n\nWrites OUT/NNNNNN.json (data_schema/scene.schema.json) and OUT/meshes/NNNNNN.ply.\nWithout --assets, the built-in starter library is used: procedural skin, eye and mouth\nmaterials (`builtin:` assets) and the 8 HDR panoramas of --hdri-dir."
+)]
+pub struct Args {
+    /// Model file (.npz).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Identity prior (JSON from `facefit gmm`); default N(0, I) over the model's K.
+    #[arg(long)]
+    pub prior: Option<PathBuf>,
+    /// Expression library (JSON); default: built from the model's expression names.
+    #[arg(long)]
+    pub expressions: Option<PathBuf>,
+    /// Asset manifest (JSON); default: the built-in starter library.
+    #[arg(long)]
+    pub assets: Option<PathBuf>,
+    /// Sampler configuration (JSON: every distribution); default: the documented defaults.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// HDR panoramas for the starter library (NAME.hdr); default <repo>/../shared/hdri.
+    #[arg(long)]
+    pub hdri_dir: Option<PathBuf>,
+    /// Number of scenes.
+    #[arg(long)]
+    pub count: u64,
+    /// First scene index.
+    #[arg(long, default_value_t = 0)]
+    pub start: u64,
+    /// Seed; scene i depends only on (seed, i).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Write the scene specs only (no posed meshes).
+    #[arg(long)]
+    pub no_meshes: bool,
+}
+
+/// The built-in starter asset library: `builtin:` materials the render stage knows, and the
+/// HDR panoramas in `hdri_dir`.
+pub fn starter_manifest(hdri_dir: &Path) -> AssetManifest {
+    let builtin = |id: &str| Asset {
+        id: id.into(),
+        path: format!("builtin:{id}"),
+    };
+    let list = |ids: &[&str]| ids.iter().map(|i| builtin(i)).collect::<Vec<_>>();
+    AssetManifest {
+        version: 1,
+        textures: ["skin_light", "skin_medium", "skin_dark"]
+            .iter()
+            .map(|id| FaceTexture {
+                id: (*id).into(),
+                diffuse: format!("builtin:{id}"),
+                displacement_coarse: "builtin:flat".into(),
+                displacement_fine: "builtin:flat".into(),
+            })
+            .collect(),
+        eye_colours: list(&["brown", "blue", "green", "hazel", "grey", "amber"]),
+        mouth_textures: list(&["mouth"]),
+        teeth_textures: list(&["teeth"]),
+        tongue_textures: list(&["tongue"]),
+        hair: HairLibrary {
+            scalp: vec![],
+            eyebrows: list(&["eyebrows"]),
+            beard: vec![],
+            eyelashes: list(&["eyelashes"]),
+        },
+        hdris: AssetManifest::shared_hdris(hdri_dir),
+    }
+}
+
+/// A sampler configuration for `model`: its K, expression names and joint limits.
+pub fn config_for(
+    model: &FaceModel,
+    model_path: &Path,
+    base: Option<&Path>,
+    starter_library: bool,
+) -> Result<SamplerConfig> {
+    let mut c = match base {
+        Some(p) => SamplerConfig::from_json_file(p)?,
+        None => SamplerConfig::default(),
+    };
+    c.model = ModelRef {
+        path: model_path.display().to_string(),
+        hash: None,
+        name: model_path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned()),
+    };
+    c.identity_dim = model.n_identity();
+    c.expression_names = model.expression_names.clone();
+    // Sample inside the model's own joint limits (the intersection with the configured ones).
+    let clamp = |d: &mut facefit_sampler::AngleDistribution, joint: usize| {
+        for a in 0..3 {
+            let [lo, hi] = model.skeleton.limits[joint][a];
+            d.lower[a] = d.lower[a].max(lo);
+            d.upper[a] = d.upper[a].min(hi);
+            d.mean[a] = d.mean[a].clamp(d.lower[a], d.upper[a]);
+        }
+    };
+    clamp(&mut c.pose.neck, NECK);
+    clamp(&mut c.pose.gaze, EYE_L);
+    clamp(&mut c.pose.jaw, JAW);
+    if starter_library {
+        // The starter library has no scalp or beard grooms.
+        c.assets.scalp_none_probability = 1.0;
+        c.assets.beard_none_probability = 1.0;
+    }
+    Ok(c)
+}
+
+/// The posed control mesh of a scene.
+pub fn pose_scene(
+    model: &FaceModel,
+    ev: &Evaluator<f64>,
+    spec: &SceneSpec,
+) -> Result<Vec<[f64; 3]>> {
+    if spec.identity.len() > model.n_identity() {
+        bail!(
+            "identity has {} coefficients, the model has K = {}",
+            spec.identity.len(),
+            model.n_identity()
+        );
+    }
+    let mut t = Theta::<f64>::zeros(model.n_identity(), model.n_expressions());
+    t.identity[..spec.identity.len()].copy_from_slice(&spec.identity);
+    for (name, &w) in &spec.expression_weights {
+        let i = model
+            .expression_index(name)
+            .with_context(|| format!("expression_weights.{name}: not in the model"))?;
+        t.expression[i] = w;
+    }
+    for (name, &angles) in &spec.pose.joints {
+        let j = JOINT_NAMES
+            .iter()
+            .position(|n| n == name)
+            .with_context(|| format!("pose.joints.{name}: unknown joint"))?;
+        t.pose[j] = angles;
+    }
+    t.translation = spec.pose.translation_cm;
+    Ok(to_points(&ev.pose(&t)))
+}
+
+/// Samples and writes the scenes.
+pub fn run(args: Args) -> Result<()> {
+    let t0 = std::time::Instant::now();
+    let model = facefit_model::file::load(&args.model)?;
+    let config = config_for(
+        &model,
+        &args.model,
+        args.config.as_deref(),
+        args.assets.is_none(),
+    )?;
+    let hdri_dir = args
+        .hdri_dir
+        .clone()
+        .unwrap_or_else(|| crate::repo_root().join("../shared/hdri"));
+    let libraries = match &args.assets {
+        Some(a) => Libraries::load(
+            &config,
+            args.prior.as_deref(),
+            args.expressions.as_deref(),
+            a,
+        )?,
+        None => {
+            let manifest = starter_manifest(&hdri_dir);
+            if let Some(missing) = manifest
+                .hdris
+                .iter()
+                .find(|h| !Path::new(&h.path).is_file())
+            {
+                bail!(
+                    "HDR panorama {} not found: pass --hdri-dir or --assets",
+                    missing.path
+                );
+            }
+            let dir = tempfile::tempdir()?;
+            let path = dir.path().join("starter_manifest.json");
+            manifest.to_json_file(&path)?;
+            let mut l = Libraries::load(
+                &config,
+                args.prior.as_deref(),
+                args.expressions.as_deref(),
+                &path,
+            )?;
+            l.files.assets = None;
+            l
+        }
+    };
+    libraries
+        .prior
+        .check_dim(model.n_identity())
+        .map_err(|e| match &args.prior {
+            Some(p) => anyhow::anyhow!("{}: {e}", p.display()),
+            None => e.into(),
+        })?;
+    let sampler = SceneSampler::new(&config, &libraries)?;
+    std::fs::create_dir_all(args.out.join("meshes"))
+        .with_context(|| format!("{}: cannot create", args.out.display()))?;
+    let ev = Evaluator::<f64>::new(&model);
+    let bar = ProgressBar::new(args.count).with_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} scenes, {per_sec}, ETA {eta}")
+            .expect("valid template"),
+    );
+    bar.set_message("sampling");
+    let indices: Vec<u64> = (args.start..args.start + args.count).collect();
+    indices.par_iter().try_for_each(|&i| -> Result<()> {
+        let spec = sampler.sample(args.seed, i);
+        if !args.no_meshes {
+            let mesh = facefit_mesh::Mesh {
+                positions: pose_scene(&model, &ev, &spec)?,
+                topology: model.topology.clone(),
+            };
+            facefit_mesh::write_mesh(args.out.join(&spec.mesh), &mesh)?;
+        }
+        crate::write_json_unsynced(&args.out.join(format!("{i:06}.json")), &spec)?;
+        bar.inc(1);
+        Ok(())
+    })?;
+    bar.finish_and_clear();
+    crate::say(&format!(
+        "sampled scenes {}..{} (seed {}) into {} in {:.1} s",
+        args.start,
+        args.start + args.count,
+        args.seed,
+        args.out.display(),
+        t0.elapsed().as_secs_f64()
+    ));
+    Ok(())
+}

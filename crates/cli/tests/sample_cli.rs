@@ -1,0 +1,140 @@
+//! `facegen sample` end to end on the vendored model: scenes depend only on (seed, index),
+//! each comes with its posed control mesh, and bad libraries fail naming the file.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn facegen(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_facegen"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn model() -> String {
+    facefit_testdata::workspace_root()
+        .join("assets/ict-lite.npz")
+        .display()
+        .to_string()
+}
+
+fn hdri() -> String {
+    facefit_testdata::shared_dir()
+        .join("hdri")
+        .display()
+        .to_string()
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn a_slice_agrees_with_the_batch_and_meshes_are_posed() {
+    let dir = tempfile::tempdir().unwrap();
+    let (all, one) = (dir.path().join("all"), dir.path().join("one"));
+    let m = model();
+    let o = facegen(&[
+        "sample",
+        "--model",
+        &m,
+        "--hdri-dir",
+        &hdri(),
+        "--count",
+        "6",
+        "--seed",
+        "11",
+        "--out",
+        s(&all),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = facegen(&[
+        "sample",
+        "--model",
+        &m,
+        "--hdri-dir",
+        &hdri(),
+        "--start",
+        "4",
+        "--count",
+        "1",
+        "--seed",
+        "11",
+        "--out",
+        s(&one),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let a = std::fs::read(all.join("000004.json")).unwrap();
+    assert_eq!(
+        a,
+        std::fs::read(one.join("000004.json")).unwrap(),
+        "scene 4 differs between batch and slice"
+    );
+    assert_ne!(a, std::fs::read(all.join("000003.json")).unwrap());
+    assert_eq!(
+        std::fs::read(all.join("meshes/000004.ply")).unwrap(),
+        std::fs::read(one.join("meshes/000004.ply")).unwrap()
+    );
+
+    let spec = facefit_sampler::SceneSpec::from_json_file(&all.join("000004.json")).unwrap();
+    let model = facefit_model::file::load(Path::new(&m)).unwrap();
+    let ev = facefit_model::Evaluator::<f64>::new(&model);
+    let want = facefit_cli::cmd::sample::pose_scene(&model, &ev, &spec).unwrap();
+    let mesh = facefit_mesh::read_mesh(all.join(&spec.mesh)).unwrap();
+    assert_eq!(mesh.positions, want);
+    assert!(mesh.topology.same_faces(&model.topology));
+    // The scene is inside the model's joint limits.
+    for (j, name) in facefit_model::skeleton::JOINT_NAMES.iter().enumerate() {
+        let angles = spec.pose.joints[*name];
+        for a in 0..3 {
+            let [lo, hi] = model.skeleton.limits[j][a];
+            assert!(
+                angles[a] >= lo && angles[a] <= hi,
+                "{name}[{a}] = {} outside [{lo}, {hi}]",
+                angles[a]
+            );
+        }
+    }
+}
+
+#[test]
+fn bad_libraries_fail_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let prior = dir.path().join("prior.json");
+    facefit_sampler::IdentityPrior::standard_normal(7)
+        .to_json_file(&prior)
+        .unwrap();
+    let out = dir.path().join("out");
+    let o = facegen(&[
+        "sample",
+        "--model",
+        &model(),
+        "--hdri-dir",
+        &hdri(),
+        "--prior",
+        s(&prior),
+        "--count",
+        "2",
+        "--out",
+        s(&out),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("prior.json") && err.contains("20"),
+        "{err}"
+    );
+    assert!(!out.join("000000.json").exists());
+    let o = facegen(&[
+        "sample",
+        "--model",
+        &model(),
+        "--hdri-dir",
+        s(dir.path()),
+        "--count",
+        "2",
+        "--out",
+        s(&out),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("--hdri-dir"), "{err}");
+}
