@@ -18,7 +18,11 @@ const N: usize = 101;
 
 fn model() -> &'static FaceModel {
     static M: OnceLock<FaceModel> = OnceLock::new();
-    M.get_or_init(|| facefit_model::ict::import(&facefit_testdata::ict_dir(), 100).unwrap().0)
+    M.get_or_init(|| {
+        facefit_model::ict::import(&facefit_testdata::ict_dir(), 100)
+            .unwrap()
+            .0
+    })
 }
 
 fn thetas<T: Real>(m: &FaceModel) -> Vec<Theta<T>> {
@@ -66,11 +70,20 @@ fn pose_batch<T: Real>(bencher: divan::Bencher) {
 fn raw_gemm_floor<T: Real>(bencher: divan::Bencher) {
     let m = model();
     let ev = Evaluator::<T>::new(m);
-    let coeffs = Mat::<T>::from_fn(ev.basis.ncols(), N, |r, c| T::of(((r + c) % 7) as f64 * 0.1));
+    let coeffs = Mat::<T>::from_fn(ev.basis.ncols(), N, |r, c| {
+        T::of(((r + c) % 7) as f64 * 0.1)
+    });
     let mut out = Mat::<T>::zeros(ev.basis.nrows(), N);
     bencher
         .counter(divan::counter::ItemsCount::new(flops(m)))
         .bench_local(|| {
-            matmul(out.as_mut(), Accum::Replace, ev.basis.as_ref(), coeffs.as_ref(), T::of(1.0), par())
+            matmul(
+                out.as_mut(),
+                Accum::Replace,
+                ev.basis.as_ref(),
+                coeffs.as_ref(),
+                T::of(1.0),
+                par(),
+            )
         });
 }
