@@ -1,0 +1,400 @@
+//! The reference training step of DESIGN.md: N = 101 synthetic scans of the full ICT mesh
+//! (V = 26,719), K = 53 identity components, E = 53 expressions, 4 joints, every loss term
+//! of `fit/default.toml` on; one full-batch forward + backward + Adam update through
+//! `Trainer::step` (what `facefit train` calls per iteration). Also the forward alone
+//! (`NoTape`: the whole loss, and the posed meshes only) and the floor: faer's raw GEMMs of
+//! the step (Φα, Ψβ forward; dΦ = dS·αᵀ, dα = Φᵀ·dS, dβ = Ψᵀ·dX backward),
+//! 2·N·3V·(3K + 2E) ≈ 4.3 GFLOP.
+//!
+//! Before the benchmarks a per-phase breakdown is printed once (tape forward by term,
+//! backward, Adam); set `FACEFIT_BENCH_NO_BREAKDOWN=1` to skip it.
+//! Threads: run with `RAYON_NUM_THREADS=1` and `=2`.
+//!
+//! `cargo bench -p facefit-fit --bench train_step`
+
+#![allow(
+    clippy::print_stderr,
+    reason = "a benchmark reports its setup and breakdown"
+)]
+
+use facefit_autodiff::{Graph, NoTape, Tape};
+use facefit_fit::problem::{Basis, N_POSE, Params, Problem, Vars, forward, loss};
+use facefit_fit::synth::{SynthOptions, synth_scan};
+use facefit_fit::{AdamState, Tensor, TrainConfig, Trainer, Weights};
+use facefit_model::{Evaluator, FaceModel};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, Par};
+use rayon::prelude::*;
+use std::sync::OnceLock;
+use std::time::Instant;
+
+const N: usize = 101;
+const K: usize = 53;
+
+fn main() {
+    if std::env::var_os("FACEFIT_BENCH_NO_BREAKDOWN").is_none() {
+        breakdown();
+    }
+    divan::main();
+}
+
+struct Setup {
+    problem: Problem,
+    params: Params,
+    config: TrainConfig,
+}
+
+/// The model, 101 synthetic scans (default synth options, seed 1) and the ground-truth
+/// parameters as the starting point (the step's cost does not depend on the values).
+fn setup() -> &'static Setup {
+    static S: OnceLock<Setup> = OnceLock::new();
+    S.get_or_init(|| {
+        let t0 = Instant::now();
+        let model: FaceModel = facefit_model::ict::import(&facefit_testdata::ict_dir(), K)
+            .expect("ICT import")
+            .0;
+        let ev = Evaluator::<f64>::new(&model);
+        let opts = SynthOptions {
+            seed: 1,
+            ..SynthOptions::default()
+        };
+        let scans: Vec<_> = (0..N as u64)
+            .into_par_iter()
+            .map(|i| synth_scan(&model, &ev, &opts, i))
+            .collect();
+        let config = TrainConfig::default_recipe();
+        let positions: Vec<Vec<[f64; 3]>> = scans.iter().map(|s| s.positions.clone()).collect();
+        let problem =
+            Problem::new(&model, &positions, None, &config.surface_region).expect("problem");
+        let resolved: Vec<_> = scans
+            .iter()
+            .map(|s| s.params.to_theta(&model).expect("resolve"))
+            .collect();
+        let e = model.n_expressions();
+        let params = Params {
+            basis: Tensor::from_mat(model.identity_basis.as_ref()),
+            identity: Tensor::from_fn(K, N, |r, c| resolved[c].identity[r]),
+            expression: Tensor::from_fn(e, N, |r, c| resolved[c].expression[r]),
+            pose: Tensor::from_fn(N_POSE, N, |r, c| resolved[c].pose[r / 3][r % 3]),
+            translation: Tensor::from_fn(3, N, |r, c| resolved[c].translation[r]),
+        };
+        eprintln!(
+            "setup: N = {N}, V = {}, K = {K}, E = {e}, surface V_s = {}, {:.1} s",
+            problem.n_vertices(),
+            problem.surface.vertices.len(),
+            t0.elapsed().as_secs_f64()
+        );
+        Setup {
+            problem,
+            params,
+            config,
+        }
+    })
+}
+
+fn trainer() -> Trainer {
+    let s = setup();
+    Trainer::new(
+        s.problem.clone(),
+        s.config.clone(),
+        s.params.clone(),
+        Basis::Learned,
+    )
+}
+
+/// One `Trainer::step`: tape forward of every term, backward, Adam on the five groups.
+#[divan::bench(sample_count = 3, sample_size = 1)]
+fn train_step(bencher: divan::Bencher) {
+    let mut t = trainer();
+    bencher.bench_local(|| t.step().expect("finite step"));
+}
+
+/// The whole loss without gradients (`Trainer::evaluate`, on `NoTape`).
+#[divan::bench(sample_count = 3, sample_size = 1)]
+fn loss_notape(bencher: divan::Bencher) {
+    let t = trainer();
+    bencher.bench_local(|| t.evaluate());
+}
+
+/// The forward pass `F(θ, Φ)` alone (`Trainer::posed`, on `NoTape`).
+#[divan::bench(sample_count = 3, sample_size = 1)]
+fn forward_notape(bencher: divan::Bencher) {
+    let t = trainer();
+    bencher.bench_local(|| t.posed());
+}
+
+/// The floor: the five dense products of the step on faer, outputs preallocated.
+#[divan::bench(sample_count = 5, sample_size = 1)]
+fn gemm_floor(bencher: divan::Bencher) {
+    let s = setup();
+    let rows = 3 * s.problem.n_vertices();
+    let e = s.problem.model.n_expressions();
+    let phi = s.params.basis.as_mat();
+    let alpha = s.params.identity.as_mat();
+    let psi = s.problem.expression_basis.as_mat();
+    let beta = s.params.expression.as_mat();
+    let mut phi_alpha = Mat::<f64>::zeros(rows, N);
+    let mut psi_beta = Mat::<f64>::zeros(rows, N);
+    let grad = Mat::<f64>::from_fn(rows, N, |i, j| ((i * 7 + j * 13) % 17) as f64 * 1e-3);
+    let mut d_phi = Mat::<f64>::zeros(rows, K);
+    let mut d_alpha = Mat::<f64>::zeros(K, N);
+    let mut d_beta = Mat::<f64>::zeros(e, N);
+    let par = Par::rayon(0);
+    eprintln!(
+        "gemm_floor: {:.2} GFLOP per step",
+        (2 * N * rows * (3 * K + 2 * e)) as f64 * 1e-9
+    );
+    bencher.bench_local(|| {
+        matmul(phi_alpha.as_mut(), Accum::Replace, phi, alpha, 1.0, par);
+        matmul(psi_beta.as_mut(), Accum::Replace, psi, beta, 1.0, par);
+        matmul(
+            d_phi.as_mut(),
+            Accum::Replace,
+            grad.as_ref(),
+            alpha.transpose(),
+            1.0,
+            par,
+        );
+        matmul(
+            d_alpha.as_mut(),
+            Accum::Replace,
+            phi.transpose(),
+            grad.as_ref(),
+            1.0,
+            par,
+        );
+        matmul(
+            d_beta.as_mut(),
+            Accum::Replace,
+            psi.transpose(),
+            grad.as_ref(),
+            1.0,
+            par,
+        );
+        divan::black_box((&phi_alpha, &psi_beta, &d_phi, &d_alpha, &d_beta));
+    });
+}
+
+/// Weights with only `name` kept at its recipe value.
+fn only(w: &Weights, name: &str) -> Weights {
+    let mut o = Weights {
+        vertex: 0.0,
+        normal: 0.0,
+        expression_barrier: 0.0,
+        pose_barrier: 0.0,
+        identity_l2: 0.0,
+        basis_l2: 0.0,
+        smoothness: 0.0,
+        edge_length: 0.0,
+        curvature: 0.0,
+        degenerate: 0.0,
+    };
+    match name {
+        "vertex" => o.vertex = w.vertex,
+        "normal" => o.normal = w.normal,
+        "expression_barrier" => o.expression_barrier = w.expression_barrier,
+        "pose_barrier" => o.pose_barrier = w.pose_barrier,
+        "identity_l2" => o.identity_l2 = w.identity_l2,
+        "basis_l2" => o.basis_l2 = w.basis_l2,
+        "smoothness" => o.smoothness = w.smoothness,
+        "edge_length" => o.edge_length = w.edge_length,
+        "curvature" => o.curvature = w.curvature,
+        "degenerate" => o.degenerate = w.degenerate,
+        _ => unreachable!("{name}"),
+    }
+    o
+}
+
+/// Median of three timings of `f`, ms.
+fn median_ms(mut f: impl FnMut()) -> f64 {
+    let mut v: Vec<f64> = (0..3)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    v.sort_by(f64::total_cmp);
+    v[1]
+}
+
+/// Prints where one step's time goes, from the public pieces `Trainer::step` is made of.
+/// Per term: a tape holding the forward pass and that term alone, minus the forward pass
+/// alone (medians of three).
+fn breakdown() {
+    let s = setup();
+    let p = &s.problem;
+    let w = &s.config.weights;
+    let threads = rayon::current_num_threads();
+    let fwd = median_ms(|| {
+        let mut tape = Tape::new();
+        let v = Vars::on(&mut tape, &s.params, Basis::Learned);
+        divan::black_box(forward(&mut tape, p, &v));
+    });
+    eprintln!("breakdown ({threads} threads), ms, median of 3:");
+    eprintln!("  tape forward F(θ, Φ)        {fwd:8.1}");
+    let names = [
+        "vertex",
+        "normal",
+        "expression_barrier",
+        "pose_barrier",
+        "identity_l2",
+        "basis_l2",
+        "smoothness",
+        "edge_length",
+        "curvature",
+        "degenerate",
+    ];
+    let mut sum_terms = 0.0;
+    for name in names {
+        let wo = only(w, name);
+        let t = median_ms(|| {
+            let mut tape = Tape::new();
+            let v = Vars::on(&mut tape, &s.params, Basis::Learned);
+            divan::black_box(loss(&mut tape, p, &v, &wo, Basis::Learned).total);
+        });
+        sum_terms += t - fwd;
+        eprintln!("  tape term {name:<18} {:8.1}", t - fwd);
+    }
+    // The full step, phase by phase (as in Trainer::step).
+    let mut adam: Vec<AdamState> = s
+        .params
+        .groups()
+        .iter()
+        .map(|t| AdamState::new(t.rows(), t.cols()))
+        .collect();
+    let mut params = s.params.clone();
+    let (mut tf, mut tb, mut ta, mut tdrop) = (vec![], vec![], vec![], vec![]);
+    for _ in 0..3 {
+        let t0 = Instant::now();
+        let mut tape = Tape::new();
+        let v = Vars::on(&mut tape, &params, Basis::Learned);
+        let l = loss(&mut tape, p, &v, w, Basis::Learned);
+        let _ = tape.value(&l.total).item();
+        let t1 = Instant::now();
+        let grads = tape.backward(l.total);
+        let t2 = Instant::now();
+        let handles = [
+            &v.basis,
+            &v.identity,
+            &v.expression,
+            &v.pose,
+            &v.translation,
+        ];
+        let lr = &s.config.learning_rates;
+        let base = [
+            lr.basis,
+            lr.identity,
+            lr.expression,
+            lr.pose,
+            lr.translation,
+        ];
+        for (((x, h), st), r) in params
+            .groups_mut()
+            .into_iter()
+            .zip(handles)
+            .zip(&mut adam)
+            .zip(base)
+        {
+            if let Some(g) = grads.wrt(*h) {
+                st.step(&s.config.adam, r, x, g);
+            }
+        }
+        let t3 = Instant::now();
+        drop(grads);
+        drop(tape);
+        let t4 = Instant::now();
+        tf.push((t1 - t0).as_secs_f64() * 1e3);
+        tb.push((t2 - t1).as_secs_f64() * 1e3);
+        ta.push((t3 - t2).as_secs_f64() * 1e3);
+        tdrop.push((t4 - t3).as_secs_f64() * 1e3);
+    }
+    let med = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[1]
+    };
+    let (tf, tb, ta, tdrop) = (med(tf), med(tb), med(ta), med(tdrop));
+    eprintln!("  (sum of terms               {sum_terms:8.1})");
+    eprintln!("  tape forward, whole loss    {tf:8.1}");
+    eprintln!("  backward                    {tb:8.1}");
+    eprintln!("  Adam (5 groups)             {ta:8.1}");
+    eprintln!("  drop tape and gradients     {tdrop:8.1}");
+    eprintln!("  step total                  {:8.1}", tf + tb + ta + tdrop);
+    gemm_breakdown();
+    let mut g = NoTape;
+    let t = median_ms(|| {
+        let v = Vars::on(&mut g, &s.params, Basis::Learned);
+        divan::black_box(loss(&mut g, p, &v, w, Basis::Learned).total);
+    });
+    eprintln!("  NoTape whole loss           {t:8.1}");
+}
+
+/// Each of the floor's five GEMMs alone, ms (median of three).
+fn gemm_breakdown() {
+    let s = setup();
+    let rows = 3 * s.problem.n_vertices();
+    let e = s.problem.model.n_expressions();
+    let phi = s.params.basis.as_mat();
+    let alpha = s.params.identity.as_mat();
+    let psi = s.problem.expression_basis.as_mat();
+    let beta = s.params.expression.as_mat();
+    let grad = Mat::<f64>::from_fn(rows, N, |i, j| ((i * 7 + j * 13) % 17) as f64 * 1e-3);
+    let par = Par::rayon(0);
+    let mut out = Mat::<f64>::zeros(rows, N);
+    let t1 = median_ms(|| matmul(out.as_mut(), Accum::Replace, phi, alpha, 1.0, par));
+    let t2 = median_ms(|| matmul(out.as_mut(), Accum::Replace, psi, beta, 1.0, par));
+    let mut d_phi = Mat::<f64>::zeros(rows, K);
+    let t3 = median_ms(|| {
+        matmul(
+            d_phi.as_mut(),
+            Accum::Replace,
+            grad.as_ref(),
+            alpha.transpose(),
+            1.0,
+            par,
+        )
+    });
+    let mut d_alpha = Mat::<f64>::zeros(K, N);
+    let t4 = median_ms(|| {
+        matmul(
+            d_alpha.as_mut(),
+            Accum::Replace,
+            phi.transpose(),
+            grad.as_ref(),
+            1.0,
+            par,
+        )
+    });
+    let mut d_beta = Mat::<f64>::zeros(e, N);
+    let t5 = median_ms(|| {
+        matmul(
+            d_beta.as_mut(),
+            Accum::Replace,
+            psi.transpose(),
+            grad.as_ref(),
+            1.0,
+            par,
+        )
+    });
+    let gf = |k: usize, t: f64| (2 * rows * N * k) as f64 * 1e-6 / t;
+    eprintln!(
+        "  GEMM Φα    [3V,K]·[K,N]     {t1:8.1}  ({:.1} GFLOP/s)",
+        gf(K, t1)
+    );
+    eprintln!(
+        "  GEMM Ψβ    [3V,E]·[E,N]     {t2:8.1}  ({:.1} GFLOP/s)",
+        gf(e, t2)
+    );
+    eprintln!(
+        "  GEMM dS·αᵀ [3V,N]·[N,K]     {t3:8.1}  ({:.1} GFLOP/s)",
+        gf(K, t3)
+    );
+    eprintln!(
+        "  GEMM Φᵀ·dS [K,3V]·[3V,N]    {t4:8.1}  ({:.1} GFLOP/s)",
+        gf(K, t4)
+    );
+    eprintln!(
+        "  GEMM Ψᵀ·dX [E,3V]·[3V,N]    {t5:8.1}  ({:.1} GFLOP/s)",
+        gf(e, t5)
+    );
+}
