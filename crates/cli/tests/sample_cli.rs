@@ -86,13 +86,8 @@ fn a_slice_agrees_with_the_batch_and_meshes_are_posed() {
     // The scene is inside the model's joint limits.
     for (j, name) in facefit_model::skeleton::JOINT_NAMES.iter().enumerate() {
         let angles = spec.pose.joints[*name];
-        for a in 0..3 {
-            let [lo, hi] = model.skeleton.limits[j][a];
-            assert!(
-                angles[a] >= lo && angles[a] <= hi,
-                "{name}[{a}] = {} outside [{lo}, {hi}]",
-                angles[a]
-            );
+        for (a, (&x, [lo, hi])) in angles.iter().zip(model.skeleton.limits[j]).enumerate() {
+            assert!(x >= lo && x <= hi, "{name}[{a}] = {x} outside [{lo}, {hi}]");
         }
     }
 }

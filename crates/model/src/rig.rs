@@ -168,6 +168,8 @@ pub fn matrix_to_euler(r: &[[f64; 3]; 3]) -> [f64; 3] {
 }
 
 #[cfg(test)]
+// Tests compare several 3-vectors component by component.
+#[allow(clippy::needless_range_loop)]
 mod tests {
     use super::*;
     use crate::skeleton::euler_to_matrix;

@@ -175,6 +175,8 @@ pub fn rigid_transforms<T: Real>(
 }
 
 #[cfg(test)]
+// Tests compare several 3-vectors component by component.
+#[allow(clippy::needless_range_loop)]
 mod tests {
     use super::*;
     use approx::assert_abs_diff_eq;

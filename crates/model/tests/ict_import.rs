@@ -92,8 +92,8 @@ fn eye_rotation_is_rigid_about_the_fitted_centre() {
             s.radius
         );
         let c = ev.joint_template[joint];
-        for k in 0..3 {
-            assert_abs_diff_eq!(c[k], s.centre[k], epsilon = 1e-9);
+        for (a, b) in c.iter().zip(s.centre) {
+            assert_abs_diff_eq!(*a, b, epsilon = 1e-9);
         }
         let mut t = Theta::zeros(100, 53);
         t.pose[joint] = [0.2, -0.3, 0.0];

@@ -1,7 +1,7 @@
 //! `facefit info`: what a model file holds.
 
 use anyhow::Result;
-use facefit_model::skeleton::{JOINT_NAMES, N_JOINTS};
+use facefit_model::skeleton::JOINT_NAMES;
 use std::path::PathBuf;
 
 /// Arguments of `facefit info`.
@@ -33,11 +33,11 @@ pub fn run(args: Args) -> Result<()> {
         m.n_expressions(),
         m.landmarks.len()
     );
-    for j in 0..N_JOINTS {
+    for (j, name) in JOINT_NAMES.iter().enumerate() {
         let l = m.skeleton.limits[j].map(|a| a.map(f64::to_degrees));
         s += &format!(
             "    {:6} at {:7.3?} cm, regressor over {:4} vertices, limits (deg) x {:.0?} y {:.0?} z {:.0?}\n",
-            JOINT_NAMES[j],
+            name,
             ev.joint_template[j],
             m.skeleton.regressor[j].len(),
             l[0],

@@ -76,17 +76,17 @@ pub struct ScanEntry {
     pub error: facefit_fit::evaluate::ErrorStats,
 }
 
-/// Reads and checks everything a fit needs before any work.
-pub fn prepare(
-    model_path: &Path,
-    scans_dir: &Path,
-    config_path: &Path,
-) -> Result<(
+/// What [`prepare`] returns: the base model, the recipe, the scan paths and their
+/// positions (`[N][V]`, cm).
+pub type Prepared = (
     facefit_model::FaceModel,
     TrainConfig,
     Vec<PathBuf>,
     Vec<Vec<[f64; 3]>>,
-)> {
+);
+
+/// Reads and checks everything a fit needs before any work.
+pub fn prepare(model_path: &Path, scans_dir: &Path, config_path: &Path) -> Result<Prepared> {
     let config = TrainConfig::load(config_path)?;
     let model = facefit_model::file::load(model_path)?;
     let files = facefit_fit::scan_files(scans_dir)?;
@@ -180,7 +180,7 @@ pub fn optimise(
         ));
         bar.inc(1);
         let every = trainer.config.checkpoint_every;
-        if every > 0 && trainer.iteration % every == 0 {
+        if every > 0 && trainer.iteration.is_multiple_of(every) {
             crate::write_atomic(&ckpt, &trainer.checkpoint())?;
         }
     }
