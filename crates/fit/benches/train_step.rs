@@ -205,33 +205,32 @@ fn only(w: &Weights, name: &str) -> Weights {
     o
 }
 
-/// Median of three timings of `f`, ms.
-fn median_ms(mut f: impl FnMut()) -> f64 {
-    let mut v: Vec<f64> = (0..3)
+/// Fastest of five timings of `f`, ms (the least disturbed by other work on a shared
+/// machine).
+fn best_ms(mut f: impl FnMut()) -> f64 {
+    (0..5)
         .map(|_| {
             let t = Instant::now();
             f();
             t.elapsed().as_secs_f64() * 1e3
         })
-        .collect();
-    v.sort_by(f64::total_cmp);
-    v[1]
+        .fold(f64::INFINITY, f64::min)
 }
 
 /// Prints where one step's time goes, from the public pieces `Trainer::step` is made of.
 /// Per term: a tape holding the forward pass and that term alone, minus the forward pass
-/// alone (medians of three).
+/// alone (fastest of five; the phases of the whole step fastest of three).
 fn breakdown() {
     let s = setup();
     let p = &s.problem;
     let w = &s.config.weights;
     let threads = rayon::current_num_threads();
-    let fwd = median_ms(|| {
+    let fwd = best_ms(|| {
         let mut tape = Tape::new();
         let v = Vars::on(&mut tape, &s.params, Basis::Learned);
         divan::black_box(forward(&mut tape, p, &v));
     });
-    eprintln!("breakdown ({threads} threads), ms, median of 3:");
+    eprintln!("breakdown ({threads} threads), ms, fastest of 5 (phases of the step: of 3):");
     eprintln!("  tape forward F(θ, Φ)        {fwd:8.1}");
     let names = [
         "vertex",
@@ -248,7 +247,7 @@ fn breakdown() {
     let mut sum_terms = 0.0;
     for name in names {
         let wo = only(w, name);
-        let t = median_ms(|| {
+        let t = best_ms(|| {
             let mut tape = Tape::new();
             let v = Vars::on(&mut tape, &s.params, Basis::Learned);
             divan::black_box(loss(&mut tape, p, &v, &wo, Basis::Learned).total);
@@ -309,11 +308,8 @@ fn breakdown() {
         ta.push((t3 - t2).as_secs_f64() * 1e3);
         tdrop.push((t4 - t3).as_secs_f64() * 1e3);
     }
-    let med = |mut v: Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v[1]
-    };
-    let (tf, tb, ta, tdrop) = (med(tf), med(tb), med(ta), med(tdrop));
+    let best = |v: Vec<f64>| v.into_iter().fold(f64::INFINITY, f64::min);
+    let (tf, tb, ta, tdrop) = (best(tf), best(tb), best(ta), best(tdrop));
     eprintln!("  (sum of terms               {sum_terms:8.1})");
     eprintln!("  tape forward, whole loss    {tf:8.1}");
     eprintln!("  backward                    {tb:8.1}");
@@ -322,14 +318,14 @@ fn breakdown() {
     eprintln!("  step total                  {:8.1}", tf + tb + ta + tdrop);
     gemm_breakdown();
     let mut g = NoTape;
-    let t = median_ms(|| {
+    let t = best_ms(|| {
         let v = Vars::on(&mut g, &s.params, Basis::Learned);
         divan::black_box(loss(&mut g, p, &v, w, Basis::Learned).total);
     });
     eprintln!("  NoTape whole loss           {t:8.1}");
 }
 
-/// Each of the floor's five GEMMs alone, ms (median of three).
+/// Each of the floor's five GEMMs alone, ms (fastest of five).
 fn gemm_breakdown() {
     let s = setup();
     let rows = 3 * s.problem.n_vertices();
@@ -341,10 +337,10 @@ fn gemm_breakdown() {
     let grad = Mat::<f64>::from_fn(rows, N, |i, j| ((i * 7 + j * 13) % 17) as f64 * 1e-3);
     let par = Par::rayon(0);
     let mut out = Mat::<f64>::zeros(rows, N);
-    let t1 = median_ms(|| matmul(out.as_mut(), Accum::Replace, phi, alpha, 1.0, par));
-    let t2 = median_ms(|| matmul(out.as_mut(), Accum::Replace, psi, beta, 1.0, par));
+    let t1 = best_ms(|| matmul(out.as_mut(), Accum::Replace, phi, alpha, 1.0, par));
+    let t2 = best_ms(|| matmul(out.as_mut(), Accum::Replace, psi, beta, 1.0, par));
     let mut d_phi = Mat::<f64>::zeros(rows, K);
-    let t3 = median_ms(|| {
+    let t3 = best_ms(|| {
         matmul(
             d_phi.as_mut(),
             Accum::Replace,
@@ -355,7 +351,7 @@ fn gemm_breakdown() {
         )
     });
     let mut d_alpha = Mat::<f64>::zeros(K, N);
-    let t4 = median_ms(|| {
+    let t4 = best_ms(|| {
         matmul(
             d_alpha.as_mut(),
             Accum::Replace,
@@ -366,7 +362,7 @@ fn gemm_breakdown() {
         )
     });
     let mut d_beta = Mat::<f64>::zeros(e, N);
-    let t5 = median_ms(|| {
+    let t5 = best_ms(|| {
         matmul(
             d_beta.as_mut(),
             Accum::Replace,
