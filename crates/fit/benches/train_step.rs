@@ -372,6 +372,28 @@ fn gemm_breakdown() {
             par,
         )
     });
+    // The same product sequentially, and as (dSᵀ·Φ)ᵀ (output [N, K], rows split).
+    let t4s = best_ms(|| {
+        matmul(
+            d_alpha.as_mut(),
+            Accum::Replace,
+            phi.transpose(),
+            grad.as_ref(),
+            1.0,
+            Par::Seq,
+        )
+    });
+    let mut d_alpha_t = Mat::<f64>::zeros(N, K);
+    let t4t = best_ms(|| {
+        matmul(
+            d_alpha_t.as_mut(),
+            Accum::Replace,
+            grad.transpose(),
+            phi,
+            1.0,
+            par,
+        )
+    });
     let gf = |k: usize, t: f64| (2 * rows * N * k) as f64 * 1e-6 / t;
     eprintln!(
         "  GEMM Φα    [3V,K]·[K,N]     {t1:8.1}  ({:.1} GFLOP/s)",
@@ -388,6 +410,14 @@ fn gemm_breakdown() {
     eprintln!(
         "  GEMM Φᵀ·dS [K,3V]·[3V,N]    {t4:8.1}  ({:.1} GFLOP/s)",
         gf(K, t4)
+    );
+    eprintln!(
+        "  GEMM Φᵀ·dS, Par::Seq        {t4s:8.1}  ({:.1} GFLOP/s)",
+        gf(K, t4s)
+    );
+    eprintln!(
+        "  GEMM (dSᵀ·Φ)ᵀ [N,3V]·[3V,K] {t4t:8.1}  ({:.1} GFLOP/s)",
+        gf(K, t4t)
     );
     eprintln!(
         "  GEMM Ψᵀ·dX [E,3V]·[3V,N]    {t5:8.1}  ({:.1} GFLOP/s)",
