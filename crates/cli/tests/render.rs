@@ -315,3 +315,46 @@ fn missing_venv_says_what_to_run() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("run scripts/setup-render.sh"));
 }
+
+#[test]
+fn sampled_scenes_render_end_to_end() {
+    if skip() {
+        return;
+    }
+    // facegen sample → facegen render: specs, meshes, images and labels, all schema-valid.
+    let tmp = tempfile::tempdir().unwrap();
+    let scenes = tmp.path().join("scenes");
+    let hdri = facefit_testdata::shared_dir().join("hdri");
+    let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
+        .args(["sample", "--count", "2", "--seed", "5"])
+        .arg("--model")
+        .arg(model())
+        .arg("--hdri-dir")
+        .arg(&hdri)
+        .arg("--out")
+        .arg(&scenes)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = tmp.path().join("out");
+    let o = facegen(&scenes, &out, &["--preview", "--subdivision-levels", "1"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for i in 0..2 {
+        let name = format!("{i:06}");
+        validate("scene.schema.json", &scenes.join(format!("{name}.json")));
+        let ann = out.join(&name).join("annotation.json");
+        validate("annotation.schema.json", &ann);
+        let ann = read(&ann);
+        assert_eq!(ann["landmarks"].as_array().unwrap().len(), 70);
+        let visible = ann["landmarks"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|l| l["visible"] == json!(true))
+            .count();
+        assert!(
+            visible >= 10,
+            "scene {name}: only {visible} visible landmarks"
+        );
+    }
+}
