@@ -12,8 +12,10 @@ export MALLOC_MMAP_THRESHOLD_=2000000000 MALLOC_TRIM_THRESHOLD_=8000000000
 cargo build --release -p facefit-cli
 mkdir -p "$W"
 if [ ! -f "$W/base.npz" ]; then
-  if [ -f /tmp/ff/base.npz ]; then cp /tmp/ff/base.npz "$W/base.npz"
-  else $F import-ict target/ict/FaceXModel --out "$W/base.npz"; fi
+  if [ ! -f target/ict/FaceXModel/vertex_indices.json ]; then
+    mkdir -p target/ict && tar -xJf ../shared/ict-facekit/FaceXModel.tar.xz -C target/ict
+  fi
+  $F import-ict target/ict/FaceXModel --out "$W/base.npz"
 fi
 [ -f "$W/train/truth.json" ] || $F synth --model "$W/base.npz" --count 101 --seed 1 --noise-mm 0.5 --expression-intensity 0.3 --neck-deg 10 --out "$W/train"
 [ -f "$W/heldout/truth.json" ] || $F synth --model "$W/base.npz" --count 50 --seed 2 --neutral --out "$W/heldout"
