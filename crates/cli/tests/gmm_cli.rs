@@ -117,4 +117,22 @@ fn ragged_or_nan_coefficients_are_rejected() {
         );
         assert!(!out.exists());
     }
+
+    // Five samples in three dimensions cannot hold two full covariances.
+    let p = dir.path().join("few.json");
+    std::fs::write(&p, "[[0,0,1],[1,0,0],[0,1,0],[1,1,1],[2,0,1]]").unwrap();
+    let o = facefit(&[
+        "gmm",
+        "--coeffs",
+        p.to_str().unwrap(),
+        "--components",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("few.json") && err.contains("--covariance diag"),
+        "{err}"
+    );
 }

@@ -72,10 +72,22 @@ pub fn run(args: Args) -> Result<()> {
         seed: args.seed,
         ..GmmConfig::default()
     };
+    // A full covariance needs more than D samples per component, or EM collapses it onto
+    // the covariance floor and the likelihood (and BIC) become meaningless.
+    let full = matches!(args.covariance, Covariance::Full);
+    let supported = (n / (d + 1)).max(1);
     let (gmm, report) = if args.components == "auto" {
-        let sel =
-            facefit_sampler::select_by_bic(data.as_ref(), 1..=args.max_components.max(1), &config)
-                .with_context(|| format!("fitting {}", args.coeffs.display()))?;
+        let mut max_c = args.max_components.max(1);
+        if full && max_c > supported {
+            crate::say(&format!(
+                "note: {n} samples in {d} dimensions support at most {supported} full-covariance \
+                 component(s) (more than D samples each); searching 1..={supported} \
+                 (use --covariance diag for more)"
+            ));
+            max_c = supported;
+        }
+        let sel = facefit_sampler::select_by_bic(data.as_ref(), 1..=max_c, &config)
+            .with_context(|| format!("fitting {}", args.coeffs.display()))?;
         let mut table = String::from("  C          BIC   mean log-lik   iters  converged\n");
         for r in &sel.table {
             let mark = if r.n_components == sel.best_n_components {
@@ -97,6 +109,14 @@ pub fn run(args: Args) -> Result<()> {
                 args.components
             )
         })?;
+        if full && config.n_components > supported {
+            bail!(
+                "{}: {n} samples in {d} dimensions cannot support {} full-covariance components \
+                 (each needs more than {d} samples); use at most {supported}, or --covariance diag",
+                args.coeffs.display(),
+                config.n_components
+            );
+        }
         facefit_sampler::fit(data.as_ref(), &config)
             .with_context(|| format!("fitting {}", args.coeffs.display()))?
     };
