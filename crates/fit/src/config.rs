@@ -6,7 +6,7 @@ use crate::FitError;
 use crate::adam::AdamConfig;
 use std::path::Path;
 
-/// Weights of the loss terms (see [`crate::loss`] for each term's formula).
+/// Weights of the loss terms (see [`crate::problem`] for each term's formula).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Weights {

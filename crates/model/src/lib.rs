@@ -5,7 +5,7 @@
 //! blend skinning with fixed weights and a global translation:
 //! `V = F(θ, Φ) = Σ_i w_vi G_i(γ, t) V̄_v + τ`, with `θ = (α, β, γ, τ)`.
 //! Modules: [`skeleton`] (joints, Euler convention, limits), [`forward`] (the pure functions
-//! and the batched [`Evaluator`]), [`params`] (the pose-parameter JSON), [`file`] (the `.npz`
+//! and the batched [`Evaluator`]), [`params`] (the pose-parameter JSON), [`file`](mod@file) (the `.npz`
 //! model file), [`ict`] (import of the ICT-FaceKit folder) and [`rig`] (deriving a rig from
 //! blend shapes).
 

@@ -97,17 +97,17 @@ pub struct Args {
     /// Number of long-lived Blender worker processes.
     #[arg(long, default_value_t = 1)]
     pub workers: usize,
-    /// Blender's Python (else FACEFIT_BLENDER_PYTHON, else <repo>/.venv/bin/python).
+    /// Blender's Python (else FACEFIT_BLENDER_PYTHON, else `<repo>`/.venv/bin/python).
     #[arg(long)]
     pub python: Option<PathBuf>,
-    /// render.py (default <repo>/scripts/render.py).
+    /// render.py (default `<repo>`/scripts/render.py).
     #[arg(long)]
     pub script: Option<PathBuf>,
     /// Model file (default: each spec's `model.path`).
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Folder of HDR panoramas `ID.hdr`, used when a spec's `hdri_path` does not exist
-    /// (default <repo>/../shared/hdri).
+    /// (default `<repo>`/../shared/hdri).
     #[arg(long)]
     pub hdri_dir: Option<PathBuf>,
     /// Catmull-Clark levels at render time.
@@ -122,7 +122,7 @@ fn repo_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
-/// The Blender interpreter: flag, then FACEFIT_BLENDER_PYTHON, then <repo>/.venv.
+/// The Blender interpreter: flag, then FACEFIT_BLENDER_PYTHON, then `<repo>`/.venv.
 pub fn find_python(flag: Option<&Path>) -> Result<PathBuf> {
     let (path, from) = match (flag, std::env::var_os("FACEFIT_BLENDER_PYTHON")) {
         (Some(p), _) => (p.to_path_buf(), "--python"),

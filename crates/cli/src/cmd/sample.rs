@@ -35,7 +35,7 @@ pub struct Args {
     /// Sampler configuration (JSON: every distribution); default: the documented defaults.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// HDR panoramas for the starter library (NAME.hdr); default <repo>/../shared/hdri.
+    /// HDR panoramas for the starter library (NAME.hdr); default `<repo>`/../shared/hdri.
     #[arg(long)]
     pub hdri_dir: Option<PathBuf>,
     /// Number of scenes.
