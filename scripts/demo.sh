@@ -2,8 +2,11 @@
 # The longest path of the pipeline that works end to end, offline: `scripts/demo.sh [OUT]`.
 #
 # Builds the tools, imports the ICT-FaceKit model when ../shared/ict-facekit is beside the
-# checkout (else uses the vendored assets/ict-lite.npz), poses a few faces with pictures and
-# subdivides one. Everything lands in OUT (default: demo/).
+# checkout (else uses the vendored assets/ict-lite.npz), poses a few faces with pictures,
+# subdivides one, draws 24 synthetic scans, learns a 12-component identity basis from them,
+# fits a Gaussian-mixture prior to the learned coefficients, samples 2 scenes and, when
+# Blender is installed (scripts/setup-render.sh), renders them as 128-pixel previews with
+# labels. Everything lands in OUT (default: demo/).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 out="$(mkdir -p "${1:-demo}" && cd "${1:-demo}" && pwd)"
@@ -39,4 +42,18 @@ for name in neutral smile surprise; do
     "$bin/facefit" pose --model "$model" --params "$out/$name.json" --out "$out/$name.obj" --picture "$out/$name.png"
 done
 "$bin/facefit" subdivide --levels 2 "$out/smile.obj" "$out/smile_level2.ply"
-echo "demo: outputs in $out (pictures: neutral.png smile.png surprise.png)"
+
+"$bin/facefit" synth --model "$model" --count 24 --seed 1 --out "$out/scans"
+"$bin/facefit" train --model "$model" --scans "$out/scans" --components 12 --out "$out/run" --max-iters 5
+"$bin/facefit" gmm --coeffs "$out/run/params.json" --components 1 --out "$out/prior.json"
+hdri="$root/../shared/hdri"
+if [ -f "$hdri/studio.hdr" ]; then
+    "$bin/facegen" sample --model "$out/run/model.npz" --prior "$out/prior.json" --hdri-dir "$hdri" \
+        --count 2 --seed 1 --out "$out/scenes"
+    if [ -x "$root/.venv/bin/python" ]; then
+        "$bin/facegen" render --scenes "$out/scenes" --out "$out/renders" --resolution 128 --samples 16 --subdivision-levels 2
+    else
+        echo "demo: skipping the render (run scripts/setup-render.sh to install Blender)"
+    fi
+fi
+echo "demo: outputs in $out (pictures: *.png, run/report/, renders/*/image.png)"

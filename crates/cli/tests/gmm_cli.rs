@@ -74,7 +74,7 @@ fn bic_finds_two_components_from_npy_and_json() {
     let json = dir.path().join("params.json");
     let scans: Vec<serde_json::Value> = data()
         .iter()
-        .map(|r| serde_json::json!({"identity": r}))
+        .map(|r| serde_json::json!({"file": "scan.ply", "params": {"identity": r}}))
         .collect();
     std::fs::write(&json, serde_json::json!({ "scans": scans }).to_string()).unwrap();
     let o = facefit(&[

@@ -9,7 +9,8 @@ use std::path::{Path, PathBuf};
 /// Arguments of `facefit gmm`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Examples:\n  facefit gmm --coeffs run/params.json --components 4 --out prior.json\n  facefit gmm --coeffs alpha.npy --components auto --max-components 8 --out prior.json\n\nCoefficients: a .npy array [N, K] (f8 or f4), or JSON: [[...], ...], [{\"identity\": [...]}, ...],\nor {\"scans\": [{\"identity\": [...]}, ...]} (the per-scan parameters facefit train writes)."
+    after_help = "Examples:\n  facefit gmm --coeffs run/params.json --components 4 --out prior.json\n  facefit gmm --coeffs alpha.npy --components auto --max-components 8 --out prior.json\n\nCoefficients: a .npy array [N, K] (f8 or f4), or JSON: [[...], ...], [{\"identity\": [...]}, ...],\nor {\"scans\": [{\"identity\": [...]} or {\"params\": {\"identity\": [...]}}, ...]}
+(the per-scan parameters facefit train and fit write)."
 )]
 pub struct Args {
     /// Identity coefficients: .npy [N, K] or JSON (see below).
@@ -196,7 +197,10 @@ pub fn read_coefficients(path: &Path) -> Result<Mat<f64>> {
             .iter()
             .enumerate()
             .map(|(i, e)| {
-                let arr = e.get("identity").unwrap_or(e);
+                let arr = e
+                    .get("identity")
+                    .or_else(|| e.get("params").and_then(|p| p.get("identity")))
+                    .unwrap_or(e);
                 arr.as_array()
                     .and_then(|a| a.iter().map(|x| x.as_f64()).collect::<Option<Vec<f64>>>())
                     .with_context(|| format!("{}: entry {i}: expected an array of numbers or an object with \"identity\"", path.display()))
