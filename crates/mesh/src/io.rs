@@ -131,7 +131,7 @@ where
     let path = path.as_ref();
     let io_err = |source: io::Error| MeshError::Io {
         path: path.to_path_buf(),
-        source,
+        error: source,
     };
     let file_name = path.file_name().ok_or_else(|| {
         io_err(io::Error::new(

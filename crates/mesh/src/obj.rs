@@ -36,7 +36,7 @@ pub fn read_obj(path: impl AsRef<Path>) -> Result<Mesh, MeshError> {
     let path = path.as_ref();
     let bytes = std::fs::read(path).map_err(|source| MeshError::Io {
         path: path.to_path_buf(),
-        source,
+        error: source,
     })?;
     parse_obj(&bytes, path)
 }

@@ -9,12 +9,13 @@ pub enum ModelError {
     #[error(transparent)]
     Mesh(#[from] facefit_mesh::MeshError),
     /// A file could not be opened, read or written.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         /// The file.
         path: PathBuf,
-        /// The operating-system error.
-        source: std::io::Error,
+        /// The operating-system error (kept out of `source()` so that error chains print
+        /// it once).
+        error: std::io::Error,
     },
     /// A file's content is wrong: `field` names the array, JSON field or entry.
     #[error("{path}: {field}: {message}")]
@@ -43,7 +44,7 @@ impl ModelError {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         ModelError::Io {
             path: path.into(),
-            source,
+            error: source,
         }
     }
 }

@@ -46,14 +46,5 @@ fn main() -> std::process::ExitCode {
         Command::Fit(a) => cmd::fit::run(a),
         Command::Evaluate(a) => cmd::train::evaluate(a),
     };
-    match result {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            #[allow(clippy::print_stderr)]
-            {
-                eprintln!("error: {e:#}");
-            }
-            std::process::ExitCode::FAILURE
-        }
-    }
+    facefit_cli::exit_code(result)
 }

@@ -25,14 +25,5 @@ fn main() -> std::process::ExitCode {
         Command::Sample(a) => cmd::sample::run(a),
         Command::Render(a) => cmd::render::run(a),
     };
-    match result {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            #[allow(clippy::print_stderr)]
-            {
-                eprintln!("error: {e:#}");
-            }
-            std::process::ExitCode::FAILURE
-        }
-    }
+    facefit_cli::exit_code(result)
 }
