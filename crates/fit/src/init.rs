@@ -213,6 +213,42 @@ fn rigid_fields(problem: &Problem) -> Mat<f64> {
     })
 }
 
+/// The joint least-squares design `[Φ | Ψ | rigid fields]`, `[3V, K + E + 6]`.
+fn design(phi: MatRef<'_, f64>, psi: MatRef<'_, f64>, fields: MatRef<'_, f64>) -> Mat<f64> {
+    let (k, e) = (phi.ncols(), psi.ncols());
+    Mat::from_fn(phi.nrows(), k + e + fields.ncols(), |i, j| {
+        if j < k {
+            phi[(i, j)]
+        } else if j < k + e {
+            psi[(i, j - k)]
+        } else {
+            fields[(i, j - k - e)]
+        }
+    })
+}
+
+/// Applies the rigid-field coefficients `g` (`[6, N]`: a small neck rotation vector, then
+/// a translation, per scan) to each scan's neck angles (kept inside `limits`) and `τ`.
+fn apply_rigid_corrections(
+    pose: &mut [JointAngles],
+    tau: &mut [[f64; 3]],
+    g: MatRef<'_, f64>,
+    limits: &[[[f64; 2]; 3]; N_JOINTS],
+) {
+    for s in 0..pose.len() {
+        let w = [g[(0, s)], g[(1, s)], g[(2, s)]];
+        let angle = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
+        if angle > 1e-12 {
+            let r_new = mat3(&euler_to_matrix(pose[s][0]), &axis_angle(w, angle));
+            let eul = matrix_to_euler(&r_new);
+            pose[s][0] = std::array::from_fn(|a| eul[a].clamp(limits[0][a][0], limits[0][a][1]));
+        }
+        for c in 0..3 {
+            tau[s][c] += g[(3 + c, s)];
+        }
+    }
+}
+
 fn mat3(a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
     std::array::from_fn(|i| std::array::from_fn(|j| (0..3).map(|k| a[i][k] * b[k][j]).sum()))
 }
@@ -268,34 +304,13 @@ pub fn initialise(problem: &Problem, k: usize, rounds: usize) -> Result<Params, 
             let expr = a_b(psi, beta.as_ref());
             let x = Mat::from_fn(3 * nv, n, |i, j| r[(i, j)] - expr[(i, j)]);
             phi = pca(proj(&x)?.as_ref(), k)?.0;
-            let all = Mat::from_fn(3 * nv, k + e + 6, |i, j| {
-                if j < k {
-                    phi[(i, j)]
-                } else if j < k + e {
-                    psi[(i, j - k)]
-                } else {
-                    fields[(i, j - k - e)]
-                }
-            });
+            let all = design(phi.as_ref(), psi, fields.as_ref());
             let c = lstsq(all.as_ref(), r.as_ref(), 1e-6)?;
             beta = Mat::from_fn(e, n, |i, j| c[(k + i, j)].clamp(0.0, 1.0));
             alpha = Mat::from_fn(k, n, |i, j| c[(i, j)]);
             g = Mat::from_fn(6, n, |i, j| c[(k + e + i, j)]);
         }
-        let limits = &m.skeleton.limits;
-        for s in 0..n {
-            let w = [g[(0, s)], g[(1, s)], g[(2, s)]];
-            let angle = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
-            if angle > 1e-12 {
-                let r_new = mat3(&euler_to_matrix(pose[s][0]), &axis_angle(w, angle));
-                let eul = matrix_to_euler(&r_new);
-                pose[s][0] =
-                    std::array::from_fn(|a| eul[a].clamp(limits[0][a][0], limits[0][a][1]));
-            }
-            for c in 0..3 {
-                tau[s][c] += g[(3 + c, s)];
-            }
-        }
+        apply_rigid_corrections(&mut pose, &mut tau, g.as_ref(), &m.skeleton.limits);
         have_neck = true;
     }
     // Final basis: PCA of the un-posed residuals without the rigid constraint.
@@ -371,31 +386,12 @@ pub fn initialise_fixed(
         tau = t;
         // The basis spans the identities, so the rigid fields' coefficients are the
         // neck-pose corrections (no projection needed, unlike in `initialise`).
-        let all = Mat::from_fn(3 * nv, k + e + 6, |i, j| {
-            if j < k {
-                phi[(i, j)]
-            } else if j < k + e {
-                psi[(i, j - k)]
-            } else {
-                fields[(i, j - k - e)]
-            }
-        });
+        let all = design(phi, psi, fields.as_ref());
         let c = lstsq(all.as_ref(), r.as_ref(), 1e-6)?;
         beta = Mat::from_fn(e, n, |i, j| c[(k + i, j)].clamp(0.0, 1.0));
         alpha = Mat::from_fn(k, n, |i, j| c[(i, j)]);
-        for s in 0..n {
-            let w = [c[(k + e, s)], c[(k + e + 1, s)], c[(k + e + 2, s)]];
-            let angle = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
-            if angle > 1e-12 {
-                let r_new = mat3(&euler_to_matrix(pose[s][0]), &axis_angle(w, angle));
-                let eul = matrix_to_euler(&r_new);
-                pose[s][0] =
-                    std::array::from_fn(|a| eul[a].clamp(limits[0][a][0], limits[0][a][1]));
-            }
-            for cc in 0..3 {
-                tau[s][cc] += c[(k + e + 3 + cc, s)];
-            }
-        }
+        let g = c.as_ref().subrows(k + e, 6);
+        apply_rigid_corrections(&mut pose, &mut tau, g, limits);
         have_neck = true;
     }
     // Jaw and eyes once more for the final rest estimate, then α and β.
