@@ -3,7 +3,9 @@
 //! typed errors and never print.
 
 pub mod cmd;
+pub mod font;
 pub mod picture;
+pub mod plot;
 
 use anyhow::{Context, Result};
 use std::path::Path;

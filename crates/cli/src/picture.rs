@@ -1,7 +1,8 @@
 //! Small pictures for people: an orthographic software rasteriser (z-buffer, Lambert
 //! shading) that paints per-vertex colours on a mesh, seen from the front (+Z) and from
 //! the side (+X), side by side in one PNG. Used for the skin-weight picture of
-//! `import-ict`, `pose --picture` and the error heatmaps of training reports.
+//! `import-ict`, `pose --picture` and the error heatmaps of training reports (whose titles and
+//! colour bar come from [`crate::plot`]).
 
 use facefit_mesh::Topology;
 use image::{Rgb, RgbImage};
@@ -112,13 +113,18 @@ fn draw(
                             + w1 * colours[tri[1]][ch]
                             + w2 * colours[tri[2]][ch]
                     });
-                    let px =
-                        col.map(|c| (255.0 * (c * shade).clamp(0.0, 1.0).powf(1.0 / 2.2)) as u8);
-                    img.put_pixel(x0 + x as u32, y as u32, Rgb(px));
+                    img.put_pixel(x0 + x as u32, y as u32, to_srgb8(col.map(|c| c * shade)));
                 }
             }
         }
     }
+}
+
+/// Encodes a linear RGB colour (components in [0, 1], clamped) as 8-bit display values with
+/// gamma 1/2.2, as the mesh views are written; colour bars use it too, so that their colours
+/// match the unshaded colours of the mesh.
+pub fn to_srgb8(linear: [f64; 3]) -> Rgb<u8> {
+    Rgb(linear.map(|c| (255.0 * c.clamp(0.0, 1.0).powf(1.0 / 2.2)) as u8))
 }
 
 /// A perceptual heat colour map (dark blue → cyan → yellow → red) for `t` in [0, 1].

@@ -57,6 +57,75 @@ fn fails(cmd: &mut Command) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
+/// The report of a finished run: loss.png at its fixed size, error.png holding the two
+/// 512-pixel views plus title and colour bar, report.json agreeing with the log, and the
+/// peak memory in the summary (known and positive on Linux).
+fn check_report(run_dir: &Path, summary: &str, iterations: u64) {
+    let report = run_dir.join("report");
+    let dims = |f: &str| image::image_dimensions(report.join(f)).unwrap();
+    assert_eq!(dims("loss.png"), (900, 600));
+    let (w, h) = dims("error.png");
+    assert!(w >= 2 * 512 + 60 && h >= 512 + 40, "error.png is {w}×{h}");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report.join("report.json")).unwrap())
+            .unwrap();
+    assert_eq!(v["format"], "facefit-train-report", "{v}");
+    assert_eq!(v["iterations"], iterations, "{v}");
+    let log = std::fs::read_to_string(run_dir.join("train_log.jsonl")).unwrap();
+    let last: serde_json::Value = serde_json::from_str(log.lines().last().unwrap()).unwrap();
+    assert_eq!(v["final_loss"], last["loss"], "{v}");
+    assert_eq!(v["final_terms"], last["terms"], "{v}");
+    // Every field the schema names, and no other.
+    let schema: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(root().join("data_schema/train_report.schema.json")).unwrap(),
+    )
+    .unwrap();
+    for (doc, sch) in [
+        (&v, &schema),
+        (&v["vertex_error"], &schema["properties"]["vertex_error"]),
+    ] {
+        let mut keys: Vec<&String> = doc.as_object().unwrap().keys().collect();
+        keys.sort();
+        let named: Vec<&String> = sch["properties"].as_object().unwrap().keys().collect();
+        let required: Vec<&str> = sch["required"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| r.as_str().unwrap())
+            .collect();
+        let mut sorted = named.clone();
+        sorted.sort();
+        assert_eq!(keys, sorted, "report.json fields vs the schema");
+        assert_eq!(required.len(), named.len(), "every field is required");
+    }
+    let e = &v["vertex_error"];
+    let (max, median, scale) = (
+        e["max_mm"].as_f64().unwrap(),
+        e["median_mm"].as_f64().unwrap(),
+        e["colour_scale_mm"].as_f64().unwrap(),
+    );
+    assert!(0.0 < median && median <= scale && scale <= max, "{e}");
+    // The heatmap is the per-vertex RMS over scans, so the overall RMS lies within it.
+    let rms = v["training_rms_mm"].as_f64().unwrap();
+    assert!(rms <= max && rms > 0.0, "{v}");
+    assert!(
+        summary.contains(&format!("max {max:.2} mm, median {median:.2} mm")),
+        "{summary}"
+    );
+    if cfg!(target_os = "linux") {
+        let peak = v["peak_resident_bytes"].as_u64().unwrap_or(0);
+        // Eight ICT scans and the trainer's state need well over 50 MiB.
+        assert!(peak > 50 << 20, "peak_resident_bytes {peak}: {v}");
+        assert!(
+            summary.contains("peak memory ") && !summary.contains("unknown"),
+            "{summary}"
+        );
+    } else {
+        assert!(v["peak_resident_bytes"].is_null(), "{v}");
+        assert!(summary.contains("peak memory unknown"), "{summary}");
+    }
+}
+
 #[test]
 fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
     let tmp = tempfile::tempdir().unwrap();
@@ -104,7 +173,7 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
             .arg(d.join(out));
         c
     };
-    run(&mut train("run"));
+    let summary = run(&mut train("run"));
     for f in [
         "model.npz",
         "params.json",
@@ -112,9 +181,11 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
         "checkpoint.bin",
         "report/loss.png",
         "report/error.png",
+        "report/report.json",
     ] {
         assert!(d.join("run").join(f).is_file(), "{f} missing");
     }
+    check_report(&d.join("run"), &summary, 2);
     let json = d.join("eval.json");
     run(facefit()
         .args(["evaluate", "--model"])
@@ -144,7 +215,8 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
     // Interrupt after one iteration, resume: ends with the same parameters.
     let stop = run(train("split").arg("--stop-after").arg("1"));
     assert!(stop.contains("interrupted"), "{stop}");
-    run(train("split").arg("--resume").arg(d.join("split")));
+    let resumed = run(train("split").arg("--resume").arg(d.join("split")));
+    check_report(&d.join("split"), &resumed, 2);
     assert_eq!(
         std::fs::read(d.join("run/params.json")).unwrap(),
         std::fs::read(d.join("split/params.json")).unwrap()

@@ -3,8 +3,12 @@
 //! oracle and mean-face references, and recovered neck angles).
 //!
 //! A run folder holds `model.npz`, `params.json` (`data_schema/scan_params.schema.json`),
-//! `train_log.jsonl` (`data_schema/train_log.schema.json`), `checkpoint.bin`, and
-//! `report/loss.png`, `report/error.png`.
+//! `train_log.jsonl` (`data_schema/train_log.schema.json`), `checkpoint.bin`, and the
+//! report: `report/loss.png` (the total and each weighted term against the iteration, log
+//! scale, with a legend), `report/error.png` (per-vertex RMS error of the training fit over
+//! the scans, mm, front and side, with a colour bar) and `report/report.json`
+//! (`data_schema/train_report.schema.json`: final loss, error figures and the process's peak
+//! resident memory).
 
 use super::synth::Truth;
 use crate::picture::{self, View};
@@ -22,7 +26,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 /// Arguments of `facefit train`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Example:\n  facefit train --model base.npz --scans scans/ --components 53 --config fit/default.toml --out run/\n  (Ctrl-C writes run/checkpoint.bin; continue with --resume run/)"
+    after_help = "Example:\n  facefit train --model base.npz --scans scans/ --components 53 --config fit/default.toml --out run/\n  (Ctrl-C writes run/checkpoint.bin; continue with --resume run/)\n\nWrites run/model.npz, params.json, train_log.jsonl and report/: loss.png (each loss term\nper iteration), error.png (per-vertex error heatmap, mm) and report.json (peak memory)."
 )]
 pub struct Args {
     /// Base model (.npz): template, expressions and rig are kept; the identity basis is learned.
@@ -221,79 +225,237 @@ pub fn write_params(
     Ok(stats)
 }
 
-fn loss_curve(log: &Path, out: &Path) -> Result<()> {
-    use image::{Rgb, RgbImage};
-    let text = std::fs::read_to_string(log).unwrap_or_default();
-    let losses: Vec<f64> = text
+/// One record of `train_log.jsonl` as the report reads it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LogRecord {
+    /// 0-based iteration.
+    pub iteration: u64,
+    /// Total loss.
+    pub loss: f64,
+    /// Each weighted term by name.
+    pub terms: std::collections::BTreeMap<String, f64>,
+}
+
+/// Reads the training log, one record per iteration in iteration order. A resumed run
+/// appends to the log and may repeat iterations logged after its checkpoint; the last
+/// record of an iteration wins. Unreadable lines are skipped (the log is for people).
+pub fn read_log(path: &Path) -> Vec<LogRecord> {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let mut by_iteration = std::collections::BTreeMap::new();
+    for v in text
         .lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .filter_map(|v| v["loss"].as_f64())
-        .filter(|x| *x > 0.0)
-        .map(f64::log10)
-        .collect();
-    let (w, h, m) = (640u32, 400u32, 40u32);
-    let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
-    for x in m..w - m {
-        img.put_pixel(x, h - m, Rgb([0, 0, 0]));
-    }
-    for y in m..h - m {
-        img.put_pixel(m, y, Rgb([0, 0, 0]));
-    }
-    if losses.len() >= 2 {
-        let (lo, hi) = losses
-            .iter()
-            .fold((f64::MAX, f64::MIN), |(a, b), &x| (a.min(x), b.max(x)));
-        let span = (hi - lo).max(1e-12);
-        let px = |i: usize, y: f64| {
-            let x = m as f64 + (w - 2 * m) as f64 * i as f64 / (losses.len() - 1) as f64;
-            let yy = (h - m) as f64 - (h - 2 * m) as f64 * (y - lo) / span;
-            (x, yy)
+    {
+        let (Some(iteration), Some(loss)) = (v["iteration"].as_u64(), v["loss"].as_f64()) else {
+            continue;
         };
-        for i in 1..losses.len() {
-            let (x0, y0) = px(i - 1, losses[i - 1]);
-            let (x1, y1) = px(i, losses[i]);
-            let steps = ((x1 - x0).abs().max((y1 - y0).abs()) as usize).max(1);
-            for t in 0..=steps {
-                let f = t as f64 / steps as f64;
-                let (x, y) = (x0 + f * (x1 - x0), y0 + f * (y1 - y0));
-                for d in 0..2 {
-                    let (xi, yi) = (x as u32, (y as u32 + d).min(h - 1));
-                    if xi < w {
-                        img.put_pixel(xi, yi, Rgb([200, 30, 30]));
-                    }
-                }
+        let terms = v["terms"]
+            .as_object()
+            .map(|t| {
+                t.iter()
+                    .filter_map(|(k, x)| Some((k.clone(), x.as_f64()?)))
+                    .collect()
+            })
+            .unwrap_or_default();
+        by_iteration.insert(
+            iteration,
+            LogRecord {
+                iteration,
+                loss,
+                terms,
+            },
+        );
+    }
+    by_iteration.into_values().collect()
+}
+
+/// Size of `report/loss.png`, pixels.
+pub const LOSS_PNG_SIZE: (u32, u32) = (900, 600);
+
+/// Draws the loss curve: the total and each weighted term against the iteration, log-scale
+/// loss. Terms are listed by their last value, largest first (the legend then reads in the
+/// order the lines end); a term that is 0 throughout has no line and says so in the legend.
+pub fn loss_chart(records: &[LogRecord]) -> image::RgbImage {
+    use crate::plot::{INK, LogChart, PALETTE, Series, log_line_chart};
+    let mut names: Vec<(String, f64)> = Vec::new();
+    for r in records {
+        for (n, v) in &r.terms {
+            match names.iter_mut().find(|(m, _)| m == n) {
+                Some(e) => e.1 = *v,
+                None => names.push((n.clone(), *v)),
             }
         }
     }
-    picture::save_png(&img, out)
+    names.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+    let mut series = vec![Series {
+        name: "total".into(),
+        colour: INK,
+        width: 5,
+        points: records
+            .iter()
+            .map(|r| (r.iteration as f64, r.loss))
+            .collect(),
+    }];
+    for (k, (name, _)) in names.iter().enumerate() {
+        let points: Vec<(f64, f64)> = records
+            .iter()
+            .map(|r| {
+                let v = r.terms.get(name).copied().unwrap_or(f64::NAN);
+                (r.iteration as f64, v)
+            })
+            .collect();
+        let drawn = points.iter().any(|p| p.1 > 0.0);
+        series.push(Series {
+            name: if drawn {
+                name.clone()
+            } else {
+                format!("{name} = 0")
+            },
+            colour: PALETTE[k % PALETTE.len()],
+            width: 2,
+            points,
+        });
+    }
+    let title = match records.last() {
+        Some(r) => format!(
+            "Training loss: {} at iteration {}",
+            short(r.loss),
+            r.iteration
+        ),
+        None => "Training loss: no iterations logged".into(),
+    };
+    log_line_chart(&LogChart {
+        title: &title,
+        x_label: "iteration",
+        y_label: "loss",
+        series: &series,
+        size: LOSS_PNG_SIZE,
+        min_x_step: 1.0,
+    })
 }
 
-fn error_picture(trainer: &Trainer, out: &Path) -> Result<f64> {
-    let posed = trainer.posed();
-    let nv = trainer.problem.n_vertices();
-    let n = trainer.problem.n_scans();
+/// Four significant digits, in exponent form outside [0.01, 10⁴).
+fn short(x: f64) -> String {
+    if x != 0.0 && !(1e-2..1e4).contains(&x.abs()) {
+        format!("{x:.3e}")
+    } else {
+        format!("{x:.4}")
+    }
+}
+
+/// Per-vertex error of the training fit, millimetres.
+#[derive(Clone, Copy, Debug, serde::Serialize)]
+pub struct ErrorSummary {
+    /// Largest per-vertex RMS error.
+    pub max_mm: f64,
+    /// Median per-vertex RMS error.
+    pub median_mm: f64,
+    /// Top of the colour scale: the 99th percentile (larger errors show in its colour).
+    pub colour_scale_mm: f64,
+}
+
+/// Per-vertex RMS over the scans of the distance between fit and scan, mm:
+/// `e_v = sqrt(Σ_s ‖x_sv − y_sv‖² / N)` for `[3V]` columns `posed`, `scans` in cm.
+pub fn per_vertex_rms_mm(posed: faer::MatRef<f64>, scans: faer::MatRef<f64>) -> Vec<f64> {
+    let (nv, n) = (posed.nrows() / 3, posed.ncols());
     let mut err = vec![0.0; nv];
     for s in 0..n {
-        let (a, b) = (posed.col(s), trainer.problem.scans.col(s));
-        for v in 0..nv {
-            let d: f64 = (0..3).map(|c| (a[3 * v + c] - b[3 * v + c]).powi(2)).sum();
-            err[v] += 10.0 * d.sqrt() / n as f64;
+        let (a, b) = (posed.col(s), scans.col(s));
+        for (v, e) in err.iter_mut().enumerate() {
+            *e += (0..3)
+                .map(|c| (a[3 * v + c] - b[3 * v + c]).powi(2))
+                .sum::<f64>();
         }
     }
+    // cm → mm.
+    err.iter()
+        .map(|e| 10.0 * (e / n.max(1) as f64).sqrt())
+        .collect()
+}
+
+fn error_picture(trainer: &Trainer, out: &Path) -> Result<ErrorSummary> {
+    let err = per_vertex_rms_mm(trainer.posed().as_mat(), trainer.problem.scans.as_mat());
     let mut sorted = err.clone();
     sorted.sort_by(f64::total_cmp);
-    let scale = sorted[(sorted.len() * 99) / 100].max(1e-9);
-    let colours: Vec<[f64; 3]> = err.iter().map(|e| picture::heat(e / scale)).collect();
+    let at = |q: f64| sorted[((sorted.len() - 1) as f64 * q).round() as usize];
+    let summary = ErrorSummary {
+        max_mm: at(1.0),
+        median_mm: at(0.5),
+        colour_scale_mm: at(0.99).max(1e-9),
+    };
+    let colours: Vec<[f64; 3]> = err
+        .iter()
+        .map(|e| picture::heat(e / summary.colour_scale_mm))
+        .collect();
     let model = &trainer.problem.model;
-    let img = picture::render(
+    let views = picture::render(
         &model.template,
         &super::import_ict::visible_shell(model),
         &colours,
         &[View::Front, View::Side],
         512,
     );
+    let (img, _) = crate::plot::with_colour_bar(
+        &views,
+        &format!(
+            "Per-vertex RMS fit error over {} training scans (mm)",
+            trainer.problem.n_scans()
+        ),
+        &format!(
+            "max {:.2} mm, median {:.2} mm; colour scale 0 to {:.2} mm (99th percentile)",
+            summary.max_mm, summary.median_mm, summary.colour_scale_mm
+        ),
+        summary.colour_scale_mm,
+        "mm",
+        picture::heat,
+    );
     picture::save_png(&img, out)?;
-    Ok(scale)
+    Ok(summary)
+}
+
+/// The process's peak resident memory (VmHWM of `/proc/self/status`), bytes; `None` where
+/// that is not available (not Linux, or no /proc).
+pub fn peak_resident_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let mut words = line["VmHWM:".len()..].split_whitespace();
+    let value: u64 = words.next()?.parse().ok()?;
+    match words.next() {
+        Some("kB") => Some(value * 1024),
+        _ => None,
+    }
+}
+
+/// `1.23 GiB`, `456.7 MiB`; "unknown" for `None`.
+pub fn describe_bytes(bytes: Option<u64>) -> String {
+    match bytes {
+        None => "unknown (VmHWM needs Linux /proc)".into(),
+        Some(b) if b >= 1 << 30 => format!("{:.2} GiB", b as f64 / f64::from(1u32 << 30)),
+        Some(b) => format!("{:.1} MiB", b as f64 / f64::from(1u32 << 20)),
+    }
+}
+
+/// `report/report.json` (`data_schema/train_report.schema.json`).
+#[derive(serde::Serialize, Debug)]
+pub struct ReportFile {
+    /// `"facefit-train-report"`.
+    pub format: &'static str,
+    /// 1.
+    pub version: u32,
+    /// Iterations done in all (a resumed run counts the earlier ones).
+    pub iterations: usize,
+    /// Wall-clock seconds of this call's optimisation and of writing the run folder.
+    pub seconds: f64,
+    /// Total loss of the last logged iteration.
+    pub final_loss: Option<f64>,
+    /// Weighted terms of the last logged iteration.
+    pub final_terms: std::collections::BTreeMap<String, f64>,
+    /// RMS vertex error of the training fit over all scans and vertices, mm.
+    pub training_rms_mm: f64,
+    /// The per-vertex error shown in `error.png`.
+    pub vertex_error: ErrorSummary,
+    /// Peak resident memory of this process (VmHWM), bytes; null where unknown.
+    pub peak_resident_bytes: Option<u64>,
 }
 
 /// Trains and writes the run folder.
@@ -376,13 +538,33 @@ pub fn run(args: Args) -> Result<()> {
     let stats = write_params(&trainer, &files, &args.out.join("params.json"))?;
     let report = args.out.join("report");
     std::fs::create_dir_all(&report)?;
-    loss_curve(&args.out.join("train_log.jsonl"), &report.join("loss.png"))?;
-    let scale = error_picture(&trainer, &report.join("error.png"))?;
+    let log = read_log(&args.out.join("train_log.jsonl"));
+    picture::save_png(&loss_chart(&log), &report.join("loss.png"))?;
+    let vertex_error = error_picture(&trainer, &report.join("error.png"))?;
     let rms = (stats.iter().map(|s| s.rms_mm * s.rms_mm).sum::<f64>() / stats.len() as f64).sqrt();
+    let seconds = start.elapsed().as_secs_f64();
+    // Measured last, so that it covers the report pictures as well as the training.
+    let peak = peak_resident_bytes();
+    crate::write_json(
+        &report.join("report.json"),
+        &ReportFile {
+            format: "facefit-train-report",
+            version: 1,
+            iterations: trainer.iteration,
+            seconds,
+            final_loss: log.last().map(|r| r.loss),
+            final_terms: log.last().map(|r| r.terms.clone()).unwrap_or_default(),
+            training_rms_mm: rms,
+            vertex_error,
+            peak_resident_bytes: peak,
+        },
+    )?;
     crate::say(&format!(
-        "trained {} iterations in {:.1} s; training fit RMS {rms:.3} mm; wrote {}/model.npz, params.json, report/ (heatmap scale {scale:.2} mm)",
+        "trained {} iterations in {seconds:.1} s; training fit RMS {rms:.3} mm (per vertex: max {:.2} mm, median {:.2} mm); peak memory {}; wrote {}/model.npz, params.json, report/",
         trainer.iteration,
-        start.elapsed().as_secs_f64(),
+        vertex_error.max_mm,
+        vertex_error.median_mm,
+        describe_bytes(peak),
         args.out.display()
     ));
     Ok(())
@@ -488,4 +670,106 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
     }
     let _ = N_POSE;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::plot::PALETTE;
+
+    fn record(iteration: u64, terms: &[(&str, f64)]) -> String {
+        let terms: serde_json::Map<String, serde_json::Value> = terms
+            .iter()
+            .map(|(n, v)| (n.to_string(), serde_json::json!(v)))
+            .collect();
+        let loss: f64 = terms.values().filter_map(|v| v.as_f64()).sum();
+        serde_json::json!({"iteration": iteration, "loss": loss, "lr_factor": 1.0,
+            "seconds": 0.1, "terms": terms})
+        .to_string()
+    }
+
+    #[test]
+    fn read_log_keeps_the_last_record_of_each_iteration_in_order() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("train_log.jsonl");
+        // A run interrupted after iteration 2 whose checkpoint held iteration 1: the resumed
+        // call logs 1 and 2 again; a torn last line is skipped.
+        let lines = [
+            record(0, &[("vertex", 4.0)]),
+            record(1, &[("vertex", 3.0)]),
+            record(2, &[("vertex", 2.5)]),
+            record(1, &[("vertex", 3.1)]),
+            record(2, &[("vertex", 2.0)]),
+            "{\"iteration\": 3, \"lo".to_string(),
+        ];
+        std::fs::write(&path, lines.join("\n")).unwrap();
+        let log = read_log(&path);
+        let got: Vec<(u64, f64)> = log.iter().map(|r| (r.iteration, r.loss)).collect();
+        assert_eq!(got, [(0, 4.0), (1, 3.1), (2, 2.0)]);
+        assert_eq!(log[2].terms["vertex"], 2.0);
+        assert!(read_log(&dir.path().join("missing.jsonl")).is_empty());
+    }
+
+    #[test]
+    fn loss_chart_draws_each_term_and_names_the_zero_ones() {
+        let lines: Vec<LogRecord> = (0..50u64)
+            .map(|i| {
+                let f = i as f64;
+                let terms = [
+                    ("normal", 5e-3 * (1.0 + 0.1 * (f / 5.0).sin())),
+                    ("vertex", 2.0 * (-f / 20.0).exp() + 0.3),
+                    ("degenerate", if i < 10 { 0.0 } else { 1e-8 * f }),
+                    ("pose_barrier", 0.0),
+                ];
+                LogRecord {
+                    iteration: i,
+                    loss: terms.iter().map(|t| t.1).sum(),
+                    terms: terms.iter().map(|(n, v)| (n.to_string(), *v)).collect(),
+                }
+            })
+            .collect();
+        let img = loss_chart(&lines);
+        assert_eq!(img.dimensions(), LOSS_PNG_SIZE);
+        // Legend order is by last value: vertex, normal, degenerate, pose_barrier.
+        let count = |c| img.pixels().filter(|p| **p == c).count();
+        for (k, name) in ["vertex", "normal", "degenerate"].iter().enumerate() {
+            assert!(count(PALETTE[k]) > 400, "{name}: no line");
+        }
+        // pose_barrier is 0 throughout: only its legend swatch has its colour.
+        let swatch = count(PALETTE[3]);
+        assert!(swatch > 0 && swatch < 150, "pose_barrier: {swatch} pixels");
+    }
+
+    #[test]
+    fn per_vertex_rms_is_over_scans_in_millimetres() {
+        // Two scans of one vertex, 0.3 cm and 0.4 cm away along x: RMS = 10·√((0.09 +
+        // 0.16) / 2) mm.
+        let posed = faer::Mat::<f64>::zeros(3, 2);
+        let scans = faer::Mat::from_fn(3, 2, |i, j| if i == 0 { [0.3, 0.4][j] } else { 0.0 });
+        let e = per_vertex_rms_mm(posed.as_ref(), scans.as_ref());
+        approx::assert_relative_eq!(e[0], 10.0 * (0.125f64).sqrt(), max_relative = 1e-12);
+    }
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn peak_resident_memory_is_known_on_linux_and_counts_touched_pages() {
+        let before = peak_resident_bytes().expect("VmHWM on Linux");
+        assert!(before > 1 << 20, "{before} bytes");
+        // Touch 256 MiB: the high-water mark must reach at least that (in bytes, not kB).
+        let mut block = vec![0u8; 256 << 20];
+        for i in (0..block.len()).step_by(4096) {
+            block[i] = 1;
+        }
+        std::hint::black_box(&block);
+        let after = peak_resident_bytes().unwrap();
+        assert!(after >= 256 << 20, "{after} bytes after touching 256 MiB");
+        assert!(after >= before);
+    }
+
+    #[test]
+    fn bytes_are_described_for_people() {
+        assert_eq!(describe_bytes(Some(3 << 29)), "1.50 GiB");
+        assert_eq!(describe_bytes(Some(700 << 20)), "700.0 MiB");
+        assert!(describe_bytes(None).starts_with("unknown"));
+    }
 }
