@@ -22,6 +22,7 @@
 //!
 //! This crate knows nothing of faces or meshes.
 
+pub mod alloc;
 pub mod gradcheck;
 mod graph;
 pub mod ops;

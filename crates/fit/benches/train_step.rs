@@ -28,6 +28,9 @@ use rayon::prelude::*;
 use std::sync::OnceLock;
 use std::time::Instant;
 
+#[global_allocator]
+static ALLOC: facefit_autodiff::alloc::LargeBlockCache = facefit_autodiff::alloc::LargeBlockCache;
+
 const N: usize = 101;
 const K: usize = 53;
 
@@ -323,6 +326,11 @@ fn breakdown() {
         divan::black_box(loss(&mut g, p, &v, w, Basis::Learned).total);
     });
     eprintln!("  NoTape whole loss           {t:8.1}");
+    let (hits, misses) = facefit_autodiff::alloc::LargeBlockCache::counts();
+    eprintln!(
+        "  large blocks: {hits} reused, {misses} from the system, {:.0} MB cached",
+        facefit_autodiff::alloc::LargeBlockCache::cached_bytes() as f64 / 1e6
+    );
 }
 
 /// Each of the floor's five GEMMs alone, ms (fastest of five).

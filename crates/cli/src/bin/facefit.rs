@@ -3,6 +3,11 @@
 use clap::{Parser, Subcommand};
 use facefit_cli::cmd;
 
+/// Training frees and reallocates the same large arrays every step; keeping them avoids a
+/// page fault per 4 KiB (half the step at the reference size).
+#[global_allocator]
+static ALLOC: facefit_autodiff::alloc::LargeBlockCache = facefit_autodiff::alloc::LargeBlockCache;
+
 /// Learn a parametric 3D face model from registered scans, and use it.
 #[derive(Parser, Debug)]
 #[command(name = "facefit", version, about, long_about = None, after_help = "Quick start:\n  facefit import-ict FaceXModel/ --out base.npz\n  facefit info base.npz\n  facefit pose --model base.npz --params p.json --out posed.obj")]
