@@ -24,6 +24,13 @@ Rust side renames them into place): the RGB image (PNG, 8 bit, the scene's view 
 and one multilayer EXR (32-bit float, ZIP) with the passes Combined, Depth (Z, metres along
 the camera axis), Normal (world, Blender axes), Position (world, Blender axes, metres) and
 IndexMA (material pass index = segmentation class id).
+
+Hair: each `job["hair"]` entry is one groom already placed on the posed mesh by the Rust
+side (strands file: little-endian float32, N*P*3 point coordinates in model cm, strand by
+strand, then N grey flags). It becomes a Curves object (Catmull-Rom strands, radius linear
+from root to tip) with a Principled Hair BSDF (Chiang model, melanin parametrisation:
+melanin * (1 - grey), melanin redness = the pheomelanin ratio); its material pass index is
+the groom's segmentation class, so hair pixels get their class in IndexMA.
 """
 
 import argparse
@@ -211,8 +218,22 @@ def create_principled(name, params, pass_index):
         inputs["Transmission Weight"].default_value = params["transmission_weight"]
     if "ior" in params:
         inputs["IOR"].default_value = params["ior"]
+    if params.get("alpha", 1.0) < 1.0:
+        inputs["Alpha"].default_value = params["alpha"]
     if params.get("coat_weight", 0.0) > 0.0:
         inputs["Coat Weight"].default_value = params["coat_weight"]
+    if params.get("shadow_transparent"):
+        # Shadow rays pass straight through (a thin refractive shell would otherwise block
+        # all direct light to what lies behind it: caustics are not path traced well).
+        out = next(n for n in nodes if n.bl_idname == "ShaderNodeOutputMaterial")
+        path = nodes.new("ShaderNodeLightPath")
+        clear = nodes.new("ShaderNodeBsdfTransparent")
+        mix = nodes.new("ShaderNodeMixShader")
+        links = mat.node_tree.links
+        links.new(path.outputs["Is Shadow Ray"], mix.inputs["Fac"])
+        links.new(bsdf.outputs["BSDF"], mix.inputs[1])
+        links.new(clear.outputs["BSDF"], mix.inputs[2])
+        links.new(mix.outputs["Shader"], out.inputs["Surface"])
     if params.get("diffuse_texture"):
         tex = nodes.new("ShaderNodeTexImage")
         tex.image = bpy.data.images.load(params["diffuse_texture"], check_existing=True)
@@ -224,6 +245,69 @@ def create_materials(obj, materials):
     """One material slot per job material, in slot order."""
     for i, m in enumerate(materials):
         obj.data.materials.append(create_principled(f"{i:02d}.{m['name']}", m, m["class_id"]))
+
+
+def create_hair_material(name, params, class_id):
+    """Principled Hair BSDF (CHIANG, MELANIN). Unpigmented fibres: the per-strand `grey`
+    attribute (0 or 1) scales the melanin to zero."""
+    mat = bpy.data.materials.new(name)
+    mat.use_nodes = True
+    mat.pass_index = class_id
+    nodes, links = mat.node_tree.nodes, mat.node_tree.links
+    for node in list(nodes):
+        nodes.remove(node)
+    out = nodes.new("ShaderNodeOutputMaterial")
+    bsdf = nodes.new("ShaderNodeBsdfHairPrincipled")
+    bsdf.model = "CHIANG"
+    bsdf.parametrization = "MELANIN"
+    inputs = bsdf.inputs
+    inputs["Melanin Redness"].default_value = params["melanin_redness"]
+    inputs["Roughness"].default_value = params["roughness"]
+    inputs["Radial Roughness"].default_value = params["radial_roughness"]
+    inputs["Coat"].default_value = params["coat"]
+    inputs["IOR"].default_value = params["ior"]
+    inputs["Random Color"].default_value = params["random_color"]
+    inputs["Random Roughness"].default_value = params["random_roughness"]
+    grey = nodes.new("ShaderNodeAttribute")
+    grey.attribute_type = "GEOMETRY"
+    grey.attribute_name = "grey"
+    pigmented = nodes.new("ShaderNodeMath")
+    pigmented.operation = "SUBTRACT"
+    pigmented.inputs[0].default_value = 1.0
+    links.new(grey.outputs["Fac"], pigmented.inputs[1])
+    melanin = nodes.new("ShaderNodeMath")
+    melanin.operation = "MULTIPLY"
+    melanin.inputs[0].default_value = params["melanin"]
+    links.new(pigmented.outputs["Value"], melanin.inputs[1])
+    links.new(melanin.outputs["Value"], inputs["Melanin"])
+    links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
+    return mat
+
+
+def create_hair_object(scene, hair):
+    """A Curves object from one placed groom of the job; returns it."""
+    n, p = hair["n_strands"], hair["points_per_strand"]
+    data = np.fromfile(hair["strands"], dtype="<f4")
+    if data.size != n * p * 3 + n:
+        raise ValueError(
+            f"{hair['strands']}: {data.size} floats, expected N*P*3 + N = {n * p * 3 + n}"
+        )
+    points = to_blender(data[: n * p * 3].reshape(-1, 3)).astype(np.float32)
+    curves = bpy.data.hair_curves.new(f"hair.{hair['region']}")
+    curves.add_curves([p] * n)
+    curves.attributes["position"].data.foreach_set("vector", points.ravel())
+    radius = np.tile(np.linspace(hair["root_radius_m"], hair["tip_radius_m"], p), n)
+    if "radius" not in curves.attributes:
+        curves.attributes.new("radius", "FLOAT", "POINT")
+    curves.attributes["radius"].data.foreach_set("value", radius.astype(np.float32))
+    grey = curves.attributes.new("grey", "FLOAT", "CURVE")
+    grey.data.foreach_set("value", data[n * p * 3 :].astype(np.float32))
+    curves.materials.append(
+        create_hair_material(f"hair.{hair['region']}", hair["material"], hair["class_id"])
+    )
+    obj = bpy.data.objects.new(f"hair.{hair['region']}", curves)
+    scene.collection.objects.link(obj)
+    return obj
 
 
 def create_world(scene, world_job):
@@ -301,6 +385,8 @@ def set_render(scene, render_job, resolution, preview):
     scene.render.pixel_aspect_x = scene.render.pixel_aspect_y = 1.0
     scene.render.film_transparent = False
     scene.render.use_persistent_data = False
+    scene.render.hair_type = "STRAND"
+    scene.render.hair_subdiv = 3
     layer = scene.view_layers[0]
     layer.use_pass_z = True
     layer.use_pass_normal = True
@@ -324,6 +410,9 @@ def probe(scene, camera, points_cm, skip_materials):
             ok, loc, hit_normal, index, obj, _m = scene.ray_cast(depsgraph, start.tolist(), d.tolist())
             if not ok:
                 break
+            if obj.type != "MESH":  # strands do not hide labels (see docs/rendering.md)
+                start = np.asarray(loc) + d * 1e-5
+                continue
             evaluated = obj.evaluated_get(depsgraph).data
             slot = evaluated.polygons[index].material_index
             if slot in skip_materials:
@@ -354,6 +443,18 @@ def write_outputs(scene, outputs):
     result.save_render(outputs["image"], scene=scene)
 
 
+_FIRST_SAMPLE = {}
+
+
+def _on_render_stats(stats):
+    """Notes when Cycles reports its first sample (scene sync is over)."""
+    if "t" not in _FIRST_SAMPLE and "Sample" in str(stats):
+        _FIRST_SAMPLE["t"] = time.perf_counter()
+
+
+bpy.app.handlers.render_stats.append(_on_render_stats)
+
+
 def render_job(job_path, preview):
     t0 = time.perf_counter()
     with open(job_path, encoding="utf-8") as f:
@@ -372,6 +473,8 @@ def render_job(job_path, preview):
     scene = set_empty_scene()
     obj = create_face_object(scene, positions, topo, job["subdivision_levels"])
     create_materials(obj, job["materials"])
+    for hair in job.get("hair", []):
+        create_hair_object(scene, hair)
     create_world(scene, job["world"])
     camera = create_camera(scene, job["camera"])
     width, height = set_render(scene, job["render"], job["camera"]["resolution"], preview)
@@ -379,8 +482,11 @@ def render_job(job_path, preview):
     skip = {i for i, m in enumerate(job["materials"]) if m.get("probe_passes_through")}
     hits, normals = probe(scene, camera, job.get("probes", []), skip)
     t2 = time.perf_counter()
+    _FIRST_SAMPLE.clear()
     bpy.ops.render.render(write_still=False)
     t3 = time.perf_counter()
+    # Cycles' own scene sync (mesh subdivision, BVH, shaders) ends at its first sample.
+    t_sample = _FIRST_SAMPLE.get("t", t2)
     write_outputs(scene, job["outputs"])
     t4 = time.perf_counter()
     return {
@@ -393,6 +499,8 @@ def render_job(job_path, preview):
             "build_s": t1 - t0,
             "probe_s": t2 - t1,
             "render_s": t3 - t2,
+            "sync_s": t_sample - t2,
+            "path_trace_s": t3 - t_sample,
             "write_s": t4 - t3,
             "total_s": t4 - t0,
         },

@@ -197,6 +197,7 @@ fn labels_agree_with_pixels_and_are_reproducible() {
         .unwrap()
         .into_luma8();
     let mut n_visible = 0;
+    let mut worst = 0.0f64;
     for lm in ann["landmarks"].as_array().unwrap() {
         let px = lm["pixel"].as_array().unwrap();
         let (x, y) = (
@@ -219,7 +220,9 @@ fn labels_agree_with_pixels_and_are_reproducible() {
         }
         n_visible += 1;
         let i = y * w + x;
-        // Blender axes (m) back to model axes (cm).
+        // Blender axes (m) back to model axes (cm). The pass holds the first sample of each
+        // pixel, jittered within the pixel filter (±0.75 px): ≈ 0.3 mm per pixel at 45 cm,
+        // 85 mm, 256 px, so the pixel containing the label is well inside 2 mm.
         let b = [pos[0][i], pos[1][i], pos[2][i]].map(f64::from);
         let m = [b[0] * 100.0, b[2] * 100.0, -b[1] * 100.0];
         let p: Vec<f64> = lm["position_cm"]
@@ -229,15 +232,14 @@ fn labels_agree_with_pixels_and_are_reproducible() {
             .map(|v| v.as_f64().unwrap())
             .collect();
         let d = ((m[0] - p[0]).powi(2) + (m[1] - p[1]).powi(2) + (m[2] - p[2]).powi(2)).sqrt();
-        // The pass holds one (jittered) sample per pixel: allow 2 mm plus the slope over
-        // half a pixel of this framing (≈ 0.3 mm per pixel at 45 cm, 85 mm, 256 px).
-        assert!(
-            d < 0.2 + 0.1,
-            "{name}: position pass {m:?} is {d} cm from {p:?}"
-        );
+        // The bound: 2 mm at every visible landmark.
+        worst = worst.max(d);
+        assert!(d < 0.2, "{name}: position pass {m:?} is {d} cm from {p:?}");
     }
     // Jaw-contour and inner-lip points sit at grazing incidence in a near-frontal view.
     assert!(n_visible >= 30, "only {n_visible} landmarks visible");
+    // Measured: 36 visible, worst 0.06 cm (the pixel containing the label, one sample).
+    assert!(worst < 0.2, "worst position-pass distance {worst} cm");
     assert!(h == 256);
     // Same spec -> same labels.
     let out2 = tmp.path().join("out2");
@@ -249,6 +251,152 @@ fn labels_agree_with_pixels_and_are_reproducible() {
     assert!(o.status.success());
     let ann2 = read(&out2.join("a/annotation.json"));
     assert_eq!(ann["landmarks"], ann2["landmarks"]);
+}
+
+/// Pixels of class `class` in the rows `rows` and columns `cols` of a segmentation.
+fn count_class(
+    seg: &image::GrayImage,
+    class: u8,
+    rows: std::ops::Range<u32>,
+    cols: std::ops::Range<u32>,
+) -> usize {
+    rows.flat_map(|y| cols.clone().map(move |x| (x, y)))
+        .filter(|&(x, y)| seg.get_pixel(x, y)[0] == class)
+        .count()
+}
+
+#[test]
+fn strand_hair_gets_hair_and_beard_classes() {
+    if skip() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    // The starter grooms, written by facegen sample (a quarter of the strands, thicker).
+    let lib = tmp.path().join("lib");
+    let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
+        .args([
+            "sample",
+            "--count",
+            "1",
+            "--no-meshes",
+            "--hair-density",
+            "0.25",
+        ])
+        .arg("--model")
+        .arg(model())
+        .arg("--hdri-dir")
+        .arg(facefit_testdata::shared_dir().join("hdri"))
+        .arg("--out")
+        .arg(&lib)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let spec_path = write_scene(tmp.path(), "hairy", 0, "studio", 96);
+    let mut spec = read(&spec_path);
+    let groom = |id: &str, mirrored: bool| {
+        json!({"id": id, "path": lib.join(format!("grooms/{id}.json")).display().to_string(),
+               "mirrored": mirrored})
+    };
+    spec["assets"]["scalp"] = groom("short_hair", false);
+    spec["assets"]["beard"] = groom("beard", true);
+    spec["assets"]["eyebrows"] = groom("eyebrows", false);
+    // Step back to 60 cm and aim higher, so the top of the head is in the frame.
+    spec["camera"]["distance_cm"] = json!(60.0);
+    spec["camera"]["position_cm"] = json!([0.0, 4.0, 60.0]);
+    spec["camera"]["target_cm"] = json!([0.0, 4.0, 0.0]);
+    spec["camera"]["world_to_camera_translation_cm"] = json!([0.0, 4.0, 60.0]);
+    spec["assets"]["hair_colour"] =
+        json!({"melanin": 0.9, "melanin_redness": 0.1, "grey_fraction": 0.3});
+    std::fs::write(&spec_path, spec.to_string()).unwrap();
+    let out = tmp.path().join("out");
+    let o = facegen(
+        &tmp.path().join("scenes"),
+        &out,
+        &["--samples", "1", "--subdivision-levels", "1"],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ann = read(&out.join("hairy/annotation.json"));
+    validate("annotation.schema.json", &out.join("hairy/annotation.json"));
+    let hair = ann["hair"].as_array().unwrap();
+    assert_eq!(hair.len(), 3, "{hair:?}");
+    let grey = hair[0]["n_grey_strands"].as_f64().unwrap() / hair[0]["n_strands"].as_f64().unwrap();
+    assert!((grey - 0.3).abs() < 0.05, "grey fraction {grey}");
+    let seg = image::open(out.join("hairy/segmentation.png"))
+        .unwrap()
+        .into_luma8();
+    let px = |name: &str| -> [u32; 2] {
+        let lm = ann["landmarks"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|l| l["name"] == name)
+            .unwrap();
+        let p = lm["pixel"].as_array().unwrap();
+        [p[0].as_f64().unwrap() as u32, p[1].as_f64().unwrap() as u32]
+    };
+    // Scalp hair (class 10) above the forehead: rows above the brows by a quarter of the
+    // brow-to-chin height (the hairline), between the outer brow ends.
+    let (brow, chin) = (px("lm19")[1].min(px("lm24")[1]), px("lm08")[1]);
+    let top = brow.saturating_sub((chin - brow) / 4);
+    let hair_px = count_class(&seg, 10, 0..top, px("lm17")[0]..px("lm26")[0]);
+    assert!(
+        hair_px >= 20,
+        "only {hair_px} hair pixels above the forehead"
+    );
+    // Beard (class 11) on the chin: between the mouth corners, below the lower lip.
+    let beard_px = count_class(
+        &seg,
+        11,
+        px("lm57")[1] + 1..(chin + 1).min(seg.height()),
+        px("lm48")[0]..px("lm54")[0],
+    );
+    assert!(beard_px >= 5, "only {beard_px} beard pixels on the chin");
+    // The strands files are temporary.
+    let leftovers: Vec<_> = std::fs::read_dir(out.join("hairy"))
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().contains(".hair-"))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+}
+
+#[test]
+fn bad_groom_is_a_failed_scene_naming_file_and_field() {
+    if skip() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let spec_path = write_scene(tmp.path(), "bad", 0, "studio", 64);
+    let bad = tmp.path().join("bad_groom.json");
+    std::fs::write(
+        &bad,
+        json!({"version": 1, "name": "bad", "region": "scalp", "n_vertices": 26719,
+               "n_faces": 26384, "points_per_strand": 2, "root_radius_cm": 0.01,
+               "tip_radius_cm": 0.01, "root_face": [0], "root_uv": [[0.5, 2.0]],
+               "points": [[0.0, 0.0, 0.0], [0.0, 0.0, 1.0]]})
+        .to_string(),
+    )
+    .unwrap();
+    let mut spec = read(&spec_path);
+    spec["assets"]["scalp"] =
+        json!({"id": "bad", "path": bad.display().to_string(), "mirrored": false});
+    std::fs::write(&spec_path, spec.to_string()).unwrap();
+    let out = tmp.path().join("out");
+    let o = facegen(&tmp.path().join("scenes"), &out, &["--preview"]);
+    assert!(!o.status.success());
+    let log: String = std::fs::read_dir(&out)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".jsonl"))
+        .map(|e| std::fs::read_to_string(e.path()).unwrap())
+        .collect();
+    let stderr = log;
+    assert!(
+        stderr.contains("bad_groom.json")
+            && stderr.contains("root_uv[0]")
+            && stderr.contains("assets.scalp"),
+        "{stderr}"
+    );
 }
 
 #[test]

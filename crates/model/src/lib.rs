@@ -5,13 +5,14 @@
 //! blend skinning with fixed weights and a global translation:
 //! `V = F(θ, Φ) = Σ_i w_vi G_i(γ, t) V̄_v + τ`, with `θ = (α, β, γ, τ)`.
 //! Modules: [`skeleton`] (joints, Euler convention, limits), [`forward`] (the pure functions
-//! and the batched [`Evaluator`]), [`params`] (the pose-parameter JSON), [`file`](mod@file) (the `.npz`
+//! and the batched [`Evaluator`]), [`groom`] (strand hair on the surface), [`params`] (the pose-parameter JSON), [`file`](mod@file) (the `.npz`
 //! model file), [`ict`] (import of the ICT-FaceKit folder) and [`rig`] (deriving a rig from
 //! blend shapes).
 
 mod error;
 pub mod file;
 pub mod forward;
+pub mod groom;
 pub mod ict;
 pub mod params;
 pub mod rig;

@@ -26,7 +26,8 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result, anyhow, bail};
 use facefit_model::FaceModel;
-use facefit_sampler::{RenderDevice, SceneSpec};
+use facefit_model::groom::{Groom, GroomRegion, mirror_map};
+use facefit_sampler::{GroomChoice, RenderDevice, SceneSpec};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{Value, json};
 
@@ -180,6 +181,8 @@ struct ModelData {
     labels: FaceLabels,
     points: Vec<PointDef>,
     topology_file: PathBuf,
+    /// The template's vertex symmetry, for mirrored grooms.
+    mirror: Vec<u32>,
 }
 
 fn load_model(path: &Path, levels: usize, work: &Path, key: usize) -> Result<ModelData> {
@@ -199,11 +202,13 @@ fn load_model(path: &Path, levels: usize, work: &Path, key: usize) -> Result<Mod
             "face_material": labels.face_material,
         }),
     )?;
+    let mirror = mirror_map(&model.template);
     Ok(ModelData {
         model,
         labels,
         points,
         topology_file,
+        mirror,
     })
 }
 
@@ -271,16 +276,143 @@ fn materials(pairs: &[(Shader, u8)], spec: &SceneSpec, base: &Path) -> Result<Ve
                 Shader::Teeth => json!({"base_color": [0.85, 0.82, 0.72], "roughness": 0.3}),
                 Shader::Sclera => json!({"base_color": [0.85, 0.82, 0.78], "roughness": 0.25}),
                 Shader::Cornea => json!({"base_color": [1.0, 1.0, 1.0], "roughness": 0.0,
-                    "transmission_weight": 1.0, "ior": 1.376, "probe_passes_through": true}),
+                    "transmission_weight": 1.0, "ior": 1.376, "probe_passes_through": true,
+                    "shadow_transparent": true}),
                 Shader::Iris => json!({"base_color": iris, "roughness": 0.5}),
                 Shader::Pupil => json!({"base_color": [0.01, 0.01, 0.01], "roughness": 0.5}),
-                Shader::Eyelashes => json!({"base_color": [0.02, 0.015, 0.01], "roughness": 0.6}),
+                // ICT's eyelashes are solid cards (meant for an alpha texture): drawn opaque they
+                // read as a thick black band. Alpha 0.6 stays above Cycles' 0.5 pass threshold,
+                // so the cards keep their class in the index pass.
+                Shader::Eyelashes => json!({"base_color": [0.04, 0.03, 0.02], "roughness": 0.6,
+                    "alpha": 0.6}),
             };
             m["name"] = json!(format!("{shader:?}.{class_name}").to_lowercase());
             m["class_id"] = json!(class);
             m
         })
         .collect())
+}
+
+/// Segmentation class of a groom region.
+fn groom_class(region: GroomRegion) -> u8 {
+    match region {
+        GroomRegion::Scalp => labels::HAIR,
+        GroomRegion::Beard => labels::BEARD,
+        GroomRegion::Eyebrows => labels::BROWS,
+        GroomRegion::Eyelashes => labels::EYELASHES,
+    }
+}
+
+/// Whether strand `s` of a groom is an unpigmented (grey) fibre: a fixed hash of (scene
+/// index, region, strand) below the grey fraction, so a spec always greys the same strands.
+fn strand_is_grey(index: u64, region: usize, s: usize, grey_fraction: f64) -> bool {
+    let mut z = index
+        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        .wrapping_add((region as u64) << 40)
+        .wrapping_add(s as u64);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    ((z >> 11) as f64 / (1u64 << 53) as f64) < grey_fraction
+}
+
+/// Places the spec's grooms (those with a file; `builtin:` ones are the model's own
+/// geometry or nothing) on the posed mesh and writes each as a strands file for render.py:
+/// little-endian f32, `N·P·3` point coordinates (model axes, cm, strand by strand) then
+/// `N` grey flags (1 = unpigmented fibre). Returns the job's `hair` entries and the
+/// annotation's list of rendered grooms.
+#[allow(clippy::too_many_arguments)]
+fn hair_jobs(
+    spec: &SceneSpec,
+    base: &Path,
+    dir: &Path,
+    md: &ModelData,
+    positions: &[[f64; 3]],
+    grooms: &mut HashMap<PathBuf, Arc<Groom>>,
+) -> Result<(Vec<Value>, Vec<Value>)> {
+    let a = &spec.assets;
+    let colour = a.hair_colour;
+    let slots: [(&str, Option<&GroomChoice>); 4] = [
+        ("scalp", a.scalp.as_ref()),
+        ("eyebrows", Some(&a.eyebrows)),
+        ("beard", a.beard.as_ref()),
+        ("eyelashes", Some(&a.eyelashes)),
+    ];
+    let (mut jobs, mut rendered) = (Vec::new(), Vec::new());
+    for (k, (slot, choice)) in slots.into_iter().enumerate() {
+        let Some(choice) = choice else { continue };
+        if builtin(&choice.path) {
+            continue;
+        }
+        let path = resolve(base, &choice.path);
+        let groom = match grooms.get(&path) {
+            Some(g) => g.clone(),
+            None => {
+                if !path.is_file() {
+                    bail!(
+                        "assets.{slot}: groom '{}' not found: {}",
+                        choice.id,
+                        path.display()
+                    );
+                }
+                let g = Groom::read(&path)
+                    .with_context(|| format!("assets.{slot}: groom '{}'", choice.id))?;
+                g.check_topology(&md.model.topology, md.model.n_vertices(), &path)
+                    .with_context(|| format!("assets.{slot}: groom '{}'", choice.id))?;
+                let g = Arc::new(g);
+                grooms.insert(path.clone(), g.clone());
+                g
+            }
+        };
+        let mirror = choice.mirrored.then_some(md.mirror.as_slice());
+        let points = groom.place(positions, &md.model.topology, mirror);
+        let n = groom.n_strands();
+        let mut bytes = Vec::with_capacity((points.len() * 3 + n) * 4);
+        for p in &points {
+            for c in p {
+                bytes.extend_from_slice(&(*c as f32).to_le_bytes());
+            }
+        }
+        let mut n_grey = 0usize;
+        for s in 0..n {
+            let grey = strand_is_grey(spec.index, k, s, colour.grey_fraction);
+            n_grey += usize::from(grey);
+            bytes.extend_from_slice(&f32::from(u8::from(grey)).to_le_bytes());
+        }
+        let file = dir.join(format!(".hair-{slot}.tmp.f32"));
+        crate::write_atomic(&file, &bytes)?;
+        let class = groom_class(groom.region);
+        jobs.push(json!({
+            "region": slot,
+            "id": choice.id,
+            "class_id": class,
+            "strands": std::path::absolute(&file)?.display().to_string(),
+            "n_strands": n,
+            "points_per_strand": groom.points_per_strand,
+            "root_radius_m": groom.root_radius_cm / 100.0,
+            "tip_radius_m": groom.tip_radius_cm / 100.0,
+            "material": {
+                "melanin": colour.melanin,
+                "melanin_redness": colour.melanin_redness,
+                "roughness": 0.3,
+                "radial_roughness": 0.3,
+                "coat": 0.0,
+                "ior": 1.55,
+                "random_color": 0.1,
+                "random_roughness": 0.1,
+            },
+        }));
+        rendered.push(json!({
+            "region": slot,
+            "id": choice.id,
+            "path": path.display().to_string(),
+            "mirrored": choice.mirrored,
+            "n_strands": n,
+            "n_grey_strands": n_grey,
+            "segmentation_class": class,
+        }));
+    }
+    Ok((jobs, rendered))
 }
 
 /// One scene ready for Blender.
@@ -293,6 +425,7 @@ struct Prepared {
     landmarks: Vec<Landmark>,
     spec_json: Value,
     job: Value,
+    hair: Vec<Value>,
 }
 
 fn hdri_path(spec: &SceneSpec, base: &Path, dir: &Path) -> Result<PathBuf> {
@@ -337,6 +470,7 @@ fn prepare(
     spec_path: &Path,
     dir: &Path,
     models: &mut HashMap<PathBuf, ModelData>,
+    grooms: &mut HashMap<PathBuf, Arc<Groom>>,
     work: &Path,
     hdri_dir: &Path,
 ) -> Result<Prepared> {
@@ -426,6 +560,7 @@ fn prepare(
             .to_string())
     };
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let (hair_job, hair) = hair_jobs(&spec, base, dir, md, &mesh.positions, grooms)?;
     let job = json!({
         "version": JOB_VERSION,
         "scene": spec_path.file_stem().map(|s| s.to_string_lossy().to_string()),
@@ -456,6 +591,7 @@ fn prepare(
             "passes": abs(&dir.join(".passes.tmp.exr"))?,
         },
         "probes": positions,
+        "hair": hair_job,
     });
     let job_path = dir.join(".job.json");
     crate::write_json(&job_path, &job)?;
@@ -471,6 +607,7 @@ fn prepare(
         landmarks,
         spec_json,
         job,
+        hair,
     })
 }
 
@@ -617,12 +754,22 @@ fn finish(p: &Prepared, result: &Value) -> Result<Value> {
         "visibility_min_cosine": VISIBILITY_MIN_COSINE,
         "landmarks": landmarks,
         "render": p.job["render"],
-        "hair": "not rendered: no groom files are read yet (hair colour kept in scene_parameters)",
+        "hair": p.hair,
         "scene_parameters": p.spec_json,
     });
     crate::write_json(&p.dir.join("annotation.json"), &annotation)?;
     let _ = std::fs::remove_file(&p.job_path);
+    remove_strand_files(&p.job);
     Ok(result["timings"].clone())
+}
+
+/// Removes the temporary strands files a job named.
+fn remove_strand_files(job: &Value) {
+    for h in job["hair"].as_array().into_iter().flatten() {
+        if let Some(f) = h["strands"].as_str() {
+            let _ = std::fs::remove_file(f);
+        }
+    }
 }
 
 fn now_s() -> f64 {
@@ -699,6 +846,7 @@ pub fn run(args: Args) -> Result<()> {
     let started = Instant::now();
     let mut failures = 0usize;
     let mut models = HashMap::new();
+    let mut grooms = HashMap::new();
 
     let (job_tx, job_rx) = mpsc::channel::<usize>();
     let job_rx = Arc::new(Mutex::new(job_rx));
@@ -706,7 +854,15 @@ pub fn run(args: Args) -> Result<()> {
     let mut prepared: Vec<Option<Prepared>> = Vec::new();
     let mut in_flight = 0usize;
     for (spec_path, dir) in &todo {
-        match prepare(&args, spec_path, dir, &mut models, &work, &hdri_dir) {
+        match prepare(
+            &args,
+            spec_path,
+            dir,
+            &mut models,
+            &mut grooms,
+            &work,
+            &hdri_dir,
+        ) {
             Ok(p) => {
                 prepared.push(Some(p));
                 job_tx.send(prepared.len() - 1).expect("receiver alive");

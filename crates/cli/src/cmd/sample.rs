@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 /// Arguments of `facegen sample`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Examples:\n  facegen sample --model base.npz --count 100 --seed 7 --out scenes/\n  facegen sample --model run/model.npz --prior prior.json --expressions lib.json \\\n      --assets assets/manifest.json --start 1000 --count 1000 --seed 7 --out scenes/\n\nWrites OUT/NNNNNN.json (data_schema/scene.schema.json) and OUT/meshes/NNNNNN.ply.\nWithout --assets, the built-in starter library is used: procedural skin, eye and mouth\nmaterials (`builtin:` assets) and the 8 HDR panoramas of --hdri-dir."
+    after_help = "Examples:\n  facegen sample --model base.npz --count 100 --seed 7 --out scenes/\n  facegen sample --model run/model.npz --prior prior.json --expressions lib.json \\\n      --assets assets/manifest.json --start 1000 --count 1000 --seed 7 --out scenes/\n\nWrites OUT/NNNNNN.json (data_schema/scene.schema.json) and OUT/meshes/NNNNNN.ply.\nWithout --assets, the built-in starter library is used: procedural skin, eye and mouth\nmaterials (`builtin:` assets), the starter grooms (short and medium hair, beard, eyebrows;\nwritten to OUT/grooms/) and the 8 HDR panoramas of --hdri-dir."
 )]
 pub struct Args {
     /// Model file (.npz).
@@ -53,16 +53,55 @@ pub struct Args {
     /// Write the scene specs only (no posed meshes).
     #[arg(long)]
     pub no_meshes: bool,
+    /// Starter library only: strand counts of the starter grooms relative to their
+    /// defaults (20k short hair, 12k medium hair, 8k beard, 1.5k eyebrows); strand radii
+    /// grow by 1/√f so the coverage stays about the same.
+    #[arg(long, default_value_t = 1.0)]
+    pub hair_density: f64,
 }
 
-/// The built-in starter asset library: `builtin:` materials the render stage knows, and the
+/// Seed of the starter grooms: the library is the same for every sampling seed.
+pub const STARTER_GROOM_SEED: u64 = 1;
+
+/// Writes the starter grooms for `model` into `dir` (`ID.json`, data_schema/groom.md),
+/// with strand counts scaled by `density`.
+pub fn write_starter_grooms(model: &FaceModel, dir: &Path, density: f64) -> Result<()> {
+    use facefit_model::groom::starter::{StarterGroom, starter_groom};
+    if !(density.is_finite() && density > 0.0 && density <= 10.0) {
+        bail!("--hair-density {density}: expected 0 < f <= 10");
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    StarterGroom::ALL
+        .par_iter()
+        .try_for_each(|&kind| -> Result<()> {
+            let n = ((kind.default_strands() as f64 * density).round() as usize).max(1);
+            let mut g = starter_groom(model, kind, n, STARTER_GROOM_SEED)
+                .map_err(|e| anyhow::anyhow!("starter groom {}: {e}", kind.id()))?;
+            g.root_radius_cm /= density.sqrt();
+            g.tip_radius_cm /= density.sqrt();
+            g.write(&dir.join(format!("{}.json", kind.id())))?;
+            Ok(())
+        })
+}
+
+/// The built-in starter asset library: `builtin:` materials the render stage knows, the
+/// starter grooms in `groom_dir` (a path as the scene specs will hold it, relative to their
+/// folder; see [`write_starter_grooms`]; the eyelashes are the model's own geometry) and the
 /// HDR panoramas in `hdri_dir`.
-pub fn starter_manifest(hdri_dir: &Path) -> AssetManifest {
+pub fn starter_manifest(hdri_dir: &Path, groom_dir: &str) -> AssetManifest {
     let builtin = |id: &str| Asset {
         id: id.into(),
         path: format!("builtin:{id}"),
     };
     let list = |ids: &[&str]| ids.iter().map(|i| builtin(i)).collect::<Vec<_>>();
+    let grooms = |ids: &[&str]| {
+        ids.iter()
+            .map(|id| Asset {
+                id: (*id).into(),
+                path: format!("{groom_dir}/{id}.json"),
+            })
+            .collect::<Vec<_>>()
+    };
     AssetManifest {
         version: 1,
         textures: ["skin_light", "skin_medium", "skin_dark"]
@@ -79,9 +118,9 @@ pub fn starter_manifest(hdri_dir: &Path) -> AssetManifest {
         teeth_textures: list(&["teeth"]),
         tongue_textures: list(&["tongue"]),
         hair: HairLibrary {
-            scalp: vec![],
-            eyebrows: list(&["eyebrows"]),
-            beard: vec![],
+            scalp: grooms(&["short_hair", "medium_hair"]),
+            eyebrows: grooms(&["eyebrows"]),
+            beard: grooms(&["beard"]),
             eyelashes: list(&["eyelashes"]),
         },
         hdris: AssetManifest::shared_hdris(hdri_dir),
@@ -93,7 +132,6 @@ pub fn config_for(
     model: &FaceModel,
     model_path: &Path,
     base: Option<&Path>,
-    starter_library: bool,
 ) -> Result<SamplerConfig> {
     let mut c = match base {
         Some(p) => SamplerConfig::from_json_file(p)?,
@@ -120,11 +158,6 @@ pub fn config_for(
     clamp(&mut c.pose.neck, NECK);
     clamp(&mut c.pose.gaze, EYE_L);
     clamp(&mut c.pose.jaw, JAW);
-    if starter_library {
-        // The starter library has no scalp or beard grooms.
-        c.assets.scalp_none_probability = 1.0;
-        c.assets.beard_none_probability = 1.0;
-    }
     Ok(c)
 }
 
@@ -164,12 +197,7 @@ pub fn pose_scene(
 pub fn run(args: Args) -> Result<()> {
     let t0 = std::time::Instant::now();
     let model = facefit_model::file::load(&args.model)?;
-    let config = config_for(
-        &model,
-        &args.model,
-        args.config.as_deref(),
-        args.assets.is_none(),
-    )?;
+    let config = config_for(&model, &args.model, args.config.as_deref())?;
     let hdri_dir = args
         .hdri_dir
         .clone()
@@ -182,7 +210,8 @@ pub fn run(args: Args) -> Result<()> {
             a,
         )?,
         None => {
-            let manifest = starter_manifest(&hdri_dir);
+            write_starter_grooms(&model, &args.out.join("grooms"), args.hair_density)?;
+            let manifest = starter_manifest(&hdri_dir, "grooms");
             if let Some(missing) = manifest
                 .hdris
                 .iter()

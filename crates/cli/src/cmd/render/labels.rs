@@ -42,12 +42,18 @@ const SKIN: u8 = 1;
 const NOSE: u8 = 2;
 const RIGHT_EYE: u8 = 3;
 const LEFT_EYE: u8 = 4;
-const BROWS: u8 = 5;
+/// Class of the brow skin and of eyebrow strands.
+pub const BROWS: u8 = 5;
 const EARS: u8 = 6;
 const MOUTH: u8 = 7;
 const LIPS: u8 = 8;
 const NECK: u8 = 9;
-const EYELASHES: u8 = 12;
+/// Class of scalp-hair strands.
+pub const HAIR: u8 = 10;
+/// Class of beard strands.
+pub const BEARD: u8 = 11;
+/// Class of the eyelash geometry and of eyelash strands.
+pub const EYELASHES: u8 = 12;
 
 /// Half-angle of the cornea cap on the sclera sphere, about the rest gaze axis (degrees):
 /// ICT's sclera mesh bulges out (radius 1.6 cm against 1.43 cm) inside this cone.

@@ -1,0 +1,435 @@
+//! The procedural starter grooms: short hair, medium-length hair, a beard and eyebrows,
+//! grown on the ICT-FaceKit topology (its `face` and `head_and_neck` regions and its 68
+//! landmarks `L_i`), deterministic from a seed. ICT has eyelash geometry of its own, so no
+//! eyelash groom is generated.
+//!
+//! Roots: faces are selected on the template by their centroid `c` (model axes, cm: x to
+//! the subject's left, y up, z forward), then roots are drawn uniformly by area over them.
+//! - scalp: above the hairline `y_h(z)` (piecewise linear through `(z, y)` =
+//!   `(L27.z − 4, L19.y + 3.1)` at the front, `(L0.z − 1, L0.y + 3.2)` above the ears,
+//!   `(L0.z − 4.5, L0.y − 2.2)` behind the ears, `(L0.z − 8, L0.y − 3.2)` at the nape), off
+//!   the ears' box (`|c.x| > |L0.x| + 0.2`, `L0.z − 4.5 < c.z < L0.z + 2.5`,
+//!   `c.y < L0.y + 3.2`);
+//! - beard: below the line from `L33.y − 0.3` on the midline to `L0.y − 1.5` at the jaw
+//!   corners (quadratic in `|x|`), above `L8.y − 2.5`, in front of `L0.z − 0.5`, outside the
+//!   lips (`L48..L59` grown by 0.15 cm) and inside the jaw width;
+//! - eyebrows: within 0.45 cm above and below the brow landmarks `L17..L26` (linear
+//!   between them), from 0.3 cm medial of the inner to 0.5 cm lateral of the outer end.
+//!
+//! Strands: a polyline marched from the root in `P − 1` equal steps. The direction starts
+//! at `lift` above the tangent plane along a comb direction (scalp: away from a crown
+//! point; beard: down; eyebrows: lateral, medial strands upward) and is pulled towards
+//! gravity (−y) and back towards the surface. Scalp strands stay on or outside an
+//! ellipsoid shell through their root (the head's bounding ellipsoid of the scalp region),
+//! growing outward by `volume` along the strand, so they lie over the head and fall down.
+
+use facefit_mesh::Topology;
+
+use super::{GROOM_VERSION, Groom, GroomRegion, cross, dot, frame, normalise, scale, sub};
+use crate::FaceModel;
+
+/// The starter grooms.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StarterGroom {
+    /// Short scalp hair (≈ 2.5 cm).
+    ShortHair,
+    /// Medium-length scalp hair combed back (≈ 12 cm), falling below the ears.
+    MediumHair,
+    /// A short full beard with moustache (≈ 0.7 cm).
+    Beard,
+    /// Eyebrows (≈ 0.8 cm).
+    Eyebrows,
+}
+
+impl StarterGroom {
+    /// Every starter groom.
+    pub const ALL: [StarterGroom; 4] = [
+        StarterGroom::ShortHair,
+        StarterGroom::MediumHair,
+        StarterGroom::Beard,
+        StarterGroom::Eyebrows,
+    ];
+
+    /// File-name id (`short_hair`, …).
+    pub fn id(self) -> &'static str {
+        match self {
+            StarterGroom::ShortHair => "short_hair",
+            StarterGroom::MediumHair => "medium_hair",
+            StarterGroom::Beard => "beard",
+            StarterGroom::Eyebrows => "eyebrows",
+        }
+    }
+
+    /// The region it grows on.
+    pub fn region(self) -> GroomRegion {
+        match self {
+            StarterGroom::ShortHair | StarterGroom::MediumHair => GroomRegion::Scalp,
+            StarterGroom::Beard => GroomRegion::Beard,
+            StarterGroom::Eyebrows => GroomRegion::Eyebrows,
+        }
+    }
+
+    /// Default strand count: thousands, not the ~100k of a real scalp, so CPU renders stay
+    /// quick; the starter radii (0.1–0.36 mm diameter, thicker than real hair) make up the
+    /// coverage.
+    pub fn default_strands(self) -> usize {
+        match self {
+            StarterGroom::ShortHair => 20_000,
+            StarterGroom::MediumHair => 12_000,
+            StarterGroom::Beard => 8_000,
+            StarterGroom::Eyebrows => 1_500,
+        }
+    }
+}
+
+/// Shape parameters of one groom (see the module docs).
+struct Style {
+    points: usize,
+    length_cm: (f64, f64),
+    lift_deg: f64,
+    gravity_per_cm: f64,
+    hug_per_cm: f64,
+    volume_cm: f64,
+    shell: bool,
+    radius_cm: (f64, f64),
+}
+
+fn style(kind: StarterGroom) -> Style {
+    match kind {
+        StarterGroom::ShortHair => Style {
+            points: 6,
+            length_cm: (1.8, 3.2),
+            lift_deg: 20.0,
+            gravity_per_cm: 0.15,
+            hug_per_cm: 0.0,
+            volume_cm: 0.45,
+            shell: true,
+            radius_cm: (0.018, 0.008),
+        },
+        StarterGroom::MediumHair => Style {
+            points: 16,
+            length_cm: (9.0, 14.0),
+            lift_deg: 15.0,
+            gravity_per_cm: 0.25,
+            hug_per_cm: 0.0,
+            volume_cm: 0.8,
+            shell: true,
+            radius_cm: (0.015, 0.006),
+        },
+        StarterGroom::Beard => Style {
+            points: 5,
+            length_cm: (0.4, 1.0),
+            lift_deg: 35.0,
+            gravity_per_cm: 0.8,
+            hug_per_cm: 1.2,
+            volume_cm: 0.0,
+            shell: false,
+            radius_cm: (0.012, 0.006),
+        },
+        StarterGroom::Eyebrows => Style {
+            points: 5,
+            length_cm: (0.5, 0.9),
+            lift_deg: 20.0,
+            gravity_per_cm: 0.0,
+            hug_per_cm: 2.0,
+            volume_cm: 0.0,
+            shell: false,
+            radius_cm: (0.008, 0.004),
+        },
+    }
+}
+
+/// SplitMix64: a small, fixed, dependency-free generator (the stream is part of the
+/// format's reproducibility: same seed, same groom).
+struct Rng(u64);
+
+impl Rng {
+    fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [0, 1).
+    fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+    fn range(&mut self, (lo, hi): (f64, f64)) -> f64 {
+        lo + (hi - lo) * self.uniform()
+    }
+}
+
+fn region<'a>(model: &'a FaceModel, name: &str) -> Result<&'a crate::Region, String> {
+    model
+        .regions
+        .iter()
+        .find(|r| r.name == name)
+        .ok_or_else(|| {
+            format!(
+                "the model has no region '{name}' (the starter grooms need ICT-FaceKit's regions)"
+            )
+        })
+}
+
+fn centroid(x: &[[f64; 3]], face: &[u32]) -> [f64; 3] {
+    let mut c = [0.0; 3];
+    for &v in face {
+        for k in 0..3 {
+            c[k] += x[v as usize][k] / face.len() as f64;
+        }
+    }
+    c
+}
+
+/// Piecewise-linear interpolation through `(x, y)` knots sorted by x, constant outside.
+fn interp(knots: &[(f64, f64)], x: f64) -> f64 {
+    if x <= knots[0].0 {
+        return knots[0].1;
+    }
+    for w in knots.windows(2) {
+        let ((x0, y0), (x1, y1)) = (w[0], w[1]);
+        if x <= x1 {
+            return y0 + (y1 - y0) * (x - x0) / (x1 - x0);
+        }
+    }
+    knots[knots.len() - 1].1
+}
+
+fn inside(poly: &[[f64; 2]], p: [f64; 2]) -> bool {
+    let mut c = false;
+    let mut j = poly.len() - 1;
+    for i in 0..poly.len() {
+        let (a, b) = (poly[i], poly[j]);
+        if (a[1] > p[1]) != (b[1] > p[1])
+            && p[0] < (b[0] - a[0]) * (p[1] - a[1]) / (b[1] - a[1]) + a[0]
+        {
+            c = !c;
+        }
+        j = i;
+    }
+    c
+}
+
+/// Faces the groom may grow on (see the module docs).
+fn root_faces(model: &FaceModel, kind: StarterGroom) -> Result<Vec<usize>, String> {
+    if model.landmarks.len() != 68 {
+        return Err(format!(
+            "the model has {} landmarks, the starter grooms need 68",
+            model.landmarks.len()
+        ));
+    }
+    let skin = [region(model, "face")?, region(model, "head_and_neck")?];
+    let x = &model.template;
+    let l: Vec<[f64; 3]> = model.landmarks.iter().map(|&v| x[v as usize]).collect();
+    let topo = &model.topology;
+    let hairline = [
+        (l[0][2] - 8.0, l[0][1] - 3.2),
+        (l[0][2] - 4.5, l[0][1] - 2.2),
+        (l[0][2] - 1.0, l[0][1] + 3.2),
+        (l[27][2] - 4.0, l[19][1] + 3.1),
+    ];
+    let ear = |c: [f64; 3]| {
+        c[0].abs() > l[0][0].abs() + 0.2
+            && c[2] > l[0][2] - 4.5
+            && c[2] < l[0][2] + 2.5
+            && c[1] < l[0][1] + 3.2
+    };
+    // Lip contour grown by 0.15 cm about its centre.
+    let lc = [0.5 * (l[48][0] + l[54][0]), 0.5 * (l[51][1] + l[57][1])];
+    let lips: Vec<[f64; 2]> = (48..60)
+        .map(|i| {
+            let d = [l[i][0] - lc[0], l[i][1] - lc[1]];
+            let n = (d[0] * d[0] + d[1] * d[1]).sqrt().max(1e-9);
+            [l[i][0] + 0.15 * d[0] / n, l[i][1] + 0.15 * d[1] / n]
+        })
+        .collect();
+    let brow_y = |xq: f64| {
+        let side: Vec<(f64, f64)> = if xq < 0.0 {
+            (17..22).map(|i| (l[i][0], l[i][1])).collect()
+        } else {
+            (22..27).map(|i| (l[i][0], l[i][1])).collect()
+        };
+        let mut s = side;
+        s.sort_by(|a, b| a.0.total_cmp(&b.0));
+        interp(&s, xq)
+    };
+    let brow_x = |xq: f64| {
+        let (inner, outer) = if xq < 0.0 {
+            (l[21][0], l[17][0])
+        } else {
+            (l[22][0], l[26][0])
+        };
+        let a = xq.abs();
+        a > inner.abs() - 0.3 && a < outer.abs() + 0.5
+    };
+    let jaw_half = l[0][0].abs();
+    let mut faces = Vec::new();
+    for f in 0..topo.n_faces() {
+        let face = topo.face(f);
+        let v0 = face[0];
+        if !skin.iter().any(|r| (r.first..=r.last).contains(&v0)) {
+            continue;
+        }
+        let c = centroid(x, face);
+        let keep = match kind {
+            StarterGroom::ShortHair | StarterGroom::MediumHair => {
+                c[1] > interp(&hairline, c[2]) && !ear(c)
+            }
+            StarterGroom::Beard => {
+                let t = (c[0].abs() / jaw_half).min(1.0);
+                let top = (l[33][1] - 0.3) + t * t * ((l[0][1] - 1.5) - (l[33][1] - 0.3));
+                c[1] < top
+                    && c[1] > l[8][1] - 2.5
+                    && c[2] > l[0][2] - 0.5
+                    && c[0].abs() < jaw_half + 0.3
+                    && !inside(&lips, [c[0], c[1]])
+                    && !ear(c)
+            }
+            StarterGroom::Eyebrows => {
+                brow_x(c[0]) && (c[1] - brow_y(c[0])).abs() < 0.45 && c[2] > l[17][2] - 1.5
+            }
+        };
+        if keep {
+            faces.push(f);
+        }
+    }
+    if faces.is_empty() {
+        return Err(format!("no faces selected for the {} groom", kind.id()));
+    }
+    Ok(faces)
+}
+
+/// A starter groom of `n_strands` strands for `model` (ICT-FaceKit topology), from `seed`.
+/// Errors when the model lacks the regions or landmarks the selection needs.
+pub fn starter_groom(
+    model: &FaceModel,
+    kind: StarterGroom,
+    n_strands: usize,
+    seed: u64,
+) -> Result<Groom, String> {
+    let faces = root_faces(model, kind)?;
+    let x = &model.template;
+    let topo: &Topology = &model.topology;
+    let normals = facefit_mesh::normals::vertex_normals(x, topo);
+    let areas: Vec<f64> = faces
+        .iter()
+        .map(|&f| {
+            let a = facefit_mesh::normals::polygon_vector_area(x, topo.face(f));
+            dot(a, a).sqrt()
+        })
+        .collect();
+    let mut cumulative = Vec::with_capacity(areas.len());
+    let mut total = 0.0;
+    for a in &areas {
+        total += a;
+        cumulative.push(total);
+    }
+    // The scalp shell: the bounding ellipsoid of the scalp faces' vertices, centred at ear
+    // height.
+    let l0 = x[model.landmarks[0] as usize];
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for &f in &faces {
+        for &v in topo.face(f) {
+            for k in 0..3 {
+                lo[k] = lo[k].min(x[v as usize][k]);
+                hi[k] = hi[k].max(x[v as usize][k]);
+            }
+        }
+    }
+    let centre = [0.0, l0[1], 0.5 * (lo[2] + hi[2])];
+    let axes = [
+        hi[0].abs().max(lo[0].abs()),
+        (hi[1] - l0[1]).max(1.0),
+        0.5 * (hi[2] - lo[2]),
+    ];
+    let shell = |p: [f64; 3]| {
+        let q = [0, 1, 2].map(|k| (p[k] - centre[k]) / axes[k]);
+        dot(q, q).sqrt()
+    };
+    let crown = [0.0, hi[1] - 1.0, centre[2] - 2.0];
+    let front = [0.0, hi[1] - 3.0, hi[2] + 4.0];
+    let l = |i: usize| x[model.landmarks[i] as usize];
+    let inner_brow = l(21)[0].abs();
+
+    let st = style(kind);
+    let mut rng = Rng(seed ^ 0x005E_ED0F_6A00_u64.wrapping_mul(kind as u64 + 1));
+    let mut root_face = Vec::with_capacity(n_strands);
+    let mut root_uv = Vec::with_capacity(n_strands);
+    let mut points = Vec::with_capacity(n_strands * st.points);
+    for _ in 0..n_strands {
+        let r = rng.uniform() * total;
+        let k = cumulative.partition_point(|&c| c < r).min(faces.len() - 1);
+        let f = faces[k];
+        let (mut u, mut v) = (rng.uniform(), rng.uniform());
+        if topo.face(f).len() == 3 && u + v > 1.0 {
+            (u, v) = (1.0 - u, 1.0 - v);
+        }
+        let fr = frame(x, &normals, topo, f, [u, v]);
+        let comb = match kind {
+            StarterGroom::ShortHair => sub(fr.root, crown),
+            StarterGroom::MediumHair => sub(fr.root, front),
+            StarterGroom::Beard => [0.0, -1.0, 0.25],
+            StarterGroom::Eyebrows => {
+                let side = fr.root[0].signum();
+                if fr.root[0].abs() < inner_brow + 0.4 {
+                    [0.5 * side, 1.0, 0.0]
+                } else {
+                    [side, 0.3, 0.0]
+                }
+            }
+        };
+        // Comb direction in the tangent plane, turned by up to ±12° at random.
+        let d = normalise(sub(comb, scale(fr.n, dot(comb, fr.n))));
+        let side = cross(fr.n, d);
+        let a = (rng.uniform() - 0.5) * 24f64.to_radians();
+        let d = normalise([0, 1, 2].map(|k| a.cos() * d[k] + a.sin() * side[k]));
+        let lift = st.lift_deg.to_radians() * rng.range((0.7, 1.3));
+        let mut dir = normalise([0, 1, 2].map(|k| lift.cos() * d[k] + lift.sin() * fr.n[k]));
+        let length = rng.range(st.length_cm);
+        let step = length / (st.points - 1) as f64;
+        // Roots start 0.02 cm under the skin so no gap shows where they leave it.
+        let mut p = sub(fr.root, scale(fr.n, 0.02));
+        let s_root = shell(fr.root);
+        root_face.push(f as u32);
+        root_uv.push([u as f32, v as f32]);
+        points.push(quantise(fr.to_local(p)));
+        for i in 1..st.points {
+            let prev = p;
+            p = [0, 1, 2].map(|k| p[k] + step * dir[k]);
+            if st.shell {
+                let s_min =
+                    s_root * (1.0 + st.volume_cm * i as f64 / (st.points - 1) as f64 / axes[1]);
+                let s = shell(p);
+                if s < s_min {
+                    p = [0, 1, 2].map(|k| centre[k] + (p[k] - centre[k]) * s_min / s);
+                }
+            }
+            dir = normalise(sub(p, prev));
+            // Pull towards gravity, and back towards the skin (the root's tangent plane).
+            let g = st.gravity_per_cm * step;
+            let h = st.hug_per_cm * step * dot(dir, fr.n).max(0.0);
+            dir = normalise([0, 1, 2].map(|k| dir[k] + g * [0.0, -1.0, 0.0][k] - h * fr.n[k]));
+            points.push(quantise(fr.to_local(p)));
+        }
+    }
+    Ok(Groom {
+        version: GROOM_VERSION,
+        name: kind.id().into(),
+        region: kind.region(),
+        n_vertices: model.n_vertices(),
+        n_faces: topo.n_faces(),
+        points_per_strand: st.points,
+        root_radius_cm: st.radius_cm.0,
+        tip_radius_cm: st.radius_cm.1,
+        root_face,
+        root_uv,
+        points,
+    })
+}
+
+/// Rounds to 1e-4 cm so files stay small (1 µm, far below a render's resolution).
+fn quantise(p: [f64; 3]) -> [f32; 3] {
+    p.map(|c| ((c * 1e4).round() / 1e4) as f32)
+}
