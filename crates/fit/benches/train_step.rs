@@ -431,4 +431,27 @@ fn gemm_breakdown() {
         "  GEMM Ψᵀ·dX [E,3V]·[3V,N]    {t5:8.1}  ({:.1} GFLOP/s)",
         gf(e, t5)
     );
+    // The same products through the tape's own `product` (row- or inner-split, each block
+    // a sequential faer product on one rayon thread).
+    use facefit_autodiff::ops::dense::product;
+    let p1 = best_ms(|| product(out.as_mut(), Accum::Replace, phi, alpha));
+    let p3 = best_ms(|| {
+        product(
+            d_phi.as_mut(),
+            Accum::Replace,
+            grad.as_ref(),
+            alpha.transpose(),
+        )
+    });
+    let p4 = best_ms(|| {
+        product(
+            d_alpha.as_mut(),
+            Accum::Replace,
+            phi.transpose(),
+            grad.as_ref(),
+        )
+    });
+    eprintln!(
+        "  product Φα / dS·αᵀ / Φᵀ·dS    {p1:8.1} {p3:8.1} {p4:8.1}  (faer: {t1:.1} {t3:.1} {t4:.1})"
+    );
 }

@@ -3,7 +3,8 @@
 //! array-level reverse-mode tape of `facefit-autodiff`, Adam, a closed-form initialisation
 //! and the gauge fix that makes the learned subspace PCA-like.
 //!
-//! Modules: [`problem`] (constants, forward pass and every loss term), [`init`] (rigid
+//! Modules: [`problem`] (constants, forward pass and every loss term), [`surface_terms`]
+//! (the mesh terms as fused ops), [`init`] (rigid
 //! alignment and PCA of the un-posed residuals), [`adam`], [`trainer`] (the loop,
 //! stopping, checkpoints), [`gauge`], [`config`] (the TOML recipe), [`synth`] (synthetic
 //! scans with ground truth), [`evaluate`] (least-squares fits, references, error
@@ -17,6 +18,7 @@ pub mod gauge;
 pub mod init;
 pub mod linalg;
 pub mod problem;
+pub mod surface_terms;
 pub mod synth;
 pub mod trainer;
 

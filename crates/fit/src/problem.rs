@@ -20,13 +20,18 @@
 //!   doubled vector area: zero unless a triangle shrinks below 10% of its template area.
 //!
 //! The surface region (normals and mesh quality) is the config's `surface_region`
-//! (`face` by default: 9,409 of ICT's 26,719 vertices): it is what is seen, and it keeps
-//! the tape's memory near 2 GB at the reference size.
+//! (`face` by default: 9,409 of ICT's 26,719 vertices): it is what is seen. The vertex,
+//! normal and mesh-quality terms are fused ops ([`crate::surface_terms`]): one pass per
+//! scan column each, with no `[3V, N]` temporaries on the tape.
 
+use std::sync::Arc;
+
+use crate::surface_terms::{self, SurfaceIndex};
 use crate::{FitError, Weights};
 use facefit_autodiff::{Graph, SparseMatrix, Tensor};
 use facefit_model::FaceModel;
 use facefit_model::skeleton::{JOINT_PARENTS, N_INFLUENCES, N_JOINTS};
+use rayon::prelude::*;
 
 /// Number of pose angles per scan, `3J`.
 pub const N_POSE: usize = 3 * N_JOINTS;
@@ -76,25 +81,6 @@ impl Params {
 /// Group names, in the order of [`Params::groups`].
 pub const GROUP_NAMES: [&str; 5] = ["basis", "identity", "expression", "pose", "translation"];
 
-/// Connectivity of the surface region, in local vertex indices.
-#[derive(Clone, Debug)]
-pub struct Surface {
-    /// Global index of each local vertex.
-    pub vertices: Vec<u32>,
-    /// Fan triangles `(p0, pk, pk+1)` of the region's faces: corner lists `[3][T]`.
-    pub triangles: [Vec<u32>; 3],
-    /// Unique edges: endpoint lists `[2][E]`.
-    pub edges: [Vec<u32>; 2],
-    /// Uniform Laplacian of the region, `[V_s, V_s]`.
-    pub laplacian: SparseMatrix,
-    /// `−L_s V̄0`, `[3V_s, 1]`.
-    pub neg_template_laplacian: Tensor,
-    /// `−‖e(V̄0)‖²` per edge, `[E, 1]`.
-    pub neg_template_edges: Tensor,
-    /// `1 / (0.01‖c(V̄0)‖²)` per triangle and scan, `[T, N]`.
-    pub inv_min_area_sq: Tensor,
-}
-
 /// Everything constant during training.
 #[derive(Clone, Debug)]
 pub struct Problem {
@@ -113,11 +99,11 @@ pub struct Problem {
     /// The scans `V^k`, `[3V, N]` (cm).
     pub scans: Tensor,
     /// Per-row weight of the vertex term (1 on data vertices, 0 elsewhere), `[3V]`.
-    pub data_rows: Vec<f64>,
+    pub data_rows: Arc<[f64]>,
     /// Number of data vertices.
     pub n_data_vertices: usize,
-    /// Normal and mesh-quality region.
-    pub surface: Surface,
+    /// Normal and mesh-quality region (connectivity and template constants).
+    pub surface: Arc<SurfaceIndex>,
     /// Unit vertex normals of the scans on the surface, `[3V_s, N]`.
     pub scan_normals: Tensor,
 }
@@ -202,7 +188,11 @@ impl Problem {
                 (rows, count)
             }
         };
-        let surface = Surface::new(model, surface_region, n)?;
+        let data_rows: Arc<[f64]> = data_rows.into();
+        let surface = Arc::new(SurfaceIndex::new(
+            &model.template,
+            &region_faces(model, surface_region)?,
+        ));
         let mut problem = Problem {
             model: model.clone(),
             template,
@@ -216,9 +206,12 @@ impl Problem {
             surface,
             scan_normals: Tensor::zeros(0, 0),
         };
-        let mut g = facefit_autodiff::NoTape;
-        let scans_c = problem.scans.clone();
-        problem.scan_normals = problem.surface.normals(&mut g, &scans_c);
+        let ns = problem.surface.vertices.len();
+        let normals: Vec<f64> = (0..n)
+            .into_par_iter()
+            .flat_map_iter(|j| problem.surface.unit_normals(problem.scans.col(j)))
+            .collect();
+        problem.scan_normals = Tensor::from_vec(3 * ns, n, normals);
         Ok(problem)
     }
 
@@ -232,111 +225,14 @@ impl Problem {
     }
 }
 
-impl Surface {
-    fn new(model: &FaceModel, region: &str, n_scans: usize) -> Result<Self, FitError> {
-        let range = region_range(model, region)?;
-        let faces: Vec<&[u32]> = model
-            .topology
-            .faces()
-            .filter(|f| f.iter().all(|v| range.contains(v)))
-            .collect();
-        let mut vertices: Vec<u32> = faces.iter().flat_map(|f| f.iter().copied()).collect();
-        vertices.sort_unstable();
-        vertices.dedup();
-        let mut local = vec![u32::MAX; model.n_vertices()];
-        for (i, &v) in vertices.iter().enumerate() {
-            local[v as usize] = i as u32;
-        }
-        let local_faces: Vec<Vec<u32>> = faces
-            .iter()
-            .map(|f| f.iter().map(|&v| local[v as usize]).collect())
-            .collect();
-        let topo = facefit_mesh::Topology::from_polygons(&local_faces);
-        let mut triangles: [Vec<u32>; 3] = Default::default();
-        for f in &local_faces {
-            for w in f[1..].windows(2) {
-                triangles[0].push(f[0]);
-                triangles[1].push(w[0]);
-                triangles[2].push(w[1]);
-            }
-        }
-        let e = facefit_mesh::Edges::new(&topo);
-        let edges: [Vec<u32>; 2] = [
-            e.edges.iter().map(|x| x[0]).collect(),
-            e.edges.iter().map(|x| x[1]).collect(),
-        ];
-        let ns = vertices.len();
-        let lap = facefit_mesh::uniform_laplacian(ns, &topo);
-        let laplacian = SparseMatrix::from_faer(lap.as_ref());
-        let pts: Vec<[f64; 3]> = vertices
-            .iter()
-            .map(|&v| model.template[v as usize])
-            .collect();
-        let lx = facefit_mesh::apply_laplacian(&lap, &pts);
-        let neg_template_laplacian =
-            Tensor::from_vec(3 * ns, 1, lx.iter().flatten().map(|x| -x).collect());
-        let sq = |a: [f64; 3]| a[0] * a[0] + a[1] * a[1] + a[2] * a[2];
-        let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
-        let neg_template_edges = Tensor::from_vec(
-            edges[0].len(),
-            1,
-            (0..edges[0].len())
-                .map(|i| -sq(sub(pts[edges[0][i] as usize], pts[edges[1][i] as usize])))
-                .collect(),
-        );
-        let n_tri = triangles[0].len();
-        let inv: Vec<f64> = (0..n_tri)
-            .map(|t| {
-                let [a, b, c] = [0, 1, 2].map(|k| pts[triangles[k][t] as usize]);
-                let (u, v) = (sub(b, a), sub(c, a));
-                let cr = [
-                    u[1] * v[2] - u[2] * v[1],
-                    u[2] * v[0] - u[0] * v[2],
-                    u[0] * v[1] - u[1] * v[0],
-                ];
-                1.0 / (0.01 * sq(cr)).max(1e-12)
-            })
-            .collect();
-        let inv_min_area_sq = Tensor::from_fn(n_tri, n_scans, |r, _| inv[r]);
-        Ok(Surface {
-            vertices,
-            triangles,
-            edges,
-            laplacian,
-            neg_template_laplacian,
-            neg_template_edges,
-            inv_min_area_sq,
-        })
-    }
-
-    /// Doubled vector areas `c = (b − a) × (c − a)` of the fan triangles, `[3T, N]`, for
-    /// local points `[3V_s, N]`.
-    pub fn triangle_normals<G: Graph>(&self, g: &mut G, local: &G::Var) -> G::Var {
-        let a = g.gather_vec3(local, &self.triangles[0]);
-        let b = g.gather_vec3(local, &self.triangles[1]);
-        let c = g.gather_vec3(local, &self.triangles[2]);
-        let u = g.sub(&b, &a);
-        let v = g.sub(&c, &a);
-        g.cross3(&u, &v)
-    }
-
-    /// Unit area-weighted vertex normals of the surface, `[3V_s, N]`, for full-mesh
-    /// points `[3V, N]`.
-    pub fn normals<G: Graph>(&self, g: &mut G, points: &G::Var) -> G::Var {
-        let local = g.gather_vec3(points, &self.vertices);
-        self.normals_local(g, &local)
-    }
-
-    fn normals_local<G: Graph>(&self, g: &mut G, local: &G::Var) -> G::Var {
-        let ns = self.vertices.len();
-        let c = self.triangle_normals(g, local);
-        let s0 = g.scatter_add_vec3(&c, &self.triangles[0], ns);
-        let s1 = g.scatter_add_vec3(&c, &self.triangles[1], ns);
-        let s2 = g.scatter_add_vec3(&c, &self.triangles[2], ns);
-        let s = g.add(&s0, &s1);
-        let s = g.add(&s, &s2);
-        g.normalize3(&s, 1e-20)
-    }
+/// The faces of the surface region `name` (global vertex indices).
+fn region_faces<'m>(model: &'m FaceModel, name: &str) -> Result<Vec<&'m [u32]>, FitError> {
+    let range = region_range(model, name)?;
+    Ok(model
+        .topology
+        .faces()
+        .filter(|f| f.iter().all(|v| range.contains(v)))
+        .collect())
 }
 
 /// Graph handles of the five parameter groups.
@@ -440,9 +336,7 @@ pub fn loss<G: Graph>(
     };
 
     if w.vertex != 0.0 {
-        let scans = g.constant(p.scans.clone());
-        let d = g.sub(&fw.posed, &scans);
-        let e = g.weighted_sum_squares(&d, &p.data_rows);
+        let e = surface_terms::weighted_misfit(g, &fw.posed, &p.scans, &p.data_rows);
         push(
             g,
             "vertex",
@@ -451,10 +345,7 @@ pub fn loss<G: Graph>(
         );
     }
     if w.normal != 0.0 {
-        let nrm = s.normals(g, &fw.posed);
-        let target = g.constant(p.scan_normals.clone());
-        let d = g.sub(&nrm, &target);
-        let e = g.sum_squares(&d);
+        let e = surface_terms::normal_misfit(g, s, &fw.posed, &p.scan_normals);
         push(g, "normal", e, w.normal / (n * ns));
     }
     if w.expression_barrier != 0.0 {
@@ -493,48 +384,27 @@ pub fn loss<G: Graph>(
             push(g, "smoothness", e, w.smoothness * 100.0 / (nv * k));
         }
     }
-    if w.edge_length != 0.0 || w.curvature != 0.0 || w.degenerate != 0.0 {
-        let local = g.gather_vec3(&fw.identity, &s.vertices);
-        if w.edge_length != 0.0 {
-            let a = g.gather_vec3(&local, &s.edges[0]);
-            let b = g.gather_vec3(&local, &s.edges[1]);
-            let d = g.sub(&a, &b);
-            let l2 = g.norm_sq3(&d);
-            let t = g.constant(s.neg_template_edges.clone());
-            let diff = g.add_col(&l2, &t);
-            let e = g.sum_squares(&diff);
-            push(
-                g,
-                "edge_length",
-                e,
-                w.edge_length * 1e4 / (n * s.edges[0].len().max(1) as f64),
-            );
-        }
-        if w.curvature != 0.0 {
-            let l = g.sparse_matmul_vec3(&s.laplacian, &local);
-            let t = g.constant(s.neg_template_laplacian.clone());
-            let diff = g.add_col(&l, &t);
-            let e = g.sum_squares(&diff);
-            push(g, "curvature", e, w.curvature * 100.0 / (n * ns));
-        }
-        if w.degenerate != 0.0 {
-            let c = s.triangle_normals(g, &local);
-            let q = g.norm_sq3(&c);
-            let inv = g.constant(s.inv_min_area_sq.clone());
-            let r = g.mul(&q, &inv);
-            let pen = g.map(
-                &r,
-                |x| if x < 1.0 { (1.0 - x) * (1.0 - x) } else { 0.0 },
-                |x| if x < 1.0 { -2.0 * (1.0 - x) } else { 0.0 },
-            );
-            let e = g.sum(&pen);
-            push(
-                g,
-                "degenerate",
-                e,
-                w.degenerate / (n * s.triangles[0].len().max(1) as f64),
-            );
-        }
+    if w.edge_length != 0.0 {
+        let e = surface_terms::edge_misfit(g, s, &fw.identity);
+        push(
+            g,
+            "edge_length",
+            e,
+            w.edge_length * 1e4 / (n * s.edges.len().max(1) as f64),
+        );
+    }
+    if w.curvature != 0.0 {
+        let e = surface_terms::laplacian_misfit(g, s, &fw.identity);
+        push(g, "curvature", e, w.curvature * 100.0 / (n * ns));
+    }
+    if w.degenerate != 0.0 {
+        let e = surface_terms::degenerate_penalty(g, s, &fw.identity);
+        push(
+            g,
+            "degenerate",
+            e,
+            w.degenerate / (n * s.triangles.len().max(1) as f64),
+        );
     }
     if terms.is_empty() {
         let z = g.constant(Tensor::scalar(0.0));

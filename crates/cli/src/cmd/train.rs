@@ -517,9 +517,11 @@ pub fn run(args: Args) -> Result<()> {
         }
     };
     let start = std::time::Instant::now();
+    let first_iteration = trainer.iteration;
     if !optimise(&mut trainer, &args.out, args.stop_after, "train")? {
         return Ok(());
     }
+    let optimise_seconds = start.elapsed().as_secs_f64();
     // Gauge fix, then write everything.
     let (phi, alpha) = facefit_fit::gauge::fix_gauge(
         trainer.params.basis.as_mat(),
@@ -560,8 +562,10 @@ pub fn run(args: Args) -> Result<()> {
         },
     )?;
     crate::say(&format!(
-        "trained {} iterations in {seconds:.1} s; training fit RMS {rms:.3} mm (per vertex: max {:.2} mm, median {:.2} mm); peak memory {}; wrote {}/model.npz, params.json, report/",
+        "trained {} iterations in {optimise_seconds:.1} s ({:.2} s each), then {:.1} s for the gauge fix and outputs; training fit RMS {rms:.3} mm (per vertex: max {:.2} mm, median {:.2} mm); peak memory {}; wrote {}/model.npz, params.json, report/",
         trainer.iteration,
+        optimise_seconds / (trainer.iteration - first_iteration).max(1) as f64,
+        seconds - optimise_seconds,
         vertex_error.max_mm,
         vertex_error.median_mm,
         describe_bytes(peak),

@@ -1,0 +1,694 @@
+//! The mesh terms of the loss as fused ops: each is one pass over the points of every scan
+//! column, with a hand-written backward, instead of a chain of a dozen whole-array ops.
+//!
+//! Points are `[3V, N]` (point `p`'s xyz at rows `3p..3p + 3`, one column per scan) and
+//! every op returns the `[1, 1]` sum over columns:
+//! - [`weighted_misfit`]: `Σ_r w_r (x_r − t_r)²`;
+//! - [`normal_misfit`]: `Σ_v ‖n_v(x) − n̄_v‖²`, `n_v` the unit area-weighted normal of the
+//!   surface vertex `v` over its fan triangles, `n_v = s_v / √(‖s_v‖² + ε)`,
+//!   `s_v = Σ_{t ∋ v} c_t`, `c_t = (b − a) × (c − a)`;
+//! - [`edge_misfit`]: `Σ_e (‖x_a − x_b‖² − ℓ²_e)²`;
+//! - [`laplacian_misfit`]: `Σ_v ‖(L x)_v − (L x̄)_v‖²` with the surface's uniform Laplacian;
+//! - [`degenerate_penalty`]: `Σ_t (1 − ‖c_t‖² / m_t)₊²`, `m_t` a tenth of the template
+//!   triangle's squared doubled area.
+//!
+//! The composite versions (gathers, `cross3`, `scatter_add_vec3`, `normalize3`, …) stay the
+//! reference: tests hold each fused op to them and to finite differences. A column's work
+//! reads one 0.6 MB column, so it stays in cache; columns run in parallel, and per-column
+//! sums are added in column order, so results do not depend on the thread count.
+
+use std::sync::Arc;
+
+use facefit_autodiff::{Graph, Tensor};
+use rayon::prelude::*;
+
+/// Connectivity of the surface region in global vertex indices, shared by the fused ops'
+/// backward rules.
+#[derive(Debug)]
+pub struct SurfaceIndex {
+    /// Global index of each surface vertex, `[V_s]`.
+    pub vertices: Vec<u32>,
+    /// Fan triangles `(a, b, c)` as local surface indices, `[T][3]`.
+    pub triangles_local: Vec<[u32; 3]>,
+    /// The same triangles in global indices, `[T][3]`.
+    pub triangles: Vec<[u32; 3]>,
+    /// Unique edges in global indices, `[E][2]`.
+    pub edges: Vec<[u32; 2]>,
+    /// Template squared edge lengths `ℓ²_e` (cm²), `[E]`.
+    pub template_edges_sq: Vec<f64>,
+    /// Uniform Laplacian rows over local indices: `(row start, entries)` in CSR form,
+    /// `row_ptr: [V_s + 1]`.
+    pub lap_row_ptr: Vec<usize>,
+    /// Laplacian entries `(local column, weight)`.
+    pub lap_entries: Vec<(u32, f64)>,
+    /// `(L x̄)_v` of the template, `[3V_s]` (cm).
+    pub template_laplacian: Vec<f64>,
+    /// `1 / m_t`, `m_t = 0.01‖c_t(V̄0)‖²` (cm⁻⁴), `[T]`.
+    pub inv_min_area_sq: Vec<f64>,
+}
+
+impl SurfaceIndex {
+    /// Builds the index of the surface made of `faces` (global vertex indices into
+    /// `template`, any polygon sizes, fan-triangulated from their first corner).
+    ///
+    /// # Panics
+    /// If a face refers to a vertex outside `template`.
+    pub fn new(template: &[[f64; 3]], faces: &[&[u32]]) -> Self {
+        let mut vertices: Vec<u32> = faces.iter().flat_map(|f| f.iter().copied()).collect();
+        vertices.sort_unstable();
+        vertices.dedup();
+        let mut local = vec![u32::MAX; template.len()];
+        for (i, &v) in vertices.iter().enumerate() {
+            local[v as usize] = i as u32;
+        }
+        let local_faces: Vec<Vec<u32>> = faces
+            .iter()
+            .map(|f| f.iter().map(|&v| local[v as usize]).collect())
+            .collect();
+        let mut triangles_local = Vec::new();
+        for f in &local_faces {
+            for w in f[1..].windows(2) {
+                triangles_local.push([f[0], w[0], w[1]]);
+            }
+        }
+        let global = |l: u32| vertices[l as usize];
+        let triangles: Vec<[u32; 3]> = triangles_local.iter().map(|t| t.map(global)).collect();
+        let topo = facefit_mesh::Topology::from_polygons(&local_faces);
+        let edges: Vec<[u32; 2]> = facefit_mesh::Edges::new(&topo)
+            .edges
+            .iter()
+            .map(|e| e.map(global))
+            .collect();
+        let pts: Vec<[f64; 3]> = vertices.iter().map(|&v| template[v as usize]).collect();
+        let lap = facefit_mesh::uniform_laplacian(vertices.len(), &topo);
+        let mut lap_row_ptr = vec![0];
+        let mut lap_entries = Vec::new();
+        for i in 0..vertices.len() {
+            let l = lap.as_ref();
+            for (c, &v) in l.col_idx_of_row(i).zip(l.val_of_row(i)) {
+                lap_entries.push((c as u32, v));
+            }
+            lap_row_ptr.push(lap_entries.len());
+        }
+        let template_laplacian = facefit_mesh::apply_laplacian(&lap, &pts)
+            .into_iter()
+            .flatten()
+            .collect();
+        let at = |p: u32| template[p as usize];
+        let template_edges_sq = edges
+            .iter()
+            .map(|&[a, b]| {
+                let d = sub(at(a), at(b));
+                dot(d, d)
+            })
+            .collect();
+        let inv_min_area_sq = triangles
+            .iter()
+            .map(|t| {
+                let [a, b, c] = t.map(at);
+                let n = cross(sub(b, a), sub(c, a));
+                1.0 / (0.01 * dot(n, n)).max(1e-12)
+            })
+            .collect();
+        Self {
+            vertices,
+            triangles_local,
+            triangles,
+            edges,
+            template_edges_sq,
+            lap_row_ptr,
+            lap_entries,
+            template_laplacian,
+            inv_min_area_sq,
+        }
+    }
+}
+
+impl SurfaceIndex {
+    /// Unit area-weighted vertex normals `n_v` of one point column `[3V]`, in surface order
+    /// (`[3V_s]`).
+    pub fn unit_normals(&self, x: &[f64]) -> Vec<f64> {
+        let mut s = normal_sums(self, x);
+        for v in s.chunks_mut(3) {
+            let r = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + NORMAL_EPS).sqrt();
+            v.iter_mut().for_each(|q| *q /= r);
+        }
+        s
+    }
+}
+
+/// Normalisation floor `ε` of the vertex normals (cm⁴).
+pub const NORMAL_EPS: f64 = 1e-20;
+
+fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+fn point(x: &[f64], p: u32) -> [f64; 3] {
+    let i = 3 * p as usize;
+    [x[i], x[i + 1], x[i + 2]]
+}
+
+fn add_to(x: &mut [f64], p: u32, v: [f64; 3], scale: f64) {
+    let i = 3 * p as usize;
+    x[i] += scale * v[0];
+    x[i + 1] += scale * v[1];
+    x[i + 2] += scale * v[2];
+}
+
+/// Runs `f(column)` for every column in parallel and adds the results in column order.
+fn sum_columns(x: &Tensor, f: impl Fn(&[f64], usize) -> f64 + Sync) -> f64 {
+    let rows = x.rows();
+    let per: Vec<f64> = (0..x.cols())
+        .into_par_iter()
+        .map(|j| f(&x.as_slice()[j * rows..(j + 1) * rows], j))
+        .collect();
+    per.iter().sum()
+}
+
+/// Runs `f(grad column, value column, j)` for every column of `dx` in parallel.
+fn for_grad_columns(dx: &mut Tensor, x: &Tensor, f: impl Fn(&mut [f64], &[f64], usize) + Sync) {
+    let rows = x.rows();
+    if rows == 0 {
+        return;
+    }
+    dx.as_mut_slice()
+        .par_chunks_mut(rows)
+        .zip(x.as_slice().par_chunks(rows))
+        .enumerate()
+        .for_each(|(j, (d, x))| f(d, x, j));
+}
+
+fn check_points(op: &str, x: &Tensor, s: &SurfaceIndex) {
+    let top = s
+        .vertices
+        .iter()
+        .copied()
+        .max()
+        .map_or(0, |v| v as usize + 1);
+    assert!(
+        x.rows().is_multiple_of(3) && x.rows() / 3 >= top,
+        "{op}: [{}, {}] does not hold the surface's {top} points",
+        x.rows(),
+        x.cols()
+    );
+}
+
+/// `Σ_r w_r (x_r − t_r)²` over every column: `x, t: [R, N]`, `w: [R]`.
+///
+/// # Panics
+/// If the shapes disagree.
+pub fn weighted_misfit<G: Graph>(g: &mut G, x: &G::Var, t: &Tensor, w: &Arc<[f64]>) -> G::Var {
+    let xv = g.value(x);
+    assert_eq!(xv.shape(), t.shape(), "weighted_misfit: x and t differ");
+    assert_eq!(w.len(), xv.rows(), "weighted_misfit: one weight per row");
+    let value = sum_columns(xv, |c, j| {
+        c.iter()
+            .zip(t.col(j))
+            .zip(w.iter())
+            .map(|((x, t), w)| w * (x - t) * (x - t))
+            .sum()
+    });
+    let (t, w) = (t.clone(), Arc::clone(w));
+    g.record(Tensor::scalar(value), &[x], move |v| {
+        let x = v[0];
+        Box::new(move |ctx| {
+            let gbar = ctx.grad_output().item();
+            let xv = ctx.value(x);
+            let (dx, _) = ctx.grad_mut(x);
+            for_grad_columns(dx, xv, |d, c, j| {
+                for (((d, x), t), w) in d.iter_mut().zip(c).zip(t.col(j)).zip(w.iter()) {
+                    *d += 2.0 * gbar * w * (x - t);
+                }
+            });
+        })
+    })
+}
+
+/// Area-weighted normal sums `s_v` of one column (local order, `[3V_s]`).
+fn normal_sums(s: &SurfaceIndex, x: &[f64]) -> Vec<f64> {
+    let mut sums = vec![0.0; 3 * s.vertices.len()];
+    for (tg, tl) in s.triangles.iter().zip(&s.triangles_local) {
+        let [a, b, c] = tg.map(|p| point(x, p));
+        let n = cross(sub(b, a), sub(c, a));
+        for &l in tl {
+            add_to(&mut sums, l, n, 1.0);
+        }
+    }
+    sums
+}
+
+/// `Σ_v ‖n_v(x) − n̄_v‖²` over every column: points `x: [3V, N]`, target unit normals
+/// `n̄: [3V_s, N]` (surface order).
+///
+/// # Panics
+/// If the shapes disagree with the surface.
+pub fn normal_misfit<G: Graph>(
+    g: &mut G,
+    s: &Arc<SurfaceIndex>,
+    x: &G::Var,
+    target: &Tensor,
+) -> G::Var {
+    let xv = g.value(x);
+    check_points("normal_misfit", xv, s);
+    assert_eq!(
+        target.shape(),
+        (3 * s.vertices.len(), xv.cols()),
+        "normal_misfit: target normals are not [3V_s, N]"
+    );
+    let value = sum_columns(xv, |c, j| {
+        let sums = normal_sums(s, c);
+        let t = target.col(j);
+        let mut e = 0.0;
+        for v in 0..s.vertices.len() as u32 {
+            let sv = point(&sums, v);
+            let r = (dot(sv, sv) + NORMAL_EPS).sqrt();
+            let d = sub(sv.map(|q| q / r), point(t, v));
+            e += dot(d, d);
+        }
+        e
+    });
+    let (s, target) = (Arc::clone(s), target.clone());
+    g.record(Tensor::scalar(value), &[x], move |v| {
+        let x = v[0];
+        Box::new(move |ctx| {
+            let gbar = ctx.grad_output().item();
+            let xv = ctx.value(x);
+            let (dx, _) = ctx.grad_mut(x);
+            for_grad_columns(dx, xv, |d, c, j| {
+                let mut gs = normal_sums(&s, c);
+                let t = target.col(j);
+                for v in 0..s.vertices.len() as u32 {
+                    let sv = point(&gs, v);
+                    let r = (dot(sv, sv) + NORMAL_EPS).sqrt();
+                    let y = sv.map(|q| q / r);
+                    // ∂/∂y of ‖y − n̄‖², then through y = s / r: (g − y (y·g)) / r.
+                    let gy = sub(y, point(t, v)).map(|q| 2.0 * gbar * q);
+                    let yg = dot(y, gy);
+                    let i = 3 * v as usize;
+                    for k in 0..3 {
+                        gs[i + k] = (gy[k] - y[k] * yg) / r;
+                    }
+                }
+                for (tg, tl) in s.triangles.iter().zip(&s.triangles_local) {
+                    let [a, b, cc] = tg.map(|p| point(c, p));
+                    let (u, w) = (sub(b, a), sub(cc, a));
+                    let mut gn = [0.0; 3];
+                    for &l in tl {
+                        let q = point(&gs, l);
+                        gn = [gn[0] + q[0], gn[1] + q[1], gn[2] + q[2]];
+                    }
+                    // n = u × w: ∂u = w × g, ∂w = g × u.
+                    let gu = cross(w, gn);
+                    let gw = cross(gn, u);
+                    add_to(d, tg[1], gu, 1.0);
+                    add_to(d, tg[2], gw, 1.0);
+                    add_to(
+                        d,
+                        tg[0],
+                        [gu[0] + gw[0], gu[1] + gw[1], gu[2] + gw[2]],
+                        -1.0,
+                    );
+                }
+            });
+        })
+    })
+}
+
+/// `Σ_e (‖x_a − x_b‖² − ℓ²_e)²` over the surface's edges and every column of `x: [3V, N]`.
+///
+/// # Panics
+/// If `x` does not hold the surface's points.
+pub fn edge_misfit<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var) -> G::Var {
+    let xv = g.value(x);
+    check_points("edge_misfit", xv, s);
+    let value = sum_columns(xv, |c, _| {
+        s.edges
+            .iter()
+            .zip(&s.template_edges_sq)
+            .map(|(&[a, b], l0)| {
+                let d = sub(point(c, a), point(c, b));
+                let q = dot(d, d) - l0;
+                q * q
+            })
+            .sum()
+    });
+    let s = Arc::clone(s);
+    g.record(Tensor::scalar(value), &[x], move |v| {
+        let x = v[0];
+        Box::new(move |ctx| {
+            let gbar = ctx.grad_output().item();
+            let xv = ctx.value(x);
+            let (dx, _) = ctx.grad_mut(x);
+            for_grad_columns(dx, xv, |d, c, _| {
+                for (&[a, b], l0) in s.edges.iter().zip(&s.template_edges_sq) {
+                    let e = sub(point(c, a), point(c, b));
+                    let q = dot(e, e) - l0;
+                    add_to(d, a, e, 4.0 * gbar * q);
+                    add_to(d, b, e, -4.0 * gbar * q);
+                }
+            });
+        })
+    })
+}
+
+/// Residuals `(L x)_v − (L x̄)_v` of one column, `[3V_s]`.
+fn laplacian_residuals(s: &SurfaceIndex, x: &[f64]) -> Vec<f64> {
+    let mut r: Vec<f64> = s.template_laplacian.iter().map(|t| -t).collect();
+    for v in 0..s.vertices.len() {
+        for &(u, w) in &s.lap_entries[s.lap_row_ptr[v]..s.lap_row_ptr[v + 1]] {
+            let p = point(x, s.vertices[u as usize]);
+            for k in 0..3 {
+                r[3 * v + k] += w * p[k];
+            }
+        }
+    }
+    r
+}
+
+/// `Σ_v ‖(L x)_v − (L x̄)_v‖²` over the surface and every column of `x: [3V, N]`.
+///
+/// # Panics
+/// If `x` does not hold the surface's points.
+pub fn laplacian_misfit<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var) -> G::Var {
+    let xv = g.value(x);
+    check_points("laplacian_misfit", xv, s);
+    let value = sum_columns(xv, |c, _| {
+        laplacian_residuals(s, c).iter().map(|r| r * r).sum()
+    });
+    let s = Arc::clone(s);
+    g.record(Tensor::scalar(value), &[x], move |v| {
+        let x = v[0];
+        Box::new(move |ctx| {
+            let gbar = ctx.grad_output().item();
+            let xv = ctx.value(x);
+            let (dx, _) = ctx.grad_mut(x);
+            for_grad_columns(dx, xv, |d, c, _| {
+                let r = laplacian_residuals(&s, c);
+                for v in 0..s.vertices.len() {
+                    let rv = [r[3 * v], r[3 * v + 1], r[3 * v + 2]];
+                    for &(u, w) in &s.lap_entries[s.lap_row_ptr[v]..s.lap_row_ptr[v + 1]] {
+                        add_to(d, s.vertices[u as usize], rv, 2.0 * gbar * w);
+                    }
+                }
+            });
+        })
+    })
+}
+
+/// `(1 − r)₊²` and its derivative.
+fn shrink_penalty(r: f64) -> (f64, f64) {
+    if r < 1.0 {
+        ((1.0 - r) * (1.0 - r), -2.0 * (1.0 - r))
+    } else {
+        (0.0, 0.0)
+    }
+}
+
+/// `Σ_t (1 − ‖c_t‖² / m_t)₊²` over the surface's fan triangles and every column of
+/// `x: [3V, N]`.
+///
+/// # Panics
+/// If `x` does not hold the surface's points.
+pub fn degenerate_penalty<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var) -> G::Var {
+    let xv = g.value(x);
+    check_points("degenerate_penalty", xv, s);
+    let value = sum_columns(xv, |c, _| {
+        s.triangles
+            .iter()
+            .zip(&s.inv_min_area_sq)
+            .map(|(tg, inv)| {
+                let [a, b, cc] = tg.map(|p| point(c, p));
+                let n = cross(sub(b, a), sub(cc, a));
+                shrink_penalty(dot(n, n) * inv).0
+            })
+            .sum()
+    });
+    let s = Arc::clone(s);
+    g.record(Tensor::scalar(value), &[x], move |v| {
+        let x = v[0];
+        Box::new(move |ctx| {
+            let gbar = ctx.grad_output().item();
+            let xv = ctx.value(x);
+            let (dx, _) = ctx.grad_mut(x);
+            for_grad_columns(dx, xv, |d, c, _| {
+                for (tg, inv) in s.triangles.iter().zip(&s.inv_min_area_sq) {
+                    let [a, b, cc] = tg.map(|p| point(c, p));
+                    let (u, w) = (sub(b, a), sub(cc, a));
+                    let n = cross(u, w);
+                    let dp = shrink_penalty(dot(n, n) * inv).1;
+                    if dp == 0.0 {
+                        continue;
+                    }
+                    let gn = n.map(|q| gbar * dp * inv * 2.0 * q);
+                    let gu = cross(w, gn);
+                    let gw = cross(gn, u);
+                    add_to(d, tg[1], gu, 1.0);
+                    add_to(d, tg[2], gw, 1.0);
+                    add_to(
+                        d,
+                        tg[0],
+                        [gu[0] + gw[0], gu[1] + gw[1], gu[2] + gw[2]],
+                        -1.0,
+                    );
+                }
+            });
+        })
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use facefit_autodiff::gradcheck::{GradCheck, check_gradients_with, random_tensor};
+    use facefit_autodiff::{NoTape, Tape, Var};
+
+    /// A 4×3 grid of quads with one quad split in two triangles, its vertices offset by
+    /// two unused points (so global and local indices differ), and 3 columns of jittered
+    /// copies of the template.
+    fn fixture() -> (Arc<SurfaceIndex>, Vec<[f64; 3]>, Tensor) {
+        let (nx, ny) = (5u32, 4u32);
+        let mut template = vec![[9.0, 9.0, 9.0], [-9.0, 9.0, 9.0]];
+        for j in 0..ny {
+            for i in 0..nx {
+                let (x, y) = (f64::from(i), f64::from(j));
+                template.push([x, y, 0.2 * (x * y).sin()]);
+            }
+        }
+        let v = |i: u32, j: u32| 2 + j * nx + i;
+        let mut faces: Vec<Vec<u32>> = Vec::new();
+        for j in 0..ny - 1 {
+            for i in 0..nx - 1 {
+                if (i, j) == (1, 1) {
+                    faces.push(vec![v(i, j), v(i + 1, j), v(i + 1, j + 1)]);
+                    faces.push(vec![v(i, j), v(i + 1, j + 1), v(i, j + 1)]);
+                } else {
+                    faces.push(vec![v(i, j), v(i + 1, j), v(i + 1, j + 1), v(i, j + 1)]);
+                }
+            }
+        }
+        let refs: Vec<&[u32]> = faces.iter().map(Vec::as_slice).collect();
+        let s = Arc::new(SurfaceIndex::new(&template, &refs));
+        let flat: Vec<f64> = template.iter().flatten().copied().collect();
+        let noise = random_tensor(flat.len(), 3, 7);
+        let x = Tensor::from_fn(flat.len(), 3, |r, c| flat[r] + 0.3 * noise.get(r, c));
+        (s, template, x)
+    }
+
+    /// The composite reference: `[3V_s, N]` local points gathered from `x`.
+    fn local<G: Graph>(g: &mut G, s: &SurfaceIndex, x: &G::Var) -> G::Var {
+        g.gather_vec3(x, &s.vertices)
+    }
+
+    fn corners(s: &SurfaceIndex, k: usize) -> Vec<u32> {
+        s.triangles_local.iter().map(|t| t[k]).collect()
+    }
+
+    fn composite_triangle_normals<G: Graph>(g: &mut G, s: &SurfaceIndex, l: &G::Var) -> G::Var {
+        let [a, b, c] = [0, 1, 2].map(|k| g.gather_vec3(l, &corners(s, k)));
+        let u = g.sub(&b, &a);
+        let w = g.sub(&c, &a);
+        g.cross3(&u, &w)
+    }
+
+    fn composite_normals<G: Graph>(g: &mut G, s: &SurfaceIndex, x: &G::Var) -> G::Var {
+        let l = local(g, s, x);
+        let c = composite_triangle_normals(g, s, &l);
+        let ns = s.vertices.len();
+        let parts: Vec<G::Var> = (0..3)
+            .map(|k| g.scatter_add_vec3(&c, &corners(s, k), ns))
+            .collect();
+        let sum = g.add(&parts[0], &parts[1]);
+        let sum = g.add(&sum, &parts[2]);
+        g.normalize3(&sum, NORMAL_EPS)
+    }
+
+    /// Each fused op and its composite twin, as functions of the points.
+    type Op = fn(&mut Tape, &Arc<SurfaceIndex>, &Var, &Tensor) -> (Var, Var);
+
+    fn ops() -> Vec<(&'static str, Op)> {
+        vec![
+            ("normal_misfit", |g, s, x, target| {
+                let fused = normal_misfit(g, s, x, target);
+                let n = composite_normals(g, s, x);
+                let t = g.constant(target.clone());
+                let d = g.sub(&n, &t);
+                (fused, g.sum_squares(&d))
+            }),
+            ("edge_misfit", |g, s, x, _| {
+                let fused = edge_misfit(g, s, x);
+                let ends: [Vec<u32>; 2] = [0, 1].map(|k| s.edges.iter().map(|e| e[k]).collect());
+                let a = g.gather_vec3(x, &ends[0]);
+                let b = g.gather_vec3(x, &ends[1]);
+                let d = g.sub(&a, &b);
+                let q = g.norm_sq3(&d);
+                let l0 = g.constant(Tensor::from_vec(
+                    s.edges.len(),
+                    1,
+                    s.template_edges_sq.iter().map(|l| -l).collect(),
+                ));
+                let r = g.add_col(&q, &l0);
+                (fused, g.sum_squares(&r))
+            }),
+            ("laplacian_misfit", |g, s, x, _| {
+                let fused = laplacian_misfit(g, s, x);
+                let n = s.vertices.len();
+                let mut t = Vec::new();
+                for v in 0..n {
+                    for &(u, w) in &s.lap_entries[s.lap_row_ptr[v]..s.lap_row_ptr[v + 1]] {
+                        t.push((v, u as usize, w));
+                    }
+                }
+                let lap = facefit_autodiff::SparseMatrix::from_triplets(n, n, &t).unwrap();
+                let l = local(g, s, x);
+                let y = g.sparse_matmul_vec3(&lap, &l);
+                let neg = g.constant(Tensor::from_vec(
+                    3 * n,
+                    1,
+                    s.template_laplacian.iter().map(|v| -v).collect(),
+                ));
+                let r = g.add_col(&y, &neg);
+                (fused, g.sum_squares(&r))
+            }),
+            ("degenerate_penalty", |g, s, x, _| {
+                let fused = degenerate_penalty(g, s, x);
+                let l = local(g, s, x);
+                let c = composite_triangle_normals(g, s, &l);
+                let q = g.norm_sq3(&c);
+                let n = g.shape(x).1;
+                let inv = g.constant(Tensor::from_fn(s.triangles.len(), n, |r, _| {
+                    s.inv_min_area_sq[r]
+                }));
+                let r = g.mul(&q, &inv);
+                let pen = g.map(&r, |x| shrink_penalty(x).0, |x| shrink_penalty(x).1);
+                (fused, g.sum(&pen))
+            }),
+        ]
+    }
+
+    #[test]
+    fn fused_terms_equal_their_composite_versions_in_value_and_gradient() {
+        let (s, _, x) = fixture();
+        // Shrink one column so that some triangles fall below 10% of their template area
+        // and the degenerate penalty is active.
+        let x = Tensor::from_fn(x.rows(), x.cols(), |r, c| {
+            if c == 2 && r % 3 != 2 {
+                0.2 * x.get(r, c)
+            } else {
+                x.get(r, c)
+            }
+        });
+        let target = composite_normals(&mut NoTape, &s, &random_tensor(x.rows(), 3, 11));
+        for (name, op) in ops() {
+            let mut g = Tape::new();
+            let xv = g.param(x.clone());
+            let (fused, composite) = op(&mut g, &s, &xv, &target);
+            let (f, c) = (g.value(&fused).item(), g.value(&composite).item());
+            assert!(
+                c.abs() > 1e-6,
+                "{name}: the test point must make the term active"
+            );
+            assert!(
+                (f - c).abs() <= 1e-12 * c.abs().max(1.0),
+                "{name}: {f} vs {c}"
+            );
+            let gf = g.backward(fused).wrt(xv).unwrap().clone();
+            let gc = g.backward(composite).wrt(xv).unwrap().clone();
+            let scale = gc.max_abs().max(1e-12);
+            for (a, b) in gf.as_slice().iter().zip(gc.as_slice()) {
+                assert!(
+                    (a - b).abs() <= 1e-10 * scale,
+                    "{name}: gradient {a} vs {b}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn fused_terms_pass_finite_differences() {
+        let (s, _, x) = fixture();
+        let target = composite_normals(&mut NoTape, &s, &random_tensor(x.rows(), 3, 13));
+        let w: Arc<[f64]> = (0..x.rows()).map(|r| (r % 4) as f64 * 0.5).collect();
+        let t = random_tensor(x.rows(), x.cols(), 17);
+        let cfg = GradCheck {
+            rtol: 1e-5,
+            ..GradCheck::default()
+        };
+        check_gradients_with(
+            |g, v| weighted_misfit(g, &v[0], &t, &w),
+            std::slice::from_ref(&x),
+            cfg,
+        )
+        .unwrap();
+        for (name, op) in ops() {
+            check_gradients_with(
+                |g, v| op(g, &s, &v[0], &target).0,
+                std::slice::from_ref(&x),
+                cfg,
+            )
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
+        }
+        // The degenerate penalty where it is active: a shrunken copy.
+        let small = Tensor::from_fn(x.rows(), x.cols(), |r, c| 0.25 * x.get(r, c));
+        check_gradients_with(|g, v| degenerate_penalty(g, &s, &v[0]), &[small], cfg).unwrap();
+    }
+
+    #[test]
+    fn results_do_not_depend_on_the_thread_count() {
+        let (s, _, x) = fixture();
+        let wide = Tensor::from_fn(x.rows(), 64, |r, c| x.get(r, c % 3) + 1e-3 * c as f64);
+        let target = composite_normals(&mut NoTape, &s, &wide);
+        let run = |threads| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| {
+                    let mut g = Tape::new();
+                    let xv = g.param(wide.clone());
+                    let e = normal_misfit(
+                        &mut g,
+                        &s,
+                        &xv,
+                        &Tensor::from_fn(target.rows(), target.cols(), |r, c| {
+                            target.get(r, c) * 0.5
+                        }),
+                    );
+                    (g.value(&e).item(), g.backward(e).wrt(xv).unwrap().clone())
+                })
+        };
+        assert_eq!(run(1), run(2));
+    }
+}
