@@ -268,18 +268,25 @@ pub fn normal_misfit<G: Graph>(
         (3 * s.vertices.len(), xv.cols()),
         "normal_misfit: target normals are not [3V_s, N]"
     );
-    let value = sum_columns(xv, |c, j| {
-        let sums = normal_sums(s, c);
-        let t = target.col(j);
-        let mut e = 0.0;
-        for v in 0..s.vertices.len() as u32 {
-            let sv = point(&sums, v);
-            let r = (dot(sv, sv) + NORMAL_EPS).sqrt();
-            let d = sub(sv.map(|q| q / r), point(t, v));
-            e += dot(d, d);
-        }
-        e
-    });
+    // Per column: the misfit and the normal sums `s_v`, kept for the backward pass.
+    let rows = xv.rows();
+    let per: Vec<(f64, Vec<f64>)> = (0..xv.cols())
+        .into_par_iter()
+        .map(|j| {
+            let sums = normal_sums(s, &xv.as_slice()[j * rows..(j + 1) * rows]);
+            let t = target.col(j);
+            let mut e = 0.0;
+            for v in 0..s.vertices.len() as u32 {
+                let sv = point(&sums, v);
+                let r = (dot(sv, sv) + NORMAL_EPS).sqrt();
+                let d = sub(sv.map(|q| q / r), point(t, v));
+                e += dot(d, d);
+            }
+            (e, sums)
+        })
+        .collect();
+    let value = per.iter().map(|p| p.0).sum();
+    let sums: Vec<Vec<f64>> = per.into_iter().map(|p| p.1).collect();
     let (s, target) = (Arc::clone(s), target.clone());
     g.record(Tensor::scalar(value), &[x], move |v| {
         let x = v[0];
@@ -288,7 +295,7 @@ pub fn normal_misfit<G: Graph>(
             let xv = ctx.value(x);
             let (dx, _) = ctx.grad_mut(x);
             for_grad_columns(dx, xv, |d, c, j| {
-                let mut gs = normal_sums(&s, c);
+                let mut gs = sums[j].clone();
                 let t = target.col(j);
                 for v in 0..s.vertices.len() as u32 {
                     let sv = point(&gs, v);
