@@ -153,3 +153,42 @@ fn tape_skin_forward_backward(bencher: Bencher) {
             divan::black_box(tape.backward_with(y, dy.clone()));
         });
 }
+
+/// A Laplacian-like stencil over `V` points: each row the point and 6 neighbours.
+fn stencil() -> SparseMatrix {
+    let mut t = Vec::with_capacity(7 * V);
+    for v in 0..V {
+        t.push((v, v, 6.0));
+        for d in [1, 2, 163, V - 1, V - 2, V - 163] {
+            t.push((v, (v + d) % V, -1.0));
+        }
+    }
+    SparseMatrix::from_triplets(V, V, &t).expect("entries are in range")
+}
+
+/// The smoothness term's product `(L ⊗ I₃)·Φ` on `Φ: [3V, K]`, forward only.
+#[divan::bench(sample_count = 10, sample_size = 1)]
+fn tape_sparse_vec3_forward(bencher: Bencher) {
+    let (l, phi) = (stencil(), random_tensor(3 * V, K, 4));
+    bencher.bench_local(|| {
+        let mut tape = Tape::new();
+        let p = tape.param(phi.clone());
+        divan::black_box(tape.sparse_matmul_vec3(&l, &p));
+    });
+}
+
+/// The same, forward + backward (`(Lᵀ ⊗ I₃)·∂Y`).
+#[divan::bench(sample_count = 10, sample_size = 1)]
+fn tape_sparse_vec3_forward_backward(bencher: Bencher) {
+    let (l, phi, dy) = (
+        stencil(),
+        random_tensor(3 * V, K, 4),
+        random_tensor(3 * V, K, 5),
+    );
+    bencher.bench_local(|| {
+        let mut tape = Tape::new();
+        let p = tape.param(phi.clone());
+        let y = tape.sparse_matmul_vec3(&l, &p);
+        divan::black_box(tape.backward_with(y, dy.clone()));
+    });
+}
