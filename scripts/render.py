@@ -162,11 +162,13 @@ def set_empty_scene():
     return bpy.context.scene
 
 
-def create_face_object(scene, positions_cm, topo, levels):
+def create_face_object(scene, positions_cm, topo, levels, hidden=()):
     """Adds the face mesh, vertex order = the control mesh's; faces with material slot < 0
-    (helper layers the job leaves out) are skipped. Returns the object."""
+    (helper layers the job leaves out) or in `hidden` (slots of materials the job marks
+    hidden: the eyelash cards when eyelash strands replace them) are skipped. Returns the
+    object."""
     offsets, corners, face_mat = topo["offsets"], topo["corners"], topo["face_material"]
-    keep = face_mat >= 0
+    keep = (face_mat >= 0) & ~np.isin(face_mat, list(hidden))
     sizes = np.diff(offsets)
     mesh = bpy.data.meshes.new("face")
     verts = to_blender(positions_cm).astype(np.float32)
@@ -471,7 +473,8 @@ def render_job(job_path, preview):
             f"{job['mesh']}: {positions.shape[0]} vertices, the model has {topo['n_vertices']}"
         )
     scene = set_empty_scene()
-    obj = create_face_object(scene, positions, topo, job["subdivision_levels"])
+    hidden = [i for i, m in enumerate(job["materials"]) if m.get("hidden")]
+    obj = create_face_object(scene, positions, topo, job["subdivision_levels"], hidden)
     create_materials(obj, job["materials"])
     for hair in job.get("hair", []):
         create_hair_object(scene, hair)

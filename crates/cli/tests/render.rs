@@ -300,6 +300,7 @@ fn strand_hair_gets_hair_and_beard_classes() {
     spec["assets"]["scalp"] = groom("short_hair", false);
     spec["assets"]["beard"] = groom("beard", true);
     spec["assets"]["eyebrows"] = groom("eyebrows", false);
+    spec["assets"]["eyelashes"] = groom("eyelashes", true);
     // Step back to 60 cm and aim higher, so the top of the head is in the frame.
     spec["camera"]["distance_cm"] = json!(60.0);
     spec["camera"]["position_cm"] = json!([0.0, 4.0, 60.0]);
@@ -318,7 +319,10 @@ fn strand_hair_gets_hair_and_beard_classes() {
     let ann = read(&out.join("hairy/annotation.json"));
     validate("annotation.schema.json", &out.join("hairy/annotation.json"));
     let hair = ann["hair"].as_array().unwrap();
-    assert_eq!(hair.len(), 3, "{hair:?}");
+    assert_eq!(hair.len(), 4, "{hair:?}");
+    // The eyelash strands replace ICT's cards and carry the eyelashes class.
+    assert_eq!(hair[3]["region"], json!("eyelashes"), "{hair:?}");
+    assert_eq!(hair[3]["segmentation_class"], json!(12), "{hair:?}");
     let grey = hair[0]["n_grey_strands"].as_f64().unwrap() / hair[0]["n_strands"].as_f64().unwrap();
     assert!((grey - 0.3).abs() < 0.05, "grey fraction {grey}");
     let seg = image::open(out.join("hairy/segmentation.png"))

@@ -119,6 +119,20 @@ fn bad_groom_files_name_the_file_and_field() {
 fn starter_grooms_are_deterministic_and_on_their_regions() {
     let model = lite();
     let lm = |i: usize| model.template[model.landmarks[i] as usize];
+    // The eyelash cards' bounding box, grown by 1 mm.
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for r in model
+        .regions
+        .iter()
+        .filter(|r| r.name.starts_with("eyelashes_"))
+    {
+        for v in r.first..=r.last {
+            for k in 0..3 {
+                lo[k] = lo[k].min(model.template[v as usize][k] - 0.1);
+                hi[k] = hi[k].max(model.template[v as usize][k] + 0.1);
+            }
+        }
+    }
     for kind in StarterGroom::ALL {
         let a = starter_groom(&model, kind, 300, 7).unwrap();
         let b = starter_groom(&model, kind, 300, 7).unwrap();
@@ -157,6 +171,17 @@ fn starter_grooms_are_deterministic_and_on_their_regions() {
                         .unwrap();
                     (r[1] - lm(nearest)[1]).abs() < 0.8
                 }
+                // On the eyelash cards, and the tip 0.3–1.3 cm from the root.
+                StarterGroom::Eyelashes => {
+                    let t = placed[s * pps + pps - 1];
+                    let len = (0..3).map(|k| (t[k] - r[k]).powi(2)).sum::<f64>().sqrt();
+                    let on = (0..3).all(|k| (lo[k]..=hi[k]).contains(&r[k]));
+                    assert!(
+                        on && (0.2..1.3).contains(&len),
+                        "eyelash {s}: root {r:?}, length {len} cm"
+                    );
+                    true
+                }
             };
             assert!(ok, "{kind:?}: strand {s} rooted at {r:?}");
         }
@@ -172,16 +197,19 @@ fn mirrored_groom_is_the_mirror_image_on_a_symmetric_template() {
         .filter(|&v| sigma[sigma[v] as usize] as usize != v)
         .count();
     assert!(fixed * 100 < 3 * sigma.len(), "{fixed} vertices not paired");
-    let g = starter_groom(&model, StarterGroom::Beard, 200, 3).unwrap();
-    let plain = g.place(&model.template, &model.topology, None);
-    let mirrored = g.place(&model.template, &model.topology, Some(&sigma));
-    // Each mirrored strand is the x-mirror of its plain one (within 0.5 mm).
-    let worst = plain
-        .iter()
-        .zip(&mirrored)
-        .map(|(p, m)| {
-            ((p[0] + m[0]).powi(2) + (p[1] - m[1]).powi(2) + (p[2] - m[2]).powi(2)).sqrt()
-        })
-        .fold(0.0, f64::max);
-    assert!(worst < 0.05, "worst mirror mismatch {worst} cm");
+    // The eyelashes too: their three layered cards per lid share vertices.
+    for kind in [StarterGroom::Beard, StarterGroom::Eyelashes] {
+        let g = starter_groom(&model, kind, 200, 3).unwrap();
+        let plain = g.place(&model.template, &model.topology, None);
+        let mirrored = g.place(&model.template, &model.topology, Some(&sigma));
+        // Each mirrored strand is the x-mirror of its plain one (within 0.5 mm).
+        let worst = plain
+            .iter()
+            .zip(&mirrored)
+            .map(|(p, m)| {
+                ((p[0] + m[0]).powi(2) + (p[1] - m[1]).powi(2) + (p[2] - m[2]).powi(2)).sqrt()
+            })
+            .fold(0.0, f64::max);
+        assert!(worst < 0.05, "{kind:?}: worst mirror mismatch {worst} cm");
+    }
 }

@@ -245,8 +245,14 @@ fn iris_colour(id: &str) -> [f64; 3] {
 }
 
 /// The job's materials: one per (shader, class) pair of the model, parameters from the
-/// spec's assets where it names them, else the defaults documented here.
-fn materials(pairs: &[(Shader, u8)], spec: &SceneSpec, base: &Path) -> Result<Vec<Value>> {
+/// spec's assets where it names them, else the defaults documented here. `lash_strands`:
+/// an eyelash groom is rendered, so the model's eyelash cards are hidden.
+fn materials(
+    pairs: &[(Shader, u8)],
+    spec: &SceneSpec,
+    base: &Path,
+    lash_strands: bool,
+) -> Result<Vec<Value>> {
     let tex = &spec.assets.texture.diffuse;
     let diffuse = if builtin(tex) {
         Value::Null
@@ -280,11 +286,12 @@ fn materials(pairs: &[(Shader, u8)], spec: &SceneSpec, base: &Path) -> Result<Ve
                     "shadow_transparent": true}),
                 Shader::Iris => json!({"base_color": iris, "roughness": 0.5}),
                 Shader::Pupil => json!({"base_color": [0.01, 0.01, 0.01], "roughness": 0.5}),
-                // ICT's eyelashes are solid cards (meant for an alpha texture): drawn opaque they
-                // read as a thick black band. Alpha 0.6 stays above Cycles' 0.5 pass threshold,
-                // so the cards keep their class in the index pass.
+                // ICT's eyelashes are solid cards (meant for an alpha texture): drawn dark they
+                // read as a thick band along the lids, so they are hidden when an eyelash groom
+                // replaces them. Otherwise alpha 0.6 (above Cycles' 0.5 pass threshold, so the
+                // cards keep their class in the index pass).
                 Shader::Eyelashes => json!({"base_color": [0.04, 0.03, 0.02], "roughness": 0.6,
-                    "alpha": 0.6}),
+                    "alpha": 0.6, "hidden": lash_strands}),
             };
             m["name"] = json!(format!("{shader:?}.{class_name}").to_lowercase());
             m["class_id"] = json!(class);
@@ -292,6 +299,10 @@ fn materials(pairs: &[(Shader, u8)], spec: &SceneSpec, base: &Path) -> Result<Ve
         })
         .collect())
 }
+
+/// Eyelashes are darker than scalp hair: their melanin is moved this fraction of the way
+/// from the spec's hair melanin to 1 (0.11 blond → 0.82, 0.5 → 0.9).
+pub const LASH_MELANIN_DARKENING: f64 = 0.8;
 
 /// Segmentation class of a groom region.
 fn groom_class(region: GroomRegion) -> u8 {
@@ -382,6 +393,11 @@ fn hair_jobs(
         let file = dir.join(format!(".hair-{slot}.tmp.f32"));
         crate::write_atomic(&file, &bytes)?;
         let class = groom_class(groom.region);
+        let melanin = if groom.region == GroomRegion::Eyelashes {
+            colour.melanin + LASH_MELANIN_DARKENING * (1.0 - colour.melanin)
+        } else {
+            colour.melanin
+        };
         jobs.push(json!({
             "region": slot,
             "id": choice.id,
@@ -392,7 +408,7 @@ fn hair_jobs(
             "root_radius_m": groom.root_radius_cm / 100.0,
             "tip_radius_m": groom.tip_radius_cm / 100.0,
             "material": {
-                "melanin": colour.melanin,
+                "melanin": melanin,
                 "melanin_redness": colour.melanin_redness,
                 "roughness": 0.3,
                 "radial_roughness": 0.3,
@@ -561,13 +577,14 @@ fn prepare(
     };
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let (hair_job, hair) = hair_jobs(&spec, base, dir, md, &mesh.positions, grooms)?;
+    let lash_strands = hair_job.iter().any(|h| h["region"] == "eyelashes");
     let job = json!({
         "version": JOB_VERSION,
         "scene": spec_path.file_stem().map(|s| s.to_string_lossy().to_string()),
         "mesh": abs(&mesh_path)?,
         "topology": abs(&md.topology_file)?,
         "subdivision_levels": args.subdivision_levels,
-        "materials": materials(&md.labels.materials, &spec, base)?,
+        "materials": materials(&md.labels.materials, &spec, base, lash_strands)?,
         "camera": {
             "focal_length_mm": cam.focal_length_mm,
             "sensor_width_mm": cam.sensor_width_mm,

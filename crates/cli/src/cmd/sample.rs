@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 /// Arguments of `facegen sample`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Examples:\n  facegen sample --model base.npz --count 100 --seed 7 --out scenes/\n  facegen sample --model run/model.npz --prior prior.json --expressions lib.json \\\n      --assets assets/manifest.json --start 1000 --count 1000 --seed 7 --out scenes/\n\nWrites OUT/NNNNNN.json (data_schema/scene.schema.json) and OUT/meshes/NNNNNN.ply.\nWithout --assets, the built-in starter library is used: procedural skin, eye and mouth\nmaterials (`builtin:` assets), the starter grooms (short and medium hair, beard, eyebrows;\nwritten to OUT/grooms/) and the 8 HDR panoramas of --hdri-dir."
+    after_help = "Examples:\n  facegen sample --model base.npz --count 100 --seed 7 --out scenes/\n  facegen sample --model run/model.npz --prior prior.json --expressions lib.json \\\n      --assets assets/manifest.json --start 1000 --count 1000 --seed 7 --out scenes/\n\nWrites OUT/NNNNNN.json (data_schema/scene.schema.json) and OUT/meshes/NNNNNN.ply.\nWithout --assets, the built-in starter library is used: procedural skin, eye and mouth\nmaterials (`builtin:` assets), the starter grooms (short and medium hair, beard, eyebrows,\neyelashes; written to OUT/grooms/) and the 8 HDR panoramas of --hdri-dir."
 )]
 pub struct Args {
     /// Model file (.npz).
@@ -54,7 +54,7 @@ pub struct Args {
     #[arg(long)]
     pub no_meshes: bool,
     /// Starter library only: strand counts of the starter grooms relative to their
-    /// defaults (20k short hair, 12k medium hair, 8k beard, 1.5k eyebrows); strand radii
+    /// defaults (40k short hair, 24k medium hair, 16k beard, 1.5k eyebrows, 480 eyelashes); strand radii
     /// grow by 1/√f so the coverage stays about the same.
     #[arg(long, default_value_t = 1.0)]
     pub hair_density: f64,
@@ -86,7 +86,8 @@ pub fn write_starter_grooms(model: &FaceModel, dir: &Path, density: f64) -> Resu
 
 /// The built-in starter asset library: `builtin:` materials the render stage knows, the
 /// starter grooms in `groom_dir` (a path as the scene specs will hold it, relative to their
-/// folder; see [`write_starter_grooms`]; the eyelashes are the model's own geometry) and the
+/// folder; see [`write_starter_grooms`]; the eyelash groom follows the model's eyelash cards,
+/// which the render then hides) and the
 /// HDR panoramas in `hdri_dir`.
 pub fn starter_manifest(hdri_dir: &Path, groom_dir: &str) -> AssetManifest {
     let builtin = |id: &str| Asset {
@@ -121,7 +122,7 @@ pub fn starter_manifest(hdri_dir: &Path, groom_dir: &str) -> AssetManifest {
             scalp: grooms(&["short_hair", "medium_hair"]),
             eyebrows: grooms(&["eyebrows"]),
             beard: grooms(&["beard"]),
-            eyelashes: list(&["eyelashes"]),
+            eyelashes: grooms(&["eyelashes"]),
         },
         hdris: AssetManifest::shared_hdris(hdri_dir),
     }

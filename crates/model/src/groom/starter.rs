@@ -1,7 +1,6 @@
-//! The procedural starter grooms: short hair, medium-length hair, a beard and eyebrows,
-//! grown on the ICT-FaceKit topology (its `face` and `head_and_neck` regions and its 68
-//! landmarks `L_i`), deterministic from a seed. ICT has eyelash geometry of its own, so no
-//! eyelash groom is generated.
+//! The procedural starter grooms: short hair, medium-length hair, a beard, eyebrows and
+//! eyelashes, grown on the ICT-FaceKit topology (its `face` and `head_and_neck` regions,
+//! its eyelash cards and its 68 landmarks `L_i`), deterministic from a seed.
 //!
 //! Roots: faces are selected on the template by their centroid `c` (model axes, cm: x to
 //! the subject's left, y up, z forward), then roots are drawn uniformly by area over them.
@@ -22,6 +21,17 @@
 //! gravity (−y) and back towards the surface. Scalp strands stay on or outside an
 //! ellipsoid shell through their root (the head's bounding ellipsoid of the scalp region),
 //! growing outward by `volume` along the strand, so they lie over the head and fall down.
+//!
+//! Eyelashes follow ICT's eyelash cards (regions `eyelashes_l`, `eyelashes_r`: per eye
+//! three overlapping cards on the upper lid and three on the lower, each a quad strip
+//! whose texture space is an axis-aligned rectangle, U along the lid, V from root to tip).
+//! The cards are meant for an alpha texture (one drawn opaque reads as a dark band);
+//! strands along them give lashes of the cards' shape and curl. A card's root edge is its
+//! V extreme nearest the eyeball centre (lashes grow away from the eye). A strand picks a
+//! card (weighted by its root-edge length, lower-lid cards by half), a position `s` along
+//! it, a length fraction (0.7–1 of the card, shorter towards the card's ends) and a small
+//! sideways splay, and takes its `P` points at equal steps of V on the card surface; its
+//! root is on the card's root-row face, so the strands move with the lids.
 
 use facefit_mesh::Topology;
 
@@ -39,15 +49,18 @@ pub enum StarterGroom {
     Beard,
     /// Eyebrows (≈ 0.8 cm).
     Eyebrows,
+    /// Eyelashes along ICT's eyelash cards (≈ 0.8 cm upper, 0.5 cm lower).
+    Eyelashes,
 }
 
 impl StarterGroom {
     /// Every starter groom.
-    pub const ALL: [StarterGroom; 4] = [
+    pub const ALL: [StarterGroom; 5] = [
         StarterGroom::ShortHair,
         StarterGroom::MediumHair,
         StarterGroom::Beard,
         StarterGroom::Eyebrows,
+        StarterGroom::Eyelashes,
     ];
 
     /// File-name id (`short_hair`, …).
@@ -57,6 +70,7 @@ impl StarterGroom {
             StarterGroom::MediumHair => "medium_hair",
             StarterGroom::Beard => "beard",
             StarterGroom::Eyebrows => "eyebrows",
+            StarterGroom::Eyelashes => "eyelashes",
         }
     }
 
@@ -66,18 +80,22 @@ impl StarterGroom {
             StarterGroom::ShortHair | StarterGroom::MediumHair => GroomRegion::Scalp,
             StarterGroom::Beard => GroomRegion::Beard,
             StarterGroom::Eyebrows => GroomRegion::Eyebrows,
+            StarterGroom::Eyelashes => GroomRegion::Eyelashes,
         }
     }
 
-    /// Default strand count: thousands, not the ~100k of a real scalp, so CPU renders stay
-    /// quick; the starter radii (0.1–0.36 mm diameter, thicker than real hair) make up the
-    /// coverage.
+    /// Default strand count: tens of thousands, not the ~100k of a real scalp, so CPU
+    /// renders stay quick; the starter radii (0.1–0.36 mm diameter, thicker than real hair)
+    /// make up the coverage. Scalp and beard counts were doubled from 20k/12k/8k: at
+    /// 256², 64 spp that gave ≈ 55% more beard and 20% more hair pixels for ≈ 10% more CPU
+    /// time, where 1.5× thicker roots gave 20% more beard (docs/rendering.md).
     pub fn default_strands(self) -> usize {
         match self {
-            StarterGroom::ShortHair => 20_000,
-            StarterGroom::MediumHair => 12_000,
-            StarterGroom::Beard => 8_000,
+            StarterGroom::ShortHair => 40_000,
+            StarterGroom::MediumHair => 24_000,
+            StarterGroom::Beard => 16_000,
             StarterGroom::Eyebrows => 1_500,
+            StarterGroom::Eyelashes => 480,
         }
     }
 }
@@ -135,6 +153,17 @@ fn style(kind: StarterGroom) -> Style {
             volume_cm: 0.0,
             shell: false,
             radius_cm: (0.008, 0.004),
+        },
+        // Only `points` and `radius_cm` apply: the cards give the shape.
+        StarterGroom::Eyelashes => Style {
+            points: 7,
+            length_cm: (0.0, 0.0),
+            lift_deg: 0.0,
+            gravity_per_cm: 0.0,
+            hug_per_cm: 0.0,
+            volume_cm: 0.0,
+            shell: false,
+            radius_cm: (0.0075, 0.002),
         },
     }
 }
@@ -289,6 +318,7 @@ fn root_faces(model: &FaceModel, kind: StarterGroom) -> Result<Vec<usize>, Strin
             StarterGroom::Eyebrows => {
                 brow_x(c[0]) && (c[1] - brow_y(c[0])).abs() < 0.45 && c[2] > l[17][2] - 1.5
             }
+            StarterGroom::Eyelashes => unreachable!("eyelashes follow the cards"),
         };
         if keep {
             faces.push(f);
@@ -308,6 +338,9 @@ pub fn starter_groom(
     n_strands: usize,
     seed: u64,
 ) -> Result<Groom, String> {
+    if kind == StarterGroom::Eyelashes {
+        return eyelashes(model, n_strands, seed);
+    }
     let faces = root_faces(model, kind)?;
     let x = &model.template;
     let topo: &Topology = &model.topology;
@@ -379,6 +412,7 @@ pub fn starter_groom(
                     [side, 0.3, 0.0]
                 }
             }
+            StarterGroom::Eyelashes => unreachable!("eyelashes follow the cards"),
         };
         // Comb direction in the tangent plane, turned by up to ±12° at random.
         let d = normalise(sub(comb, scale(fr.n, dot(comb, fr.n))));
@@ -413,6 +447,252 @@ pub fn starter_groom(
             dir = normalise([0, 1, 2].map(|k| dir[k] + g * [0.0, -1.0, 0.0][k] - h * fr.n[k]));
             points.push(quantise(fr.to_local(p)));
         }
+    }
+    Ok(Groom {
+        version: GROOM_VERSION,
+        name: kind.id().into(),
+        region: kind.region(),
+        n_vertices: model.n_vertices(),
+        n_faces: topo.n_faces(),
+        points_per_strand: st.points,
+        root_radius_cm: st.radius_cm.0,
+        tip_radius_cm: st.radius_cm.1,
+        root_face,
+        root_uv,
+        points,
+    })
+}
+
+/// A card face and its corners' texture coordinates, in corner order.
+type CardFace = (usize, [[f64; 2]; 4]);
+
+/// One eyelash card: a quad strip, an axis-aligned rectangle in texture space.
+struct Card {
+    /// Its faces, with their corners' texture coordinates in corner order.
+    faces: Vec<CardFace>,
+    u: (f64, f64),
+    /// V of the root edge and of the tip edge.
+    v_root: f64,
+    v_tip: f64,
+    /// Pick weight: root-edge length (cm), halved on the lower lid.
+    weight: f64,
+}
+
+/// `(u, v)` with `Σ w_i(u, v)·c_i = p` for the bilinear weights of a quad with corners `c`
+/// (Newton's method), or `None` when `p` is outside the quad.
+fn inverse_bilinear(c: &[[f64; 2]; 4], p: [f64; 2]) -> Option<[f64; 2]> {
+    let (mut u, mut v) = (0.5, 0.5);
+    for _ in 0..20 {
+        let w = [(1.0 - u) * (1.0 - v), u * (1.0 - v), u * v, (1.0 - u) * v];
+        let du = [-(1.0 - v), 1.0 - v, v, -v];
+        let dv = [-(1.0 - u), -u, u, 1.0 - u];
+        let mut q = [0.0; 2];
+        let mut j = [[0.0; 2]; 2];
+        for i in 0..4 {
+            for k in 0..2 {
+                q[k] += w[i] * c[i][k];
+                j[k][0] += du[i] * c[i][k];
+                j[k][1] += dv[i] * c[i][k];
+            }
+        }
+        let r = [p[0] - q[0], p[1] - q[1]];
+        let det = j[0][0] * j[1][1] - j[0][1] * j[1][0];
+        if det.abs() < 1e-300 {
+            return None;
+        }
+        u += (r[0] * j[1][1] - r[1] * j[0][1]) / det;
+        v += (j[0][0] * r[1] - j[1][0] * r[0]) / det;
+    }
+    let tol = 1e-6;
+    ((-tol..=1.0 + tol).contains(&u) && (-tol..=1.0 + tol).contains(&v))
+        .then(|| [u.clamp(0.0, 1.0), v.clamp(0.0, 1.0)])
+}
+
+fn bilinear(x: &[[f64; 3]], face: &[u32], [u, v]: [f64; 2]) -> [f64; 3] {
+    let w = [(1.0 - u) * (1.0 - v), u * (1.0 - v), u * v, (1.0 - u) * v];
+    let mut p = [0.0; 3];
+    for (&vi, wi) in face.iter().zip(w) {
+        for k in 0..3 {
+            p[k] += wi * x[vi as usize][k];
+        }
+    }
+    p
+}
+
+impl Card {
+    /// The face and its `(u, v)` at texture point `uv`, and the template point there.
+    fn at(
+        &self,
+        x: &[[f64; 3]],
+        topo: &Topology,
+        uv: [f64; 2],
+    ) -> Option<(usize, [f64; 2], [f64; 3])> {
+        self.faces.iter().find_map(|(f, c)| {
+            let fuv = inverse_bilinear(c, uv)?;
+            Some((*f, fuv, bilinear(x, topo.face(*f), fuv)))
+        })
+    }
+}
+
+/// The eyelash cards of the model (see the module docs).
+fn eyelash_cards(model: &FaceModel) -> Result<Vec<Card>, String> {
+    let topo = &model.topology;
+    let x = &model.template;
+    if topo.face_uvs.len() != topo.n_corners() {
+        return Err("the model has no texture coordinates: the eyelash groom follows ICT's eyelash cards in texture space".into());
+    }
+    let mut cards = Vec::new();
+    for (lashes, eyeball) in [("eyelashes_l", "eyeball_l"), ("eyelashes_r", "eyeball_r")] {
+        let (r, e) = (region(model, lashes)?, region(model, eyeball)?);
+        let mut centre = [0.0; 3];
+        for v in e.first..=e.last {
+            for k in 0..3 {
+                centre[k] += x[v as usize][k] / f64::from(e.last - e.first + 1);
+            }
+        }
+        let faces: Vec<usize> = (0..topo.n_faces())
+            .filter(|&f| {
+                let c = topo.face(f);
+                c.len() == 4 && (r.first..=r.last).contains(&c[0])
+            })
+            .collect();
+        // Cards = connected components (union-find over vertices).
+        let mut parent: Vec<u32> = (r.first..=r.last).collect();
+        fn root(parent: &mut [u32], base: u32, v: u32) -> u32 {
+            let mut i = v;
+            while parent[(i - base) as usize] != i {
+                let p = parent[(i - base) as usize];
+                parent[(i - base) as usize] = parent[(p - base) as usize];
+                i = p;
+            }
+            i
+        }
+        for &f in &faces {
+            let c = topo.face(f);
+            if c.iter().any(|v| !(r.first..=r.last).contains(v)) {
+                return Err(format!("{lashes}: face {f} leaves the region"));
+            }
+            let a = root(&mut parent, r.first, c[0]);
+            for &v in &c[1..] {
+                let b = root(&mut parent, r.first, v);
+                parent[(b - r.first) as usize] = a;
+            }
+        }
+        let mut by_root: std::collections::BTreeMap<u32, Vec<CardFace>> = Default::default();
+        for &f in &faces {
+            let o = topo.face_offsets[f];
+            let uv = [0, 1, 2, 3].map(|k| topo.uvs[topo.face_uvs[o + k] as usize]);
+            let key = root(&mut parent, r.first, topo.face(f)[0]);
+            by_root.entry(key).or_default().push((f, uv));
+        }
+        for faces in by_root.into_values() {
+            let all = || faces.iter().flat_map(|(_, c)| c.iter());
+            let u = all().fold((f64::INFINITY, f64::NEG_INFINITY), |a, c| {
+                (a.0.min(c[0]), a.1.max(c[0]))
+            });
+            let v = all().fold((f64::INFINITY, f64::NEG_INFINITY), |a, c| {
+                (a.0.min(c[1]), a.1.max(c[1]))
+            });
+            let tol = 1e-3 * (v.1 - v.0);
+            // The rows at each V extreme: (U, point) pairs, and their mean distance to the
+            // eyeball centre.
+            let row = |vv: f64| {
+                let mut pts: Vec<(f64, [f64; 3])> = Vec::new();
+                for (f, c) in &faces {
+                    for (k, uv) in c.iter().enumerate() {
+                        if (uv[1] - vv).abs() < tol {
+                            pts.push((uv[0], x[topo.face(*f)[k] as usize]));
+                        }
+                    }
+                }
+                pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+                pts.dedup_by(|a, b| (a.0 - b.0).abs() < 1e-9);
+                let d = pts
+                    .iter()
+                    .map(|(_, p)| dot(sub(*p, centre), sub(*p, centre)).sqrt())
+                    .sum::<f64>()
+                    / pts.len().max(1) as f64;
+                (pts, d)
+            };
+            let ((lo_row, d_lo), (hi_row, d_hi)) = (row(v.0), row(v.1));
+            let (root_row, v_root, v_tip) = if d_lo <= d_hi {
+                (lo_row, v.0, v.1)
+            } else {
+                (hi_row, v.1, v.0)
+            };
+            let length: f64 = root_row
+                .windows(2)
+                .map(|w| dot(sub(w[1].1, w[0].1), sub(w[1].1, w[0].1)).sqrt())
+                .sum();
+            let mean_y =
+                root_row.iter().map(|(_, p)| p[1]).sum::<f64>() / root_row.len().max(1) as f64;
+            let upper = mean_y > centre[1];
+            cards.push(Card {
+                faces,
+                u,
+                v_root,
+                v_tip,
+                weight: if upper { length } else { 0.5 * length },
+            });
+        }
+    }
+    if cards.is_empty() || cards.iter().all(|c| c.weight <= 0.0) {
+        return Err("no eyelash cards found".into());
+    }
+    Ok(cards)
+}
+
+/// The eyelash groom (see the module docs).
+fn eyelashes(model: &FaceModel, n_strands: usize, seed: u64) -> Result<Groom, String> {
+    let kind = StarterGroom::Eyelashes;
+    let cards = eyelash_cards(model)?;
+    let x = &model.template;
+    let topo: &Topology = &model.topology;
+    let normals = facefit_mesh::normals::vertex_normals(x, topo);
+    let mut cumulative = Vec::with_capacity(cards.len());
+    let mut total = 0.0;
+    for c in &cards {
+        total += c.weight;
+        cumulative.push(total);
+    }
+    let st = style(kind);
+    let mut rng = Rng(seed ^ 0x005E_ED0F_6A00_u64.wrapping_mul(kind as u64 + 1));
+    let mut root_face = Vec::with_capacity(n_strands);
+    let mut root_uv = Vec::with_capacity(n_strands);
+    let mut points = Vec::with_capacity(n_strands * st.points);
+    let mut tries = 0usize;
+    while root_face.len() < n_strands {
+        tries += 1;
+        if tries > 100 * n_strands.max(1) {
+            return Err("eyelash cards: strand points fall outside the cards".into());
+        }
+        let r = rng.uniform() * total;
+        let card = &cards[cumulative.partition_point(|&c| c < r).min(cards.len() - 1)];
+        let s = 0.02 + 0.96 * rng.uniform();
+        let edge = (2.0 * s - 1.0).powi(2);
+        let length = rng.range((0.7, 1.0)) * (1.0 - 0.3 * edge);
+        let width = card.u.1 - card.u.0;
+        let splay = width * rng.range((-0.012, 0.012));
+        let u0 = card.u.0 + width * s;
+        let at = |t: f64| {
+            let u = (u0 + splay * t * t).clamp(card.u.0, card.u.1);
+            card.at(
+                x,
+                topo,
+                [u, card.v_root + (card.v_tip - card.v_root) * length * t],
+            )
+        };
+        let Some((f, uv, _)) = at(0.0) else { continue };
+        let fr = frame(x, &normals, topo, f, uv);
+        let strand: Option<Vec<[f32; 3]>> = (0..st.points)
+            .map(|i| {
+                at(i as f64 / (st.points - 1) as f64).map(|(_, _, p)| quantise(fr.to_local(p)))
+            })
+            .collect();
+        let Some(strand) = strand else { continue };
+        root_face.push(f as u32);
+        root_uv.push([uv[0] as f32, uv[1] as f32]);
+        points.extend(strand);
     }
     Ok(Groom {
         version: GROOM_VERSION,
