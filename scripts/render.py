@@ -145,6 +145,9 @@ def read_topology(path):
             "offsets": offsets,
             "corners": corners,
             "face_material": np.asarray(topo["face_material"], dtype=np.int64),
+            # Texture coordinates: [T, 2] and one index per face corner (may be empty).
+            "uvs": np.asarray(topo.get("uvs") or [], dtype=np.float64).reshape(-1, 2),
+            "face_uvs": np.asarray(topo.get("face_uvs") or [], dtype=np.int64),
         }
     return _TOPOLOGY_CACHE[key]
 
@@ -185,6 +188,10 @@ def create_face_object(scene, positions_cm, topo, levels, hidden=()):
     mesh.polygons.foreach_set("loop_total", kept_sizes.astype(np.int32))
     mesh.polygons.foreach_set("material_index", face_mat[keep].astype(np.int32))
     mesh.polygons.foreach_set("use_smooth", np.ones(len(kept_sizes), dtype=bool))
+    if len(topo["face_uvs"]) == len(corners) and len(topo["uvs"]):
+        uv = mesh.uv_layers.new(name="UVMap")
+        per_loop = topo["uvs"][topo["face_uvs"][corner_keep]].astype(np.float32)
+        uv.data.foreach_set("uv", per_loop.ravel())
     mesh.update(calc_edges=True)
     obj = bpy.data.objects.new("face", mesh)
     scene.collection.objects.link(obj)
@@ -236,10 +243,37 @@ def create_principled(name, params, pass_index):
         links.new(bsdf.outputs["BSDF"], mix.inputs[1])
         links.new(clear.outputs["BSDF"], mix.inputs[2])
         links.new(mix.outputs["Shader"], out.inputs["Surface"])
+    links = mat.node_tree.links
     if params.get("diffuse_texture"):
         tex = nodes.new("ShaderNodeTexImage")
         tex.image = bpy.data.images.load(params["diffuse_texture"], check_existing=True)
-        mat.node_tree.links.new(tex.outputs["Color"], inputs["Base Color"])
+        links.new(tex.outputs["Color"], inputs["Base Color"])
+    # Meso- and pore-scale displacement: each map's 0..1 range spans its height (m) about
+    # mid-grey, summed; Cycles displaces the subdivided surface and bump-maps the rest.
+    heights = [(params.get(k), params.get(k + "_m", 0.0))
+               for k in ("displacement_coarse", "displacement_fine")]
+    heights = [(p, h) for p, h in heights if p]
+    if heights:
+        out = next(n for n in nodes if n.bl_idname == "ShaderNodeOutputMaterial")
+        total = None
+        for path, height in heights:
+            tex = nodes.new("ShaderNodeTexImage")
+            tex.image = bpy.data.images.load(path, check_existing=True)
+            tex.image.colorspace_settings.name = "Non-Color"
+            disp = nodes.new("ShaderNodeDisplacement")
+            disp.inputs["Midlevel"].default_value = 0.5
+            disp.inputs["Scale"].default_value = height
+            links.new(tex.outputs["Color"], disp.inputs["Height"])
+            if total is None:
+                total = disp.outputs["Displacement"]
+            else:
+                add = nodes.new("ShaderNodeVectorMath")
+                add.operation = "ADD"
+                links.new(total, add.inputs[0])
+                links.new(disp.outputs["Displacement"], add.inputs[1])
+                total = add.outputs["Vector"]
+        links.new(total, out.inputs["Displacement"])
+        mat.displacement_method = "BOTH"
     return mat
 
 

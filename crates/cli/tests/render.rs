@@ -510,3 +510,88 @@ fn sampled_scenes_render_end_to_end() {
         );
     }
 }
+
+/// A spec's diffuse texture is mapped through the model's UVs: with a red/green checker
+/// in UV space, the rendered colour at each visible landmark is the checker cell of that
+/// landmark vertex's UV. Displacement maps given in the spec render too.
+#[test]
+fn diffuse_texture_follows_the_model_uvs() {
+    if skip() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let spec_path = write_scene(tmp.path(), "t", 0, "studio", 128);
+    let cells = 4.0;
+    let cell = |u: f64, v: f64| ((u * cells).floor() as i64 + (v * cells).floor() as i64) % 2;
+    let n = 256u32;
+    let checker = image::RgbImage::from_fn(n, n, |x, y| {
+        // PNG rows run top-down; v runs bottom-up.
+        let (u, v) = (
+            (f64::from(x) + 0.5) / f64::from(n),
+            1.0 - (f64::from(y) + 0.5) / f64::from(n),
+        );
+        if cell(u, v) == 0 {
+            image::Rgb([230, 20, 20])
+        } else {
+            image::Rgb([20, 230, 20])
+        }
+    });
+    let tex = tmp.path().join("checker.png");
+    checker.save(&tex).unwrap();
+    let grey = tmp.path().join("grey.png");
+    image::RgbImage::from_pixel(16, 16, image::Rgb([128, 128, 128]))
+        .save(&grey)
+        .unwrap();
+    let mut spec = read(&spec_path);
+    spec["assets"]["texture"] = json!({"id": "checker", "diffuse": tex.display().to_string(),
+        "displacement_coarse": grey.display().to_string(),
+        "displacement_fine": grey.display().to_string()});
+    std::fs::write(&spec_path, spec.to_string()).unwrap();
+    let out = tmp.path().join("out");
+    let o = facegen(
+        &tmp.path().join("scenes"),
+        &out,
+        &["--samples", "4", "--subdivision-levels", "1"],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let img = image::open(out.join("t/image.png")).unwrap().to_rgb8();
+    let ann = read(&out.join("t/annotation.json"));
+    let m = facefit_model::file::load(model()).unwrap();
+    let t = &m.topology;
+    let (mut agree, mut judged) = (0, 0);
+    for (i, lm) in ann["landmarks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .take(68)
+        .enumerate()
+    {
+        if !lm["visible"].as_bool().unwrap() {
+            continue;
+        }
+        let v = m.landmarks[i];
+        let c = t.face_vertices.iter().position(|&x| x == v).unwrap();
+        let [u, w] = t.uvs[t.face_uvs[c] as usize];
+        // Skip landmarks within 0.03 of a cell border (SSS and the subdivided surface blur it).
+        let near = |x: f64| ((x * cells) - (x * cells).round()).abs() < 0.03 * cells;
+        if near(u) || near(w) {
+            continue;
+        }
+        let px = lm["pixel"].as_array().unwrap();
+        let p = img.get_pixel(
+            px[0].as_f64().unwrap() as u32,
+            px[1].as_f64().unwrap() as u32,
+        );
+        let red = p[0] > p[1];
+        judged += 1;
+        agree += usize::from(red == (cell(u, w) == 0));
+    }
+    assert!(
+        judged >= 10,
+        "only {judged} landmarks away from cell borders"
+    );
+    assert!(
+        agree * 10 >= judged * 8,
+        "texture colour matches the UV cell at {agree} of {judged} landmarks"
+    );
+}

@@ -200,6 +200,8 @@ fn load_model(path: &Path, levels: usize, work: &Path, key: usize) -> Result<Mod
             "face_offsets": topo.face_offsets,
             "face_vertices": topo.face_vertices,
             "face_material": labels.face_material,
+            "uvs": topo.uvs,
+            "face_uvs": topo.face_uvs,
         }),
     )?;
     let mirror = mirror_map(&model.template);
@@ -228,6 +230,59 @@ fn builtin(path: &str) -> bool {
     path.is_empty() || path.starts_with("builtin:")
 }
 
+/// Subsurface mean free paths of the default skin, RGB (m).
+const SKIN_SSS_RADIUS_M: [f64; 3] = [0.0048, 0.0018, 0.0010];
+/// Height of the meso-scale displacement map's full range (0 to 1), m (1 mm).
+const DISPLACEMENT_COARSE_M: f64 = 0.001;
+/// Height of the pore-scale displacement map's full range, m (0.1 mm).
+const DISPLACEMENT_FINE_M: f64 = 0.0001;
+
+/// A texture map of the spec: `None` for a built-in one, else its checked, absolute path.
+fn texture_file(base: &Path, id: &str, field: &str, path: &str) -> Result<Option<PathBuf>> {
+    if builtin(path) {
+        return Ok(None);
+    }
+    let p = resolve(base, path);
+    if !p.is_file() {
+        bail!("texture '{id}': {field} map not found: {}", p.display());
+    }
+    Ok(Some(p.canonicalize()?))
+}
+
+/// Mean colour of an sRGB image in linear RGB.
+fn mean_linear_colour(path: &Path) -> Result<[f64; 3]> {
+    let img = image::open(path)
+        .with_context(|| format!("reading texture {}", path.display()))?
+        .to_rgb32f();
+    let lin = |c: f32| {
+        let c = f64::from(c);
+        if c <= 0.04045 {
+            c / 12.92
+        } else {
+            ((c + 0.055) / 1.055).powf(2.4)
+        }
+    };
+    let mut sum = [0.0; 3];
+    for p in img.pixels() {
+        for k in 0..3 {
+            sum[k] += lin(p[k]);
+        }
+    }
+    let n = f64::from(img.width()) * f64::from(img.height());
+    if n == 0.0 {
+        bail!("texture {} has no pixels", path.display());
+    }
+    Ok(sum.map(|s| s / n))
+}
+
+/// Subsurface radii for a mean albedo: the default radii scaled per channel by the albedo
+/// relative to the default skin's (so a redder albedo scatters red further), each factor
+/// kept in [0.25, 4].
+fn sss_radius(mean: [f64; 3]) -> [f64; 3] {
+    const DEFAULT: [f64; 3] = [0.80, 0.57, 0.47];
+    std::array::from_fn(|k| SKIN_SSS_RADIUS_M[k] * (mean[k] / DEFAULT[k]).clamp(0.25, 4.0))
+}
+
 fn iris_colour(id: &str) -> [f64; 3] {
     let id = id.to_ascii_lowercase();
     let table = [
@@ -253,29 +308,37 @@ fn materials(
     base: &Path,
     lash_strands: bool,
 ) -> Result<Vec<Value>> {
-    let tex = &spec.assets.texture.diffuse;
-    let diffuse = if builtin(tex) {
-        Value::Null
-    } else {
-        let p = resolve(base, tex);
-        if !p.is_file() {
-            bail!(
-                "texture '{}' not found: {}",
-                spec.assets.texture.id,
-                p.display()
-            );
-        }
-        json!(p.canonicalize()?.display().to_string())
+    let t = &spec.assets.texture;
+    let diffuse = texture_file(base, &t.id, "diffuse", &t.diffuse)?;
+    let coarse = texture_file(base, &t.id, "displacement_coarse", &t.displacement_coarse)?;
+    let fine = texture_file(base, &t.id, "displacement_fine", &t.displacement_fine)?;
+    // Skin: the default albedo, or the texture's mean (linear RGB), which also tints the
+    // subsurface radii (red light travels furthest in skin; a darker or redder albedo
+    // shifts the mean free paths with it).
+    let mut skin_colour = [0.80, 0.57, 0.47];
+    let mut skin_radius = SKIN_SSS_RADIUS_M;
+    if let Some(p) = &diffuse {
+        let mean = mean_linear_colour(p)?;
+        skin_colour = mean;
+        skin_radius = sss_radius(mean);
+    }
+    let path_json = |p: &Option<PathBuf>| {
+        p.as_ref()
+            .map_or(Value::Null, |p| json!(p.display().to_string()))
     };
+    let (diffuse, coarse, fine) = (path_json(&diffuse), path_json(&coarse), path_json(&fine));
     let iris = iris_colour(&spec.assets.eye_colour.id);
     Ok(pairs
         .iter()
         .map(|&(shader, class)| {
             let class_name = labels::CLASSES[class as usize].1;
             let mut m = match shader {
-                Shader::Skin => json!({"base_color": [0.80, 0.57, 0.47], "roughness": 0.45,
-                    "subsurface_weight": 1.0, "subsurface_radius_m": [0.0048, 0.0018, 0.0010],
-                    "subsurface_scale": 1.0, "diffuse_texture": diffuse}),
+                Shader::Skin => json!({"base_color": skin_colour, "roughness": 0.45,
+                    "subsurface_weight": 1.0, "subsurface_radius_m": skin_radius,
+                    "subsurface_scale": 1.0, "diffuse_texture": diffuse,
+                    "displacement_coarse": coarse, "displacement_fine": fine,
+                    "displacement_coarse_m": DISPLACEMENT_COARSE_M,
+                    "displacement_fine_m": DISPLACEMENT_FINE_M}),
                 Shader::Mouth => json!({"base_color": [0.45, 0.12, 0.12], "roughness": 0.3,
                     "subsurface_weight": 0.5, "subsurface_radius_m": [0.003, 0.001, 0.001],
                     "subsurface_scale": 1.0}),
