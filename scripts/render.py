@@ -248,6 +248,11 @@ def create_principled(name, params, pass_index):
         tex = nodes.new("ShaderNodeTexImage")
         tex.image = bpy.data.images.load(params["diffuse_texture"], check_existing=True)
         links.new(tex.outputs["Color"], inputs["Base Color"])
+    if params.get("roughness_texture"):
+        tex = nodes.new("ShaderNodeTexImage")
+        tex.image = bpy.data.images.load(params["roughness_texture"], check_existing=True)
+        tex.image.colorspace_settings.name = "Non-Color"
+        links.new(tex.outputs["Color"], inputs["Roughness"])
     # Meso- and pore-scale displacement: each map's 0..1 range spans its height (m) about
     # mid-grey, summed; Cycles displaces the subdivided surface and bump-maps the rest.
     heights = [(params.get(k), params.get(k + "_m", 0.0))

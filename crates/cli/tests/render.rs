@@ -513,7 +513,7 @@ fn sampled_scenes_render_end_to_end() {
 
 /// A spec's diffuse texture is mapped through the model's UVs: with a red/green checker
 /// in UV space, the rendered colour at each visible landmark is the checker cell of that
-/// landmark vertex's UV. Displacement maps given in the spec render too.
+/// landmark vertex's UV. Displacement and roughness maps given in the spec render too.
 #[test]
 fn diffuse_texture_follows_the_model_uvs() {
     if skip() {
@@ -545,7 +545,8 @@ fn diffuse_texture_follows_the_model_uvs() {
     let mut spec = read(&spec_path);
     spec["assets"]["texture"] = json!({"id": "checker", "diffuse": tex.display().to_string(),
         "displacement_coarse": grey.display().to_string(),
-        "displacement_fine": grey.display().to_string()});
+        "displacement_fine": grey.display().to_string(),
+        "roughness": grey.display().to_string()});
     std::fs::write(&spec_path, spec.to_string()).unwrap();
     let out = tmp.path().join("out");
     let o = facegen(

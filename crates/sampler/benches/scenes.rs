@@ -69,6 +69,7 @@ fn sampler() -> SceneSampler {
                 diffuse: format!("faces/{i}/albedo.png"),
                 displacement_coarse: format!("faces/{i}/coarse.exr"),
                 displacement_fine: format!("faces/{i}/fine.exr"),
+                roughness: String::new(),
             })
             .collect(),
         eye_colours: a("iris", 20),

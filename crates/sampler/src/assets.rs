@@ -52,6 +52,9 @@ pub struct FaceTexture {
     pub displacement_coarse: String,
     /// Fine (pore-scale) displacement map path.
     pub displacement_fine: String,
+    /// Specular roughness map path (grey, 0–1); empty for the renderer's constant.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub roughness: String,
 }
 
 /// An asset with one file.

@@ -49,6 +49,7 @@ fn manifest() -> AssetManifest {
                 diffuse: format!("faces/{i}_albedo.png"),
                 displacement_coarse: format!("faces/{i}_disp_coarse.exr"),
                 displacement_fine: format!("faces/{i}_disp_fine.exr"),
+                roughness: String::new(),
             })
             .collect(),
         eye_colours: assets("iris", 4),

@@ -54,6 +54,7 @@ fn manifest() -> AssetManifest {
             diffuse: "a.png".into(),
             displacement_coarse: "c.exr".into(),
             displacement_fine: "f.exr".into(),
+            roughness: String::new(),
         }],
         eye_colours: a("iris"),
         mouth_textures: a("mouth"),

@@ -312,6 +312,7 @@ fn materials(
     let diffuse = texture_file(base, &t.id, "diffuse", &t.diffuse)?;
     let coarse = texture_file(base, &t.id, "displacement_coarse", &t.displacement_coarse)?;
     let fine = texture_file(base, &t.id, "displacement_fine", &t.displacement_fine)?;
+    let rough = texture_file(base, &t.id, "roughness", &t.roughness)?;
     // Skin: the default albedo, or the texture's mean (linear RGB), which also tints the
     // subsurface radii (red light travels furthest in skin; a darker or redder albedo
     // shifts the mean free paths with it).
@@ -326,7 +327,12 @@ fn materials(
         p.as_ref()
             .map_or(Value::Null, |p| json!(p.display().to_string()))
     };
-    let (diffuse, coarse, fine) = (path_json(&diffuse), path_json(&coarse), path_json(&fine));
+    let (diffuse, coarse, fine, rough) = (
+        path_json(&diffuse),
+        path_json(&coarse),
+        path_json(&fine),
+        path_json(&rough),
+    );
     let iris = iris_colour(&spec.assets.eye_colour.id);
     Ok(pairs
         .iter()
@@ -335,7 +341,7 @@ fn materials(
             let mut m = match shader {
                 Shader::Skin => json!({"base_color": skin_colour, "roughness": 0.45,
                     "subsurface_weight": 1.0, "subsurface_radius_m": skin_radius,
-                    "subsurface_scale": 1.0, "diffuse_texture": diffuse,
+                    "subsurface_scale": 1.0, "diffuse_texture": diffuse, "roughness_texture": rough,
                     "displacement_coarse": coarse, "displacement_fine": fine,
                     "displacement_coarse_m": DISPLACEMENT_COARSE_M,
                     "displacement_fine_m": DISPLACEMENT_FINE_M}),

@@ -112,6 +112,7 @@ pub fn starter_manifest(hdri_dir: &Path, groom_dir: &str) -> AssetManifest {
                 diffuse: format!("builtin:{id}"),
                 displacement_coarse: "builtin:flat".into(),
                 displacement_fine: "builtin:flat".into(),
+                roughness: String::new(),
             })
             .collect(),
         eye_colours: list(&["brown", "blue", "green", "hazel", "grey", "amber"]),
