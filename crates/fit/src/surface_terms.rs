@@ -168,6 +168,22 @@ fn add_to(x: &mut [f64], p: u32, v: [f64; 3], scale: f64) {
     x[i + 2] += scale * v[2];
 }
 
+/// Backward of a fan triangle's doubled area vector `n = (b − a) × (c − a)` for
+/// `g = ∂L/∂n`: `∂u = w × g`, `∂w = g × u` with `u = b − a`, `w = c − a`, added into the
+/// points `tg = [a, b, c]` of the gradient column `d`.
+fn add_cross_backward(d: &mut [f64], tg: &[u32; 3], u: [f64; 3], w: [f64; 3], g: [f64; 3]) {
+    let gu = cross(w, g);
+    let gw = cross(g, u);
+    add_to(d, tg[1], gu, 1.0);
+    add_to(d, tg[2], gw, 1.0);
+    add_to(
+        d,
+        tg[0],
+        [gu[0] + gw[0], gu[1] + gw[1], gu[2] + gw[2]],
+        -1.0,
+    );
+}
+
 /// Runs `f(column)` for every column in parallel and adds the results in column order.
 fn sum_columns(x: &Tensor, f: impl Fn(&[f64], usize) -> f64 + Sync) -> f64 {
     let rows = x.rows();
@@ -317,17 +333,7 @@ pub fn normal_misfit<G: Graph>(
                         let q = point(&gs, l);
                         gn = [gn[0] + q[0], gn[1] + q[1], gn[2] + q[2]];
                     }
-                    // n = u × w: ∂u = w × g, ∂w = g × u.
-                    let gu = cross(w, gn);
-                    let gw = cross(gn, u);
-                    add_to(d, tg[1], gu, 1.0);
-                    add_to(d, tg[2], gw, 1.0);
-                    add_to(
-                        d,
-                        tg[0],
-                        [gu[0] + gw[0], gu[1] + gw[1], gu[2] + gw[2]],
-                        -1.0,
-                    );
+                    add_cross_backward(d, tg, u, w, gn);
                 }
             });
         })
@@ -460,16 +466,7 @@ pub fn degenerate_penalty<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var
                         continue;
                     }
                     let gn = n.map(|q| gbar * dp * inv * 2.0 * q);
-                    let gu = cross(w, gn);
-                    let gw = cross(gn, u);
-                    add_to(d, tg[1], gu, 1.0);
-                    add_to(d, tg[2], gw, 1.0);
-                    add_to(
-                        d,
-                        tg[0],
-                        [gu[0] + gw[0], gu[1] + gw[1], gu[2] + gw[2]],
-                        -1.0,
-                    );
+                    add_cross_backward(d, tg, u, w, gn);
                 }
             });
         })

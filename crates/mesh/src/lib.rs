@@ -27,6 +27,26 @@ pub use ply::{PlyEncoding, parse_ply, read_ply, write_ply};
 pub use subdiv::{SubdivFeatures, Subdivider, subdivide};
 pub use topology::{MaterialGroup, Topology};
 
+/// Whether `p` lies inside the closed polygon `poly` (even-odd rule, any orientation);
+/// false for fewer than 3 corners.
+pub fn point_in_polygon(poly: &[[f64; 2]], p: [f64; 2]) -> bool {
+    if poly.len() < 3 {
+        return false;
+    }
+    let mut c = false;
+    let mut j = poly.len() - 1;
+    for i in 0..poly.len() {
+        let (a, b) = (poly[i], poly[j]);
+        if (a[1] > p[1]) != (b[1] > p[1])
+            && p[0] < (b[0] - a[0]) * (p[1] - a[1]) / (b[1] - a[1]) + a[0]
+        {
+            c = !c;
+        }
+        j = i;
+    }
+    c
+}
+
 /// A polygon mesh: positions plus a shared [`Topology`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct Mesh {

@@ -225,21 +225,6 @@ fn interp(knots: &[(f64, f64)], x: f64) -> f64 {
     knots[knots.len() - 1].1
 }
 
-fn inside(poly: &[[f64; 2]], p: [f64; 2]) -> bool {
-    let mut c = false;
-    let mut j = poly.len() - 1;
-    for i in 0..poly.len() {
-        let (a, b) = (poly[i], poly[j]);
-        if (a[1] > p[1]) != (b[1] > p[1])
-            && p[0] < (b[0] - a[0]) * (p[1] - a[1]) / (b[1] - a[1]) + a[0]
-        {
-            c = !c;
-        }
-        j = i;
-    }
-    c
-}
-
 /// Faces the groom may grow on (see the module docs).
 fn root_faces(model: &FaceModel, kind: StarterGroom) -> Result<Vec<usize>, String> {
     if model.landmarks.len() != 68 {
@@ -312,7 +297,7 @@ fn root_faces(model: &FaceModel, kind: StarterGroom) -> Result<Vec<usize>, Strin
                     && c[1] > l[8][1] - 2.5
                     && c[2] > l[0][2] - 0.5
                     && c[0].abs() < jaw_half + 0.3
-                    && !inside(&lips, [c[0], c[1]])
+                    && !facefit_mesh::point_in_polygon(&lips, [c[0], c[1]])
                     && !ear(c)
             }
             StarterGroom::Eyebrows => {

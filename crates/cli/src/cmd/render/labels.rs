@@ -161,21 +161,6 @@ fn gaze_angle(p: [f64; 3], centre: [f64; 3]) -> f64 {
     (d[2] / n).clamp(-1.0, 1.0).acos().to_degrees()
 }
 
-fn inside(poly: &[[f64; 2]], p: [f64; 2]) -> bool {
-    let mut c = false;
-    let mut j = poly.len() - 1;
-    for i in 0..poly.len() {
-        let (a, b) = (poly[i], poly[j]);
-        if (a[1] > p[1]) != (b[1] > p[1])
-            && p[0] < (b[0] - a[0]) * (p[1] - a[1]) / (b[1] - a[1]) + a[0]
-        {
-            c = !c;
-        }
-        j = i;
-    }
-    c
-}
-
 /// Classes and shaders of every face, from the template and its landmarks.
 ///
 /// Skin sub-classes are decided on the face centroid `c` of the template (model axes,
@@ -220,11 +205,14 @@ pub fn face_labels(model: &FaceModel) -> FaceLabels {
 
     let skin_class = |c: [f64; 3]| -> u8 {
         let p = [c[0], c[1]];
-        if inside(&lips, p) && c[2] > lm[48][2] - 1.5 {
+        if facefit_mesh::point_in_polygon(&lips, p) && c[2] > lm[48][2] - 1.5 {
             LIPS
-        } else if inside(&nose, p) && c[2] > lm[31][2] - 1.0 {
+        } else if facefit_mesh::point_in_polygon(&nose, p) && c[2] > lm[31][2] - 1.0 {
             NOSE
-        } else if (inside(&brow_r, p) || inside(&brow_l, p)) && c[2] > lm[17][2] - 1.5 {
+        } else if (facefit_mesh::point_in_polygon(&brow_r, p)
+            || facefit_mesh::point_in_polygon(&brow_l, p))
+            && c[2] > lm[17][2] - 1.5
+        {
             BROWS
         } else if c[0].abs() > lm[0][0].abs() + 0.4
             && c[1] > lm[0][1] - 3.5
