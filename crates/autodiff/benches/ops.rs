@@ -3,6 +3,9 @@
 //! GEMMs in the same run. Throughput is reported in flops (read "Gitem/s" as GFLOP/s,
 //! counting one multiply-add as 2 flops).
 //!
+//! Like `facefit`, the benchmark runs on [`facefit_autodiff::alloc::LargeBlockCache`], so
+//! repeated arrays are not page-faulted in afresh every iteration.
+//!
 //! Run: `cargo bench -p facefit-autodiff --bench ops`
 
 use divan::Bencher;
@@ -11,6 +14,9 @@ use facefit_autodiff::gradcheck::random_tensor;
 use facefit_autodiff::{Graph, SparseMatrix, Tape, Tensor};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Par};
+
+#[global_allocator]
+static ALLOC: facefit_autodiff::alloc::LargeBlockCache = facefit_autodiff::alloc::LargeBlockCache;
 
 const V: usize = 26_719;
 const N: usize = 101;

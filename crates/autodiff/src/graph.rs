@@ -46,6 +46,12 @@ pub trait Graph {
         dense::matmul(self, a, b)
     }
 
+    /// `D + A·B`: `[m, k] × [k, n]` plus `D: [m, n]`, or plus a column `D: [m, 1]` added
+    /// to every column → `[m, n]`; one pass over the output.
+    fn matmul_add(&mut self, a: &Self::Var, b: &Self::Var, d: &Self::Var) -> Self::Var {
+        dense::matmul_add(self, a, b, d)
+    }
+
     /// `Xᵀ`: `[r, c] → [c, r]`.
     fn transpose(&mut self, x: &Self::Var) -> Self::Var {
         dense::transpose(self, x)
@@ -64,6 +70,12 @@ pub trait Graph {
     }
 
     // ---- element-wise ------------------------------------------------------------
+
+    /// `‖(S ⊗ I₃)·X‖²` over all elements for points `X: [3c, m]` → `[1, 1]`: a quadratic
+    /// stencil energy (such as `Σ‖L φ‖²`) in one op.
+    fn sparse_sum_squares_vec3(&mut self, s: &SparseMatrix, x: &Self::Var) -> Self::Var {
+        sparse::sparse_sum_squares_vec3(self, s, x)
+    }
 
     /// `a + b`, same shapes.
     fn add(&mut self, a: &Self::Var, b: &Self::Var) -> Self::Var {
@@ -263,7 +275,20 @@ pub trait Graph {
         rest: &Self::Var,
         weights: &SparseMatrix,
     ) -> Self::Var {
-        rigid::skin(self, transforms, rest, weights)
+        rigid::skin(self, transforms, rest, weights, None)
+    }
+
+    /// Skinning plus a per-column offset in one pass: `y_v = Σ_j w_vj (R_j x_v + t_j) + τ`
+    /// for offsets `τ: [3, N]` (as [`Graph::skin`] followed by
+    /// [`Graph::add_translation`]).
+    fn skin_translate(
+        &mut self,
+        transforms: &Self::Var,
+        rest: &Self::Var,
+        weights: &SparseMatrix,
+        translation: &Self::Var,
+    ) -> Self::Var {
+        rigid::skin(self, transforms, rest, weights, Some(translation))
     }
 }
 

@@ -9,6 +9,47 @@
 use std::sync::Arc;
 
 use faer::{Mat, MatMut, MatRef};
+use rayon::prelude::*;
+
+/// Arrays of at least this many elements are filled, copied and added on all threads.
+const PAR_MIN: usize = 1 << 16;
+/// Elements per rayon task in those loops.
+const CHUNK: usize = 1 << 14;
+
+/// A vector of `len` copies of `value`, written in parallel for large `len` (each
+/// thread's first touch of its pages, and no separate zeroing pass by the allocator).
+fn filled(len: usize, value: f64) -> Vec<f64> {
+    if len < PAR_MIN {
+        return vec![value; len];
+    }
+    let mut v = Vec::with_capacity(len);
+    v.par_extend(rayon::iter::repeat_n(value, len).with_min_len(CHUNK));
+    v
+}
+
+/// A copy of `src`, written in parallel for large slices.
+pub(crate) fn par_copy(src: &[f64]) -> Vec<f64> {
+    if src.len() < PAR_MIN {
+        return src.to_vec();
+    }
+    let mut v = Vec::with_capacity(src.len());
+    v.par_extend(src.par_iter().with_min_len(CHUNK).copied());
+    v
+}
+
+/// `n` copies of the column `col` side by side (`[col.len(), n]` column-major), each
+/// column written in parallel when large.
+pub(crate) fn par_repeat_col(col: &[f64], n: usize) -> Vec<f64> {
+    let mut v = Vec::with_capacity(col.len() * n);
+    for _ in 0..n {
+        if col.len() < PAR_MIN {
+            v.extend_from_slice(col);
+        } else {
+            v.par_extend(col.par_iter().with_min_len(CHUNK).copied());
+        }
+    }
+    v
+}
 
 /// A dense column-major `f64` matrix of shape `[rows, cols]` with shared, copy-on-write
 /// storage of `rows * cols` elements.
@@ -22,12 +63,12 @@ pub struct Tensor {
 impl Tensor {
     /// A `[rows, cols]` matrix of zeros.
     pub fn zeros(rows: usize, cols: usize) -> Self {
-        Self::from_vec(rows, cols, vec![0.0; rows * cols])
+        Self::from_vec(rows, cols, filled(rows * cols, 0.0))
     }
 
     /// A `[rows, cols]` matrix with every element equal to `value`.
     pub fn full(rows: usize, cols: usize, value: f64) -> Self {
-        Self::from_vec(rows, cols, vec![value; rows * cols])
+        Self::from_vec(rows, cols, filled(rows * cols, value))
     }
 
     /// A `[1, 1]` matrix holding `value`.
@@ -101,7 +142,12 @@ impl Tensor {
 
     /// All elements, column-major, for writing; copies first if the storage is shared.
     pub fn as_mut_slice(&mut self) -> &mut [f64] {
-        Arc::make_mut(&mut self.data).as_mut_slice()
+        if Arc::get_mut(&mut self.data).is_none() {
+            self.data = Arc::new(par_copy(&self.data));
+        }
+        Arc::get_mut(&mut self.data)
+            .expect("the storage was just made unique")
+            .as_mut_slice()
     }
 
     /// Column `j` as a contiguous slice of `rows` elements.
@@ -174,8 +220,13 @@ impl Tensor {
             other.shape(),
             "Tensor::add_assign: shape mismatch"
         );
-        for (a, b) in self.as_mut_slice().iter_mut().zip(other.as_slice()) {
-            *a += b;
+        let (a, b) = (self.as_mut_slice(), other.as_slice());
+        if a.len() < PAR_MIN {
+            a.iter_mut().zip(b).for_each(|(a, b)| *a += b);
+        } else {
+            a.par_chunks_mut(CHUNK)
+                .zip(b.par_chunks(CHUNK))
+                .for_each(|(a, b)| a.iter_mut().zip(b).for_each(|(a, b)| *a += b));
         }
     }
 

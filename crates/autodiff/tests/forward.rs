@@ -360,3 +360,55 @@ fn backward_needs_a_scalar_loss() {
     let a = t.param(Tensor::zeros(2, 1));
     t.backward(a);
 }
+
+#[test]
+fn fused_ops_equal_their_compositions() {
+    let mut g = NoTape;
+    // D + A·B against A·B then the sum, for a full addend and a broadcast column.
+    let (a, b) = (random_tensor(7, 4, 1), random_tensor(4, 5, 2));
+    let ab = g.matmul(&a, &b);
+    let d = random_tensor(7, 5, 3);
+    let want = g.add(&ab, &d);
+    let got = g.matmul_add(&a, &b, &d);
+    let col = random_tensor(7, 1, 4);
+    let want_col = g.add_col(&ab, &col);
+    let got_col = g.matmul_add(&a, &b, &col);
+    for (got, want) in [(&got, &want), (&got_col, &want_col)] {
+        for (x, y) in got.as_slice().iter().zip(want.as_slice()) {
+            assert_relative_eq!(*x, *y, max_relative = 1e-13, epsilon = 1e-13);
+        }
+    }
+    // Skinning with the offset in the same pass, on weights mixing rigid runs and blends.
+    let w = SparseMatrix::from_triplets(
+        6,
+        3,
+        &[
+            (0, 1, 1.0),
+            (1, 1, 1.0),
+            (2, 0, 0.3),
+            (2, 2, 0.7),
+            (3, 2, 1.0),
+            (4, 2, 1.0),
+            (5, 0, 0.5),
+        ],
+    )
+    .unwrap();
+    let (tr, rest, tau) = (
+        random_tensor(36, 2, 5),
+        random_tensor(18, 2, 6),
+        random_tensor(3, 2, 7),
+    );
+    let skinned = g.skin(&tr, &rest, &w);
+    let want = g.add_translation(&skinned, &tau);
+    let got = g.skin_translate(&tr, &rest, &w, &tau);
+    for (x, y) in got.as_slice().iter().zip(want.as_slice()) {
+        assert_relative_eq!(*x, *y, max_relative = 1e-13, epsilon = 1e-13);
+    }
+    // ‖(S ⊗ I₃)·X‖² against the product then the sum of squares.
+    let s = SparseMatrix::from_triplets(3, 4, &[(0, 0, 2.0), (0, 3, -1.0), (2, 1, 0.5)]).unwrap();
+    let x = random_tensor(12, 3, 8);
+    let y = g.sparse_matmul_vec3(&s, &x);
+    let want = g.sum_squares(&y).item();
+    let got = g.sparse_sum_squares_vec3(&s, &x).item();
+    assert_relative_eq!(got, want, max_relative = 1e-13);
+}

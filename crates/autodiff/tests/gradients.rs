@@ -66,6 +66,27 @@ fn rand_weights(n_verts: usize, n_joints: usize, seed: u64) -> SparseMatrix {
     SparseMatrix::from_triplets(n_verts, n_joints, &t).expect("entries are in range")
 }
 
+/// Rig-like skinning weights `[V, J]`: runs of vertices moved rigidly by one joint
+/// (weight 1, the fast path of skinning) between blended vertices.
+fn rand_rig_weights(n_verts: usize, n_joints: usize, seed: u64) -> SparseMatrix {
+    let blended = rand_weights(n_verts, n_joints, seed);
+    let kind = rand_in(n_verts, 2, seed ^ 11, 0.0, 1.0);
+    let mut t = Vec::new();
+    let mut joint = 0;
+    for v in 0..n_verts {
+        if kind.get(v, 0) < 0.6 {
+            if kind.get(v, 1) < 0.3 {
+                joint = (joint + 1) % n_joints;
+            }
+            t.push((v, joint, 1.0));
+        } else {
+            let (cols, w) = blended.row(v);
+            t.extend(cols.iter().zip(w).map(|(&j, &w)| (v, j, w)));
+        }
+    }
+    SparseMatrix::from_triplets(n_verts, n_joints, &t).expect("entries are in range")
+}
+
 /// A random joint tree in topological order: joint 0 is the root.
 fn rand_parents(n_joints: usize, seed: u64) -> Vec<Option<usize>> {
     let r = rand_in(n_joints, 1, seed, 0.0, 1.0);
@@ -95,6 +116,14 @@ proptest! {
     }
 
     #[test]
+    fn matmul_add(m in 1usize..6, k in 1usize..5, n in 1usize..5, s in any::<u64>()) {
+        let (a, b) = (rand(m, k, s), rand(k, n, s ^ 1));
+        check(|t, x| t.matmul_add(&x[0], &x[1], &x[2]), &[a.clone(), b.clone(), rand(m, n, s ^ 2)])?;
+        // A column added to every column.
+        check(|t, x| t.matmul_add(&x[0], &x[1], &x[2]), &[a, b, rand(m, 1, s ^ 3)])?;
+    }
+
+    #[test]
     fn transpose(r in 1usize..6, c in 1usize..6, s in any::<u64>()) {
         check(|t, x| t.transpose(&x[0]), &[rand(r, c, s)])?;
     }
@@ -109,6 +138,12 @@ proptest! {
     fn sparse_matmul_vec3(r in 1usize..6, c in 1usize..6, m in 1usize..4, s in any::<u64>()) {
         let sp = rand_sparse(r, c, s);
         check(|t, x| t.sparse_matmul_vec3(&sp, &x[0]), &[rand(3 * c, m, s ^ 2)])?;
+    }
+
+    #[test]
+    fn sparse_sum_squares_vec3(r in 1usize..6, c in 1usize..6, m in 1usize..4, s in any::<u64>()) {
+        let sp = rand_sparse(r, c, s);
+        check(|t, x| t.sparse_sum_squares_vec3(&sp, &x[0]), &[rand(3 * c, m, s ^ 2)])?;
     }
 
     #[test]
@@ -208,6 +243,14 @@ proptest! {
     fn skin(v in 1usize..6, j in 1usize..4, n in 1usize..3, s in any::<u64>()) {
         let w = rand_weights(v, j, s);
         check(|t, x| t.skin(&x[0], &x[1], &w), &[rand(12 * j, n, s), rand(3 * v, n, s ^ 1)])?;
+    }
+
+    #[test]
+    fn skin_rigid_runs_and_translation(v in 1usize..12, j in 1usize..4, n in 1usize..3, s in any::<u64>()) {
+        let w = rand_rig_weights(v, j, s);
+        let inputs = [rand(12 * j, n, s), rand(3 * v, n, s ^ 1), rand(3, n, s ^ 2)];
+        check(|t, x| t.skin(&x[0], &x[1], &w), &inputs[..2])?;
+        check(|t, x| t.skin_translate(&x[0], &x[1], &w, &x[2]), &inputs)?;
     }
 
     #[test]

@@ -56,6 +56,9 @@ impl AdamState {
         let c1 = 1.0 - b1.powi(self.t as i32);
         let c2 = 1.0 - b2.powi(self.t as i32);
         let eps = cfg.eps;
+        // x −= lr·(m/c1)/(√(v/c2) + ε), as x −= (lr/c1)·m/(√v·(1/√c2) + ε): one square
+        // root and one division per element.
+        let (step, root) = (lr / c1, 1.0 / c2.sqrt());
         let xs = x.as_mut_slice();
         let ms = self.m.as_mut_slice();
         let vs = self.v.as_mut_slice();
@@ -65,10 +68,10 @@ impl AdamState {
             .zip(vs.par_chunks_mut(CHUNK))
             .zip(g.as_slice().par_chunks(CHUNK))
             .for_each(|(((x, m), v), g)| {
-                for i in 0..x.len() {
-                    m[i] = b1 * m[i] + (1.0 - b1) * g[i];
-                    v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
-                    x[i] -= lr * (m[i] / c1) / ((v[i] / c2).sqrt() + eps);
+                for (((x, m), v), &g) in x.iter_mut().zip(m).zip(v).zip(g) {
+                    *m = b1 * *m + (1.0 - b1) * g;
+                    *v = b2 * *v + (1.0 - b2) * g * g;
+                    *x -= step * *m / (v.sqrt() * root + eps);
                 }
             });
     }

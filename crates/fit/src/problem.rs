@@ -288,18 +288,15 @@ pub struct Forward<V> {
 pub fn forward<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>) -> Forward<G::Var> {
     let n = g.shape(&v.identity).1;
     let template = g.constant(p.template.clone());
-    let phi_alpha = g.matmul(&v.basis, &v.identity);
-    let identity = g.add_col(&phi_alpha, &template);
+    let identity = g.matmul_add(&v.basis, &v.identity, &template);
     let joints = g.sparse_matmul_vec3(&p.regressor, &identity);
     let psi = g.constant(p.expression_basis.clone());
-    let psi_beta = g.matmul(&psi, &v.expression);
-    let rest = g.add(&identity, &psi_beta);
+    let rest = g.matmul_add(&psi, &v.expression, &identity);
     let rot = g.euler_to_rotation(&v.pose);
     let chain = g.rigid_chain(&rot, &joints, &JOINT_PARENTS);
     let base = g.constant(base_frame(n));
     let frames = g.concat_rows(&[&base, &chain]);
-    let skinned = g.skin(&frames, &rest, &p.skin);
-    let posed = g.add_translation(&skinned, &v.translation);
+    let posed = g.skin_translate(&frames, &rest, &p.skin, &v.translation);
     Forward { identity, posed }
 }
 
@@ -379,8 +376,7 @@ pub fn loss<G: Graph>(
             push(g, "basis_l2", e, w.basis_l2 * 100.0 / (nv * k));
         }
         if w.smoothness != 0.0 {
-            let l = g.sparse_matmul_vec3(&p.laplacian, &v.basis);
-            let e = g.sum_squares(&l);
+            let e = g.sparse_sum_squares_vec3(&p.laplacian, &v.basis);
             push(g, "smoothness", e, w.smoothness * 100.0 / (nv * k));
         }
     }

@@ -140,10 +140,12 @@ impl SurfaceIndex {
 /// Normalisation floor `ε` of the vertex normals (cm⁴).
 pub const NORMAL_EPS: f64 = 1e-20;
 
+#[inline(always)]
 fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }
 
+#[inline(always)]
 fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [
         a[1] * b[2] - a[2] * b[1],
@@ -152,15 +154,31 @@ fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     ]
 }
 
+#[inline(always)]
 fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
+/// `k·v`.
+#[inline(always)]
+fn scale3(v: [f64; 3], k: f64) -> [f64; 3] {
+    [k * v[0], k * v[1], k * v[2]]
+}
+
+/// The corner points of triangle `t` in the point column `x` (written out rather than
+/// `t.map(..)`, which the optimiser does not always inline in these hot loops).
+#[inline(always)]
+fn corners(x: &[f64], t: &[u32; 3]) -> [[f64; 3]; 3] {
+    [point(x, t[0]), point(x, t[1]), point(x, t[2])]
+}
+
+#[inline(always)]
 fn point(x: &[f64], p: u32) -> [f64; 3] {
     let i = 3 * p as usize;
     [x[i], x[i + 1], x[i + 2]]
 }
 
+#[inline(always)]
 fn add_to(x: &mut [f64], p: u32, v: [f64; 3], scale: f64) {
     let i = 3 * p as usize;
     x[i] += scale * v[0];
@@ -171,6 +189,7 @@ fn add_to(x: &mut [f64], p: u32, v: [f64; 3], scale: f64) {
 /// Backward of a fan triangle's doubled area vector `n = (b − a) × (c − a)` for
 /// `g = ∂L/∂n`: `∂u = w × g`, `∂w = g × u` with `u = b − a`, `w = c − a`, added into the
 /// points `tg = [a, b, c]` of the gradient column `d`.
+#[inline(always)]
 fn add_cross_backward(d: &mut [f64], tg: &[u32; 3], u: [f64; 3], w: [f64; 3], g: [f64; 3]) {
     let gu = cross(w, g);
     let gw = cross(g, u);
@@ -256,14 +275,39 @@ pub fn weighted_misfit<G: Graph>(g: &mut G, x: &G::Var, t: &Tensor, w: &Arc<[f64
 /// Area-weighted normal sums `s_v` of one column (local order, `[3V_s]`).
 fn normal_sums(s: &SurfaceIndex, x: &[f64]) -> Vec<f64> {
     let mut sums = vec![0.0; 3 * s.vertices.len()];
+    normal_sums_into(s, x, &mut sums);
+    sums
+}
+
+/// [`normal_sums`] into a zeroed `sums: [3V_s]`.
+fn normal_sums_into(s: &SurfaceIndex, x: &[f64], sums: &mut [f64]) {
     for (tg, tl) in s.triangles.iter().zip(&s.triangles_local) {
-        let [a, b, c] = tg.map(|p| point(x, p));
+        let [a, b, c] = corners(x, tg);
         let n = cross(sub(b, a), sub(c, a));
         for &l in tl {
-            add_to(&mut sums, l, n, 1.0);
+            add_to(sums, l, n, 1.0);
         }
     }
-    sums
+}
+
+/// Runs `f(j, out column j)` for the columns of a fresh `[rows, n]` buffer in parallel
+/// (zeroed first), returning the buffer and each column's `f` in column order.
+fn par_columns(
+    rows: usize,
+    n: usize,
+    f: impl Fn(usize, &mut [f64]) -> f64 + Sync,
+) -> (Tensor, Vec<f64>) {
+    let mut buf = Tensor::zeros(rows, n);
+    let per = if rows == 0 {
+        vec![0.0; n]
+    } else {
+        buf.as_mut_slice()
+            .par_chunks_mut(rows)
+            .enumerate()
+            .map(|(j, c)| f(j, c))
+            .collect()
+    };
+    (buf, per)
 }
 
 /// `Σ_v ‖n_v(x) − n̄_v‖²` over every column: points `x: [3V, N]`, target unit normals
@@ -285,24 +329,20 @@ pub fn normal_misfit<G: Graph>(
         "normal_misfit: target normals are not [3V_s, N]"
     );
     // Per column: the misfit and the normal sums `s_v`, kept for the backward pass.
-    let rows = xv.rows();
-    let per: Vec<(f64, Vec<f64>)> = (0..xv.cols())
-        .into_par_iter()
-        .map(|j| {
-            let sums = normal_sums(s, &xv.as_slice()[j * rows..(j + 1) * rows]);
-            let t = target.col(j);
-            let mut e = 0.0;
-            for v in 0..s.vertices.len() as u32 {
-                let sv = point(&sums, v);
-                let r = (dot(sv, sv) + NORMAL_EPS).sqrt();
-                let d = sub(sv.map(|q| q / r), point(t, v));
-                e += dot(d, d);
-            }
-            (e, sums)
-        })
-        .collect();
-    let value = per.iter().map(|p| p.0).sum();
-    let sums: Vec<Vec<f64>> = per.into_iter().map(|p| p.1).collect();
+    let (rows, ns) = (xv.rows(), s.vertices.len());
+    let (sums, per) = par_columns(3 * ns, xv.cols(), |j, sums| {
+        normal_sums_into(s, &xv.as_slice()[j * rows..(j + 1) * rows], sums);
+        let t = target.col(j);
+        let mut e = 0.0;
+        for v in 0..ns as u32 {
+            let sv = point(sums, v);
+            let r = (dot(sv, sv) + NORMAL_EPS).sqrt();
+            let d = sub(scale3(sv, 1.0 / r), point(t, v));
+            e += dot(d, d);
+        }
+        e
+    });
+    let value = per.iter().sum();
     let (s, target) = (Arc::clone(s), target.clone());
     g.record(Tensor::scalar(value), &[x], move |v| {
         let x = v[0];
@@ -310,32 +350,42 @@ pub fn normal_misfit<G: Graph>(
             let gbar = ctx.grad_output().item();
             let xv = ctx.value(x);
             let (dx, _) = ctx.grad_mut(x);
-            for_grad_columns(dx, xv, |d, c, j| {
-                let mut gs = sums[j].clone();
-                let t = target.col(j);
-                for v in 0..s.vertices.len() as u32 {
-                    let sv = point(&gs, v);
-                    let r = (dot(sv, sv) + NORMAL_EPS).sqrt();
-                    let y = sv.map(|q| q / r);
-                    // ∂/∂y of ‖y − n̄‖², then through y = s / r: (g − y (y·g)) / r.
-                    let gy = sub(y, point(t, v)).map(|q| 2.0 * gbar * q);
-                    let yg = dot(y, gy);
-                    let i = 3 * v as usize;
-                    for k in 0..3 {
-                        gs[i + k] = (gy[k] - y[k] * yg) / r;
+            // ∂L/∂s_v per column, computed over a copy of the sums.
+            let mut gsum = sums.clone();
+            let ns = s.vertices.len();
+            if rows == 0 || ns == 0 {
+                return;
+            }
+            dx.as_mut_slice()
+                .par_chunks_mut(rows)
+                .zip(xv.as_slice().par_chunks(rows))
+                .zip(gsum.as_mut_slice().par_chunks_mut(3 * ns))
+                .enumerate()
+                .for_each(|(j, ((d, c), gs))| {
+                    let t = target.col(j);
+                    for v in 0..ns as u32 {
+                        let sv = point(gs, v);
+                        let r = (dot(sv, sv) + NORMAL_EPS).sqrt();
+                        let y = scale3(sv, 1.0 / r);
+                        // ∂/∂y of ‖y − n̄‖², then through y = s / r: (g − y (y·g)) / r.
+                        let gy = scale3(sub(y, point(t, v)), 2.0 * gbar);
+                        let yg = dot(y, gy);
+                        let i = 3 * v as usize;
+                        for k in 0..3 {
+                            gs[i + k] = (gy[k] - y[k] * yg) / r;
+                        }
                     }
-                }
-                for (tg, tl) in s.triangles.iter().zip(&s.triangles_local) {
-                    let [a, b, cc] = tg.map(|p| point(c, p));
-                    let (u, w) = (sub(b, a), sub(cc, a));
-                    let mut gn = [0.0; 3];
-                    for &l in tl {
-                        let q = point(&gs, l);
-                        gn = [gn[0] + q[0], gn[1] + q[1], gn[2] + q[2]];
+                    for (tg, tl) in s.triangles.iter().zip(&s.triangles_local) {
+                        let [a, b, cc] = corners(c, tg);
+                        let (u, w) = (sub(b, a), sub(cc, a));
+                        let mut gn = [0.0; 3];
+                        for &l in tl {
+                            let q = point(gs, l);
+                            gn = [gn[0] + q[0], gn[1] + q[1], gn[2] + q[2]];
+                        }
+                        add_cross_backward(d, tg, u, w, gn);
                     }
-                    add_cross_backward(d, tg, u, w, gn);
-                }
-            });
+                });
         })
     })
 }
@@ -377,9 +427,11 @@ pub fn edge_misfit<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var) -> G:
     })
 }
 
-/// Residuals `(L x)_v − (L x̄)_v` of one column, `[3V_s]`.
-fn laplacian_residuals(s: &SurfaceIndex, x: &[f64]) -> Vec<f64> {
-    let mut r: Vec<f64> = s.template_laplacian.iter().map(|t| -t).collect();
+/// Residuals `(L x)_v − (L x̄)_v` of one column into `r: [3V_s]`.
+fn laplacian_residuals(s: &SurfaceIndex, x: &[f64], r: &mut [f64]) {
+    r.iter_mut()
+        .zip(&s.template_laplacian)
+        .for_each(|(r, t)| *r = -t);
     for v in 0..s.vertices.len() {
         for &(u, w) in &s.lap_entries[s.lap_row_ptr[v]..s.lap_row_ptr[v + 1]] {
             let p = point(x, s.vertices[u as usize]);
@@ -388,7 +440,6 @@ fn laplacian_residuals(s: &SurfaceIndex, x: &[f64]) -> Vec<f64> {
             }
         }
     }
-    r
 }
 
 /// `Σ_v ‖(L x)_v − (L x̄)_v‖²` over the surface and every column of `x: [3V, N]`.
@@ -398,9 +449,13 @@ fn laplacian_residuals(s: &SurfaceIndex, x: &[f64]) -> Vec<f64> {
 pub fn laplacian_misfit<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var) -> G::Var {
     let xv = g.value(x);
     check_points("laplacian_misfit", xv, s);
-    let value = sum_columns(xv, |c, _| {
-        laplacian_residuals(s, c).iter().map(|r| r * r).sum()
+    let rows = xv.rows();
+    // Each column's residuals are kept for backward (3V_s values per column).
+    let (residuals, per) = par_columns(3 * s.vertices.len(), xv.cols(), |j, r| {
+        laplacian_residuals(s, &xv.as_slice()[j * rows..(j + 1) * rows], r);
+        r.iter().map(|r| r * r).sum()
     });
+    let value = per.iter().sum();
     let s = Arc::clone(s);
     g.record(Tensor::scalar(value), &[x], move |v| {
         let x = v[0];
@@ -408,8 +463,8 @@ pub fn laplacian_misfit<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var) 
             let gbar = ctx.grad_output().item();
             let xv = ctx.value(x);
             let (dx, _) = ctx.grad_mut(x);
-            for_grad_columns(dx, xv, |d, c, _| {
-                let r = laplacian_residuals(&s, c);
+            for_grad_columns(dx, xv, |d, _, j| {
+                let r = residuals.col(j);
                 for v in 0..s.vertices.len() {
                     let rv = [r[3 * v], r[3 * v + 1], r[3 * v + 2]];
                     for &(u, w) in &s.lap_entries[s.lap_row_ptr[v]..s.lap_row_ptr[v + 1]] {
@@ -421,7 +476,7 @@ pub fn laplacian_misfit<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var) 
     })
 }
 
-/// `(1 − r)₊²` and its derivative.
+#[inline(always)]
 fn shrink_penalty(r: f64) -> (f64, f64) {
     if r < 1.0 {
         ((1.0 - r) * (1.0 - r), -2.0 * (1.0 - r))
@@ -443,7 +498,7 @@ pub fn degenerate_penalty<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var
             .iter()
             .zip(&s.inv_min_area_sq)
             .map(|(tg, inv)| {
-                let [a, b, cc] = tg.map(|p| point(c, p));
+                let [a, b, cc] = corners(c, tg);
                 let n = cross(sub(b, a), sub(cc, a));
                 shrink_penalty(dot(n, n) * inv).0
             })
@@ -458,14 +513,14 @@ pub fn degenerate_penalty<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var
             let (dx, _) = ctx.grad_mut(x);
             for_grad_columns(dx, xv, |d, c, _| {
                 for (tg, inv) in s.triangles.iter().zip(&s.inv_min_area_sq) {
-                    let [a, b, cc] = tg.map(|p| point(c, p));
+                    let [a, b, cc] = corners(c, tg);
                     let (u, w) = (sub(b, a), sub(cc, a));
                     let n = cross(u, w);
                     let dp = shrink_penalty(dot(n, n) * inv).1;
                     if dp == 0.0 {
                         continue;
                     }
-                    let gn = n.map(|q| gbar * dp * inv * 2.0 * q);
+                    let gn = scale3(n, gbar * dp * inv * 2.0);
                     add_cross_backward(d, tg, u, w, gn);
                 }
             });

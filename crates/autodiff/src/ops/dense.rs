@@ -1,8 +1,12 @@
-//! Dense matrix product `C = A·B`, `A: [m, k]`, `B: [k, n]`, `C: [m, n]`, on faer's GEMM.
+//! Dense matrix product `C = A·B`, `A: [m, k]`, `B: [k, n]`, `C: [m, n]`, on faer's GEMM,
+//! and the affine product `Y = D + A·B` (`D: [m, n]`, or a column `[m, 1]` added to every
+//! column), whose product accumulates into a copy of `D`: one pass over the output
+//! instead of a product, a sum and a temporary.
 //!
 //! Backward: `∂L/∂A += ∂L/∂C · Bᵀ` and `∂L/∂B += Aᵀ · ∂L/∂C`, each one GEMM on faer's
 //! transposed views (no transposed copies), written straight into the gradient buffer;
-//! the product for an input that leads to no param is skipped.
+//! the product for an input that leads to no param is skipped. `∂L/∂D` is `∂L/∂Y` itself
+//! (shared, not copied), or its row sums for a broadcast column.
 //!
 //! Parallelism ([`product`]): faer's own threading runs at 22–24 GFLOP/s on this project's
 //! tall-skinny shapes (`[80157, 53]·[53, 101]` on 2 cores); splitting the tall dimension
@@ -90,17 +94,71 @@ pub(crate) fn matmul<G: Graph + ?Sized>(g: &mut G, a: &G::Var, b: &G::Var) -> G:
     product(out.as_mat_mut(), Accum::Replace, av.as_mat(), bv.as_mat());
     g.record(out, &[a, b], |v| {
         let (a, b) = (v[0], v[1]);
+        Box::new(move |ctx| product_backward(ctx, a, b))
+    })
+}
+
+/// The backward products of `A·B` for the output gradient `dc`.
+fn product_backward(ctx: &mut crate::BackwardCtx<'_>, a: crate::Var, b: crate::Var) {
+    let dc = ctx.grad_output();
+    if ctx.wants(a) {
+        let bv = ctx.value(b);
+        let (da, accum) = ctx.grad_mut(a);
+        product(da.as_mat_mut(), accum, dc.as_mat(), bv.as_mat().transpose());
+    }
+    if ctx.wants(b) {
+        let av = ctx.value(a);
+        let (db, accum) = ctx.grad_mut(b);
+        product(db.as_mat_mut(), accum, av.as_mat().transpose(), dc.as_mat());
+    }
+}
+
+pub(crate) fn matmul_add<G: Graph + ?Sized>(
+    g: &mut G,
+    a: &G::Var,
+    b: &G::Var,
+    d: &G::Var,
+) -> G::Var {
+    let (av, bv, dv) = (g.value(a), g.value(b), g.value(d));
+    assert_eq!(
+        av.cols(),
+        bv.rows(),
+        "matmul_add: inner dimensions differ, {:?} x {:?}",
+        av.shape(),
+        bv.shape()
+    );
+    let (m, n) = (av.rows(), bv.cols());
+    let broadcast = dv.shape() == (m, 1) && n != 1;
+    assert!(
+        dv.shape() == (m, n) || broadcast,
+        "matmul_add: addend {:?} fits neither [{m}, {n}] nor [{m}, 1]",
+        dv.shape()
+    );
+    let mut out = Tensor::from_vec(
+        m,
+        n,
+        if broadcast {
+            crate::tensor::par_repeat_col(dv.as_slice(), n)
+        } else {
+            crate::tensor::par_copy(dv.as_slice())
+        },
+    );
+    product(out.as_mat_mut(), Accum::Add, av.as_mat(), bv.as_mat());
+    g.record(out, &[a, b, d], |v| {
+        let (a, b, d) = (v[0], v[1], v[2]);
         Box::new(move |ctx| {
-            let dc = ctx.grad_output();
-            if ctx.wants(a) {
-                let bv = ctx.value(b);
-                let (da, accum) = ctx.grad_mut(a);
-                product(da.as_mat_mut(), accum, dc.as_mat(), bv.as_mat().transpose());
-            }
-            if ctx.wants(b) {
-                let av = ctx.value(a);
-                let (db, accum) = ctx.grad_mut(b);
-                product(db.as_mat_mut(), accum, av.as_mat().transpose(), dc.as_mat());
+            product_backward(ctx, a, b);
+            if ctx.wants(d) {
+                let dy = ctx.grad_output();
+                if broadcast {
+                    let mut dcol = vec![0.0; m];
+                    for j in 0..n {
+                        dcol.iter_mut().zip(dy.col(j)).for_each(|(s, g)| *s += g);
+                    }
+                    ctx.accumulate(d, Tensor::from_vec(m, 1, dcol));
+                } else {
+                    ctx.accumulate(d, dy.clone());
+                }
             }
         })
     })

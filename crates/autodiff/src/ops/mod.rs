@@ -34,16 +34,39 @@ pub(crate) fn gemm_par(flops: usize) -> Par {
 
 /// `out[i] = f(x[i])`.
 pub(crate) fn map(x: &Tensor, f: impl Fn(f64) -> f64 + Sync) -> Tensor {
-    let mut out = vec![0.0; x.len()];
-    zip_for_each(&mut out, x.as_slice(), |o, a| *o = f(a));
+    let f = &f;
+    let out: Vec<f64> = if x.len() < PAR_MIN {
+        x.as_slice().iter().map(|&a| f(a)).collect()
+    } else {
+        let mut v = Vec::with_capacity(x.len());
+        v.par_extend(
+            x.as_slice()
+                .par_iter()
+                .with_min_len(CHUNK)
+                .map(move |&a| f(a)),
+        );
+        v
+    };
     Tensor::from_vec(x.rows(), x.cols(), out)
 }
 
 /// `out[i] = f(a[i], b[i])`.
 pub(crate) fn zip_map(a: &Tensor, b: &Tensor, f: impl Fn(f64, f64) -> f64 + Sync) -> Tensor {
+    let f = &f;
     debug_assert_eq!(a.shape(), b.shape());
-    let mut out = vec![0.0; a.len()];
-    zip3_for_each(&mut out, a.as_slice(), b.as_slice(), |o, x, y| *o = f(x, y));
+    let (xa, xb) = (a.as_slice(), b.as_slice());
+    let out: Vec<f64> = if a.len() < PAR_MIN {
+        xa.iter().zip(xb).map(|(&x, &y)| f(x, y)).collect()
+    } else {
+        let mut v = Vec::with_capacity(a.len());
+        v.par_extend(
+            xa.par_iter()
+                .zip(xb.par_iter())
+                .with_min_len(CHUNK)
+                .map(move |(&x, &y)| f(x, y)),
+        );
+        v
+    };
     Tensor::from_vec(a.rows(), a.cols(), out)
 }
 

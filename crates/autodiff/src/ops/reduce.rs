@@ -10,7 +10,7 @@ use rayon::prelude::*;
 use super::{for_each_col, zip_for_each};
 use crate::{Graph, Tensor};
 
-fn par_sum(x: &[f64], f: impl Fn(usize, f64) -> f64 + Sync) -> f64 {
+pub(crate) fn par_sum(x: &[f64], f: impl Fn(usize, f64) -> f64 + Sync) -> f64 {
     const CHUNK: usize = 1 << 14;
     x.par_chunks(CHUNK)
         .enumerate()

@@ -18,7 +18,9 @@
 //! and the global one composes down the tree, `G_j = G_parent(j) ∘ L_j` (`G_root = L_root`).
 //! `G_j` maps a rest-pose point to its posed position.
 //!
-//! **Skinning**: `y_v = Σ_j w_vj (R_j x_v + t_j)` with constant sparse weights `W: [V, J]`.
+//! **Skinning**: `y_v = Σ_j w_vj (R_j x_v + t_j)` with constant sparse weights `W: [V, J]`,
+//! optionally plus a per-column offset `τ` (`y_v + τ`, the scan's translation) in the same
+//! pass.
 
 use rayon::prelude::*;
 
@@ -296,11 +298,156 @@ fn blend(weights: &SparseMatrix, v: usize, transforms: &[f64]) -> [f64; 12] {
     a
 }
 
+/// The vertices in skinning order: maximal runs of consecutive vertices moved rigidly by
+/// one transform (a single influence of weight 1: most vertices of a face rig, whose
+/// loops then keep that transform and its gradient in registers), and blended vertices.
+#[derive(Clone, Copy, Debug)]
+enum Span {
+    /// Vertices `start..end`, all with weight 1 on transform `joint`.
+    Rigid {
+        start: usize,
+        end: usize,
+        joint: usize,
+    },
+    /// One vertex with several influences (or a weight other than 1).
+    Blend(usize),
+}
+
+fn spans(weights: &SparseMatrix) -> Vec<Span> {
+    let mut out: Vec<Span> = Vec::new();
+    for v in 0..weights.nrows() {
+        let (joints, w) = weights.row(v);
+        match (joints, w) {
+            ([j], [w]) if *w == 1.0 => match out.last_mut() {
+                Some(Span::Rigid { end, joint, .. }) if *end == v && *joint == *j => *end += 1,
+                _ => out.push(Span::Rigid {
+                    start: v,
+                    end: v + 1,
+                    joint: *j,
+                }),
+            },
+            _ => out.push(Span::Blend(v)),
+        }
+    }
+    out
+}
+
+/// `y = A x + a_t + τ` for the 12-entry transform `a`.
+#[inline(always)]
+fn apply_transform(a: &[f64; 12], x: &[f64], tau: [f64; 3], o: &mut [f64]) {
+    o[0] = a[0] * x[0] + a[1] * x[1] + a[2] * x[2] + a[9] + tau[0];
+    o[1] = a[3] * x[0] + a[4] * x[1] + a[5] * x[2] + a[10] + tau[1];
+    o[2] = a[6] * x[0] + a[7] * x[1] + a[8] * x[2] + a[11] + tau[2];
+}
+
+/// `d += A_rotᵀ g`.
+#[inline(always)]
+fn add_rotated_back(a: &[f64; 12], g: [f64; 3], d: &mut [f64]) {
+    d[0] += a[0] * g[0] + a[3] * g[1] + a[6] * g[2];
+    d[1] += a[1] * g[0] + a[4] * g[1] + a[7] * g[2];
+    d[2] += a[2] * g[0] + a[5] * g[1] + a[8] * g[2];
+}
+
+fn transform_of(t: &[f64], j: usize) -> [f64; 12] {
+    let mut a = [0.0; 12];
+    a.copy_from_slice(&t[12 * j..12 * j + 12]);
+    a
+}
+
+/// Forward skinning of one column: `y_v = T_v x_v + τ` (`τ` the column's offset).
+fn skin_col(
+    weights: &SparseMatrix,
+    spans: &[Span],
+    t: &[f64],
+    x: &[f64],
+    tau: [f64; 3],
+    out: &mut [f64],
+) {
+    for span in spans {
+        match *span {
+            Span::Rigid { start, end, joint } => {
+                let a = transform_of(t, joint);
+                let (xs, os) = (&x[3 * start..3 * end], &mut out[3 * start..3 * end]);
+                for (o, x) in os.chunks_exact_mut(3).zip(xs.chunks_exact(3)) {
+                    apply_transform(&a, x, tau, o);
+                }
+            }
+            Span::Blend(v) => {
+                let a = blend(weights, v, t);
+                apply_transform(&a, &x[3 * v..3 * v + 3], tau, &mut out[3 * v..3 * v + 3]);
+            }
+        }
+    }
+}
+
+/// Backward skinning of one column for `gy = ∂L/∂y`: adds `A_rotᵀ g_v` into `dx` (when
+/// wanted), `w_vj [g_v x_vᵀ | g_v]` into `dt`, and returns `Σ_v g_v` (`∂L/∂τ`).
+fn skin_col_backward(
+    weights: &SparseMatrix,
+    spans: &[Span],
+    t: &[f64],
+    x: &[f64],
+    gy: &[f64],
+    dt: &mut [f64],
+    mut dx: Option<&mut [f64]>,
+) -> [f64; 3] {
+    let mut dtau = [0.0; 3];
+    for span in spans {
+        match *span {
+            Span::Rigid { start, end, joint } => {
+                let a = transform_of(t, joint);
+                let mut acc = [0.0; 12];
+                let (xs, gs) = (&x[3 * start..3 * end], &gy[3 * start..3 * end]);
+                for (i, (xp, gp)) in xs.chunks_exact(3).zip(gs.chunks_exact(3)).enumerate() {
+                    let g = [gp[0], gp[1], gp[2]];
+                    if let Some(dx) = dx.as_deref_mut() {
+                        let v = 3 * (start + i);
+                        add_rotated_back(&a, g, &mut dx[v..v + 3]);
+                    }
+                    for r in 0..3 {
+                        acc[3 * r] += g[r] * xp[0];
+                        acc[3 * r + 1] += g[r] * xp[1];
+                        acc[3 * r + 2] += g[r] * xp[2];
+                        acc[9 + r] += g[r];
+                    }
+                }
+                dt[12 * joint..12 * joint + 12]
+                    .iter_mut()
+                    .zip(acc)
+                    .for_each(|(d, a)| *d += a);
+                dtau.iter_mut().zip(&acc[9..]).for_each(|(s, a)| *s += a);
+            }
+            Span::Blend(v) => {
+                let (xp, gp) = (&x[3 * v..3 * v + 3], &gy[3 * v..3 * v + 3]);
+                let g = [gp[0], gp[1], gp[2]];
+                dtau.iter_mut().zip(g).for_each(|(s, g)| *s += g);
+                if let Some(dx) = dx.as_deref_mut() {
+                    let a = blend(weights, v, t);
+                    add_rotated_back(&a, g, &mut dx[3 * v..3 * v + 3]);
+                }
+                let (joints, w) = weights.row(v);
+                for (&j, &w) in joints.iter().zip(w) {
+                    let dtj = &mut dt[12 * j..12 * j + 12];
+                    for r in 0..3 {
+                        let wg = w * g[r];
+                        dtj[3 * r] += wg * xp[0];
+                        dtj[3 * r + 1] += wg * xp[1];
+                        dtj[3 * r + 2] += wg * xp[2];
+                        dtj[9 + r] += wg;
+                    }
+                }
+            }
+        }
+    }
+    dtau
+}
+
 pub(crate) fn skin<G: Graph + ?Sized>(
     g: &mut G,
     transforms: &G::Var,
     rest: &G::Var,
     weights: &SparseMatrix,
+    translation: Option<&G::Var>,
 ) -> G::Var {
     let (tv, xv) = (g.value(transforms), g.value(rest));
     let (n_verts, n_joints) = (weights.nrows(), weights.ncols());
@@ -316,76 +463,82 @@ pub(crate) fn skin<G: Graph + ?Sized>(
         "skin: rest points {:?} do not fit",
         xv.shape()
     );
-    let mut out = vec![0.0; xv.len()];
-    if n_verts > 0 {
-        out.par_chunks_mut(3 * n_verts)
-            .enumerate()
-            .for_each(|(c, o)| {
-                let (t, x) = (tv.col(c), xv.col(c));
-                for (v, (o, x)) in o.chunks_mut(3).zip(x.chunks(3)).enumerate() {
-                    let a = blend(weights, v, t);
-                    let y = mul3v(&a[..9], x);
-                    for k in 0..3 {
-                        o[k] = y[k] + a[9 + k];
-                    }
-                }
-            });
+    let tau = translation.map(|t| g.value(t));
+    if let Some(tau) = tau {
+        assert_eq!(
+            tau.shape(),
+            (3, tv.cols()),
+            "skin: offsets {:?} are not [3, {}]",
+            tau.shape(),
+            tv.cols()
+        );
     }
-    let out = Tensor::from_vec(xv.rows(), xv.cols(), out);
-    g.record(out, &[transforms, rest], |v| {
-        let (transforms, rest) = (v[0], v[1]);
+    let offset = |c: usize| tau.map_or([0.0; 3], |t| [t.get(0, c), t.get(1, c), t.get(2, c)]);
+    let order = spans(weights);
+    let mut out = Tensor::zeros(xv.rows(), xv.cols());
+    if n_verts > 0 {
+        out.as_mut_slice()
+            .par_chunks_mut(3 * n_verts)
+            .enumerate()
+            .for_each(|(c, o)| skin_col(weights, &order, tv.col(c), xv.col(c), offset(c), o));
+    }
+    let inputs: Vec<&G::Var> = [Some(transforms), Some(rest), translation]
+        .into_iter()
+        .flatten()
+        .collect();
+    g.record(out, &inputs, |v| {
+        let (transforms, rest, translation) = (v[0], v[1], v.get(2).copied());
         let weights = weights.clone();
         Box::new(move |ctx| {
             let (tv, xv, gy) = (ctx.value(transforms), ctx.value(rest), ctx.grad_output());
             let (nv, nj, n) = (weights.nrows(), weights.ncols(), tv.cols());
-            let want_t = ctx.wants(transforms);
-            let want_x = ctx.wants(rest);
-            let mut d_t = vec![0.0; 12 * nj * n];
-            let mut d_x = vec![0.0; if want_x { 3 * nv * n } else { 0 }];
-            let column = |c: usize, dt: &mut [f64], mut dx: Option<&mut [f64]>| {
-                let (t, x, gc) = (tv.col(c), xv.col(c), gy.col(c));
-                for v in 0..nv {
-                    let (xp, gp) = (&x[3 * v..3 * v + 3], &gc[3 * v..3 * v + 3]);
-                    if let Some(dx) = dx.as_deref_mut() {
-                        let a = blend(&weights, v, t);
-                        let d = mul3tv(&a[..9], gp);
-                        dx[3 * v..3 * v + 3]
-                            .iter_mut()
-                            .zip(d)
-                            .for_each(|(o, d)| *o += d);
-                    }
-                    if want_t {
-                        let (joints, w) = weights.row(v);
-                        for (&j, &w) in joints.iter().zip(w) {
-                            let dtj = &mut dt[12 * j..12 * j + 12];
-                            for r in 0..3 {
-                                let wg = w * gp[r];
-                                for k in 0..3 {
-                                    dtj[3 * r + k] += wg * xp[k];
-                                }
-                                dtj[9 + r] += wg;
-                            }
-                        }
-                    }
-                }
-            };
-            if nv > 0 && nj > 0 {
-                if want_x {
-                    d_t.par_chunks_mut(12 * nj)
-                        .zip(d_x.par_chunks_mut(3 * nv))
-                        .enumerate()
-                        .for_each(|(c, (dt, dx))| column(c, dt, Some(dx)));
-                } else {
-                    d_t.par_chunks_mut(12 * nj)
-                        .enumerate()
-                        .for_each(|(c, dt)| column(c, dt, None));
-                }
+            if nv == 0 || nj == 0 {
+                return;
             }
-            if want_t {
+            let mut d_t = vec![0.0; 12 * nj * n];
+            let mut d_tau = vec![0.0; 3 * n];
+            if ctx.wants(rest) {
+                let (dx, _) = ctx.grad_mut(rest);
+                d_t.par_chunks_mut(12 * nj)
+                    .zip(d_tau.par_chunks_mut(3))
+                    .zip(dx.as_mut_slice().par_chunks_mut(3 * nv))
+                    .enumerate()
+                    .for_each(|(c, ((dt, dtau), dx))| {
+                        let s = skin_col_backward(
+                            &weights,
+                            &order,
+                            tv.col(c),
+                            xv.col(c),
+                            gy.col(c),
+                            dt,
+                            Some(dx),
+                        );
+                        dtau.copy_from_slice(&s);
+                    });
+            } else {
+                d_t.par_chunks_mut(12 * nj)
+                    .zip(d_tau.par_chunks_mut(3))
+                    .enumerate()
+                    .for_each(|(c, (dt, dtau))| {
+                        let s = skin_col_backward(
+                            &weights,
+                            &order,
+                            tv.col(c),
+                            xv.col(c),
+                            gy.col(c),
+                            dt,
+                            None,
+                        );
+                        dtau.copy_from_slice(&s);
+                    });
+            }
+            if ctx.wants(transforms) {
                 ctx.accumulate(transforms, Tensor::from_vec(12 * nj, n, d_t));
             }
-            if want_x {
-                ctx.accumulate(rest, Tensor::from_vec(3 * nv, n, d_x));
+            if let Some(tr) = translation
+                && ctx.wants(tr)
+            {
+                ctx.accumulate(tr, Tensor::from_vec(3, n, d_tau));
             }
         })
     })

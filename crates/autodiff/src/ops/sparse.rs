@@ -5,7 +5,11 @@
 //!   (row `3u + d` holds coordinate `d` of point `u`), `Y: [3r, m]`: the same stencil
 //!   applied to x, y and z without expanding `S` to three times its entries.
 //!
-//! Backward: `∂L/∂X += Sᵀ·∂L/∂Y`, with `Sᵀ` built once (also CSR) when the matrix is made.
+//! - `sparse_sum_squares_vec3(S, X)`: `‖(S ⊗ I₃)·X‖²` → `[1, 1]` (a smoothness energy such
+//!   as `Σ‖L φ‖²`) in one op, keeping `Y = (S ⊗ I₃)·X` for backward.
+//!
+//! Backward: `∂L/∂X += Sᵀ·∂L/∂Y` (for the energy, `2 (Sᵀ ⊗ I₃)·Y` times the output
+//! gradient), with `Sᵀ` built once (also CSR) when the matrix is made.
 //! Rows are independent, so products run in parallel over columns and row blocks.
 
 use std::sync::Arc;
@@ -93,8 +97,8 @@ impl Csr {
         Self::from_sorted_triplets(self.ncols, self.nrows, t)
     }
 
-    /// `out += (S ⊗ I_block)·x` for one column (`x: [block·ncols]`, `out: [block·nrows]`).
-    fn apply_col(&self, block: usize, x: &[f64], out: &mut [f64], first_row: usize) {
+    /// `out += α (S ⊗ I_block)·x` for one column (`x: [block·ncols]`, `out: [block·nrows]`).
+    fn apply_col(&self, block: usize, alpha: f64, x: &[f64], out: &mut [f64], first_row: usize) {
         if block == 3 {
             // Points: a fixed-size inner loop (3× faster than the general one).
             for (l, o) in out.chunks_exact_mut(3).enumerate() {
@@ -107,16 +111,16 @@ impl Csr {
                     b += w * p[1];
                     c += w * p[2];
                 }
-                o[0] += a;
-                o[1] += b;
-                o[2] += c;
+                o[0] += alpha * a;
+                o[1] += alpha * b;
+                o[2] += alpha * c;
             }
             return;
         }
         for (l, o) in out.chunks_mut(block).enumerate() {
             let i = first_row + l;
             for k in self.row_ptr[i]..self.row_ptr[i + 1] {
-                let (c, w) = (self.col_idx[k], self.val[k]);
+                let (c, w) = (self.col_idx[k], alpha * self.val[k]);
                 o.iter_mut()
                     .zip(&x[block * c..block * (c + 1)])
                     .for_each(|(o, x)| *o += w * x);
@@ -124,8 +128,8 @@ impl Csr {
         }
     }
 
-    /// `out += (S ⊗ I_block)·X` for every column of `X` (`out` column-major).
-    fn apply(&self, block: usize, x: &Tensor, out: &mut [f64]) {
+    /// `out += α (S ⊗ I_block)·X` for every column of `X` (`out` column-major).
+    fn apply(&self, block: usize, alpha: f64, x: &Tensor, out: &mut [f64]) {
         const ROWS_PER_TASK: usize = 4096;
         let out_rows = block * self.nrows;
         if out_rows == 0 {
@@ -135,7 +139,7 @@ impl Csr {
             let xc = x.col(j);
             o.par_chunks_mut(block * ROWS_PER_TASK)
                 .enumerate()
-                .for_each(|(t, o)| self.apply_col(block, xc, o, t * ROWS_PER_TASK));
+                .for_each(|(t, o)| self.apply_col(block, alpha, xc, o, t * ROWS_PER_TASK));
         });
     }
 }
@@ -218,13 +222,19 @@ impl SparseMatrix {
     /// `(S ⊗ I_block)·X` as a new tensor.
     pub(crate) fn apply(&self, block: usize, x: &Tensor) -> Tensor {
         let mut out = vec![0.0; block * self.nrows() * x.cols()];
-        self.inner.0.apply(block, x, &mut out);
+        self.inner.0.apply(block, 1.0, x, &mut out);
         Tensor::from_vec(block * self.nrows(), x.cols(), out)
     }
 
-    /// `out += (Sᵀ ⊗ I_block)·Y`.
-    pub(crate) fn apply_transpose_into(&self, block: usize, y: &Tensor, out: &mut Tensor) {
-        self.inner.1.apply(block, y, out.as_mut_slice());
+    /// `out += α (Sᵀ ⊗ I_block)·Y`.
+    pub(crate) fn apply_transpose_into(
+        &self,
+        block: usize,
+        alpha: f64,
+        y: &Tensor,
+        out: &mut Tensor,
+    ) {
+        self.inner.1.apply(block, alpha, y, out.as_mut_slice());
     }
 }
 
@@ -250,7 +260,34 @@ pub(crate) fn sparse_matmul<G: Graph + ?Sized>(
         Box::new(move |ctx| {
             let dy = ctx.grad_output();
             let (dx, _) = ctx.grad_mut(x);
-            s.apply_transpose_into(block, dy, dx);
+            s.apply_transpose_into(block, 1.0, dy, dx);
+        })
+    })
+}
+
+pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
+    g: &mut G,
+    s: &SparseMatrix,
+    x: &G::Var,
+) -> G::Var {
+    let xv = g.value(x);
+    assert_eq!(
+        xv.rows(),
+        3 * s.ncols(),
+        "sparse_sum_squares_vec3: [{}, {}] sparse (points) against {:?}",
+        s.nrows(),
+        s.ncols(),
+        xv.shape()
+    );
+    let y = s.apply(3, xv);
+    let value = super::reduce::par_sum(y.as_slice(), |_, a| a * a);
+    g.record(Tensor::scalar(value), &[x], |v| {
+        let x = v[0];
+        let s = s.clone();
+        Box::new(move |ctx| {
+            let gbar = ctx.grad_output().item();
+            let (dx, _) = ctx.grad_mut(x);
+            s.apply_transpose_into(3, 2.0 * gbar, &y, dx);
         })
     })
 }
