@@ -8,6 +8,9 @@
 # PRIOR_MODES=k trains from a base model that keeps only ICT's first k identity modes (the
 # registration prior of `init = "base"`), so the learned basis cannot simply inherit the
 # generating one; the references still use the full model.
+#
+# CONFIG=path.toml trains with another recipe (default fit/default.toml; the run folder
+# gets the recipe's name), e.g. one with products = "f32".
 set -euo pipefail
 cd "$(dirname "$0")/.."
 W=${1:-/tmp/facefit-acceptance}
@@ -29,8 +32,10 @@ if [ -n "${PRIOR_MODES:-}" ]; then
   RUN="$W/run_prior$PRIOR_MODES"
   [ -f "$TRAIN_BASE" ] || $F import-ict target/ict/FaceXModel --identity-components "$PRIOR_MODES" --out "$TRAIN_BASE"
 fi
+CONFIG=${CONFIG:-fit/default.toml}
+[ "$CONFIG" = fit/default.toml ] || RUN="$RUN-$(basename "$CONFIG" .toml)"
 start=$(date +%s)
-$F train --model "$TRAIN_BASE" --scans "$W/train" --components 53 --config fit/default.toml --out "$RUN"
+$F train --model "$TRAIN_BASE" --scans "$W/train" --components 53 --config "$CONFIG" --out "$RUN"
 echo "train wall time: $(( $(date +%s) - start )) s"
 $F evaluate --model "$RUN/model.npz" --base "$W/base.npz" --train-truth "$W/train/truth.json" \
   --heldout "$W/heldout" --params "$RUN/params.json" --out "$RUN/acceptance.json"

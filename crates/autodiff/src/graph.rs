@@ -52,6 +52,14 @@ pub trait Graph {
         dense::matmul_add(self, a, b, d)
     }
 
+    /// [`Graph::matmul_add`] with the products (forward and backward) in `f32`: the
+    /// inputs and the output gradient are rounded to `f32` and the products accumulate in
+    /// `f32` (relative error about `1e-7·√k`), everything else stays `f64`. About twice
+    /// as fast as the `f64` product on the same cores.
+    fn matmul_add_f32(&mut self, a: &Self::Var, b: &Self::Var, d: &Self::Var) -> Self::Var {
+        dense::matmul_add_f32(self, a, b, d)
+    }
+
     /// `Xᵀ`: `[r, c] → [c, r]`.
     fn transpose(&mut self, x: &Self::Var) -> Self::Var {
         dense::transpose(self, x)

@@ -3,7 +3,7 @@
 
 use approx::assert_relative_eq;
 use facefit_autodiff::gradcheck::random_tensor;
-use facefit_autodiff::{Graph, NoTape, SparseError, SparseMatrix, Tape, Tensor};
+use facefit_autodiff::{Graph, NoTape, SparseError, SparseMatrix, Tape, Tensor, Var};
 
 fn mat3(r: &Tensor, joint: usize, col: usize) -> [[f64; 3]; 3] {
     let mut m = [[0.0; 3]; 3];
@@ -411,4 +411,55 @@ fn fused_ops_equal_their_compositions() {
     let want = g.sum_squares(&y).item();
     let got = g.sparse_sum_squares_vec3(&s, &x).item();
     assert_relative_eq!(got, want, max_relative = 1e-13);
+}
+
+/// The `f32` products agree with the `f64` ones to `f32` rounding, in value and in every
+/// input's gradient, for a full addend and a broadcast column.
+#[test]
+fn f32_products_agree_with_f64_to_rounding() {
+    let (m, k, n) = (5000, 40, 9);
+    let inputs = [
+        random_tensor(m, k, 11),
+        random_tensor(k, n, 12),
+        random_tensor(m, n, 13),
+        random_tensor(m, 1, 14),
+    ];
+    let seed = random_tensor(m, n, 15);
+    for addend in [2, 3] {
+        let run = |f32: bool| {
+            let mut t = Tape::new();
+            let x: Vec<Var> = inputs.iter().map(|x| t.param(x.clone())).collect();
+            let y = if f32 {
+                t.matmul_add_f32(&x[0], &x[1], &x[addend])
+            } else {
+                t.matmul_add(&x[0], &x[1], &x[addend])
+            };
+            let value = t.value(&y).clone();
+            let g = t.backward_with(y, seed.clone());
+            let grads: Vec<Tensor> = [0, 1, addend]
+                .iter()
+                .map(|&i| g.wrt(x[i]).expect("a gradient").clone())
+                .collect();
+            (value, grads)
+        };
+        let (v64, g64) = run(false);
+        let (v32, g32) = run(true);
+        let close = |a: &Tensor, b: &Tensor, what: &str| {
+            let scale = b.max_abs().max(1e-30);
+            let err = a
+                .as_slice()
+                .iter()
+                .zip(b.as_slice())
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f64::max);
+            assert!(
+                err <= 2e-6 * scale,
+                "{what}: max error {err} against scale {scale}"
+            );
+        };
+        close(&v32, &v64, "value");
+        for (i, (a, b)) in g32.iter().zip(&g64).enumerate() {
+            close(a, b, &format!("gradient {i}"));
+        }
+    }
 }

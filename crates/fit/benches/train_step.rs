@@ -20,7 +20,7 @@
 use facefit_autodiff::{Graph, NoTape, Tape};
 use facefit_fit::problem::{Basis, N_POSE, Params, Problem, Vars, forward, loss};
 use facefit_fit::synth::{SynthOptions, synth_scan};
-use facefit_fit::{AdamState, Tensor, TrainConfig, Trainer, Weights};
+use facefit_fit::{AdamState, Products, Tensor, TrainConfig, Trainer, Weights};
 use facefit_model::{Evaluator, FaceModel};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
@@ -96,19 +96,29 @@ fn setup() -> &'static Setup {
 }
 
 fn trainer() -> Trainer {
+    trainer_with(Products::F64)
+}
+
+fn trainer_with(products: Products) -> Trainer {
     let s = setup();
-    Trainer::new(
-        s.problem.clone(),
-        s.config.clone(),
-        s.params.clone(),
-        Basis::Learned,
-    )
+    let config = TrainConfig {
+        products,
+        ..s.config.clone()
+    };
+    Trainer::new(s.problem.clone(), config, s.params.clone(), Basis::Learned)
 }
 
 /// One `Trainer::step`: tape forward of every term, backward, Adam on the five groups.
-#[divan::bench(sample_count = 3, sample_size = 1)]
+#[divan::bench(sample_count = 5, sample_size = 1)]
 fn train_step(bencher: divan::Bencher) {
     let mut t = trainer();
+    bencher.bench_local(|| t.step().expect("finite step"));
+}
+
+/// The same step with the dense products in `f32` (`products = "f32"`).
+#[divan::bench(sample_count = 5, sample_size = 1)]
+fn train_step_f32(bencher: divan::Bencher) {
+    let mut t = trainer_with(Products::F32);
     bencher.bench_local(|| t.step().expect("finite step"));
 }
 

@@ -69,6 +69,18 @@ pub enum Init {
     Pca,
 }
 
+/// Arithmetic of the dense products `Φα`, `Ψβ` and their gradients.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Products {
+    /// Everything in `f64`.
+    #[default]
+    F64,
+    /// The dense products (forward and backward) in `f32`, everything else in `f64`:
+    /// about 1e-7 relative error per product, a faster step.
+    F32,
+}
+
 /// The whole training recipe.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -101,6 +113,8 @@ pub struct TrainConfig {
     pub surface_region: String,
     /// Checkpoint every this many iterations (0 = only at the end or on a signal).
     pub checkpoint_every: usize,
+    /// Arithmetic of the dense products: `f64`, or `f32` for a faster step.
+    pub products: Products,
 }
 
 impl TrainConfig {

@@ -23,7 +23,7 @@ pub mod synth;
 pub mod trainer;
 
 pub use adam::{AdamConfig, AdamState};
-pub use config::{Init, LearningRates, Schedule, TrainConfig, Weights};
+pub use config::{Init, LearningRates, Products, Schedule, TrainConfig, Weights};
 pub use error::FitError;
 /// The tensor type of the parameters (re-exported for callers).
 pub use facefit_autodiff::Tensor;

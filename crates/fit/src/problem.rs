@@ -27,7 +27,7 @@
 use std::sync::Arc;
 
 use crate::surface_terms::{self, SurfaceIndex};
-use crate::{FitError, Weights};
+use crate::{FitError, Products, Weights};
 use facefit_autodiff::{Graph, SparseMatrix, Tensor};
 use facefit_model::FaceModel;
 use facefit_model::skeleton::{JOINT_PARENTS, N_INFLUENCES, N_JOINTS};
@@ -106,6 +106,8 @@ pub struct Problem {
     pub surface: Arc<SurfaceIndex>,
     /// Unit vertex normals of the scans on the surface, `[3V_s, N]`.
     pub scan_normals: Tensor,
+    /// Arithmetic of the dense products in [`forward`] (`f64` unless set).
+    pub products: Products,
 }
 
 /// The base frame's transform `[R | t] = [I | 0]`, per scan.
@@ -205,6 +207,7 @@ impl Problem {
             n_data_vertices,
             surface,
             scan_normals: Tensor::zeros(0, 0),
+            products: Products::F64,
         };
         let ns = problem.surface.vertices.len();
         let normals: Vec<f64> = (0..n)
@@ -288,10 +291,14 @@ pub struct Forward<V> {
 pub fn forward<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>) -> Forward<G::Var> {
     let n = g.shape(&v.identity).1;
     let template = g.constant(p.template.clone());
-    let identity = g.matmul_add(&v.basis, &v.identity, &template);
+    let matmul_add = |g: &mut G, a: &G::Var, b: &G::Var, d: &G::Var| match p.products {
+        Products::F64 => g.matmul_add(a, b, d),
+        Products::F32 => g.matmul_add_f32(a, b, d),
+    };
+    let identity = matmul_add(g, &v.basis, &v.identity, &template);
     let joints = g.sparse_matmul_vec3(&p.regressor, &identity);
     let psi = g.constant(p.expression_basis.clone());
-    let rest = g.matmul_add(&psi, &v.expression, &identity);
+    let rest = matmul_add(g, &psi, &v.expression, &identity);
     let rot = g.euler_to_rotation(&v.pose);
     let chain = g.rigid_chain(&rot, &joints, &JOINT_PARENTS);
     let base = g.constant(base_frame(n));

@@ -45,8 +45,10 @@ pub struct Trainer {
 }
 
 impl Trainer {
-    /// A trainer starting at `params`.
-    pub fn new(problem: Problem, config: TrainConfig, params: Params, basis: Basis) -> Self {
+    /// A trainer starting at `params`; the problem's dense products follow
+    /// `config.products`.
+    pub fn new(mut problem: Problem, config: TrainConfig, params: Params, basis: Basis) -> Self {
+        problem.products = config.products;
         let adam = params
             .groups()
             .iter()

@@ -219,6 +219,52 @@ fn whole_loss_gradients_match_finite_differences() {
     .unwrap();
 }
 
+/// With `products = "f32"` the loss and every group's gradient agree with the `f64`
+/// step to `f32` rounding of the dense products.
+#[test]
+fn f32_products_change_the_loss_and_gradients_only_by_rounding() {
+    let (k, e, n) = (2, 2, 3);
+    let model = small_model(k, e);
+    let truth = random_params(&model, k, n, 3);
+    let scans = scans_from(&model, &truth);
+    let start = random_params(&model, k, n, 5);
+    let w = all_on();
+    let run = |products: facefit_fit::Products| {
+        let mut problem = Problem::new(&model, &scans, None, "face").unwrap();
+        problem.products = products;
+        let mut tape = facefit_autodiff::Tape::new();
+        let v = Vars::on(&mut tape, &start, Basis::Learned);
+        let l = loss(&mut tape, &problem, &v, &w, Basis::Learned);
+        let value = tape.value(&l.total).item();
+        let grads = tape.backward(l.total);
+        let handles = [v.basis, v.identity, v.expression, v.pose, v.translation];
+        let g: Vec<Tensor> = handles
+            .iter()
+            .map(|h| grads.wrt(*h).expect("every group has a gradient").clone())
+            .collect();
+        (value, g)
+    };
+    let (v64, g64) = run(facefit_fit::Products::F64);
+    let (v32, g32) = run(facefit_fit::Products::F32);
+    assert!(
+        (v32 - v64).abs() <= 1e-5 * v64.abs(),
+        "loss {v32} against {v64}"
+    );
+    for (i, (a, b)) in g32.iter().zip(&g64).enumerate() {
+        let scale = b.max_abs();
+        let err = a
+            .as_slice()
+            .iter()
+            .zip(b.as_slice())
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            err <= 1e-4 * scale,
+            "group {i}: error {err} against {scale}"
+        );
+    }
+}
+
 #[test]
 fn synth_is_deterministic_per_seed_and_index() {
     let model = small_model(3, 2);

@@ -27,11 +27,17 @@ const ROW_BLOCK: usize = 2048;
 
 /// `out = A·B` ([`Accum::Replace`]) or `out += A·B` ([`Accum::Add`]), parallel as the
 /// module docs describe; small products run sequentially.
-pub fn product(mut out: MatMut<'_, f64>, accum: Accum, a: MatRef<'_, f64>, b: MatRef<'_, f64>) {
+pub fn product<T: Scalar>(
+    mut out: MatMut<'_, T>,
+    accum: Accum,
+    a: MatRef<'_, T>,
+    b: MatRef<'_, T>,
+) {
+    let one = T::from_f64(1.0);
     let (m, k, n) = (a.nrows(), a.ncols(), b.ncols());
     let threads = rayon::current_num_threads();
     if m * k * n < 1 << 18 || threads == 1 {
-        gemm(out, accum, a, b, 1.0, Par::Seq);
+        gemm(out, accum, a, b, one, Par::Seq);
     } else if m >= 2 * ROW_BLOCK {
         let mut blocks = Vec::with_capacity(m.div_ceil(ROW_BLOCK));
         let mut rest = out;
@@ -45,28 +51,28 @@ pub fn product(mut out: MatMut<'_, f64>, accum: Accum, a: MatRef<'_, f64>, b: Ma
         }
         blocks.into_par_iter().for_each(|(r0, o)| {
             let len = o.nrows();
-            gemm(o, accum, a.subrows(r0, len), b, 1.0, Par::Seq);
+            gemm(o, accum, a.subrows(r0, len), b, one, Par::Seq);
         });
     } else if k >= 2 * ROW_BLOCK {
         let step = k.div_ceil(threads);
-        let partials: Vec<Mat<f64>> = (0..k.div_ceil(step))
+        let partials: Vec<Mat<T>> = (0..k.div_ceil(step))
             .into_par_iter()
             .map(|t| {
                 let (c0, len) = (t * step, step.min(k - t * step));
-                let mut p = Mat::<f64>::zeros(m, n);
+                let mut p = Mat::<T>::zeros(m, n);
                 gemm(
                     p.as_mut(),
                     Accum::Replace,
                     a.subcols(c0, len),
                     b.subrows(c0, len),
-                    1.0,
+                    one,
                     Par::Seq,
                 );
                 p
             })
             .collect();
         if accum == Accum::Replace {
-            out.fill(0.0);
+            out.fill(T::from_f64(0.0));
         }
         for p in &partials {
             for j in 0..n {
@@ -76,7 +82,27 @@ pub fn product(mut out: MatMut<'_, f64>, accum: Accum, a: MatRef<'_, f64>, b: Ma
             }
         }
     } else {
-        gemm(out, accum, a, b, 1.0, gemm_par(m * k * n));
+        gemm(out, accum, a, b, one, gemm_par(m * k * n));
+    }
+}
+
+/// The element types [`product`] runs on: `f64`, and `f32` for [`Graph::matmul_add_f32`].
+pub trait Scalar:
+    faer::traits::ComplexField + Copy + Send + Sync + std::ops::AddAssign + 'static
+{
+    /// `x` in this type (rounded for `f32`).
+    fn from_f64(x: f64) -> Self;
+}
+
+impl Scalar for f64 {
+    fn from_f64(x: f64) -> Self {
+        x
+    }
+}
+
+impl Scalar for f32 {
+    fn from_f64(x: f64) -> Self {
+        x as f32
     }
 }
 
@@ -150,6 +176,108 @@ pub(crate) fn matmul_add<G: Graph + ?Sized>(
             product_backward(ctx, a, b);
             if ctx.wants(d) {
                 let dy = ctx.grad_output();
+                if broadcast {
+                    let mut dcol = vec![0.0; m];
+                    for j in 0..n {
+                        dcol.iter_mut().zip(dy.col(j)).for_each(|(s, g)| *s += g);
+                    }
+                    ctx.accumulate(d, Tensor::from_vec(m, 1, dcol));
+                } else {
+                    ctx.accumulate(d, dy.clone());
+                }
+            }
+        })
+    })
+}
+
+/// `x` rounded to `f32`, in parallel for large arrays.
+fn to_f32(x: &[f64]) -> Vec<f32> {
+    let mut v = Vec::with_capacity(x.len());
+    v.par_extend(x.par_iter().with_min_len(1 << 14).map(|&a| a as f32));
+    v
+}
+
+/// `out += x` for an `f32` array `x` of the same length.
+fn add_f32_into(out: &mut [f64], x: &[f32]) {
+    out.par_chunks_mut(1 << 14)
+        .zip(x.par_chunks(1 << 14))
+        .for_each(|(o, x)| o.iter_mut().zip(x).for_each(|(o, &x)| *o += f64::from(x)));
+}
+
+/// The `f32` product `A·B` as a column-major `[m, n]` vector.
+fn product_f32(a: MatRef<'_, f32>, b: MatRef<'_, f32>) -> Vec<f32> {
+    let (m, n) = (a.nrows(), b.ncols());
+    let mut v = Vec::with_capacity(m * n);
+    v.par_extend(rayon::iter::repeat_n(0.0f32, m * n).with_min_len(1 << 14));
+    product(
+        MatMut::from_column_major_slice_mut(&mut v, m, n),
+        Accum::Replace,
+        a,
+        b,
+    );
+    v
+}
+
+pub(crate) fn matmul_add_f32<G: Graph + ?Sized>(
+    g: &mut G,
+    a: &G::Var,
+    b: &G::Var,
+    d: &G::Var,
+) -> G::Var {
+    let (av, bv, dv) = (g.value(a), g.value(b), g.value(d));
+    assert_eq!(
+        av.cols(),
+        bv.rows(),
+        "matmul_add_f32: inner dimensions differ, {:?} x {:?}",
+        av.shape(),
+        bv.shape()
+    );
+    let (m, k, n) = (av.rows(), av.cols(), bv.cols());
+    let broadcast = dv.shape() == (m, 1) && n != 1;
+    assert!(
+        dv.shape() == (m, n) || broadcast,
+        "matmul_add_f32: addend {:?} fits neither [{m}, {n}] nor [{m}, 1]",
+        dv.shape()
+    );
+    let (a32, b32) = (to_f32(av.as_slice()), to_f32(bv.as_slice()));
+    let p = product_f32(
+        MatRef::from_column_major_slice(&a32, m, k),
+        MatRef::from_column_major_slice(&b32, k, n),
+    );
+    let mut out = Vec::with_capacity(m * n);
+    for j in 0..n {
+        let dcol = if broadcast { dv.col(0) } else { dv.col(j) };
+        out.par_extend(
+            p[j * m..(j + 1) * m]
+                .par_iter()
+                .zip(dcol.par_iter())
+                .with_min_len(1 << 14)
+                .map(|(&x, &d)| f64::from(x) + d),
+        );
+    }
+    let out = Tensor::from_vec(m, n, out);
+    g.record(out, &[a, b, d], |v| {
+        let (a, b, d) = (v[0], v[1], v[2]);
+        Box::new(move |ctx| {
+            let dy = ctx.grad_output();
+            let (want_a, want_b) = (ctx.wants(a), ctx.wants(b));
+            if want_a || want_b {
+                let dy32 = to_f32(dy.as_slice());
+                let dy32 = MatRef::from_column_major_slice(&dy32, m, n);
+                if want_a {
+                    let b32 = MatRef::from_column_major_slice(&b32, k, n);
+                    let da = product_f32(dy32, b32.transpose());
+                    let (ga, _) = ctx.grad_mut(a);
+                    add_f32_into(ga.as_mut_slice(), &da);
+                }
+                if want_b {
+                    let a32 = MatRef::from_column_major_slice(&a32, m, k);
+                    let db = product_f32(a32.transpose(), dy32);
+                    let (gb, _) = ctx.grad_mut(b);
+                    add_f32_into(gb.as_mut_slice(), &db);
+                }
+            }
+            if ctx.wants(d) {
                 if broadcast {
                     let mut dcol = vec![0.0; m];
                     for j in 0..n {
