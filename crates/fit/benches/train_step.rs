@@ -23,7 +23,7 @@ use facefit_fit::synth::{SynthOptions, synth_scan};
 use facefit_fit::{AdamState, Products, Tensor, TrainConfig, Trainer, Weights};
 use facefit_model::{Evaluator, FaceModel};
 use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat, Par};
+use faer::{Accum, Mat, MatRef, Par};
 use rayon::prelude::*;
 use std::sync::OnceLock;
 use std::time::Instant;
@@ -463,5 +463,57 @@ fn gemm_breakdown() {
     });
     eprintln!(
         "  product Φα / dS·αᵀ / Φᵀ·dS    {p1:8.1} {p3:8.1} {p4:8.1}  (faer: {t1:.1} {t3:.1} {t4:.1})"
+    );
+    // The same products in f32 (`products = "f32"`).
+    let to32 =
+        |m: MatRef<'_, f64>| Mat::<f32>::from_fn(m.nrows(), m.ncols(), |i, j| m[(i, j)] as f32);
+    let (phi32, alpha32, grad32) = (to32(phi), to32(alpha), to32(grad.as_ref()));
+    let mut out32 = Mat::<f32>::zeros(rows, K);
+    let mut out32n = Mat::<f32>::zeros(rows, N);
+    let q1 = best_ms(|| {
+        product(
+            out32n.as_mut(),
+            Accum::Replace,
+            phi32.as_ref(),
+            alpha32.as_ref(),
+        )
+    });
+    let q3 = best_ms(|| {
+        product(
+            out32.as_mut(),
+            Accum::Replace,
+            grad32.as_ref(),
+            alpha32.as_ref().transpose(),
+        )
+    });
+    eprintln!("  product f32 Φα / dS·αᵀ         {q1:8.1} {q3:8.1}");
+    // What faer reaches on this machine on a large square product, the shape it is
+    // fastest on: the rate a floor can honestly assume here.
+    let n2 = 2048;
+    let (a, b) = (
+        Mat::<f64>::from_fn(n2, n2, |i, j| ((i + 2 * j) % 7) as f64),
+        Mat::<f64>::from_fn(n2, n2, |i, j| ((3 * i + j) % 5) as f64),
+    );
+    let mut c = Mat::<f64>::zeros(n2, n2);
+    let sq = best_ms(|| matmul(c.as_mut(), Accum::Replace, a.as_ref(), b.as_ref(), 1.0, par));
+    let (a32, b32) = (to32(a.as_ref()), to32(b.as_ref()));
+    let mut c32 = Mat::<f32>::zeros(n2, n2);
+    let sq32 = best_ms(|| {
+        matmul(
+            c32.as_mut(),
+            Accum::Replace,
+            a32.as_ref(),
+            b32.as_ref(),
+            1.0,
+            par,
+        )
+    });
+    let gflop = 2.0 * (n2 * n2 * n2) as f64 / 1e9;
+    eprintln!(
+        "  faer square {n2}³: f64 {:.1} GFLOP/s, f32 {:.1} GFLOP/s: the step's 4.29 GFLOP take {:.0} / {:.0} ms at those rates",
+        gflop / (sq / 1e3),
+        gflop / (sq32 / 1e3),
+        4.29 / (gflop / (sq / 1e3)) * 1e3,
+        4.29 / (gflop / (sq32 / 1e3)) * 1e3,
     );
 }
