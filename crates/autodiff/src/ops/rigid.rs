@@ -309,7 +309,14 @@ enum Span {
         end: usize,
         joint: usize,
     },
-    /// One vertex with several influences (or a weight other than 1).
+    /// One vertex with up to three influences (unused ones have weight 0), blended
+    /// without reading the sparse row.
+    Blend3 {
+        v: usize,
+        joints: [usize; 3],
+        weights: [f64; 3],
+    },
+    /// One vertex with more influences, blended from its sparse row.
     Blend(usize),
 }
 
@@ -326,6 +333,16 @@ fn spans(weights: &SparseMatrix) -> Vec<Span> {
                     joint: *j,
                 }),
             },
+            _ if joints.len() <= 3 => {
+                let (mut j3, mut w3) = ([0; 3], [0.0; 3]);
+                j3[..joints.len()].copy_from_slice(joints);
+                w3[..w.len()].copy_from_slice(w);
+                out.push(Span::Blend3 {
+                    v,
+                    joints: j3,
+                    weights: w3,
+                });
+            }
             _ => out.push(Span::Blend(v)),
         }
     }
@@ -346,6 +363,39 @@ fn add_rotated_back(a: &[f64; 12], g: [f64; 3], d: &mut [f64]) {
     d[0] += a[0] * g[0] + a[3] * g[1] + a[6] * g[2];
     d[1] += a[1] * g[0] + a[4] * g[1] + a[7] * g[2];
     d[2] += a[2] * g[0] + a[5] * g[1] + a[8] * g[2];
+}
+
+/// `Σ_k w_k T_{j_k}` over three influences.
+#[inline(always)]
+fn blend3(t: &[f64], joints: &[usize; 3], weights: &[f64; 3]) -> [f64; 12] {
+    let (t0, t1, t2) = (
+        &t[12 * joints[0]..12 * joints[0] + 12],
+        &t[12 * joints[1]..12 * joints[1] + 12],
+        &t[12 * joints[2]..12 * joints[2] + 12],
+    );
+    let mut a = [0.0; 12];
+    for i in 0..12 {
+        a[i] = weights[0] * t0[i] + weights[1] * t1[i] + weights[2] * t2[i];
+    }
+    a
+}
+
+/// Adds `w_k [g xᵀ | g]` into the gradients of three influences.
+#[inline(always)]
+fn add_blend3_backward(dt: &mut [f64], joints: &[usize; 3], weights: &[f64; 3], g: [f64; 3], x: &[f64]) {
+    let mut outer = [0.0; 12];
+    for r in 0..3 {
+        outer[3 * r] = g[r] * x[0];
+        outer[3 * r + 1] = g[r] * x[1];
+        outer[3 * r + 2] = g[r] * x[2];
+        outer[9 + r] = g[r];
+    }
+    for (&j, &w) in joints.iter().zip(weights) {
+        dt[12 * j..12 * j + 12]
+            .iter_mut()
+            .zip(outer)
+            .for_each(|(d, o)| *d += w * o);
+    }
 }
 
 fn transform_of(t: &[f64], j: usize) -> [f64; 12] {
@@ -371,6 +421,14 @@ fn skin_col(
                 for (o, x) in os.chunks_exact_mut(3).zip(xs.chunks_exact(3)) {
                     apply_transform(&a, x, tau, o);
                 }
+            }
+            Span::Blend3 {
+                v,
+                joints,
+                weights,
+            } => {
+                let a = blend3(t, &joints, &weights);
+                apply_transform(&a, &x[3 * v..3 * v + 3], tau, &mut out[3 * v..3 * v + 3]);
             }
             Span::Blend(v) => {
                 let a = blend(weights, v, t);
@@ -416,6 +474,20 @@ fn skin_col_backward(
                     .zip(acc)
                     .for_each(|(d, a)| *d += a);
                 dtau.iter_mut().zip(&acc[9..]).for_each(|(s, a)| *s += a);
+            }
+            Span::Blend3 {
+                v,
+                joints,
+                weights,
+            } => {
+                let (xp, gp) = (&x[3 * v..3 * v + 3], &gy[3 * v..3 * v + 3]);
+                let g = [gp[0], gp[1], gp[2]];
+                dtau.iter_mut().zip(g).for_each(|(s, g)| *s += g);
+                if let Some(dx) = dx.as_deref_mut() {
+                    let a = blend3(t, &joints, &weights);
+                    add_rotated_back(&a, g, &mut dx[3 * v..3 * v + 3]);
+                }
+                add_blend3_backward(dt, &joints, &weights, g, xp);
             }
             Span::Blend(v) => {
                 let (xp, gp) = (&x[3 * v..3 * v + 3], &gy[3 * v..3 * v + 3]);
