@@ -463,3 +463,50 @@ fn f32_products_agree_with_f64_to_rounding() {
         }
     }
 }
+
+/// Point products over many columns (four columns per matrix pass) equal the same
+/// products column by column, and their backward is the adjoint: ⟨S x, y⟩ = ⟨x, Sᵀ y⟩.
+#[test]
+fn grouped_point_products_match_column_products_and_their_adjoint() {
+    let mut t = Vec::new();
+    let (r, c) = (30, 25);
+    let vals = random_tensor(r, c, 21);
+    for i in 0..r {
+        for j in 0..c {
+            if (i * 7 + j * 3) % 5 == 0 {
+                t.push((i, j, vals.get(i, j)));
+            }
+        }
+    }
+    let s = SparseMatrix::from_triplets(r, c, &t).unwrap();
+    let cols = 37;
+    let x = random_tensor(3 * c, cols, 22);
+    let mut g = NoTape;
+    let y = g.sparse_matmul_vec3(&s, &x);
+    for j in 0..cols {
+        let xj = Tensor::from_vec(3 * c, 1, x.col(j).to_vec());
+        let yj = g.sparse_matmul_vec3(&s, &xj);
+        for (a, b) in y.col(j).iter().zip(yj.as_slice()) {
+            assert_relative_eq!(*a, *b, max_relative = 1e-13, epsilon = 1e-13);
+        }
+    }
+    let seed = random_tensor(3 * r, cols, 23);
+    let mut tape = Tape::new();
+    let xv = tape.param(x.clone());
+    let yv = tape.sparse_matmul_vec3(&s, &xv);
+    let grads = tape.backward_with(yv, seed.clone());
+    let dx = grads.wrt(xv).unwrap();
+    let lhs: f64 = y
+        .as_slice()
+        .iter()
+        .zip(seed.as_slice())
+        .map(|(a, b)| a * b)
+        .sum();
+    let rhs: f64 = x
+        .as_slice()
+        .iter()
+        .zip(dx.as_slice())
+        .map(|(a, b)| a * b)
+        .sum();
+    assert_relative_eq!(lhs, rhs, max_relative = 1e-12);
+}

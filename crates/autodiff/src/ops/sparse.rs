@@ -128,11 +128,52 @@ impl Csr {
         }
     }
 
-    /// `out += α (S ⊗ I_block)·X` for every column of `X` (`out` column-major).
+    /// `out += α (S ⊗ I₃)·X` for the point columns `xs` into `outs` (one pass over the
+    /// matrix for all of them: its entries are read once per group of columns).
+    fn apply_points_cols(&self, alpha: f64, xs: &[&[f64]], outs: &mut [&mut [f64]]) {
+        const MAX: usize = 4;
+        debug_assert!(xs.len() == outs.len() && xs.len() <= MAX);
+        let nc = xs.len();
+        for i in 0..self.nrows {
+            let mut acc = [[0.0; 3]; MAX];
+            let r = self.row_ptr[i]..self.row_ptr[i + 1];
+            for (&col, &w) in self.col_idx[r.clone()].iter().zip(&self.val[r]) {
+                for (a, x) in acc.iter_mut().zip(xs) {
+                    let p = &x[3 * col..3 * col + 3];
+                    a[0] += w * p[0];
+                    a[1] += w * p[1];
+                    a[2] += w * p[2];
+                }
+            }
+            for (o, a) in outs.iter_mut().zip(&acc[..nc]) {
+                let o = &mut o[3 * i..3 * i + 3];
+                o[0] += alpha * a[0];
+                o[1] += alpha * a[1];
+                o[2] += alpha * a[2];
+            }
+        }
+    }
+
+    /// `out += α (S ⊗ I_block)·X` for every column of `X` (`out` column-major). Points
+    /// (`block = 3`) over many columns go four columns per task, one matrix pass each;
+    /// otherwise each column's rows are split into tasks.
     fn apply(&self, block: usize, alpha: f64, x: &Tensor, out: &mut [f64]) {
         const ROWS_PER_TASK: usize = 4096;
+        const COLS_PER_TASK: usize = 4;
         let out_rows = block * self.nrows;
         if out_rows == 0 {
+            return;
+        }
+        if block == 3 && x.cols() >= 2 * COLS_PER_TASK * rayon::current_num_threads() {
+            out.par_chunks_mut(COLS_PER_TASK * out_rows)
+                .enumerate()
+                .for_each(|(g, o)| {
+                    let mut outs: Vec<&mut [f64]> = o.chunks_mut(out_rows).collect();
+                    let xs: Vec<&[f64]> = (0..outs.len())
+                        .map(|c| x.col(g * COLS_PER_TASK + c))
+                        .collect();
+                    self.apply_points_cols(alpha, &xs, &mut outs);
+                });
             return;
         }
         out.par_chunks_mut(out_rows).enumerate().for_each(|(j, o)| {
@@ -221,9 +262,9 @@ impl SparseMatrix {
 
     /// `(S ⊗ I_block)·X` as a new tensor.
     pub(crate) fn apply(&self, block: usize, x: &Tensor) -> Tensor {
-        let mut out = vec![0.0; block * self.nrows() * x.cols()];
-        self.inner.0.apply(block, 1.0, x, &mut out);
-        Tensor::from_vec(block * self.nrows(), x.cols(), out)
+        let mut out = Tensor::zeros(block * self.nrows(), x.cols());
+        self.inner.0.apply(block, 1.0, x, out.as_mut_slice());
+        out
     }
 
     /// `out += α (Sᵀ ⊗ I_block)·Y`.
