@@ -79,10 +79,16 @@ pub trait Graph {
 
     // ---- element-wise ------------------------------------------------------------
 
-    /// `‖(S ⊗ I₃)·X‖²` over all elements for points `X: [3c, m]` → `[1, 1]`: a quadratic
-    /// stencil energy (such as `Σ‖L φ‖²`) in one op.
-    fn sparse_sum_squares_vec3(&mut self, s: &SparseMatrix, x: &Self::Var) -> Self::Var {
-        sparse::sparse_sum_squares_vec3(self, s, x)
+    /// `Σ_j ‖(S ⊗ I₃)·x_j − c‖²` for points `X: [3c, m]` and an optional constant column
+    /// `c: [3r]` (zero if `None`) → `[1, 1]`: a quadratic stencil energy (such as
+    /// `Σ‖L φ‖²`, or `Σ‖L x − L x̄‖²`) in one op.
+    fn sparse_sum_squares_vec3(
+        &mut self,
+        s: &SparseMatrix,
+        x: &Self::Var,
+        offset: Option<&[f64]>,
+    ) -> Self::Var {
+        sparse::sparse_sum_squares_vec3(self, s, x, offset)
     }
 
     /// `a + b`, same shapes.

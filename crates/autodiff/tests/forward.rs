@@ -409,7 +409,14 @@ fn fused_ops_equal_their_compositions() {
     let x = random_tensor(12, 3, 8);
     let y = g.sparse_matmul_vec3(&s, &x);
     let want = g.sum_squares(&y).item();
-    let got = g.sparse_sum_squares_vec3(&s, &x).item();
+    let got = g.sparse_sum_squares_vec3(&s, &x, None).item();
+    assert_relative_eq!(got, want, max_relative = 1e-13);
+    // With an offset column: ‖(S ⊗ I₃)·x_j − c‖² summed over columns.
+    let c = random_tensor(9, 1, 9);
+    let cc = g.scale(&c, -1.0);
+    let r = g.add_col(&y, &cc);
+    let want = g.sum_squares(&r).item();
+    let got = g.sparse_sum_squares_vec3(&s, &x, Some(c.as_slice())).item();
     assert_relative_eq!(got, want, max_relative = 1e-13);
 }
 

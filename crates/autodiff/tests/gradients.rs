@@ -143,7 +143,9 @@ proptest! {
     #[test]
     fn sparse_sum_squares_vec3(r in 1usize..6, c in 1usize..6, m in 1usize..4, s in any::<u64>()) {
         let sp = rand_sparse(r, c, s);
-        check(|t, x| t.sparse_sum_squares_vec3(&sp, &x[0]), &[rand(3 * c, m, s ^ 2)])?;
+        check(|t, x| t.sparse_sum_squares_vec3(&sp, &x[0], None), &[rand(3 * c, m, s ^ 2)])?;
+        let offset = rand(3 * r, 1, s ^ 3);
+        check(|t, x| t.sparse_sum_squares_vec3(&sp, &x[0], Some(offset.as_slice())), &[rand(3 * c, m, s ^ 2)])?;
     }
 
     #[test]

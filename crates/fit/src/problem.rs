@@ -383,7 +383,7 @@ pub fn loss<G: Graph>(
             push(g, "basis_l2", e, w.basis_l2 * 100.0 / (nv * k));
         }
         if w.smoothness != 0.0 {
-            let e = g.sparse_sum_squares_vec3(&p.laplacian, &v.basis);
+            let e = g.sparse_sum_squares_vec3(&p.laplacian, &v.basis, None);
             push(g, "smoothness", e, w.smoothness * 100.0 / (nv * k));
         }
     }

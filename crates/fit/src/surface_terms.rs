@@ -19,7 +19,7 @@
 
 use std::sync::Arc;
 
-use facefit_autodiff::{Graph, Tensor};
+use facefit_autodiff::{Graph, SparseMatrix, Tensor};
 use rayon::prelude::*;
 
 /// Connectivity of the surface region in global vertex indices, shared by the fused ops'
@@ -41,6 +41,9 @@ pub struct SurfaceIndex {
     pub lap_row_ptr: Vec<usize>,
     /// Laplacian entries `(local column, weight)`.
     pub lap_entries: Vec<(u32, f64)>,
+    /// The same Laplacian with global columns, `[V_s, V]`, as a sparse matrix for
+    /// [`laplacian_misfit`]'s product on whole point columns.
+    pub laplacian: SparseMatrix,
     /// `(L x̄)_v` of the template, `[3V_s]` (cm).
     pub template_laplacian: Vec<f64>,
     /// `1 / m_t`, `m_t = 0.01‖c_t(V̄0)‖²` (cm⁻⁴), `[T]`.
@@ -90,6 +93,17 @@ impl SurfaceIndex {
             }
             lap_row_ptr.push(lap_entries.len());
         }
+        let global_entries: Vec<(usize, usize, f64)> = (0..vertices.len())
+            .flat_map(|v| {
+                lap_entries[lap_row_ptr[v]..lap_row_ptr[v + 1]]
+                    .iter()
+                    .map(move |&(u, w)| (v, u, w))
+            })
+            .map(|(v, u, w)| (v, vertices[u as usize] as usize, w))
+            .collect();
+        let laplacian =
+            SparseMatrix::from_triplets(vertices.len(), template.len(), &global_entries)
+                .expect("surface vertices index the template");
         let template_laplacian = facefit_mesh::apply_laplacian(&lap, &pts)
             .into_iter()
             .flatten()
@@ -118,6 +132,7 @@ impl SurfaceIndex {
             template_edges_sq,
             lap_row_ptr,
             lap_entries,
+            laplacian,
             template_laplacian,
             inv_min_area_sq,
         }
@@ -427,53 +442,15 @@ pub fn edge_misfit<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var) -> G:
     })
 }
 
-/// Residuals `(L x)_v − (L x̄)_v` of one column into `r: [3V_s]`.
-fn laplacian_residuals(s: &SurfaceIndex, x: &[f64], r: &mut [f64]) {
-    r.iter_mut()
-        .zip(&s.template_laplacian)
-        .for_each(|(r, t)| *r = -t);
-    for v in 0..s.vertices.len() {
-        for &(u, w) in &s.lap_entries[s.lap_row_ptr[v]..s.lap_row_ptr[v + 1]] {
-            let p = point(x, s.vertices[u as usize]);
-            for k in 0..3 {
-                r[3 * v + k] += w * p[k];
-            }
-        }
-    }
-}
-
-/// `Σ_v ‖(L x)_v − (L x̄)_v‖²` over the surface and every column of `x: [3V, N]`.
+/// `Σ_v ‖(L x)_v − (L x̄)_v‖²` over the surface and every column of `x: [3V, N]`: the
+/// surface Laplacian as a sparse product on whole columns with the template's `L x̄` as
+/// offset ([`Graph::sparse_sum_squares_vec3`]; backward gathers through `Lᵀ`).
 ///
 /// # Panics
-/// If `x` does not hold the surface's points.
+/// If `x` does not hold the model's points.
 pub fn laplacian_misfit<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var) -> G::Var {
-    let xv = g.value(x);
-    check_points("laplacian_misfit", xv, s);
-    let rows = xv.rows();
-    // Each column's residuals are kept for backward (3V_s values per column).
-    let (residuals, per) = par_columns(3 * s.vertices.len(), xv.cols(), |j, r| {
-        laplacian_residuals(s, &xv.as_slice()[j * rows..(j + 1) * rows], r);
-        r.iter().map(|r| r * r).sum()
-    });
-    let value = per.iter().sum();
-    let s = Arc::clone(s);
-    g.record(Tensor::scalar(value), &[x], move |v| {
-        let x = v[0];
-        Box::new(move |ctx| {
-            let gbar = ctx.grad_output().item();
-            let xv = ctx.value(x);
-            let (dx, _) = ctx.grad_mut(x);
-            for_grad_columns(dx, xv, |d, _, j| {
-                let r = residuals.col(j);
-                for v in 0..s.vertices.len() {
-                    let rv = [r[3 * v], r[3 * v + 1], r[3 * v + 2]];
-                    for &(u, w) in &s.lap_entries[s.lap_row_ptr[v]..s.lap_row_ptr[v + 1]] {
-                        add_to(d, s.vertices[u as usize], rv, 2.0 * gbar * w);
-                    }
-                }
-            });
-        })
-    })
+    check_points("laplacian_misfit", g.value(x), s);
+    g.sparse_sum_squares_vec3(&s.laplacian, x, Some(&s.template_laplacian))
 }
 
 #[inline(always)]

@@ -5,8 +5,9 @@
 //!   (row `3u + d` holds coordinate `d` of point `u`), `Y: [3r, m]`: the same stencil
 //!   applied to x, y and z without expanding `S` to three times its entries.
 //!
-//! - `sparse_sum_squares_vec3(S, X)`: `‖(S ⊗ I₃)·X‖²` → `[1, 1]` (a smoothness energy such
-//!   as `Σ‖L φ‖²`) in one op, keeping `Y = (S ⊗ I₃)·X` for backward.
+//! - `sparse_sum_squares_vec3(S, X, c)`: `Σ_j ‖(S ⊗ I₃)·x_j − c‖²` → `[1, 1]` (a
+//!   smoothness energy such as `Σ‖L φ‖²`, or a curvature misfit against a template's
+//!   `c = L x̄`) in one op, keeping the residuals `Y` for backward.
 //!
 //! Backward: `∂L/∂X += Sᵀ·∂L/∂Y` (for the energy, `2 (Sᵀ ⊗ I₃)·Y` times the output
 //! gradient), with `Sᵀ` built once (also CSR) when the matrix is made.
@@ -310,6 +311,7 @@ pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
     g: &mut G,
     s: &SparseMatrix,
     x: &G::Var,
+    offset: Option<&[f64]>,
 ) -> G::Var {
     let xv = g.value(x);
     assert_eq!(
@@ -320,7 +322,21 @@ pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
         s.ncols(),
         xv.shape()
     );
-    let y = s.apply(3, xv);
+    let mut y = s.apply(3, xv);
+    if let Some(c) = offset {
+        assert_eq!(
+            c.len(),
+            3 * s.nrows(),
+            "sparse_sum_squares_vec3: offset of {} for {} output rows",
+            c.len(),
+            3 * s.nrows()
+        );
+        if !c.is_empty() {
+            y.as_mut_slice()
+                .par_chunks_mut(c.len())
+                .for_each(|col| col.iter_mut().zip(c).for_each(|(y, c)| *y -= c));
+        }
+    }
     let value = super::reduce::par_sum(y.as_slice(), |_, a| a * a);
     g.record(Tensor::scalar(value), &[x], |v| {
         let x = v[0];
