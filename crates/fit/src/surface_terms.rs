@@ -470,17 +470,28 @@ fn shrink_penalty(r: f64) -> (f64, f64) {
 pub fn degenerate_penalty<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var) -> G::Var {
     let xv = g.value(x);
     check_points("degenerate_penalty", xv, s);
-    let value = sum_columns(xv, |c, _| {
-        s.triangles
-            .iter()
-            .zip(&s.inv_min_area_sq)
-            .map(|(tg, inv)| {
+    let rows = xv.rows();
+    // Per column: the penalty and the triangles it is active on (usually none), which
+    // are all the backward pass visits.
+    let per: Vec<(f64, Vec<u32>)> = (0..xv.cols())
+        .into_par_iter()
+        .map(|j| {
+            let c = &xv.as_slice()[j * rows..(j + 1) * rows];
+            let (mut e, mut active) = (0.0, Vec::new());
+            for (t, (tg, inv)) in s.triangles.iter().zip(&s.inv_min_area_sq).enumerate() {
                 let [a, b, cc] = corners(c, tg);
                 let n = cross(sub(b, a), sub(cc, a));
-                shrink_penalty(dot(n, n) * inv).0
-            })
-            .sum()
-    });
+                let p = shrink_penalty(dot(n, n) * inv).0;
+                if p > 0.0 {
+                    e += p;
+                    active.push(t as u32);
+                }
+            }
+            (e, active)
+        })
+        .collect();
+    let value = per.iter().map(|p| p.0).sum();
+    let active: Vec<Vec<u32>> = per.into_iter().map(|p| p.1).collect();
     let s = Arc::clone(s);
     g.record(Tensor::scalar(value), &[x], move |v| {
         let x = v[0];
@@ -488,15 +499,13 @@ pub fn degenerate_penalty<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var
             let gbar = ctx.grad_output().item();
             let xv = ctx.value(x);
             let (dx, _) = ctx.grad_mut(x);
-            for_grad_columns(dx, xv, |d, c, _| {
-                for (tg, inv) in s.triangles.iter().zip(&s.inv_min_area_sq) {
+            for_grad_columns(dx, xv, |d, c, j| {
+                for &t in &active[j] {
+                    let (tg, inv) = (&s.triangles[t as usize], s.inv_min_area_sq[t as usize]);
                     let [a, b, cc] = corners(c, tg);
                     let (u, w) = (sub(b, a), sub(cc, a));
                     let n = cross(u, w);
                     let dp = shrink_penalty(dot(n, n) * inv).1;
-                    if dp == 0.0 {
-                        continue;
-                    }
                     let gn = scale3(n, gbar * dp * inv * 2.0);
                     add_cross_backward(d, tg, u, w, gn);
                 }
