@@ -343,6 +343,28 @@ fn breakdown() {
     );
 }
 
+/// The step's five products through the tape's `product` (fastest of five each), summed:
+/// `Φα`, `Ψβ`, `dS·αᵀ`, `Φᵀ·dS`, `Ψᵀ·dX` (with `dX = dS`), ms.
+fn five_products<T: facefit_autodiff::ops::dense::Scalar>(
+    phi: MatRef<'_, T>,
+    alpha: MatRef<'_, T>,
+    psi: MatRef<'_, T>,
+    beta: MatRef<'_, T>,
+    grad: MatRef<'_, T>,
+) -> f64 {
+    use facefit_autodiff::ops::dense::product;
+    let (rows, k, e, n) = (phi.nrows(), phi.ncols(), psi.ncols(), alpha.ncols());
+    let mut out = Mat::<T>::zeros(rows, n);
+    let mut d_phi = Mat::<T>::zeros(rows, k);
+    let mut d_alpha = Mat::<T>::zeros(k, n);
+    let mut d_beta = Mat::<T>::zeros(e, n);
+    best_ms(|| product(out.as_mut(), Accum::Replace, phi, alpha))
+        + best_ms(|| product(out.as_mut(), Accum::Replace, psi, beta))
+        + best_ms(|| product(d_phi.as_mut(), Accum::Replace, grad, alpha.transpose()))
+        + best_ms(|| product(d_alpha.as_mut(), Accum::Replace, phi.transpose(), grad))
+        + best_ms(|| product(d_beta.as_mut(), Accum::Replace, psi.transpose(), grad))
+}
+
 /// Each of the floor's five GEMMs alone, ms (fastest of five).
 fn gemm_breakdown() {
     let s = setup();
@@ -464,29 +486,18 @@ fn gemm_breakdown() {
     eprintln!(
         "  product Φα / dS·αᵀ / Φᵀ·dS    {p1:8.1} {p3:8.1} {p4:8.1}  (faer: {t1:.1} {t3:.1} {t4:.1})"
     );
-    // The same products in f32 (`products = "f32"`).
+    // All five through `product`, in f64 and in f32 (`products = "f32"`).
     let to32 =
         |m: MatRef<'_, f64>| Mat::<f32>::from_fn(m.nrows(), m.ncols(), |i, j| m[(i, j)] as f32);
-    let (phi32, alpha32, grad32) = (to32(phi), to32(alpha), to32(grad.as_ref()));
-    let mut out32 = Mat::<f32>::zeros(rows, K);
-    let mut out32n = Mat::<f32>::zeros(rows, N);
-    let q1 = best_ms(|| {
-        product(
-            out32n.as_mut(),
-            Accum::Replace,
-            phi32.as_ref(),
-            alpha32.as_ref(),
-        )
-    });
-    let q3 = best_ms(|| {
-        product(
-            out32.as_mut(),
-            Accum::Replace,
-            grad32.as_ref(),
-            alpha32.as_ref().transpose(),
-        )
-    });
-    eprintln!("  product f32 Φα / dS·αᵀ         {q1:8.1} {q3:8.1}");
+    let f64_ms = five_products(phi, alpha, psi, beta, grad.as_ref());
+    let f32_ms = five_products(
+        to32(phi).as_ref(),
+        to32(alpha).as_ref(),
+        to32(psi).as_ref(),
+        to32(beta).as_ref(),
+        to32(grad.as_ref()).as_ref(),
+    );
+    eprintln!("  the five products via product: f64 {f64_ms:.1} ms, f32 {f32_ms:.1} ms");
     // What faer reaches on this machine on a large square product, the shape it is
     // fastest on: the rate a floor can honestly assume here.
     let n2 = 2048;
