@@ -382,7 +382,13 @@ fn blend3(t: &[f64], joints: &[usize; 3], weights: &[f64; 3]) -> [f64; 12] {
 
 /// Adds `w_k [g xᵀ | g]` into the gradients of three influences.
 #[inline(always)]
-fn add_blend3_backward(dt: &mut [f64], joints: &[usize; 3], weights: &[f64; 3], g: [f64; 3], x: &[f64]) {
+fn add_blend3_backward(
+    dt: &mut [f64],
+    joints: &[usize; 3],
+    weights: &[f64; 3],
+    g: [f64; 3],
+    x: &[f64],
+) {
     let mut outer = [0.0; 12];
     for r in 0..3 {
         outer[3 * r] = g[r] * x[0];
@@ -422,11 +428,7 @@ fn skin_col(
                     apply_transform(&a, x, tau, o);
                 }
             }
-            Span::Blend3 {
-                v,
-                joints,
-                weights,
-            } => {
+            Span::Blend3 { v, joints, weights } => {
                 let a = blend3(t, &joints, &weights);
                 apply_transform(&a, &x[3 * v..3 * v + 3], tau, &mut out[3 * v..3 * v + 3]);
             }
@@ -475,11 +477,7 @@ fn skin_col_backward(
                     .for_each(|(d, a)| *d += a);
                 dtau.iter_mut().zip(&acc[9..]).for_each(|(s, a)| *s += a);
             }
-            Span::Blend3 {
-                v,
-                joints,
-                weights,
-            } => {
+            Span::Blend3 { v, joints, weights } => {
                 let (xp, gp) = (&x[3 * v..3 * v + 3], &gy[3 * v..3 * v + 3]);
                 let g = [gp[0], gp[1], gp[2]];
                 dtau.iter_mut().zip(g).for_each(|(s, g)| *s += g);
