@@ -180,7 +180,27 @@ proptest! {
 
     #[test]
     fn barrier4(r in 1usize..6, c in 1usize..5, s in any::<u64>()) {
-        check(|t, x| t.barrier4(&x[0], -0.3, 0.4), &[rand(r, c, s)])?;
+        // Central differences of (lo − x)⁴ err by about h²/(lo − x)² relative, so points
+        // within 0.05 of a bound (where that exceeds the tolerance) move 0.1 away from it.
+        let (lo, hi) = (-0.3, 0.4);
+        let x = rand(r, c, s);
+        let x = Tensor::from_vec(
+            r,
+            c,
+            x.as_slice()
+                .iter()
+                .map(|&v| {
+                    if (v - lo).abs() < 0.05 {
+                        lo - 0.1
+                    } else if (v - hi).abs() < 0.05 {
+                        hi + 0.1
+                    } else {
+                        v
+                    }
+                })
+                .collect(),
+        );
+        check(|t, x| t.barrier4(&x[0], lo, hi), &[x])?;
     }
 
     #[test]
