@@ -139,6 +139,24 @@ fn product_backward(ctx: &mut crate::BackwardCtx<'_>, a: crate::Var, b: crate::V
     }
 }
 
+/// `∂L/∂D` of `Y = D + A·B`: the output gradient itself (shared), or its row sums when
+/// `D` is a column broadcast over the columns of `Y`.
+fn addend_backward(ctx: &mut crate::BackwardCtx<'_>, d: crate::Var, broadcast: bool) {
+    if !ctx.wants(d) {
+        return;
+    }
+    let dy = ctx.grad_output();
+    if broadcast {
+        let mut dcol = vec![0.0; dy.rows()];
+        for j in 0..dy.cols() {
+            dcol.iter_mut().zip(dy.col(j)).for_each(|(s, g)| *s += g);
+        }
+        ctx.accumulate(d, Tensor::from_vec(dy.rows(), 1, dcol));
+    } else {
+        ctx.accumulate(d, dy.clone());
+    }
+}
+
 pub(crate) fn matmul_add<G: Graph + ?Sized>(
     g: &mut G,
     a: &G::Var,
@@ -174,18 +192,7 @@ pub(crate) fn matmul_add<G: Graph + ?Sized>(
         let (a, b, d) = (v[0], v[1], v[2]);
         Box::new(move |ctx| {
             product_backward(ctx, a, b);
-            if ctx.wants(d) {
-                let dy = ctx.grad_output();
-                if broadcast {
-                    let mut dcol = vec![0.0; m];
-                    for j in 0..n {
-                        dcol.iter_mut().zip(dy.col(j)).for_each(|(s, g)| *s += g);
-                    }
-                    ctx.accumulate(d, Tensor::from_vec(m, 1, dcol));
-                } else {
-                    ctx.accumulate(d, dy.clone());
-                }
-            }
+            addend_backward(ctx, d, broadcast);
         })
     })
 }
@@ -277,17 +284,7 @@ pub(crate) fn matmul_add_f32<G: Graph + ?Sized>(
                     add_f32_into(gb.as_mut_slice(), &db);
                 }
             }
-            if ctx.wants(d) {
-                if broadcast {
-                    let mut dcol = vec![0.0; m];
-                    for j in 0..n {
-                        dcol.iter_mut().zip(dy.col(j)).for_each(|(s, g)| *s += g);
-                    }
-                    ctx.accumulate(d, Tensor::from_vec(m, 1, dcol));
-                } else {
-                    ctx.accumulate(d, dy.clone());
-                }
-            }
+            addend_backward(ctx, d, broadcast);
         })
     })
 }
