@@ -3,18 +3,15 @@
 //! Element `(i, j)` lives at `data[i + rows * j]`, so one column is one contiguous slice
 //! (in this project a column is usually one scan). Storage is shared and copy-on-write:
 //! cloning a [`Tensor`] or reshaping it costs no copy, and the first write to a shared
-//! buffer copies it. Views for faer's kernels come from [`Tensor::as_mat`] and
-//! [`Tensor::as_mat_mut`] without copying.
+//! buffer copies it. Large arrays are filled, copied and added on all threads. Views for
+//! faer's kernels come from [`Tensor::as_mat`] and [`Tensor::as_mat_mut`] without copying.
 
 use std::sync::Arc;
 
 use faer::{Mat, MatMut, MatRef};
 use rayon::prelude::*;
 
-/// Arrays of at least this many elements are filled, copied and added on all threads.
-const PAR_MIN: usize = 1 << 16;
-/// Elements per rayon task in those loops.
-const CHUNK: usize = 1 << 14;
+use crate::ops::{CHUNK, PAR_MIN};
 
 /// A vector of `len` copies of `value`, written in parallel for large `len` (each
 /// thread's first touch of its pages, and no separate zeroing pass by the allocator).

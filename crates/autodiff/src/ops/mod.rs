@@ -19,9 +19,9 @@ use rayon::prelude::*;
 use crate::Tensor;
 
 /// Below this many elements a loop runs on the calling thread.
-const PAR_MIN: usize = 1 << 16;
+pub(crate) const PAR_MIN: usize = 1 << 16;
 /// Elements per rayon task.
-const CHUNK: usize = 1 << 14;
+pub(crate) const CHUNK: usize = 1 << 14;
 
 /// faer's parallelism for a product of `flops` multiply-adds: threads only when worth it.
 pub(crate) fn gemm_par(flops: usize) -> Par {
