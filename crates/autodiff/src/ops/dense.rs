@@ -157,6 +157,29 @@ fn addend_backward(ctx: &mut crate::BackwardCtx<'_>, d: crate::Var, broadcast: b
     }
 }
 
+/// `(m, k, n, broadcast)` of `D + A·B` for `A: [m, k]`, `B: [k, n]` and `D: [m, n]` or a
+/// broadcast column `[m, 1]`.
+///
+/// # Panics
+/// If the shapes do not fit, naming `op`.
+fn affine_shapes(op: &str, a: &Tensor, b: &Tensor, d: &Tensor) -> (usize, usize, usize, bool) {
+    assert_eq!(
+        a.cols(),
+        b.rows(),
+        "{op}: inner dimensions differ, {:?} x {:?}",
+        a.shape(),
+        b.shape()
+    );
+    let (m, k, n) = (a.rows(), a.cols(), b.cols());
+    let broadcast = d.shape() == (m, 1) && n != 1;
+    assert!(
+        d.shape() == (m, n) || broadcast,
+        "{op}: addend {:?} fits neither [{m}, {n}] nor [{m}, 1]",
+        d.shape()
+    );
+    (m, k, n, broadcast)
+}
+
 pub(crate) fn matmul_add<G: Graph + ?Sized>(
     g: &mut G,
     a: &G::Var,
@@ -164,20 +187,7 @@ pub(crate) fn matmul_add<G: Graph + ?Sized>(
     d: &G::Var,
 ) -> G::Var {
     let (av, bv, dv) = (g.value(a), g.value(b), g.value(d));
-    assert_eq!(
-        av.cols(),
-        bv.rows(),
-        "matmul_add: inner dimensions differ, {:?} x {:?}",
-        av.shape(),
-        bv.shape()
-    );
-    let (m, n) = (av.rows(), bv.cols());
-    let broadcast = dv.shape() == (m, 1) && n != 1;
-    assert!(
-        dv.shape() == (m, n) || broadcast,
-        "matmul_add: addend {:?} fits neither [{m}, {n}] nor [{m}, 1]",
-        dv.shape()
-    );
+    let (m, _, n, broadcast) = affine_shapes("matmul_add", av, bv, dv);
     let mut out = Tensor::from_vec(
         m,
         n,
@@ -232,20 +242,7 @@ pub(crate) fn matmul_add_f32<G: Graph + ?Sized>(
     d: &G::Var,
 ) -> G::Var {
     let (av, bv, dv) = (g.value(a), g.value(b), g.value(d));
-    assert_eq!(
-        av.cols(),
-        bv.rows(),
-        "matmul_add_f32: inner dimensions differ, {:?} x {:?}",
-        av.shape(),
-        bv.shape()
-    );
-    let (m, k, n) = (av.rows(), av.cols(), bv.cols());
-    let broadcast = dv.shape() == (m, 1) && n != 1;
-    assert!(
-        dv.shape() == (m, n) || broadcast,
-        "matmul_add_f32: addend {:?} fits neither [{m}, {n}] nor [{m}, 1]",
-        dv.shape()
-    );
+    let (m, k, n, broadcast) = affine_shapes("matmul_add_f32", av, bv, dv);
     let (a32, b32) = (to_f32(av.as_slice()), to_f32(bv.as_slice()));
     let p = product_f32(
         MatRef::from_column_major_slice(&a32, m, k),

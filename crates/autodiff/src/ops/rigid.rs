@@ -567,40 +567,22 @@ pub(crate) fn skin<G: Graph + ?Sized>(
             }
             let mut d_t = vec![0.0; 12 * nj * n];
             let mut d_tau = vec![0.0; 3 * n];
+            let column = |c: usize, dt: &mut [f64], dtau: &mut [f64], dx: Option<&mut [f64]>| {
+                let s =
+                    skin_col_backward(&weights, &order, tv.col(c), xv.col(c), gy.col(c), dt, dx);
+                dtau.copy_from_slice(&s);
+            };
+            let per_column = d_t.par_chunks_mut(12 * nj).zip(d_tau.par_chunks_mut(3));
             if ctx.wants(rest) {
                 let (dx, _) = ctx.grad_mut(rest);
-                d_t.par_chunks_mut(12 * nj)
-                    .zip(d_tau.par_chunks_mut(3))
+                per_column
                     .zip(dx.as_mut_slice().par_chunks_mut(3 * nv))
                     .enumerate()
-                    .for_each(|(c, ((dt, dtau), dx))| {
-                        let s = skin_col_backward(
-                            &weights,
-                            &order,
-                            tv.col(c),
-                            xv.col(c),
-                            gy.col(c),
-                            dt,
-                            Some(dx),
-                        );
-                        dtau.copy_from_slice(&s);
-                    });
+                    .for_each(|(c, ((dt, dtau), dx))| column(c, dt, dtau, Some(dx)));
             } else {
-                d_t.par_chunks_mut(12 * nj)
-                    .zip(d_tau.par_chunks_mut(3))
+                per_column
                     .enumerate()
-                    .for_each(|(c, (dt, dtau))| {
-                        let s = skin_col_backward(
-                            &weights,
-                            &order,
-                            tv.col(c),
-                            xv.col(c),
-                            gy.col(c),
-                            dt,
-                            None,
-                        );
-                        dtau.copy_from_slice(&s);
-                    });
+                    .for_each(|(c, (dt, dtau))| column(c, dt, dtau, None));
             }
             if ctx.wants(transforms) {
                 ctx.accumulate(transforms, Tensor::from_vec(12 * nj, n, d_t));
