@@ -286,13 +286,7 @@ fn breakdown() {
         let t1 = Instant::now();
         let grads = tape.backward(l.total);
         let t2 = Instant::now();
-        let handles = [
-            &v.basis,
-            &v.identity,
-            &v.expression,
-            &v.pose,
-            &v.translation,
-        ];
+        let handles = v.groups();
         let lr = &s.config.learning_rates;
         let base = [
             lr.basis,

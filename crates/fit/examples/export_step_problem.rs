@@ -247,13 +247,7 @@ fn evaluate(problem: &Problem, config: &TrainConfig, params: &Params) -> (Value,
         .collect();
     let total = tape.value(&l.total).item();
     let grads = tape.backward(l.total);
-    let handles = [
-        &v.basis,
-        &v.identity,
-        &v.expression,
-        &v.pose,
-        &v.translation,
-    ];
+    let handles = v.groups();
     let g: Vec<Tensor> = handles
         .iter()
         .map(|h| grads.wrt(**h).expect("every group has a gradient").clone())

@@ -262,6 +262,19 @@ pub enum Basis {
     Frozen,
 }
 
+impl<V> Vars<V> {
+    /// The handles in group order `[Φ, α, β, γ, τ]` (as [`Params::groups`]).
+    pub fn groups(&self) -> [&V; 5] {
+        [
+            &self.basis,
+            &self.identity,
+            &self.expression,
+            &self.pose,
+            &self.translation,
+        ]
+    }
+}
+
 impl<V: Clone> Vars<V> {
     /// Puts the parameters on a graph; `Φ` is a constant when `basis` is
     /// [`Basis::Frozen`].

@@ -132,13 +132,7 @@ impl Trainer {
             });
         }
         let grads = tape.backward(l.total);
-        let handles = [
-            &v.basis,
-            &v.identity,
-            &v.expression,
-            &v.pose,
-            &v.translation,
-        ];
+        let handles = v.groups();
         let lrs = &self.config.learning_rates;
         let base = [
             lrs.basis,

@@ -237,10 +237,10 @@ fn f32_products_change_the_loss_and_gradients_only_by_rounding() {
         let l = loss(&mut tape, &problem, &v, &w, Basis::Learned);
         let value = tape.value(&l.total).item();
         let grads = tape.backward(l.total);
-        let handles = [v.basis, v.identity, v.expression, v.pose, v.translation];
+        let handles = v.groups();
         let g: Vec<Tensor> = handles
             .iter()
-            .map(|h| grads.wrt(*h).expect("every group has a gradient").clone())
+            .map(|h| grads.wrt(**h).expect("every group has a gradient").clone())
             .collect();
         (value, g)
     };

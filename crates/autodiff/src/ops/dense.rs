@@ -210,14 +210,14 @@ pub(crate) fn matmul_add<G: Graph + ?Sized>(
 /// `x` rounded to `f32`, in parallel for large arrays.
 fn to_f32(x: &[f64]) -> Vec<f32> {
     let mut v = Vec::with_capacity(x.len());
-    v.par_extend(x.par_iter().with_min_len(1 << 14).map(|&a| a as f32));
+    v.par_extend(x.par_iter().with_min_len(super::CHUNK).map(|&a| a as f32));
     v
 }
 
 /// `out += x` for an `f32` array `x` of the same length.
 fn add_f32_into(out: &mut [f64], x: &[f32]) {
-    out.par_chunks_mut(1 << 14)
-        .zip(x.par_chunks(1 << 14))
+    out.par_chunks_mut(super::CHUNK)
+        .zip(x.par_chunks(super::CHUNK))
         .for_each(|(o, x)| o.iter_mut().zip(x).for_each(|(o, &x)| *o += f64::from(x)));
 }
 
@@ -225,7 +225,7 @@ fn add_f32_into(out: &mut [f64], x: &[f32]) {
 fn product_f32(a: MatRef<'_, f32>, b: MatRef<'_, f32>) -> Vec<f32> {
     let (m, n) = (a.nrows(), b.ncols());
     let mut v = Vec::with_capacity(m * n);
-    v.par_extend(rayon::iter::repeat_n(0.0f32, m * n).with_min_len(1 << 14));
+    v.par_extend(rayon::iter::repeat_n(0.0f32, m * n).with_min_len(super::CHUNK));
     product(
         MatMut::from_column_major_slice_mut(&mut v, m, n),
         Accum::Replace,
@@ -255,7 +255,7 @@ pub(crate) fn matmul_add_f32<G: Graph + ?Sized>(
             p[j * m..(j + 1) * m]
                 .par_iter()
                 .zip(dcol.par_iter())
-                .with_min_len(1 << 14)
+                .with_min_len(super::CHUNK)
                 .map(|(&x, &d)| f64::from(x) + d),
         );
     }
