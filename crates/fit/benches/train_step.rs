@@ -285,6 +285,7 @@ fn breakdown() {
         let _ = tape.value(&l.total).item();
         let t1 = Instant::now();
         let grads = tape.backward(l.total);
+        drop(tape);
         let t2 = Instant::now();
         let handles = v.groups();
         let lr = &s.config.learning_rates;
@@ -308,7 +309,6 @@ fn breakdown() {
         }
         let t3 = Instant::now();
         drop(grads);
-        drop(tape);
         let t4 = Instant::now();
         tf.push((t1 - t0).as_secs_f64() * 1e3);
         tb.push((t2 - t1).as_secs_f64() * 1e3);

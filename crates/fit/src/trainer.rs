@@ -9,6 +9,7 @@ use crate::adam::AdamState;
 use crate::problem::{Basis, GROUP_NAMES, Params, Problem, Vars, loss};
 use crate::{FitError, TrainConfig};
 use facefit_autodiff::{Graph, NoTape, Tape, Tensor};
+use rayon::prelude::*;
 use std::time::Instant;
 
 /// What one iteration measured.
@@ -132,6 +133,10 @@ impl Trainer {
             });
         }
         let grads = tape.backward(l.total);
+        // The tape shares Φ's storage: dropping it first lets Adam update Φ in place
+        // instead of copying it on the first write.
+        drop(l);
+        drop(tape);
         let handles = v.groups();
         let lrs = &self.config.learning_rates;
         let base = [
@@ -143,6 +148,18 @@ impl Trainer {
         ];
         let factor = self.config.lr_factor(self.iteration);
         let cfg = self.config.adam;
+        // Every gradient is checked before any group moves, so a non-finite one leaves
+        // the parameters untouched.
+        if handles
+            .iter()
+            .filter_map(|h| grads.wrt(**h))
+            .any(|g| g.as_slice().par_iter().any(|x| !x.is_finite()))
+        {
+            return Err(FitError::NonFinite {
+                iteration: self.iteration,
+                term: "gradient".into(),
+            });
+        }
         for (((x, h), state), lr) in self
             .params
             .groups_mut()
@@ -152,17 +169,10 @@ impl Trainer {
             .zip(base)
         {
             if let Some(g) = grads.wrt(*h) {
-                if g.as_slice().iter().any(|x| !x.is_finite()) {
-                    return Err(FitError::NonFinite {
-                        iteration: self.iteration,
-                        term: "gradient".into(),
-                    });
-                }
                 state.step(&cfg, lr * factor, x, g);
             }
         }
         drop(grads);
-        drop(tape);
         let report = StepReport {
             iteration: self.iteration,
             loss: total,
