@@ -21,12 +21,13 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-/// Smallest block kept on free, in bytes (1 MiB).
-pub const MIN_BLOCK: usize = 1 << 20;
+/// Smallest block kept on free, in bytes (128 KiB: glibc serves smaller ones from its heap
+/// without page faults, and maps larger ones afresh).
+pub const MIN_BLOCK: usize = 128 << 10;
 /// Most bytes kept in all (2 GiB); blocks freed beyond it go back to the system.
 pub const MAX_CACHED: usize = 2 << 30;
 /// Most blocks kept.
-const SLOTS: usize = 256;
+const SLOTS: usize = 1024;
 /// Most blocks evicted by one free (then the freed block itself goes to the system).
 const EVICT: usize = 16;
 
