@@ -198,3 +198,26 @@ fn tape_sparse_vec3_forward_backward(bencher: Bencher) {
         divan::black_box(tape.backward_with(y, dy.clone()));
     });
 }
+
+/// The smoothness energy `Σ‖(L ⊗ I₃)·φ_k‖²` on `Φ: [3V, K]`, forward + backward.
+#[divan::bench(sample_count = 10, sample_size = 1)]
+fn tape_sparse_energy_forward_backward(bencher: Bencher) {
+    let (l, phi) = (stencil(), random_tensor(3 * V, K, 4));
+    bencher.bench_local(|| {
+        let mut tape = Tape::new();
+        let p = tape.param(phi.clone());
+        let e = tape.sparse_sum_squares_vec3(&l, &p, None);
+        divan::black_box(tape.backward(e));
+    });
+}
+
+/// The smoothness energy, forward only.
+#[divan::bench(sample_count = 10, sample_size = 1)]
+fn tape_sparse_energy_forward(bencher: Bencher) {
+    let (l, phi) = (stencil(), random_tensor(3 * V, K, 4));
+    bencher.bench_local(|| {
+        let mut tape = Tape::new();
+        let p = tape.param(phi.clone());
+        divan::black_box(tape.sparse_sum_squares_vec3(&l, &p, None));
+    });
+}

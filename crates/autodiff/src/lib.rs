@@ -25,6 +25,7 @@
 pub mod alloc;
 pub mod gradcheck;
 mod graph;
+pub mod lanes;
 pub mod ops;
 mod tape;
 mod tensor;

@@ -406,7 +406,8 @@ fn fused_ops_equal_their_compositions() {
     }
     // ‖(S ⊗ I₃)·X‖² against the product then the sum of squares.
     let s = SparseMatrix::from_triplets(3, 4, &[(0, 0, 2.0), (0, 3, -1.0), (2, 1, 0.5)]).unwrap();
-    let x = random_tensor(12, 3, 8);
+    // Nine columns: two whole groups of four and a partial one.
+    let x = random_tensor(12, 9, 8);
     let y = g.sparse_matmul_vec3(&s, &x);
     let want = g.sum_squares(&y).item();
     let got = g.sparse_sum_squares_vec3(&s, &x, None).item();

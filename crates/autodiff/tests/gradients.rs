@@ -141,7 +141,8 @@ proptest! {
     }
 
     #[test]
-    fn sparse_sum_squares_vec3(r in 1usize..6, c in 1usize..6, m in 1usize..4, s in any::<u64>()) {
+    fn sparse_sum_squares_vec3(r in 1usize..6, c in 1usize..6, m in 1usize..11, s in any::<u64>()) {
+        // Up to 10 columns: whole groups of four and a partial last group.
         let sp = rand_sparse(r, c, s);
         check(|t, x| t.sparse_sum_squares_vec3(&sp, &x[0], None), &[rand(3 * c, m, s ^ 2)])?;
         let offset = rand(3 * r, 1, s ^ 3);

@@ -18,6 +18,7 @@ use std::sync::Arc;
 use faer::sparse::SparseRowMatRef;
 use rayon::prelude::*;
 
+use crate::lanes::{LANES, Lanes3, ZERO3, interleave};
 use crate::{Graph, Tensor};
 
 /// Why a sparse matrix could not be built.
@@ -104,8 +105,11 @@ impl Csr {
             // Points: a fixed-size inner loop (3× faster than the general one).
             for (l, o) in out.chunks_exact_mut(3).enumerate() {
                 let i = first_row + l;
-                let (mut a, mut b, mut c) = (0.0, 0.0, 0.0);
                 let r = self.row_ptr[i]..self.row_ptr[i + 1];
+                if r.is_empty() {
+                    continue;
+                }
+                let (mut a, mut b, mut c) = (0.0, 0.0, 0.0);
                 for (&col, &w) in self.col_idx[r.clone()].iter().zip(&self.val[r]) {
                     let p = &x[3 * col..3 * col + 3];
                     a += w * p[0];
@@ -136,8 +140,12 @@ impl Csr {
         debug_assert!(xs.len() == outs.len() && xs.len() <= MAX);
         let nc = xs.len();
         for i in 0..self.nrows {
-            let mut acc = [[0.0; 3]; MAX];
             let r = self.row_ptr[i]..self.row_ptr[i + 1];
+            if r.is_empty() {
+                // Empty rows (most of a joint regressor's transpose) leave `out` untouched.
+                continue;
+            }
+            let mut acc = [[0.0; 3]; MAX];
             for (&col, &w) in self.col_idx[r.clone()].iter().zip(&self.val[r]) {
                 for (a, x) in acc.iter_mut().zip(xs) {
                     let p = &x[3 * col..3 * col + 3];
@@ -307,6 +315,47 @@ pub(crate) fn sparse_matmul<G: Graph + ?Sized>(
     })
 }
 
+impl Csr {
+    /// The columns `[lo, hi)` that hold every entry (`0..0` when there are none).
+    fn col_span(&self) -> std::ops::Range<usize> {
+        match (self.col_idx.iter().min(), self.col_idx.iter().max()) {
+            (Some(&lo), Some(&hi)) => lo..hi + 1,
+            _ => 0..0,
+        }
+    }
+
+    /// The rows that hold entries, `[first, last]` (`0..0` when there are none).
+    fn row_span(&self) -> std::ops::Range<usize> {
+        let first = (0..self.nrows).find(|&i| self.row_ptr[i + 1] > self.row_ptr[i]);
+        let last = (0..self.nrows).rfind(|&i| self.row_ptr[i + 1] > self.row_ptr[i]);
+        match (first, last) {
+            (Some(a), Some(b)) => a..b + 1,
+            _ => 0..0,
+        }
+    }
+
+    /// `(S ⊗ I₃)` applied to interleaved points `x` (entry `u − x_first` is point `u`)
+    /// for output row `i`.
+    #[inline(always)]
+    fn gather_lanes(&self, i: usize, x: &[Lanes3], x_first: usize) -> Lanes3 {
+        let mut acc = ZERO3;
+        let r = self.row_ptr[i]..self.row_ptr[i + 1];
+        for (&col, &w) in self.col_idx[r.clone()].iter().zip(&self.val[r]) {
+            let p = &x[col - x_first];
+            for d in 0..3 {
+                for l in 0..LANES {
+                    acc[d][l] += w * p[d][l];
+                }
+            }
+        }
+        acc
+    }
+}
+
+/// `Σ_j ‖(S ⊗ I₃)·x_j − c‖²`, columns in groups of [`LANES`] with each group's points
+/// interleaved by lane, so that the stencil's gathers and multiply-adds run on all the
+/// group's columns at once (4× fewer instructions than column by column). The residuals
+/// stay interleaved for backward, which gathers them through `Sᵀ` the same way.
 pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
     g: &mut G,
     s: &SparseMatrix,
@@ -322,7 +371,6 @@ pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
         s.ncols(),
         xv.shape()
     );
-    let mut y = s.apply(3, xv);
     if let Some(c) = offset {
         assert_eq!(
             c.len(),
@@ -331,20 +379,63 @@ pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
             c.len(),
             3 * s.nrows()
         );
-        if !c.is_empty() {
-            y.as_mut_slice()
-                .par_chunks_mut(c.len())
-                .for_each(|col| col.iter_mut().zip(c).for_each(|(y, c)| *y -= c));
-        }
     }
-    let value = super::reduce::par_sum(y.as_slice(), |_, a| a * a);
+    let (fwd, tr) = (&s.inner.0, &s.inner.1);
+    let span = fwd.col_span();
+    let n = xv.cols();
+    // Per group of columns: its residuals `Y` (interleaved, every row of S) and Σ‖Y‖².
+    let groups: Vec<(Vec<Lanes3>, f64)> = (0..n.div_ceil(LANES))
+        .into_par_iter()
+        .map(|grp| {
+            let cols = grp * LANES..(grp * LANES + LANES).min(n);
+            let lanes = cols.len();
+            let xs: Vec<&[f64]> = cols.map(|j| xv.col(j)).collect();
+            let t = interleave(&xs, span.clone());
+            let mut sum = 0.0;
+            let y: Vec<Lanes3> = (0..fwd.nrows)
+                .map(|i| {
+                    let mut y = fwd.gather_lanes(i, &t, span.start);
+                    for d in 0..3 {
+                        let c = offset.map_or(0.0, |c| c[3 * i + d]);
+                        for (l, y) in y[d].iter_mut().enumerate() {
+                            *y = if l < lanes { *y - c } else { 0.0 };
+                            sum += *y * *y;
+                        }
+                    }
+                    y
+                })
+                .collect();
+            (y, sum)
+        })
+        .collect();
+    let value: f64 = groups.iter().map(|(_, s)| s).sum();
+    let (out_rows, tr_span) = (xv.rows(), tr.row_span());
     g.record(Tensor::scalar(value), &[x], |v| {
         let x = v[0];
         let s = s.clone();
         Box::new(move |ctx| {
-            let gbar = ctx.grad_output().item();
+            let alpha = 2.0 * ctx.grad_output().item();
             let (dx, _) = ctx.grad_mut(x);
-            s.apply_transpose_into(3, 2.0 * gbar, &y, dx);
+            let tr = &s.inner.1;
+            // ∂/∂x_j = 2ḡ (Sᵀ ⊗ I₃)·y_j: rows of Sᵀ (points) gather the residuals.
+            dx.as_mut_slice()
+                .par_chunks_mut(LANES * out_rows)
+                .zip(&groups)
+                .for_each(|(o, (y, _))| {
+                    let mut outs: Vec<&mut [f64]> = o.chunks_mut(out_rows).collect();
+                    for u in tr_span.clone() {
+                        if tr.row_ptr[u] == tr.row_ptr[u + 1] {
+                            continue;
+                        }
+                        let acc = tr.gather_lanes(u, y, 0);
+                        for (l, o) in outs.iter_mut().enumerate() {
+                            let o = &mut o[3 * u..3 * u + 3];
+                            for d in 0..3 {
+                                o[d] += alpha * acc[d][l];
+                            }
+                        }
+                    }
+                });
         })
     })
 }

@@ -1,0 +1,200 @@
+//! Points of [`LANES`] columns side by side, for kernels that apply the same stencil or
+//! mesh formula to every column of a `[3P, N]` point array.
+//!
+//! A column-major point array keeps one column's points together (`x, y, z` of point `p`
+//! at rows `3p..3p + 3`), so a per-column kernel works one scalar at a time. Interleaving
+//! a group of four columns gives each point a `[coordinate][lane]` block ([`Lanes3`],
+//! 96 bytes): one gather then fetches the point in all four columns, and each arithmetic
+//! step is one 4-wide vector operation. Kernels interleave their inputs once per group
+//! ([`interleave`]), compute on [`Lanes3`] with the helpers here, and add their gradients
+//! back into the columns ([`add_deinterleaved`]).
+
+use std::ops::Range;
+
+/// Columns per group: one AVX2 register of `f64`.
+pub const LANES: usize = 4;
+
+/// One value in each of the group's columns.
+pub type Lane = [f64; LANES];
+
+/// One point in each of the group's columns: `[coordinate][lane]`.
+pub type Lanes3 = [Lane; 3];
+
+/// The zero point.
+pub const ZERO3: Lanes3 = [[0.0; LANES]; 3];
+
+/// Points `span` of the point columns `xs` (at most [`LANES`], each `[3P]`), interleaved:
+/// entry `p − span.start` holds point `p` of every column, and lanes past `xs.len()` are
+/// zero.
+///
+/// # Panics
+/// If more than [`LANES`] columns are given or a column is shorter than `3·span.end`.
+pub fn interleave(xs: &[&[f64]], span: Range<usize>) -> Vec<Lanes3> {
+    assert!(xs.len() <= LANES, "interleave: {} columns", xs.len());
+    let cols: Vec<&[f64]> = xs
+        .iter()
+        .map(|x| &x[3 * span.start..3 * span.end])
+        .collect();
+    // One pass over the points, reading every column's point together (no zero fill).
+    (0..span.len())
+        .map(|i| {
+            let mut p = ZERO3;
+            for (lane, x) in cols.iter().enumerate() {
+                let q = &x[3 * i..3 * i + 3];
+                p[0][lane] = q[0];
+                p[1][lane] = q[1];
+                p[2][lane] = q[2];
+            }
+            p
+        })
+        .collect()
+}
+
+/// `outs[l][3p + d] += p_{p − first}[d][l]` for every lane `l < outs.len()`: interleaved
+/// points (entry `i` is point `first + i`) added back into their columns.
+///
+/// # Panics
+/// If more than [`LANES`] columns are given or a column is too short.
+pub fn add_deinterleaved(points: &[Lanes3], first: usize, outs: &mut [&mut [f64]]) {
+    assert!(
+        outs.len() <= LANES,
+        "add_deinterleaved: {} columns",
+        outs.len()
+    );
+    for (lane, o) in outs.iter_mut().enumerate() {
+        let o = &mut o[3 * first..3 * (first + points.len())];
+        for (o, p) in o.chunks_exact_mut(3).zip(points) {
+            o[0] += p[0][lane];
+            o[1] += p[1][lane];
+            o[2] += p[2][lane];
+        }
+    }
+}
+
+/// `f` applied lane by lane.
+#[inline(always)]
+pub fn map(a: Lane, f: impl Fn(f64) -> f64) -> Lane {
+    [f(a[0]), f(a[1]), f(a[2]), f(a[3])]
+}
+
+/// `a + b`, lane by lane.
+#[inline(always)]
+pub fn add(a: Lane, b: Lane) -> Lane {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3] + b[3]]
+}
+
+/// `a · b`, lane by lane.
+#[inline(always)]
+pub fn mul(a: Lane, b: Lane) -> Lane {
+    [a[0] * b[0], a[1] * b[1], a[2] * b[2], a[3] * b[3]]
+}
+
+/// `a − b`, lane by lane.
+#[inline(always)]
+pub fn sub(a: Lane, b: Lane) -> Lane {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2], a[3] - b[3]]
+}
+
+/// `a + b` for points.
+#[inline(always)]
+pub fn add3(a: &Lanes3, b: &Lanes3) -> Lanes3 {
+    [add(a[0], b[0]), add(a[1], b[1]), add(a[2], b[2])]
+}
+
+/// `a − b` for points.
+#[inline(always)]
+pub fn sub3(a: &Lanes3, b: &Lanes3) -> Lanes3 {
+    [sub(a[0], b[0]), sub(a[1], b[1]), sub(a[2], b[2])]
+}
+
+/// `k·a` for points, `k` per lane.
+#[inline(always)]
+pub fn scale3(a: &Lanes3, k: Lane) -> Lanes3 {
+    [mul(a[0], k), mul(a[1], k), mul(a[2], k)]
+}
+
+/// `a += b` for points.
+#[inline(always)]
+pub fn add_assign3(a: &mut Lanes3, b: &Lanes3) {
+    *a = add3(a, b);
+}
+
+/// `a −= b` for points.
+#[inline(always)]
+pub fn sub_assign3(a: &mut Lanes3, b: &Lanes3) {
+    *a = sub3(a, b);
+}
+
+/// `a · b` for points, per lane.
+#[inline(always)]
+pub fn dot3(a: &Lanes3, b: &Lanes3) -> Lane {
+    add(add(mul(a[0], b[0]), mul(a[1], b[1])), mul(a[2], b[2]))
+}
+
+/// `a × b` for points, per lane.
+#[inline(always)]
+pub fn cross3(a: &Lanes3, b: &Lanes3) -> Lanes3 {
+    [
+        sub(mul(a[1], b[2]), mul(a[2], b[1])),
+        sub(mul(a[2], b[0]), mul(a[0], b[2])),
+        sub(mul(a[0], b[1]), mul(a[1], b[0])),
+    ]
+}
+
+/// The sum of the first `lanes` lanes (the group's real columns), in lane order.
+#[inline(always)]
+pub fn sum_lanes(a: Lane, lanes: usize) -> f64 {
+    a[..lanes].iter().sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn interleave_then_add_back_is_the_identity_on_the_span() {
+        let cols: Vec<Vec<f64>> = (0..3)
+            .map(|c| (0..30).map(|i| (100 * c + i) as f64).collect())
+            .collect();
+        let xs: Vec<&[f64]> = cols.iter().map(Vec::as_slice).collect();
+        let t = interleave(&xs, 2..7);
+        assert_eq!(t.len(), 5);
+        assert_eq!(t[1][2], [11.0, 111.0, 211.0, 0.0], "point 3, z");
+        let mut outs: Vec<Vec<f64>> = vec![vec![0.0; 30]; 3];
+        let mut refs: Vec<&mut [f64]> = outs.iter_mut().map(Vec::as_mut_slice).collect();
+        add_deinterleaved(&t, 2, &mut refs);
+        for (o, x) in outs.iter().zip(&cols) {
+            for (i, (o, x)) in o.iter().zip(x).enumerate() {
+                let want = if (6..21).contains(&i) { *x } else { 0.0 };
+                assert_eq!(*o, want, "row {i}");
+            }
+        }
+    }
+
+    #[test]
+    fn lane_arithmetic_matches_scalar_vectors() {
+        let a: Lanes3 = [
+            [1.0, 2.0, 0.0, -1.0],
+            [0.5, 0.0, 3.0, 2.0],
+            [2.0, 1.0, 1.0, 0.0],
+        ];
+        let b: Lanes3 = [
+            [0.0, 1.0, 2.0, 1.0],
+            [1.0, -1.0, 0.5, 3.0],
+            [4.0, 2.0, -2.0, 1.0],
+        ];
+        let c = cross3(&a, &b);
+        let d = dot3(&a, &b);
+        for l in 0..LANES {
+            let (p, q) = ([a[0][l], a[1][l], a[2][l]], [b[0][l], b[1][l], b[2][l]]);
+            let want = [
+                p[1] * q[2] - p[2] * q[1],
+                p[2] * q[0] - p[0] * q[2],
+                p[0] * q[1] - p[1] * q[0],
+            ];
+            assert_eq!([c[0][l], c[1][l], c[2][l]], want);
+            assert_eq!(d[l], p[0] * q[0] + p[1] * q[1] + p[2] * q[2]);
+        }
+        assert_eq!(sum_lanes([1.0, 2.0, 4.0, 8.0], 3), 7.0);
+    }
+}
