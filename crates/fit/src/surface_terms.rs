@@ -19,6 +19,7 @@
 
 use std::sync::Arc;
 
+use facefit_autodiff::lanes::{self, LANES, Lane, Lanes3};
 use facefit_autodiff::{Graph, SparseMatrix, Tensor};
 use rayon::prelude::*;
 
@@ -28,6 +29,9 @@ use rayon::prelude::*;
 pub struct SurfaceIndex {
     /// Global index of each surface vertex, `[V_s]`.
     pub vertices: Vec<u32>,
+    /// The global vertices `[first, last + 1)` that hold every surface vertex (what the
+    /// lane-interleaved kernels copy per group of columns).
+    pub span: std::ops::Range<usize>,
     /// Fan triangles `(a, b, c)` as local surface indices, `[T][3]`.
     pub triangles_local: Vec<[u32; 3]>,
     /// The same triangles in global indices, `[T][3]`.
@@ -124,8 +128,13 @@ impl SurfaceIndex {
                 1.0 / (0.01 * dot(n, n)).max(1e-12)
             })
             .collect();
+        let span = match (vertices.first(), vertices.last()) {
+            (Some(&a), Some(&b)) => a as usize..b as usize + 1,
+            _ => 0..0,
+        };
         Self {
             vertices,
+            span,
             triangles_local,
             triangles,
             edges,
@@ -305,28 +314,41 @@ fn normal_sums_into(s: &SurfaceIndex, x: &[f64], sums: &mut [f64]) {
     }
 }
 
-/// Runs `f(j, out column j)` for the columns of a fresh `[rows, n]` buffer in parallel
-/// (zeroed first), returning the buffer and each column's `f` in column order.
-fn par_columns(
-    rows: usize,
-    n: usize,
-    f: impl Fn(usize, &mut [f64]) -> f64 + Sync,
-) -> (Tensor, Vec<f64>) {
-    let mut buf = Tensor::zeros(rows, n);
-    let per = if rows == 0 {
-        vec![0.0; n]
-    } else {
-        buf.as_mut_slice()
-            .par_chunks_mut(rows)
-            .enumerate()
-            .map(|(j, c)| f(j, c))
-            .collect()
-    };
-    (buf, per)
+/// Normal sums `s_v` of one group of interleaved columns (`p`: the points of
+/// `s.span`), in surface order.
+fn normal_sums_lanes(s: &SurfaceIndex, p: &[Lanes3]) -> Vec<Lanes3> {
+    let first = s.span.start;
+    let mut sums = vec![lanes::ZERO3; s.vertices.len()];
+    for (tg, tl) in s.triangles.iter().zip(&s.triangles_local) {
+        let a = &p[tg[0] as usize - first];
+        let n = lanes::cross3(
+            &lanes::sub3(&p[tg[1] as usize - first], a),
+            &lanes::sub3(&p[tg[2] as usize - first], a),
+        );
+        for &l in tl {
+            lanes::add_assign3(&mut sums[l as usize], &n);
+        }
+    }
+    sums
+}
+
+/// `1 / √(‖s‖² + ε)` per lane.
+#[inline(always)]
+fn inv_norm(sv: &Lanes3) -> Lane {
+    lanes::map(lanes::dot3(sv, sv), |q| 1.0 / (q + NORMAL_EPS).sqrt())
+}
+
+/// The point columns of group `grp` of `x` (up to [`LANES`] columns).
+fn group_cols(x: &Tensor, grp: usize) -> Vec<&[f64]> {
+    (grp * LANES..(grp * LANES + LANES).min(x.cols()))
+        .map(|j| x.col(j))
+        .collect()
 }
 
 /// `Σ_v ‖n_v(x) − n̄_v‖²` over every column: points `x: [3V, N]`, target unit normals
-/// `n̄: [3V_s, N]` (surface order).
+/// `n̄: [3V_s, N]` (surface order). Columns run in groups of [`LANES`], interleaved
+/// ([`facefit_autodiff::lanes`]), so each triangle's cross product and scatter serve four
+/// columns at once.
 ///
 /// # Panics
 /// If the shapes disagree with the surface.
@@ -338,68 +360,85 @@ pub fn normal_misfit<G: Graph>(
 ) -> G::Var {
     let xv = g.value(x);
     check_points("normal_misfit", xv, s);
+    let ns = s.vertices.len();
     assert_eq!(
         target.shape(),
-        (3 * s.vertices.len(), xv.cols()),
+        (3 * ns, xv.cols()),
         "normal_misfit: target normals are not [3V_s, N]"
     );
-    // Per column: the misfit and the normal sums `s_v`, kept for the backward pass.
-    let (rows, ns) = (xv.rows(), s.vertices.len());
-    let (sums, per) = par_columns(3 * ns, xv.cols(), |j, sums| {
-        normal_sums_into(s, &xv.as_slice()[j * rows..(j + 1) * rows], sums);
-        let t = target.col(j);
-        let mut e = 0.0;
-        for v in 0..ns as u32 {
-            let sv = point(sums, v);
-            let r = (dot(sv, sv) + NORMAL_EPS).sqrt();
-            let d = sub(scale3(sv, 1.0 / r), point(t, v));
-            e += dot(d, d);
-        }
-        e
-    });
-    let value = per.iter().sum();
+    // Per group: the unit normals `y_v = k_v s_v` with `k_v = 1/√(‖s_v‖² + ε)` (kept for
+    // backward) and the misfit.
+    type Unit = (Lanes3, Lane);
+    let groups: Vec<(Vec<Unit>, f64)> = (0..xv.cols().div_ceil(LANES))
+        .into_par_iter()
+        .map(|grp| {
+            let xs = group_cols(xv, grp);
+            let p = lanes::interleave(&xs, s.span.clone());
+            let t = lanes::interleave(&group_cols(target, grp), 0..ns);
+            let sums = normal_sums_lanes(s, &p);
+            let mut e = [0.0; LANES];
+            let unit: Vec<Unit> = sums
+                .iter()
+                .zip(&t)
+                .map(|(sv, tv)| {
+                    let k = inv_norm(sv);
+                    let y = lanes::scale3(sv, k);
+                    let d = lanes::sub3(&y, tv);
+                    e = lanes::add(e, lanes::dot3(&d, &d));
+                    (y, k)
+                })
+                .collect();
+            (unit, lanes::sum_lanes(e, xs.len()))
+        })
+        .collect();
+    let value = groups.iter().map(|(_, e)| e).sum();
     let (s, target) = (Arc::clone(s), target.clone());
     g.record(Tensor::scalar(value), &[x], move |v| {
         let x = v[0];
         Box::new(move |ctx| {
             let gbar = ctx.grad_output().item();
             let xv = ctx.value(x);
+            let rows = xv.rows();
             let (dx, _) = ctx.grad_mut(x);
-            // ∂L/∂s_v per column, computed over a copy of the sums.
-            let mut gsum = sums.clone();
-            let ns = s.vertices.len();
-            if rows == 0 || ns == 0 {
+            if rows == 0 || s.vertices.is_empty() {
                 return;
             }
+            let first = s.span.start;
             dx.as_mut_slice()
-                .par_chunks_mut(rows)
-                .zip(xv.as_slice().par_chunks(rows))
-                .zip(gsum.as_mut_slice().par_chunks_mut(3 * ns))
+                .par_chunks_mut(LANES * rows)
+                .zip(&groups)
                 .enumerate()
-                .for_each(|(j, ((d, c), gs))| {
-                    let t = target.col(j);
-                    for v in 0..ns as u32 {
-                        let sv = point(gs, v);
-                        let r = (dot(sv, sv) + NORMAL_EPS).sqrt();
-                        let y = scale3(sv, 1.0 / r);
-                        // ∂/∂y of ‖y − n̄‖², then through y = s / r: (g − y (y·g)) / r.
-                        let gy = scale3(sub(y, point(t, v)), 2.0 * gbar);
-                        let yg = dot(y, gy);
-                        let i = 3 * v as usize;
-                        for k in 0..3 {
-                            gs[i + k] = (gy[k] - y[k] * yg) / r;
-                        }
-                    }
+                .for_each(|(grp, (d, (unit, _)))| {
+                    let p = lanes::interleave(&group_cols(xv, grp), s.span.clone());
+                    let t = lanes::interleave(&group_cols(&target, grp), 0..unit.len());
+                    // ∂L/∂s_v: ∂/∂y of ‖y − n̄‖² = 2ḡ(y − n̄), through y = s·k
+                    // (k = 1/‖s‖) as k (g − y (y·g)).
+                    let gs: Vec<Lanes3> = unit
+                        .iter()
+                        .zip(&t)
+                        .map(|((y, k), tv)| {
+                            let gy = lanes::scale3(&lanes::sub3(y, tv), [2.0 * gbar; LANES]);
+                            let yg = lanes::dot3(y, &gy);
+                            lanes::scale3(&lanes::sub3(&gy, &lanes::scale3(y, yg)), *k)
+                        })
+                        .collect();
+                    let mut dp = vec![lanes::ZERO3; p.len()];
                     for (tg, tl) in s.triangles.iter().zip(&s.triangles_local) {
-                        let [a, b, cc] = corners(c, tg);
-                        let (u, w) = (sub(b, a), sub(cc, a));
-                        let mut gn = [0.0; 3];
-                        for &l in tl {
-                            let q = point(gs, l);
-                            gn = [gn[0] + q[0], gn[1] + q[1], gn[2] + q[2]];
-                        }
-                        add_cross_backward(d, tg, u, w, gn);
+                        let [ia, ib, ic] = tg.map(|v| v as usize - first);
+                        let u = lanes::sub3(&p[ib], &p[ia]);
+                        let w = lanes::sub3(&p[ic], &p[ia]);
+                        let mut gn = gs[tl[0] as usize];
+                        lanes::add_assign3(&mut gn, &gs[tl[1] as usize]);
+                        lanes::add_assign3(&mut gn, &gs[tl[2] as usize]);
+                        // n = u × w: ∂u = w × g, ∂w = g × u.
+                        let gu = lanes::cross3(&w, &gn);
+                        let gw = lanes::cross3(&gn, &u);
+                        lanes::add_assign3(&mut dp[ib], &gu);
+                        lanes::add_assign3(&mut dp[ic], &gw);
+                        lanes::sub_assign3(&mut dp[ia], &lanes::add3(&gu, &gw));
                     }
+                    let mut outs: Vec<&mut [f64]> = d.chunks_mut(rows).collect();
+                    lanes::add_deinterleaved(&dp, first, &mut outs);
                 });
         })
     })
@@ -547,8 +586,10 @@ mod tests {
         let refs: Vec<&[u32]> = faces.iter().map(Vec::as_slice).collect();
         let s = Arc::new(SurfaceIndex::new(&template, &refs));
         let flat: Vec<f64> = template.iter().flatten().copied().collect();
-        let noise = random_tensor(flat.len(), 3, 7);
-        let x = Tensor::from_fn(flat.len(), 3, |r, c| flat[r] + 0.3 * noise.get(r, c));
+        // Six columns: one whole group of four for the lane-interleaved kernels and a
+        // partial one.
+        let noise = random_tensor(flat.len(), 6, 7);
+        let x = Tensor::from_fn(flat.len(), 6, |r, c| flat[r] + 0.3 * noise.get(r, c));
         (s, template, x)
     }
 
@@ -655,7 +696,7 @@ mod tests {
                 x.get(r, c)
             }
         });
-        let target = composite_normals(&mut NoTape, &s, &random_tensor(x.rows(), 3, 11));
+        let target = composite_normals(&mut NoTape, &s, &random_tensor(x.rows(), x.cols(), 11));
         for (name, op) in ops() {
             let mut g = Tape::new();
             let xv = g.param(x.clone());
@@ -684,7 +725,7 @@ mod tests {
     #[test]
     fn fused_terms_pass_finite_differences() {
         let (s, _, x) = fixture();
-        let target = composite_normals(&mut NoTape, &s, &random_tensor(x.rows(), 3, 13));
+        let target = composite_normals(&mut NoTape, &s, &random_tensor(x.rows(), x.cols(), 13));
         let w: Arc<[f64]> = (0..x.rows()).map(|r| (r % 4) as f64 * 0.5).collect();
         let t = random_tensor(x.rows(), x.cols(), 17);
         let cfg = GradCheck {
@@ -713,7 +754,7 @@ mod tests {
     #[test]
     fn results_do_not_depend_on_the_thread_count() {
         let (s, _, x) = fixture();
-        let wide = Tensor::from_fn(x.rows(), 64, |r, c| x.get(r, c % 3) + 1e-3 * c as f64);
+        let wide = Tensor::from_fn(x.rows(), 64, |r, c| x.get(r, c % 6) + 1e-3 * c as f64);
         let target = composite_normals(&mut NoTape, &s, &wide);
         let run = |threads| {
             rayon::ThreadPoolBuilder::new()
