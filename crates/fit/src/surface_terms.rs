@@ -451,32 +451,53 @@ pub fn normal_misfit<G: Graph>(
 pub fn edge_misfit<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var) -> G::Var {
     let xv = g.value(x);
     check_points("edge_misfit", xv, s);
-    let value = sum_columns(xv, |c, _| {
-        s.edges
-            .iter()
-            .zip(&s.template_edges_sq)
-            .map(|(&[a, b], l0)| {
-                let d = sub(point(c, a), point(c, b));
-                let q = dot(d, d) - l0;
-                q * q
-            })
-            .sum()
-    });
+    let first = s.span.start;
+    // Edge `(a, b)`'s difference `x_a − x_b` and `q = ‖x_a − x_b‖² − ℓ²` per lane.
+    let edge = move |p: &[Lanes3], [a, b]: [u32; 2], l0: f64| {
+        let d = lanes::sub3(&p[a as usize - first], &p[b as usize - first]);
+        let q = lanes::map(lanes::dot3(&d, &d), |q| q - l0);
+        (d, q)
+    };
+    let per: Vec<f64> = (0..xv.cols().div_ceil(LANES))
+        .into_par_iter()
+        .map(|grp| {
+            let xs = group_cols(xv, grp);
+            let p = lanes::interleave(&xs, s.span.clone());
+            let mut e = [0.0; LANES];
+            for (&ab, &l0) in s.edges.iter().zip(&s.template_edges_sq) {
+                let q = edge(&p, ab, l0).1;
+                e = lanes::add(e, lanes::mul(q, q));
+            }
+            lanes::sum_lanes(e, xs.len())
+        })
+        .collect();
+    let value = per.iter().sum();
     let s = Arc::clone(s);
     g.record(Tensor::scalar(value), &[x], move |v| {
         let x = v[0];
         Box::new(move |ctx| {
             let gbar = ctx.grad_output().item();
             let xv = ctx.value(x);
+            let rows = xv.rows();
             let (dx, _) = ctx.grad_mut(x);
-            for_grad_columns(dx, xv, |d, c, _| {
-                for (&[a, b], l0) in s.edges.iter().zip(&s.template_edges_sq) {
-                    let e = sub(point(c, a), point(c, b));
-                    let q = dot(e, e) - l0;
-                    add_to(d, a, e, 4.0 * gbar * q);
-                    add_to(d, b, e, -4.0 * gbar * q);
-                }
-            });
+            if rows == 0 {
+                return;
+            }
+            dx.as_mut_slice()
+                .par_chunks_mut(LANES * rows)
+                .enumerate()
+                .for_each(|(grp, d)| {
+                    let p = lanes::interleave(&group_cols(xv, grp), s.span.clone());
+                    let mut dp = vec![lanes::ZERO3; p.len()];
+                    for (&ab, &l0) in s.edges.iter().zip(&s.template_edges_sq) {
+                        let (e, q) = edge(&p, ab, l0);
+                        let ge = lanes::scale3(&e, lanes::map(q, |q| 4.0 * gbar * q));
+                        lanes::add_assign3(&mut dp[ab[0] as usize - first], &ge);
+                        lanes::sub_assign3(&mut dp[ab[1] as usize - first], &ge);
+                    }
+                    let mut outs: Vec<&mut [f64]> = d.chunks_mut(rows).collect();
+                    lanes::add_deinterleaved(&dp, first, &mut outs);
+                });
         })
     })
 }
@@ -509,24 +530,30 @@ fn shrink_penalty(r: f64) -> (f64, f64) {
 pub fn degenerate_penalty<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var) -> G::Var {
     let xv = g.value(x);
     check_points("degenerate_penalty", xv, s);
-    let rows = xv.rows();
     // Per column: the penalty and the triangles it is active on (usually none), which
-    // are all the backward pass visits.
-    let per: Vec<(f64, Vec<u32>)> = (0..xv.cols())
+    // are all the backward pass visits. Columns are evaluated four at a time.
+    let first = s.span.start;
+    let per: Vec<(f64, Vec<u32>)> = (0..xv.cols().div_ceil(LANES))
         .into_par_iter()
-        .map(|j| {
-            let c = &xv.as_slice()[j * rows..(j + 1) * rows];
-            let (mut e, mut active) = (0.0, Vec::new());
-            for (t, (tg, inv)) in s.triangles.iter().zip(&s.inv_min_area_sq).enumerate() {
-                let [a, b, cc] = corners(c, tg);
-                let n = cross(sub(b, a), sub(cc, a));
-                let p = shrink_penalty(dot(n, n) * inv).0;
-                if p > 0.0 {
-                    e += p;
-                    active.push(t as u32);
+        .flat_map_iter(|grp| {
+            let xs = group_cols(xv, grp);
+            let p = lanes::interleave(&xs, s.span.clone());
+            let mut e = [0.0; LANES];
+            let mut active: Vec<Vec<u32>> = vec![Vec::new(); xs.len()];
+            for (t, (tg, &inv)) in s.triangles.iter().zip(&s.inv_min_area_sq).enumerate() {
+                let [ia, ib, ic] = tg.map(|v| v as usize - first);
+                let a = &p[ia];
+                let n = lanes::cross3(&lanes::sub3(&p[ib], a), &lanes::sub3(&p[ic], a));
+                let r = lanes::dot3(&n, &n);
+                for (l, act) in active.iter_mut().enumerate() {
+                    let pen = shrink_penalty(r[l] * inv).0;
+                    if pen > 0.0 {
+                        e[l] += pen;
+                        act.push(t as u32);
+                    }
                 }
             }
-            (e, active)
+            e.into_iter().zip(active).collect::<Vec<_>>()
         })
         .collect();
     let value = per.iter().map(|p| p.0).sum();
