@@ -192,6 +192,11 @@ impl<'a> BackwardCtx<'a> {
         self.nodes[v.index].requires_grad
     }
 
+    /// Whether `v` has received a gradient yet in this sweep.
+    pub fn has_grad(&self, v: Var) -> bool {
+        self.grads[v.index].is_some()
+    }
+
     /// The gradient buffer of `v`, allocated as zeros on first use, with the accumulation
     /// mode a kernel may use: [`Accum::Replace`] for a fresh buffer, [`Accum::Add`] after.
     pub fn grad_mut(&mut self, v: Var) -> (&mut Tensor, Accum) {

@@ -68,6 +68,89 @@ impl Tensor {
         Self::from_vec(rows, cols, filled(rows * cols, value))
     }
 
+    /// A `[rows, cols]` matrix whose column `j` is the `rows` values of `f(j)`, columns
+    /// computed in parallel and written straight into the new storage (no zero fill
+    /// first: for a fresh 65 MB gradient that is a whole pass over memory saved).
+    ///
+    /// # Panics
+    /// If `f(j)` yields fewer than `rows` values (extra values are ignored).
+    #[allow(
+        unsafe_code,
+        reason = "the length is set only after every slot has been written, which each column checks"
+    )]
+    pub fn from_par_columns<I>(rows: usize, cols: usize, f: impl Fn(usize) -> I + Sync) -> Self
+    where
+        I: Iterator<Item = f64>,
+    {
+        let len = rows * cols;
+        let mut v: Vec<f64> = Vec::with_capacity(len);
+        if rows > 0 {
+            v.spare_capacity_mut()[..len]
+                .par_chunks_mut(rows)
+                .enumerate()
+                .for_each(|(j, col)| {
+                    let mut written = 0;
+                    for (slot, x) in col.iter_mut().zip(f(j)) {
+                        slot.write(x);
+                        written += 1;
+                    }
+                    assert_eq!(
+                        written, rows,
+                        "Tensor::from_par_columns: column {j} has {written} of {rows} values"
+                    );
+                });
+        }
+        // SAFETY: each of the `cols` columns wrote all of its `rows` slots (checked above;
+        // a panic there propagates before this line), so the first `len` are initialised.
+        unsafe { v.set_len(len) };
+        Self::from_vec(rows, cols, v)
+    }
+
+    /// A `[rows, cols]` matrix whose column `j` is zeroed and then passed to `f(j, column)`,
+    /// columns in parallel: each column is zeroed by the thread that fills it, just
+    /// before, so the zeros are written to cache rather than in a separate pass over
+    /// memory.
+    pub fn from_par_columns_mut(
+        rows: usize,
+        cols: usize,
+        f: impl Fn(usize, &mut [f64]) + Sync,
+    ) -> Self {
+        Self::from_par_columns_with(rows, vec![(); cols], |j, (), col| f(j, col))
+    }
+
+    /// [`Tensor::from_par_columns_mut`] with one item of `items` handed to each column's
+    /// call, `f(j, items[j], column)` (for example the column's slices of other outputs);
+    /// the matrix has `items.len()` columns.
+    #[allow(
+        unsafe_code,
+        reason = "each column is fully initialised (zeros) before it is viewed as f64"
+    )]
+    pub fn from_par_columns_with<T: Send>(
+        rows: usize,
+        items: Vec<T>,
+        f: impl Fn(usize, T, &mut [f64]) + Sync,
+    ) -> Self {
+        let cols = items.len();
+        let len = rows * cols;
+        let mut v: Vec<f64> = Vec::with_capacity(len);
+        if rows > 0 {
+            v.spare_capacity_mut()[..len]
+                .par_chunks_mut(rows)
+                .zip(items)
+                .enumerate()
+                .for_each(|(j, (col, item))| {
+                    col.fill(std::mem::MaybeUninit::new(0.0));
+                    // SAFETY: every slot of `col` was initialised on the line above, and
+                    // `MaybeUninit<f64>` has the layout of `f64`.
+                    let col = unsafe { &mut *(std::ptr::from_mut(col) as *mut [f64]) };
+                    f(j, item, col);
+                });
+        }
+        // SAFETY: every column of the first `len` slots was initialised above.
+        unsafe { v.set_len(len) };
+        Self::from_vec(rows, cols, v)
+    }
+
     /// A `[1, 1]` matrix holding `value`.
     pub fn scalar(value: f64) -> Self {
         Self::from_vec(1, 1, vec![value])
@@ -236,5 +319,49 @@ impl Tensor {
 impl From<Mat<f64>> for Tensor {
     fn from(m: Mat<f64>) -> Self {
         Self::from_mat(m.as_ref())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn column_builders_match_from_fn() {
+        // Large enough for several rayon tasks, with a ragged column count.
+        let (rows, cols) = (70_001, 7);
+        let value = |i: usize, j: usize| (i as f64).sin() + 10.0 * j as f64;
+        let want = Tensor::from_fn(rows, cols, value);
+        let got = Tensor::from_par_columns(rows, cols, |j| (0..rows).map(move |i| value(i, j)));
+        assert_eq!(got, want);
+        let got = Tensor::from_par_columns_mut(rows, cols, |j, col| {
+            assert!(col.iter().all(|&x| x == 0.0), "column {j} starts zeroed");
+            col.iter_mut()
+                .enumerate()
+                .for_each(|(i, x)| *x = value(i, j));
+        });
+        assert_eq!(got, want);
+        let mut sums = vec![0.0; cols];
+        let items: Vec<&mut f64> = sums.iter_mut().collect();
+        let got = Tensor::from_par_columns_with(rows, items, |j, sum, col| {
+            col.iter_mut()
+                .enumerate()
+                .for_each(|(i, x)| *x = value(i, j));
+            *sum = col.iter().sum();
+        });
+        assert_eq!(got, want);
+        for (j, s) in sums.iter().enumerate() {
+            assert_eq!(*s, want.col(j).iter().sum::<f64>());
+        }
+        assert_eq!(
+            Tensor::from_par_columns(0, 3, |_| std::iter::empty()).shape(),
+            (0, 3)
+        );
+    }
+
+    #[test]
+    #[should_panic(expected = "column 1 has 2 of 3 values")]
+    fn a_short_column_panics_instead_of_leaving_memory_unwritten() {
+        let _ = Tensor::from_par_columns(3, 2, |j| (0..3 - j).map(|i| i as f64));
     }
 }

@@ -277,6 +277,23 @@ proptest! {
     }
 
     #[test]
+    fn skin_adds_to_a_rest_gradient_already_there(v in 1usize..12, j in 1usize..4, n in 1usize..3, s in any::<u64>()) {
+        // `Σx²` is recorded after skinning, so backward reaches it first: skinning then
+        // adds into an existing gradient of the rest points instead of creating it.
+        let w = rand_rig_weights(v, j, s);
+        let inputs = [rand(12 * j, n, s), rand(3 * v, n, s ^ 1), rand(3, n, s ^ 2)];
+        check(
+            |t, x| {
+                let y = t.skin_translate(&x[0], &x[1], &w, &x[2]);
+                let a = t.sum_squares(&y);
+                let b = t.sum_squares(&x[1]);
+                t.add(&a, &b)
+            },
+            &inputs,
+        )?;
+    }
+
+    #[test]
     fn euler_chain_skin_end_to_end(v in 1usize..6, n in 1usize..3, s in any::<u64>()) {
         // The skeleton of the face model: a root (neck) with three children.
         let parents = [None, Some(0), Some(0), Some(0)];

@@ -286,12 +286,16 @@ pub fn weighted_misfit<G: Graph>(g: &mut G, x: &G::Var, t: &Tensor, w: &Arc<[f64
         Box::new(move |ctx| {
             let gbar = ctx.grad_output().item();
             let xv = ctx.value(x);
-            let (dx, _) = ctx.grad_mut(x);
-            for_grad_columns(dx, xv, |d, c, j| {
-                for (((d, x), t), w) in d.iter_mut().zip(c).zip(t.col(j)).zip(w.iter()) {
-                    *d += 2.0 * gbar * w * (x - t);
-                }
+            // A fresh gradient written in one pass (no zero fill) when this term is the
+            // first to reach `x` in backward, as the loss arranges.
+            let g = Tensor::from_par_columns(xv.rows(), xv.cols(), |j| {
+                xv.col(j)
+                    .iter()
+                    .zip(t.col(j))
+                    .zip(w.iter())
+                    .map(move |((x, t), w)| 2.0 * gbar * w * (x - t))
             });
+            ctx.accumulate(x, g);
         })
     })
 }

@@ -545,13 +545,9 @@ pub(crate) fn skin<G: Graph + ?Sized>(
     }
     let offset = |c: usize| tau.map_or([0.0; 3], |t| [t.get(0, c), t.get(1, c), t.get(2, c)]);
     let order = spans(weights);
-    let mut out = Tensor::zeros(xv.rows(), xv.cols());
-    if n_verts > 0 {
-        out.as_mut_slice()
-            .par_chunks_mut(3 * n_verts)
-            .enumerate()
-            .for_each(|(c, o)| skin_col(weights, &order, tv.col(c), xv.col(c), offset(c), o));
-    }
+    let out = Tensor::from_par_columns_mut(xv.rows(), xv.cols(), |c, o| {
+        skin_col(weights, &order, tv.col(c), xv.col(c), offset(c), o);
+    });
     let inputs: Vec<&G::Var> = [Some(transforms), Some(rest), translation]
         .into_iter()
         .flatten()
@@ -573,7 +569,16 @@ pub(crate) fn skin<G: Graph + ?Sized>(
                 dtau.copy_from_slice(&s);
             };
             let per_column = d_t.par_chunks_mut(12 * nj).zip(d_tau.par_chunks_mut(3));
-            if ctx.wants(rest) {
+            if ctx.wants(rest) && !ctx.has_grad(rest) {
+                // The first gradient of the rest points: each column zeroed in cache by
+                // the thread that fills it.
+                let items: Vec<(&mut [f64], &mut [f64])> =
+                    d_t.chunks_mut(12 * nj).zip(d_tau.chunks_mut(3)).collect();
+                let dx = Tensor::from_par_columns_with(3 * nv, items, |c, (dt, dtau), dx| {
+                    column(c, dt, dtau, Some(dx));
+                });
+                ctx.accumulate(rest, dx);
+            } else if ctx.wants(rest) {
                 let (dx, _) = ctx.grad_mut(rest);
                 per_column
                     .zip(dx.as_mut_slice().par_chunks_mut(3 * nv))
