@@ -300,23 +300,38 @@ pub struct Forward<V> {
     pub posed: V,
 }
 
-/// The forward pass `F(θ, Φ)` for every scan column.
-pub fn forward<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>) -> Forward<G::Var> {
-    let n = g.shape(&v.identity).1;
+/// The identity meshes `S = V̄0 + Φα`, `[3V, N]`.
+pub fn identity_meshes<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>) -> G::Var {
     let template = g.constant(p.template.clone());
-    let matmul_add = |g: &mut G, a: &G::Var, b: &G::Var, d: &G::Var| match p.products {
+    affine(g, p, &v.basis, &v.identity, &template)
+}
+
+/// `D + A·B` in the problem's arithmetic ([`Problem::products`]).
+fn affine<G: Graph>(g: &mut G, p: &Problem, a: &G::Var, b: &G::Var, d: &G::Var) -> G::Var {
+    match p.products {
         Products::F64 => g.matmul_add(a, b, d),
         Products::F32 => g.matmul_add_f32(a, b, d),
-    };
-    let identity = matmul_add(g, &v.basis, &v.identity, &template);
-    let joints = g.sparse_matmul_vec3(&p.regressor, &identity);
+    }
+}
+
+/// The posed meshes from the identity meshes `S`: joints `t = J S`, `X = S + Ψβ`, the
+/// rotation chain and skinning with the translation.
+pub fn pose<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>, identity: &G::Var) -> G::Var {
+    let n = g.shape(&v.identity).1;
+    let joints = g.sparse_matmul_vec3(&p.regressor, identity);
     let psi = g.constant(p.expression_basis.clone());
-    let rest = matmul_add(g, &psi, &v.expression, &identity);
+    let rest = affine(g, p, &psi, &v.expression, identity);
     let rot = g.euler_to_rotation(&v.pose);
     let chain = g.rigid_chain(&rot, &joints, &JOINT_PARENTS);
     let base = g.constant(base_frame(n));
     let frames = g.concat_rows(&[&base, &chain]);
-    let posed = g.skin_translate(&frames, &rest, &p.skin, &v.translation);
+    g.skin_translate(&frames, &rest, &p.skin, &v.translation)
+}
+
+/// The forward pass `F(θ, Φ)` for every scan column.
+pub fn forward<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>) -> Forward<G::Var> {
+    let identity = identity_meshes(g, p, v);
+    let posed = pose(g, p, v, &identity);
     Forward { identity, posed }
 }
 
@@ -330,6 +345,20 @@ pub struct Loss<V> {
     pub forward: Forward<V>,
 }
 
+/// The loss terms in the order they are reported and summed.
+pub const TERM_ORDER: [&str; 10] = [
+    "vertex",
+    "normal",
+    "expression_barrier",
+    "pose_barrier",
+    "identity_l2",
+    "basis_l2",
+    "smoothness",
+    "edge_length",
+    "curvature",
+    "degenerate",
+];
+
 /// Builds every term of the loss on `g` (see the module docs for the formulas).
 pub fn loss<G: Graph>(
     g: &mut G,
@@ -338,22 +367,52 @@ pub fn loss<G: Graph>(
     w: &Weights,
     basis: Basis,
 ) -> Loss<G::Var> {
-    let fw = forward(g, p, v);
     let n = p.n_scans() as f64;
     let nv = p.n_vertices() as f64;
     let k = g.shape(&v.basis).1.max(1) as f64;
     let s = &p.surface;
     let ns = s.vertices.len() as f64;
-    let mut terms: Vec<(&'static str, G::Var)> = Vec::new();
+    let mut named: Vec<(&'static str, G::Var)> = Vec::new();
     let mut push = |g: &mut G, name: &'static str, x: G::Var, scale: f64| {
         if scale != 0.0 {
             let y = g.scale(&x, scale);
-            terms.push((name, y));
+            named.push((name, y));
         }
     };
 
+    // The terms on the identity meshes are recorded before the pose, so that backward
+    // reaches them after `X = S + Ψβ`: `∂L/∂S` then starts as `∂L/∂X` itself (no zeroed
+    // `[3V, N]` buffer, no extra pass adding the two) and these terms add into it.
+    let identity = identity_meshes(g, p, v);
+    if w.edge_length != 0.0 {
+        let e = surface_terms::edge_misfit(g, s, &identity);
+        push(
+            g,
+            "edge_length",
+            e,
+            w.edge_length * 1e4 / (n * s.edges.len().max(1) as f64),
+        );
+    }
+    if w.curvature != 0.0 {
+        let e = surface_terms::laplacian_misfit(g, s, &identity);
+        push(g, "curvature", e, w.curvature * 100.0 / (n * ns));
+    }
+    if w.degenerate != 0.0 {
+        let e = surface_terms::degenerate_penalty(g, s, &identity);
+        push(
+            g,
+            "degenerate",
+            e,
+            w.degenerate / (n * s.triangles.len().max(1) as f64),
+        );
+    }
+    let posed = pose(g, p, v, &identity);
+    if w.normal != 0.0 {
+        let e = surface_terms::normal_misfit(g, s, &posed, &p.scan_normals);
+        push(g, "normal", e, w.normal / (n * ns));
+    }
     if w.vertex != 0.0 {
-        let e = surface_terms::weighted_misfit(g, &fw.posed, &p.scans, &p.data_rows);
+        let e = surface_terms::weighted_misfit(g, &posed, &p.scans, &p.data_rows);
         push(
             g,
             "vertex",
@@ -361,10 +420,7 @@ pub fn loss<G: Graph>(
             w.vertex * 100.0 / (n * p.n_data_vertices as f64),
         );
     }
-    if w.normal != 0.0 {
-        let e = surface_terms::normal_misfit(g, s, &fw.posed, &p.scan_normals);
-        push(g, "normal", e, w.normal / (n * ns));
-    }
+    let fw = Forward { identity, posed };
     if w.expression_barrier != 0.0 {
         let b = g.barrier4(&v.expression, 0.0, 1.0);
         let e = g.sum(&b);
@@ -400,28 +456,11 @@ pub fn loss<G: Graph>(
             push(g, "smoothness", e, w.smoothness * 100.0 / (nv * k));
         }
     }
-    if w.edge_length != 0.0 {
-        let e = surface_terms::edge_misfit(g, s, &fw.identity);
-        push(
-            g,
-            "edge_length",
-            e,
-            w.edge_length * 1e4 / (n * s.edges.len().max(1) as f64),
-        );
-    }
-    if w.curvature != 0.0 {
-        let e = surface_terms::laplacian_misfit(g, s, &fw.identity);
-        push(g, "curvature", e, w.curvature * 100.0 / (n * ns));
-    }
-    if w.degenerate != 0.0 {
-        let e = surface_terms::degenerate_penalty(g, s, &fw.identity);
-        push(
-            g,
-            "degenerate",
-            e,
-            w.degenerate / (n * s.triangles.len().max(1) as f64),
-        );
-    }
+    // Report and sum the terms in their fixed order, whatever order they were recorded in.
+    let mut terms: Vec<(&'static str, G::Var)> = TERM_ORDER
+        .iter()
+        .filter_map(|name| named.iter().find(|(n, _)| n == name).cloned())
+        .collect();
     if terms.is_empty() {
         let z = g.constant(Tensor::scalar(0.0));
         terms.push(("none", z));
