@@ -63,23 +63,94 @@ impl AdamState {
         let ms = self.m.as_mut_slice();
         let vs = self.v.as_mut_slice();
         const CHUNK: usize = 1 << 14;
+        let k = Coefficients {
+            b1,
+            b2,
+            step,
+            root,
+            eps,
+        };
         xs.par_chunks_mut(CHUNK)
             .zip(ms.par_chunks_mut(CHUNK))
             .zip(vs.par_chunks_mut(CHUNK))
             .zip(g.as_slice().par_chunks(CHUNK))
-            .for_each(|(((x, m), v), g)| {
-                for (((x, m), v), &g) in x.iter_mut().zip(m).zip(v).zip(g) {
-                    *m = b1 * *m + (1.0 - b1) * g;
-                    *v = b2 * *v + (1.0 - b2) * g * g;
-                    *x -= step * *m / (v.sqrt() * root + eps);
-                }
-            });
+            .for_each(|(((x, m), v), g)| update_dispatch(&k, x, m, v, g));
     }
+}
+
+/// The per-step constants of the update.
+struct Coefficients {
+    b1: f64,
+    b2: f64,
+    step: f64,
+    root: f64,
+    eps: f64,
+}
+
+/// The update of one chunk (same arithmetic on every path: no fused multiply-adds).
+#[inline(always)]
+fn update(k: &Coefficients, x: &mut [f64], m: &mut [f64], v: &mut [f64], g: &[f64]) {
+    for (((x, m), v), &g) in x.iter_mut().zip(m).zip(v).zip(g) {
+        *m = k.b1 * *m + (1.0 - k.b1) * g;
+        *v = k.b2 * *v + (1.0 - k.b2) * g * g;
+        *x -= k.step * *m / (v.sqrt() * k.root + k.eps);
+    }
+}
+
+/// [`update`] compiled for AVX2: four lanes per square root and division instead of two
+/// (Adam on Φ's 4.2 M entries is bound by them, not by memory).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn update_avx2(k: &Coefficients, x: &mut [f64], m: &mut [f64], v: &mut [f64], g: &[f64]) {
+    update(k, x, m, v, g);
+}
+
+/// [`update_avx2`] where the CPU has AVX2, else [`update`]; both give the same bits.
+fn update_dispatch(k: &Coefficients, x: &mut [f64], m: &mut [f64], v: &mut [f64], g: &[f64]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        #[allow(
+            unsafe_code,
+            reason = "the CPU's AVX2 support is checked on the line above"
+        )]
+        // SAFETY: the CPU has AVX2, the only feature `update_avx2` is compiled for.
+        unsafe {
+            update_avx2(k, x, m, v, g);
+        }
+        return;
+    }
+    update(k, x, m, v, g);
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_vectorised_update_gives_the_same_bits() {
+        let n = 1003;
+        let vals = |seed: f64| -> Vec<f64> {
+            (0..n)
+                .map(|i| ((i as f64 + seed) * 0.731).sin() * 3.0)
+                .collect()
+        };
+        let k = Coefficients {
+            b1: 0.9,
+            b2: 0.999,
+            step: 0.01,
+            root: 1.3,
+            eps: 1e-8,
+        };
+        let (g, x0, m0) = (vals(1.0), vals(2.0), vals(3.0));
+        let v0: Vec<f64> = vals(4.0).iter().map(|v| v * v).collect();
+        let (mut xa, mut ma, mut va) = (x0.clone(), m0.clone(), v0.clone());
+        update(&k, &mut xa, &mut ma, &mut va, &g);
+        let (mut xb, mut mb, mut vb) = (x0, m0, v0);
+        update_dispatch(&k, &mut xb, &mut mb, &mut vb, &g);
+        for (a, b) in [(&xa, &xb), (&ma, &mb), (&va, &vb)] {
+            assert!(a.iter().zip(b).all(|(a, b)| a.to_bits() == b.to_bits()));
+        }
+    }
 
     #[test]
     fn adam_minimises_a_quadratic() {
