@@ -187,17 +187,22 @@ pub(crate) fn matmul_add<G: Graph + ?Sized>(
     d: &G::Var,
 ) -> G::Var {
     let (av, bv, dv) = (g.value(a), g.value(b), g.value(d));
-    let (m, _, n, broadcast) = affine_shapes("matmul_add", av, bv, dv);
-    let mut out = Tensor::from_vec(
-        m,
-        n,
-        if broadcast {
-            crate::tensor::par_repeat_col(dv.as_slice(), n)
-        } else {
-            crate::tensor::par_copy(dv.as_slice())
-        },
-    );
-    product(out.as_mat_mut(), Accum::Add, av.as_mat(), bv.as_mat());
+    let (m, k, n, broadcast) = affine_shapes("matmul_add", av, bv, dv);
+    let out = if m >= 2 * ROW_BLOCK && m * k * n >= 1 << 18 {
+        affine_by_row_blocks(av.as_mat(), bv.as_mat(), dv, broadcast)
+    } else {
+        let mut out = Tensor::from_vec(
+            m,
+            n,
+            if broadcast {
+                crate::tensor::par_repeat_col(dv.as_slice(), n)
+            } else {
+                crate::tensor::par_copy(dv.as_slice())
+            },
+        );
+        product(out.as_mat_mut(), Accum::Add, av.as_mat(), bv.as_mat());
+        out
+    };
     g.record(out, &[a, b, d], |v| {
         let (a, b, d) = (v[0], v[1], v[2]);
         Box::new(move |ctx| {
@@ -205,6 +210,60 @@ pub(crate) fn matmul_add<G: Graph + ?Sized>(
             addend_backward(ctx, d, broadcast);
         })
     })
+}
+
+/// A pointer that may cross to rayon's threads: each task writes only its own rows.
+#[derive(Clone, Copy)]
+struct RowsPtr(*mut f64);
+// SAFETY: the tasks given a `RowsPtr` write disjoint row blocks of the buffer it points
+// to, and the buffer outlives them (they finish before `affine_by_row_blocks` returns).
+#[allow(unsafe_code, reason = "see the SAFETY comment")]
+unsafe impl Send for RowsPtr {}
+// SAFETY: as for `Send`.
+#[allow(unsafe_code, reason = "see the SAFETY comment")]
+unsafe impl Sync for RowsPtr {}
+
+impl RowsPtr {
+    /// The element `i` places past the start (a method, so that closures capture the
+    /// whole `RowsPtr`, which is `Send`, rather than its raw pointer field).
+    fn at(self, i: usize) -> *mut f64 {
+        self.0.wrapping_add(i)
+    }
+}
+
+/// `D + A·B` into fresh storage, one block of [`ROW_BLOCK`] rows per task: the task
+/// copies its rows of `D` (or of the broadcast column) and then runs its product on
+/// them, so the copy is still in cache when the product reads and updates it (one pass
+/// over memory fewer than copying `D` whole first).
+#[allow(
+    unsafe_code,
+    reason = "each row block is written in full (the copy of D) before it is viewed or read, and the length is set after every block"
+)]
+fn affine_by_row_blocks(
+    a: MatRef<'_, f64>,
+    b: MatRef<'_, f64>,
+    d: &Tensor,
+    broadcast: bool,
+) -> Tensor {
+    let (m, n) = (a.nrows(), b.ncols());
+    let mut v: Vec<f64> = Vec::with_capacity(m * n);
+    let out = RowsPtr(v.as_mut_ptr());
+    (0..m.div_ceil(ROW_BLOCK)).into_par_iter().for_each(|blk| {
+        let (r0, len) = (blk * ROW_BLOCK, ROW_BLOCK.min(m - blk * ROW_BLOCK));
+        for j in 0..n {
+            let src = &d.col(if broadcast { 0 } else { j })[r0..r0 + len];
+            // SAFETY: rows `r0..r0 + len` of column `j` lie inside the `m·n` allocation
+            // and belong to this task alone.
+            unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), out.at(j * m + r0), len) };
+        }
+        // SAFETY: every element of this row block was written just above; the view has
+        // the buffer's column stride `m` and covers only this task's rows.
+        let block = unsafe { MatMut::from_raw_parts_mut(out.at(r0), len, n, 1, m as isize) };
+        gemm(block, Accum::Add, a.subrows(r0, len), b, 1.0, Par::Seq);
+    });
+    // SAFETY: the blocks cover rows `0..m` of every column, all written above.
+    unsafe { v.set_len(m * n) };
+    Tensor::from_vec(m, n, v)
 }
 
 /// `x` rounded to `f32`, in parallel for large arrays.
@@ -302,6 +361,40 @@ pub(crate) fn transpose<G: Graph + ?Sized>(g: &mut G, x: &G::Var) -> G::Var {
 mod tests {
     use super::*;
     use crate::gradcheck::random_tensor;
+
+    /// The row-block affine product (tall outputs) equals the copy-then-accumulate one,
+    /// for a full addend and a broadcast column, on 1 and 3 threads.
+    #[test]
+    fn row_block_affine_product_equals_copy_then_product() {
+        let (m, k, n) = (2 * ROW_BLOCK + 1001, 7, 5);
+        let (a, b) = (random_tensor(m, k, 1), random_tensor(k, n, 2));
+        for (d, broadcast) in [
+            (random_tensor(m, n, 3), false),
+            (random_tensor(m, 1, 4), true),
+        ] {
+            let mut want = Tensor::from_fn(m, n, |i, j| d.get(i, if broadcast { 0 } else { j }));
+            gemm(
+                want.as_mat_mut(),
+                Accum::Add,
+                a.as_mat(),
+                b.as_mat(),
+                1.0,
+                Par::Seq,
+            );
+            for threads in [1, 3] {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                let got =
+                    pool.install(|| affine_by_row_blocks(a.as_mat(), b.as_mat(), &d, broadcast));
+                assert_eq!(got.shape(), (m, n));
+                for (x, y) in got.as_slice().iter().zip(want.as_slice()) {
+                    assert!((x - y).abs() <= 1e-12, "{x} vs {y} ({threads} threads)");
+                }
+            }
+        }
+    }
 
     /// Every split of [`product`] (rows, inner dimension, none), replacing and
     /// accumulating, equals one sequential faer product, on 1 and 3 threads.
