@@ -52,6 +52,24 @@ pub trait Graph {
         dense::matmul_add(self, a, b, d)
     }
 
+    /// [`Graph::matmul_add`] with the rows of `A` outside `rows` taken as zero: they are
+    /// not read and get no gradient, and the output there is `D`. For a constant `A`
+    /// with long runs of zero rows (an expression basis that leaves the eyeballs and
+    /// teeth still) the products skip them. `rows`: sorted, disjoint, non-empty ranges
+    /// inside `0..m`.
+    ///
+    /// # Panics
+    /// If the shapes do not fit or `rows` is not as described.
+    fn matmul_add_rows(
+        &mut self,
+        a: &Self::Var,
+        b: &Self::Var,
+        d: &Self::Var,
+        rows: &[std::ops::Range<usize>],
+    ) -> Self::Var {
+        dense::matmul_add_rows(self, a, b, d, rows)
+    }
+
     /// [`Graph::matmul_add`] with the products (forward and backward) in `f32`: the
     /// inputs and the output gradient are rounded to `f32` and the products accumulate in
     /// `f32` (relative error about `1e-7·√k`), everything else stays `f64`. About twice

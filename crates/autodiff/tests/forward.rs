@@ -518,3 +518,48 @@ fn grouped_point_products_match_column_products_and_their_adjoint() {
         .sum();
     assert_relative_eq!(lhs, rhs, max_relative = 1e-12);
 }
+
+/// `matmul_add_rows` equals `matmul_add` with `A`'s rows outside the ranges zeroed, in
+/// value and in the gradients of `B` and `D`, on a tall output (the row-block path) and
+/// a short one.
+#[test]
+fn matmul_add_rows_equals_matmul_add_with_zeroed_rows() {
+    for m in [10_000, 37] {
+        let rows = [0..m / 3, m / 3 + 5..m / 2, m / 2 + 1..m - 2];
+        let inside = |i: usize| rows.iter().any(|r| r.contains(&i));
+        let (k, n) = (6, 9);
+        let a = random_tensor(m, k, 1);
+        let a_zeroed = Tensor::from_fn(m, k, |i, j| if inside(i) { a.get(i, j) } else { 0.0 });
+        let (b, d, seed) = (
+            random_tensor(k, n, 2),
+            random_tensor(m, n, 3),
+            random_tensor(m, n, 4),
+        );
+        let run = |a: &Tensor, ranged: bool| {
+            let mut t = Tape::new();
+            let (av, bv, dv) = (
+                t.constant(a.clone()),
+                t.param(b.clone()),
+                t.param(d.clone()),
+            );
+            let y = if ranged {
+                t.matmul_add_rows(&av, &bv, &dv, &rows)
+            } else {
+                t.matmul_add(&av, &bv, &dv)
+            };
+            let value = t.value(&y).clone();
+            let grads = t.backward_with(y, seed.clone());
+            (
+                value,
+                grads.wrt(bv).unwrap().clone(),
+                grads.wrt(dv).unwrap().clone(),
+            )
+        };
+        let (got, want) = (run(&a, true), run(&a_zeroed, false));
+        for (g, w) in [(&got.0, &want.0), (&got.1, &want.1), (&got.2, &want.2)] {
+            for (x, y) in g.as_slice().iter().zip(w.as_slice()) {
+                assert_relative_eq!(*x, *y, max_relative = 1e-12, epsilon = 1e-12);
+            }
+        }
+    }
+}

@@ -124,6 +124,17 @@ proptest! {
     }
 
     #[test]
+    fn matmul_add_rows(m in 2usize..9, k in 1usize..5, n in 1usize..5, cut in 0usize..8, s in any::<u64>()) {
+        // Two row ranges with a gap between them: [0, c) and [c + 1, m).
+        let c = cut % (m - 1);
+        let rows: Vec<std::ops::Range<usize>> =
+            [0..c, c + 1..m].into_iter().filter(|r| !r.is_empty()).collect();
+        let (a, b) = (rand(m, k, s), rand(k, n, s ^ 1));
+        check(|t, x| t.matmul_add_rows(&x[0], &x[1], &x[2], &rows), &[a.clone(), b.clone(), rand(m, n, s ^ 2)])?;
+        check(|t, x| t.matmul_add_rows(&x[0], &x[1], &x[2], &rows), &[a, b, rand(m, 1, s ^ 3)])?;
+    }
+
+    #[test]
     fn transpose(r in 1usize..6, c in 1usize..6, s in any::<u64>()) {
         check(|t, x| t.transpose(&x[0]), &[rand(r, c, s)])?;
     }

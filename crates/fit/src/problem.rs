@@ -90,6 +90,10 @@ pub struct Problem {
     pub template: Tensor,
     /// `Ψ`, `[3V, E]`.
     pub expression_basis: Tensor,
+    /// The rows of `Ψ` that hold non-zeros, as sorted ranges (gaps of zero rows shorter
+    /// than [`MIN_ZERO_GAP`] are kept inside): `Ψβ` skips the rest (ICT's eyeballs and
+    /// most of its teeth, a fifth of the rows).
+    pub expression_rows: Arc<[std::ops::Range<usize>]>,
     /// Joint regressor `J`, `[J, V]`.
     pub regressor: SparseMatrix,
     /// Skin weights `[V, 5]` over `[base, neck, jaw, eye_l, eye_r]`.
@@ -108,6 +112,27 @@ pub struct Problem {
     pub scan_normals: Tensor,
     /// Arithmetic of the dense products in [`forward`] (`f64` unless set).
     pub products: Products,
+}
+
+/// Shortest run of zero rows of `Ψ` that the expression product skips (shorter runs are
+/// not worth a separate product).
+pub const MIN_ZERO_GAP: usize = 192;
+
+/// The rows of `m` with a non-zero entry, as sorted disjoint ranges, with zero gaps
+/// shorter than `min_gap` merged into their neighbours.
+pub fn nonzero_row_ranges(m: &Tensor, min_gap: usize) -> Vec<std::ops::Range<usize>> {
+    let nonzero: Vec<bool> = (0..m.rows())
+        .into_par_iter()
+        .map(|i| (0..m.cols()).any(|j| m.get(i, j) != 0.0))
+        .collect();
+    let mut ranges: Vec<std::ops::Range<usize>> = Vec::new();
+    for (i, _) in nonzero.iter().enumerate().filter(|(_, nz)| **nz) {
+        match ranges.last_mut() {
+            Some(r) if i - r.end < min_gap => r.end = i + 1,
+            _ => ranges.push(i..i + 1),
+        }
+    }
+    ranges
 }
 
 /// The base frame's transform `[R | t] = [I | 0]`, per scan.
@@ -157,6 +182,7 @@ impl Problem {
             model.template.iter().flatten().copied().collect(),
         );
         let expression_basis = Tensor::from_mat(model.expression_basis.as_ref());
+        let expression_rows = nonzero_row_ranges(&expression_basis, MIN_ZERO_GAP).into();
         let mut trip = Vec::new();
         for (j, row) in model.skeleton.regressor.iter().enumerate() {
             let mut r: Vec<(usize, usize, f64)> =
@@ -199,6 +225,7 @@ impl Problem {
             model: model.clone(),
             template,
             expression_basis,
+            expression_rows,
             regressor,
             skin,
             laplacian,
@@ -320,7 +347,10 @@ pub fn pose<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>, identity: &G::Va
     let n = g.shape(&v.identity).1;
     let joints = g.sparse_matmul_vec3(&p.regressor, identity);
     let psi = g.constant(p.expression_basis.clone());
-    let rest = affine(g, p, &psi, &v.expression, identity);
+    let rest = match p.products {
+        Products::F64 => g.matmul_add_rows(&psi, &v.expression, identity, &p.expression_rows),
+        Products::F32 => g.matmul_add_f32(&psi, &v.expression, identity),
+    };
     let rot = g.euler_to_rotation(&v.pose);
     let chain = g.rigid_chain(&rot, &joints, &JOINT_PARENTS);
     let base = g.constant(base_frame(n));
@@ -473,5 +503,27 @@ pub fn loss<G: Graph>(
         total,
         terms,
         forward: fw,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nonzero_row_ranges_merge_short_gaps_only() {
+        // Non-zero rows: 0–2, 5, 20–21 (one entry each), in a [25, 2] matrix.
+        let nz = [0, 1, 2, 5, 20, 21];
+        let m = Tensor::from_fn(25, 2, |i, j| {
+            if nz.contains(&i) && j == i % 2 {
+                1.0
+            } else {
+                0.0
+            }
+        });
+        assert_eq!(nonzero_row_ranges(&m, 1), vec![0..3, 5..6, 20..22]);
+        assert_eq!(nonzero_row_ranges(&m, 3), vec![0..6, 20..22]);
+        assert_eq!(nonzero_row_ranges(&m, 100), vec![0..22]);
+        assert!(nonzero_row_ranges(&Tensor::zeros(4, 3), 1).is_empty());
     }
 }

@@ -15,6 +15,9 @@
 //! tall inner dimension (`Aᵀ·B`) is split along the inner dimension into one partial
 //! product per thread, added in a fixed order.
 
+use std::ops::Range;
+use std::sync::Arc;
+
 use faer::linalg::matmul::matmul as gemm;
 use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rayon::prelude::*;
@@ -186,10 +189,38 @@ pub(crate) fn matmul_add<G: Graph + ?Sized>(
     b: &G::Var,
     d: &G::Var,
 ) -> G::Var {
+    let m = g.value(a).rows();
+    matmul_add_rows(g, a, b, d, std::slice::from_ref(&(0..m)))
+}
+
+/// Checks that `rows` are sorted, disjoint, non-empty ranges inside `0..m`.
+///
+/// # Panics
+/// Otherwise, naming the offending range.
+fn check_row_ranges(rows: &[Range<usize>], m: usize) {
+    let mut end = 0;
+    for r in rows {
+        assert!(
+            r.start >= end && r.start < r.end && r.end <= m,
+            "matmul_add_rows: row range {r:?} is empty, overlaps the one before or leaves 0..{m}"
+        );
+        end = r.end;
+    }
+}
+
+pub(crate) fn matmul_add_rows<G: Graph + ?Sized>(
+    g: &mut G,
+    a: &G::Var,
+    b: &G::Var,
+    d: &G::Var,
+    rows: &[Range<usize>],
+) -> G::Var {
     let (av, bv, dv) = (g.value(a), g.value(b), g.value(d));
     let (m, k, n, broadcast) = affine_shapes("matmul_add", av, bv, dv);
+    check_row_ranges(rows, m);
+    let rows: Arc<[Range<usize>]> = rows.into();
     let out = if m >= 2 * ROW_BLOCK && m * k * n >= 1 << 18 {
-        affine_by_row_blocks(av.as_mat(), bv.as_mat(), dv, broadcast)
+        affine_by_row_blocks(av.as_mat(), bv.as_mat(), dv, broadcast, &rows)
     } else {
         let mut out = Tensor::from_vec(
             m,
@@ -200,16 +231,54 @@ pub(crate) fn matmul_add<G: Graph + ?Sized>(
                 crate::tensor::par_copy(dv.as_slice())
             },
         );
-        product(out.as_mat_mut(), Accum::Add, av.as_mat(), bv.as_mat());
+        for r in rows.iter() {
+            let o = out.as_mat_mut().subrows_mut(r.start, r.len());
+            product(
+                o,
+                Accum::Add,
+                av.as_mat().subrows(r.start, r.len()),
+                bv.as_mat(),
+            );
+        }
         out
     };
     g.record(out, &[a, b, d], |v| {
         let (a, b, d) = (v[0], v[1], v[2]);
         Box::new(move |ctx| {
-            product_backward(ctx, a, b);
+            rows_product_backward(ctx, a, b, &rows);
             addend_backward(ctx, d, broadcast);
         })
     })
+}
+
+/// The backward products of `A·B` with `A`'s rows outside `rows` taken as zero:
+/// `∂A = ∂C·Bᵀ` on those rows only, `∂B = Σ_r A_rᵀ·∂C_r`.
+fn rows_product_backward(
+    ctx: &mut crate::BackwardCtx<'_>,
+    a: crate::Var,
+    b: crate::Var,
+    rows: &[Range<usize>],
+) {
+    let dc = ctx.grad_output();
+    if ctx.wants(a) {
+        let bv = ctx.value(b);
+        let (da, accum) = ctx.grad_mut(a);
+        for r in rows {
+            let o = da.as_mat_mut().subrows_mut(r.start, r.len());
+            let dcr = dc.as_mat().subrows(r.start, r.len());
+            product(o, accum, dcr, bv.as_mat().transpose());
+        }
+    }
+    if ctx.wants(b) {
+        let av = ctx.value(a);
+        let (db, mut accum) = ctx.grad_mut(b);
+        for r in rows {
+            let ar = av.as_mat().subrows(r.start, r.len());
+            let dcr = dc.as_mat().subrows(r.start, r.len());
+            product(db.as_mat_mut(), accum, ar.transpose(), dcr);
+            accum = Accum::Add;
+        }
+    }
 }
 
 /// A pointer that may cross to rayon's threads: each task writes only its own rows.
@@ -244,6 +313,7 @@ fn affine_by_row_blocks(
     b: MatRef<'_, f64>,
     d: &Tensor,
     broadcast: bool,
+    rows: &[Range<usize>],
 ) -> Tensor {
     let (m, n) = (a.nrows(), b.ncols());
     let mut v: Vec<f64> = Vec::with_capacity(m * n);
@@ -259,7 +329,15 @@ fn affine_by_row_blocks(
         // SAFETY: every element of this row block was written just above; the view has
         // the buffer's column stride `m` and covers only this task's rows.
         let block = unsafe { MatMut::from_raw_parts_mut(out.at(r0), len, n, 1, m as isize) };
-        gemm(block, Accum::Add, a.subrows(r0, len), b, 1.0, Par::Seq);
+        let mut block = block;
+        // The product on the block's rows that lie in `rows` (A is zero elsewhere).
+        for r in rows {
+            let (lo, hi) = (r.start.max(r0), r.end.min(r0 + len));
+            if lo < hi {
+                let sub = block.as_mut().subrows_mut(lo - r0, hi - lo);
+                gemm(sub, Accum::Add, a.subrows(lo, hi - lo), b, 1.0, Par::Seq);
+            }
+        }
     });
     // SAFETY: the blocks cover rows `0..m` of every column, all written above.
     unsafe { v.set_len(m * n) };
@@ -386,8 +464,15 @@ mod tests {
                     .num_threads(threads)
                     .build()
                     .unwrap();
-                let got =
-                    pool.install(|| affine_by_row_blocks(a.as_mat(), b.as_mat(), &d, broadcast));
+                let got = pool.install(|| {
+                    affine_by_row_blocks(
+                        a.as_mat(),
+                        b.as_mat(),
+                        &d,
+                        broadcast,
+                        std::slice::from_ref(&(0..m)),
+                    )
+                });
                 assert_eq!(got.shape(), (m, n));
                 for (x, y) in got.as_slice().iter().zip(want.as_slice()) {
                     assert!((x - y).abs() <= 1e-12, "{x} vs {y} ({threads} threads)");
