@@ -78,6 +78,21 @@ pub trait Graph {
         dense::matmul_add_f32(self, a, b, d)
     }
 
+    /// [`Graph::matmul_add_rows`] with the products in `f32` (as
+    /// [`Graph::matmul_add_f32`]); only the rows in `rows` are rounded and multiplied.
+    ///
+    /// # Panics
+    /// As [`Graph::matmul_add_rows`].
+    fn matmul_add_rows_f32(
+        &mut self,
+        a: &Self::Var,
+        b: &Self::Var,
+        d: &Self::Var,
+        rows: &[std::ops::Range<usize>],
+    ) -> Self::Var {
+        dense::matmul_add_rows_f32(self, a, b, d, rows)
+    }
+
     /// `Xᵀ`: `[r, c] → [c, r]`.
     fn transpose(&mut self, x: &Self::Var) -> Self::Var {
         dense::transpose(self, x)

@@ -563,3 +563,43 @@ fn matmul_add_rows_equals_matmul_add_with_zeroed_rows() {
         }
     }
 }
+
+/// `matmul_add_rows_f32` agrees with `matmul_add_rows` to `f32` rounding, in value and in
+/// the gradients of `A` (zero outside the ranges), `B` and `D`.
+#[test]
+fn matmul_add_rows_f32_agrees_with_f64_to_rounding() {
+    let (m, k, n) = (6000, 12, 7);
+    let rows = [3..1500, 1600..1601, 2000..5990];
+    let (a, b) = (random_tensor(m, k, 5), random_tensor(k, n, 6));
+    let (d, seed) = (random_tensor(m, 1, 7), random_tensor(m, n, 8));
+    let run = |f32: bool| {
+        let mut t = Tape::new();
+        let (av, bv, dv) = (t.param(a.clone()), t.param(b.clone()), t.param(d.clone()));
+        let y = if f32 {
+            t.matmul_add_rows_f32(&av, &bv, &dv, &rows)
+        } else {
+            t.matmul_add_rows(&av, &bv, &dv, &rows)
+        };
+        let value = t.value(&y).clone();
+        let g = t.backward_with(y, seed.clone());
+        [
+            value,
+            g.wrt(av).unwrap().clone(),
+            g.wrt(bv).unwrap().clone(),
+            g.wrt(dv).unwrap().clone(),
+        ]
+    };
+    let (got, want) = (run(true), run(false));
+    for (name, (g, w)) in ["value", "dA", "dB", "dD"]
+        .iter()
+        .zip(got.iter().zip(&want))
+    {
+        let scale = w.max_abs();
+        for (x, y) in g.as_slice().iter().zip(w.as_slice()) {
+            assert!((x - y).abs() <= 2e-6 * scale, "{name}: {x} vs {y}");
+        }
+    }
+    // Rows outside the ranges: the output is D and A gets no gradient.
+    assert_eq!(got[0].get(0, 3), d.get(0, 0));
+    assert_eq!(got[1].get(1550, 2), 0.0);
+}

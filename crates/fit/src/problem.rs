@@ -349,7 +349,7 @@ pub fn pose<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>, identity: &G::Va
     let psi = g.constant(p.expression_basis.clone());
     let rest = match p.products {
         Products::F64 => g.matmul_add_rows(&psi, &v.expression, identity, &p.expression_rows),
-        Products::F32 => g.matmul_add_f32(&psi, &v.expression, identity),
+        Products::F32 => g.matmul_add_rows_f32(&psi, &v.expression, identity, &p.expression_rows),
     };
     let rot = g.euler_to_rotation(&v.pose);
     let chain = g.rigid_chain(&rot, &joints, &JOINT_PARENTS);

@@ -378,23 +378,75 @@ pub(crate) fn matmul_add_f32<G: Graph + ?Sized>(
     b: &G::Var,
     d: &G::Var,
 ) -> G::Var {
+    let m = g.value(a).rows();
+    matmul_add_rows_f32(g, a, b, d, std::slice::from_ref(&(0..m)))
+}
+
+/// The rows `rows` of every column of `x`, stacked and rounded to `f32`: a column-major
+/// `[Σ|r|, cols]` vector.
+fn compact_rows_f32(x: &Tensor, rows: &[Range<usize>]) -> Vec<f32> {
+    let mc: usize = rows.iter().map(Range::len).sum();
+    let mut v = Vec::with_capacity(mc * x.cols());
+    for j in 0..x.cols() {
+        for r in rows {
+            v.par_extend(
+                x.col(j)[r.clone()]
+                    .par_iter()
+                    .with_min_len(super::CHUNK)
+                    .map(|&a| a as f32),
+            );
+        }
+    }
+    v
+}
+
+/// `out[rows] += c` for the stacked rows `c: [Σ|r|, cols]` of [`compact_rows_f32`].
+fn add_f32_rows_into(out: &mut Tensor, c: &[f32], rows: &[Range<usize>]) {
+    let mc: usize = rows.iter().map(Range::len).sum();
+    let m = out.rows();
+    for (o, c) in out.as_mut_slice().chunks_mut(m).zip(c.chunks(mc.max(1))) {
+        let mut at = 0;
+        for r in rows {
+            add_f32_into(&mut o[r.clone()], &c[at..at + r.len()]);
+            at += r.len();
+        }
+    }
+}
+
+pub(crate) fn matmul_add_rows_f32<G: Graph + ?Sized>(
+    g: &mut G,
+    a: &G::Var,
+    b: &G::Var,
+    d: &G::Var,
+    rows: &[Range<usize>],
+) -> G::Var {
     let (av, bv, dv) = (g.value(a), g.value(b), g.value(d));
     let (m, k, n, broadcast) = affine_shapes("matmul_add_f32", av, bv, dv);
-    let (a32, b32) = (to_f32(av.as_slice()), to_f32(bv.as_slice()));
+    check_row_ranges(rows, m);
+    let rows: Arc<[Range<usize>]> = rows.into();
+    let mc: usize = rows.iter().map(Range::len).sum();
+    // Only the rows in `rows` take part: A's are stacked as they are rounded.
+    let (a32, b32) = (compact_rows_f32(av, &rows), to_f32(bv.as_slice()));
     let p = product_f32(
-        MatRef::from_column_major_slice(&a32, m, k),
+        MatRef::from_column_major_slice(&a32, mc, k),
         MatRef::from_column_major_slice(&b32, k, n),
     );
     let mut out = Vec::with_capacity(m * n);
     for j in 0..n {
         let dcol = if broadcast { dv.col(0) } else { dv.col(j) };
-        out.par_extend(
-            p[j * m..(j + 1) * m]
-                .par_iter()
-                .zip(dcol.par_iter())
-                .with_min_len(super::CHUNK)
-                .map(|(&x, &d)| f64::from(x) + d),
-        );
+        let pcol = &p[j * mc..(j + 1) * mc];
+        let (mut row, mut at) = (0, 0);
+        for r in rows.iter().chain(std::iter::once(&(m..m))) {
+            out.par_extend(dcol[row..r.start].par_iter().with_min_len(super::CHUNK));
+            out.par_extend(
+                pcol[at..at + r.len()]
+                    .par_iter()
+                    .zip(dcol[r.clone()].par_iter())
+                    .with_min_len(super::CHUNK)
+                    .map(|(&x, &d)| f64::from(x) + d),
+            );
+            (row, at) = (r.end, at + r.len());
+        }
     }
     let out = Tensor::from_vec(m, n, out);
     g.record(out, &[a, b, d], |v| {
@@ -403,16 +455,16 @@ pub(crate) fn matmul_add_f32<G: Graph + ?Sized>(
             let dy = ctx.grad_output();
             let (want_a, want_b) = (ctx.wants(a), ctx.wants(b));
             if want_a || want_b {
-                let dy32 = to_f32(dy.as_slice());
-                let dy32 = MatRef::from_column_major_slice(&dy32, m, n);
+                let dy32 = compact_rows_f32(dy, &rows);
+                let dy32 = MatRef::from_column_major_slice(&dy32, mc, n);
                 if want_a {
                     let b32 = MatRef::from_column_major_slice(&b32, k, n);
                     let da = product_f32(dy32, b32.transpose());
                     let (ga, _) = ctx.grad_mut(a);
-                    add_f32_into(ga.as_mut_slice(), &da);
+                    add_f32_rows_into(ga, &da, &rows);
                 }
                 if want_b {
-                    let a32 = MatRef::from_column_major_slice(&a32, m, k);
+                    let a32 = MatRef::from_column_major_slice(&a32, mc, k);
                     let db = product_f32(a32.transpose(), dy32);
                     let (gb, _) = ctx.grad_mut(b);
                     add_f32_into(gb.as_mut_slice(), &db);
