@@ -80,16 +80,24 @@ fn array<W: Write + Seek, T: npyz::AutoSerialize>(
     shape: &[usize],
     data: impl IntoIterator<Item = T>,
 ) -> std::io::Result<()> {
-    let opts =
-        zip::write::FileOptions::default().compression_method(zip::CompressionMethod::Deflated);
+    // The .npy bytes are built in memory and handed to the compressor in one write:
+    // element by element, the compressor's per-call cost made a model file take 10 s.
+    // Level 1: 0.6 s for ICT's model, a file 5% larger than at the default level (2.7 s).
     let shape: Vec<u64> = shape.iter().map(|&s| s as u64).collect();
-    let mut w = npz
-        .array::<T>(name, opts)?
+    let mut bytes = Vec::new();
+    let mut w = npyz::WriteOptions::new()
         .default_dtype()
         .shape(&shape)
+        .writer(&mut bytes)
         .begin_nd()?;
     w.extend(data)?;
-    w.finish()
+    w.finish()?;
+    let opts = zip::write::FileOptions::default()
+        .compression_method(zip::CompressionMethod::Deflated)
+        .compression_level(Some(1));
+    let zip = npz.zip_writer();
+    zip.start_file(npyz::npz::file_name_from_array_name(name), opts)?;
+    zip.write_all(&bytes)
 }
 
 fn floats<W: Write + Seek>(
