@@ -414,27 +414,29 @@ pub fn loss<G: Graph>(
     // reaches them after `X = S + Ψβ`: `∂L/∂S` then starts as `∂L/∂X` itself (no zeroed
     // `[3V, N]` buffer, no extra pass adding the two) and these terms add into it.
     let identity = identity_meshes(g, p, v);
-    if w.edge_length != 0.0 {
-        let e = surface_terms::edge_misfit(g, s, &identity);
-        push(
-            g,
-            "edge_length",
-            e,
+    let which = surface_terms::MeshTerms {
+        edge: w.edge_length != 0.0,
+        curvature: w.curvature != 0.0,
+        degenerate: w.degenerate != 0.0,
+    };
+    if which.edge || which.curvature || which.degenerate {
+        // The three in one pass over the interleaved points: `[edge, curvature, degenerate]`.
+        let mesh = surface_terms::mesh_terms(g, s, &identity, which);
+        let scales = [
             w.edge_length * 1e4 / (n * s.edges.len().max(1) as f64),
-        );
-    }
-    if w.curvature != 0.0 {
-        let e = surface_terms::laplacian_misfit(g, s, &identity);
-        push(g, "curvature", e, w.curvature * 100.0 / (n * ns));
-    }
-    if w.degenerate != 0.0 {
-        let e = surface_terms::degenerate_penalty(g, s, &identity);
-        push(
-            g,
-            "degenerate",
-            e,
+            w.curvature * 100.0 / (n * ns),
             w.degenerate / (n * s.triangles.len().max(1) as f64),
-        );
+        ];
+        for (row, (name, scale)) in ["edge_length", "curvature", "degenerate"]
+            .into_iter()
+            .zip(scales)
+            .enumerate()
+        {
+            if scale != 0.0 {
+                let e = g.rows(&mesh, row, 1);
+                push(g, name, e, scale);
+            }
+        }
     }
     let posed = pose(g, p, v, &identity);
     if w.normal != 0.0 {

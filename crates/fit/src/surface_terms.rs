@@ -10,12 +10,17 @@
 //! - [`edge_misfit`]: `Σ_e (‖x_a − x_b‖² − ℓ²_e)²`;
 //! - [`laplacian_misfit`]: `Σ_v ‖(L x)_v − (L x̄)_v‖²` with the surface's uniform Laplacian;
 //! - [`degenerate_penalty`]: `Σ_t (1 − ‖c_t‖² / m_t)₊²`, `m_t` a tenth of the template
-//!   triangle's squared doubled area.
+//!   triangle's squared doubled area;
+//! - [`mesh_terms`]: the last three at once, `[3, 1]`, sharing one pass over the points
+//!   (what the loss uses; the three functions above are its rows).
 //!
 //! The composite versions (gathers, `cross3`, `scatter_add_vec3`, `normalize3`, …) stay the
-//! reference: tests hold each fused op to them and to finite differences. A column's work
-//! reads one 0.6 MB column, so it stays in cache; columns run in parallel, and per-column
-//! sums are added in column order, so results do not depend on the thread count.
+//! reference: tests hold each fused op to them and to finite differences. The normal and
+//! mesh terms work on groups of four columns interleaved point by point
+//! ([`facefit_autodiff::lanes`]): the surface's points of a group (0.9 MB for ICT's face)
+//! stay in cache, one gather serves four scans and the arithmetic is 4-wide. Groups run in
+//! parallel and their sums are added in group order, so results do not depend on the
+//! thread count.
 
 use std::sync::Arc;
 
@@ -237,19 +242,6 @@ fn sum_columns(x: &Tensor, f: impl Fn(&[f64], usize) -> f64 + Sync) -> f64 {
     per.iter().sum()
 }
 
-/// Runs `f(grad column, value column, j)` for every column of `dx` in parallel.
-fn for_grad_columns(dx: &mut Tensor, x: &Tensor, f: impl Fn(&mut [f64], &[f64], usize) + Sync) {
-    let rows = x.rows();
-    if rows == 0 {
-        return;
-    }
-    dx.as_mut_slice()
-        .par_chunks_mut(rows)
-        .zip(x.as_slice().par_chunks(rows))
-        .enumerate()
-        .for_each(|(j, (d, x))| f(d, x, j));
-}
-
 fn check_points(op: &str, x: &Tensor, s: &SurfaceIndex) {
     let top = s
         .vertices
@@ -448,39 +440,122 @@ pub fn normal_misfit<G: Graph>(
     })
 }
 
-/// `Σ_e (‖x_a − x_b‖² − ℓ²_e)²` over the surface's edges and every column of `x: [3V, N]`.
+/// Which of the identity-mesh terms [`mesh_terms`] computes (the others are zero).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MeshTerms {
+    /// `Σ_e (‖x_a − x_b‖² − ℓ²_e)²`.
+    pub edge: bool,
+    /// `Σ_v ‖(L x)_v − (L x̄)_v‖²`.
+    pub curvature: bool,
+    /// `Σ_t (1 − ‖c_t‖² / m_t)₊²`.
+    pub degenerate: bool,
+}
+
+impl MeshTerms {
+    /// All three.
+    pub const ALL: Self = Self {
+        edge: true,
+        curvature: true,
+        degenerate: true,
+    };
+}
+
+/// Per group of columns: the three energies, the curvature residuals (kept for
+/// backward) and each column's active triangles.
+struct MeshGroup {
+    edge: f64,
+    curvature: f64,
+    degenerate: f64,
+    residuals: Vec<Lanes3>,
+    active: Vec<Vec<u32>>,
+}
+
+/// The identity-mesh terms of every column of `x: [3V, N]` as one `[3, 1]` value
+/// `[edge, curvature, degenerate]` (see the module docs), in one pass per group of
+/// [`LANES`] columns: the points are interleaved once for all three terms, and backward
+/// adds all three gradients into one interleaved buffer that is written back once.
+/// Terms not in `which` are zero and cost nothing.
 ///
 /// # Panics
 /// If `x` does not hold the surface's points.
-pub fn edge_misfit<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var) -> G::Var {
+pub fn mesh_terms<G: Graph>(
+    g: &mut G,
+    s: &Arc<SurfaceIndex>,
+    x: &G::Var,
+    which: MeshTerms,
+) -> G::Var {
     let xv = g.value(x);
-    check_points("edge_misfit", xv, s);
+    check_points("mesh_terms", xv, s);
     let first = s.span.start;
-    // Edge `(a, b)`'s difference `x_a − x_b` and `q = ‖x_a − x_b‖² − ℓ²` per lane.
-    let edge = move |p: &[Lanes3], [a, b]: [u32; 2], l0: f64| {
-        let d = lanes::sub3(&p[a as usize - first], &p[b as usize - first]);
-        let q = lanes::map(lanes::dot3(&d, &d), |q| q - l0);
-        (d, q)
-    };
-    let per: Vec<f64> = (0..xv.cols().div_ceil(LANES))
+    let groups: Vec<MeshGroup> = (0..xv.cols().div_ceil(LANES))
         .into_par_iter()
         .map(|grp| {
             let xs = group_cols(xv, grp);
+            let lanes_used = xs.len();
             let p = lanes::interleave(&xs, s.span.clone());
             let mut e = [0.0; LANES];
-            for (&ab, &l0) in s.edges.iter().zip(&s.template_edges_sq) {
-                let q = edge(&p, ab, l0).1;
-                e = lanes::add(e, lanes::mul(q, q));
+            if which.edge {
+                for (&ab, &l0) in s.edges.iter().zip(&s.template_edges_sq) {
+                    let q = edge_residual(&p, first, ab, l0).1;
+                    e = lanes::add(e, lanes::mul(q, q));
+                }
             }
-            lanes::sum_lanes(e, xs.len())
+            let edge = lanes::sum_lanes(e, lanes_used);
+            let mut e = [0.0; LANES];
+            let residuals: Vec<Lanes3> = if which.curvature {
+                (0..s.vertices.len())
+                    .map(|i| {
+                        let y = laplacian_residual(s, &p, first, i, lanes_used);
+                        e = lanes::add(e, lanes::dot3(&y, &y));
+                        y
+                    })
+                    .collect()
+            } else {
+                Vec::new()
+            };
+            let curvature = lanes::sum_lanes(e, lanes_used);
+            let mut e = [0.0; LANES];
+            let mut active: Vec<Vec<u32>> = vec![Vec::new(); lanes_used];
+            if which.degenerate {
+                for (t, (tg, &inv)) in s.triangles.iter().zip(&s.inv_min_area_sq).enumerate() {
+                    let [ia, ib, ic] = tg.map(|v| v as usize - first);
+                    let a = &p[ia];
+                    let n = lanes::cross3(&lanes::sub3(&p[ib], a), &lanes::sub3(&p[ic], a));
+                    let r = lanes::dot3(&n, &n);
+                    for (l, act) in active.iter_mut().enumerate() {
+                        let pen = shrink_penalty(r[l] * inv).0;
+                        if pen > 0.0 {
+                            e[l] += pen;
+                            act.push(t as u32);
+                        }
+                    }
+                }
+            }
+            MeshGroup {
+                edge,
+                curvature,
+                degenerate: lanes::sum_lanes(e, lanes_used),
+                residuals,
+                active,
+            }
         })
         .collect();
-    let value = per.iter().sum();
+    let total = |f: fn(&MeshGroup) -> f64| groups.iter().map(f).sum::<f64>();
+    let value = Tensor::from_vec(
+        3,
+        1,
+        vec![
+            total(|m| m.edge),
+            total(|m| m.curvature),
+            total(|m| m.degenerate),
+        ],
+    );
     let s = Arc::clone(s);
-    g.record(Tensor::scalar(value), &[x], move |v| {
+    g.record(value, &[x], move |v| {
         let x = v[0];
         Box::new(move |ctx| {
-            let gbar = ctx.grad_output().item();
+            let gbar = ctx.grad_output();
+            let (g_edge, g_curv, g_deg) = (gbar.get(0, 0), gbar.get(1, 0), gbar.get(2, 0));
             let xv = ctx.value(x);
             let rows = xv.rows();
             let (dx, _) = ctx.grad_mut(x);
@@ -489,32 +564,125 @@ pub fn edge_misfit<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var) -> G:
             }
             dx.as_mut_slice()
                 .par_chunks_mut(LANES * rows)
+                .zip(&groups)
                 .enumerate()
-                .for_each(|(grp, d)| {
-                    let p = lanes::interleave(&group_cols(xv, grp), s.span.clone());
-                    let mut dp = vec![lanes::ZERO3; p.len()];
-                    for (&ab, &l0) in s.edges.iter().zip(&s.template_edges_sq) {
-                        let (e, q) = edge(&p, ab, l0);
-                        let ge = lanes::scale3(&e, lanes::map(q, |q| 4.0 * gbar * q));
-                        lanes::add_assign3(&mut dp[ab[0] as usize - first], &ge);
-                        lanes::sub_assign3(&mut dp[ab[1] as usize - first], &ge);
-                    }
+                .for_each(|(grp, (d, m))| {
                     let mut outs: Vec<&mut [f64]> = d.chunks_mut(rows).collect();
-                    lanes::add_deinterleaved(&dp, first, &mut outs);
+                    if (which.edge && g_edge != 0.0) || (which.curvature && g_curv != 0.0) {
+                        let p = lanes::interleave(&group_cols(xv, grp), s.span.clone());
+                        let mut dp = vec![lanes::ZERO3; p.len()];
+                        if which.edge && g_edge != 0.0 {
+                            for (&ab, &l0) in s.edges.iter().zip(&s.template_edges_sq) {
+                                let (e, q) = edge_residual(&p, first, ab, l0);
+                                let ge = lanes::scale3(&e, lanes::map(q, |q| 4.0 * g_edge * q));
+                                lanes::add_assign3(&mut dp[ab[0] as usize - first], &ge);
+                                lanes::sub_assign3(&mut dp[ab[1] as usize - first], &ge);
+                            }
+                        }
+                        if which.curvature && g_curv != 0.0 {
+                            // ∂/∂x_u of Σ‖y_v‖² with y_v = Σ_u L_vu x_u − c_v: 2 L_vu y_v.
+                            for (i, y) in m.residuals.iter().enumerate() {
+                                let gy = lanes::scale3(y, [2.0 * g_curv; LANES]);
+                                let (cols, ws) = s.laplacian.row(i);
+                                for (&c, &w) in cols.iter().zip(ws) {
+                                    lanes::add_assign3(
+                                        &mut dp[c - first],
+                                        &lanes::scale3(&gy, [w; LANES]),
+                                    );
+                                }
+                            }
+                        }
+                        lanes::add_deinterleaved(&dp, first, &mut outs);
+                    }
+                    if which.degenerate && g_deg != 0.0 {
+                        for (l, (d, act)) in outs.iter_mut().zip(&m.active).enumerate() {
+                            let c = xv.col(grp * LANES + l);
+                            for &t in act {
+                                let (tg, inv) =
+                                    (&s.triangles[t as usize], s.inv_min_area_sq[t as usize]);
+                                let [a, b, cc] = corners(c, tg);
+                                let (u, w) = (sub(b, a), sub(cc, a));
+                                let n = cross(u, w);
+                                let dp = shrink_penalty(dot(n, n) * inv).1;
+                                let gn = scale3(n, g_deg * dp * inv * 2.0);
+                                add_cross_backward(d, tg, u, w, gn);
+                            }
+                        }
+                    }
                 });
         })
     })
 }
 
-/// `Σ_v ‖(L x)_v − (L x̄)_v‖²` over the surface and every column of `x: [3V, N]`: the
-/// surface Laplacian as a sparse product on whole columns with the template's `L x̄` as
-/// offset ([`Graph::sparse_sum_squares_vec3`]; backward gathers through `Lᵀ`).
+/// Edge `(a, b)`'s difference `x_a − x_b` and `q = ‖x_a − x_b‖² − ℓ²` per lane (`p`: the
+/// interleaved points from global vertex `first`).
+#[inline(always)]
+fn edge_residual(p: &[Lanes3], first: usize, [a, b]: [u32; 2], l0: f64) -> (Lanes3, Lane) {
+    let d = lanes::sub3(&p[a as usize - first], &p[b as usize - first]);
+    (d, lanes::map(lanes::dot3(&d, &d), |q| q - l0))
+}
+
+/// `(L x)_v − (L x̄)_v` for surface vertex `v` per lane; lanes past `used` are zero.
+#[inline(always)]
+fn laplacian_residual(
+    s: &SurfaceIndex,
+    p: &[Lanes3],
+    first: usize,
+    v: usize,
+    used: usize,
+) -> Lanes3 {
+    let mut y = lanes::ZERO3;
+    let (cols, ws) = s.laplacian.row(v);
+    for (&c, &w) in cols.iter().zip(ws) {
+        lanes::add_assign3(&mut y, &lanes::scale3(&p[c - first], [w; LANES]));
+    }
+    for (d, yd) in y.iter_mut().enumerate() {
+        let c = s.template_laplacian[3 * v + d];
+        for (l, y) in yd.iter_mut().enumerate() {
+            *y = if l < used { *y - c } else { 0.0 };
+        }
+    }
+    y
+}
+
+/// One of [`mesh_terms`], `[1, 1]`.
+fn one_mesh_term<G: Graph>(
+    g: &mut G,
+    s: &Arc<SurfaceIndex>,
+    x: &G::Var,
+    which: MeshTerms,
+    row: usize,
+) -> G::Var {
+    let all = mesh_terms(g, s, x, which);
+    g.rows(&all, row, 1)
+}
+
+/// `Σ_e (‖x_a − x_b‖² − ℓ²_e)²` over the surface's edges and every column of `x: [3V, N]`
+/// (the first of [`mesh_terms`]).
 ///
 /// # Panics
-/// If `x` does not hold the model's points.
+/// If `x` does not hold the surface's points.
+pub fn edge_misfit<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var) -> G::Var {
+    let which = MeshTerms {
+        edge: true,
+        curvature: false,
+        degenerate: false,
+    };
+    one_mesh_term(g, s, x, which, 0)
+}
+
+/// `Σ_v ‖(L x)_v − (L x̄)_v‖²` over the surface and every column of `x: [3V, N]`, with
+/// the surface's uniform Laplacian (the second of [`mesh_terms`]).
+///
+/// # Panics
+/// If `x` does not hold the surface's points.
 pub fn laplacian_misfit<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var) -> G::Var {
-    check_points("laplacian_misfit", g.value(x), s);
-    g.sparse_sum_squares_vec3(&s.laplacian, x, Some(&s.template_laplacian))
+    let which = MeshTerms {
+        edge: false,
+        curvature: true,
+        degenerate: false,
+    };
+    one_mesh_term(g, s, x, which, 1)
 }
 
 #[inline(always)]
@@ -527,61 +695,18 @@ fn shrink_penalty(r: f64) -> (f64, f64) {
 }
 
 /// `Σ_t (1 − ‖c_t‖² / m_t)₊²` over the surface's fan triangles and every column of
-/// `x: [3V, N]`.
+/// `x: [3V, N]` (the third of [`mesh_terms`]; backward visits only the triangles where
+/// the penalty is active, usually none).
 ///
 /// # Panics
 /// If `x` does not hold the surface's points.
 pub fn degenerate_penalty<G: Graph>(g: &mut G, s: &Arc<SurfaceIndex>, x: &G::Var) -> G::Var {
-    let xv = g.value(x);
-    check_points("degenerate_penalty", xv, s);
-    // Per column: the penalty and the triangles it is active on (usually none), which
-    // are all the backward pass visits. Columns are evaluated four at a time.
-    let first = s.span.start;
-    let per: Vec<(f64, Vec<u32>)> = (0..xv.cols().div_ceil(LANES))
-        .into_par_iter()
-        .flat_map_iter(|grp| {
-            let xs = group_cols(xv, grp);
-            let p = lanes::interleave(&xs, s.span.clone());
-            let mut e = [0.0; LANES];
-            let mut active: Vec<Vec<u32>> = vec![Vec::new(); xs.len()];
-            for (t, (tg, &inv)) in s.triangles.iter().zip(&s.inv_min_area_sq).enumerate() {
-                let [ia, ib, ic] = tg.map(|v| v as usize - first);
-                let a = &p[ia];
-                let n = lanes::cross3(&lanes::sub3(&p[ib], a), &lanes::sub3(&p[ic], a));
-                let r = lanes::dot3(&n, &n);
-                for (l, act) in active.iter_mut().enumerate() {
-                    let pen = shrink_penalty(r[l] * inv).0;
-                    if pen > 0.0 {
-                        e[l] += pen;
-                        act.push(t as u32);
-                    }
-                }
-            }
-            e.into_iter().zip(active).collect::<Vec<_>>()
-        })
-        .collect();
-    let value = per.iter().map(|p| p.0).sum();
-    let active: Vec<Vec<u32>> = per.into_iter().map(|p| p.1).collect();
-    let s = Arc::clone(s);
-    g.record(Tensor::scalar(value), &[x], move |v| {
-        let x = v[0];
-        Box::new(move |ctx| {
-            let gbar = ctx.grad_output().item();
-            let xv = ctx.value(x);
-            let (dx, _) = ctx.grad_mut(x);
-            for_grad_columns(dx, xv, |d, c, j| {
-                for &t in &active[j] {
-                    let (tg, inv) = (&s.triangles[t as usize], s.inv_min_area_sq[t as usize]);
-                    let [a, b, cc] = corners(c, tg);
-                    let (u, w) = (sub(b, a), sub(cc, a));
-                    let n = cross(u, w);
-                    let dp = shrink_penalty(dot(n, n) * inv).1;
-                    let gn = scale3(n, gbar * dp * inv * 2.0);
-                    add_cross_backward(d, tg, u, w, gn);
-                }
-            });
-        })
-    })
+    let which = MeshTerms {
+        edge: false,
+        curvature: false,
+        degenerate: true,
+    };
+    one_mesh_term(g, s, x, which, 2)
 }
 
 #[cfg(test)]
@@ -780,6 +905,39 @@ mod tests {
         // The degenerate penalty where it is active: a shrunken copy.
         let small = Tensor::from_fn(x.rows(), x.cols(), |r, c| 0.25 * x.get(r, c));
         check_gradients_with(|g, v| degenerate_penalty(g, &s, &v[0]), &[small], cfg).unwrap();
+    }
+
+    #[test]
+    fn mesh_terms_together_equal_the_three_apart() {
+        // A shrunken copy, so that the degenerate penalty is active too.
+        let (s, _, x) = fixture();
+        let x = Tensor::from_fn(x.rows(), x.cols(), |r, c| {
+            (0.3 + 0.2 * c as f64) * x.get(r, c)
+        });
+        let seed = Tensor::from_vec(3, 1, vec![0.7, -1.3, 2.1]);
+        let mut g = Tape::new();
+        let xv = g.param(x.clone());
+        let all = mesh_terms(&mut g, &s, &xv, MeshTerms::ALL);
+        let grad_all = g.backward_with(all, seed.clone()).wrt(xv).unwrap().clone();
+        let apart = [edge_misfit, laplacian_misfit, degenerate_penalty];
+        let mut want = Tensor::zeros(x.rows(), x.cols());
+        for (row, f) in apart.iter().enumerate() {
+            let mut g1 = Tape::new();
+            let x1 = g1.param(x.clone());
+            let e = f(&mut g1, &s, &x1);
+            let (got, one) = (g.value(&all).get(row, 0), g1.value(&e).item());
+            assert!(one > 0.0, "term {row} must be active at the test point");
+            assert!(
+                (got - one).abs() <= 1e-12 * one,
+                "term {row}: {got} vs {one}"
+            );
+            let scaled = Tensor::scalar(seed.get(row, 0));
+            want.add_assign(g1.backward_with(e, scaled).wrt(x1).unwrap());
+        }
+        let scale = want.max_abs();
+        for (a, b) in grad_all.as_slice().iter().zip(want.as_slice()) {
+            assert!((a - b).abs() <= 1e-12 * scale, "gradient {a} vs {b}");
+        }
     }
 
     #[test]
