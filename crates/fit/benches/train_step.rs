@@ -18,7 +18,7 @@
 )]
 
 use facefit_autodiff::{Graph, NoTape, Tape};
-use facefit_fit::problem::{Basis, N_POSE, Params, Problem, Vars, forward, loss};
+use facefit_fit::problem::{Basis, N_POSE, Params, Problem, TERM_ORDER, Vars, forward, loss};
 use facefit_fit::synth::{SynthOptions, synth_scan};
 use facefit_fit::{AdamState, Products, Tensor, TrainConfig, Trainer, Weights};
 use facefit_model::{Evaluator, FaceModel};
@@ -245,20 +245,8 @@ fn breakdown() {
     });
     eprintln!("breakdown ({threads} threads), ms, fastest of 5 (phases of the step: of 3):");
     eprintln!("  tape forward F(θ, Φ)        {fwd:8.1}");
-    let names = [
-        "vertex",
-        "normal",
-        "expression_barrier",
-        "pose_barrier",
-        "identity_l2",
-        "basis_l2",
-        "smoothness",
-        "edge_length",
-        "curvature",
-        "degenerate",
-    ];
     let mut sum_terms = 0.0;
-    for name in names {
+    for name in TERM_ORDER {
         let wo = only(w, name);
         let t = best_ms(|| {
             let mut tape = Tape::new();
