@@ -353,8 +353,8 @@ impl Csr {
 }
 
 /// `Σ_j ‖(S ⊗ I₃)·x_j − c‖²`, columns in groups of [`LANES`] with each group's points
-/// interleaved by lane, so that the stencil's gathers and multiply-adds run on all the
-/// group's columns at once (4× fewer instructions than column by column). The residuals
+/// interleaved by lane, so that each of the stencil's gathers and multiply-adds serves
+/// all the group's columns at once. The residuals
 /// stay interleaved for backward, which gathers them through `Sᵀ` the same way.
 pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
     g: &mut G,
