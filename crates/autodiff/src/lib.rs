@@ -33,4 +33,4 @@ mod tensor;
 pub use graph::Graph;
 pub use ops::sparse::{SparseError, SparseMatrix};
 pub use tape::{BackwardCtx, BackwardFn, Grads, NoTape, Tape, Var};
-pub use tensor::Tensor;
+pub use tensor::{ColumnWriter, Tensor};

@@ -106,29 +106,34 @@ impl Tensor {
         Self::from_vec(rows, cols, v)
     }
 
-    /// A `[rows, cols]` matrix whose column `j` is zeroed and then passed to `f(j, column)`,
-    /// columns in parallel: each column is zeroed by the thread that fills it, just
-    /// before, so the zeros are written to cache rather than in a separate pass over
-    /// memory.
-    pub fn from_par_columns_mut(
+    /// A `[rows, cols]` matrix whose column `j` is written by `f(j, writer)` pushing its
+    /// values in order ([`ColumnWriter`]), columns in parallel, straight into the new
+    /// storage (no zero fill first).
+    ///
+    /// # Panics
+    /// If some `f(j, ..)` pushes fewer or more than `rows` values.
+    pub fn from_par_columns_push(
         rows: usize,
         cols: usize,
-        f: impl Fn(usize, &mut [f64]) + Sync,
+        f: impl Fn(usize, &mut ColumnWriter<'_>) + Sync,
     ) -> Self {
-        Self::from_par_columns_with(rows, vec![(); cols], |j, (), col| f(j, col))
+        Self::from_par_columns_push_with(rows, vec![(); cols], |j, (), w| f(j, w))
     }
 
-    /// [`Tensor::from_par_columns_mut`] with one item of `items` handed to each column's
-    /// call, `f(j, items[j], column)` (for example the column's slices of other outputs);
+    /// [`Tensor::from_par_columns_push`] with one item of `items` handed to each column's
+    /// call, `f(j, items[j], writer)` (for example the column's slices of other outputs);
     /// the matrix has `items.len()` columns.
+    ///
+    /// # Panics
+    /// If some `f(j, ..)` pushes fewer or more than `rows` values.
     #[allow(
         unsafe_code,
-        reason = "each column is fully initialised (zeros) before it is viewed as f64"
+        reason = "the length is set only after every column has pushed all of its slots, which each column checks"
     )]
-    pub fn from_par_columns_with<T: Send>(
+    pub fn from_par_columns_push_with<T: Send>(
         rows: usize,
         items: Vec<T>,
-        f: impl Fn(usize, T, &mut [f64]) + Sync,
+        f: impl Fn(usize, T, &mut ColumnWriter<'_>) + Sync,
     ) -> Self {
         let cols = items.len();
         let len = rows * cols;
@@ -139,14 +144,18 @@ impl Tensor {
                 .zip(items)
                 .enumerate()
                 .for_each(|(j, (col, item))| {
-                    col.fill(std::mem::MaybeUninit::new(0.0));
-                    // SAFETY: every slot of `col` was initialised on the line above, and
-                    // `MaybeUninit<f64>` has the layout of `f64`.
-                    let col = unsafe { &mut *(std::ptr::from_mut(col) as *mut [f64]) };
-                    f(j, item, col);
+                    let mut w = ColumnWriter { slots: col, len: 0 };
+                    f(j, item, &mut w);
+                    assert_eq!(
+                        w.len, rows,
+                        "Tensor::from_par_columns_push: column {j} has {} of {rows} values",
+                        w.len
+                    );
                 });
         }
-        // SAFETY: every column of the first `len` slots was initialised above.
+        // SAFETY: each of the `cols` columns pushed all of its `rows` slots (checked
+        // above; a panic there propagates before this line), so the first `len` are
+        // initialised.
         unsafe { v.set_len(len) };
         Self::from_vec(rows, cols, v)
     }
@@ -322,6 +331,47 @@ impl From<Mat<f64>> for Tensor {
     }
 }
 
+/// Writes one fresh column of [`Tensor::from_par_columns_push`] front to back.
+pub struct ColumnWriter<'a> {
+    slots: &'a mut [std::mem::MaybeUninit<f64>],
+    len: usize,
+}
+
+impl ColumnWriter<'_> {
+    /// Appends `x`.
+    ///
+    /// # Panics
+    /// If the column is already full.
+    #[inline(always)]
+    pub fn push(&mut self, x: f64) {
+        self.slots[self.len].write(x);
+        self.len += 1;
+    }
+
+    /// Appends the three values of a point.
+    ///
+    /// # Panics
+    /// If fewer than three slots are left.
+    #[inline(always)]
+    pub fn push3(&mut self, p: [f64; 3]) {
+        let s = &mut self.slots[self.len..self.len + 3];
+        s[0].write(p[0]);
+        s[1].write(p[1]);
+        s[2].write(p[2]);
+        self.len += 3;
+    }
+
+    /// Number of values pushed so far.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// Whether nothing has been pushed yet.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -334,20 +384,23 @@ mod tests {
         let want = Tensor::from_fn(rows, cols, value);
         let got = Tensor::from_par_columns(rows, cols, |j| (0..rows).map(move |i| value(i, j)));
         assert_eq!(got, want);
-        let got = Tensor::from_par_columns_mut(rows, cols, |j, col| {
-            assert!(col.iter().all(|&x| x == 0.0), "column {j} starts zeroed");
-            col.iter_mut()
-                .enumerate()
-                .for_each(|(i, x)| *x = value(i, j));
+        let got = Tensor::from_par_columns_push(rows, cols, |j, w| {
+            // Points first, then single values, as a kernel would push them.
+            for i in 0..rows / 3 {
+                w.push3([value(3 * i, j), value(3 * i + 1, j), value(3 * i + 2, j)]);
+            }
+            (3 * (rows / 3)..rows).for_each(|i| w.push(value(i, j)));
         });
         assert_eq!(got, want);
         let mut sums = vec![0.0; cols];
         let items: Vec<&mut f64> = sums.iter_mut().collect();
-        let got = Tensor::from_par_columns_with(rows, items, |j, sum, col| {
-            col.iter_mut()
-                .enumerate()
-                .for_each(|(i, x)| *x = value(i, j));
-            *sum = col.iter().sum();
+        let got = Tensor::from_par_columns_push_with(rows, items, |j, sum, w| {
+            assert!(w.is_empty());
+            for i in 0..rows {
+                w.push(value(i, j));
+                *sum += value(i, j);
+            }
+            assert_eq!(w.len(), rows);
         });
         assert_eq!(got, want);
         for (j, s) in sums.iter().enumerate() {
@@ -363,5 +416,18 @@ mod tests {
     #[should_panic(expected = "column 1 has 2 of 3 values")]
     fn a_short_column_panics_instead_of_leaving_memory_unwritten() {
         let _ = Tensor::from_par_columns(3, 2, |j| (0..3 - j).map(|i| i as f64));
+    }
+
+    #[test]
+    #[should_panic(expected = "column 1 has 2 of 3 values")]
+    fn a_short_pushed_column_panics_instead_of_leaving_memory_unwritten() {
+        let _ =
+            Tensor::from_par_columns_push(3, 2, |j, w| (0..3 - j).for_each(|i| w.push(i as f64)));
+    }
+
+    #[test]
+    #[should_panic]
+    fn pushing_past_the_column_panics() {
+        let _ = Tensor::from_par_columns_push(3, 1, |_, w| (0..4).for_each(|i| w.push(i as f64)));
     }
 }

@@ -25,7 +25,7 @@
 use rayon::prelude::*;
 
 use crate::ops::sparse::SparseMatrix;
-use crate::{Graph, Tensor};
+use crate::{ColumnWriter, Graph, Tensor};
 
 type M3 = [f64; 9];
 
@@ -286,21 +286,104 @@ pub(crate) fn rigid_chain<G: Graph + ?Sized>(
     })
 }
 
-/// `Σ_j w_vj T_j` for vertex `v` (12 entries) from one column of transforms.
-fn blend(weights: &SparseMatrix, v: usize, transforms: &[f64]) -> [f64; 12] {
-    let (joints, w) = weights.row(v);
-    let mut a = [0.0; 12];
-    for (&j, &w) in joints.iter().zip(w) {
-        a.iter_mut()
-            .zip(&transforms[12 * j..12 * j + 12])
-            .for_each(|(a, t)| *a += w * t);
+/// Four lanes of `f64`: the kernels below are written on them so that the compiler emits
+/// one vector operation per line (lane 3 is padding where only three are meaningful).
+type F4 = [f64; 4];
+
+/// A transform `[R | t]` (12 entries, see the module docs) as the four columns of the
+/// 3×4 matrix, lane 3 zero: `y = c0·x + c1·y + c2·z + c3`.
+type Columns = [F4; 4];
+
+/// The same transform as its three rows with the translation in lane 3:
+/// `r_k = [R_k0, R_k1, R_k2, t_k]`.
+type Rows = [F4; 3];
+
+#[inline(always)]
+fn columns_of(a: &[f64]) -> Columns {
+    [
+        [a[0], a[3], a[6], 0.0],
+        [a[1], a[4], a[7], 0.0],
+        [a[2], a[5], a[8], 0.0],
+        [a[9], a[10], a[11], 0.0],
+    ]
+}
+
+#[inline(always)]
+fn rows_of(a: &[f64]) -> Rows {
+    [
+        [a[0], a[1], a[2], a[9]],
+        [a[3], a[4], a[5], a[10]],
+        [a[6], a[7], a[8], a[11]],
+    ]
+}
+
+/// `Σ_k w_k m_k` over `M` matrices of `L` lanes each (`m_k` picked by `joints[k]`).
+#[inline(always)]
+fn blend_lanes<const M: usize, const L: usize>(
+    m: &[[F4; L]],
+    joints: &[usize; M],
+    weights: &[f64; M],
+) -> [F4; L] {
+    let mut a = [[0.0; 4]; L];
+    for (row, a) in a.iter_mut().enumerate() {
+        for i in 0..4 {
+            let mut s = weights[0] * m[joints[0]][row][i];
+            for k in 1..M {
+                s += weights[k] * m[joints[k]][row][i];
+            }
+            a[i] = s;
+        }
     }
     a
 }
 
-/// The vertices in skinning order: maximal runs of consecutive vertices moved rigidly by
-/// one transform (a single influence of weight 1: most vertices of a face rig, whose
-/// loops then keep that transform and its gradient in registers), and blended vertices.
+/// `A x + a_t + τ` for a transform in column form, lane 3 padding.
+#[inline(always)]
+fn apply_columns(c: &Columns, x: &[f64], tau: &F4) -> [f64; 3] {
+    let mut o = [0.0; 4];
+    for i in 0..4 {
+        o[i] = c[0][i] * x[0] + c[1][i] * x[1] + c[2][i] * x[2] + c[3][i] + tau[i];
+    }
+    [o[0], o[1], o[2]]
+}
+
+/// `A_rotᵀ g` for a transform in row form.
+#[inline(always)]
+fn rotate_back(r: &Rows, g: [f64; 3]) -> [f64; 3] {
+    let mut d = [0.0; 4];
+    for i in 0..4 {
+        d[i] = r[0][i] * g[0] + r[1][i] * g[1] + r[2][i] * g[2];
+    }
+    [d[0], d[1], d[2]]
+}
+
+/// The outer product `[g xᵀ | g]` in row form: `o_k = g_k·[x, 1]`.
+#[inline(always)]
+fn outer_rows(g: [f64; 3], x: &[f64]) -> Rows {
+    let x4 = [x[0], x[1], x[2], 1.0];
+    let mut o = [[0.0; 4]; 3];
+    for (k, o) in o.iter_mut().enumerate() {
+        for i in 0..4 {
+            o[i] = g[k] * x4[i];
+        }
+    }
+    o
+}
+
+/// `acc += w·o`, lane by lane.
+#[inline(always)]
+fn add_scaled(acc: &mut Rows, w: f64, o: &Rows) {
+    for (a, o) in acc.iter_mut().zip(o) {
+        for i in 0..4 {
+            a[i] += w * o[i];
+        }
+    }
+}
+
+/// The vertices in skinning order, covering `0..V` front to back: maximal runs of
+/// consecutive vertices moved rigidly by one transform (a single influence of weight 1:
+/// most vertices of a face rig, whose loops then keep that transform and its gradient
+/// in registers), and blended vertices by their number of influences.
 #[derive(Clone, Copy, Debug)]
 enum Span {
     /// Vertices `start..end`, all with weight 1 on transform `joint`.
@@ -309,8 +392,14 @@ enum Span {
         end: usize,
         joint: usize,
     },
-    /// One vertex with up to three influences (unused ones have weight 0), blended
-    /// without reading the sparse row.
+    /// One vertex with two influences (most blended vertices of a face rig).
+    Blend2 {
+        v: usize,
+        joints: [usize; 2],
+        weights: [f64; 2],
+    },
+    /// One vertex with three influences (or one influence of weight other than 1,
+    /// padded with weight 0).
     Blend3 {
         v: usize,
         joints: [usize; 3],
@@ -333,6 +422,11 @@ fn spans(weights: &SparseMatrix) -> Vec<Span> {
                     joint: *j,
                 }),
             },
+            (&[j0, j1], &[w0, w1]) => out.push(Span::Blend2 {
+                v,
+                joints: [j0, j1],
+                weights: [w0, w1],
+            }),
             _ if joints.len() <= 3 => {
                 let (mut j3, mut w3) = ([0; 3], [0.0; 3]);
                 j3[..joints.len()].copy_from_slice(joints);
@@ -349,167 +443,302 @@ fn spans(weights: &SparseMatrix) -> Vec<Span> {
     out
 }
 
-/// `y = A x + a_t + τ` for the 12-entry transform `a`.
-#[inline(always)]
-fn apply_transform(a: &[f64; 12], x: &[f64], tau: [f64; 3], o: &mut [f64]) {
-    o[0] = a[0] * x[0] + a[1] * x[1] + a[2] * x[2] + a[9] + tau[0];
-    o[1] = a[3] * x[0] + a[4] * x[1] + a[5] * x[2] + a[10] + tau[1];
-    o[2] = a[6] * x[0] + a[7] * x[1] + a[8] * x[2] + a[11] + tau[2];
+/// The column's transforms `[12J]` as [`Columns`] (forward) and [`Rows`] (backward).
+fn transforms_as<const L: usize>(t: &[f64], f: fn(&[f64]) -> [F4; L]) -> Vec<[F4; L]> {
+    t.chunks_exact(12).map(f).collect()
 }
 
-/// `d += A_rotᵀ g`.
-#[inline(always)]
-fn add_rotated_back(a: &[f64; 12], g: [f64; 3], d: &mut [f64]) {
-    d[0] += a[0] * g[0] + a[3] * g[1] + a[6] * g[2];
-    d[1] += a[1] * g[0] + a[4] * g[1] + a[7] * g[2];
-    d[2] += a[2] * g[0] + a[5] * g[1] + a[8] * g[2];
-}
-
-/// `Σ_k w_k T_{j_k}` over three influences.
-#[inline(always)]
-fn blend3(t: &[f64], joints: &[usize; 3], weights: &[f64; 3]) -> [f64; 12] {
-    let (t0, t1, t2) = (
-        &t[12 * joints[0]..12 * joints[0] + 12],
-        &t[12 * joints[1]..12 * joints[1] + 12],
-        &t[12 * joints[2]..12 * joints[2] + 12],
-    );
+/// The blended transform of vertex `v` from its sparse row, in the form `f` gives.
+fn blend_sparse<const L: usize>(
+    weights: &SparseMatrix,
+    v: usize,
+    t: &[f64],
+    f: fn(&[f64]) -> [F4; L],
+) -> [F4; L] {
+    let (joints, w) = weights.row(v);
     let mut a = [0.0; 12];
-    for i in 0..12 {
-        a[i] = weights[0] * t0[i] + weights[1] * t1[i] + weights[2] * t2[i];
+    for (&j, &w) in joints.iter().zip(w) {
+        a.iter_mut()
+            .zip(&t[12 * j..12 * j + 12])
+            .for_each(|(a, t)| *a += w * t);
     }
-    a
+    f(&a)
 }
 
-/// Adds `w_k [g xᵀ | g]` into the gradients of three influences.
+/// Forward skinning of one column: `y_v = T_v x_v + τ` (`τ` the column's offset),
+/// pushed front to back into `out`.
 #[inline(always)]
-fn add_blend3_backward(
-    dt: &mut [f64],
-    joints: &[usize; 3],
-    weights: &[f64; 3],
-    g: [f64; 3],
-    x: &[f64],
-) {
-    let mut outer = [0.0; 12];
-    for r in 0..3 {
-        outer[3 * r] = g[r] * x[0];
-        outer[3 * r + 1] = g[r] * x[1];
-        outer[3 * r + 2] = g[r] * x[2];
-        outer[9 + r] = g[r];
-    }
-    for (&j, &w) in joints.iter().zip(weights) {
-        dt[12 * j..12 * j + 12]
-            .iter_mut()
-            .zip(outer)
-            .for_each(|(d, o)| *d += w * o);
-    }
-}
-
-fn transform_of(t: &[f64], j: usize) -> [f64; 12] {
-    let mut a = [0.0; 12];
-    a.copy_from_slice(&t[12 * j..12 * j + 12]);
-    a
-}
-
-/// Forward skinning of one column: `y_v = T_v x_v + τ` (`τ` the column's offset).
-fn skin_col(
+fn skin_col_body(
     weights: &SparseMatrix,
     spans: &[Span],
     t: &[f64],
     x: &[f64],
     tau: [f64; 3],
-    out: &mut [f64],
+    out: &mut ColumnWriter<'_>,
 ) {
+    let cols = transforms_as(t, columns_of);
+    let tau = [tau[0], tau[1], tau[2], 0.0];
     for span in spans {
         match *span {
             Span::Rigid { start, end, joint } => {
-                let a = transform_of(t, joint);
-                let (xs, os) = (&x[3 * start..3 * end], &mut out[3 * start..3 * end]);
-                for (o, x) in os.chunks_exact_mut(3).zip(xs.chunks_exact(3)) {
-                    apply_transform(&a, x, tau, o);
+                let c = cols[joint];
+                for x in x[3 * start..3 * end].chunks_exact(3) {
+                    out.push3(apply_columns(&c, x, &tau));
                 }
             }
+            Span::Blend2 { v, joints, weights } => {
+                let c = blend_lanes(&cols, &joints, &weights);
+                out.push3(apply_columns(&c, &x[3 * v..3 * v + 3], &tau));
+            }
             Span::Blend3 { v, joints, weights } => {
-                let a = blend3(t, &joints, &weights);
-                apply_transform(&a, &x[3 * v..3 * v + 3], tau, &mut out[3 * v..3 * v + 3]);
+                let c = blend_lanes(&cols, &joints, &weights);
+                out.push3(apply_columns(&c, &x[3 * v..3 * v + 3], &tau));
             }
             Span::Blend(v) => {
-                let a = blend(weights, v, t);
-                apply_transform(&a, &x[3 * v..3 * v + 3], tau, &mut out[3 * v..3 * v + 3]);
+                let c = blend_sparse(weights, v, t, columns_of);
+                out.push3(apply_columns(&c, &x[3 * v..3 * v + 3], &tau));
             }
         }
     }
 }
 
-/// Backward skinning of one column for `gy = ∂L/∂y`: adds `A_rotᵀ g_v` into `dx` (when
-/// wanted), `w_vj [g_v x_vᵀ | g_v]` into `dt`, and returns `Σ_v g_v` (`∂L/∂τ`).
-fn skin_col_backward(
+/// Where backward skinning puts `∂L/∂x_v`.
+trait RestGrad {
+    /// Whether `∂L/∂x` is wanted at all (else it is not computed).
+    const WANTED: bool;
+    /// Takes `∂L/∂x_v`; vertices arrive in order `0..V`.
+    fn put(&mut self, v: usize, d: [f64; 3]);
+}
+
+/// `∂L/∂x` not wanted.
+struct NoRestGrad;
+
+impl RestGrad for NoRestGrad {
+    const WANTED: bool = false;
+    #[inline(always)]
+    fn put(&mut self, _: usize, _: [f64; 3]) {}
+}
+
+/// The first gradient of the rest points: pushed into fresh storage.
+impl RestGrad for ColumnWriter<'_> {
+    const WANTED: bool = true;
+    #[inline(always)]
+    fn put(&mut self, _: usize, d: [f64; 3]) {
+        self.push3(d);
+    }
+}
+
+/// Added into an existing gradient column.
+struct AddRestGrad<'a>(&'a mut [f64]);
+
+impl RestGrad for AddRestGrad<'_> {
+    const WANTED: bool = true;
+    #[inline(always)]
+    fn put(&mut self, v: usize, d: [f64; 3]) {
+        let o = &mut self.0[3 * v..3 * v + 3];
+        o[0] += d[0];
+        o[1] += d[1];
+        o[2] += d[2];
+    }
+}
+
+/// Backward skinning of one column for `gy = ∂L/∂y`: puts `A_rotᵀ g_v` into `dx`, adds
+/// `w_vj [g_v x_vᵀ | g_v]` into `dt` (`[12J]`), and returns `Σ_v g_v` (`∂L/∂τ`).
+#[inline(always)]
+fn skin_col_backward_body<D: RestGrad>(
     weights: &SparseMatrix,
     spans: &[Span],
     t: &[f64],
     x: &[f64],
     gy: &[f64],
     dt: &mut [f64],
-    mut dx: Option<&mut [f64]>,
+    dx: &mut D,
 ) -> [f64; 3] {
+    let rows = transforms_as(t, rows_of);
+    let mut acc: Vec<Rows> = vec![[[0.0; 4]; 3]; rows.len()];
     let mut dtau = [0.0; 3];
+    let point = |v: usize| {
+        let (xp, gp) = (&x[3 * v..3 * v + 3], &gy[3 * v..3 * v + 3]);
+        (xp, [gp[0], gp[1], gp[2]])
+    };
     for span in spans {
         match *span {
             Span::Rigid { start, end, joint } => {
-                let a = transform_of(t, joint);
-                let mut acc = [0.0; 12];
-                let (xs, gs) = (&x[3 * start..3 * end], &gy[3 * start..3 * end]);
-                for (i, (xp, gp)) in xs.chunks_exact(3).zip(gs.chunks_exact(3)).enumerate() {
-                    let g = [gp[0], gp[1], gp[2]];
-                    if let Some(dx) = dx.as_deref_mut() {
-                        let v = 3 * (start + i);
-                        add_rotated_back(&a, g, &mut dx[v..v + 3]);
+                let r = rows[joint];
+                let mut a: Rows = [[0.0; 4]; 3];
+                for v in start..end {
+                    let (xp, g) = point(v);
+                    if D::WANTED {
+                        dx.put(v, rotate_back(&r, g));
                     }
-                    for r in 0..3 {
-                        acc[3 * r] += g[r] * xp[0];
-                        acc[3 * r + 1] += g[r] * xp[1];
-                        acc[3 * r + 2] += g[r] * xp[2];
-                        acc[9 + r] += g[r];
+                    let o = outer_rows(g, xp);
+                    for (a, o) in a.iter_mut().zip(&o) {
+                        for i in 0..4 {
+                            a[i] += o[i];
+                        }
                     }
                 }
-                dt[12 * joint..12 * joint + 12]
-                    .iter_mut()
-                    .zip(acc)
-                    .for_each(|(d, a)| *d += a);
-                dtau.iter_mut().zip(&acc[9..]).for_each(|(s, a)| *s += a);
+                add_scaled(&mut acc[joint], 1.0, &a);
+                dtau.iter_mut().zip(&a).for_each(|(s, a)| *s += a[3]);
+            }
+            Span::Blend2 { v, joints, weights } => {
+                let (xp, g) = point(v);
+                dtau.iter_mut().zip(g).for_each(|(s, g)| *s += g);
+                if D::WANTED {
+                    dx.put(v, rotate_back(&blend_lanes(&rows, &joints, &weights), g));
+                }
+                let o = outer_rows(g, xp);
+                for (&j, &w) in joints.iter().zip(&weights) {
+                    add_scaled(&mut acc[j], w, &o);
+                }
             }
             Span::Blend3 { v, joints, weights } => {
-                let (xp, gp) = (&x[3 * v..3 * v + 3], &gy[3 * v..3 * v + 3]);
-                let g = [gp[0], gp[1], gp[2]];
+                let (xp, g) = point(v);
                 dtau.iter_mut().zip(g).for_each(|(s, g)| *s += g);
-                if let Some(dx) = dx.as_deref_mut() {
-                    let a = blend3(t, &joints, &weights);
-                    add_rotated_back(&a, g, &mut dx[3 * v..3 * v + 3]);
+                if D::WANTED {
+                    dx.put(v, rotate_back(&blend_lanes(&rows, &joints, &weights), g));
                 }
-                add_blend3_backward(dt, &joints, &weights, g, xp);
+                let o = outer_rows(g, xp);
+                for (&j, &w) in joints.iter().zip(&weights) {
+                    add_scaled(&mut acc[j], w, &o);
+                }
             }
             Span::Blend(v) => {
-                let (xp, gp) = (&x[3 * v..3 * v + 3], &gy[3 * v..3 * v + 3]);
-                let g = [gp[0], gp[1], gp[2]];
+                let (xp, g) = point(v);
                 dtau.iter_mut().zip(g).for_each(|(s, g)| *s += g);
-                if let Some(dx) = dx.as_deref_mut() {
-                    let a = blend(weights, v, t);
-                    add_rotated_back(&a, g, &mut dx[3 * v..3 * v + 3]);
+                if D::WANTED {
+                    dx.put(v, rotate_back(&blend_sparse(weights, v, t, rows_of), g));
                 }
+                let o = outer_rows(g, xp);
                 let (joints, w) = weights.row(v);
                 for (&j, &w) in joints.iter().zip(w) {
-                    let dtj = &mut dt[12 * j..12 * j + 12];
-                    for r in 0..3 {
-                        let wg = w * g[r];
-                        dtj[3 * r] += wg * xp[0];
-                        dtj[3 * r + 1] += wg * xp[1];
-                        dtj[3 * r + 2] += wg * xp[2];
-                        dtj[9 + r] += wg;
-                    }
+                    add_scaled(&mut acc[j], w, &o);
                 }
             }
         }
     }
+    // Row form `[R_k0, R_k1, R_k2, t_k]` back to the 12-entry layout.
+    for (dt, a) in dt.chunks_exact_mut(12).zip(&acc) {
+        for k in 0..3 {
+            dt[3 * k] += a[k][0];
+            dt[3 * k + 1] += a[k][1];
+            dt[3 * k + 2] += a[k][2];
+            dt[9 + k] += a[k][3];
+        }
+    }
     dtau
+}
+
+/// [`skin_col_body`] compiled for AVX2 (four lanes per instruction instead of two).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn skin_col_avx2(
+    weights: &SparseMatrix,
+    spans: &[Span],
+    t: &[f64],
+    x: &[f64],
+    tau: [f64; 3],
+    out: &mut ColumnWriter<'_>,
+) {
+    skin_col_body(weights, spans, t, x, tau, out);
+}
+
+/// [`skin_col_backward_body`] compiled for AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn skin_col_backward_avx2<D: RestGrad>(
+    weights: &SparseMatrix,
+    spans: &[Span],
+    t: &[f64],
+    x: &[f64],
+    gy: &[f64],
+    dt: &mut [f64],
+    dx: &mut D,
+) -> [f64; 3] {
+    skin_col_backward_body(weights, spans, t, x, gy, dt, dx)
+}
+
+/// Whether the AVX2 builds of the kernels may run (checked once per call of the op).
+fn use_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+fn skin_col(
+    avx2: bool,
+    weights: &SparseMatrix,
+    spans: &[Span],
+    t: &[f64],
+    x: &[f64],
+    tau: [f64; 3],
+    out: &mut ColumnWriter<'_>,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        #[allow(
+            unsafe_code,
+            reason = "`avx2` is true only where the CPU's AVX2 support was detected"
+        )]
+        // SAFETY: `use_avx2` detected AVX2, the only feature `skin_col_avx2` needs.
+        unsafe {
+            return skin_col_avx2(weights, spans, t, x, tau, out);
+        }
+    }
+    let _ = avx2;
+    skin_col_body(weights, spans, t, x, tau, out);
+}
+
+#[allow(clippy::too_many_arguments)]
+fn skin_col_backward<D: RestGrad>(
+    avx2: bool,
+    weights: &SparseMatrix,
+    spans: &[Span],
+    t: &[f64],
+    x: &[f64],
+    gy: &[f64],
+    dt: &mut [f64],
+    dx: &mut D,
+) -> [f64; 3] {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        #[allow(
+            unsafe_code,
+            reason = "`avx2` is true only where the CPU's AVX2 support was detected"
+        )]
+        // SAFETY: `use_avx2` detected AVX2, the only feature the kernel needs.
+        unsafe {
+            return skin_col_backward_avx2(weights, spans, t, x, gy, dt, dx);
+        }
+    }
+    let _ = avx2;
+    skin_col_backward_body(weights, spans, t, x, gy, dt, dx)
+}
+
+/// The constants of one backward skinning sweep, shared by its columns.
+struct BackwardKernel<'a> {
+    avx2: bool,
+    weights: &'a SparseMatrix,
+    spans: &'a [Span],
+    /// Transforms `[12J, N]`, rest points `[3V, N]` and `∂L/∂y` `[3V, N]`.
+    t: &'a Tensor,
+    x: &'a Tensor,
+    gy: &'a Tensor,
+}
+
+impl BackwardKernel<'_> {
+    /// Column `c`: adds into its `dt` (`[12J]`), writes its `∂L/∂τ` into `dtau` (`[3]`)
+    /// and puts `∂L/∂x` into `dx`.
+    fn column<D: RestGrad>(&self, c: usize, dt: &mut [f64], dtau: &mut [f64], dx: &mut D) {
+        let (t, x, gy) = (self.t.col(c), self.x.col(c), self.gy.col(c));
+        let s = skin_col_backward(self.avx2, self.weights, self.spans, t, x, gy, dt, dx);
+        dtau.copy_from_slice(&s);
+    }
 }
 
 pub(crate) fn skin<G: Graph + ?Sized>(
@@ -545,8 +774,9 @@ pub(crate) fn skin<G: Graph + ?Sized>(
     }
     let offset = |c: usize| tau.map_or([0.0; 3], |t| [t.get(0, c), t.get(1, c), t.get(2, c)]);
     let order = spans(weights);
-    let out = Tensor::from_par_columns_mut(xv.rows(), xv.cols(), |c, o| {
-        skin_col(weights, &order, tv.col(c), xv.col(c), offset(c), o);
+    let avx2 = use_avx2();
+    let out = Tensor::from_par_columns_push(xv.rows(), xv.cols(), |c, o| {
+        skin_col(avx2, weights, &order, tv.col(c), xv.col(c), offset(c), o);
     });
     let inputs: Vec<&G::Var> = [Some(transforms), Some(rest), translation]
         .into_iter()
@@ -563,31 +793,34 @@ pub(crate) fn skin<G: Graph + ?Sized>(
             }
             let mut d_t = vec![0.0; 12 * nj * n];
             let mut d_tau = vec![0.0; 3 * n];
-            let column = |c: usize, dt: &mut [f64], dtau: &mut [f64], dx: Option<&mut [f64]>| {
-                let s =
-                    skin_col_backward(&weights, &order, tv.col(c), xv.col(c), gy.col(c), dt, dx);
-                dtau.copy_from_slice(&s);
+            let k = BackwardKernel {
+                avx2: use_avx2(),
+                weights: &weights,
+                spans: &order,
+                t: tv,
+                x: xv,
+                gy,
             };
-            let per_column = d_t.par_chunks_mut(12 * nj).zip(d_tau.par_chunks_mut(3));
             if ctx.wants(rest) && !ctx.has_grad(rest) {
-                // The first gradient of the rest points: each column zeroed in cache by
-                // the thread that fills it.
+                // The first gradient of the rest points, pushed into fresh storage.
                 let items: Vec<(&mut [f64], &mut [f64])> =
                     d_t.chunks_mut(12 * nj).zip(d_tau.chunks_mut(3)).collect();
-                let dx = Tensor::from_par_columns_with(3 * nv, items, |c, (dt, dtau), dx| {
-                    column(c, dt, dtau, Some(dx));
+                let dx = Tensor::from_par_columns_push_with(3 * nv, items, |c, (dt, dtau), d| {
+                    k.column(c, dt, dtau, d);
                 });
                 ctx.accumulate(rest, dx);
             } else if ctx.wants(rest) {
                 let (dx, _) = ctx.grad_mut(rest);
-                per_column
+                d_t.par_chunks_mut(12 * nj)
+                    .zip(d_tau.par_chunks_mut(3))
                     .zip(dx.as_mut_slice().par_chunks_mut(3 * nv))
                     .enumerate()
-                    .for_each(|(c, ((dt, dtau), dx))| column(c, dt, dtau, Some(dx)));
+                    .for_each(|(c, ((dt, dtau), dx))| k.column(c, dt, dtau, &mut AddRestGrad(dx)));
             } else {
-                per_column
+                d_t.par_chunks_mut(12 * nj)
+                    .zip(d_tau.par_chunks_mut(3))
                     .enumerate()
-                    .for_each(|(c, (dt, dtau))| column(c, dt, dtau, None));
+                    .for_each(|(c, (dt, dtau))| k.column(c, dt, dtau, &mut NoRestGrad));
             }
             if ctx.wants(transforms) {
                 ctx.accumulate(transforms, Tensor::from_vec(12 * nj, n, d_t));
@@ -599,4 +832,103 @@ pub(crate) fn skin<G: Graph + ?Sized>(
             }
         })
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gradcheck::random_tensor;
+
+    /// Weights `[V, 5]` with every span kind: rigid runs on two joints, then vertices
+    /// with 2, 3 and 4 influences and one with a single influence of weight 0.5.
+    fn mixed_weights() -> SparseMatrix {
+        let mut trip = Vec::new();
+        for v in 0..7 {
+            trip.push((v, 1 + v / 4, 1.0));
+        }
+        let blended: [&[(usize, f64)]; 4] = [
+            &[(0, 0.25), (2, 0.75)],
+            &[(1, 0.5), (3, 0.3), (4, 0.2)],
+            &[(0, 0.1), (1, 0.2), (2, 0.3), (4, 0.4)],
+            &[(3, 0.5)],
+        ];
+        for (i, row) in blended.iter().enumerate() {
+            for &(j, w) in row.iter() {
+                trip.push((7 + i, j, w));
+            }
+        }
+        SparseMatrix::from_triplets(11, 5, &trip).expect("weights")
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx2_kernels_give_the_portable_bits() {
+        if !use_avx2() {
+            return;
+        }
+        let w = mixed_weights();
+        let order = spans(&w);
+        let (t, x, gy) = (
+            random_tensor(60, 1, 1),
+            random_tensor(33, 1, 2),
+            random_tensor(33, 1, 3),
+        );
+        let tau = [0.3, -0.2, 0.7];
+        let forward = |avx2: bool| {
+            Tensor::from_par_columns_push(33, 1, |_, o| {
+                skin_col(avx2, &w, &order, t.col(0), x.col(0), tau, o)
+            })
+        };
+        assert_eq!(forward(true), forward(false));
+        let backward = |avx2: bool| {
+            let mut dt = vec![0.5; 60];
+            let mut dtau = [[0.0; 3]];
+            let items: Vec<(&mut [f64], &mut [f64; 3])> = vec![(&mut dt, &mut dtau[0])];
+            let dx = Tensor::from_par_columns_push_with(33, items, |_, (dt, dtau), d| {
+                *dtau = skin_col_backward(avx2, &w, &order, t.col(0), x.col(0), gy.col(0), dt, d);
+            });
+            let mut added = vec![1.0; 33];
+            let mut dt2 = vec![0.0; 60];
+            skin_col_backward(
+                avx2,
+                &w,
+                &order,
+                t.col(0),
+                x.col(0),
+                gy.col(0),
+                &mut dt2,
+                &mut AddRestGrad(&mut added),
+            );
+            (dt, dtau, dx, added, dt2)
+        };
+        let (a, b) = (backward(true), backward(false));
+        assert_eq!(a.0, b.0);
+        assert_eq!(a.1, b.1);
+        assert_eq!(a.2, b.2);
+        assert_eq!(a.3, b.3);
+        assert_eq!(a.4, b.4);
+        // The pushed gradient is the added one less the ones it was added to.
+        let pushed = a.2.as_slice();
+        for (p, s) in pushed.iter().zip(&a.3) {
+            assert!((p + 1.0 - s).abs() < 1e-12, "{p} vs {s}");
+        }
+    }
+
+    #[test]
+    fn every_span_kind_appears_in_the_mixed_weights() {
+        let order = spans(&mixed_weights());
+        let kinds: Vec<&str> = order
+            .iter()
+            .map(|s| match s {
+                Span::Rigid { .. } => "rigid",
+                Span::Blend2 { .. } => "blend2",
+                Span::Blend3 { .. } => "blend3",
+                Span::Blend(_) => "blend",
+            })
+            .collect();
+        assert_eq!(
+            kinds,
+            ["rigid", "rigid", "blend2", "blend3", "blend", "blend3"]
+        );
+    }
 }
