@@ -126,31 +126,79 @@ impl Tensor {
     ///
     /// # Panics
     /// If some `f(j, ..)` pushes fewer or more than `rows` values.
-    #[allow(
-        unsafe_code,
-        reason = "the length is set only after every column has pushed all of its slots, which each column checks"
-    )]
     pub fn from_par_columns_push_with<T: Send>(
         rows: usize,
         items: Vec<T>,
         f: impl Fn(usize, T, &mut ColumnWriter<'_>) + Sync,
     ) -> Self {
         let cols = items.len();
+        Self::from_par_column_groups_push(rows, cols, 1, items, |j, item, w| {
+            f(j, item, &mut w[0]);
+        })
+    }
+
+    /// A `[rows, cols]` matrix written by groups of `group` consecutive columns in
+    /// parallel: `f(k, items[k], writers)` pushes the values of columns
+    /// `k·group..(k + 1)·group` (fewer in the last group) through `writers`, one
+    /// [`ColumnWriter`] per column, straight into the new storage. `f` runs for every
+    /// group even when `rows` is zero.
+    ///
+    /// # Panics
+    /// If `items` does not hold one item per group, or some column is not pushed in
+    /// full.
+    #[allow(
+        unsafe_code,
+        reason = "the length is set only after every column has pushed all of its slots, which each group checks"
+    )]
+    pub fn from_par_column_groups_push<T: Send>(
+        rows: usize,
+        cols: usize,
+        group: usize,
+        items: Vec<T>,
+        f: impl Fn(usize, T, &mut [ColumnWriter<'_>]) + Sync,
+    ) -> Self {
+        assert!(
+            group > 0,
+            "Tensor::from_par_column_groups_push: empty groups"
+        );
+        assert_eq!(
+            items.len(),
+            cols.div_ceil(group),
+            "Tensor::from_par_column_groups_push: one item per group of {group} of {cols} columns"
+        );
         let len = rows * cols;
         let mut v: Vec<f64> = Vec::with_capacity(len);
-        if rows > 0 {
+        if rows == 0 {
+            // No storage, but `f` still runs for every group (with empty writers).
+            items.into_par_iter().enumerate().for_each(|(k, item)| {
+                let mut writers: Vec<ColumnWriter<'_>> = (k * group..cols.min((k + 1) * group))
+                    .map(|_| ColumnWriter {
+                        slots: &mut [],
+                        len: 0,
+                    })
+                    .collect();
+                f(k, item, &mut writers);
+            });
+        } else {
             v.spare_capacity_mut()[..len]
-                .par_chunks_mut(rows)
+                .par_chunks_mut(rows * group)
                 .zip(items)
                 .enumerate()
-                .for_each(|(j, (col, item))| {
-                    let mut w = ColumnWriter { slots: col, len: 0 };
-                    f(j, item, &mut w);
-                    assert_eq!(
-                        w.len, rows,
-                        "Tensor::from_par_columns_push: column {j} has {} of {rows} values",
-                        w.len
-                    );
+                .for_each(|(k, (block, item))| {
+                    let mut writers: Vec<ColumnWriter<'_>> = block
+                        .chunks_mut(rows)
+                        .map(|slots| ColumnWriter { slots, len: 0 })
+                        .collect();
+                    f(k, item, &mut writers);
+                    for (i, w) in writers.iter().enumerate() {
+                        assert_eq!(
+                            w.len,
+                            rows,
+                            "Tensor::from_par_columns_push: column {} has {} of {rows} values",
+                            k * group + i,
+                            w.len
+                        );
+                    }
                 });
         }
         // SAFETY: each of the `cols` columns pushed all of its `rows` slots (checked
@@ -406,6 +454,25 @@ mod tests {
         for (j, s) in sums.iter().enumerate() {
             assert_eq!(*s, want.col(j).iter().sum::<f64>());
         }
+        // Groups of three columns (the last one of one).
+        let items: Vec<usize> = (0..3).collect();
+        let got = Tensor::from_par_column_groups_push(rows, cols, 3, items, |k, item, ws| {
+            assert_eq!(k, item);
+            assert_eq!(ws.len(), if k == 2 { 1 } else { 3 });
+            for (i, w) in ws.iter_mut().enumerate() {
+                (0..rows).for_each(|r| w.push(value(r, 3 * k + i)));
+            }
+        });
+        assert_eq!(got, want);
+        // With no rows, every group still runs.
+        let mut ran = vec![false; 3];
+        let items: Vec<&mut bool> = ran.iter_mut().collect();
+        let empty = Tensor::from_par_column_groups_push(0, 7, 3, items, |_, r, ws| {
+            assert!(ws.iter().all(ColumnWriter::is_empty));
+            *r = true;
+        });
+        assert_eq!(empty.shape(), (0, 7));
+        assert_eq!(ran, [true; 3]);
         assert_eq!(
             Tensor::from_par_columns(0, 3, |_| std::iter::empty()).shape(),
             (0, 3)

@@ -22,12 +22,15 @@
 //! The surface region (normals and mesh quality) is the config's `surface_region`
 //! (`face` by default: 9,409 of ICT's 26,719 vertices): it is what is seen. The vertex,
 //! normal and mesh-quality terms are fused ops ([`crate::surface_terms`]): one pass per
-//! scan column each, with no `[3V, N]` temporaries on the tape.
+//! scan column each, with no `[3V, N]` temporaries on the tape. Skinning and the two data
+//! terms are one op ([`surface_terms::posed_terms`]), so the loss never stores the posed
+//! meshes whole; [`forward`] still gives them.
 
 use std::sync::Arc;
 
-use crate::surface_terms::{self, SurfaceIndex};
+use crate::surface_terms::{self, PosedTargets, PosedTerms, SurfaceIndex};
 use crate::{FitError, Products, Weights};
+use facefit_autodiff::ops::rigid::SkinKernel;
 use facefit_autodiff::{Graph, SparseMatrix, Tensor};
 use facefit_model::FaceModel;
 use facefit_model::skeleton::{JOINT_PARENTS, N_INFLUENCES, N_JOINTS};
@@ -110,6 +113,11 @@ pub struct Problem {
     pub surface: Arc<SurfaceIndex>,
     /// Unit vertex normals of the scans on the surface, `[3V_s, N]`.
     pub scan_normals: Tensor,
+    /// Skinning by [`Problem::skin`], its spans found once.
+    pub skin_kernel: Arc<SkinKernel>,
+    /// The scans, row weights and scan normals as the fused data terms take them
+    /// ([`surface_terms::posed_terms`]).
+    pub posed_targets: Arc<PosedTargets>,
     /// Arithmetic of the dense products in [`forward`] (`f64` unless set).
     pub products: Products,
 }
@@ -221,6 +229,7 @@ impl Problem {
             &model.template,
             &region_faces(model, surface_region)?,
         ));
+        let skin_kernel = Arc::new(SkinKernel::new(&skin));
         let mut problem = Problem {
             model: model.clone(),
             template,
@@ -232,8 +241,15 @@ impl Problem {
             scans: scans_t,
             data_rows,
             n_data_vertices,
-            surface,
+            surface: Arc::clone(&surface),
             scan_normals: Tensor::zeros(0, 0),
+            skin_kernel,
+            posed_targets: Arc::new(PosedTargets {
+                scans: Tensor::zeros(0, 0),
+                row_weights: Vec::new().into(),
+                surface: Arc::clone(&surface),
+                normals: Vec::new(),
+            }),
             products: Products::F64,
         };
         let ns = problem.surface.vertices.len();
@@ -242,6 +258,12 @@ impl Problem {
             .flat_map_iter(|j| problem.surface.unit_normals(problem.scans.col(j)))
             .collect();
         problem.scan_normals = Tensor::from_vec(3 * ns, n, normals);
+        problem.posed_targets = Arc::new(PosedTargets::new(
+            &problem.scans,
+            &problem.data_rows,
+            &problem.surface,
+            &problem.scan_normals,
+        ));
         Ok(problem)
     }
 
@@ -344,6 +366,18 @@ fn affine<G: Graph>(g: &mut G, p: &Problem, a: &G::Var, b: &G::Var, d: &G::Var) 
 /// The posed meshes from the identity meshes `S`: joints `t = J S`, `X = S + Ψβ`, the
 /// rotation chain and skinning with the translation.
 pub fn pose<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>, identity: &G::Var) -> G::Var {
+    let (rest, frames) = rest_and_frames(g, p, v, identity);
+    g.skin_translate(&frames, &rest, &p.skin, &v.translation)
+}
+
+/// What skinning takes, from the identity meshes `S`: the rest points `X = S + Ψβ`
+/// (`[3V, N]`) and the frames `[base, chain(γ, J S)]` (`[12(J + 1), N]`).
+fn rest_and_frames<G: Graph>(
+    g: &mut G,
+    p: &Problem,
+    v: &Vars<G::Var>,
+    identity: &G::Var,
+) -> (G::Var, G::Var) {
     let n = g.shape(&v.identity).1;
     let joints = g.sparse_matmul_vec3(&p.regressor, identity);
     let psi = g.constant(p.expression_basis.clone());
@@ -355,7 +389,7 @@ pub fn pose<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>, identity: &G::Va
     let chain = g.rigid_chain(&rot, &joints, &JOINT_PARENTS);
     let base = g.constant(base_frame(n));
     let frames = g.concat_rows(&[&base, &chain]);
-    g.skin_translate(&frames, &rest, &p.skin, &v.translation)
+    (rest, frames)
 }
 
 /// The forward pass `F(θ, Φ)` for every scan column.
@@ -371,8 +405,9 @@ pub struct Loss<V> {
     pub total: V,
     /// `(name, weighted term)`.
     pub terms: Vec<(&'static str, V)>,
-    /// The forward pass.
-    pub forward: Forward<V>,
+    /// The identity meshes `S = V̄0 + Φα`, `[3V, N]` (the posed meshes are not kept:
+    /// see [`surface_terms::posed_terms`]).
+    pub identity: V,
 }
 
 /// The loss terms in the order they are reported and summed.
@@ -438,21 +473,28 @@ pub fn loss<G: Graph>(
             }
         }
     }
-    let posed = pose(g, p, v, &identity);
-    if w.normal != 0.0 {
-        let e = surface_terms::normal_misfit(g, s, &posed, &p.scan_normals);
-        push(g, "normal", e, w.normal / (n * ns));
-    }
-    if w.vertex != 0.0 {
-        let e = surface_terms::weighted_misfit(g, &posed, &p.scans, &p.data_rows);
-        push(
-            g,
-            "vertex",
-            e,
+    let (rest, frames) = rest_and_frames(g, p, v, &identity);
+    let data = PosedTerms {
+        vertex: w.vertex != 0.0,
+        normal: w.normal != 0.0,
+    };
+    if data.vertex || data.normal {
+        // Skinning and the two data terms in one op, `[vertex, normal]`: the posed
+        // meshes are not kept whole.
+        let (kernel, targets) = (&p.skin_kernel, &p.posed_targets);
+        let e =
+            surface_terms::posed_terms(g, kernel, &frames, &rest, &v.translation, targets, data);
+        let scales = [
             w.vertex * 100.0 / (n * p.n_data_vertices as f64),
-        );
+            w.normal / (n * ns),
+        ];
+        for (row, (name, scale)) in ["vertex", "normal"].into_iter().zip(scales).enumerate() {
+            if scale != 0.0 {
+                let e = g.rows(&e, row, 1);
+                push(g, name, e, scale);
+            }
+        }
     }
-    let fw = Forward { identity, posed };
     if w.expression_barrier != 0.0 {
         let b = g.barrier4(&v.expression, 0.0, 1.0);
         let e = g.sum(&b);
@@ -504,7 +546,7 @@ pub fn loss<G: Graph>(
     Loss {
         total,
         terms,
-        forward: fw,
+        identity,
     }
 }
 

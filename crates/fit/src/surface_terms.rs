@@ -12,7 +12,9 @@
 //! - [`degenerate_penalty`]: `Σ_t (1 − ‖c_t‖² / m_t)₊²`, `m_t` a tenth of the template
 //!   triangle's squared doubled area;
 //! - [`mesh_terms`]: the last three at once, `[3, 1]`, sharing one pass over the points
-//!   (what the loss uses; the three functions above are its rows).
+//!   (what the loss uses; the three functions above are its rows);
+//! - [`posed_terms`]: skinning and the first two at once, `[2, 1]`, from the rest points
+//!   and frames, without storing the posed points (what the loss uses).
 //!
 //! The composite versions (gathers, `cross3`, `scatter_add_vec3`, `normalize3`, …) stay the
 //! reference: tests hold each fused op to them and to finite differences. The normal and
@@ -24,7 +26,9 @@
 
 use std::sync::Arc;
 
+use facefit_autodiff::ColumnWriter;
 use facefit_autodiff::lanes::{self, LANES, Lane, Lanes3};
+use facefit_autodiff::ops::rigid::{AddRestGrad, NoRestGrad, PosedGrad, PosedSink, SkinKernel};
 use facefit_autodiff::{Graph, SparseMatrix, Tensor};
 use rayon::prelude::*;
 
@@ -341,6 +345,69 @@ fn group_cols(x: &Tensor, grp: usize) -> Vec<&[f64]> {
         .collect()
 }
 
+/// A surface vertex's unit normal in each lane, `y_v = k_v s_v`, with its scale
+/// `k_v = 1/√(‖s_v‖² + ε)`.
+type Unit = (Lanes3, Lane);
+
+/// The normal term on one group of interleaved columns: points `p` (those of
+/// `s.span`), target normals `t` (surface order); returns the unit normals (kept for
+/// backward) and each lane's misfit `Σ_v ‖y_v − n̄_v‖²`.
+fn normal_group_forward(s: &SurfaceIndex, p: &[Lanes3], t: &[Lanes3]) -> (Vec<Unit>, Lane) {
+    let sums = normal_sums_lanes(s, p);
+    let mut e = [0.0; LANES];
+    let unit = sums
+        .iter()
+        .zip(t)
+        .map(|(sv, tv)| {
+            let k = inv_norm(sv);
+            let y = lanes::scale3(sv, k);
+            let d = lanes::sub3(&y, tv);
+            e = lanes::add(e, lanes::dot3(&d, &d));
+            (y, k)
+        })
+        .collect();
+    (unit, e)
+}
+
+/// Backward of [`normal_group_forward`] for `ḡ = ∂L/∂(misfit)`: `∂L/∂p` over the
+/// points of `s.span` (entry `i` is point `s.span.start + i`).
+fn normal_group_backward(
+    s: &SurfaceIndex,
+    p: &[Lanes3],
+    unit: &[Unit],
+    t: &[Lanes3],
+    gbar: f64,
+) -> Vec<Lanes3> {
+    let first = s.span.start;
+    // ∂L/∂s_v: ∂/∂y of ‖y − n̄‖² = 2ḡ(y − n̄), through y = s·k (k = 1/‖s‖) as
+    // k (g − y (y·g)).
+    let gs: Vec<Lanes3> = unit
+        .iter()
+        .zip(t)
+        .map(|((y, k), tv)| {
+            let gy = lanes::scale3(&lanes::sub3(y, tv), [2.0 * gbar; LANES]);
+            let yg = lanes::dot3(y, &gy);
+            lanes::scale3(&lanes::sub3(&gy, &lanes::scale3(y, yg)), *k)
+        })
+        .collect();
+    let mut dp = vec![lanes::ZERO3; p.len()];
+    for (tg, tl) in s.triangles.iter().zip(&s.triangles_local) {
+        let [ia, ib, ic] = tg.map(|v| v as usize - first);
+        let u = lanes::sub3(&p[ib], &p[ia]);
+        let w = lanes::sub3(&p[ic], &p[ia]);
+        let mut gn = gs[tl[0] as usize];
+        lanes::add_assign3(&mut gn, &gs[tl[1] as usize]);
+        lanes::add_assign3(&mut gn, &gs[tl[2] as usize]);
+        // n = u × w: ∂u = w × g, ∂w = g × u.
+        let gu = lanes::cross3(&w, &gn);
+        let gw = lanes::cross3(&gn, &u);
+        lanes::add_assign3(&mut dp[ib], &gu);
+        lanes::add_assign3(&mut dp[ic], &gw);
+        lanes::sub_assign3(&mut dp[ia], &lanes::add3(&gu, &gw));
+    }
+    dp
+}
+
 /// `Σ_v ‖n_v(x) − n̄_v‖²` over every column: points `x: [3V, N]`, target unit normals
 /// `n̄: [3V_s, N]` (surface order). Columns run in groups of [`LANES`], interleaved
 /// ([`facefit_autodiff::lanes`]), so each triangle's cross product and scatter serve four
@@ -362,28 +429,14 @@ pub fn normal_misfit<G: Graph>(
         (3 * ns, xv.cols()),
         "normal_misfit: target normals are not [3V_s, N]"
     );
-    // Per group: the unit normals `y_v = k_v s_v` with `k_v = 1/√(‖s_v‖² + ε)` (kept for
-    // backward) and the misfit.
-    type Unit = (Lanes3, Lane);
+    // Per group: the unit normals and their scales (kept for backward) and the misfit.
     let groups: Vec<(Vec<Unit>, f64)> = (0..xv.cols().div_ceil(LANES))
         .into_par_iter()
         .map(|grp| {
             let xs = group_cols(xv, grp);
             let p = lanes::interleave(&xs, s.span.clone());
             let t = lanes::interleave(&group_cols(target, grp), 0..ns);
-            let sums = normal_sums_lanes(s, &p);
-            let mut e = [0.0; LANES];
-            let unit: Vec<Unit> = sums
-                .iter()
-                .zip(&t)
-                .map(|(sv, tv)| {
-                    let k = inv_norm(sv);
-                    let y = lanes::scale3(sv, k);
-                    let d = lanes::sub3(&y, tv);
-                    e = lanes::add(e, lanes::dot3(&d, &d));
-                    (y, k)
-                })
-                .collect();
+            let (unit, e) = normal_group_forward(s, &p, &t);
             (unit, lanes::sum_lanes(e, xs.len()))
         })
         .collect();
@@ -407,37 +460,350 @@ pub fn normal_misfit<G: Graph>(
                 .for_each(|(grp, (d, (unit, _)))| {
                     let p = lanes::interleave(&group_cols(xv, grp), s.span.clone());
                     let t = lanes::interleave(&group_cols(&target, grp), 0..unit.len());
-                    // ∂L/∂s_v: ∂/∂y of ‖y − n̄‖² = 2ḡ(y − n̄), through y = s·k
-                    // (k = 1/‖s‖) as k (g − y (y·g)).
-                    let gs: Vec<Lanes3> = unit
-                        .iter()
-                        .zip(&t)
-                        .map(|((y, k), tv)| {
-                            let gy = lanes::scale3(&lanes::sub3(y, tv), [2.0 * gbar; LANES]);
-                            let yg = lanes::dot3(y, &gy);
-                            lanes::scale3(&lanes::sub3(&gy, &lanes::scale3(y, yg)), *k)
-                        })
-                        .collect();
-                    let mut dp = vec![lanes::ZERO3; p.len()];
-                    for (tg, tl) in s.triangles.iter().zip(&s.triangles_local) {
-                        let [ia, ib, ic] = tg.map(|v| v as usize - first);
-                        let u = lanes::sub3(&p[ib], &p[ia]);
-                        let w = lanes::sub3(&p[ic], &p[ia]);
-                        let mut gn = gs[tl[0] as usize];
-                        lanes::add_assign3(&mut gn, &gs[tl[1] as usize]);
-                        lanes::add_assign3(&mut gn, &gs[tl[2] as usize]);
-                        // n = u × w: ∂u = w × g, ∂w = g × u.
-                        let gu = lanes::cross3(&w, &gn);
-                        let gw = lanes::cross3(&gn, &u);
-                        lanes::add_assign3(&mut dp[ib], &gu);
-                        lanes::add_assign3(&mut dp[ic], &gw);
-                        lanes::sub_assign3(&mut dp[ia], &lanes::add3(&gu, &gw));
-                    }
+                    let dp = normal_group_backward(&s, &p, unit, &t, gbar);
                     let mut outs: Vec<&mut [f64]> = d.chunks_mut(rows).collect();
                     lanes::add_deinterleaved(&dp, first, &mut outs);
                 });
         })
     })
+}
+
+/// The constant targets of [`posed_terms`], built once per problem.
+#[derive(Debug)]
+pub struct PosedTargets {
+    /// The scans `t`, `[3V, N]`.
+    pub scans: Tensor,
+    /// Per-row weights `w` of the vertex term, `[3V]`.
+    pub row_weights: Arc<[f64]>,
+    /// The surface of the normal term.
+    pub surface: Arc<SurfaceIndex>,
+    /// The scans' unit normals `n̄` per group of [`LANES`] columns, interleaved
+    /// (surface order): they do not change, so they are interleaved once here rather
+    /// than on every pass.
+    pub normals: Vec<Vec<Lanes3>>,
+}
+
+impl PosedTargets {
+    /// The targets for scans `[3V, N]`, row weights `[3V]`, and scan normals `[3V_s, N]`
+    /// on `surface`.
+    ///
+    /// # Panics
+    /// If the shapes disagree.
+    pub fn new(
+        scans: &Tensor,
+        row_weights: &Arc<[f64]>,
+        surface: &Arc<SurfaceIndex>,
+        normals: &Tensor,
+    ) -> Self {
+        let ns = surface.vertices.len();
+        assert_eq!(
+            row_weights.len(),
+            scans.rows(),
+            "posed_terms: one weight per row"
+        );
+        assert_eq!(
+            normals.shape(),
+            (3 * ns, scans.cols()),
+            "posed_terms: target normals are not [3V_s, N]"
+        );
+        check_points("posed_terms", scans, surface);
+        Self {
+            scans: scans.clone(),
+            row_weights: Arc::clone(row_weights),
+            surface: Arc::clone(surface),
+            normals: (0..scans.cols().div_ceil(LANES))
+                .into_par_iter()
+                .map(|grp| lanes::interleave(&group_cols(normals, grp), 0..ns))
+                .collect(),
+        }
+    }
+}
+
+/// Which of the two data terms [`posed_terms`] computes (the other is zero).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PosedTerms {
+    /// `Σ_r w_r (y_r − t_r)²`.
+    pub vertex: bool,
+    /// `Σ_v ‖n_v(y) − n̄_v‖²`.
+    pub normal: bool,
+}
+
+/// One group's forward state kept for backward: the surface's posed points (interleaved)
+/// and unit normals.
+#[derive(Default)]
+struct PosedGroup {
+    points: Vec<Lanes3>,
+    unit: Vec<Unit>,
+}
+
+/// What [`posed_terms`]' forward does with each posed point `y_v` of a column: the
+/// residual `r = y − t` pushed and its weighted squares summed (vertex term), and the
+/// surface's points written into the group's interleaved array (normal term).
+struct ForwardSink<'a, 'w> {
+    scan: &'a [f64],
+    w: &'a [f64],
+    residual: Option<&'a mut ColumnWriter<'w>>,
+    /// `Σ w r²` per coordinate, two accumulators (even and odd vertices) so that the
+    /// sum is not one long chain of dependent additions.
+    e: [[f64; 3]; 2],
+    points: Option<(&'a mut [Lanes3], usize)>,
+    span: std::ops::Range<usize>,
+}
+
+impl PosedSink for ForwardSink<'_, '_> {
+    #[inline(always)]
+    fn put(&mut self, v: usize, y: [f64; 3]) {
+        if let Some(r) = self.residual.as_deref_mut() {
+            let (t, w) = (&self.scan[3 * v..3 * v + 3], &self.w[3 * v..3 * v + 3]);
+            let d = [y[0] - t[0], y[1] - t[1], y[2] - t[2]];
+            r.push3(d);
+            let e = &mut self.e[v & 1];
+            for i in 0..3 {
+                e[i] += w[i] * d[i] * d[i];
+            }
+        }
+        if let Some((points, lane)) = self.points.as_mut()
+            && self.span.contains(&v)
+        {
+            let p = &mut points[v - self.span.start];
+            for (i, y) in y.iter().enumerate() {
+                p[i][*lane] = *y;
+            }
+        }
+    }
+}
+
+/// `∂L/∂y_v` of the two data terms: the vertex term's `2ḡ_vertex w r` from the residual
+/// `r = y − t` kept by forward, then the normal term's from its surface gradient `dp`.
+struct DataGrad<'a> {
+    /// `2ḡ_vertex`, or `None` without the vertex term.
+    vertex: Option<f64>,
+    residual: &'a [f64],
+    w: &'a [f64],
+    /// The normal term's `∂L/∂p` of the group and this column's lane.
+    normal: Option<(&'a [Lanes3], usize)>,
+    span: std::ops::Range<usize>,
+}
+
+impl PosedGrad for DataGrad<'_> {
+    const NEEDS_POINT: bool = false;
+    #[inline(always)]
+    fn grad(&mut self, v: usize, _: [f64; 3]) -> [f64; 3] {
+        let mut g = [0.0; 3];
+        if let Some(k) = self.vertex {
+            let (w, r) = (&self.w[3 * v..3 * v + 3], &self.residual[3 * v..3 * v + 3]);
+            g = [k * w[0] * r[0], k * w[1] * r[1], k * w[2] * r[2]];
+        }
+        if let Some((dp, lane)) = self.normal
+            && self.span.contains(&v)
+        {
+            let d = &dp[v - self.span.start];
+            g = [g[0] + d[0][lane], g[1] + d[1][lane], g[2] + d[2][lane]];
+        }
+        g
+    }
+}
+
+/// One column's skinning backward inside a group, `(lane, ∂L/∂y, dt) -> ∂L/∂τ`, with
+/// `∂L/∂x` going where the caller chose.
+type ColumnBackward<'a> = dyn FnMut(usize, &mut DataGrad<'_>, &mut [f64]) -> [f64; 3] + 'a;
+
+/// Per group of [`LANES`] columns, its blocks of the transforms' gradient `[12J, N]` and
+/// of the offsets' `[3, N]`.
+fn group_blocks<'a>(
+    d_t: &'a mut [f64],
+    d_tau: &'a mut [f64],
+    nj: usize,
+) -> Vec<(&'a mut [f64], &'a mut [f64])> {
+    d_t.chunks_mut(12 * nj * LANES)
+        .zip(d_tau.chunks_mut(3 * LANES))
+        .collect()
+}
+
+/// The data terms on the posed meshes together with the skinning that makes them:
+/// `[Σ_r w_r (y_r − t_r)², Σ_v ‖n_v(y) − n̄_v‖²]` (`[2, 1]`, each summed over columns)
+/// for `y = skin(frames, rest) + τ`, with `frames: [12J, N]`, `rest: [3V, N]`,
+/// `translation: [3, N]` and the targets of [`PosedTargets`].
+///
+/// The value equals [`weighted_misfit`] and [`normal_misfit`] of
+/// [`Graph::skin_translate`] (up to the order of the vertex term's sum), but the posed
+/// points are not stored: forward keeps the residual `r = y − t` (`[3V, N]`) and the
+/// surface's points, interleaved per group of [`LANES`] columns for the normal term, and
+/// backward takes `∂L/∂y_v` inside the skinning backward, vertex by vertex, from `r` and
+/// the normal term's surface gradient. Against the three ops apart that saves a `[3V, N]`
+/// read in forward and, in backward, the posed points' read and their gradient's write
+/// and read.
+///
+/// # Panics
+/// If the shapes disagree with each other or with the targets.
+pub fn posed_terms<G: Graph>(
+    g: &mut G,
+    kernel: &Arc<SkinKernel>,
+    frames: &G::Var,
+    rest: &G::Var,
+    translation: &G::Var,
+    targets: &Arc<PosedTargets>,
+    which: PosedTerms,
+) -> G::Var {
+    let (tv, xv, tau) = (g.value(frames), g.value(rest), g.value(translation));
+    let (nv, n) = (kernel.weights().nrows(), xv.cols());
+    assert_eq!(
+        xv.shape(),
+        targets.scans.shape(),
+        "posed_terms: rest points and scans differ"
+    );
+    assert_eq!(
+        xv.rows(),
+        3 * nv,
+        "posed_terms: rest points do not fit the skin"
+    );
+    assert_eq!(
+        tv.shape(),
+        (12 * kernel.weights().ncols(), n),
+        "posed_terms: transforms do not fit the skin"
+    );
+    assert_eq!(tau.shape(), (3, n), "posed_terms: offsets are not [3, N]");
+    let s = &targets.surface;
+    let span = s.span.clone();
+    let offset = |c: usize| [tau.get(0, c), tau.get(1, c), tau.get(2, c)];
+    // Per group: skin each column, pushing its residual and summing its vertex misfit,
+    // and writing the surface's points into the group's interleaved array; then the
+    // normal term on that array.
+    let n_groups = n.div_ceil(LANES);
+    let mut state: Vec<PosedGroup> = (0..n_groups).map(|_| PosedGroup::default()).collect();
+    let mut misfit = vec![[0.0; LANES]; n_groups];
+    let mut normal = vec![0.0; n_groups];
+    let items: Vec<_> = state.iter_mut().zip(&mut misfit).zip(&mut normal).collect();
+    let residual_rows = if which.vertex { 3 * nv } else { 0 };
+    let residual =
+        Tensor::from_par_column_groups_push(residual_rows, n, LANES, items, |grp, item, ws| {
+            let ((st, misfit), normal) = item;
+            if which.normal {
+                st.points = vec![lanes::ZERO3; span.len()];
+            }
+            for (lane, r) in ws.iter_mut().enumerate() {
+                let c = grp * LANES + lane;
+                let mut sink = ForwardSink {
+                    scan: targets.scans.col(c),
+                    w: &targets.row_weights,
+                    residual: which.vertex.then_some(&mut *r),
+                    e: [[0.0; 3]; 2],
+                    points: which.normal.then_some((&mut st.points[..], lane)),
+                    span: span.clone(),
+                };
+                kernel.forward(tv.col(c), xv.col(c), offset(c), &mut sink);
+                let e = sink.e;
+                misfit[lane] = (e[0][0] + e[0][1] + e[0][2]) + (e[1][0] + e[1][1] + e[1][2]);
+            }
+            if which.normal {
+                let (unit, e) = normal_group_forward(s, &st.points, &targets.normals[grp]);
+                st.unit = unit;
+                *normal = lanes::sum_lanes(e, ws.len());
+            }
+        });
+    // Sums in column order (vertex) and group order (normal), as the separate terms.
+    let vertex: f64 = misfit.iter().flatten().take(n).sum();
+    let normal: f64 = normal.iter().sum();
+    let (kernel, targets) = (Arc::clone(kernel), Arc::clone(targets));
+    g.record(
+        Tensor::from_vec(2, 1, vec![vertex, normal]),
+        &[frames, rest, translation],
+        move |v| {
+            let (frames, rest, translation) = (v[0], v[1], v[2]);
+            Box::new(move |ctx| {
+                let gbar = ctx.grad_output();
+                let (gv, gn) = (gbar.get(0, 0), gbar.get(1, 0));
+                let (tv, xv) = (ctx.value(frames), ctx.value(rest));
+                let (nv, nj, n) = (
+                    kernel.weights().nrows(),
+                    kernel.weights().ncols(),
+                    xv.cols(),
+                );
+                let s = &targets.surface;
+                let mut d_t = vec![0.0; 12 * nj * n];
+                let mut d_tau = vec![0.0; 3 * n];
+                // One group: the normal term's surface gradient, then each column's
+                // skinning backward, `∂L/∂x` into `dx(lane, ..)`.
+                let group = |grp: usize,
+                             dt: &mut [f64],
+                             dtau: &mut [f64],
+                             dx: &mut ColumnBackward<'_>| {
+                    let dp = if which.normal {
+                        let st = &state[grp];
+                        normal_group_backward(s, &st.points, &st.unit, &targets.normals[grp], gn)
+                    } else {
+                        Vec::new()
+                    };
+                    let cols = grp * LANES..(grp * LANES + LANES).min(n);
+                    for (lane, c) in cols.enumerate() {
+                        let gy = &mut DataGrad {
+                            vertex: which.vertex.then_some(2.0 * gv),
+                            residual: residual.col(c),
+                            w: &targets.row_weights,
+                            normal: which.normal.then_some((&dp[..], lane)),
+                            span: s.span.clone(),
+                        };
+                        let dt = &mut dt[12 * nj * lane..12 * nj * (lane + 1)];
+                        let sum = dx(lane, gy, dt);
+                        dtau[3 * lane..3 * lane + 3].copy_from_slice(&sum);
+                    }
+                };
+                // The offset does not change the gradients: passed as zero.
+                let at = |c: usize| (tv.col(c), xv.col(c), [0.0; 3]);
+                if ctx.wants(rest) && !ctx.has_grad(rest) {
+                    let items = group_blocks(&mut d_t, &mut d_tau, nj);
+                    let dx = Tensor::from_par_column_groups_push(
+                        3 * nv,
+                        n,
+                        LANES,
+                        items,
+                        |grp, (dt, dtau), ws| {
+                            group(grp, dt, dtau, &mut |lane, gy, dt| {
+                                let (t, x, o) = at(grp * LANES + lane);
+                                kernel.backward(t, x, o, gy, dt, &mut ws[lane])
+                            });
+                        },
+                    );
+                    ctx.accumulate(rest, dx);
+                } else {
+                    let wants = ctx.wants(rest);
+                    let mut none = Tensor::zeros(0, 0);
+                    let dx = if wants {
+                        ctx.grad_mut(rest).0
+                    } else {
+                        &mut none
+                    };
+                    let items = group_blocks(&mut d_t, &mut d_tau, nj);
+                    let mut dx_blocks: Vec<&mut [f64]> = if wants {
+                        dx.as_mut_slice().chunks_mut(3 * nv * LANES).collect()
+                    } else {
+                        (0..items.len()).map(|_| &mut [][..]).collect()
+                    };
+                    items
+                        .into_par_iter()
+                        .zip(dx_blocks.par_iter_mut())
+                        .enumerate()
+                        .for_each(|(grp, ((dt, dtau), dx))| {
+                            group(grp, dt, dtau, &mut |lane, gy, dt| {
+                                let (t, x, o) = at(grp * LANES + lane);
+                                if wants {
+                                    let d = &mut dx[3 * nv * lane..3 * nv * (lane + 1)];
+                                    kernel.backward(t, x, o, gy, dt, &mut AddRestGrad(d))
+                                } else {
+                                    kernel.backward(t, x, o, gy, dt, &mut NoRestGrad)
+                                }
+                            });
+                        });
+                }
+                if ctx.wants(frames) {
+                    ctx.accumulate(frames, Tensor::from_vec(12 * nj, n, d_t));
+                }
+                if ctx.wants(translation) {
+                    ctx.accumulate(translation, Tensor::from_vec(3, n, d_tau));
+                }
+            })
+        },
+    )
 }
 
 /// Which of the identity-mesh terms [`mesh_terms`] computes (the others are zero).
@@ -905,6 +1271,123 @@ mod tests {
         // The degenerate penalty where it is active: a shrunken copy.
         let small = Tensor::from_fn(x.rows(), x.cols(), |r, c| 0.25 * x.get(r, c));
         check_gradients_with(|g, v| degenerate_penalty(g, &s, &v[0]), &[small], cfg).unwrap();
+    }
+
+    /// Skinning weights `[V, 3]` with rigid runs and vertices of two and three
+    /// influences, transforms `[36, N]`, offsets `[3, N]`, and the data targets.
+    fn posed_fixture(
+        s: &Arc<SurfaceIndex>,
+        x: &Tensor,
+    ) -> (SparseMatrix, Tensor, Tensor, Arc<PosedTargets>) {
+        let (nv, n) = (x.rows() / 3, x.cols());
+        let mut trip = Vec::new();
+        for v in 0..nv {
+            match v % 5 {
+                0 | 1 => trip.push((v, v % 2, 1.0)),
+                2 => trip.extend([(v, 0, 0.3), (v, 2, 0.7)]),
+                3 => trip.extend([(v, 0, 0.2), (v, 1, 0.5), (v, 2, 0.3)]),
+                _ => trip.push((v, 2, 1.0)),
+            }
+        }
+        let weights = SparseMatrix::from_triplets(nv, 3, &trip).unwrap();
+        let frames = random_tensor(36, n, 21);
+        let tau = random_tensor(3, n, 22);
+        let scans = random_tensor(x.rows(), n, 23);
+        let row_weights: Arc<[f64]> = (0..x.rows()).map(|r| (r % 4) as f64 * 0.5).collect();
+        let normals = composite_normals(&mut NoTape, s, &random_tensor(x.rows(), n, 24));
+        let targets = Arc::new(PosedTargets::new(&scans, &row_weights, s, &normals));
+        (weights, frames, tau, targets)
+    }
+
+    #[test]
+    fn posed_terms_equal_skinning_then_the_two_terms_apart() {
+        let (s, _, x) = fixture();
+        let (weights, frames, tau, targets) = posed_fixture(&s, &x);
+        let kernel = Arc::new(SkinKernel::new(&weights));
+        let seed = [0.7, -1.3];
+        let all = [(true, true), (true, false), (false, true)];
+        // `rest`: a param reached first by this op, a param with an earlier gradient
+        // (another term recorded after it), and a constant.
+        for ((vertex, normal), rest_kind) in all.into_iter().flat_map(|w| [(w, 0), (w, 1), (w, 2)])
+        {
+            let which = PosedTerms { vertex, normal };
+            let run = |fused: bool| {
+                let mut g = Tape::new();
+                let (t, tr) = (g.param(frames.clone()), g.param(tau.clone()));
+                let xv = if rest_kind == 2 {
+                    g.constant(x.clone())
+                } else {
+                    g.param(x.clone())
+                };
+                let e = if fused {
+                    let e = posed_terms(&mut g, &kernel, &t, &xv, &tr, &targets, which);
+                    let (a, b) = (g.rows(&e, 0, 1), g.rows(&e, 1, 1));
+                    let (a, b) = (g.scale(&a, seed[0]), g.scale(&b, seed[1]));
+                    g.add(&a, &b)
+                } else {
+                    let y = g.skin_translate(&t, &xv, &weights, &tr);
+                    let a = weighted_misfit(&mut g, &y, &targets.scans, &targets.row_weights);
+                    let b = normal_misfit(&mut g, &s, &y, &scan_normals(&targets, x.cols()));
+                    let a = g.scale(&a, if vertex { seed[0] } else { 0.0 });
+                    let b = g.scale(&b, if normal { seed[1] } else { 0.0 });
+                    g.add(&a, &b)
+                };
+                let e = if rest_kind == 1 {
+                    let q = g.sum_squares(&xv);
+                    g.add(&e, &q)
+                } else {
+                    e
+                };
+                let value = g.value(&e).item();
+                let grads = g.backward(e);
+                let get = |v: Var| grads.wrt(v).cloned();
+                (value, [get(t), get(xv), get(tr)])
+            };
+            let ((vf, gf), (vc, gc)) = (run(true), run(false));
+            let case = format!("vertex {vertex}, normal {normal}, rest {rest_kind}");
+            assert!(vc.abs() > 1e-3, "{case}: the terms must be active");
+            assert!((vf - vc).abs() <= 1e-12 * vc.abs(), "{case}: {vf} vs {vc}");
+            for (i, (a, b)) in gf.iter().zip(&gc).enumerate() {
+                assert_eq!(a.is_some(), b.is_some(), "{case}: input {i}");
+                let (Some(a), Some(b)) = (a, b) else { continue };
+                let scale = b.max_abs().max(1e-12);
+                for (p, q) in a.as_slice().iter().zip(b.as_slice()) {
+                    assert!(
+                        (p - q).abs() <= 1e-11 * scale,
+                        "{case}: input {i}: {p} vs {q}"
+                    );
+                }
+            }
+        }
+    }
+
+    /// The scan normals of `targets` back as a `[3V_s, N]` tensor.
+    fn scan_normals(targets: &PosedTargets, n: usize) -> Tensor {
+        let ns = targets.surface.vertices.len();
+        Tensor::from_fn(3 * ns, n, |r, c| {
+            targets.normals[c / LANES][r / 3][r % 3][c % LANES]
+        })
+    }
+
+    #[test]
+    fn posed_terms_pass_finite_differences() {
+        let (s, _, x) = fixture();
+        let (weights, frames, tau, targets) = posed_fixture(&s, &x);
+        let kernel = Arc::new(SkinKernel::new(&weights));
+        let which = PosedTerms {
+            vertex: true,
+            normal: true,
+        };
+        let cfg = GradCheck {
+            rtol: 1e-5,
+            ..GradCheck::default()
+        };
+        check_gradients_with(
+            |g, v| posed_terms(g, &kernel, &v[0], &v[1], &v[2], &targets, which),
+            &[frames, x, tau],
+            cfg,
+        )
+        .unwrap();
     }
 
     #[test]

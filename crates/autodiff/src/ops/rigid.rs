@@ -22,6 +22,8 @@
 //! optionally plus a per-column offset `τ` (`y_v + τ`, the scan's translation) in the same
 //! pass.
 
+use std::sync::Arc;
+
 use rayon::prelude::*;
 
 use crate::ops::sparse::SparseMatrix;
@@ -465,8 +467,8 @@ fn blend_sparse<const L: usize>(
     f(&a)
 }
 
-/// Forward skinning of one column: `y_v = T_v x_v + τ` (`τ` the column's offset),
-/// pushed front to back into `out`.
+/// Forward skinning of one column: `y_v = T_v x_v + τ` (`τ` the column's offset), handed
+/// to `put(v, y_v)` in vertex order `0..V`.
 #[inline(always)]
 fn skin_col_body(
     weights: &SparseMatrix,
@@ -474,7 +476,7 @@ fn skin_col_body(
     t: &[f64],
     x: &[f64],
     tau: [f64; 3],
-    out: &mut ColumnWriter<'_>,
+    put: &mut impl PosedSink,
 ) {
     let cols = transforms_as(t, columns_of);
     let tau = [tau[0], tau[1], tau[2], 0.0];
@@ -482,36 +484,82 @@ fn skin_col_body(
         match *span {
             Span::Rigid { start, end, joint } => {
                 let c = cols[joint];
-                for x in x[3 * start..3 * end].chunks_exact(3) {
-                    out.push3(apply_columns(&c, x, &tau));
+                for (i, x) in x[3 * start..3 * end].chunks_exact(3).enumerate() {
+                    put.put(start + i, apply_columns(&c, x, &tau));
                 }
             }
             Span::Blend2 { v, joints, weights } => {
                 let c = blend_lanes(&cols, &joints, &weights);
-                out.push3(apply_columns(&c, &x[3 * v..3 * v + 3], &tau));
+                put.put(v, apply_columns(&c, &x[3 * v..3 * v + 3], &tau));
             }
             Span::Blend3 { v, joints, weights } => {
                 let c = blend_lanes(&cols, &joints, &weights);
-                out.push3(apply_columns(&c, &x[3 * v..3 * v + 3], &tau));
+                put.put(v, apply_columns(&c, &x[3 * v..3 * v + 3], &tau));
             }
             Span::Blend(v) => {
                 let c = blend_sparse(weights, v, t, columns_of);
-                out.push3(apply_columns(&c, &x[3 * v..3 * v + 3], &tau));
+                put.put(v, apply_columns(&c, &x[3 * v..3 * v + 3], &tau));
             }
         }
     }
 }
 
-/// Where backward skinning puts `∂L/∂x_v`.
-trait RestGrad {
+/// The posed point `A x + a_t + τ` when `needs` (a constant of the caller), else zeros.
+#[inline(always)]
+fn posed_point(needs: bool, c: impl FnOnce() -> Columns, xp: &[f64], tau: &F4) -> [f64; 3] {
+    if needs {
+        apply_columns(&c(), xp, tau)
+    } else {
+        [0.0; 3]
+    }
+}
+
+/// Where forward skinning puts each posed point `y_v`, vertex by vertex in order `0..V`
+/// (a trait rather than a closure so that it is inlined into the kernel's AVX2 build).
+pub trait PosedSink {
+    /// Takes `y_v`.
+    fn put(&mut self, v: usize, y: [f64; 3]);
+}
+
+/// The posed points pushed into fresh storage.
+impl PosedSink for ColumnWriter<'_> {
+    #[inline(always)]
+    fn put(&mut self, _: usize, y: [f64; 3]) {
+        self.push3(y);
+    }
+}
+
+/// Where backward skinning gets `∂L/∂y_v`, vertex by vertex in order `0..V`.
+pub trait PosedGrad {
+    /// Whether [`PosedGrad::grad`] reads the posed point `y_v` (else the kernel passes
+    /// zeros and does not compute it).
+    const NEEDS_POINT: bool;
+    /// `∂L/∂y_v` for vertex `v` at its posed position `y_v`.
+    fn grad(&mut self, v: usize, y: [f64; 3]) -> [f64; 3];
+}
+
+/// `∂L/∂y` given as a point column `[3V]`.
+pub struct GradColumn<'a>(pub &'a [f64]);
+
+impl PosedGrad for GradColumn<'_> {
+    const NEEDS_POINT: bool = false;
+    #[inline(always)]
+    fn grad(&mut self, v: usize, _: [f64; 3]) -> [f64; 3] {
+        let g = &self.0[3 * v..3 * v + 3];
+        [g[0], g[1], g[2]]
+    }
+}
+
+/// Where backward skinning puts `∂L/∂x_v`, vertex by vertex in order `0..V`.
+pub trait RestGrad {
     /// Whether `∂L/∂x` is wanted at all (else it is not computed).
     const WANTED: bool;
-    /// Takes `∂L/∂x_v`; vertices arrive in order `0..V`.
+    /// Takes `∂L/∂x_v`.
     fn put(&mut self, v: usize, d: [f64; 3]);
 }
 
 /// `∂L/∂x` not wanted.
-struct NoRestGrad;
+pub struct NoRestGrad;
 
 impl RestGrad for NoRestGrad {
     const WANTED: bool = false;
@@ -528,8 +576,8 @@ impl RestGrad for ColumnWriter<'_> {
     }
 }
 
-/// Added into an existing gradient column.
-struct AddRestGrad<'a>(&'a mut [f64]);
+/// Added into an existing gradient column `[3V]`.
+pub struct AddRestGrad<'a>(pub &'a mut [f64]);
 
 impl RestGrad for AddRestGrad<'_> {
     const WANTED: bool = true;
@@ -542,32 +590,43 @@ impl RestGrad for AddRestGrad<'_> {
     }
 }
 
-/// Backward skinning of one column for `gy = ∂L/∂y`: puts `A_rotᵀ g_v` into `dx`, adds
-/// `w_vj [g_v x_vᵀ | g_v]` into `dt` (`[12J]`), and returns `Σ_v g_v` (`∂L/∂τ`).
+/// Backward skinning of one column: takes `g_v = ∂L/∂y_v` from `gy`, puts `A_rotᵀ g_v`
+/// into `dx`, adds `w_vj [g_v x_vᵀ | g_v]` into `dt` (`[12J]`), and returns `Σ_v g_v`
+/// (`∂L/∂τ`).
 #[inline(always)]
-fn skin_col_backward_body<D: RestGrad>(
+#[allow(clippy::too_many_arguments)]
+fn skin_col_backward_body<P: PosedGrad, D: RestGrad>(
     weights: &SparseMatrix,
     spans: &[Span],
     t: &[f64],
     x: &[f64],
-    gy: &[f64],
+    tau: [f64; 3],
+    gy: &mut P,
     dt: &mut [f64],
     dx: &mut D,
 ) -> [f64; 3] {
     let rows = transforms_as(t, rows_of);
+    let cols = if P::NEEDS_POINT {
+        transforms_as(t, columns_of)
+    } else {
+        Vec::new()
+    };
+    let tau = [tau[0], tau[1], tau[2], 0.0];
     let mut acc: Vec<Rows> = vec![[[0.0; 4]; 3]; rows.len()];
     let mut dtau = [0.0; 3];
-    let point = |v: usize| {
-        let (xp, gp) = (&x[3 * v..3 * v + 3], &gy[3 * v..3 * v + 3]);
-        (xp, [gp[0], gp[1], gp[2]])
-    };
     for span in spans {
         match *span {
             Span::Rigid { start, end, joint } => {
                 let r = rows[joint];
+                let c = if P::NEEDS_POINT {
+                    cols[joint]
+                } else {
+                    [[0.0; 4]; 4]
+                };
                 let mut a: Rows = [[0.0; 4]; 3];
                 for v in start..end {
-                    let (xp, g) = point(v);
+                    let xp = &x[3 * v..3 * v + 3];
+                    let g = gy.grad(v, posed_point(P::NEEDS_POINT, || c, xp, &tau));
                     if D::WANTED {
                         dx.put(v, rotate_back(&r, g));
                     }
@@ -582,7 +641,16 @@ fn skin_col_backward_body<D: RestGrad>(
                 dtau.iter_mut().zip(&a).for_each(|(s, a)| *s += a[3]);
             }
             Span::Blend2 { v, joints, weights } => {
-                let (xp, g) = point(v);
+                let xp = &x[3 * v..3 * v + 3];
+                let g = gy.grad(
+                    v,
+                    posed_point(
+                        P::NEEDS_POINT,
+                        || blend_lanes(&cols, &joints, &weights),
+                        xp,
+                        &tau,
+                    ),
+                );
                 dtau.iter_mut().zip(g).for_each(|(s, g)| *s += g);
                 if D::WANTED {
                     dx.put(v, rotate_back(&blend_lanes(&rows, &joints, &weights), g));
@@ -593,7 +661,16 @@ fn skin_col_backward_body<D: RestGrad>(
                 }
             }
             Span::Blend3 { v, joints, weights } => {
-                let (xp, g) = point(v);
+                let xp = &x[3 * v..3 * v + 3];
+                let g = gy.grad(
+                    v,
+                    posed_point(
+                        P::NEEDS_POINT,
+                        || blend_lanes(&cols, &joints, &weights),
+                        xp,
+                        &tau,
+                    ),
+                );
                 dtau.iter_mut().zip(g).for_each(|(s, g)| *s += g);
                 if D::WANTED {
                     dx.put(v, rotate_back(&blend_lanes(&rows, &joints, &weights), g));
@@ -604,7 +681,16 @@ fn skin_col_backward_body<D: RestGrad>(
                 }
             }
             Span::Blend(v) => {
-                let (xp, g) = point(v);
+                let xp = &x[3 * v..3 * v + 3];
+                let g = gy.grad(
+                    v,
+                    posed_point(
+                        P::NEEDS_POINT,
+                        || blend_sparse(weights, v, t, columns_of),
+                        xp,
+                        &tau,
+                    ),
+                );
                 dtau.iter_mut().zip(g).for_each(|(s, g)| *s += g);
                 if D::WANTED {
                     dx.put(v, rotate_back(&blend_sparse(weights, v, t, rows_of), g));
@@ -638,27 +724,29 @@ fn skin_col_avx2(
     t: &[f64],
     x: &[f64],
     tau: [f64; 3],
-    out: &mut ColumnWriter<'_>,
+    put: &mut impl PosedSink,
 ) {
-    skin_col_body(weights, spans, t, x, tau, out);
+    skin_col_body(weights, spans, t, x, tau, put);
 }
 
 /// [`skin_col_backward_body`] compiled for AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn skin_col_backward_avx2<D: RestGrad>(
+#[allow(clippy::too_many_arguments)]
+fn skin_col_backward_avx2<P: PosedGrad, D: RestGrad>(
     weights: &SparseMatrix,
     spans: &[Span],
     t: &[f64],
     x: &[f64],
-    gy: &[f64],
+    tau: [f64; 3],
+    gy: &mut P,
     dt: &mut [f64],
     dx: &mut D,
 ) -> [f64; 3] {
-    skin_col_backward_body(weights, spans, t, x, gy, dt, dx)
+    skin_col_backward_body(weights, spans, t, x, tau, gy, dt, dx)
 }
 
-/// Whether the AVX2 builds of the kernels may run (checked once per call of the op).
+/// Whether the AVX2 builds of the kernels may run.
 fn use_avx2() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -670,75 +758,106 @@ fn use_avx2() -> bool {
     }
 }
 
-fn skin_col(
+/// Linear blend skinning one column at a time, for [`Graph::skin`] and for fused ops
+/// built on it: the weights `[V, J]`, their vertex spans (rigid runs, blended vertices by
+/// influence count) found once, and the kernel build (AVX2 where the CPU has it; both
+/// builds give the same bits).
+#[derive(Clone, Debug)]
+pub struct SkinKernel {
+    weights: SparseMatrix,
+    spans: Arc<[Span]>,
     avx2: bool,
-    weights: &SparseMatrix,
-    spans: &[Span],
-    t: &[f64],
-    x: &[f64],
-    tau: [f64; 3],
-    out: &mut ColumnWriter<'_>,
-) {
-    #[cfg(target_arch = "x86_64")]
-    if avx2 {
-        #[allow(
-            unsafe_code,
-            reason = "`avx2` is true only where the CPU's AVX2 support was detected"
-        )]
-        // SAFETY: `use_avx2` detected AVX2, the only feature `skin_col_avx2` needs.
-        unsafe {
-            return skin_col_avx2(weights, spans, t, x, tau, out);
+}
+
+impl SkinKernel {
+    /// The kernel for skinning weights `[V, J]`.
+    pub fn new(weights: &SparseMatrix) -> Self {
+        Self {
+            weights: weights.clone(),
+            spans: spans(weights).into(),
+            avx2: use_avx2(),
         }
     }
-    let _ = avx2;
-    skin_col_body(weights, spans, t, x, tau, out);
-}
 
-#[allow(clippy::too_many_arguments)]
-fn skin_col_backward<D: RestGrad>(
-    avx2: bool,
-    weights: &SparseMatrix,
-    spans: &[Span],
-    t: &[f64],
-    x: &[f64],
-    gy: &[f64],
-    dt: &mut [f64],
-    dx: &mut D,
-) -> [f64; 3] {
-    #[cfg(target_arch = "x86_64")]
-    if avx2 {
-        #[allow(
-            unsafe_code,
-            reason = "`avx2` is true only where the CPU's AVX2 support was detected"
-        )]
-        // SAFETY: `use_avx2` detected AVX2, the only feature the kernel needs.
-        unsafe {
-            return skin_col_backward_avx2(weights, spans, t, x, gy, dt, dx);
+    /// The skinning weights `[V, J]`.
+    pub fn weights(&self) -> &SparseMatrix {
+        &self.weights
+    }
+
+    /// Skins one column: transforms `t: [12J]`, rest points `x: [3V]`, offset `τ`;
+    /// hands `y_v = Σ_j w_vj (R_j x_v + t_j) + τ` to `put` for `v` in `0..V`.
+    pub fn forward(&self, t: &[f64], x: &[f64], tau: [f64; 3], put: &mut impl PosedSink) {
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            #[allow(
+                unsafe_code,
+                reason = "`avx2` is true only where the CPU's AVX2 support was detected"
+            )]
+            // SAFETY: `use_avx2` detected AVX2, the only feature `skin_col_avx2` needs.
+            unsafe {
+                return skin_col_avx2(&self.weights, &self.spans, t, x, tau, put);
+            }
         }
+        skin_col_body(&self.weights, &self.spans, t, x, tau, put);
     }
-    let _ = avx2;
-    skin_col_backward_body(weights, spans, t, x, gy, dt, dx)
+
+    /// Backward of [`SkinKernel::forward`] for one column: `∂L/∂y_v` from `gy` (vertex
+    /// order), `∂L/∂x_v` into `dx`, `∂L/∂t` added into `dt: [12J]`; returns `∂L/∂τ`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward<P: PosedGrad, D: RestGrad>(
+        &self,
+        t: &[f64],
+        x: &[f64],
+        tau: [f64; 3],
+        gy: &mut P,
+        dt: &mut [f64],
+        dx: &mut D,
+    ) -> [f64; 3] {
+        let (w, s) = (&self.weights, &self.spans);
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            #[allow(
+                unsafe_code,
+                reason = "`avx2` is true only where the CPU's AVX2 support was detected"
+            )]
+            // SAFETY: `use_avx2` detected AVX2, the only feature the kernel needs.
+            unsafe {
+                return skin_col_backward_avx2(w, s, t, x, tau, gy, dt, dx);
+            }
+        }
+        skin_col_backward_body(w, s, t, x, tau, gy, dt, dx)
+    }
 }
 
-/// The constants of one backward skinning sweep, shared by its columns.
-struct BackwardKernel<'a> {
-    avx2: bool,
-    weights: &'a SparseMatrix,
-    spans: &'a [Span],
-    /// Transforms `[12J, N]`, rest points `[3V, N]` and `∂L/∂y` `[3V, N]`.
-    t: &'a Tensor,
-    x: &'a Tensor,
-    gy: &'a Tensor,
+/// One column's [`SkinKernel::backward`] with `∂L/∂y` given as a column, for a
+/// [`RestGrad`] chosen at run time (one dynamic call per column).
+trait RestGradDyn {
+    fn backward(
+        &mut self,
+        k: &SkinKernel,
+        t: &[f64],
+        x: &[f64],
+        gy: &mut GradColumn<'_>,
+        dt: &mut [f64],
+    ) -> [f64; 3];
 }
 
-impl BackwardKernel<'_> {
-    /// Column `c`: adds into its `dt` (`[12J]`), writes its `∂L/∂τ` into `dtau` (`[3]`)
-    /// and puts `∂L/∂x` into `dx`.
-    fn column<D: RestGrad>(&self, c: usize, dt: &mut [f64], dtau: &mut [f64], dx: &mut D) {
-        let (t, x, gy) = (self.t.col(c), self.x.col(c), self.gy.col(c));
-        let s = skin_col_backward(self.avx2, self.weights, self.spans, t, x, gy, dt, dx);
-        dtau.copy_from_slice(&s);
+impl<D: RestGrad> RestGradDyn for D {
+    fn backward(
+        &mut self,
+        k: &SkinKernel,
+        t: &[f64],
+        x: &[f64],
+        gy: &mut GradColumn<'_>,
+        dt: &mut [f64],
+    ) -> [f64; 3] {
+        k.backward(t, x, [0.0; 3], gy, dt, self)
     }
+}
+
+/// The offset `τ` of column `c` of `[3, N]` offsets (zero without them).
+fn offset_of(tau: Option<&Tensor>, c: usize) -> [f64; 3] {
+    tau.map_or([0.0; 3], |t| [t.get(0, c), t.get(1, c), t.get(2, c)])
 }
 
 pub(crate) fn skin<G: Graph + ?Sized>(
@@ -772,11 +891,9 @@ pub(crate) fn skin<G: Graph + ?Sized>(
             tv.cols()
         );
     }
-    let offset = |c: usize| tau.map_or([0.0; 3], |t| [t.get(0, c), t.get(1, c), t.get(2, c)]);
-    let order = spans(weights);
-    let avx2 = use_avx2();
+    let kernel = SkinKernel::new(weights);
     let out = Tensor::from_par_columns_push(xv.rows(), xv.cols(), |c, o| {
-        skin_col(avx2, weights, &order, tv.col(c), xv.col(c), offset(c), o);
+        kernel.forward(tv.col(c), xv.col(c), offset_of(tau, c), o);
     });
     let inputs: Vec<&G::Var> = [Some(transforms), Some(rest), translation]
         .into_iter()
@@ -784,29 +901,27 @@ pub(crate) fn skin<G: Graph + ?Sized>(
         .collect();
     g.record(out, &inputs, |v| {
         let (transforms, rest, translation) = (v[0], v[1], v.get(2).copied());
-        let weights = weights.clone();
         Box::new(move |ctx| {
             let (tv, xv, gy) = (ctx.value(transforms), ctx.value(rest), ctx.grad_output());
-            let (nv, nj, n) = (weights.nrows(), weights.ncols(), tv.cols());
+            let (nv, nj, n) = (kernel.weights.nrows(), kernel.weights.ncols(), tv.cols());
             if nv == 0 || nj == 0 {
                 return;
             }
             let mut d_t = vec![0.0; 12 * nj * n];
             let mut d_tau = vec![0.0; 3 * n];
-            let k = BackwardKernel {
-                avx2: use_avx2(),
-                weights: &weights,
-                spans: &order,
-                t: tv,
-                x: xv,
-                gy,
+            // Column `c`'s backward into `dx`, its `dt` and `dtau` (the offset does not
+            // change the gradients: it is passed as zero).
+            let column = |c: usize, dt: &mut [f64], dtau: &mut [f64], dx: &mut dyn RestGradDyn| {
+                let (t, x, g) = (tv.col(c), xv.col(c), &mut GradColumn(gy.col(c)));
+                let s = dx.backward(&kernel, t, x, g, dt);
+                dtau.copy_from_slice(&s);
             };
             if ctx.wants(rest) && !ctx.has_grad(rest) {
                 // The first gradient of the rest points, pushed into fresh storage.
                 let items: Vec<(&mut [f64], &mut [f64])> =
                     d_t.chunks_mut(12 * nj).zip(d_tau.chunks_mut(3)).collect();
                 let dx = Tensor::from_par_columns_push_with(3 * nv, items, |c, (dt, dtau), d| {
-                    k.column(c, dt, dtau, d);
+                    column(c, dt, dtau, d);
                 });
                 ctx.accumulate(rest, dx);
             } else if ctx.wants(rest) {
@@ -815,12 +930,12 @@ pub(crate) fn skin<G: Graph + ?Sized>(
                     .zip(d_tau.par_chunks_mut(3))
                     .zip(dx.as_mut_slice().par_chunks_mut(3 * nv))
                     .enumerate()
-                    .for_each(|(c, ((dt, dtau), dx))| k.column(c, dt, dtau, &mut AddRestGrad(dx)));
+                    .for_each(|(c, ((dt, dtau), dx))| column(c, dt, dtau, &mut AddRestGrad(dx)));
             } else {
                 d_t.par_chunks_mut(12 * nj)
                     .zip(d_tau.par_chunks_mut(3))
                     .enumerate()
-                    .for_each(|(c, (dt, dtau))| k.column(c, dt, dtau, &mut NoRestGrad));
+                    .for_each(|(c, (dt, dtau))| column(c, dt, dtau, &mut NoRestGrad));
             }
             if ctx.wants(transforms) {
                 ctx.accumulate(transforms, Tensor::from_vec(12 * nj, n, d_t));
@@ -860,6 +975,18 @@ mod tests {
         SparseMatrix::from_triplets(11, 5, &trip).expect("weights")
     }
 
+    /// `∂L/∂y = y` (the loss `½‖y‖²`), recording the points it is given.
+    struct SquaredNorm(Vec<[f64; 3]>);
+
+    impl PosedGrad for SquaredNorm {
+        const NEEDS_POINT: bool = true;
+        fn grad(&mut self, v: usize, y: [f64; 3]) -> [f64; 3] {
+            assert_eq!(v, self.0.len(), "vertices arrive in order");
+            self.0.push(y);
+            y
+        }
+    }
+
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn the_avx2_kernels_give_the_portable_bits() {
@@ -867,39 +994,38 @@ mod tests {
             return;
         }
         let w = mixed_weights();
-        let order = spans(&w);
         let (t, x, gy) = (
             random_tensor(60, 1, 1),
             random_tensor(33, 1, 2),
             random_tensor(33, 1, 3),
         );
         let tau = [0.3, -0.2, 0.7];
+        let kernel = |avx2: bool| SkinKernel {
+            avx2,
+            ..SkinKernel::new(&w)
+        };
         let forward = |avx2: bool| {
             Tensor::from_par_columns_push(33, 1, |_, o| {
-                skin_col(avx2, &w, &order, t.col(0), x.col(0), tau, o)
+                kernel(avx2).forward(t.col(0), x.col(0), tau, o)
             })
         };
         assert_eq!(forward(true), forward(false));
+        // Backward with the gradient as a column, and from the posed point.
         let backward = |avx2: bool| {
+            let k = kernel(avx2);
             let mut dt = vec![0.5; 60];
             let mut dtau = [[0.0; 3]];
             let items: Vec<(&mut [f64], &mut [f64; 3])> = vec![(&mut dt, &mut dtau[0])];
             let dx = Tensor::from_par_columns_push_with(33, items, |_, (dt, dtau), d| {
-                *dtau = skin_col_backward(avx2, &w, &order, t.col(0), x.col(0), gy.col(0), dt, d);
+                let g = &mut GradColumn(gy.col(0));
+                *dtau = k.backward(t.col(0), x.col(0), tau, g, dt, d);
             });
             let mut added = vec![1.0; 33];
             let mut dt2 = vec![0.0; 60];
-            skin_col_backward(
-                avx2,
-                &w,
-                &order,
-                t.col(0),
-                x.col(0),
-                gy.col(0),
-                &mut dt2,
-                &mut AddRestGrad(&mut added),
-            );
-            (dt, dtau, dx, added, dt2)
+            let mut from_point = SquaredNorm(Vec::new());
+            let d = &mut AddRestGrad(&mut added);
+            k.backward(t.col(0), x.col(0), tau, &mut from_point, &mut dt2, d);
+            (dt, dtau, dx, added, dt2, from_point.0)
         };
         let (a, b) = (backward(true), backward(false));
         assert_eq!(a.0, b.0);
@@ -907,9 +1033,22 @@ mod tests {
         assert_eq!(a.2, b.2);
         assert_eq!(a.3, b.3);
         assert_eq!(a.4, b.4);
-        // The pushed gradient is the added one less the ones it was added to.
-        let pushed = a.2.as_slice();
-        for (p, s) in pushed.iter().zip(&a.3) {
+        assert_eq!(a.5, b.5);
+        // The points the kernel hands to the gradient are the forward pass's.
+        let posed = forward(false);
+        for (v, y) in a.5.iter().enumerate() {
+            assert_eq!(y, &posed.as_slice()[3 * v..3 * v + 3]);
+        }
+        // `∂L/∂y` from the points equals it given as their column; pushed equals added
+        // less what it was added to.
+        let k = kernel(false);
+        let mut dt = vec![0.0; 60];
+        let pushed = Tensor::from_par_columns_push_with(33, vec![&mut dt], |_, dt, d| {
+            let g = &mut GradColumn(posed.col(0));
+            k.backward(t.col(0), x.col(0), tau, g, dt, d);
+        });
+        assert_eq!(dt, a.4);
+        for (p, s) in pushed.as_slice().iter().zip(&a.3) {
             assert!((p + 1.0 - s).abs() < 1e-12, "{p} vs {s}");
         }
     }
