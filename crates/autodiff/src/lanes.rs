@@ -71,6 +71,52 @@ pub fn add_deinterleaved(points: &[Lanes3], first: usize, outs: &mut [&mut [f64]
     }
 }
 
+/// `Σ_k w_k x[i_k]` over `terms = (i_k, w_k)`: a weighted gather of interleaved points
+/// (a stencil row). The running sum is kept in vector registers: written with plain
+/// arrays, the optimiser kept its twelve entries as scalars and repacked them into
+/// vectors on every term.
+#[inline(always)]
+pub fn weighted_gather(x: &[Lanes3], terms: impl Iterator<Item = (usize, f64)>) -> Lanes3 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{
+            __m128d, _mm_add_pd, _mm_cvtsd_f64, _mm_mul_pd, _mm_set_pd, _mm_set1_pd,
+            _mm_setzero_pd, _mm_unpackhi_pd,
+        };
+        #[allow(unsafe_code, reason = "SSE2 intrinsics on values only")]
+        // SAFETY: SSE2 is part of the x86_64 baseline, so these intrinsics are available
+        // on every CPU this code runs on; they read and write no memory themselves.
+        unsafe {
+            let mut acc: [__m128d; 6] = [_mm_setzero_pd(); 6];
+            for (i, w) in terms {
+                let p = x[i].as_flattened();
+                let w = _mm_set1_pd(w);
+                for (k, a) in acc.iter_mut().enumerate() {
+                    *a = _mm_add_pd(*a, _mm_mul_pd(w, _mm_set_pd(p[2 * k + 1], p[2 * k])));
+                }
+            }
+            let mut out = ZERO3;
+            for (o, a) in out.as_flattened_mut().chunks_exact_mut(2).zip(acc) {
+                o[0] = _mm_cvtsd_f64(a);
+                o[1] = _mm_cvtsd_f64(_mm_unpackhi_pd(a, a));
+            }
+            out
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let mut acc = [0.0; 3 * LANES];
+        for (i, w) in terms {
+            for (a, q) in acc.iter_mut().zip(x[i].as_flattened()) {
+                *a += w * q;
+            }
+        }
+        let mut out = ZERO3;
+        out.as_flattened_mut().copy_from_slice(&acc);
+        out
+    }
+}
+
 /// `f` applied lane by lane.
 #[inline(always)]
 pub fn map(a: Lane, f: impl Fn(f64) -> f64) -> Lane {

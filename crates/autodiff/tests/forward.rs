@@ -419,6 +419,38 @@ fn fused_ops_equal_their_compositions() {
     let want = g.sum_squares(&r).item();
     let got = g.sparse_sum_squares_vec3(&s, &x, Some(c.as_slice())).item();
     assert_relative_eq!(got, want, max_relative = 1e-13);
+    // With the L2 term: the energy and Σx² side by side.
+    let both = g.sparse_sum_squares_vec3_and_l2(&s, &x);
+    assert_eq!(both.shape(), (2, 1));
+    let energy = g.sparse_sum_squares_vec3(&s, &x, None).item();
+    assert_relative_eq!(both.get(0, 0), energy, max_relative = 1e-13);
+    assert_relative_eq!(
+        both.get(1, 0),
+        g.sum_squares(&x).item(),
+        max_relative = 1e-13
+    );
+}
+
+/// The weighted gather of interleaved points equals the sum written out.
+#[test]
+fn weighted_gather_sums_the_stencil_row() {
+    use facefit_autodiff::lanes::{Lanes3, weighted_gather};
+    let pts: Vec<Lanes3> = (0..5)
+        .map(|i| {
+            std::array::from_fn(|d| {
+                std::array::from_fn(|l| (i * 12 + d * 4 + l) as f64 * 0.1 - 2.0)
+            })
+        })
+        .collect();
+    let terms = [(3, 0.5), (0, -1.25), (3, 2.0), (4, 0.75)];
+    let got = weighted_gather(&pts, terms.iter().copied());
+    for d in 0..3 {
+        for l in 0..4 {
+            let want: f64 = terms.iter().map(|&(i, w)| w * pts[i][d][l]).sum();
+            assert_relative_eq!(got[d][l], want, max_relative = 1e-15, epsilon = 1e-15);
+        }
+    }
+    assert_eq!(weighted_gather(&pts, std::iter::empty()), [[0.0; 4]; 3]);
 }
 
 /// The `f32` products agree with the `f64` ones to `f32` rounding, in value and in every

@@ -158,6 +158,14 @@ proptest! {
         check(|t, x| t.sparse_sum_squares_vec3(&sp, &x[0], None), &[rand(3 * c, m, s ^ 2)])?;
         let offset = rand(3 * r, 1, s ^ 3);
         check(|t, x| t.sparse_sum_squares_vec3(&sp, &x[0], Some(offset.as_slice())), &[rand(3 * c, m, s ^ 2)])?;
+        // With the L2 term, as the first gradient of x and added to an earlier one.
+        check(|t, x| t.sparse_sum_squares_vec3_and_l2(&sp, &x[0]), &[rand(3 * c, m, s ^ 4)])?;
+        check(|t, x| {
+            let e = t.sparse_sum_squares_vec3_and_l2(&sp, &x[0]);
+            let q = t.sum(&x[0]);
+            let e = t.rows(&e, 1, 1);
+            t.add(&e, &q)
+        }, &[rand(3 * c, m, s ^ 5)])?;
     }
 
     #[test]

@@ -521,13 +521,24 @@ pub fn loss<G: Graph>(
         push(g, "identity_l2", e, w.identity_l2 / (n * k));
     }
     if basis == Basis::Learned {
-        if w.basis_l2 != 0.0 {
+        let (l2, smooth) = (
+            w.basis_l2 * 100.0 / (nv * k),
+            w.smoothness * 100.0 / (nv * k),
+        );
+        if l2 != 0.0 && smooth != 0.0 {
+            // Both penalties on Φ in one op, `[smoothness, L2]`: one pass each way.
+            // Recorded last, its backward is the first to reach Φ and writes `∂L/∂Φ`
+            // fresh; the basis product then adds into it.
+            let e = g.sparse_sum_squares_vec3_and_l2(&p.laplacian, &v.basis);
+            let (es, el) = (g.rows(&e, 0, 1), g.rows(&e, 1, 1));
+            push(g, "smoothness", es, smooth);
+            push(g, "basis_l2", el, l2);
+        } else if l2 != 0.0 {
             let e = g.sum_squares(&v.basis);
-            push(g, "basis_l2", e, w.basis_l2 * 100.0 / (nv * k));
-        }
-        if w.smoothness != 0.0 {
+            push(g, "basis_l2", e, l2);
+        } else if smooth != 0.0 {
             let e = g.sparse_sum_squares_vec3(&p.laplacian, &v.basis, None);
-            push(g, "smoothness", e, w.smoothness * 100.0 / (nv * k));
+            push(g, "smoothness", e, smooth);
         }
     }
     // Report and sum the terms in their fixed order, whatever order they were recorded in.

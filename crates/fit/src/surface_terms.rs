@@ -997,11 +997,8 @@ fn laplacian_residual(
     v: usize,
     used: usize,
 ) -> Lanes3 {
-    let mut y = lanes::ZERO3;
     let (cols, ws) = s.laplacian.row(v);
-    for (&c, &w) in cols.iter().zip(ws) {
-        lanes::add_assign3(&mut y, &lanes::scale3(&p[c - first], [w; LANES]));
-    }
+    let mut y = lanes::weighted_gather(p, cols.iter().zip(ws).map(|(&c, &w)| (c - first, w)));
     for (d, yd) in y.iter_mut().enumerate() {
         let c = s.template_laplacian[3 * v + d];
         for (l, y) in yd.iter_mut().enumerate() {

@@ -338,29 +338,38 @@ impl Csr {
     /// for output row `i`.
     #[inline(always)]
     fn gather_lanes(&self, i: usize, x: &[Lanes3], x_first: usize) -> Lanes3 {
-        let mut acc = ZERO3;
         let r = self.row_ptr[i]..self.row_ptr[i + 1];
-        for (&col, &w) in self.col_idx[r.clone()].iter().zip(&self.val[r]) {
-            let p = &x[col - x_first];
-            for d in 0..3 {
-                for l in 0..LANES {
-                    acc[d][l] += w * p[d][l];
-                }
-            }
-        }
-        acc
+        let terms = self.col_idx[r.clone()].iter().zip(&self.val[r]);
+        crate::lanes::weighted_gather(x, terms.map(|(&c, &w)| (c - x_first, w)))
     }
+}
+
+/// `Σ x²` with eight running sums (two vector registers), not one chain of dependent
+/// additions.
+fn sum_squares_wide(x: &[f64]) -> f64 {
+    let mut acc = [0.0; 8];
+    let chunks = x.chunks_exact(8);
+    let tail: f64 = chunks.remainder().iter().map(|v| v * v).sum();
+    for c in chunks {
+        for i in 0..8 {
+            acc[i] += c[i] * c[i];
+        }
+    }
+    acc.iter().sum::<f64>() + tail
 }
 
 /// `Σ_j ‖(S ⊗ I₃)·x_j − c‖²`, columns in groups of [`LANES`] with each group's points
 /// interleaved by lane, so that each of the stencil's gathers and multiply-adds serves
-/// all the group's columns at once. The residuals
-/// stay interleaved for backward, which gathers them through `Sᵀ` the same way.
+/// all the group's columns at once. The residuals stay interleaved for backward, which
+/// gathers them through `Sᵀ` the same way. With `with_l2` the value is `[2, 1]`, the
+/// energy and `Σ‖x‖²` (summed as the points are interleaved), and backward adds both
+/// gradients in its one pass.
 pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
     g: &mut G,
     s: &SparseMatrix,
     x: &G::Var,
     offset: Option<&[f64]>,
+    with_l2: bool,
 ) -> G::Var {
     let xv = g.value(x);
     assert_eq!(
@@ -383,15 +392,22 @@ pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
     let (fwd, tr) = (&s.inner.0, &s.inner.1);
     let span = fwd.col_span();
     let n = xv.cols();
-    // Per group of columns: its residuals `Y` (interleaved, every row of S) and Σ‖Y‖².
-    let groups: Vec<(Vec<Lanes3>, f64)> = (0..n.div_ceil(LANES))
+    // Per group of columns: its residuals `Y` (interleaved, every row of S), Σ‖Y‖² and
+    // Σ‖x‖².
+    let groups: Vec<(Vec<Lanes3>, f64, f64)> = (0..n.div_ceil(LANES))
         .into_par_iter()
         .map(|grp| {
             let cols = grp * LANES..(grp * LANES + LANES).min(n);
             let lanes = cols.len();
             let xs: Vec<&[f64]> = cols.map(|j| xv.col(j)).collect();
+            let l2 = if with_l2 {
+                xs.iter().map(|x| sum_squares_wide(x)).sum()
+            } else {
+                0.0
+            };
             let t = interleave(&xs, span.clone());
-            let mut sum = 0.0;
+            // One running sum per coordinate and lane (twelve independent chains).
+            let mut sum = ZERO3;
             let y: Vec<Lanes3> = (0..fwd.nrows)
                 .map(|i| {
                     let mut y = fwd.gather_lanes(i, &t, span.start);
@@ -399,40 +415,88 @@ pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
                         let c = offset.map_or(0.0, |c| c[3 * i + d]);
                         for (l, y) in y[d].iter_mut().enumerate() {
                             *y = if l < lanes { *y - c } else { 0.0 };
-                            sum += *y * *y;
+                            sum[d][l] += *y * *y;
                         }
                     }
                     y
                 })
                 .collect();
-            (y, sum)
+            (y, sum.iter().flatten().sum(), l2)
         })
         .collect();
-    let value: f64 = groups.iter().map(|(_, s)| s).sum();
+    let energy: f64 = groups.iter().map(|(_, s, _)| s).sum();
+    let value = if with_l2 {
+        let l2: f64 = groups.iter().map(|(_, _, l)| l).sum();
+        Tensor::from_vec(2, 1, vec![energy, l2])
+    } else {
+        Tensor::scalar(energy)
+    };
     let (out_rows, tr_span) = (xv.rows(), tr.row_span());
-    g.record(Tensor::scalar(value), &[x], |v| {
+    g.record(value, &[x], |v| {
         let x = v[0];
         let s = s.clone();
         Box::new(move |ctx| {
-            let alpha = 2.0 * ctx.grad_output().item();
-            let (dx, _) = ctx.grad_mut(x);
+            let gbar = ctx.grad_output();
+            let alpha = 2.0 * gbar.get(0, 0);
+            let beta = if with_l2 { 2.0 * gbar.get(1, 0) } else { 0.0 };
+            let xv = ctx.value(x);
             let tr = &s.inner.1;
-            // ∂/∂x_j = 2ḡ (Sᵀ ⊗ I₃)·y_j: rows of Sᵀ (points) gather the residuals.
+            // ∂/∂x_j = 2ḡ (Sᵀ ⊗ I₃)·y_j (+ 2ḡ_l2 x_j): rows of Sᵀ (points) gather the
+            // residuals.
+            let point_grad = |grp: usize, u: usize, y: &[Lanes3]| {
+                let acc = if tr_span.contains(&u) && tr.row_ptr[u] < tr.row_ptr[u + 1] {
+                    tr.gather_lanes(u, y, 0)
+                } else {
+                    ZERO3
+                };
+                move |l: usize| {
+                    let mut d = [alpha * acc[0][l], alpha * acc[1][l], alpha * acc[2][l]];
+                    if with_l2 {
+                        let p = &xv.col(grp * LANES + l)[3 * u..3 * u + 3];
+                        d = [d[0] + beta * p[0], d[1] + beta * p[1], d[2] + beta * p[2]];
+                    }
+                    d
+                }
+            };
+            if !ctx.has_grad(x) {
+                // The first gradient of `x`: written in one pass, without a zero fill.
+                let items: Vec<&Vec<Lanes3>> = groups.iter().map(|(y, _, _)| y).collect();
+                let dx = Tensor::from_par_column_groups_push(
+                    out_rows,
+                    xv.cols(),
+                    LANES,
+                    items,
+                    |grp, y, ws| {
+                        for u in 0..out_rows / 3 {
+                            let d = point_grad(grp, u, y);
+                            for (l, w) in ws.iter_mut().enumerate() {
+                                w.push3(d(l));
+                            }
+                        }
+                    },
+                );
+                ctx.accumulate(x, dx);
+                return;
+            }
+            let (dx, _) = ctx.grad_mut(x);
             dx.as_mut_slice()
                 .par_chunks_mut(LANES * out_rows)
                 .zip(&groups)
-                .for_each(|(o, (y, _))| {
+                .enumerate()
+                .for_each(|(grp, (o, (y, _, _)))| {
                     let mut outs: Vec<&mut [f64]> = o.chunks_mut(out_rows).collect();
-                    for u in tr_span.clone() {
-                        if tr.row_ptr[u] == tr.row_ptr[u + 1] {
-                            continue;
-                        }
-                        let acc = tr.gather_lanes(u, y, 0);
+                    let rows = if with_l2 {
+                        0..out_rows / 3
+                    } else {
+                        tr_span.clone()
+                    };
+                    for u in rows {
+                        let d = point_grad(grp, u, y);
                         for (l, o) in outs.iter_mut().enumerate() {
-                            let o = &mut o[3 * u..3 * u + 3];
-                            for d in 0..3 {
-                                o[d] += alpha * acc[d][l];
-                            }
+                            let (o, d) = (&mut o[3 * u..3 * u + 3], d(l));
+                            o[0] += d[0];
+                            o[1] += d[1];
+                            o[2] += d[2];
                         }
                     }
                 });
