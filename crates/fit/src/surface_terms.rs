@@ -832,6 +832,9 @@ struct MeshGroup {
     edge: f64,
     curvature: f64,
     degenerate: f64,
+    /// The group's interleaved points, kept for the edge term's backward (empty
+    /// without it).
+    points: Vec<Lanes3>,
     residuals: Vec<Lanes3>,
     active: Vec<Vec<u32>>,
 }
@@ -887,12 +890,15 @@ pub fn mesh_terms<G: Graph>(
                     let [ia, ib, ic] = tg.map(|v| v as usize - first);
                     let a = &p[ia];
                     let n = lanes::cross3(&lanes::sub3(&p[ib], a), &lanes::sub3(&p[ic], a));
-                    let r = lanes::dot3(&n, &n);
-                    for (l, act) in active.iter_mut().enumerate() {
-                        let pen = shrink_penalty(r[l] * inv).0;
-                        if pen > 0.0 {
-                            e[l] += pen;
-                            act.push(t as u32);
+                    let r = lanes::map(lanes::dot3(&n, &n), |q| q * inv);
+                    // One test for the group; the penalty is rarely active.
+                    if r[..lanes_used].iter().any(|&r| r < 1.0) {
+                        for (l, act) in active.iter_mut().enumerate() {
+                            let pen = shrink_penalty(r[l]).0;
+                            if pen > 0.0 {
+                                e[l] += pen;
+                                act.push(t as u32);
+                            }
                         }
                     }
                 }
@@ -901,6 +907,7 @@ pub fn mesh_terms<G: Graph>(
                 edge,
                 curvature,
                 degenerate: lanes::sum_lanes(e, lanes_used),
+                points: if which.edge { p } else { Vec::new() },
                 residuals,
                 active,
             }
@@ -935,11 +942,11 @@ pub fn mesh_terms<G: Graph>(
                 .for_each(|(grp, (d, m))| {
                     let mut outs: Vec<&mut [f64]> = d.chunks_mut(rows).collect();
                     if (which.edge && g_edge != 0.0) || (which.curvature && g_curv != 0.0) {
-                        let p = lanes::interleave(&group_cols(xv, grp), s.span.clone());
-                        let mut dp = vec![lanes::ZERO3; p.len()];
+                        let (p, n) = (&m.points, s.span.len());
+                        let mut dp = vec![lanes::ZERO3; n];
                         if which.edge && g_edge != 0.0 {
                             for (&ab, &l0) in s.edges.iter().zip(&s.template_edges_sq) {
-                                let (e, q) = edge_residual(&p, first, ab, l0);
+                                let (e, q) = edge_residual(p, first, ab, l0);
                                 let ge = lanes::scale3(&e, lanes::map(q, |q| 4.0 * g_edge * q));
                                 lanes::add_assign3(&mut dp[ab[0] as usize - first], &ge);
                                 lanes::sub_assign3(&mut dp[ab[1] as usize - first], &ge);

@@ -400,12 +400,22 @@ pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
             let cols = grp * LANES..(grp * LANES + LANES).min(n);
             let lanes = cols.len();
             let xs: Vec<&[f64]> = cols.map(|j| xv.col(j)).collect();
-            let l2 = if with_l2 {
-                xs.iter().map(|x| sum_squares_wide(x)).sum()
-            } else {
-                0.0
-            };
             let t = interleave(&xs, span.clone());
+            let l2 = if !with_l2 {
+                0.0
+            } else if span == (0..s.ncols()) {
+                // Every point is interleaved (lanes past the group's columns are zero):
+                // sum the squares there, in cache, with twelve running sums.
+                let mut acc = ZERO3;
+                for p in &t {
+                    for (a, q) in acc.as_flattened_mut().iter_mut().zip(p.as_flattened()) {
+                        *a += q * q;
+                    }
+                }
+                acc.as_flattened().iter().sum()
+            } else {
+                xs.iter().map(|x| sum_squares_wide(x)).sum()
+            };
             // One running sum per coordinate and lane (twelve independent chains).
             let mut sum = ZERO3;
             let y: Vec<Lanes3> = (0..fwd.nrows)
