@@ -188,7 +188,7 @@ fn gemm_floor(bencher: divan::Bencher) {
     });
 }
 
-/// Weights with only `name` kept at its recipe value.
+/// Weights with only `name` kept at its recipe value (`"none"`: every weight zero).
 fn only(w: &Weights, name: &str) -> Weights {
     let mut o = Weights {
         vertex: 0.0,
@@ -213,6 +213,7 @@ fn only(w: &Weights, name: &str) -> Weights {
         "edge_length" => o.edge_length = w.edge_length,
         "curvature" => o.curvature = w.curvature,
         "degenerate" => o.degenerate = w.degenerate,
+        "none" => {}
         _ => unreachable!("{name}"),
     }
     o
@@ -231,8 +232,10 @@ fn best_ms(mut f: impl FnMut()) -> f64 {
 }
 
 /// Prints where one step's time goes, from the public pieces `Trainer::step` is made of.
-/// Per term: a tape holding the forward pass and that term alone, minus the forward pass
-/// alone (fastest of five; the phases of the whole step fastest of three).
+/// Per term: the loss with that term alone, minus the loss with none (which records the
+/// identity meshes, the rest points and the frames, but no skinning: the posed meshes
+/// are made inside the data terms' op, so the vertex and normal lines include skinning);
+/// fastest of five, the phases of the whole step fastest of three.
 fn breakdown() {
     let s = setup();
     let p = &s.problem;
@@ -243,18 +246,22 @@ fn breakdown() {
         let v = Vars::on(&mut tape, &s.params, Basis::Learned);
         divan::black_box(forward(&mut tape, p, &v));
     });
-    eprintln!("breakdown ({threads} threads), ms, fastest of 5 (phases of the step: of 3):");
-    eprintln!("  tape forward F(θ, Φ)        {fwd:8.1}");
-    let mut sum_terms = 0.0;
-    for name in TERM_ORDER {
-        let wo = only(w, name);
-        let t = best_ms(|| {
+    let loss_with = |w: &Weights| {
+        best_ms(|| {
             let mut tape = Tape::new();
             let v = Vars::on(&mut tape, &s.params, Basis::Learned);
-            divan::black_box(loss(&mut tape, p, &v, &wo, Basis::Learned).total);
-        });
-        sum_terms += t - fwd;
-        eprintln!("  tape term {name:<18} {:8.1}", t - fwd);
+            divan::black_box(loss(&mut tape, p, &v, w, Basis::Learned).total);
+        })
+    };
+    let none = loss_with(&only(w, "none"));
+    eprintln!("breakdown ({threads} threads), ms, fastest of 5 (phases of the step: of 3):");
+    eprintln!("  tape forward F(θ, Φ)        {fwd:8.1}");
+    eprintln!("  tape loss with no term      {none:8.1}");
+    let mut sum_terms = 0.0;
+    for name in TERM_ORDER {
+        let t = loss_with(&only(w, name)) - none;
+        sum_terms += t;
+        eprintln!("  tape term {name:<18} {t:8.1}");
     }
     // The full step, phase by phase (as in Trainer::step).
     let mut adam: Vec<AdamState> = s
