@@ -70,6 +70,28 @@ pub trait Graph {
         dense::matmul_add_rows(self, a, b, d, rows)
     }
 
+    /// `Y1 = D + A·B` and `Y2 = Y1 + E·F` (rows of `E` outside `rows` taken as zero, as
+    /// [`Graph::matmul_add_rows`]) computed in one pass over blocks of rows, so that `Y1`
+    /// is not read back from memory for the second product. `Y1` is recorded now; `Y2`
+    /// is returned pending and recorded by [`Graph::record_pending`], so that ops on `Y1`
+    /// may be recorded between the two (backward then reaches them after `Y2`).
+    ///
+    /// # Panics
+    /// If the shapes do not fit (see [`Graph::matmul_add_rows`]).
+    fn matmul_add_pair(
+        &mut self,
+        [a, b, d]: [&Self::Var; 3],
+        [e, f]: [&Self::Var; 2],
+        rows: &[std::ops::Range<usize>],
+    ) -> (Self::Var, dense::PendingAffine<Self::Var>) {
+        dense::matmul_add_pair(self, [a, b, d], [e, f], rows)
+    }
+
+    /// Records the second output of [`Graph::matmul_add_pair`].
+    fn record_pending(&mut self, pending: dense::PendingAffine<Self::Var>) -> Self::Var {
+        dense::record_pending(self, pending)
+    }
+
     /// [`Graph::matmul_add`] with the products (forward and backward) in `f32`: the
     /// inputs and the output gradient are rounded to `f32` and the products accumulate in
     /// `f32` (relative error about `1e-7·√k`), everything else stays `f64`. About twice

@@ -635,3 +635,53 @@ fn matmul_add_rows_f32_agrees_with_f64_to_rounding() {
     assert_eq!(got[0].get(0, 3), d.get(0, 0));
     assert_eq!(got[1].get(1550, 2), 0.0);
 }
+
+/// `matmul_add_pair` equals `matmul_add` then `matmul_add_rows`, in value and in every
+/// input's gradient, with an op on `Y1` recorded between its two outputs, for a tall
+/// problem (the row-block path) and a small one.
+#[test]
+fn the_affine_pair_equals_the_two_products_apart() {
+    for m in [20_000, 40] {
+        let (k, e, n) = (3, 4, 5);
+        let inputs = [
+            random_tensor(m, k, 1),
+            random_tensor(k, n, 2),
+            random_tensor(m, 1, 3),
+            random_tensor(m, e, 4),
+            random_tensor(e, n, 5),
+        ];
+        let rows = [1..m / 3, m / 2..m - 7];
+        let run = |pair: bool| {
+            let mut g = Tape::new();
+            let v: Vec<Var> = inputs.iter().map(|x| g.param(x.clone())).collect();
+            let (y1, y2) = if pair {
+                let (y1, pending) = g.matmul_add_pair([&v[0], &v[1], &v[2]], [&v[3], &v[4]], &rows);
+                let q = g.sum_squares(&y1);
+                (q, g.record_pending(pending))
+            } else {
+                let y1 = g.matmul_add(&v[0], &v[1], &v[2]);
+                let q = g.sum_squares(&y1);
+                (q, g.matmul_add_rows(&v[3], &v[4], &y1, &rows))
+            };
+            let y2v = g.value(&y2).clone();
+            let s = g.sum_squares(&y2);
+            let l = g.add(&s, &y1);
+            let grads = g.backward(l);
+            let gs: Vec<Tensor> = v.iter().map(|x| grads.wrt(*x).unwrap().clone()).collect();
+            (y2v, gs)
+        };
+        let ((y_pair, g_pair), (y_apart, g_apart)) = (run(true), run(false));
+        for (a, b) in y_pair.as_slice().iter().zip(y_apart.as_slice()) {
+            assert_relative_eq!(*a, *b, max_relative = 1e-12, epsilon = 1e-12);
+        }
+        for (i, (ga, gb)) in g_pair.iter().zip(&g_apart).enumerate() {
+            let scale = gb.max_abs();
+            for (a, b) in ga.as_slice().iter().zip(gb.as_slice()) {
+                assert!(
+                    (a - b).abs() <= 1e-12 * scale,
+                    "m {m}, input {i}: {a} vs {b}"
+                );
+            }
+        }
+    }
+}

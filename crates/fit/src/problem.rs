@@ -30,6 +30,7 @@ use std::sync::Arc;
 
 use crate::surface_terms::{self, PosedTargets, PosedTerms, SurfaceIndex};
 use crate::{FitError, Products, Weights};
+use facefit_autodiff::ops::dense::PendingAffine;
 use facefit_autodiff::ops::rigid::SkinKernel;
 use facefit_autodiff::{Graph, SparseMatrix, Tensor};
 use facefit_model::FaceModel;
@@ -366,30 +367,63 @@ fn affine<G: Graph>(g: &mut G, p: &Problem, a: &G::Var, b: &G::Var, d: &G::Var) 
 /// The posed meshes from the identity meshes `S`: joints `t = J S`, `X = S + Ψβ`, the
 /// rotation chain and skinning with the translation.
 pub fn pose<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>, identity: &G::Var) -> G::Var {
-    let (rest, frames) = rest_and_frames(g, p, v, identity);
+    let (rest, frames) = rest_and_frames(g, p, v, identity, None);
     g.skin_translate(&frames, &rest, &p.skin, &v.translation)
 }
 
 /// What skinning takes, from the identity meshes `S`: the rest points `X = S + Ψβ`
 /// (`[3V, N]`) and the frames `[base, chain(γ, J S)]` (`[12(J + 1), N]`).
+/// `X` is recorded from `pending` when the caller computed it with `S`
+/// ([`identity_and_rest`]).
 fn rest_and_frames<G: Graph>(
     g: &mut G,
     p: &Problem,
     v: &Vars<G::Var>,
     identity: &G::Var,
+    pending: Option<PendingAffine<G::Var>>,
 ) -> (G::Var, G::Var) {
     let n = g.shape(&v.identity).1;
     let joints = g.sparse_matmul_vec3(&p.regressor, identity);
-    let psi = g.constant(p.expression_basis.clone());
-    let rest = match p.products {
-        Products::F64 => g.matmul_add_rows(&psi, &v.expression, identity, &p.expression_rows),
-        Products::F32 => g.matmul_add_rows_f32(&psi, &v.expression, identity, &p.expression_rows),
+    let rest = match (pending, p.products) {
+        (Some(x), _) => g.record_pending(x),
+        (None, Products::F64) => {
+            let psi = g.constant(p.expression_basis.clone());
+            g.matmul_add_rows(&psi, &v.expression, identity, &p.expression_rows)
+        }
+        (None, Products::F32) => {
+            let psi = g.constant(p.expression_basis.clone());
+            g.matmul_add_rows_f32(&psi, &v.expression, identity, &p.expression_rows)
+        }
     };
     let rot = g.euler_to_rotation(&v.pose);
     let chain = g.rigid_chain(&rot, &joints, &JOINT_PARENTS);
     let base = g.constant(base_frame(n));
     let frames = g.concat_rows(&[&base, &chain]);
     (rest, frames)
+}
+
+/// The identity meshes `S` (recorded) and, in f64, the rest points `X = S + Ψβ` computed
+/// in the same pass over row blocks and left pending, to be recorded after the terms on
+/// `S` ([`Graph::matmul_add_pair`]); in f32 the rest points are left to
+/// [`rest_and_frames`].
+fn identity_and_rest<G: Graph>(
+    g: &mut G,
+    p: &Problem,
+    v: &Vars<G::Var>,
+) -> (G::Var, Option<PendingAffine<G::Var>>) {
+    match p.products {
+        Products::F64 => {
+            let template = g.constant(p.template.clone());
+            let psi = g.constant(p.expression_basis.clone());
+            let (s, x) = g.matmul_add_pair(
+                [&v.basis, &v.identity, &template],
+                [&psi, &v.expression],
+                &p.expression_rows,
+            );
+            (s, Some(x))
+        }
+        Products::F32 => (identity_meshes(g, p, v), None),
+    }
 }
 
 /// The forward pass `F(θ, Φ)` for every scan column.
@@ -448,7 +482,7 @@ pub fn loss<G: Graph>(
     // The terms on the identity meshes are recorded before the pose, so that backward
     // reaches them after `X = S + Ψβ`: `∂L/∂S` then starts as `∂L/∂X` itself (no zeroed
     // `[3V, N]` buffer, no extra pass adding the two) and these terms add into it.
-    let identity = identity_meshes(g, p, v);
+    let (identity, rest) = identity_and_rest(g, p, v);
     let which = surface_terms::MeshTerms {
         edge: w.edge_length != 0.0,
         curvature: w.curvature != 0.0,
@@ -473,7 +507,7 @@ pub fn loss<G: Graph>(
             }
         }
     }
-    let (rest, frames) = rest_and_frames(g, p, v, &identity);
+    let (rest, frames) = rest_and_frames(g, p, v, &identity, rest);
     let data = PosedTerms {
         vertex: w.vertex != 0.0,
         normal: w.normal != 0.0,

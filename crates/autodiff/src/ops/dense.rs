@@ -242,6 +242,17 @@ pub(crate) fn matmul_add_rows<G: Graph + ?Sized>(
         }
         out
     };
+    record_affine(g, out, [a, b, d], broadcast, rows)
+}
+
+/// Records `Y = D + A·B` (rows of `A` outside `rows` zero) with its value `out`.
+fn record_affine<G: Graph + ?Sized>(
+    g: &mut G,
+    out: Tensor,
+    [a, b, d]: [&G::Var; 3],
+    broadcast: bool,
+    rows: Arc<[Range<usize>]>,
+) -> G::Var {
     g.record(out, &[a, b, d], |v| {
         let (a, b, d) = (v[0], v[1], v[2]);
         Box::new(move |ctx| {
@@ -249,6 +260,75 @@ pub(crate) fn matmul_add_rows<G: Graph + ?Sized>(
             addend_backward(ctx, d, broadcast);
         })
     })
+}
+
+/// The second product of [`Graph::matmul_add_pair`], computed with the first and
+/// recorded later by [`Graph::record_pending`].
+pub struct PendingAffine<V> {
+    value: Tensor,
+    e: V,
+    f: V,
+    y1: V,
+    rows: Arc<[Range<usize>]>,
+}
+
+pub(crate) fn matmul_add_pair<G: Graph + ?Sized>(
+    g: &mut G,
+    [a, b, d]: [&G::Var; 3],
+    [e, f]: [&G::Var; 2],
+    rows: &[Range<usize>],
+) -> (G::Var, PendingAffine<G::Var>) {
+    let (av, bv, dv) = (g.value(a), g.value(b), g.value(d));
+    let (m, k, n, broadcast) = affine_shapes("matmul_add_pair", av, bv, dv);
+    let (ev, fv) = (g.value(e).clone(), g.value(f).clone());
+    assert_eq!(
+        (ev.rows(), fv.cols()),
+        (m, n),
+        "matmul_add_pair: [{}, {}]·[{}, {}] does not add to [{m}, {n}]",
+        ev.rows(),
+        ev.cols(),
+        fv.rows(),
+        fv.cols()
+    );
+    affine_shapes("matmul_add_pair", &ev, &fv, &Tensor::zeros(m, 1));
+    check_row_ranges(rows, m);
+    let rows: Arc<[Range<usize>]> = rows.into();
+    let all: Arc<[Range<usize>]> = std::slice::from_ref(&(0..m)).into();
+    if m >= 2 * ROW_BLOCK && m * k * n >= 1 << 18 {
+        let (y1, y2) = affine_pair_by_row_blocks(
+            [av.as_mat(), bv.as_mat()],
+            dv,
+            broadcast,
+            [ev.as_mat(), fv.as_mat()],
+            &rows,
+        );
+        let y1 = record_affine(g, y1, [a, b, d], broadcast, all);
+        let pending = PendingAffine {
+            value: y2,
+            e: e.clone(),
+            f: f.clone(),
+            y1: y1.clone(),
+            rows,
+        };
+        (y1, pending)
+    } else {
+        // Small: the two products one after the other.
+        let y1 = matmul_add_rows(g, a, b, d, &all);
+        let y1v = g.value(&y1).clone();
+        let value = matmul_add_rows(&mut crate::NoTape, &ev, &fv, &y1v, &rows);
+        let pending = PendingAffine {
+            value,
+            e: e.clone(),
+            f: f.clone(),
+            y1: y1.clone(),
+            rows,
+        };
+        (y1, pending)
+    }
+}
+
+pub(crate) fn record_pending<G: Graph + ?Sized>(g: &mut G, p: PendingAffine<G::Var>) -> G::Var {
+    record_affine(g, p.value, [&p.e, &p.f, &p.y1], false, p.rows)
 }
 
 /// The backward products of `A·B` with `A`'s rows outside `rows` taken as zero:
@@ -342,6 +422,68 @@ fn affine_by_row_blocks(
     // SAFETY: the blocks cover rows `0..m` of every column, all written above.
     unsafe { v.set_len(m * n) };
     Tensor::from_vec(m, n, v)
+}
+
+/// `Y1 = D + A·B` and `Y2 = Y1 + E·F` (rows of `E` outside `rows` zero) into fresh
+/// storage, one block of [`ROW_BLOCK`] rows per task: the task fills its rows of `Y1`
+/// as [`affine_by_row_blocks`] does, then copies them, still in cache, into `Y2` and
+/// runs the second product there (so `Y1` is not read back from memory).
+#[allow(
+    unsafe_code,
+    reason = "each row block of both outputs is written in full (the copies) before it is viewed or read, and the lengths are set after every block"
+)]
+fn affine_pair_by_row_blocks(
+    [a, b]: [MatRef<'_, f64>; 2],
+    d: &Tensor,
+    broadcast: bool,
+    [e, f]: [MatRef<'_, f64>; 2],
+    rows: &[Range<usize>],
+) -> (Tensor, Tensor) {
+    let (m, n) = (a.nrows(), b.ncols());
+    let (mut v1, mut v2): (Vec<f64>, Vec<f64>) =
+        (Vec::with_capacity(m * n), Vec::with_capacity(m * n));
+    let (o1, o2) = (RowsPtr(v1.as_mut_ptr()), RowsPtr(v2.as_mut_ptr()));
+    (0..m.div_ceil(ROW_BLOCK)).into_par_iter().for_each(|blk| {
+        let (r0, len) = (blk * ROW_BLOCK, ROW_BLOCK.min(m - blk * ROW_BLOCK));
+        for j in 0..n {
+            let src = &d.col(if broadcast { 0 } else { j })[r0..r0 + len];
+            // SAFETY: rows `r0..r0 + len` of column `j` lie inside the `m·n` allocation
+            // and belong to this task alone.
+            unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), o1.at(j * m + r0), len) };
+        }
+        // SAFETY: every element of this row block of `Y1` was written just above; the
+        // view has the buffer's column stride `m` and covers only this task's rows.
+        let mut y1 = unsafe { MatMut::from_raw_parts_mut(o1.at(r0), len, n, 1, m as isize) };
+        gemm(
+            y1.as_mut(),
+            Accum::Add,
+            a.subrows(r0, len),
+            b,
+            1.0,
+            Par::Seq,
+        );
+        for j in 0..n {
+            // SAFETY: as above, for both buffers; the source rows were completed by the
+            // product just before.
+            unsafe { std::ptr::copy_nonoverlapping(o1.at(j * m + r0), o2.at(j * m + r0), len) };
+        }
+        // SAFETY: every element of this row block of `Y2` was written just above.
+        let mut y2 = unsafe { MatMut::from_raw_parts_mut(o2.at(r0), len, n, 1, m as isize) };
+        for r in rows {
+            let (lo, hi) = (r.start.max(r0), r.end.min(r0 + len));
+            if lo < hi {
+                let sub = y2.as_mut().subrows_mut(lo - r0, hi - lo);
+                gemm(sub, Accum::Add, e.subrows(lo, hi - lo), f, 1.0, Par::Seq);
+            }
+        }
+    });
+    // SAFETY: the blocks cover rows `0..m` of every column of both buffers, all written
+    // above.
+    unsafe {
+        v1.set_len(m * n);
+        v2.set_len(m * n);
+    }
+    (Tensor::from_vec(m, n, v1), Tensor::from_vec(m, n, v2))
 }
 
 /// `x` rounded to `f32`, in parallel for large arrays.
