@@ -290,7 +290,13 @@ pub(crate) fn matmul_add_pair<G: Graph + ?Sized>(
         fv.rows(),
         fv.cols()
     );
-    affine_shapes("matmul_add_pair", &ev, &fv, &Tensor::zeros(m, 1));
+    assert_eq!(
+        ev.cols(),
+        fv.rows(),
+        "matmul_add_pair: inner dimensions differ, {:?} x {:?}",
+        ev.shape(),
+        fv.shape()
+    );
     check_row_ranges(rows, m);
     let rows: Arc<[Range<usize>]> = rows.into();
     let all: Arc<[Range<usize>]> = std::slice::from_ref(&(0..m)).into();

@@ -611,9 +611,13 @@ fn skin_col_backward_body<P: PosedGrad, D: RestGrad>(
     } else {
         Vec::new()
     };
-    let tau = [tau[0], tau[1], tau[2], 0.0];
-    let mut acc: Vec<Rows> = vec![[[0.0; 4]; 3]; rows.len()];
-    let mut dtau = [0.0; 3];
+    let mut sw = Sweep {
+        tau: [tau[0], tau[1], tau[2], 0.0],
+        acc: vec![[[0.0; 4]; 3]; rows.len()],
+        dtau: [0.0; 3],
+        gy,
+        dx,
+    };
     for span in spans {
         match *span {
             Span::Rigid { start, end, joint } => {
@@ -626,9 +630,11 @@ fn skin_col_backward_body<P: PosedGrad, D: RestGrad>(
                 let mut a: Rows = [[0.0; 4]; 3];
                 for v in start..end {
                     let xp = &x[3 * v..3 * v + 3];
-                    let g = gy.grad(v, posed_point(P::NEEDS_POINT, || c, xp, &tau));
+                    let g = sw
+                        .gy
+                        .grad(v, posed_point(P::NEEDS_POINT, || c, xp, &sw.tau));
                     if D::WANTED {
-                        dx.put(v, rotate_back(&r, g));
+                        sw.dx.put(v, rotate_back(&r, g));
                     }
                     let o = outer_rows(g, xp);
                     for (a, o) in a.iter_mut().zip(&o) {
@@ -637,72 +643,36 @@ fn skin_col_backward_body<P: PosedGrad, D: RestGrad>(
                         }
                     }
                 }
-                add_scaled(&mut acc[joint], 1.0, &a);
-                dtau.iter_mut().zip(&a).for_each(|(s, a)| *s += a[3]);
+                add_scaled(&mut sw.acc[joint], 1.0, &a);
+                sw.dtau.iter_mut().zip(&a).for_each(|(s, a)| *s += a[3]);
             }
-            Span::Blend2 { v, joints, weights } => {
-                let xp = &x[3 * v..3 * v + 3];
-                let g = gy.grad(
-                    v,
-                    posed_point(
-                        P::NEEDS_POINT,
-                        || blend_lanes(&cols, &joints, &weights),
-                        xp,
-                        &tau,
-                    ),
-                );
-                dtau.iter_mut().zip(g).for_each(|(s, g)| *s += g);
-                if D::WANTED {
-                    dx.put(v, rotate_back(&blend_lanes(&rows, &joints, &weights), g));
-                }
-                let o = outer_rows(g, xp);
-                for (&j, &w) in joints.iter().zip(&weights) {
-                    add_scaled(&mut acc[j], w, &o);
-                }
-            }
-            Span::Blend3 { v, joints, weights } => {
-                let xp = &x[3 * v..3 * v + 3];
-                let g = gy.grad(
-                    v,
-                    posed_point(
-                        P::NEEDS_POINT,
-                        || blend_lanes(&cols, &joints, &weights),
-                        xp,
-                        &tau,
-                    ),
-                );
-                dtau.iter_mut().zip(g).for_each(|(s, g)| *s += g);
-                if D::WANTED {
-                    dx.put(v, rotate_back(&blend_lanes(&rows, &joints, &weights), g));
-                }
-                let o = outer_rows(g, xp);
-                for (&j, &w) in joints.iter().zip(&weights) {
-                    add_scaled(&mut acc[j], w, &o);
-                }
-            }
+            Span::Blend2 { v, joints, weights } => sw.blended(
+                v,
+                &x[3 * v..3 * v + 3],
+                || blend_lanes(&cols, &joints, &weights),
+                || blend_lanes(&rows, &joints, &weights),
+                joints.into_iter().zip(weights),
+            ),
+            Span::Blend3 { v, joints, weights } => sw.blended(
+                v,
+                &x[3 * v..3 * v + 3],
+                || blend_lanes(&cols, &joints, &weights),
+                || blend_lanes(&rows, &joints, &weights),
+                joints.into_iter().zip(weights),
+            ),
             Span::Blend(v) => {
-                let xp = &x[3 * v..3 * v + 3];
-                let g = gy.grad(
+                let (js, ws) = weights.row(v);
+                sw.blended(
                     v,
-                    posed_point(
-                        P::NEEDS_POINT,
-                        || blend_sparse(weights, v, t, columns_of),
-                        xp,
-                        &tau,
-                    ),
+                    &x[3 * v..3 * v + 3],
+                    || blend_sparse(weights, v, t, columns_of),
+                    || blend_sparse(weights, v, t, rows_of),
+                    js.iter().copied().zip(ws.iter().copied()),
                 );
-                dtau.iter_mut().zip(g).for_each(|(s, g)| *s += g);
-                if D::WANTED {
-                    dx.put(v, rotate_back(&blend_sparse(weights, v, t, rows_of), g));
-                }
-                let o = outer_rows(g, xp);
-                let (joints, w) = weights.row(v);
-                for (&j, &w) in joints.iter().zip(w) {
-                    add_scaled(&mut acc[j], w, &o);
-                }
             }
         }
     }
+    let (acc, dtau) = (sw.acc, sw.dtau);
     // Row form `[R_k0, R_k1, R_k2, t_k]` back to the 12-entry layout.
     for (dt, a) in dt.chunks_exact_mut(12).zip(&acc) {
         for k in 0..3 {
@@ -713,6 +683,45 @@ fn skin_col_backward_body<P: PosedGrad, D: RestGrad>(
         }
     }
     dtau
+}
+
+/// The running state of one column's backward skinning sweep.
+struct Sweep<'a, P, D> {
+    /// The column's offset `τ`, lane 3 zero.
+    tau: F4,
+    /// `∂L/∂T_j` per joint, in row form.
+    acc: Vec<Rows>,
+    /// `∂L/∂τ`.
+    dtau: [f64; 3],
+    gy: &'a mut P,
+    dx: &'a mut D,
+}
+
+impl<P: PosedGrad, D: RestGrad> Sweep<'_, P, D> {
+    /// One blended vertex `v` at rest point `xp`: its blended transform in column form
+    /// from `c` (only if the gradient needs the posed point) and in row form from `r`
+    /// (only if `∂L/∂x` is wanted), its `influences` `(joint, weight)`.
+    #[inline(always)]
+    fn blended(
+        &mut self,
+        v: usize,
+        xp: &[f64],
+        c: impl FnOnce() -> Columns,
+        r: impl FnOnce() -> Rows,
+        influences: impl Iterator<Item = (usize, f64)>,
+    ) {
+        let g = self
+            .gy
+            .grad(v, posed_point(P::NEEDS_POINT, c, xp, &self.tau));
+        self.dtau.iter_mut().zip(g).for_each(|(s, g)| *s += g);
+        if D::WANTED {
+            self.dx.put(v, rotate_back(&r(), g));
+        }
+        let o = outer_rows(g, xp);
+        for (j, w) in influences {
+            add_scaled(&mut self.acc[j], w, &o);
+        }
+    }
 }
 
 /// [`skin_col_body`] compiled for AVX2 (four lanes per instruction instead of two).
