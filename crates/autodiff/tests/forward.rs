@@ -636,6 +636,36 @@ fn matmul_add_rows_f32_agrees_with_f64_to_rounding() {
     assert_eq!(got[1].get(1550, 2), 0.0);
 }
 
+/// The `f32` products give the same bits on any thread count: each part of rows is one
+/// task and `∂B` sums the parts in order.
+#[test]
+fn f32_products_do_not_depend_on_the_thread_count() {
+    let (m, k, n) = (9000, 10, 6);
+    let rows = [0..4100, 4200..8999];
+    let (a, b) = (random_tensor(m, k, 31), random_tensor(k, n, 32));
+    let (d, seed) = (random_tensor(m, n, 33), random_tensor(m, n, 34));
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("a pool");
+        pool.install(|| {
+            let mut t = Tape::new();
+            let (av, bv, dv) = (t.param(a.clone()), t.param(b.clone()), t.param(d.clone()));
+            let y = t.matmul_add_rows_f32(&av, &bv, &dv, &rows);
+            let value = t.value(&y).clone();
+            let g = t.backward_with(y, seed.clone());
+            [
+                value,
+                g.wrt(av).unwrap().clone(),
+                g.wrt(bv).unwrap().clone(),
+                g.wrt(dv).unwrap().clone(),
+            ]
+        })
+    };
+    assert_eq!(run(1), run(3));
+}
+
 /// `matmul_add_pair` equals `matmul_add` then `matmul_add_rows`, in value and in every
 /// input's gradient, with an op on `Y1` recorded between its two outputs, for a tall
 /// problem (the row-block path) and a small one.

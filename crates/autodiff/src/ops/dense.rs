@@ -14,6 +14,11 @@
 //! same products 1.3–1.7× faster. Tall outputs are split by rows; a small output with a
 //! tall inner dimension (`Aᵀ·B`) is split along the inner dimension into one partial
 //! product per thread, added in a fixed order.
+//!
+//! `f32` products ([`Graph::matmul_add_f32`]) run one part of rows per task: the task
+//! rounds its rows of `A` (or of `∂L/∂Y`) to `f32` while they are in cache, multiplies,
+//! and adds the result into its rows of the `f64` output, so no rounded copy of a whole
+//! matrix is made or kept.
 
 use std::ops::Range;
 use std::sync::Arc;
@@ -390,10 +395,6 @@ impl RowsPtr {
 /// copies its rows of `D` (or of the broadcast column) and then runs its product on
 /// them, so the copy is still in cache when the product reads and updates it (one pass
 /// over memory fewer than copying `D` whole first).
-#[allow(
-    unsafe_code,
-    reason = "each row block is written in full (the copy of D) before it is viewed or read, and the length is set after every block"
-)]
 fn affine_by_row_blocks(
     a: MatRef<'_, f64>,
     b: MatRef<'_, f64>,
@@ -401,7 +402,33 @@ fn affine_by_row_blocks(
     broadcast: bool,
     rows: &[Range<usize>],
 ) -> Tensor {
-    let (m, n) = (a.nrows(), b.ncols());
+    fill_by_row_blocks(a.nrows(), b.ncols(), d, broadcast, rows, |out, r| {
+        gemm(
+            out,
+            Accum::Add,
+            a.subrows(r.start, r.len()),
+            b,
+            1.0,
+            Par::Seq,
+        );
+    })
+}
+
+/// A fresh `[m, n]` matrix filled from `D` (or the broadcast column) one block of
+/// [`ROW_BLOCK`] rows per task, each task then calling `add(view, r)` for every part `r`
+/// of `rows` inside its block, `view` the block's rows `r` (in cache, just copied).
+#[allow(
+    unsafe_code,
+    reason = "each row block is written in full (the copy of D) before it is viewed or read, and the length is set after every block"
+)]
+fn fill_by_row_blocks(
+    m: usize,
+    n: usize,
+    d: &Tensor,
+    broadcast: bool,
+    rows: &[Range<usize>],
+    add: impl Fn(MatMut<'_, f64>, Range<usize>) + Sync,
+) -> Tensor {
     let mut v: Vec<f64> = Vec::with_capacity(m * n);
     let out = RowsPtr(v.as_mut_ptr());
     (0..m.div_ceil(ROW_BLOCK)).into_par_iter().for_each(|blk| {
@@ -414,14 +441,11 @@ fn affine_by_row_blocks(
         }
         // SAFETY: every element of this row block was written just above; the view has
         // the buffer's column stride `m` and covers only this task's rows.
-        let block = unsafe { MatMut::from_raw_parts_mut(out.at(r0), len, n, 1, m as isize) };
-        let mut block = block;
-        // The product on the block's rows that lie in `rows` (A is zero elsewhere).
+        let mut block = unsafe { MatMut::from_raw_parts_mut(out.at(r0), len, n, 1, m as isize) };
         for r in rows {
             let (lo, hi) = (r.start.max(r0), r.end.min(r0 + len));
             if lo < hi {
-                let sub = block.as_mut().subrows_mut(lo - r0, hi - lo);
-                gemm(sub, Accum::Add, a.subrows(lo, hi - lo), b, 1.0, Par::Seq);
+                add(block.as_mut().subrows_mut(lo - r0, hi - lo), lo..hi);
             }
         }
     });
@@ -492,32 +516,74 @@ fn affine_pair_by_row_blocks(
     (Tensor::from_vec(m, n, v1), Tensor::from_vec(m, n, v2))
 }
 
-/// `x` rounded to `f32`, in parallel for large arrays.
+/// `x` rounded to `f32`.
 fn to_f32(x: &[f64]) -> Vec<f32> {
-    let mut v = Vec::with_capacity(x.len());
-    v.par_extend(x.par_iter().with_min_len(super::CHUNK).map(|&a| a as f32));
-    v
+    x.iter().map(|&a| a as f32).collect()
 }
 
-/// `out += x` for an `f32` array `x` of the same length.
-fn add_f32_into(out: &mut [f64], x: &[f32]) {
-    out.par_chunks_mut(super::CHUNK)
-        .zip(x.par_chunks(super::CHUNK))
-        .for_each(|(o, x)| o.iter_mut().zip(x).for_each(|(o, &x)| *o += f64::from(x)));
+/// Rows `r` of every column of `x`, rounded to `f32`: a column-major `[|r|, cols]`
+/// matrix.
+fn rows_f32(x: MatRef<'_, f64>, r: &Range<usize>) -> Mat<f32> {
+    let mut c = Mat::<f32>::zeros(r.len(), x.ncols());
+    for j in 0..x.ncols() {
+        let src = &contiguous(x.col(j))[r.clone()];
+        let dst = c.col_mut(j).try_as_col_major_mut().expect("a fresh column");
+        for (d, s) in dst.as_slice_mut().iter_mut().zip(src) {
+            *d = *s as f32;
+        }
+    }
+    c
 }
 
-/// The `f32` product `A·B` as a column-major `[m, n]` vector.
-fn product_f32(a: MatRef<'_, f32>, b: MatRef<'_, f32>) -> Vec<f32> {
-    let (m, n) = (a.nrows(), b.ncols());
-    let mut v = Vec::with_capacity(m * n);
-    v.par_extend(rayon::iter::repeat_n(0.0f32, m * n).with_min_len(super::CHUNK));
-    product(
-        MatMut::from_column_major_slice_mut(&mut v, m, n),
-        Accum::Replace,
-        a,
-        b,
-    );
-    v
+/// `out += c` for an `f32` matrix `c` of the same shape.
+fn add_f32(mut out: MatMut<'_, f64>, c: MatRef<'_, f32>) {
+    for j in 0..out.ncols() {
+        let dst = out.as_mut().col_mut(j).try_as_col_major_mut();
+        let dst = dst.expect("column-major output").as_slice_mut();
+        for (d, s) in dst.iter_mut().zip(contiguous(c.col(j))) {
+            *d += f64::from(*s);
+        }
+    }
+}
+
+/// A column of a column-major matrix as a slice.
+fn contiguous<T>(c: faer::ColRef<'_, T>) -> &[T] {
+    c.try_as_col_major().expect("column-major").as_slice()
+}
+
+/// The `f32` product `A·B` (sequential: the callers run one per part of rows).
+fn product_f32(a: MatRef<'_, f32>, b: MatRef<'_, f32>) -> Mat<f32> {
+    let mut c = Mat::<f32>::zeros(a.nrows(), b.ncols());
+    gemm(c.as_mut(), Accum::Replace, a, b, 1.0, Par::Seq);
+    c
+}
+
+/// The parts of `rows` cut at every multiple of [`ROW_BLOCK`]: the units of work of the
+/// `f32` products, each small enough for its rounded copies to stay in cache.
+fn row_parts(rows: &[Range<usize>]) -> Vec<Range<usize>> {
+    let mut parts = Vec::new();
+    for r in rows {
+        let mut lo = r.start;
+        while lo < r.end {
+            let hi = r.end.min((lo / ROW_BLOCK + 1) * ROW_BLOCK);
+            parts.push(lo..hi);
+            lo = hi;
+        }
+    }
+    parts
+}
+
+/// Views of the rows `parts` (sorted, disjoint) of `x`, one per part.
+fn disjoint_rows<'a>(x: MatMut<'a, f64>, parts: &[Range<usize>]) -> Vec<MatMut<'a, f64>> {
+    let mut views = Vec::with_capacity(parts.len());
+    let (mut rest, mut at) = (x, 0);
+    for r in parts {
+        let (_, tail) = rest.split_at_row_mut(r.start - at);
+        let (view, tail) = tail.split_at_row_mut(r.len());
+        views.push(view);
+        (rest, at) = (tail, r.end);
+    }
+    views
 }
 
 pub(crate) fn matmul_add_f32<G: Graph + ?Sized>(
@@ -530,37 +596,11 @@ pub(crate) fn matmul_add_f32<G: Graph + ?Sized>(
     matmul_add_rows_f32(g, a, b, d, std::slice::from_ref(&(0..m)))
 }
 
-/// The rows `rows` of every column of `x`, stacked and rounded to `f32`: a column-major
-/// `[Σ|r|, cols]` vector.
-fn compact_rows_f32(x: &Tensor, rows: &[Range<usize>]) -> Vec<f32> {
-    let mc: usize = rows.iter().map(Range::len).sum();
-    let mut v = Vec::with_capacity(mc * x.cols());
-    for j in 0..x.cols() {
-        for r in rows {
-            v.par_extend(
-                x.col(j)[r.clone()]
-                    .par_iter()
-                    .with_min_len(super::CHUNK)
-                    .map(|&a| a as f32),
-            );
-        }
-    }
-    v
-}
-
-/// `out[rows] += c` for the stacked rows `c: [Σ|r|, cols]` of [`compact_rows_f32`].
-fn add_f32_rows_into(out: &mut Tensor, c: &[f32], rows: &[Range<usize>]) {
-    let mc: usize = rows.iter().map(Range::len).sum();
-    let m = out.rows();
-    for (o, c) in out.as_mut_slice().chunks_mut(m).zip(c.chunks(mc.max(1))) {
-        let mut at = 0;
-        for r in rows {
-            add_f32_into(&mut o[r.clone()], &c[at..at + r.len()]);
-            at += r.len();
-        }
-    }
-}
-
+/// `D + A·B` with the products in `f32`, by parts of rows ([`row_parts`]): each task
+/// rounds its rows of `A` (forward), or of `∂L/∂Y` and `A` (backward), to `f32` while
+/// they are in cache, multiplies them, and adds the product into its rows of the `f64`
+/// output or gradient. No `f32` copy of a whole matrix is made or kept; `∂L/∂B` sums
+/// the parts' products in `f64`, in part order (the same for any thread count).
 pub(crate) fn matmul_add_rows_f32<G: Graph + ?Sized>(
     g: &mut G,
     a: &G::Var,
@@ -571,51 +611,51 @@ pub(crate) fn matmul_add_rows_f32<G: Graph + ?Sized>(
     let (av, bv, dv) = (g.value(a), g.value(b), g.value(d));
     let (m, k, n, broadcast) = affine_shapes("matmul_add_f32", av, bv, dv);
     check_row_ranges(rows, m);
-    let rows: Arc<[Range<usize>]> = rows.into();
-    let mc: usize = rows.iter().map(Range::len).sum();
-    // Only the rows in `rows` take part: A's are stacked as they are rounded.
-    let (a32, b32) = (compact_rows_f32(av, &rows), to_f32(bv.as_slice()));
-    let p = product_f32(
-        MatRef::from_column_major_slice(&a32, mc, k),
-        MatRef::from_column_major_slice(&b32, k, n),
-    );
-    let mut out = Vec::with_capacity(m * n);
-    for j in 0..n {
-        let dcol = if broadcast { dv.col(0) } else { dv.col(j) };
-        let pcol = &p[j * mc..(j + 1) * mc];
-        let (mut row, mut at) = (0, 0);
-        for r in rows.iter().chain(std::iter::once(&(m..m))) {
-            out.par_extend(dcol[row..r.start].par_iter().with_min_len(super::CHUNK));
-            out.par_extend(
-                pcol[at..at + r.len()]
-                    .par_iter()
-                    .zip(dcol[r.clone()].par_iter())
-                    .with_min_len(super::CHUNK)
-                    .map(|(&x, &d)| f64::from(x) + d),
-            );
-            (row, at) = (r.end, at + r.len());
-        }
-    }
-    let out = Tensor::from_vec(m, n, out);
+    let parts: Arc<[Range<usize>]> = row_parts(rows).into();
+    let b32: Arc<[f32]> = to_f32(bv.as_slice()).into();
+    let out = {
+        let (a, b32) = (av.as_mat(), MatRef::from_column_major_slice(&b32, k, n));
+        fill_by_row_blocks(m, n, dv, broadcast, &parts, |out, r| {
+            add_f32(out, product_f32(rows_f32(a, &r).as_ref(), b32).as_ref());
+        })
+    };
     g.record(out, &[a, b, d], |v| {
         let (a, b, d) = (v[0], v[1], v[2]);
         Box::new(move |ctx| {
-            let dy = ctx.grad_output();
             let (want_a, want_b) = (ctx.wants(a), ctx.wants(b));
             if want_a || want_b {
-                let dy32 = compact_rows_f32(dy, &rows);
-                let dy32 = MatRef::from_column_major_slice(&dy32, mc, n);
-                if want_a {
-                    let b32 = MatRef::from_column_major_slice(&b32, k, n);
-                    let da = product_f32(dy32, b32.transpose());
-                    let (ga, _) = ctx.grad_mut(a);
-                    add_f32_rows_into(ga, &da, &rows);
-                }
+                let dy = ctx.grad_output().as_mat();
+                let (av, b32) = (
+                    ctx.value(a).as_mat(),
+                    MatRef::from_column_major_slice(&b32, k, n),
+                );
+                // One task per part: `∂A` on its rows in place, its share of `∂B`
+                // returned.
+                let backward_part = |r: &Range<usize>, da: Option<MatMut<'_, f64>>| {
+                    let dy32 = rows_f32(dy, r);
+                    if let Some(da) = da {
+                        add_f32(da, product_f32(dy32.as_ref(), b32.transpose()).as_ref());
+                    }
+                    want_b.then(|| {
+                        let a32 = rows_f32(av, r);
+                        product_f32(a32.as_ref().transpose(), dy32.as_ref())
+                    })
+                };
+                let shares: Vec<Option<Mat<f32>>> = if want_a {
+                    let ga = ctx.grad_mut(a).0.as_mat_mut();
+                    disjoint_rows(ga, &parts)
+                        .into_par_iter()
+                        .zip(&parts[..])
+                        .map(|(da, r)| backward_part(r, Some(da)))
+                        .collect()
+                } else {
+                    parts.par_iter().map(|r| backward_part(r, None)).collect()
+                };
                 if want_b {
-                    let a32 = MatRef::from_column_major_slice(&a32, mc, k);
-                    let db = product_f32(a32.transpose(), dy32);
                     let (gb, _) = ctx.grad_mut(b);
-                    add_f32_into(gb.as_mut_slice(), &db);
+                    for share in shares.iter().flatten() {
+                        add_f32(gb.as_mat_mut(), share.as_ref());
+                    }
                 }
             }
             addend_backward(ctx, d, broadcast);
