@@ -87,7 +87,23 @@ pub trait Graph {
         dense::matmul_add_pair(self, [a, b, d], [e, f], rows)
     }
 
-    /// Records the second output of [`Graph::matmul_add_pair`].
+    /// [`Graph::matmul_add_pair`] with the products in `f32` (as
+    /// [`Graph::matmul_add_f32`]): the same bits as [`Graph::matmul_add_f32`] then
+    /// [`Graph::matmul_add_rows_f32`], in one pass over row blocks.
+    ///
+    /// # Panics
+    /// As [`Graph::matmul_add_pair`].
+    fn matmul_add_pair_f32(
+        &mut self,
+        [a, b, d]: [&Self::Var; 3],
+        [e, f]: [&Self::Var; 2],
+        rows: &[std::ops::Range<usize>],
+    ) -> (Self::Var, dense::PendingAffine<Self::Var>) {
+        dense::matmul_add_pair_f32(self, [a, b, d], [e, f], rows)
+    }
+
+    /// Records the second output of [`Graph::matmul_add_pair`] or
+    /// [`Graph::matmul_add_pair_f32`].
     fn record_pending(&mut self, pending: dense::PendingAffine<Self::Var>) -> Self::Var {
         dense::record_pending(self, pending)
     }

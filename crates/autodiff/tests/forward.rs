@@ -668,10 +668,11 @@ fn f32_products_do_not_depend_on_the_thread_count() {
 
 /// `matmul_add_pair` equals `matmul_add` then `matmul_add_rows`, in value and in every
 /// input's gradient, with an op on `Y1` recorded between its two outputs, for a tall
-/// problem (the row-block path) and a small one.
+/// problem (the row-block path) and a small one; `matmul_add_pair_f32` gives the bits
+/// of `matmul_add_f32` then `matmul_add_rows_f32`.
 #[test]
 fn the_affine_pair_equals_the_two_products_apart() {
-    for m in [20_000, 40] {
+    for (m, f32) in [(20_000, false), (40, false), (20_000, true), (40, true)] {
         let (k, e, n) = (3, 4, 5);
         let inputs = [
             random_tensor(m, k, 1),
@@ -685,9 +686,18 @@ fn the_affine_pair_equals_the_two_products_apart() {
             let mut g = Tape::new();
             let v: Vec<Var> = inputs.iter().map(|x| g.param(x.clone())).collect();
             let (y1, y2) = if pair {
-                let (y1, pending) = g.matmul_add_pair([&v[0], &v[1], &v[2]], [&v[3], &v[4]], &rows);
+                let (a, e) = ([&v[0], &v[1], &v[2]], [&v[3], &v[4]]);
+                let (y1, pending) = if f32 {
+                    g.matmul_add_pair_f32(a, e, &rows)
+                } else {
+                    g.matmul_add_pair(a, e, &rows)
+                };
                 let q = g.sum_squares(&y1);
                 (q, g.record_pending(pending))
+            } else if f32 {
+                let y1 = g.matmul_add_f32(&v[0], &v[1], &v[2]);
+                let q = g.sum_squares(&y1);
+                (q, g.matmul_add_rows_f32(&v[3], &v[4], &y1, &rows))
             } else {
                 let y1 = g.matmul_add(&v[0], &v[1], &v[2]);
                 let q = g.sum_squares(&y1);
@@ -701,6 +711,11 @@ fn the_affine_pair_equals_the_two_products_apart() {
             (y2v, gs)
         };
         let ((y_pair, g_pair), (y_apart, g_apart)) = (run(true), run(false));
+        if f32 {
+            assert_eq!(y_pair, y_apart, "m {m}: f32 values");
+            assert_eq!(g_pair, g_apart, "m {m}: f32 gradients");
+            continue;
+        }
         for (a, b) in y_pair.as_slice().iter().zip(y_apart.as_slice()) {
             assert_relative_eq!(*a, *b, max_relative = 1e-12, epsilon = 1e-12);
         }

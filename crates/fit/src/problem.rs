@@ -402,27 +402,20 @@ fn rest_and_frames<G: Graph>(
     (rest, frames)
 }
 
-/// The identity meshes `S` (recorded) and, in f64, the rest points `X = S + Ψβ` computed
-/// in the same pass over row blocks and left pending, to be recorded after the terms on
-/// `S` ([`Graph::matmul_add_pair`]); in f32 the rest points are left to
-/// [`rest_and_frames`].
+/// The identity meshes `S` (recorded) and the rest points `X = S + Ψβ`, computed in the
+/// same pass over row blocks and left pending, to be recorded after the terms on `S`
+/// ([`Graph::matmul_add_pair`], [`Graph::matmul_add_pair_f32`]).
 fn identity_and_rest<G: Graph>(
     g: &mut G,
     p: &Problem,
     v: &Vars<G::Var>,
-) -> (G::Var, Option<PendingAffine<G::Var>>) {
+) -> (G::Var, PendingAffine<G::Var>) {
+    let template = g.constant(p.template.clone());
+    let psi = g.constant(p.expression_basis.clone());
+    let (s, x) = ([&v.basis, &v.identity, &template], [&psi, &v.expression]);
     match p.products {
-        Products::F64 => {
-            let template = g.constant(p.template.clone());
-            let psi = g.constant(p.expression_basis.clone());
-            let (s, x) = g.matmul_add_pair(
-                [&v.basis, &v.identity, &template],
-                [&psi, &v.expression],
-                &p.expression_rows,
-            );
-            (s, Some(x))
-        }
-        Products::F32 => (identity_meshes(g, p, v), None),
+        Products::F64 => g.matmul_add_pair(s, x, &p.expression_rows),
+        Products::F32 => g.matmul_add_pair_f32(s, x, &p.expression_rows),
     }
 }
 
@@ -507,7 +500,7 @@ pub fn loss<G: Graph>(
             }
         }
     }
-    let (rest, frames) = rest_and_frames(g, p, v, &identity, rest);
+    let (rest, frames) = rest_and_frames(g, p, v, &identity, Some(rest));
     let data = PosedTerms {
         vertex: w.vertex != 0.0,
         normal: w.normal != 0.0,

@@ -274,7 +274,33 @@ pub struct PendingAffine<V> {
     e: V,
     f: V,
     y1: V,
+    /// The rows of `E` that take part (in `f32`: cut into parts).
     rows: Arc<[Range<usize>]>,
+    /// `F` rounded, when the products are in `f32`.
+    f32: Option<Arc<[f32]>>,
+}
+
+/// Checks that `E·F` adds to `[m, n]`.
+///
+/// # Panics
+/// Otherwise, naming `op`.
+fn pair_shapes(op: &str, (m, n): (usize, usize), e: &Tensor, f: &Tensor) {
+    assert_eq!(
+        (e.rows(), f.cols()),
+        (m, n),
+        "{op}: [{}, {}]·[{}, {}] does not add to [{m}, {n}]",
+        e.rows(),
+        e.cols(),
+        f.rows(),
+        f.cols()
+    );
+    assert_eq!(
+        e.cols(),
+        f.rows(),
+        "{op}: inner dimensions differ, {:?} x {:?}",
+        e.shape(),
+        f.shape()
+    );
 }
 
 pub(crate) fn matmul_add_pair<G: Graph + ?Sized>(
@@ -286,22 +312,7 @@ pub(crate) fn matmul_add_pair<G: Graph + ?Sized>(
     let (av, bv, dv) = (g.value(a), g.value(b), g.value(d));
     let (m, k, n, broadcast) = affine_shapes("matmul_add_pair", av, bv, dv);
     let (ev, fv) = (g.value(e).clone(), g.value(f).clone());
-    assert_eq!(
-        (ev.rows(), fv.cols()),
-        (m, n),
-        "matmul_add_pair: [{}, {}]·[{}, {}] does not add to [{m}, {n}]",
-        ev.rows(),
-        ev.cols(),
-        fv.rows(),
-        fv.cols()
-    );
-    assert_eq!(
-        ev.cols(),
-        fv.rows(),
-        "matmul_add_pair: inner dimensions differ, {:?} x {:?}",
-        ev.shape(),
-        fv.shape()
-    );
+    pair_shapes("matmul_add_pair", (m, n), &ev, &fv);
     check_row_ranges(rows, m);
     let rows: Arc<[Range<usize>]> = rows.into();
     let all: Arc<[Range<usize>]> = std::slice::from_ref(&(0..m)).into();
@@ -320,6 +331,7 @@ pub(crate) fn matmul_add_pair<G: Graph + ?Sized>(
             f: f.clone(),
             y1: y1.clone(),
             rows,
+            f32: None,
         };
         (y1, pending)
     } else {
@@ -333,13 +345,18 @@ pub(crate) fn matmul_add_pair<G: Graph + ?Sized>(
             f: f.clone(),
             y1: y1.clone(),
             rows,
+            f32: None,
         };
         (y1, pending)
     }
 }
 
 pub(crate) fn record_pending<G: Graph + ?Sized>(g: &mut G, p: PendingAffine<G::Var>) -> G::Var {
-    record_affine(g, p.value, [&p.e, &p.f, &p.y1], false, p.rows)
+    let inputs = [&p.e, &p.f, &p.y1];
+    match p.f32 {
+        None => record_affine(g, p.value, inputs, false, p.rows),
+        Some(f32s) => record_affine_f32(g, p.value, inputs, false, p.rows, f32s),
+    }
 }
 
 /// The backward products of `A·B` with `A`'s rows outside `rows` taken as zero:
@@ -455,13 +472,7 @@ fn fill_by_row_blocks(
 }
 
 /// `Y1 = D + A·B` and `Y2 = Y1 + E·F` (rows of `E` outside `rows` zero) into fresh
-/// storage, one block of [`ROW_BLOCK`] rows per task: the task fills its rows of `Y1`
-/// as [`affine_by_row_blocks`] does, then copies them, still in cache, into `Y2` and
-/// runs the second product there (so `Y1` is not read back from memory).
-#[allow(
-    unsafe_code,
-    reason = "each row block of both outputs is written in full (the copies) before it is viewed or read, and the lengths are set after every block"
-)]
+/// storage, as [`pair_by_row_blocks`] with the products in `f64`.
 fn affine_pair_by_row_blocks(
     [a, b]: [MatRef<'_, f64>; 2],
     d: &Tensor,
@@ -469,7 +480,51 @@ fn affine_pair_by_row_blocks(
     [e, f]: [MatRef<'_, f64>; 2],
     rows: &[Range<usize>],
 ) -> (Tensor, Tensor) {
-    let (m, n) = (a.nrows(), b.ncols());
+    pair_by_row_blocks(
+        (a.nrows(), b.ncols()),
+        d,
+        broadcast,
+        rows,
+        |y1, r| {
+            gemm(
+                y1,
+                Accum::Add,
+                a.subrows(r.start, r.len()),
+                b,
+                1.0,
+                Par::Seq,
+            )
+        },
+        |y2, r| {
+            gemm(
+                y2,
+                Accum::Add,
+                e.subrows(r.start, r.len()),
+                f,
+                1.0,
+                Par::Seq,
+            )
+        },
+    )
+}
+
+/// Two fresh `[m, n]` matrices `Y1 = D + P1` and `Y2 = Y1 + P2`, one block of
+/// [`ROW_BLOCK`] rows per task: the task copies its rows of `D` into `Y1` and calls
+/// `add1(view, its rows)`, then copies those rows, still in cache, into `Y2` and calls
+/// `add2(view, r)` for every part `r` of `rows` inside its block (so `Y1` is not read
+/// back from memory).
+#[allow(
+    unsafe_code,
+    reason = "each row block of both outputs is written in full (the copies) before it is viewed or read, and the lengths are set after every block"
+)]
+fn pair_by_row_blocks(
+    (m, n): (usize, usize),
+    d: &Tensor,
+    broadcast: bool,
+    rows: &[Range<usize>],
+    add1: impl Fn(MatMut<'_, f64>, Range<usize>) + Sync,
+    add2: impl Fn(MatMut<'_, f64>, Range<usize>) + Sync,
+) -> (Tensor, Tensor) {
     let (mut v1, mut v2): (Vec<f64>, Vec<f64>) =
         (Vec::with_capacity(m * n), Vec::with_capacity(m * n));
     let (o1, o2) = (RowsPtr(v1.as_mut_ptr()), RowsPtr(v2.as_mut_ptr()));
@@ -483,15 +538,8 @@ fn affine_pair_by_row_blocks(
         }
         // SAFETY: every element of this row block of `Y1` was written just above; the
         // view has the buffer's column stride `m` and covers only this task's rows.
-        let mut y1 = unsafe { MatMut::from_raw_parts_mut(o1.at(r0), len, n, 1, m as isize) };
-        gemm(
-            y1.as_mut(),
-            Accum::Add,
-            a.subrows(r0, len),
-            b,
-            1.0,
-            Par::Seq,
-        );
+        let y1 = unsafe { MatMut::from_raw_parts_mut(o1.at(r0), len, n, 1, m as isize) };
+        add1(y1, r0..r0 + len);
         for j in 0..n {
             // SAFETY: as above, for both buffers; the source rows were completed by the
             // product just before.
@@ -502,8 +550,7 @@ fn affine_pair_by_row_blocks(
         for r in rows {
             let (lo, hi) = (r.start.max(r0), r.end.min(r0 + len));
             if lo < hi {
-                let sub = y2.as_mut().subrows_mut(lo - r0, hi - lo);
-                gemm(sub, Accum::Add, e.subrows(lo, hi - lo), f, 1.0, Par::Seq);
+                add2(y2.as_mut().subrows_mut(lo - r0, hi - lo), lo..hi);
             }
         }
     });
@@ -613,22 +660,43 @@ pub(crate) fn matmul_add_rows_f32<G: Graph + ?Sized>(
     check_row_ranges(rows, m);
     let parts: Arc<[Range<usize>]> = row_parts(rows).into();
     let b32: Arc<[f32]> = to_f32(bv.as_slice()).into();
-    let out = {
-        let (a, b32) = (av.as_mat(), MatRef::from_column_major_slice(&b32, k, n));
-        fill_by_row_blocks(m, n, dv, broadcast, &parts, |out, r| {
-            add_f32(out, product_f32(rows_f32(a, &r).as_ref(), b32).as_ref());
-        })
-    };
+    let b32m = MatRef::from_column_major_slice(&b32, k, n);
+    let out = affine_f32_value(av.as_mat(), b32m, dv, broadcast, &parts);
+    record_affine_f32(g, out, [a, b, d], broadcast, parts, b32)
+}
+
+/// `D + A·B` with `A`'s rows outside `rows` zero, as [`matmul_add_rows_f32`] computes it
+/// (by `parts`, each inside one block of [`ROW_BLOCK`] rows).
+fn affine_f32_value(
+    a: MatRef<'_, f64>,
+    b32: MatRef<'_, f32>,
+    d: &Tensor,
+    broadcast: bool,
+    parts: &[Range<usize>],
+) -> Tensor {
+    fill_by_row_blocks(a.nrows(), b32.ncols(), d, broadcast, parts, |out, r| {
+        add_f32(out, product_f32(rows_f32(a, &r).as_ref(), b32).as_ref());
+    })
+}
+
+/// Records `Y = D + A·B` (products in `f32`, by `parts`; `B` rounded as `b32`) with its
+/// value `out`.
+fn record_affine_f32<G: Graph + ?Sized>(
+    g: &mut G,
+    out: Tensor,
+    [a, b, d]: [&G::Var; 3],
+    broadcast: bool,
+    parts: Arc<[Range<usize>]>,
+    b32: Arc<[f32]>,
+) -> G::Var {
     g.record(out, &[a, b, d], |v| {
         let (a, b, d) = (v[0], v[1], v[2]);
         Box::new(move |ctx| {
             let (want_a, want_b) = (ctx.wants(a), ctx.wants(b));
             if want_a || want_b {
                 let dy = ctx.grad_output().as_mat();
-                let (av, b32) = (
-                    ctx.value(a).as_mat(),
-                    MatRef::from_column_major_slice(&b32, k, n),
-                );
+                let av = ctx.value(a).as_mat();
+                let b32 = MatRef::from_column_major_slice(&b32, av.ncols(), dy.ncols());
                 // One task per part: `∂A` on its rows in place, its share of `∂B`
                 // returned.
                 let backward_part = |r: &Range<usize>, da: Option<MatMut<'_, f64>>| {
@@ -661,6 +729,50 @@ pub(crate) fn matmul_add_rows_f32<G: Graph + ?Sized>(
             addend_backward(ctx, d, broadcast);
         })
     })
+}
+
+/// [`Graph::matmul_add_pair`] with the products in `f32`: `Y1 = D + A·B` and
+/// `Y2 = Y1 + E·F` in one pass over row blocks, each task rounding its rows of `A` and
+/// `E` in cache; both nodes' backward as [`matmul_add_rows_f32`]'s. Gives the same bits
+/// as [`Graph::matmul_add_f32`] then [`Graph::matmul_add_rows_f32`].
+pub(crate) fn matmul_add_pair_f32<G: Graph + ?Sized>(
+    g: &mut G,
+    [a, b, d]: [&G::Var; 3],
+    [e, f]: [&G::Var; 2],
+    rows: &[Range<usize>],
+) -> (G::Var, PendingAffine<G::Var>) {
+    let (av, bv, dv) = (g.value(a), g.value(b), g.value(d));
+    let (m, k, n, broadcast) = affine_shapes("matmul_add_pair_f32", av, bv, dv);
+    let (ev, fv) = (g.value(e), g.value(f));
+    pair_shapes("matmul_add_pair_f32", (m, n), ev, fv);
+    check_row_ranges(rows, m);
+    let all: Arc<[Range<usize>]> = row_parts(std::slice::from_ref(&(0..m))).into();
+    let parts: Arc<[Range<usize>]> = row_parts(rows).into();
+    let (b32, f32s): (Arc<[f32]>, Arc<[f32]>) =
+        (to_f32(bv.as_slice()).into(), to_f32(fv.as_slice()).into());
+    let (y1, y2) = {
+        let (a, e) = (av.as_mat(), ev.as_mat());
+        let b32 = MatRef::from_column_major_slice(&b32, k, n);
+        let f32m = MatRef::from_column_major_slice(&f32s, ev.cols(), n);
+        pair_by_row_blocks(
+            (m, n),
+            dv,
+            broadcast,
+            &parts,
+            |y1, r| add_f32(y1, product_f32(rows_f32(a, &r).as_ref(), b32).as_ref()),
+            |y2, r| add_f32(y2, product_f32(rows_f32(e, &r).as_ref(), f32m).as_ref()),
+        )
+    };
+    let y1 = record_affine_f32(g, y1, [a, b, d], broadcast, all, b32);
+    let pending = PendingAffine {
+        value: y2,
+        e: e.clone(),
+        f: f.clone(),
+        y1: y1.clone(),
+        rows: parts,
+        f32: Some(f32s),
+    };
+    (y1, pending)
 }
 
 /// `Xᵀ`, `[r, c] -> [c, r]` (a copy; backward transposes the gradient back).
