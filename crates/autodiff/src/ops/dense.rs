@@ -393,7 +393,7 @@ fn rows_product_backward(
 #[derive(Clone, Copy)]
 struct RowsPtr(*mut f64);
 // SAFETY: the tasks given a `RowsPtr` write disjoint row blocks of the buffer it points
-// to, and the buffer outlives them (they finish before `affine_by_row_blocks` returns).
+// to, and the buffer outlives them (they finish before the function that made it returns).
 #[allow(unsafe_code, reason = "see the SAFETY comment")]
 unsafe impl Send for RowsPtr {}
 // SAFETY: as for `Send`.
