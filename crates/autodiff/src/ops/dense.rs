@@ -393,7 +393,7 @@ fn rows_product_backward(
 #[derive(Clone, Copy)]
 struct RowsPtr(*mut f64);
 // SAFETY: the tasks given a `RowsPtr` write disjoint row blocks of the buffer it points
-// to, and the buffer outlives them (they finish before the function that made it returns).
+// to, and the buffer outlives them (they finish before `fresh_by_row_blocks` returns).
 #[allow(unsafe_code, reason = "see the SAFETY comment")]
 unsafe impl Send for RowsPtr {}
 // SAFETY: as for `Send`.
@@ -434,10 +434,6 @@ fn affine_by_row_blocks(
 /// A fresh `[m, n]` matrix filled from `D` (or the broadcast column) one block of
 /// [`ROW_BLOCK`] rows per task, each task then calling `add(view, r)` for every part `r`
 /// of `rows` inside its block, `view` the block's rows `r` (in cache, just copied).
-#[allow(
-    unsafe_code,
-    reason = "each row block is written in full (the copy of D) before it is viewed or read, and the length is set after every block"
-)]
 fn fill_by_row_blocks(
     m: usize,
     n: usize,
@@ -446,29 +442,107 @@ fn fill_by_row_blocks(
     rows: &[Range<usize>],
     add: impl Fn(MatMut<'_, f64>, Range<usize>) + Sync,
 ) -> Tensor {
-    let mut v: Vec<f64> = Vec::with_capacity(m * n);
-    let out = RowsPtr(v.as_mut_ptr());
-    (0..m.div_ceil(ROW_BLOCK)).into_par_iter().for_each(|blk| {
-        let (r0, len) = (blk * ROW_BLOCK, ROW_BLOCK.min(m - blk * ROW_BLOCK));
+    #[allow(unsafe_code, reason = "see the SAFETY comment")]
+    // SAFETY: the task copies `D` into its block of the one output.
+    let [y] = unsafe {
+        fresh_by_row_blocks((m, n), |[out], blk| {
+            let block = out.copied_from(|j| addend_rows(d, broadcast, j, &blk));
+            add_parts(block, blk.start, rows, &add);
+        })
+    };
+    y
+}
+
+/// Rows `r` of column `j` of `D`, or of its only column when it is broadcast.
+fn addend_rows<'a>(d: &'a Tensor, broadcast: bool, j: usize, r: &Range<usize>) -> &'a [f64] {
+    &d.col(if broadcast { 0 } else { j })[r.clone()]
+}
+
+/// `add(view, r)` for every part `r` of `rows` inside the block of rows starting at `r0`
+/// that `block` views.
+fn add_parts(
+    mut block: MatMut<'_, f64>,
+    r0: usize,
+    rows: &[Range<usize>],
+    add: &impl Fn(MatMut<'_, f64>, Range<usize>),
+) {
+    for r in rows {
+        let (lo, hi) = (r.start.max(r0), r.end.min(r0 + block.nrows()));
+        if lo < hi {
+            add(block.as_mut().subrows_mut(lo - r0, hi - lo), lo..hi);
+        }
+    }
+}
+
+/// One of [`fresh_by_row_blocks`]' output buffers, `[m, n]` column-major, as one task
+/// sees it: its block of rows `rows`, the only ones it may write.
+#[derive(Clone)]
+struct FreshRows {
+    ptr: RowsPtr,
+    m: usize,
+    n: usize,
+    rows: Range<usize>,
+}
+
+impl FreshRows {
+    /// Writes the task's rows of every column `j` from `src(j)` (as many values as
+    /// rows) and views them.
+    ///
+    /// # Panics
+    /// If a source column has the wrong length.
+    #[allow(
+        unsafe_code,
+        reason = "the rows are written in full before they are viewed, and they belong to this task alone"
+    )]
+    fn copied_from<'a>(self, src: impl Fn(usize) -> &'a [f64]) -> MatMut<'a, f64> {
+        let Self { ptr, m, n, rows } = self;
         for j in 0..n {
-            let src = &d.col(if broadcast { 0 } else { j })[r0..r0 + len];
-            // SAFETY: rows `r0..r0 + len` of column `j` lie inside the `m·n` allocation
-            // and belong to this task alone.
-            unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), out.at(j * m + r0), len) };
+            let s = src(j);
+            assert_eq!(s.len(), rows.len(), "a source column of the wrong length");
+            // SAFETY: rows `rows` of column `j` lie inside the `m·n` allocation
+            // ([`fresh_by_row_blocks`] made them so) and belong to this task alone.
+            unsafe {
+                std::ptr::copy_nonoverlapping(s.as_ptr(), ptr.at(j * m + rows.start), s.len())
+            };
         }
-        // SAFETY: every element of this row block was written just above; the view has
-        // the buffer's column stride `m` and covers only this task's rows.
-        let mut block = unsafe { MatMut::from_raw_parts_mut(out.at(r0), len, n, 1, m as isize) };
-        for r in rows {
-            let (lo, hi) = (r.start.max(r0), r.end.min(r0 + len));
-            if lo < hi {
-                add(block.as_mut().subrows_mut(lo - r0, hi - lo), lo..hi);
-            }
-        }
+        // SAFETY: every element of these rows was written just above; the view has the
+        // buffer's column stride `m` and covers only this task's rows.
+        unsafe { MatMut::from_raw_parts_mut(ptr.at(rows.start), rows.len(), n, 1, m as isize) }
+    }
+}
+
+/// `K` fresh `[m, n]` matrices written one block of [`ROW_BLOCK`] rows per task:
+/// `task(outputs, rows)` gets each output's block of rows.
+///
+/// # Safety
+/// `task` must call [`FreshRows::copied_from`] on every output it is given (the outputs
+/// are uninitialised until then).
+#[allow(
+    unsafe_code,
+    reason = "the caller writes every block of every output, and the lengths are set after all of them"
+)]
+unsafe fn fresh_by_row_blocks<const K: usize>(
+    (m, n): (usize, usize),
+    task: impl Fn([FreshRows; K], Range<usize>) + Sync,
+) -> [Tensor; K] {
+    let mut bufs: [Vec<f64>; K] = std::array::from_fn(|_| Vec::with_capacity(m * n));
+    let ptrs: [RowsPtr; K] = std::array::from_fn(|i| RowsPtr(bufs[i].as_mut_ptr()));
+    (0..m.div_ceil(ROW_BLOCK)).into_par_iter().for_each(|blk| {
+        let rows = blk * ROW_BLOCK..m.min((blk + 1) * ROW_BLOCK);
+        let outs = ptrs.map(|ptr| FreshRows {
+            ptr,
+            m,
+            n,
+            rows: rows.clone(),
+        });
+        task(outs, rows);
     });
-    // SAFETY: the blocks cover rows `0..m` of every column, all written above.
-    unsafe { v.set_len(m * n) };
-    Tensor::from_vec(m, n, v)
+    bufs.map(|mut v| {
+        // SAFETY: the blocks cover rows `0..m`, and the caller wrote every block of
+        // every output in full.
+        unsafe { v.set_len(m * n) };
+        Tensor::from_vec(m, n, v)
+    })
 }
 
 /// `Y1 = D + A·B` and `Y2 = Y1 + E·F` (rows of `E` outside `rows` zero) into fresh
@@ -513,10 +587,6 @@ fn affine_pair_by_row_blocks(
 /// `add1(view, its rows)`, then copies those rows, still in cache, into `Y2` and calls
 /// `add2(view, r)` for every part `r` of `rows` inside its block (so `Y1` is not read
 /// back from memory).
-#[allow(
-    unsafe_code,
-    reason = "each row block of both outputs is written in full (the copies) before it is viewed or read, and the lengths are set after every block"
-)]
 fn pair_by_row_blocks(
     (m, n): (usize, usize),
     d: &Tensor,
@@ -525,42 +595,22 @@ fn pair_by_row_blocks(
     add1: impl Fn(MatMut<'_, f64>, Range<usize>) + Sync,
     add2: impl Fn(MatMut<'_, f64>, Range<usize>) + Sync,
 ) -> (Tensor, Tensor) {
-    let (mut v1, mut v2): (Vec<f64>, Vec<f64>) =
-        (Vec::with_capacity(m * n), Vec::with_capacity(m * n));
-    let (o1, o2) = (RowsPtr(v1.as_mut_ptr()), RowsPtr(v2.as_mut_ptr()));
-    (0..m.div_ceil(ROW_BLOCK)).into_par_iter().for_each(|blk| {
-        let (r0, len) = (blk * ROW_BLOCK, ROW_BLOCK.min(m - blk * ROW_BLOCK));
-        for j in 0..n {
-            let src = &d.col(if broadcast { 0 } else { j })[r0..r0 + len];
-            // SAFETY: rows `r0..r0 + len` of column `j` lie inside the `m·n` allocation
-            // and belong to this task alone.
-            unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), o1.at(j * m + r0), len) };
-        }
-        // SAFETY: every element of this row block of `Y1` was written just above; the
-        // view has the buffer's column stride `m` and covers only this task's rows.
-        let y1 = unsafe { MatMut::from_raw_parts_mut(o1.at(r0), len, n, 1, m as isize) };
-        add1(y1, r0..r0 + len);
-        for j in 0..n {
-            // SAFETY: as above, for both buffers; the source rows were completed by the
-            // product just before.
-            unsafe { std::ptr::copy_nonoverlapping(o1.at(j * m + r0), o2.at(j * m + r0), len) };
-        }
-        // SAFETY: every element of this row block of `Y2` was written just above.
-        let mut y2 = unsafe { MatMut::from_raw_parts_mut(o2.at(r0), len, n, 1, m as isize) };
-        for r in rows {
-            let (lo, hi) = (r.start.max(r0), r.end.min(r0 + len));
-            if lo < hi {
-                add2(y2.as_mut().subrows_mut(lo - r0, hi - lo), lo..hi);
-            }
-        }
-    });
-    // SAFETY: the blocks cover rows `0..m` of every column of both buffers, all written
-    // above.
-    unsafe {
-        v1.set_len(m * n);
-        v2.set_len(m * n);
-    }
-    (Tensor::from_vec(m, n, v1), Tensor::from_vec(m, n, v2))
+    #[allow(unsafe_code, reason = "see the SAFETY comment")]
+    // SAFETY: the task copies `D` into its block of `Y1` and that block into `Y2`.
+    let [y1, y2] = unsafe {
+        fresh_by_row_blocks((m, n), |[o1, o2], blk| {
+            let mut y1 = o1.copied_from(|j| addend_rows(d, broadcast, j, &blk));
+            add1(y1.as_mut(), blk.clone());
+            let y1 = y1.as_ref();
+            add_parts(
+                o2.copied_from(|j| contiguous(y1.col(j))),
+                blk.start,
+                rows,
+                &add2,
+            );
+        })
+    };
+    (y1, y2)
 }
 
 /// `x` rounded to `f32`.
