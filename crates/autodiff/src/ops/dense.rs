@@ -280,6 +280,26 @@ pub struct PendingAffine<V> {
     f32: Option<Arc<[f32]>>,
 }
 
+impl<V: Clone> PendingAffine<V> {
+    /// `Y2 = Y1 + E·F` with its value, inputs `[E, F, Y1]`, the rows of `E` and, in
+    /// `f32`, `F` rounded.
+    fn new(
+        value: Tensor,
+        [e, f, y1]: [&V; 3],
+        rows: Arc<[Range<usize>]>,
+        f32: Option<Arc<[f32]>>,
+    ) -> Self {
+        Self {
+            value,
+            e: e.clone(),
+            f: f.clone(),
+            y1: y1.clone(),
+            rows,
+            f32,
+        }
+    }
+}
+
 /// Checks that `E·F` adds to `[m, n]`.
 ///
 /// # Panics
@@ -316,7 +336,7 @@ pub(crate) fn matmul_add_pair<G: Graph + ?Sized>(
     check_row_ranges(rows, m);
     let rows: Arc<[Range<usize>]> = rows.into();
     let all: Arc<[Range<usize>]> = std::slice::from_ref(&(0..m)).into();
-    if m >= 2 * ROW_BLOCK && m * k * n >= 1 << 18 {
+    let (y1, value) = if m >= 2 * ROW_BLOCK && m * k * n >= 1 << 18 {
         let (y1, y2) = affine_pair_by_row_blocks(
             [av.as_mat(), bv.as_mat()],
             dv,
@@ -324,31 +344,16 @@ pub(crate) fn matmul_add_pair<G: Graph + ?Sized>(
             [ev.as_mat(), fv.as_mat()],
             &rows,
         );
-        let y1 = record_affine(g, y1, [a, b, d], broadcast, all);
-        let pending = PendingAffine {
-            value: y2,
-            e: e.clone(),
-            f: f.clone(),
-            y1: y1.clone(),
-            rows,
-            f32: None,
-        };
-        (y1, pending)
+        (record_affine(g, y1, [a, b, d], broadcast, all), y2)
     } else {
         // Small: the two products one after the other.
         let y1 = matmul_add_rows(g, a, b, d, &all);
         let y1v = g.value(&y1).clone();
-        let value = matmul_add_rows(&mut crate::NoTape, &ev, &fv, &y1v, &rows);
-        let pending = PendingAffine {
-            value,
-            e: e.clone(),
-            f: f.clone(),
-            y1: y1.clone(),
-            rows,
-            f32: None,
-        };
-        (y1, pending)
-    }
+        let y2 = matmul_add_rows(&mut crate::NoTape, &ev, &fv, &y1v, &rows);
+        (y1, y2)
+    };
+    let pending = PendingAffine::new(value, [e, f, &y1], rows, None);
+    (y1, pending)
 }
 
 pub(crate) fn record_pending<G: Graph + ?Sized>(g: &mut G, p: PendingAffine<G::Var>) -> G::Var {
@@ -814,14 +819,7 @@ pub(crate) fn matmul_add_pair_f32<G: Graph + ?Sized>(
         )
     };
     let y1 = record_affine_f32(g, y1, [a, b, d], broadcast, all, b32);
-    let pending = PendingAffine {
-        value: y2,
-        e: e.clone(),
-        f: f.clone(),
-        y1: y1.clone(),
-        rows: parts,
-        f32: Some(f32s),
-    };
+    let pending = PendingAffine::new(y2, [e, f, &y1], parts, Some(f32s));
     (y1, pending)
 }
 
