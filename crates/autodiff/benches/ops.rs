@@ -160,6 +160,34 @@ fn tape_skin_forward_backward(bencher: Bencher) {
         });
 }
 
+/// Skin weights with every vertex moved rigidly: runs of 70 vertices on the joints in
+/// turn (most of a face rig's vertices are in such runs).
+fn rigid_weights() -> SparseMatrix {
+    let t: Vec<(usize, usize, f64)> = (0..V).map(|v| (v, (v / 70) % J, 1.0)).collect();
+    SparseMatrix::from_triplets(V, J, &t).expect("entries are in range")
+}
+
+/// Skinning rigid runs forward and backward, counted in bytes moved: the rest points
+/// and the output gradient read, the posed points and the rest points' gradient
+/// written (`4 · 3V · N` values): against the machine's memory rate, not its flops.
+#[divan::bench(sample_count = 10, sample_size = 1)]
+fn tape_skin_rigid_forward_backward(bencher: Bencher) {
+    let (w, tr, rest, dy) = (
+        rigid_weights(),
+        random_tensor(12 * J, N, 1),
+        random_tensor(3 * V, N, 2),
+        random_tensor(3 * V, N, 3),
+    );
+    bencher
+        .counter(divan::counter::BytesCount::new(4 * 3 * V * N * 8))
+        .bench_local(|| {
+            let mut tape = Tape::new();
+            let (t, x) = (tape.param(tr.clone()), tape.param(rest.clone()));
+            let y = tape.skin(&t, &x, &w);
+            divan::black_box(tape.backward_with(y, dy.clone()));
+        });
+}
+
 /// A Laplacian-like stencil over `V` points: each row the point and 6 neighbours.
 fn stencil() -> SparseMatrix {
     let mut t = Vec::with_capacity(7 * V);
