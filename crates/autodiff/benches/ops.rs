@@ -144,20 +144,22 @@ fn tape_skin_forward(bencher: Bencher) {
 
 #[divan::bench(sample_count = 10, sample_size = 1)]
 fn tape_skin_forward_backward(bencher: Bencher) {
-    let (w, tr, rest, dy) = (
-        weights(),
+    skin_forward_backward(bencher.counter(ItemsCount::new(3 * SKIN_FLOPS)), weights());
+}
+
+/// Skinning by `w` forward and backward on the tape, at the reference size.
+fn skin_forward_backward(bencher: Bencher, w: SparseMatrix) {
+    let (tr, rest, dy) = (
         random_tensor(12 * J, N, 1),
         random_tensor(3 * V, N, 2),
         random_tensor(3 * V, N, 3),
     );
-    bencher
-        .counter(ItemsCount::new(3 * SKIN_FLOPS))
-        .bench_local(|| {
-            let mut tape = Tape::new();
-            let (t, x) = (tape.param(tr.clone()), tape.param(rest.clone()));
-            let y = tape.skin(&t, &x, &w);
-            divan::black_box(tape.backward_with(y, dy.clone()));
-        });
+    bencher.bench_local(|| {
+        let mut tape = Tape::new();
+        let (t, x) = (tape.param(tr.clone()), tape.param(rest.clone()));
+        let y = tape.skin(&t, &x, &w);
+        divan::black_box(tape.backward_with(y, dy.clone()));
+    });
 }
 
 /// Skin weights with every vertex moved rigidly: runs of 70 vertices on the joints in
@@ -172,20 +174,8 @@ fn rigid_weights() -> SparseMatrix {
 /// written (`4 · 3V · N` values): against the machine's memory rate, not its flops.
 #[divan::bench(sample_count = 10, sample_size = 1)]
 fn tape_skin_rigid_forward_backward(bencher: Bencher) {
-    let (w, tr, rest, dy) = (
-        rigid_weights(),
-        random_tensor(12 * J, N, 1),
-        random_tensor(3 * V, N, 2),
-        random_tensor(3 * V, N, 3),
-    );
-    bencher
-        .counter(divan::counter::BytesCount::new(4 * 3 * V * N * 8))
-        .bench_local(|| {
-            let mut tape = Tape::new();
-            let (t, x) = (tape.param(tr.clone()), tape.param(rest.clone()));
-            let y = tape.skin(&t, &x, &w);
-            divan::black_box(tape.backward_with(y, dy.clone()));
-        });
+    let bytes = divan::counter::BytesCount::new(4 * 3 * V * N * 8);
+    skin_forward_backward(bencher.counter(bytes), rigid_weights());
 }
 
 /// A Laplacian-like stencil over `V` points: each row the point and 6 neighbours.
