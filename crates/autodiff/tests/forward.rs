@@ -596,6 +596,31 @@ fn matmul_add_rows_equals_matmul_add_with_zeroed_rows() {
     }
 }
 
+/// `Y = D + A·B` on `rows` (`matmul_add_rows`, or `matmul_add_rows_f32` with `f32`) and
+/// its backward for `seed`: `[Y, ∂A, ∂B, ∂D]`.
+fn affine_rows_and_grads(
+    [a, b, d]: [&Tensor; 3],
+    rows: &[std::ops::Range<usize>],
+    seed: &Tensor,
+    f32: bool,
+) -> [Tensor; 4] {
+    let mut t = Tape::new();
+    let (av, bv, dv) = (t.param(a.clone()), t.param(b.clone()), t.param(d.clone()));
+    let y = if f32 {
+        t.matmul_add_rows_f32(&av, &bv, &dv, rows)
+    } else {
+        t.matmul_add_rows(&av, &bv, &dv, rows)
+    };
+    let value = t.value(&y).clone();
+    let g = t.backward_with(y, seed.clone());
+    [
+        value,
+        g.wrt(av).unwrap().clone(),
+        g.wrt(bv).unwrap().clone(),
+        g.wrt(dv).unwrap().clone(),
+    ]
+}
+
 /// `matmul_add_rows_f32` agrees with `matmul_add_rows` to `f32` rounding, in value and in
 /// the gradients of `A` (zero outside the ranges), `B` and `D`.
 #[test]
@@ -604,23 +629,7 @@ fn matmul_add_rows_f32_agrees_with_f64_to_rounding() {
     let rows = [3..1500, 1600..1601, 2000..5990];
     let (a, b) = (random_tensor(m, k, 5), random_tensor(k, n, 6));
     let (d, seed) = (random_tensor(m, 1, 7), random_tensor(m, n, 8));
-    let run = |f32: bool| {
-        let mut t = Tape::new();
-        let (av, bv, dv) = (t.param(a.clone()), t.param(b.clone()), t.param(d.clone()));
-        let y = if f32 {
-            t.matmul_add_rows_f32(&av, &bv, &dv, &rows)
-        } else {
-            t.matmul_add_rows(&av, &bv, &dv, &rows)
-        };
-        let value = t.value(&y).clone();
-        let g = t.backward_with(y, seed.clone());
-        [
-            value,
-            g.wrt(av).unwrap().clone(),
-            g.wrt(bv).unwrap().clone(),
-            g.wrt(dv).unwrap().clone(),
-        ]
-    };
+    let run = |f32: bool| affine_rows_and_grads([&a, &b, &d], &rows, &seed, f32);
     let (got, want) = (run(true), run(false));
     for (name, (g, w)) in ["value", "dA", "dB", "dD"]
         .iter()
@@ -649,19 +658,7 @@ fn f32_products_do_not_depend_on_the_thread_count() {
             .num_threads(threads)
             .build()
             .expect("a pool");
-        pool.install(|| {
-            let mut t = Tape::new();
-            let (av, bv, dv) = (t.param(a.clone()), t.param(b.clone()), t.param(d.clone()));
-            let y = t.matmul_add_rows_f32(&av, &bv, &dv, &rows);
-            let value = t.value(&y).clone();
-            let g = t.backward_with(y, seed.clone());
-            [
-                value,
-                g.wrt(av).unwrap().clone(),
-                g.wrt(bv).unwrap().clone(),
-                g.wrt(dv).unwrap().clone(),
-            ]
-        })
+        pool.install(|| affine_rows_and_grads([&a, &b, &d], &rows, &seed, true))
     };
     assert_eq!(run(1), run(3));
 }
