@@ -32,5 +32,5 @@ mod tensor;
 
 pub use graph::Graph;
 pub use ops::sparse::{SparseError, SparseMatrix};
-pub use tape::{BackwardCtx, BackwardFn, Grads, NoTape, Tape, Var};
+pub use tape::{BackwardCtx, BackwardFn, Grads, NoTape, NodeTime, Tape, Var};
 pub use tensor::{ColumnWriter, Tensor};

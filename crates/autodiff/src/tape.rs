@@ -6,6 +6,13 @@
 //! reverse sweep: node `i` receives its full output gradient `∂L/∂y_i` before it runs,
 //! and adds `(∂y_i/∂x)ᵀ ∂L/∂y_i` into each input `x`. Gradients of intermediate nodes are
 //! dropped as soon as they are consumed; only those of [`Graph::param`] leaves are kept.
+//!
+//! A tape made with [`Tape::profiled`] also times every node, forward (the time since
+//! the node before it was pushed, which is when its value was computed) and backward,
+//! and names it by the op that recorded it ([`NodeTime`]): where a step's time goes, op
+//! by op.
+
+use std::time::Instant;
 
 use faer::Accum;
 
@@ -48,6 +55,9 @@ struct Node {
     value: Tensor,
     kind: NodeKind,
     requires_grad: bool,
+    /// The type name of the closure that made the backward rule (see [`op_name`]);
+    /// `"param"` or `"constant"` for leaves.
+    op: &'static str,
 }
 
 /// A reverse-mode tape. Create leaves with [`Graph::param`] / [`Graph::constant`], apply
@@ -55,12 +65,63 @@ struct Node {
 #[derive(Default)]
 pub struct Tape {
     nodes: Vec<Node>,
+    /// For a profiled tape: when the last node was pushed, and each node's forward
+    /// time (ms).
+    clock: Option<(Instant, Vec<f64>)>,
+}
+
+/// One node's share of a profiled forward and backward ([`Tape::backward_profiled`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct NodeTime {
+    /// The op that recorded the node, as `module::function` (for example
+    /// `dense::record_affine`), or `param` / `constant`.
+    pub op: String,
+    /// The node's `[rows, cols]`.
+    pub shape: (usize, usize),
+    /// Time from the previous node's push to this one's (ms): the computation of its
+    /// value, and whatever the caller did in between; for the first node, the time since
+    /// the tape was made.
+    pub forward_ms: f64,
+    /// Time of its backward rule (ms); zero when it had none or received no gradient.
+    pub backward_ms: f64,
+}
+
+/// `module::function` of the op whose closure has type name `full`: the crate path, the
+/// generic arguments and the trailing `{{closure}}`s dropped, for example
+/// `facefit_autodiff::ops::dense::record_affine<facefit_autodiff::tape::Tape>::{{closure}}`
+/// becomes `dense::record_affine`.
+fn op_name(full: &str) -> String {
+    let mut plain = String::with_capacity(full.len());
+    let mut depth = 0usize;
+    for ch in full.chars() {
+        match ch {
+            '<' => depth += 1,
+            '>' => depth = depth.saturating_sub(1),
+            c if depth == 0 => plain.push(c),
+            _ => {}
+        }
+    }
+    let parts: Vec<&str> = plain
+        .split("::")
+        .filter(|p| !p.is_empty() && *p != "{{closure}}")
+        .collect();
+    parts[parts.len().saturating_sub(2)..].join("::")
 }
 
 impl Tape {
     /// An empty tape.
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// An empty tape that times every node: read the times with
+    /// [`Tape::backward_profiled`]. The clock starts now, so the first node's forward
+    /// time is that of making its value.
+    pub fn profiled() -> Self {
+        Tape {
+            nodes: Vec::new(),
+            clock: Some((Instant::now(), Vec::new())),
+        }
     }
 
     /// Number of nodes recorded.
@@ -92,6 +153,42 @@ impl Tape {
     /// # Panics
     /// If `seed`'s shape differs from `out`'s.
     pub fn backward_with(&self, out: Var, seed: Tensor) -> Grads {
+        self.sweep(out, seed, None)
+    }
+
+    /// [`Tape::backward`] that also returns every node's op, shape and forward and
+    /// backward times, in node order. Forward times are zero unless the tape was made
+    /// with [`Tape::profiled`].
+    ///
+    /// # Panics
+    /// If `loss` is not `[1, 1]`.
+    pub fn backward_profiled(&self, loss: Var) -> (Grads, Vec<NodeTime>) {
+        assert_eq!(
+            loss.shape(),
+            (1, 1),
+            "Tape::backward_profiled: the loss must be [1, 1]"
+        );
+        let mut backward_ms = vec![0.0; self.nodes.len()];
+        let grads = self.sweep(loss, Tensor::scalar(1.0), Some(&mut backward_ms));
+        let forward = self.clock.as_ref().map(|(_, f)| f.as_slice());
+        let times = self
+            .nodes
+            .iter()
+            .zip(backward_ms)
+            .enumerate()
+            .map(|(i, (n, backward_ms))| NodeTime {
+                op: op_name(n.op),
+                shape: n.value.shape(),
+                forward_ms: forward.and_then(|f| f.get(i)).copied().unwrap_or(0.0),
+                backward_ms,
+            })
+            .collect();
+        (grads, times)
+    }
+
+    /// The reverse sweep from `out` with output gradient `seed`, timing each backward
+    /// rule into `times` when given.
+    fn sweep(&self, out: Var, seed: Tensor, mut times: Option<&mut Vec<f64>>) -> Grads {
         assert_eq!(
             seed.shape(),
             out.shape(),
@@ -113,20 +210,36 @@ impl Tape {
                         grad_out: &grad,
                         grads: &mut grads,
                     };
+                    let t0 = times.is_some().then(Instant::now);
                     backward(&mut ctx);
+                    if let (Some(times), Some(t0)) = (times.as_deref_mut(), t0) {
+                        times[i] = t0.elapsed().as_secs_f64() * 1e3;
+                    }
                 }
             }
         }
         Grads { grads }
     }
 
-    fn push(&mut self, value: Tensor, kind: NodeKind, requires_grad: bool) -> Var {
+    fn push(
+        &mut self,
+        value: Tensor,
+        kind: NodeKind,
+        requires_grad: bool,
+        op: &'static str,
+    ) -> Var {
+        if let Some((last, forward)) = &mut self.clock {
+            let now = Instant::now();
+            forward.push((now - *last).as_secs_f64() * 1e3);
+            *last = now;
+        }
         let (rows, cols) = value.shape();
         let index = self.nodes.len();
         self.nodes.push(Node {
             value,
             kind,
             requires_grad,
+            op,
         });
         Var { index, rows, cols }
     }
@@ -136,11 +249,11 @@ impl Graph for Tape {
     type Var = Var;
 
     fn param(&mut self, value: Tensor) -> Var {
-        self.push(value, NodeKind::Param, true)
+        self.push(value, NodeKind::Param, true, "param")
     }
 
     fn constant(&mut self, value: Tensor) -> Var {
-        self.push(value, NodeKind::Constant, false)
+        self.push(value, NodeKind::Constant, false, "constant")
     }
 
     fn value<'a>(&'a self, v: &'a Var) -> &'a Tensor {
@@ -158,7 +271,12 @@ impl Graph for Tape {
         } else {
             None
         };
-        self.push(value, NodeKind::Op(backward), requires_grad)
+        self.push(
+            value,
+            NodeKind::Op(backward),
+            requires_grad,
+            std::any::type_name::<F>(),
+        )
     }
 }
 
@@ -269,5 +387,70 @@ impl Graph for NoTape {
         F: FnOnce(&[Var]) -> BackwardFn,
     {
         value
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    #[test]
+    fn op_names_drop_the_crate_path_generics_and_closures() {
+        let full = "facefit_autodiff::ops::dense::record_affine<facefit_autodiff::tape::Tape>\
+                    ::{{closure}}::{{closure}}";
+        assert_eq!(op_name(full), "dense::record_affine");
+        assert_eq!(op_name("a::b<c::d<e>>::f::{{closure}}"), "b::f");
+        assert_eq!(op_name("param"), "param");
+    }
+
+    /// A profiled tape names each node's op and charges the time spent before a push to
+    /// that node, and a backward rule's time to its node; its gradients are those of
+    /// [`Tape::backward`].
+    #[test]
+    fn a_profiled_tape_times_each_node_forward_and_backward() {
+        const PAUSE: Duration = Duration::from_millis(60);
+        let mut t = Tape::profiled();
+        let a = t.param(Tensor::from_vec(2, 1, vec![1.0, 2.0]));
+        std::thread::sleep(PAUSE);
+        let b = t.square(&a);
+        let slow = |x: f64| {
+            std::thread::sleep(PAUSE);
+            3.0 * x
+        };
+        let c = t.map(&b, |x| 3.0 * x, move |x| slow(x) / x);
+        let l = t.sum(&c);
+        let (grads, times) = t.backward_profiled(l);
+        let ops: Vec<&str> = times.iter().map(|n| n.op.as_str()).collect();
+        assert_eq!(
+            ops,
+            [
+                "param",
+                "elementwise::square",
+                "elementwise::map_with",
+                "reduce::sum"
+            ]
+        );
+        assert_eq!(times[1].shape, (2, 1));
+        let pause = PAUSE.as_secs_f64() * 1e3;
+        assert!(times[1].forward_ms >= pause, "{:?}", times[1]);
+        assert!(times[3].forward_ms < pause, "{:?}", times[3]);
+        // The map's derivative sleeps once per entry.
+        assert!(times[2].backward_ms >= 2.0 * pause, "{:?}", times[2]);
+        assert!(times[1].backward_ms < pause, "{:?}", times[1]);
+        assert_eq!(times[0].backward_ms, 0.0, "a param has no backward rule");
+        let plain = t.backward(l);
+        assert_eq!(grads.wrt(a), plain.wrt(a));
+        assert_eq!(grads.wrt(a).unwrap().as_slice(), &[6.0, 12.0]);
+    }
+
+    #[test]
+    fn an_unprofiled_tape_reports_no_forward_time() {
+        let mut t = Tape::new();
+        let a = t.param(Tensor::from_vec(1, 1, vec![2.0]));
+        let l = t.sum_squares(&a);
+        let (_, times) = t.backward_profiled(l);
+        assert!(times.iter().all(|n| n.forward_ms == 0.0), "{times:?}");
+        assert_eq!(times.len(), 2);
     }
 }

@@ -7,7 +7,8 @@
 //! 2·N·3V·(3K + 2E) ≈ 4.3 GFLOP.
 //!
 //! Before the benchmarks a per-phase breakdown is printed once (tape forward by term,
-//! backward, Adam); set `FACEFIT_BENCH_NO_BREAKDOWN=1` to skip it.
+//! backward, Adam, and the step op by op, forward and backward, from a profiled tape);
+//! set `FACEFIT_BENCH_NO_BREAKDOWN=1` to skip it.
 //! Threads: run with `RAYON_NUM_THREADS=1` and `=2`.
 //!
 //! `cargo bench -p facefit-fit --bench train_step`
@@ -17,7 +18,7 @@
     reason = "a benchmark reports its setup and breakdown"
 )]
 
-use facefit_autodiff::{Graph, NoTape, Tape};
+use facefit_autodiff::{Graph, NoTape, NodeTime, Tape};
 use facefit_fit::problem::{Basis, N_POSE, Params, Problem, TERM_ORDER, Vars, forward, loss};
 use facefit_fit::synth::{SynthOptions, synth_scan};
 use facefit_fit::{AdamState, Products, Tensor, TrainConfig, Trainer, Weights};
@@ -235,7 +236,9 @@ fn best_ms(mut f: impl FnMut()) -> f64 {
 /// Per term: the loss with that term alone, minus the loss with none (which records the
 /// identity meshes, the rest points and the frames, but no skinning: the posed meshes
 /// are made inside the data terms' op, so the vertex and normal lines include skinning);
-/// fastest of five, the phases of the whole step fastest of three.
+/// fastest of five. Then the whole step phase by phase and, from a profiled tape
+/// ([`Tape::profiled`]), op by op, forward and backward: each figure the fastest of five
+/// steps.
 fn breakdown() {
     let s = setup();
     let p = &s.problem;
@@ -254,7 +257,7 @@ fn breakdown() {
         })
     };
     let none = loss_with(&only(w, "none"));
-    eprintln!("breakdown ({threads} threads), ms, fastest of 5 (phases of the step: of 3):");
+    eprintln!("breakdown ({threads} threads), ms, each figure the fastest of 5:");
     eprintln!("  tape forward F(θ, Φ)        {fwd:8.1}");
     eprintln!("  tape loss with no term      {none:8.1}");
     let mut sum_terms = 0.0;
@@ -272,15 +275,17 @@ fn breakdown() {
         .collect();
     let mut params = s.params.clone();
     let (mut tf, mut tb, mut ta, mut tdrop) = (vec![], vec![], vec![], vec![]);
-    for _ in 0..3 {
+    let mut by_op: Vec<Vec<OpTime>> = Vec::new();
+    for _ in 0..5 {
         let t0 = Instant::now();
-        let mut tape = Tape::new();
+        let mut tape = Tape::profiled();
         let v = Vars::on(&mut tape, &params, Basis::Learned);
         let l = loss(&mut tape, p, &v, w, Basis::Learned);
         let _ = tape.value(&l.total).item();
         let t1 = Instant::now();
-        let grads = tape.backward(l.total);
+        let (grads, nodes) = tape.backward_profiled(l.total);
         drop(tape);
+        by_op.push(op_times(&nodes));
         let t2 = Instant::now();
         let handles = v.groups();
         let lr = &s.config.learning_rates;
@@ -318,6 +323,7 @@ fn breakdown() {
     eprintln!("  Adam (5 groups)             {ta:8.1}");
     eprintln!("  drop tape and gradients     {tdrop:8.1}");
     eprintln!("  step total                  {:8.1}", tf + tb + ta + tdrop);
+    print_op_times(&by_op);
     gemm_breakdown();
     let mut g = NoTape;
     let t = best_ms(|| {
@@ -334,6 +340,71 @@ fn breakdown() {
 
 /// The step's five products through the tape's `product` (fastest of five each), summed:
 /// `Φα`, `Ψβ`, `dS·αᵀ`, `Φᵀ·dS`, `Ψᵀ·dX` (with `dX = dS`), ms.
+/// One op's share of a step: its name, its nodes and their forward and backward ms.
+struct OpTime {
+    op: String,
+    nodes: usize,
+    forward: f64,
+    backward: f64,
+}
+
+/// The profiled nodes of one step summed by op, in order of first appearance.
+fn op_times(nodes: &[NodeTime]) -> Vec<OpTime> {
+    let mut ops: Vec<OpTime> = Vec::new();
+    for n in nodes {
+        let i = match ops.iter().position(|o| o.op == n.op) {
+            Some(i) => i,
+            None => {
+                ops.push(OpTime {
+                    op: n.op.clone(),
+                    nodes: 0,
+                    forward: 0.0,
+                    backward: 0.0,
+                });
+                ops.len() - 1
+            }
+        };
+        ops[i].nodes += 1;
+        ops[i].forward += n.forward_ms;
+        ops[i].backward += n.backward_ms;
+    }
+    ops
+}
+
+/// The step's time by op (each figure the fastest over the profiled steps, which
+/// record the same nodes), largest first; ops under 0.5 ms in all are summed on one line.
+fn print_op_times(steps: &[Vec<OpTime>]) {
+    let best = |f: fn(&OpTime) -> f64, i: usize| {
+        steps.iter().map(|s| f(&s[i])).fold(f64::INFINITY, f64::min)
+    };
+    let mut rows: Vec<(String, usize, f64, f64)> = (0..steps[0].len())
+        .map(|i| {
+            let o = &steps[0][i];
+            (
+                o.op.clone(),
+                o.nodes,
+                best(|o| o.forward, i),
+                best(|o| o.backward, i),
+            )
+        })
+        .collect();
+    rows.sort_by(|a, b| (b.2 + b.3).total_cmp(&(a.2 + a.3)));
+    eprintln!("  by op (profiled tape), forward / backward:");
+    let (mut rest, mut rest_ops) = ((0.0, 0.0), 0);
+    for (op, nodes, f, b) in &rows {
+        if f + b >= 0.5 {
+            eprintln!("    {op:<40} {nodes:>3} nodes {f:7.1} {b:7.1}");
+        } else {
+            rest = (rest.0 + f, rest.1 + b);
+            rest_ops += 1;
+        }
+    }
+    eprintln!(
+        "    ({rest_ops} other ops)                           {:7.1} {:7.1}",
+        rest.0, rest.1
+    );
+}
+
 fn five_products<T: facefit_autodiff::ops::dense::Scalar>(
     phi: MatRef<'_, T>,
     alpha: MatRef<'_, T>,
