@@ -285,7 +285,6 @@ fn breakdown() {
         let t1 = Instant::now();
         let (grads, nodes) = tape.backward_profiled(l.total);
         drop(tape);
-        by_op.push(op_times(&nodes));
         let t2 = Instant::now();
         let handles = v.groups();
         let lr = &s.config.learning_rates;
@@ -314,6 +313,7 @@ fn breakdown() {
         tb.push((t2 - t1).as_secs_f64() * 1e3);
         ta.push((t3 - t2).as_secs_f64() * 1e3);
         tdrop.push((t4 - t3).as_secs_f64() * 1e3);
+        by_op.push(op_times(&nodes));
     }
     let best = |v: Vec<f64>| v.into_iter().fold(f64::INFINITY, f64::min);
     let (tf, tb, ta, tdrop) = (best(tf), best(tb), best(ta), best(tdrop));
@@ -338,8 +338,6 @@ fn breakdown() {
     );
 }
 
-/// The step's five products through the tape's `product` (fastest of five each), summed:
-/// `Φα`, `Ψβ`, `dS·αᵀ`, `Φᵀ·dS`, `Ψᵀ·dX` (with `dX = dS`), ms.
 /// One op's share of a step: its name, its nodes and their forward and backward ms.
 struct OpTime {
     op: String,
@@ -405,6 +403,8 @@ fn print_op_times(steps: &[Vec<OpTime>]) {
     );
 }
 
+/// The step's five products through the tape's `product` (fastest of five each), summed:
+/// `Φα`, `Ψβ`, `dS·αᵀ`, `Φᵀ·dS`, `Ψᵀ·dX` (with `dX = dS`), ms.
 fn five_products<T: facefit_autodiff::ops::dense::Scalar>(
     phi: MatRef<'_, T>,
     alpha: MatRef<'_, T>,
