@@ -7,7 +7,8 @@
 //! 2·N·3V·(3K + 2E) ≈ 4.3 GFLOP.
 //!
 //! Before the benchmarks a per-phase breakdown is printed once (tape forward by term,
-//! backward, Adam, and the step op by op, forward and backward, from a profiled tape);
+//! backward, Adam, and the step op by op, forward and backward, from a profiled tape; then
+//! the products, faer's square-product rate and the memory rate on `[3V, N]` arrays);
 //! set `FACEFIT_BENCH_NO_BREAKDOWN=1` to skip it.
 //! Threads: run with `RAYON_NUM_THREADS=1` and `=2`.
 //!
@@ -336,6 +337,8 @@ fn breakdown() {
         "  large blocks: {hits} reused, {misses} from the system, {:.0} MB cached",
         facefit_autodiff::alloc::LargeBlockCache::cached_bytes() as f64 / 1e6
     );
+    // Last, so that its arrays do not count in the cache figures above.
+    memory_breakdown(3 * p.n_vertices());
 }
 
 /// One op's share of a step: its name, its nodes and their forward and backward ms.
@@ -586,5 +589,71 @@ fn gemm_breakdown() {
         gflop / (sq32 / 1e3),
         4.29 / (gflop / (sq / 1e3)) * 1e3,
         4.29 / (gflop / (sq32 / 1e3)) * 1e3,
+    );
+}
+
+/// What streaming one `[3V, N]` array (65 MB for the reference problem) costs on this
+/// machine, the unit every op outside the products pays in: fastest of six passes, each
+/// on arrays that the previous passes did not touch (three sets rotated, 0.6 GB in all,
+/// so that a pass does not find its arrays in the last-level cache). Reports reading one
+/// array, `a = b − c` (two reads, one write over an array not in cache: what skinning with
+/// its residual does) and `a += b`.
+fn memory_breakdown(rows: usize) {
+    const CHUNK: usize = 1 << 16;
+    let len = rows * N;
+    let fill = |k: usize| -> Vec<f64> {
+        (0..len)
+            .into_par_iter()
+            .map(|i| (i % 1009) as f64 * 1e-3 + k as f64)
+            .collect()
+    };
+    let mut sets: Vec<[Vec<f64>; 3]> = (0..3)
+        .map(|s| [fill(3 * s), fill(3 * s + 1), fill(3 * s + 2)])
+        .collect();
+    let fastest = |sets: &mut Vec<[Vec<f64>; 3]>, f: &dyn Fn(&mut [Vec<f64>; 3])| {
+        (0..6)
+            .map(|r| {
+                let set = &mut sets[r % 3];
+                let t = Instant::now();
+                f(set);
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .fold(f64::INFINITY, f64::min)
+    };
+    // Eight partial sums per chunk, so that the sum is not one chain of dependent adds.
+    let read = fastest(&mut sets, &|[a, _, _]| {
+        let total: f64 = a
+            .par_chunks(CHUNK)
+            .map(|c| {
+                let mut acc = [0.0; 8];
+                for x in c.chunks_exact(8) {
+                    for (s, x) in acc.iter_mut().zip(x) {
+                        *s += x;
+                    }
+                }
+                acc.iter().sum::<f64>()
+            })
+            .sum();
+        divan::black_box(total);
+    });
+    let sub = fastest(&mut sets, &|[a, b, c]| {
+        a.par_chunks_mut(CHUNK)
+            .zip(b.par_chunks(CHUNK))
+            .zip(c.par_chunks(CHUNK))
+            .for_each(|((a, b), c)| {
+                for ((a, b), c) in a.iter_mut().zip(b).zip(c) {
+                    *a = b - c;
+                }
+            });
+    });
+    let add = fastest(&mut sets, &|[a, b, _]| {
+        a.par_chunks_mut(CHUNK)
+            .zip(b.par_chunks(CHUNK))
+            .for_each(|(a, b)| a.iter_mut().zip(b).for_each(|(a, b)| *a += b));
+    });
+    let mb = (len * 8) as f64 / 1e6;
+    eprintln!(
+        "  memory, one [3V, N] array ({mb:.0} MB): read {read:.1} ms ({:.1} GB/s), a = b − c {sub:.1} ms, a += b {add:.1} ms",
+        mb / read
     );
 }
