@@ -7,18 +7,19 @@
 //!
 //! - `sparse_sum_squares_vec3(S, X, c)`: `Σ_j ‖(S ⊗ I₃)·x_j − c‖²` → `[1, 1]` (a
 //!   smoothness energy such as `Σ‖L φ‖²`, or a curvature misfit against a template's
-//!   `c = L x̄`) in one op, keeping the residuals `Y` for backward.
+//!   `c = L x̄`) in one op that keeps nothing but its input for backward.
 //!
-//! Backward: `∂L/∂X += Sᵀ·∂L/∂Y` (for the energy, `2 (Sᵀ ⊗ I₃)·Y` times the output
-//! gradient), with `Sᵀ` built once (also CSR) when the matrix is made.
+//! Backward: `∂L/∂X += Sᵀ·∂L/∂Y`, with `Sᵀ` built once (also CSR) when the matrix is
+//! made; for the energy, `2 ((SᵀS ⊗ I₃)·x_j − (Sᵀ ⊗ I₃)·c)` times the output gradient,
+//! with the Gram matrix `SᵀS` built once, on first use.
 //! Rows are independent, so products run in parallel over columns and row blocks.
 
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use faer::sparse::SparseRowMatRef;
 use rayon::prelude::*;
 
-use crate::lanes::{LANES, Lanes3, ZERO3, interleave};
+use crate::tensor::ColumnWriter;
 use crate::{Graph, Tensor};
 
 /// Why a sparse matrix could not be built.
@@ -83,6 +84,42 @@ impl Csr {
         Self {
             nrows,
             ncols,
+            row_ptr,
+            col_idx,
+            val,
+        }
+    }
+
+    /// `SᵀS` (`[ncols, ncols]`) from `S` (`self`) and its transpose `tr`: row `u` sums
+    /// `S[v, u]·S[v, :]` over the rows `v` that hold column `u`.
+    fn gram(&self, tr: &Csr) -> Self {
+        let c = self.ncols;
+        let (mut acc, mut seen) = (vec![0.0; c], vec![usize::MAX; c]);
+        let (mut row_ptr, mut col_idx, mut val) = (Vec::with_capacity(c + 1), vec![], vec![]);
+        let mut cols: Vec<usize> = Vec::new();
+        row_ptr.push(0);
+        for u in 0..c {
+            cols.clear();
+            for k in tr.row_ptr[u]..tr.row_ptr[u + 1] {
+                let (v, a) = (tr.col_idx[k], tr.val[k]);
+                for m in self.row_ptr[v]..self.row_ptr[v + 1] {
+                    let w = self.col_idx[m];
+                    if seen[w] != u {
+                        seen[w] = u;
+                        acc[w] = 0.0;
+                        cols.push(w);
+                    }
+                    acc[w] += a * self.val[m];
+                }
+            }
+            cols.sort_unstable();
+            col_idx.extend_from_slice(&cols);
+            val.extend(cols.iter().map(|&w| acc[w]));
+            row_ptr.push(col_idx.len());
+        }
+        Self {
+            nrows: c,
+            ncols: c,
             row_ptr,
             col_idx,
             val,
@@ -198,7 +235,31 @@ impl Csr {
 /// backward. Cloning shares the storage.
 #[derive(Clone, Debug)]
 pub struct SparseMatrix {
-    inner: Arc<(Csr, Csr)>,
+    inner: Arc<Inner>,
+}
+
+/// The matrix, its transpose and, once an energy op has asked for it, `SᵀS`.
+#[derive(Debug)]
+struct Inner {
+    fwd: Csr,
+    tr: Csr,
+    gram: OnceLock<Csr>,
+}
+
+impl Inner {
+    fn new(fwd: Csr) -> Self {
+        let tr = fwd.transpose();
+        Self {
+            fwd,
+            tr,
+            gram: OnceLock::new(),
+        }
+    }
+
+    /// `SᵀS` (`[ncols, ncols]`), built on first use.
+    fn gram(&self) -> &Csr {
+        self.gram.get_or_init(|| self.fwd.gram(&self.tr))
+    }
 }
 
 impl SparseMatrix {
@@ -226,9 +287,8 @@ impl SparseMatrix {
             }
         }
         let fwd = Csr::from_sorted_triplets(nrows, ncols, triplets.to_vec());
-        let tr = fwd.transpose();
         Ok(Self {
-            inner: Arc::new((fwd, tr)),
+            inner: Arc::new(Inner::new(fwd)),
         })
     }
 
@@ -241,30 +301,29 @@ impl SparseMatrix {
             }
         }
         let fwd = Csr::from_sorted_triplets(m.nrows(), m.ncols(), t);
-        let tr = fwd.transpose();
         Self {
-            inner: Arc::new((fwd, tr)),
+            inner: Arc::new(Inner::new(fwd)),
         }
     }
 
     /// Number of rows.
     pub fn nrows(&self) -> usize {
-        self.inner.0.nrows
+        self.inner.fwd.nrows
     }
 
     /// Number of columns.
     pub fn ncols(&self) -> usize {
-        self.inner.0.ncols
+        self.inner.fwd.ncols
     }
 
     /// Number of stored entries.
     pub fn nnz(&self) -> usize {
-        self.inner.0.val.len()
+        self.inner.fwd.val.len()
     }
 
     /// Row `i` as (column indices ascending, values).
     pub fn row(&self, i: usize) -> (&[usize], &[f64]) {
-        let s = &self.inner.0;
+        let s = &self.inner.fwd;
         let r = s.row_ptr[i]..s.row_ptr[i + 1];
         (&s.col_idx[r.clone()], &s.val[r])
     }
@@ -272,7 +331,7 @@ impl SparseMatrix {
     /// `(S ⊗ I_block)·X` as a new tensor.
     pub(crate) fn apply(&self, block: usize, x: &Tensor) -> Tensor {
         let mut out = Tensor::zeros(block * self.nrows(), x.cols());
-        self.inner.0.apply(block, 1.0, x, out.as_mut_slice());
+        self.inner.fwd.apply(block, 1.0, x, out.as_mut_slice());
         out
     }
 
@@ -284,7 +343,7 @@ impl SparseMatrix {
         y: &Tensor,
         out: &mut Tensor,
     ) {
-        self.inner.1.apply(block, alpha, y, out.as_mut_slice());
+        self.inner.tr.apply(block, alpha, y, out.as_mut_slice());
     }
 }
 
@@ -316,14 +375,6 @@ pub(crate) fn sparse_matmul<G: Graph + ?Sized>(
 }
 
 impl Csr {
-    /// The columns `[lo, hi)` that hold every entry (`0..0` when there are none).
-    fn col_span(&self) -> std::ops::Range<usize> {
-        match (self.col_idx.iter().min(), self.col_idx.iter().max()) {
-            (Some(&lo), Some(&hi)) => lo..hi + 1,
-            _ => 0..0,
-        }
-    }
-
     /// The rows that hold entries, `[first, last]` (`0..0` when there are none).
     fn row_span(&self) -> std::ops::Range<usize> {
         let first = (0..self.nrows).find(|&i| self.row_ptr[i + 1] > self.row_ptr[i]);
@@ -332,15 +383,6 @@ impl Csr {
             (Some(a), Some(b)) => a..b + 1,
             _ => 0..0,
         }
-    }
-
-    /// `(S ⊗ I₃)` applied to interleaved points `x` (entry `u − x_first` is point `u`)
-    /// for output row `i`.
-    #[inline(always)]
-    fn gather_lanes(&self, i: usize, x: &[Lanes3], x_first: usize) -> Lanes3 {
-        let r = self.row_ptr[i]..self.row_ptr[i + 1];
-        let terms = self.col_idx[r.clone()].iter().zip(&self.val[r]);
-        crate::lanes::weighted_gather(x, terms.map(|(&c, &w)| (c - x_first, w)))
     }
 }
 
@@ -358,18 +400,256 @@ fn sum_squares_wide(x: &[f64]) -> f64 {
     acc.iter().sum::<f64>() + tail
 }
 
-/// `Σ_j ‖(S ⊗ I₃)·x_j − c‖²`, columns in groups of [`LANES`] with each group's points
-/// interleaved by lane, so that each of the stencil's gathers and multiply-adds serves
-/// all the group's columns at once. The residuals stay interleaved for backward, which
-/// gathers them through `Sᵀ` the same way. With `with_l2` the value is `[2, 1]`, the
-/// energy and `Σ‖x‖²` (summed as the points are interleaved), and backward adds both
-/// gradients in its one pass.
+/// Four point columns, each `[3c]` (point `u` at `3u..3u + 3`); a group of fewer
+/// columns repeats its last one.
+type Quad<'a> = [&'a [f64]; 4];
+
+/// The columns `k·4..` of `t` as a [`Quad`] (`k·4 < t.cols()`).
+fn quad(t: &Tensor, k: usize) -> Quad<'_> {
+    let last = t.cols() - 1;
+    std::array::from_fn(|l| t.col((4 * k + l).min(last)))
+}
+
+/// What [`for_rows4`] does with each row it computes. The kernels call it inside their
+/// row loop, so implementations are `#[inline(always)]`: a closure there was compiled as
+/// a call per row, with the four accumulators spilled around it.
+trait RowSink {
+    /// Row `i` of four columns: `p[l] = [x, y, z, _]` for column `l` (the fourth entry is
+    /// not a value).
+    fn row(&mut self, i: usize, p: &[[f64; 4]; 4]);
+}
+
+/// Rows `rows` of `(S ⊗ I₃)` applied to the four point columns `xs`, each handed to `f`.
+#[inline(always)]
+fn for_rows4(
+    csr: &Csr,
+    avx2: bool,
+    rows: std::ops::Range<usize>,
+    xs: Quad<'_>,
+    f: &mut impl RowSink,
+) {
+    assert!(
+        rows.end <= csr.nrows && xs.iter().all(|x| x.len() >= 3 * csr.ncols),
+        "for_rows4: rows {rows:?} of a [{}, {}] matrix against columns of {}",
+        csr.nrows,
+        csr.ncols,
+        xs[0].len()
+    );
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        #[allow(
+            unsafe_code,
+            reason = "`avx2` is true only where the CPU's AVX2 and FMA support was detected"
+        )]
+        // SAFETY: `use_avx2_fma` detected both features `for_rows4_avx2` is built for.
+        unsafe {
+            return for_rows4_avx2(csr, rows, xs, f);
+        }
+    }
+    let _ = avx2;
+    for_rows4_portable(csr, rows, xs, f);
+}
+
+/// [`for_rows4`] in plain Rust.
+#[inline(always)]
+fn for_rows4_portable(csr: &Csr, rows: std::ops::Range<usize>, xs: Quad<'_>, f: &mut impl RowSink) {
+    for i in rows {
+        let mut a = [[0.0; 4]; 4];
+        for k in csr.row_ptr[i]..csr.row_ptr[i + 1] {
+            let (c, w) = (csr.col_idx[k], csr.val[k]);
+            for (a, x) in a.iter_mut().zip(xs) {
+                let p = &x[3 * c..3 * c + 3];
+                a[0] += w * p[0];
+                a[1] += w * p[1];
+                a[2] += w * p[2];
+            }
+        }
+        f.row(i, &a);
+    }
+}
+
+/// [`for_rows4`] with AVX2 and FMA: each stencil term is one four-wide load per column
+/// (its fourth lane, the next point's x, unused; masked for the last point) and one
+/// multiply-add.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn for_rows4_avx2(csr: &Csr, rows: std::ops::Range<usize>, xs: Quad<'_>, f: &mut impl RowSink) {
+    use std::arch::x86_64::{
+        _mm256_fmadd_pd, _mm256_loadu_pd, _mm256_maskload_pd, _mm256_set1_pd, _mm256_setr_epi64x,
+        _mm256_setzero_pd, _mm256_storeu_pd,
+    };
+    let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
+    for i in rows {
+        let mut a = [_mm256_setzero_pd(); 4];
+        let r = csr.row_ptr[i]..csr.row_ptr[i + 1];
+        let (cols, vals) = (&csr.col_idx[r.clone()], &csr.val[r]);
+        // Columns are sorted, so the last is the row's largest: when it is not the last
+        // point, every term may load four values.
+        let inner = cols.last().is_some_and(|&c| c + 1 < csr.ncols);
+        for (&c, &w) in cols.iter().zip(vals) {
+            let w = _mm256_set1_pd(w);
+            for (a, x) in a.iter_mut().zip(xs) {
+                #[allow(unsafe_code, reason = "loads of in-bounds values")]
+                // SAFETY: `c < ncols` (every stored column index is checked when the
+                // matrix is built) and `for_rows4` checked `x.len() ≥ 3·ncols`, so
+                // `x[3c..3c + 3]` is in bounds, and so is `x[3c + 3]` when `c + 1 <
+                // ncols`; otherwise the mask keeps the fourth lane unread.
+                let p = unsafe {
+                    let q = x.as_ptr().add(3 * c);
+                    if inner {
+                        _mm256_loadu_pd(q)
+                    } else {
+                        _mm256_maskload_pd(q, mask)
+                    }
+                };
+                *a = _mm256_fmadd_pd(w, p, *a);
+            }
+        }
+        let mut out = [[0.0; 4]; 4];
+        for (o, a) in out.iter_mut().zip(a) {
+            #[allow(unsafe_code, reason = "a store into a local array of four")]
+            // SAFETY: `o` is four `f64`s, the width of the store.
+            unsafe {
+                _mm256_storeu_pd(o.as_mut_ptr(), a)
+            };
+        }
+        f.row(i, &out);
+    }
+}
+
+/// Whether [`for_rows4_avx2`] may run.
+fn use_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// The energy's forward sink: `Σ‖p − c_i‖²` per lane, over the group's `lanes` columns.
+struct EnergySink<'a> {
+    offset: Option<&'a [f64]>,
+    lanes: usize,
+    e: [[f64; 4]; 4],
+}
+
+impl RowSink for EnergySink<'_> {
+    #[inline(always)]
+    fn row(&mut self, i: usize, p: &[[f64; 4]; 4]) {
+        let c = self
+            .offset
+            .map_or([0.0; 4], |c| [c[3 * i], c[3 * i + 1], c[3 * i + 2], 0.0]);
+        // All four lanes and entries, four-wide (the sums take the values' entries of
+        // the group's columns).
+        for (p, e) in p.iter().zip(&mut self.e) {
+            for d in 0..4 {
+                let y = p[d] - c[d];
+                e[d] += y * y;
+            }
+        }
+    }
+}
+
+impl EnergySink<'_> {
+    /// `Σ‖y‖²` over the group's columns.
+    fn total(&self) -> f64 {
+        self.e[..self.lanes]
+            .iter()
+            .map(|e| e[0] + e[1] + e[2])
+            .sum()
+    }
+}
+
+/// Where the energy's gradient goes: point `u` of lane `l` is `d`.
+trait GradOut {
+    fn put(&mut self, u: usize, l: usize, d: [f64; 3]);
+}
+
+/// Into a fresh gradient, pushed in order.
+impl GradOut for &mut [ColumnWriter<'_>] {
+    #[inline(always)]
+    fn put(&mut self, _: usize, l: usize, d: [f64; 3]) {
+        if let Some(w) = self.get_mut(l) {
+            w.push3(d);
+        }
+    }
+}
+
+/// Added into an existing gradient's columns.
+impl GradOut for Vec<&mut [f64]> {
+    #[inline(always)]
+    fn put(&mut self, u: usize, l: usize, d: [f64; 3]) {
+        if let Some(o) = self.get_mut(l) {
+            let o = &mut o[3 * u..3 * u + 3];
+            o[0] += d[0];
+            o[1] += d[1];
+            o[2] += d[2];
+        }
+    }
+}
+
+/// The energy's backward sink, on rows of `SᵀS`: `α (a − b_u) (+ β x_l[u])` for every
+/// lane, `b = (Sᵀ ⊗ I₃)·c`.
+struct GradSink<'a, O> {
+    xs: Quad<'a>,
+    b: Option<&'a [f64]>,
+    alpha: f64,
+    beta: Option<f64>,
+    out: O,
+}
+
+impl<O: GradOut> RowSink for GradSink<'_, O> {
+    #[inline(always)]
+    fn row(&mut self, u: usize, a: &[[f64; 4]; 4]) {
+        let b = self
+            .b
+            .map_or([0.0; 4], |b| [b[3 * u], b[3 * u + 1], b[3 * u + 2], 0.0]);
+        for (l, (a, x)) in a.iter().zip(self.xs).enumerate() {
+            // Four-wide, as the kernel's accumulators are (the fourth entry is dropped).
+            let mut d = [0.0; 4];
+            for k in 0..4 {
+                d[k] = self.alpha * (a[k] - b[k]);
+            }
+            if let Some(beta) = self.beta {
+                let q = &x[3 * u..3 * u + 3];
+                let q = [q[0], q[1], q[2], 0.0];
+                for k in 0..4 {
+                    d[k] += beta * q[k];
+                }
+            }
+            self.out.put(u, l, [d[0], d[1], d[2]]);
+        }
+    }
+}
+
+/// `Σ_j ‖(S ⊗ I₃)·x_j − c‖²`, four columns per task, straight on the column-major
+/// points: each stencil term reads its point's three contiguous values in every column
+/// of the group. The residuals are not kept: the gradient `2 (Sᵀ ⊗ I₃)(y_j)` is
+/// `2 ((SᵀS ⊗ I₃)·x_j − (Sᵀ ⊗ I₃)·c)`, one pass over `x` with the Gram matrix (built once
+/// per matrix), so forward only reads `x` and backward reads it and writes `∂L/∂x`. With
+/// `with_l2` the value is `[2, 1]`, the energy and `Σ‖x‖²` (summed in the same pass), and
+/// backward adds both gradients in its one pass.
 pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
     g: &mut G,
     s: &SparseMatrix,
     x: &G::Var,
     offset: Option<&[f64]>,
     with_l2: bool,
+) -> G::Var {
+    sparse_sum_squares_vec3_with(g, s, x, offset, with_l2, use_avx2_fma())
+}
+
+/// [`sparse_sum_squares_vec3`] with the kernel chosen (`avx2` only where detected).
+fn sparse_sum_squares_vec3_with<G: Graph + ?Sized>(
+    g: &mut G,
+    s: &SparseMatrix,
+    x: &G::Var,
+    offset: Option<&[f64]>,
+    with_l2: bool,
+    avx2: bool,
 ) -> G::Var {
     let xv = g.value(x);
     assert_eq!(
@@ -389,59 +669,38 @@ pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
             3 * s.nrows()
         );
     }
-    let (fwd, tr) = (&s.inner.0, &s.inner.1);
-    let span = fwd.col_span();
+    let fwd = &s.inner.fwd;
     let n = xv.cols();
-    // Per group of columns: its residuals `Y` (interleaved, every row of S), Σ‖Y‖² and
-    // Σ‖x‖².
-    let groups: Vec<(Vec<Lanes3>, f64, f64)> = (0..n.div_ceil(LANES))
-        .into_par_iter()
-        .map(|grp| {
-            let cols = grp * LANES..(grp * LANES + LANES).min(n);
-            let lanes = cols.len();
-            let xs: Vec<&[f64]> = cols.map(|j| xv.col(j)).collect();
-            let t = interleave(&xs, span.clone());
-            let l2 = if !with_l2 {
-                0.0
-            } else if span == (0..s.ncols()) {
-                // Every point is interleaved (lanes past the group's columns are zero):
-                // sum the squares there, in cache, with twelve running sums.
-                let mut acc = ZERO3;
-                for p in &t {
-                    for (a, q) in acc.as_flattened_mut().iter_mut().zip(p.as_flattened()) {
-                        *a += q * q;
-                    }
-                }
-                acc.as_flattened().iter().sum()
-            } else {
-                xs.iter().map(|x| sum_squares_wide(x)).sum()
-            };
-            // One running sum per coordinate and lane (twelve independent chains).
-            let mut sum = ZERO3;
-            let y: Vec<Lanes3> = (0..fwd.nrows)
-                .map(|i| {
-                    let mut y = fwd.gather_lanes(i, &t, span.start);
-                    for d in 0..3 {
-                        let c = offset.map_or(0.0, |c| c[3 * i + d]);
-                        for (l, y) in y[d].iter_mut().enumerate() {
-                            *y = if l < lanes { *y - c } else { 0.0 };
-                            sum[d][l] += *y * *y;
-                        }
-                    }
-                    y
-                })
-                .collect();
-            (y, sum.iter().flatten().sum(), l2)
-        })
-        .collect();
-    let energy: f64 = groups.iter().map(|(_, s, _)| s).sum();
+    // Per group of four columns: Σ‖y‖² and Σ‖x‖².
+    let mut sums = vec![[0.0f64; 2]; n.div_ceil(4)];
+    sums.par_iter_mut().enumerate().for_each(|(k, sum)| {
+        let xs = quad(xv, k);
+        let lanes = (n - 4 * k).min(4);
+        let mut sink = EnergySink {
+            offset,
+            lanes,
+            e: [[0.0; 4]; 4],
+        };
+        for_rows4(fwd, avx2, 0..fwd.nrows, xs, &mut sink);
+        sum[0] = sink.total();
+        if with_l2 {
+            sum[1] = xs[..lanes].iter().map(|x| sum_squares_wide(x)).sum();
+        }
+    });
+    let energy: f64 = sums.iter().map(|s| s[0]).sum();
     let value = if with_l2 {
-        let l2: f64 = groups.iter().map(|(_, _, l)| l).sum();
+        let l2: f64 = sums.iter().map(|s| s[1]).sum();
         Tensor::from_vec(2, 1, vec![energy, l2])
     } else {
         Tensor::scalar(energy)
     };
-    let (out_rows, tr_span) = (xv.rows(), tr.row_span());
+    // `b = (Sᵀ ⊗ I₃)·c`, the offset's part of the gradient.
+    let b = offset.map(|c| {
+        let mut b = vec![0.0; 3 * s.ncols()];
+        s.inner.tr.apply_col(3, 1.0, c, &mut b, 0);
+        b
+    });
+    let (out_rows, tr_span) = (xv.rows(), s.inner.tr.row_span());
     g.record(value, &[x], |v| {
         let x = v[0];
         let s = s.clone();
@@ -450,39 +709,28 @@ pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
             let alpha = 2.0 * gbar.get(0, 0);
             let beta = if with_l2 { 2.0 * gbar.get(1, 0) } else { 0.0 };
             let xv = ctx.value(x);
-            let tr = &s.inner.1;
-            // ∂/∂x_j = 2ḡ (Sᵀ ⊗ I₃)·y_j (+ 2ḡ_l2 x_j): rows of Sᵀ (points) gather the
-            // residuals.
-            let point_grad = |grp: usize, u: usize, y: &[Lanes3]| {
-                let acc = if tr_span.contains(&u) && tr.row_ptr[u] < tr.row_ptr[u + 1] {
-                    tr.gather_lanes(u, y, 0)
-                } else {
-                    ZERO3
-                };
-                move |l: usize| {
-                    let mut d = [alpha * acc[0][l], alpha * acc[1][l], alpha * acc[2][l]];
-                    if with_l2 {
-                        let p = &xv.col(grp * LANES + l)[3 * u..3 * u + 3];
-                        d = [d[0] + beta * p[0], d[1] + beta * p[1], d[2] + beta * p[2]];
-                    }
-                    d
-                }
-            };
+            let gram = s.inner.gram();
+            let groups = xv.cols().div_ceil(4);
+            let b = b.as_deref();
+            let beta = with_l2.then_some(beta);
             if !ctx.has_grad(x) {
                 // The first gradient of `x`: written in one pass, without a zero fill.
-                let items: Vec<&Vec<Lanes3>> = groups.iter().map(|(y, _, _)| y).collect();
                 let dx = Tensor::from_par_column_groups_push(
                     out_rows,
                     xv.cols(),
-                    LANES,
-                    items,
-                    |grp, y, ws| {
-                        for u in 0..out_rows / 3 {
-                            let d = point_grad(grp, u, y);
-                            for (l, w) in ws.iter_mut().enumerate() {
-                                w.push3(d(l));
-                            }
-                        }
+                    4,
+                    vec![(); groups],
+                    |k, (), ws| {
+                        let rows = 0..out_rows / 3;
+                        let xs = quad(xv, k);
+                        let mut sink = GradSink {
+                            xs,
+                            b,
+                            alpha,
+                            beta,
+                            out: ws,
+                        };
+                        for_rows4(gram, avx2, rows, xs, &mut sink);
                     },
                 );
                 ctx.accumulate(x, dx);
@@ -490,26 +738,112 @@ pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
             }
             let (dx, _) = ctx.grad_mut(x);
             dx.as_mut_slice()
-                .par_chunks_mut(LANES * out_rows)
-                .zip(&groups)
+                .par_chunks_mut(4 * out_rows)
                 .enumerate()
-                .for_each(|(grp, (o, (y, _, _)))| {
-                    let mut outs: Vec<&mut [f64]> = o.chunks_mut(out_rows).collect();
+                .for_each(|(k, o)| {
+                    let outs: Vec<&mut [f64]> = o.chunks_mut(out_rows).collect();
+                    // Points no row of S holds have no energy gradient.
                     let rows = if with_l2 {
                         0..out_rows / 3
                     } else {
                         tr_span.clone()
                     };
-                    for u in rows {
-                        let d = point_grad(grp, u, y);
-                        for (l, o) in outs.iter_mut().enumerate() {
-                            let (o, d) = (&mut o[3 * u..3 * u + 3], d(l));
-                            o[0] += d[0];
-                            o[1] += d[1];
-                            o[2] += d[2];
-                        }
-                    }
+                    let xs = quad(xv, k);
+                    let mut sink = GradSink {
+                        xs,
+                        b,
+                        alpha,
+                        beta,
+                        out: outs,
+                    };
+                    for_rows4(gram, avx2, rows, xs, &mut sink);
                 });
         })
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Tape;
+    use crate::gradcheck::random_tensor;
+
+    /// A random `[r, c]` matrix with about a third of its entries set, always including
+    /// the last column (the point the AVX2 kernel loads masked).
+    fn random_sparse(r: usize, c: usize, seed: u64) -> SparseMatrix {
+        let v = random_tensor(r, c, seed);
+        let mut t = Vec::new();
+        for i in 0..r {
+            for j in 0..c {
+                let x = v.get(i, j);
+                if x.abs() < 0.35 || j == c - 1 {
+                    t.push((i, j, 3.0 * x));
+                }
+            }
+        }
+        SparseMatrix::from_triplets(r, c, &t).expect("in range")
+    }
+
+    #[test]
+    fn the_gram_matrix_is_s_transpose_s() {
+        for (r, c, seed) in [(7, 5, 1), (3, 9, 2), (12, 12, 3)] {
+            let s = random_sparse(r, c, seed);
+            let g = s.inner.gram();
+            let dense = |i: usize, j: usize| {
+                let (cols, vals) = s.row(i);
+                cols.iter().position(|&k| k == j).map_or(0.0, |k| vals[k])
+            };
+            for u in 0..c {
+                let row = g.row_ptr[u]..g.row_ptr[u + 1];
+                assert!(g.col_idx[row.clone()].is_sorted(), "row {u} sorted");
+                for w in 0..c {
+                    let want: f64 = (0..r).map(|i| dense(i, u) * dense(i, w)).sum();
+                    let got = g.col_idx[row.clone()]
+                        .iter()
+                        .position(|&k| k == w)
+                        .map_or(0.0, |k| g.val[g.row_ptr[u] + k]);
+                    assert!(
+                        (got - want).abs() <= 1e-12 * (1.0 + want.abs()),
+                        "({u}, {w})"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_avx2_energy_kernels_agree_with_the_portable_ones() {
+        if !use_avx2_fma() {
+            return;
+        }
+        // Column counts with whole and partial groups of four, square and not.
+        for (r, c, m, seed) in [(9, 9, 7, 1), (5, 11, 4, 2), (13, 6, 9, 3)] {
+            let s = random_sparse(r, c, seed);
+            let x = random_tensor(3 * c, m, seed ^ 7);
+            let offset = random_tensor(3 * r, 1, seed ^ 9).into_vec();
+            for (with_offset, with_l2) in [(false, false), (true, false), (false, true)] {
+                let run = |avx2: bool| {
+                    let mut t = Tape::new();
+                    let p = t.param(x.clone());
+                    let c = with_offset.then_some(offset.as_slice());
+                    let e = sparse_sum_squares_vec3_with(&mut t, &s, &p, c, with_l2, avx2);
+                    let seed = Tensor::from_fn(t.value(&e).rows(), 1, |i, _| 1.0 + i as f64);
+                    let value = t.value(&e).clone();
+                    let grad = t.backward_with(e, seed).wrt(p).expect("grad").clone();
+                    (value, grad)
+                };
+                let ((va, ga), (vb, gb)) = (run(true), run(false));
+                let close = |a: &Tensor, b: &Tensor| {
+                    let scale = 1.0 + b.max_abs();
+                    a.as_slice()
+                        .iter()
+                        .zip(b.as_slice())
+                        .all(|(a, b)| (a - b).abs() <= 1e-12 * scale)
+                };
+                let case = format!("[{r}, {c}], m = {m}, offset {with_offset}, l2 {with_l2}");
+                assert!(close(&va, &vb), "value, {case}: {va:?} vs {vb:?}");
+                assert!(close(&ga, &gb), "gradient, {case}");
+            }
+        }
+    }
 }
