@@ -438,7 +438,8 @@ fn affine_by_row_blocks(
 
 /// A fresh `[m, n]` matrix filled from `D` (or the broadcast column) one block of
 /// [`ROW_BLOCK`] rows per task, each task then calling `add(view, r)` for every part `r`
-/// of `rows` inside its block, `view` the block's rows `r` (in cache, just copied).
+/// of `rows` inside its block, `view` the block's rows `r` in the task's scratch copy (in
+/// cache), which is then streamed into the output.
 fn fill_by_row_blocks(
     m: usize,
     n: usize,
@@ -448,14 +449,30 @@ fn fill_by_row_blocks(
     add: impl Fn(MatMut<'_, f64>, Range<usize>) + Sync,
 ) -> Tensor {
     #[allow(unsafe_code, reason = "see the SAFETY comment")]
-    // SAFETY: the task copies `D` into its block of the one output.
+    // SAFETY: the task streams its block into the one output.
     let [y] = unsafe {
         fresh_by_row_blocks((m, n), |[out], blk| {
-            let block = out.copied_from(|j| addend_rows(d, broadcast, j, &blk));
-            add_parts(block, blk.start, rows, &add);
+            let mut block = addend_block(d, broadcast, &blk, n);
+            add_parts(block_view(&mut block, &blk, n), blk.start, rows, &add);
+            out.streamed_from(&block);
         })
     };
     y
+}
+
+/// A task's rows `r` of every column of `D` (or of its broadcast column), column-major
+/// `[r.len(), n]`: the block its products then update in cache.
+fn addend_block(d: &Tensor, broadcast: bool, r: &Range<usize>, n: usize) -> Vec<f64> {
+    let mut block = Vec::with_capacity(r.len() * n);
+    for j in 0..n {
+        block.extend_from_slice(addend_rows(d, broadcast, j, r));
+    }
+    block
+}
+
+/// A task's block of rows `r` (`[r.len(), n]`, column-major) as a matrix view.
+fn block_view<'a>(block: &'a mut [f64], r: &Range<usize>, n: usize) -> MatMut<'a, f64> {
+    MatMut::from_column_major_slice_mut(block, r.len(), n)
 }
 
 /// Rows `r` of column `j` of `D`, or of its only column when it is broadcast.
@@ -490,38 +507,77 @@ struct FreshRows {
 }
 
 impl FreshRows {
-    /// Writes the task's rows of every column `j` from `src(j)` (as many values as
-    /// rows) and views them.
+    /// Writes the task's rows of every column from `block` (`[rows.len(), n]`,
+    /// column-major) with non-temporal stores where the target allows them: the lines
+    /// are written without being read for ownership first, which for a fresh `[3V, N]`
+    /// output saves a read of its 65 MB. A fence then orders the stores before the task
+    /// ends.
     ///
     /// # Panics
-    /// If a source column has the wrong length.
+    /// If `block` is not `rows.len()·n` values.
     #[allow(
         unsafe_code,
-        reason = "the rows are written in full before they are viewed, and they belong to this task alone"
+        reason = "the rows belong to this task alone and lie inside the allocation"
     )]
-    fn copied_from<'a>(self, src: impl Fn(usize) -> &'a [f64]) -> MatMut<'a, f64> {
+    fn streamed_from(self, block: &[f64]) {
         let Self { ptr, m, n, rows } = self;
+        let h = rows.len();
+        assert_eq!(block.len(), h * n, "a block of the wrong size");
         for j in 0..n {
-            let s = src(j);
-            assert_eq!(s.len(), rows.len(), "a source column of the wrong length");
+            let src = &block[j * h..(j + 1) * h];
             // SAFETY: rows `rows` of column `j` lie inside the `m·n` allocation
             // ([`fresh_by_row_blocks`] made them so) and belong to this task alone.
-            unsafe {
-                std::ptr::copy_nonoverlapping(s.as_ptr(), ptr.at(j * m + rows.start), s.len())
-            };
+            unsafe { stream_copy(ptr.at(j * m + rows.start), src) };
         }
-        // SAFETY: every element of these rows was written just above; the view has the
-        // buffer's column stride `m` and covers only this task's rows.
-        unsafe { MatMut::from_raw_parts_mut(ptr.at(rows.start), rows.len(), n, 1, m as isize) }
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: SSE2, part of the x86_64 baseline; a fence has no operands.
+        unsafe {
+            std::arch::x86_64::_mm_sfence()
+        };
     }
+}
+
+/// Copies `src` to `dst` (`src.len()` values) with non-temporal stores of 16-byte
+/// aligned pairs where the target has them (SSE2 on x86_64), plain copies otherwise.
+///
+/// # Safety
+/// `dst` must be valid for `src.len()` writes and not overlap `src`.
+#[allow(unsafe_code, reason = "raw stores into the caller's buffer")]
+unsafe fn stream_copy(dst: *mut f64, src: &[f64]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_loadu_pd, _mm_stream_pd};
+        // The first value goes alone when `dst` is not 16-byte aligned.
+        let head = ((dst as usize / 8) % 2).min(src.len());
+        // SAFETY: every store is at `dst + i` for `i < src.len()` (the caller's bound),
+        // the streamed ones at 16-byte aligned addresses; every load is inside `src`.
+        unsafe {
+            if head == 1 {
+                *dst = src[0];
+            }
+            let mut i = head;
+            while i + 2 <= src.len() {
+                _mm_stream_pd(dst.add(i), _mm_loadu_pd(src.as_ptr().add(i)));
+                i += 2;
+            }
+            if i < src.len() {
+                *dst.add(i) = src[i];
+            }
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    // SAFETY: the caller's bound.
+    unsafe {
+        std::ptr::copy_nonoverlapping(src.as_ptr(), dst, src.len())
+    };
 }
 
 /// `K` fresh `[m, n]` matrices written one block of [`ROW_BLOCK`] rows per task:
 /// `task(outputs, rows)` gets each output's block of rows.
 ///
 /// # Safety
-/// `task` must call [`FreshRows::copied_from`] on every output it is given (the outputs
-/// are uninitialised until then).
+/// `task` must call [`FreshRows::streamed_from`] on every output it is given (the
+/// outputs are uninitialised until then).
 #[allow(
     unsafe_code,
     reason = "the caller writes every block of every output, and the lengths are set after all of them"
@@ -588,10 +644,11 @@ fn affine_pair_by_row_blocks(
 }
 
 /// Two fresh `[m, n]` matrices `Y1 = D + P1` and `Y2 = Y1 + P2`, one block of
-/// [`ROW_BLOCK`] rows per task: the task copies its rows of `D` into `Y1` and calls
-/// `add1(view, its rows)`, then copies those rows, still in cache, into `Y2` and calls
-/// `add2(view, r)` for every part `r` of `rows` inside its block (so `Y1` is not read
-/// back from memory).
+/// [`ROW_BLOCK`] rows per task: the task copies its rows of `D` into a scratch block,
+/// calls `add1(view, its rows)` on it and streams it into `Y1`, then calls `add2(view, r)`
+/// on the same block for every part `r` of `rows` inside it and streams it into `Y2`. The
+/// block stays in cache throughout, and neither output is read from memory before it is
+/// written.
 fn pair_by_row_blocks(
     (m, n): (usize, usize),
     d: &Tensor,
@@ -601,18 +658,14 @@ fn pair_by_row_blocks(
     add2: impl Fn(MatMut<'_, f64>, Range<usize>) + Sync,
 ) -> (Tensor, Tensor) {
     #[allow(unsafe_code, reason = "see the SAFETY comment")]
-    // SAFETY: the task copies `D` into its block of `Y1` and that block into `Y2`.
+    // SAFETY: the task streams its block into `Y1` and then into `Y2`.
     let [y1, y2] = unsafe {
         fresh_by_row_blocks((m, n), |[o1, o2], blk| {
-            let mut y1 = o1.copied_from(|j| addend_rows(d, broadcast, j, &blk));
-            add1(y1.as_mut(), blk.clone());
-            let y1 = y1.as_ref();
-            add_parts(
-                o2.copied_from(|j| contiguous(y1.col(j))),
-                blk.start,
-                rows,
-                &add2,
-            );
+            let mut block = addend_block(d, broadcast, &blk, n);
+            add1(block_view(&mut block, &blk, n), blk.clone());
+            o1.streamed_from(&block);
+            add_parts(block_view(&mut block, &blk, n), blk.start, rows, &add2);
+            o2.streamed_from(&block);
         })
     };
     (y1, y2)
@@ -839,6 +892,36 @@ pub(crate) fn transpose<G: Graph + ?Sized>(g: &mut G, x: &G::Var) -> G::Var {
 mod tests {
     use super::*;
     use crate::gradcheck::random_tensor;
+
+    /// The streamed copy writes exactly `src` at either alignment and any length, and
+    /// nothing past it.
+    #[test]
+    fn stream_copy_writes_exactly_the_source() {
+        for offset in 0..2 {
+            for len in 0..9 {
+                let src: Vec<f64> = (0..len).map(|i| i as f64 + 0.5).collect();
+                let mut buf = vec![-1.0; len + 4];
+                #[allow(unsafe_code, reason = "the test's buffer holds offset + len values")]
+                // SAFETY: `buf` has `len + 4` values, so `offset + len` fit.
+                unsafe {
+                    stream_copy(buf.as_mut_ptr().add(offset), &src)
+                };
+                #[cfg(target_arch = "x86_64")]
+                #[allow(unsafe_code, reason = "a fence")]
+                // SAFETY: SSE2 is baseline on x86_64.
+                unsafe {
+                    std::arch::x86_64::_mm_sfence()
+                };
+                assert_eq!(
+                    &buf[offset..offset + len],
+                    &src[..],
+                    "offset {offset}, len {len}"
+                );
+                assert!(buf[..offset].iter().all(|&x| x == -1.0));
+                assert!(buf[offset + len..].iter().all(|&x| x == -1.0));
+            }
+        }
+    }
 
     /// The row-block affine product (tall outputs) equals the copy-then-accumulate one,
     /// for a full addend and a broadcast column, on 1 and 3 threads.
