@@ -316,6 +316,7 @@ fn normal_sums_into(s: &SurfaceIndex, x: &[f64], sums: &mut [f64]) {
 
 /// Normal sums `s_v` of one group of interleaved columns (`p`: the points of
 /// `s.span`), in surface order.
+#[inline(always)]
 fn normal_sums_lanes(s: &SurfaceIndex, p: &[Lanes3]) -> Vec<Lanes3> {
     let first = s.span.start;
     let mut sums = vec![lanes::ZERO3; s.vertices.len()];
@@ -352,7 +353,74 @@ type Unit = (Lanes3, Lane);
 /// The normal term on one group of interleaved columns: points `p` (those of
 /// `s.span`), target normals `t` (surface order); returns the unit normals (kept for
 /// backward) and each lane's misfit `Σ_v ‖y_v − n̄_v‖²`.
+/// The normal term's forward for one group: [`normal_group_forward_body`], in its AVX2
+/// and FMA build where the CPU has them.
 fn normal_group_forward(s: &SurfaceIndex, p: &[Lanes3], t: &[Lanes3]) -> (Vec<Unit>, Lane) {
+    #[cfg(target_arch = "x86_64")]
+    if use_avx2() {
+        #[allow(
+            unsafe_code,
+            reason = "`use_avx2` detected the features the build needs"
+        )]
+        // SAFETY: `use_avx2` detected AVX2 and FMA.
+        return unsafe { normal_group_forward_avx2(s, p, t) };
+    }
+    normal_group_forward_body(s, p, t)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn normal_group_forward_avx2(s: &SurfaceIndex, p: &[Lanes3], t: &[Lanes3]) -> (Vec<Unit>, Lane) {
+    normal_group_forward_body(s, p, t)
+}
+
+/// The normal term's backward for one group: [`normal_group_backward_body`], in its AVX2
+/// and FMA build where the CPU has them.
+fn normal_group_backward(
+    s: &SurfaceIndex,
+    p: &[Lanes3],
+    unit: &[Unit],
+    t: &[Lanes3],
+    gbar: f64,
+) -> Vec<Lanes3> {
+    #[cfg(target_arch = "x86_64")]
+    if use_avx2() {
+        #[allow(
+            unsafe_code,
+            reason = "`use_avx2` detected the features the build needs"
+        )]
+        // SAFETY: `use_avx2` detected AVX2 and FMA.
+        return unsafe { normal_group_backward_avx2(s, p, unit, t, gbar) };
+    }
+    normal_group_backward_body(s, p, unit, t, gbar)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn normal_group_backward_avx2(
+    s: &SurfaceIndex,
+    p: &[Lanes3],
+    unit: &[Unit],
+    t: &[Lanes3],
+    gbar: f64,
+) -> Vec<Lanes3> {
+    normal_group_backward_body(s, p, unit, t, gbar)
+}
+
+/// Whether the AVX2 builds of the group kernels may run.
+fn use_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+#[inline(always)]
+fn normal_group_forward_body(s: &SurfaceIndex, p: &[Lanes3], t: &[Lanes3]) -> (Vec<Unit>, Lane) {
     let sums = normal_sums_lanes(s, p);
     let mut e = [0.0; LANES];
     let unit = sums
@@ -371,7 +439,8 @@ fn normal_group_forward(s: &SurfaceIndex, p: &[Lanes3], t: &[Lanes3]) -> (Vec<Un
 
 /// Backward of [`normal_group_forward`] for `ḡ = ∂L/∂(misfit)`: `∂L/∂p` over the
 /// points of `s.span` (entry `i` is point `s.span.start + i`).
-fn normal_group_backward(
+#[inline(always)]
+fn normal_group_backward_body(
     s: &SurfaceIndex,
     p: &[Lanes3],
     unit: &[Unit],
@@ -1425,6 +1494,35 @@ mod tests {
         for (a, b) in grad_all.as_slice().iter().zip(want.as_slice()) {
             assert!((a - b).abs() <= 1e-12 * scale, "gradient {a} vs {b}");
         }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx2_normal_kernels_give_the_portable_bits() {
+        if !use_avx2() {
+            return;
+        }
+        let (s, _, x) = fixture();
+        let p = lanes::interleave(&group_cols(&x, 0), s.span.clone());
+        let ns = s.vertices.len();
+        let t = lanes::interleave(&group_cols(&random_tensor(3 * ns, 4, 3), 0), 0..ns);
+        #[allow(
+            unsafe_code,
+            reason = "the AVX2 builds, on a CPU that has AVX2 and FMA"
+        )]
+        // SAFETY: `use_avx2` detected both features.
+        let ((unit, e), (unit_p, e_p)) = unsafe {
+            (
+                normal_group_forward_avx2(&s, &p, &t),
+                normal_group_forward_body(&s, &p, &t),
+            )
+        };
+        assert_eq!(e, e_p);
+        assert_eq!(unit, unit_p);
+        #[allow(unsafe_code, reason = "the AVX2 build, on a CPU that has AVX2 and FMA")]
+        // SAFETY: `use_avx2` detected both features.
+        let dp = unsafe { normal_group_backward_avx2(&s, &p, &unit, &t, 0.7) };
+        assert_eq!(dp, normal_group_backward_body(&s, &p, &unit, &t, 0.7));
     }
 
     #[test]
