@@ -1010,30 +1010,12 @@ pub fn mesh_terms<G: Graph>(
                 .enumerate()
                 .for_each(|(grp, (d, m))| {
                     let mut outs: Vec<&mut [f64]> = d.chunks_mut(rows).collect();
-                    if (which.edge && g_edge != 0.0) || (which.curvature && g_curv != 0.0) {
-                        let (p, n) = (&m.points, s.span.len());
-                        let mut dp = vec![lanes::ZERO3; n];
-                        if which.edge && g_edge != 0.0 {
-                            for (&ab, &l0) in s.edges.iter().zip(&s.template_edges_sq) {
-                                let (e, q) = edge_residual(p, first, ab, l0);
-                                let ge = lanes::scale3(&e, lanes::map(q, |q| 4.0 * g_edge * q));
-                                lanes::add_assign3(&mut dp[ab[0] as usize - first], &ge);
-                                lanes::sub_assign3(&mut dp[ab[1] as usize - first], &ge);
-                            }
-                        }
-                        if which.curvature && g_curv != 0.0 {
-                            // ∂/∂x_u of Σ‖y_v‖² with y_v = Σ_u L_vu x_u − c_v: 2 L_vu y_v.
-                            for (i, y) in m.residuals.iter().enumerate() {
-                                let gy = lanes::scale3(y, [2.0 * g_curv; LANES]);
-                                let (cols, ws) = s.laplacian.row(i);
-                                for (&c, &w) in cols.iter().zip(ws) {
-                                    lanes::add_assign3(
-                                        &mut dp[c - first],
-                                        &lanes::scale3(&gy, [w; LANES]),
-                                    );
-                                }
-                            }
-                        }
+                    let (ge, gc) = (
+                        if which.edge { g_edge } else { 0.0 },
+                        if which.curvature { g_curv } else { 0.0 },
+                    );
+                    if ge != 0.0 || gc != 0.0 {
+                        let dp = mesh_group_backward(&s, m, ge, gc);
                         lanes::add_deinterleaved(&dp, first, &mut outs);
                     }
                     if which.degenerate && g_deg != 0.0 {
@@ -1054,6 +1036,52 @@ pub fn mesh_terms<G: Graph>(
                 });
         })
     })
+}
+
+/// One group's gradient of the edge (`ge = ∂L/∂edge`) and curvature (`gc`) terms at
+/// the interleaved points of `s.span`, in the AVX2 and FMA build where the CPU has them.
+fn mesh_group_backward(s: &SurfaceIndex, m: &MeshGroup, ge: f64, gc: f64) -> Vec<Lanes3> {
+    #[cfg(target_arch = "x86_64")]
+    if use_avx2() {
+        #[allow(
+            unsafe_code,
+            reason = "`use_avx2` detected the features the build needs"
+        )]
+        // SAFETY: `use_avx2` detected AVX2 and FMA.
+        return unsafe { mesh_group_backward_avx2(s, m, ge, gc) };
+    }
+    mesh_group_backward_body(s, m, ge, gc)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn mesh_group_backward_avx2(s: &SurfaceIndex, m: &MeshGroup, ge: f64, gc: f64) -> Vec<Lanes3> {
+    mesh_group_backward_body(s, m, ge, gc)
+}
+
+#[inline(always)]
+fn mesh_group_backward_body(s: &SurfaceIndex, m: &MeshGroup, ge: f64, gc: f64) -> Vec<Lanes3> {
+    let (first, p) = (s.span.start, &m.points);
+    let mut dp = vec![lanes::ZERO3; s.span.len()];
+    if ge != 0.0 {
+        for (&ab, &l0) in s.edges.iter().zip(&s.template_edges_sq) {
+            let (e, q) = edge_residual(p, first, ab, l0);
+            let g = lanes::scale3(&e, lanes::map(q, |q| 4.0 * ge * q));
+            lanes::add_assign3(&mut dp[ab[0] as usize - first], &g);
+            lanes::sub_assign3(&mut dp[ab[1] as usize - first], &g);
+        }
+    }
+    if gc != 0.0 {
+        // ∂/∂x_u of Σ‖y_v‖² with y_v = Σ_u L_vu x_u − c_v: 2 L_vu y_v.
+        for (i, y) in m.residuals.iter().enumerate() {
+            let gy = lanes::scale3(y, [2.0 * gc; LANES]);
+            let (cols, ws) = s.laplacian.row(i);
+            for (&c, &w) in cols.iter().zip(ws) {
+                lanes::add_assign3(&mut dp[c - first], &lanes::scale3(&gy, [w; LANES]));
+            }
+        }
+    }
+    dp
 }
 
 /// Edge `(a, b)`'s difference `x_a − x_b` and `q = ‖x_a − x_b‖² − ℓ²` per lane (`p`: the
@@ -1498,7 +1526,7 @@ mod tests {
 
     #[cfg(target_arch = "x86_64")]
     #[test]
-    fn the_avx2_normal_kernels_give_the_portable_bits() {
+    fn the_avx2_group_kernels_give_the_portable_bits() {
         if !use_avx2() {
             return;
         }
@@ -1523,6 +1551,19 @@ mod tests {
         // SAFETY: `use_avx2` detected both features.
         let dp = unsafe { normal_group_backward_avx2(&s, &p, &unit, &t, 0.7) };
         assert_eq!(dp, normal_group_backward_body(&s, &p, &unit, &t, 0.7));
+        // The mesh terms' backward, from a group's points and some curvature residuals.
+        let m = MeshGroup {
+            edge: 0.0,
+            curvature: 0.0,
+            degenerate: 0.0,
+            points: p.clone(),
+            residuals: t.clone(),
+            active: Vec::new(),
+        };
+        #[allow(unsafe_code, reason = "the AVX2 build, on a CPU that has AVX2 and FMA")]
+        // SAFETY: `use_avx2` detected both features.
+        let dp = unsafe { mesh_group_backward_avx2(&s, &m, 0.3, -1.1) };
+        assert_eq!(dp, mesh_group_backward_body(&s, &m, 0.3, -1.1));
     }
 
     #[test]
