@@ -518,7 +518,7 @@ fn for_rows4_avx2(csr: &Csr, rows: std::ops::Range<usize>, xs: Quad<'_>, f: &mut
 }
 
 /// Whether [`for_rows4_avx2`] may run.
-fn use_avx2_fma() -> bool {
+pub(crate) fn use_avx2_fma() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
@@ -630,20 +630,12 @@ impl<O: GradOut> RowSink for GradSink<'_, O> {
 /// of the group. The residuals are not kept: the gradient `2 (Sᵀ ⊗ I₃)(y_j)` is
 /// `2 ((SᵀS ⊗ I₃)·x_j − (Sᵀ ⊗ I₃)·c)`, one pass over `x` with the Gram matrix (built once
 /// per matrix), so forward only reads `x` and backward reads it and writes `∂L/∂x`. With
-/// `with_l2` the value is `[2, 1]`, the energy and `Σ‖x‖²` (summed in the same pass), and
-/// backward adds both gradients in its one pass.
+/// `with_l2` the value is `[2, 1]`, the energy and `Σ‖x‖²` (summed per group right after
+/// its stencil pass, while the columns are in cache), and backward adds both gradients in
+/// its one pass.
+///
+/// `avx2` picks the kernel (true only where [`use_avx2_fma`] detected the features).
 pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
-    g: &mut G,
-    s: &SparseMatrix,
-    x: &G::Var,
-    offset: Option<&[f64]>,
-    with_l2: bool,
-) -> G::Var {
-    sparse_sum_squares_vec3_with(g, s, x, offset, with_l2, use_avx2_fma())
-}
-
-/// [`sparse_sum_squares_vec3`] with the kernel chosen (`avx2` only where detected).
-fn sparse_sum_squares_vec3_with<G: Graph + ?Sized>(
     g: &mut G,
     s: &SparseMatrix,
     x: &G::Var,
@@ -826,7 +818,7 @@ mod tests {
                     let mut t = Tape::new();
                     let p = t.param(x.clone());
                     let c = with_offset.then_some(offset.as_slice());
-                    let e = sparse_sum_squares_vec3_with(&mut t, &s, &p, c, with_l2, avx2);
+                    let e = sparse_sum_squares_vec3(&mut t, &s, &p, c, with_l2, avx2);
                     let seed = Tensor::from_fn(t.value(&e).rows(), 1, |i, _| 1.0 + i as f64);
                     let value = t.value(&e).clone();
                     let grad = t.backward_with(e, seed).wrt(p).expect("grad").clone();
