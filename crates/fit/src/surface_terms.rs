@@ -353,58 +353,51 @@ type Unit = (Lanes3, Lane);
 /// The normal term on one group of interleaved columns: points `p` (those of
 /// `s.span`), target normals `t` (surface order); returns the unit normals (kept for
 /// backward) and each lane's misfit `Σ_v ‖y_v − n̄_v‖²`.
-/// The normal term's forward for one group: [`normal_group_forward_body`], in its AVX2
-/// and FMA build where the CPU has them.
-fn normal_group_forward(s: &SurfaceIndex, p: &[Lanes3], t: &[Lanes3]) -> (Vec<Unit>, Lane) {
-    #[cfg(target_arch = "x86_64")]
-    if use_avx2() {
-        #[allow(
-            unsafe_code,
-            reason = "`use_avx2` detected the features the build needs"
-        )]
-        // SAFETY: `use_avx2` detected AVX2 and FMA.
-        return unsafe { normal_group_forward_avx2(s, p, t) };
-    }
-    normal_group_forward_body(s, p, t)
+/// Defines the group kernel `$name`, which runs `$body` in its AVX2 and FMA build
+/// `$avx2` (a `#[target_feature]` copy of the same code: the same bits, four lanes per
+/// instruction instead of two) where the CPU has them, and as built otherwise.
+macro_rules! with_avx2_build {
+    ($(#[$doc:meta])* fn $name:ident, $avx2:ident ($($arg:ident: $ty:ty),*) -> $ret:ty = $body:ident) => {
+        $(#[$doc])*
+        fn $name($($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            if use_avx2() {
+                #[allow(
+                    unsafe_code,
+                    reason = "`use_avx2` detected the features the build needs"
+                )]
+                // SAFETY: `use_avx2` detected AVX2 and FMA.
+                return unsafe { $avx2($($arg),*) };
+            }
+            $body($($arg),*)
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        fn $avx2($($arg: $ty),*) -> $ret {
+            $body($($arg),*)
+        }
+    };
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn normal_group_forward_avx2(s: &SurfaceIndex, p: &[Lanes3], t: &[Lanes3]) -> (Vec<Unit>, Lane) {
-    normal_group_forward_body(s, p, t)
+with_avx2_build! {
+    /// The normal term's forward for one group ([`normal_group_forward_body`]).
+    fn normal_group_forward, normal_group_forward_avx2(
+        s: &SurfaceIndex,
+        p: &[Lanes3],
+        t: &[Lanes3]
+    ) -> (Vec<Unit>, Lane) = normal_group_forward_body
 }
 
-/// The normal term's backward for one group: [`normal_group_backward_body`], in its AVX2
-/// and FMA build where the CPU has them.
-fn normal_group_backward(
-    s: &SurfaceIndex,
-    p: &[Lanes3],
-    unit: &[Unit],
-    t: &[Lanes3],
-    gbar: f64,
-) -> Vec<Lanes3> {
-    #[cfg(target_arch = "x86_64")]
-    if use_avx2() {
-        #[allow(
-            unsafe_code,
-            reason = "`use_avx2` detected the features the build needs"
-        )]
-        // SAFETY: `use_avx2` detected AVX2 and FMA.
-        return unsafe { normal_group_backward_avx2(s, p, unit, t, gbar) };
-    }
-    normal_group_backward_body(s, p, unit, t, gbar)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn normal_group_backward_avx2(
-    s: &SurfaceIndex,
-    p: &[Lanes3],
-    unit: &[Unit],
-    t: &[Lanes3],
-    gbar: f64,
-) -> Vec<Lanes3> {
-    normal_group_backward_body(s, p, unit, t, gbar)
+with_avx2_build! {
+    /// The normal term's backward for one group ([`normal_group_backward_body`]).
+    fn normal_group_backward, normal_group_backward_avx2(
+        s: &SurfaceIndex,
+        p: &[Lanes3],
+        unit: &[Unit],
+        t: &[Lanes3],
+        gbar: f64
+    ) -> Vec<Lanes3> = normal_group_backward_body
 }
 
 /// Whether the AVX2 builds of the group kernels may run.
@@ -1038,27 +1031,18 @@ pub fn mesh_terms<G: Graph>(
     })
 }
 
-/// One group's gradient of the edge (`ge = ∂L/∂edge`) and curvature (`gc`) terms at
-/// the interleaved points of `s.span`, in the AVX2 and FMA build where the CPU has them.
-fn mesh_group_backward(s: &SurfaceIndex, m: &MeshGroup, ge: f64, gc: f64) -> Vec<Lanes3> {
-    #[cfg(target_arch = "x86_64")]
-    if use_avx2() {
-        #[allow(
-            unsafe_code,
-            reason = "`use_avx2` detected the features the build needs"
-        )]
-        // SAFETY: `use_avx2` detected AVX2 and FMA.
-        return unsafe { mesh_group_backward_avx2(s, m, ge, gc) };
-    }
-    mesh_group_backward_body(s, m, ge, gc)
+with_avx2_build! {
+    /// One group's gradient of the edge (`ge = ∂L/∂edge`) and curvature (`gc`) terms at
+    /// the interleaved points of `s.span` ([`mesh_group_backward_body`]).
+    fn mesh_group_backward, mesh_group_backward_avx2(
+        s: &SurfaceIndex,
+        m: &MeshGroup,
+        ge: f64,
+        gc: f64
+    ) -> Vec<Lanes3> = mesh_group_backward_body
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn mesh_group_backward_avx2(s: &SurfaceIndex, m: &MeshGroup, ge: f64, gc: f64) -> Vec<Lanes3> {
-    mesh_group_backward_body(s, m, ge, gc)
-}
-
+/// The body of [`mesh_group_backward`].
 #[inline(always)]
 fn mesh_group_backward_body(s: &SurfaceIndex, m: &MeshGroup, ge: f64, gc: f64) -> Vec<Lanes3> {
     let (first, p) = (s.span.start, &m.points);

@@ -601,6 +601,24 @@ struct GradSink<'a, O> {
     out: O,
 }
 
+impl<'a, O: GradOut> GradSink<'a, O> {
+    fn new(xs: Quad<'a>, b: Option<&'a [f64]>, alpha: f64, beta: Option<f64>, out: O) -> Self {
+        Self {
+            xs,
+            b,
+            alpha,
+            beta,
+            out,
+        }
+    }
+
+    /// The gradient at the points `rows` (rows of `gram`, the Gram matrix `SᵀS`).
+    fn run(mut self, gram: &Csr, avx2: bool, rows: std::ops::Range<usize>) {
+        let xs = self.xs;
+        for_rows4(gram, avx2, rows, xs, &mut self);
+    }
+}
+
 impl<O: GradOut> RowSink for GradSink<'_, O> {
     #[inline(always)]
     fn row(&mut self, u: usize, a: &[[f64; 4]; 4]) {
@@ -713,16 +731,8 @@ pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
                     4,
                     vec![(); groups],
                     |k, (), ws| {
-                        let rows = 0..out_rows / 3;
-                        let xs = quad(xv, k);
-                        let mut sink = GradSink {
-                            xs,
-                            b,
-                            alpha,
-                            beta,
-                            out: ws,
-                        };
-                        for_rows4(gram, avx2, rows, xs, &mut sink);
+                        let sink = GradSink::new(quad(xv, k), b, alpha, beta, ws);
+                        sink.run(gram, avx2, 0..out_rows / 3);
                     },
                 );
                 ctx.accumulate(x, dx);
@@ -740,15 +750,7 @@ pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
                     } else {
                         tr_span.clone()
                     };
-                    let xs = quad(xv, k);
-                    let mut sink = GradSink {
-                        xs,
-                        b,
-                        alpha,
-                        beta,
-                        out: outs,
-                    };
-                    for_rows4(gram, avx2, rows, xs, &mut sink);
+                    GradSink::new(quad(xv, k), b, alpha, beta, outs).run(gram, avx2, rows);
                 });
         })
     })
