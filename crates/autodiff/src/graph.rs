@@ -159,14 +159,14 @@ pub trait Graph {
         x: &Self::Var,
         offset: Option<&[f64]>,
     ) -> Self::Var {
-        sparse::sparse_sum_squares_vec3(self, s, x, offset, false, sparse::use_avx2_fma())
+        sparse::sparse_sum_squares_vec3(self, s, x, offset, false, crate::ops::avx2_fma_detected())
     }
 
     /// `[Σ_j ‖(S ⊗ I₃)·x_j‖², Σ‖x‖²]` (`[2, 1]`): [`Graph::sparse_sum_squares_vec3`] and
     /// [`Graph::sum_squares`] of the same points in one op, one pass each way (such as
     /// the smoothness and L2 penalties of a basis).
     fn sparse_sum_squares_vec3_and_l2(&mut self, s: &SparseMatrix, x: &Self::Var) -> Self::Var {
-        sparse::sparse_sum_squares_vec3(self, s, x, None, true, sparse::use_avx2_fma())
+        sparse::sparse_sum_squares_vec3(self, s, x, None, true, crate::ops::avx2_fma_detected())
     }
 
     /// `a + b`, same shapes.

@@ -28,6 +28,7 @@ use std::sync::Arc;
 
 use facefit_autodiff::ColumnWriter;
 use facefit_autodiff::lanes::{self, LANES, Lane, Lanes3};
+use facefit_autodiff::ops::avx2_fma_detected;
 use facefit_autodiff::ops::rigid::{AddRestGrad, NoRestGrad, PosedGrad, PosedSink, SkinKernel};
 use facefit_autodiff::{Graph, SparseMatrix, Tensor};
 use rayon::prelude::*;
@@ -361,12 +362,12 @@ macro_rules! with_avx2_build {
         $(#[$doc])*
         fn $name($($arg: $ty),*) -> $ret {
             #[cfg(target_arch = "x86_64")]
-            if use_avx2() {
+            if avx2_fma_detected() {
                 #[allow(
                     unsafe_code,
-                    reason = "`use_avx2` detected the features the build needs"
+                    reason = "`avx2_fma_detected` found the features the build needs"
                 )]
-                // SAFETY: `use_avx2` detected AVX2 and FMA.
+                // SAFETY: `avx2_fma_detected` found AVX2 and FMA.
                 return unsafe { $avx2($($arg),*) };
             }
             $body($($arg),*)
@@ -398,18 +399,6 @@ with_avx2_build! {
         t: &[Lanes3],
         gbar: f64
     ) -> Vec<Lanes3> = normal_group_backward_body
-}
-
-/// Whether the AVX2 builds of the group kernels may run.
-fn use_avx2() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
 }
 
 #[inline(always)]
@@ -1511,7 +1500,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn the_avx2_group_kernels_give_the_portable_bits() {
-        if !use_avx2() {
+        if !avx2_fma_detected() {
             return;
         }
         let (s, _, x) = fixture();
@@ -1522,7 +1511,7 @@ mod tests {
             unsafe_code,
             reason = "the AVX2 builds, on a CPU that has AVX2 and FMA"
         )]
-        // SAFETY: `use_avx2` detected both features.
+        // SAFETY: `avx2_fma_detected` found both features.
         let ((unit, e), (unit_p, e_p)) = unsafe {
             (
                 normal_group_forward_avx2(&s, &p, &t),
@@ -1532,7 +1521,7 @@ mod tests {
         assert_eq!(e, e_p);
         assert_eq!(unit, unit_p);
         #[allow(unsafe_code, reason = "the AVX2 build, on a CPU that has AVX2 and FMA")]
-        // SAFETY: `use_avx2` detected both features.
+        // SAFETY: `avx2_fma_detected` found both features.
         let dp = unsafe { normal_group_backward_avx2(&s, &p, &unit, &t, 0.7) };
         assert_eq!(dp, normal_group_backward_body(&s, &p, &unit, &t, 0.7));
         // The mesh terms' backward, from a group's points and some curvature residuals.
@@ -1545,7 +1534,7 @@ mod tests {
             active: Vec::new(),
         };
         #[allow(unsafe_code, reason = "the AVX2 build, on a CPU that has AVX2 and FMA")]
-        // SAFETY: `use_avx2` detected both features.
+        // SAFETY: `avx2_fma_detected` found both features.
         let dp = unsafe { mesh_group_backward_avx2(&s, &m, 0.3, -1.1) };
         assert_eq!(dp, mesh_group_backward_body(&s, &m, 0.3, -1.1));
     }

@@ -23,6 +23,20 @@ pub(crate) const PAR_MIN: usize = 1 << 16;
 /// Elements per rayon task.
 pub(crate) const CHUNK: usize = 1 << 14;
 
+/// Whether the CPU has AVX2 and FMA, which the kernels' `#[target_feature]` builds need
+/// (detected once, then cached by the standard library). Shared with the fused ops of
+/// other crates that build their own kernels the same way.
+pub fn avx2_fma_detected() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// faer's parallelism for a product of `flops` multiply-adds: threads only when worth it.
 pub(crate) fn gemm_par(flops: usize) -> Par {
     if flops >= 1 << 18 {

@@ -441,7 +441,7 @@ fn for_rows4(
             unsafe_code,
             reason = "`avx2` is true only where the CPU's AVX2 and FMA support was detected"
         )]
-        // SAFETY: `use_avx2_fma` detected both features `for_rows4_avx2` is built for.
+        // SAFETY: `avx2_fma_detected` found both features `for_rows4_avx2` is built for.
         unsafe {
             return for_rows4_avx2(csr, rows, xs, f);
         }
@@ -514,18 +514,6 @@ fn for_rows4_avx2(csr: &Csr, rows: std::ops::Range<usize>, xs: Quad<'_>, f: &mut
             };
         }
         f.row(i, &out);
-    }
-}
-
-/// Whether [`for_rows4_avx2`] may run.
-pub(crate) fn use_avx2_fma() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
     }
 }
 
@@ -652,7 +640,8 @@ impl<O: GradOut> RowSink for GradSink<'_, O> {
 /// its stencil pass, while the columns are in cache), and backward adds both gradients in
 /// its one pass.
 ///
-/// `avx2` picks the kernel (true only where [`use_avx2_fma`] detected the features).
+/// `avx2` picks the kernel (true only where [`crate::ops::avx2_fma_detected`] found the
+/// features).
 pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
     g: &mut G,
     s: &SparseMatrix,
@@ -807,7 +796,7 @@ mod tests {
 
     #[test]
     fn the_avx2_energy_kernels_agree_with_the_portable_ones() {
-        if !use_avx2_fma() {
+        if !crate::ops::avx2_fma_detected() {
             return;
         }
         // Column counts with whole and partial groups of four, square and not.
