@@ -9,7 +9,8 @@
 //! Before the benchmarks a per-phase breakdown is printed once (tape forward by term,
 //! backward, Adam, and the step op by op, forward and backward, from a profiled tape; then
 //! the products, faer's square-product rate and the memory rate on `[3V, N]` arrays);
-//! set `FACEFIT_BENCH_NO_BREAKDOWN=1` to skip it.
+//! set `FACEFIT_BENCH_NO_BREAKDOWN=1` to skip it, `FACEFIT_BENCH_PRODUCTS=f32` to break down
+//! the step with `products = "f32"` instead.
 //! Threads: run with `RAYON_NUM_THREADS=1` and `=2`.
 //!
 //! `cargo bench -p facefit-fit --bench train_step`
@@ -242,7 +243,11 @@ fn best_ms(mut f: impl FnMut()) -> f64 {
 /// steps.
 fn breakdown() {
     let s = setup();
-    let p = &s.problem;
+    let mut problem = s.problem.clone();
+    if std::env::var("FACEFIT_BENCH_PRODUCTS").as_deref() == Ok("f32") {
+        problem.products = Products::F32;
+    }
+    let p = &problem;
     let w = &s.config.weights;
     let threads = rayon::current_num_threads();
     let fwd = best_ms(|| {

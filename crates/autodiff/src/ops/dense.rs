@@ -676,29 +676,99 @@ fn to_f32(x: &[f64]) -> Vec<f32> {
     x.iter().map(|&a| a as f32).collect()
 }
 
-/// Rows `r` of every column of `x`, rounded to `f32`: a column-major `[|r|, cols]`
-/// matrix.
-fn rows_f32(x: MatRef<'_, f64>, r: &Range<usize>) -> Mat<f32> {
-    let mut c = Mat::<f32>::zeros(r.len(), x.ncols());
-    for j in 0..x.ncols() {
-        let src = &contiguous(x.col(j))[r.clone()];
-        let dst = c.col_mut(j).try_as_col_major_mut().expect("a fresh column");
-        for (d, s) in dst.as_slice_mut().iter_mut().zip(src) {
-            *d = *s as f32;
-        }
-    }
-    c
+/// Rows of a matrix rounded to `f32`, column-major: what [`rows_f32`] makes.
+struct Rounded {
+    data: Vec<f32>,
+    rows: usize,
+    cols: usize,
 }
 
-/// `out += c` for an `f32` matrix `c` of the same shape.
+impl Rounded {
+    fn as_ref(&self) -> MatRef<'_, f32> {
+        MatRef::from_column_major_slice(&self.data, self.rows, self.cols)
+    }
+}
+
+/// Rows `r` of every column of `x`, rounded to `f32`: a column-major `[|r|, cols]`
+/// matrix, written once (no zero fill first), by the AVX2 build where the CPU has it.
+fn rows_f32(x: MatRef<'_, f64>, r: &Range<usize>) -> Rounded {
+    let avx2 = crate::ops::avx2_fma_detected();
+    let mut data = Vec::with_capacity(r.len() * x.ncols());
+    for j in 0..x.ncols() {
+        let src = &contiguous(x.col(j))[r.clone()];
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            #[allow(
+                unsafe_code,
+                reason = "`avx2` is true only where the CPU's AVX2 support was detected"
+            )]
+            // SAFETY: `avx2_fma_detected` found AVX2, which `round_extend_avx2` is built for.
+            unsafe {
+                round_extend_avx2(&mut data, src)
+            };
+            continue;
+        }
+        let _ = avx2;
+        round_extend(&mut data, src);
+    }
+    Rounded {
+        data,
+        rows: r.len(),
+        cols: x.ncols(),
+    }
+}
+
+/// Appends `src` rounded to `f32` to `dst`.
+#[inline(always)]
+fn round_extend(dst: &mut Vec<f32>, src: &[f64]) {
+    dst.extend(src.iter().map(|&a| a as f32));
+}
+
+/// [`round_extend`] compiled for AVX2 (four conversions per instruction).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn round_extend_avx2(dst: &mut Vec<f32>, src: &[f64]) {
+    round_extend(dst, src);
+}
+
+/// `out += c` for an `f32` matrix `c` of the same shape, by the AVX2 build where the CPU
+/// has it.
 fn add_f32(mut out: MatMut<'_, f64>, c: MatRef<'_, f32>) {
+    let avx2 = crate::ops::avx2_fma_detected();
     for j in 0..out.ncols() {
         let dst = out.as_mut().col_mut(j).try_as_col_major_mut();
         let dst = dst.expect("column-major output").as_slice_mut();
-        for (d, s) in dst.iter_mut().zip(contiguous(c.col(j))) {
-            *d += f64::from(*s);
+        let src = contiguous(c.col(j));
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            #[allow(
+                unsafe_code,
+                reason = "`avx2` is true only where the CPU's AVX2 support was detected"
+            )]
+            // SAFETY: `avx2_fma_detected` found AVX2, which `add_widened_avx2` is built for.
+            unsafe {
+                add_widened_avx2(dst, src)
+            };
+            continue;
         }
+        let _ = avx2;
+        add_widened(dst, src);
     }
+}
+
+/// `dst += src`, `src` widened to `f64`.
+#[inline(always)]
+fn add_widened(dst: &mut [f64], src: &[f32]) {
+    for (d, s) in dst.iter_mut().zip(src) {
+        *d += f64::from(*s);
+    }
+}
+
+/// [`add_widened`] compiled for AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn add_widened_avx2(dst: &mut [f64], src: &[f32]) {
+    add_widened(dst, src);
 }
 
 /// A column of a column-major matrix as a slice.
@@ -711,6 +781,26 @@ fn product_f32(a: MatRef<'_, f32>, b: MatRef<'_, f32>) -> Mat<f32> {
     let mut c = Mat::<f32>::zeros(a.nrows(), b.ncols());
     gemm(c.as_mut(), Accum::Replace, a, b, 1.0, Par::Seq);
     c
+}
+
+thread_local! {
+    /// Each thread's scratch for the `f32` products [`add_product_f32`] widens: reused,
+    /// so that it is neither allocated nor zeroed per product.
+    static PRODUCT_SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// `out += A·B` with the product in `f32` (sequential), through the thread's scratch.
+fn add_product_f32(out: MatMut<'_, f64>, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
+    let (m, n) = (a.nrows(), b.ncols());
+    PRODUCT_SCRATCH.with_borrow_mut(|scratch| {
+        if scratch.len() < m * n {
+            scratch.resize(m * n, 0.0);
+        }
+        // Every value of the view is written by the product (`Replace` reads none).
+        let mut c = MatMut::from_column_major_slice_mut(&mut scratch[..m * n], m, n);
+        gemm(c.as_mut(), Accum::Replace, a, b, 1.0, Par::Seq);
+        add_f32(out, c.as_ref());
+    });
 }
 
 /// The parts of `rows` cut at every multiple of [`ROW_BLOCK`]: the units of work of the
@@ -783,7 +873,7 @@ fn affine_f32_value(
     parts: &[Range<usize>],
 ) -> Tensor {
     fill_by_row_blocks(a.nrows(), b32.ncols(), d, broadcast, parts, |out, r| {
-        add_f32(out, product_f32(rows_f32(a, &r).as_ref(), b32).as_ref());
+        add_product_f32(out, rows_f32(a, &r).as_ref(), b32);
     })
 }
 
@@ -810,7 +900,7 @@ fn record_affine_f32<G: Graph + ?Sized>(
                 let backward_part = |r: &Range<usize>, da: Option<MatMut<'_, f64>>| {
                     let dy32 = rows_f32(dy, r);
                     if let Some(da) = da {
-                        add_f32(da, product_f32(dy32.as_ref(), b32.transpose()).as_ref());
+                        add_product_f32(da, dy32.as_ref(), b32.transpose());
                     }
                     want_b.then(|| {
                         let a32 = rows_f32(av, r);
@@ -867,8 +957,8 @@ pub(crate) fn matmul_add_pair_f32<G: Graph + ?Sized>(
             dv,
             broadcast,
             &parts,
-            |y1, r| add_f32(y1, product_f32(rows_f32(a, &r).as_ref(), b32).as_ref()),
-            |y2, r| add_f32(y2, product_f32(rows_f32(e, &r).as_ref(), f32m).as_ref()),
+            |y1, r| add_product_f32(y1, rows_f32(a, &r).as_ref(), b32),
+            |y2, r| add_product_f32(y2, rows_f32(e, &r).as_ref(), f32m),
         )
     };
     let y1 = record_affine_f32(g, y1, [a, b, d], broadcast, all, b32);
@@ -920,6 +1010,38 @@ mod tests {
                 assert!(buf[..offset].iter().all(|&x| x == -1.0));
                 assert!(buf[offset + len..].iter().all(|&x| x == -1.0));
             }
+        }
+    }
+
+    /// The AVX2 builds of the `f32` rounding and widening give the portable bits, at
+    /// lengths around the vector widths.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx2_conversions_give_the_portable_bits() {
+        if !crate::ops::avx2_fma_detected() {
+            return;
+        }
+        for len in [0, 1, 3, 4, 7, 8, 15, 16, 17, 100] {
+            let x = random_tensor(len.max(1), 1, len as u64);
+            let src = &x.as_slice()[..len];
+            let (mut want, mut got) = (vec![0.5f32], vec![0.5f32]);
+            round_extend(&mut want, src);
+            #[allow(unsafe_code, reason = "the CPU's AVX2 support was detected")]
+            // SAFETY: `avx2_fma_detected` found AVX2.
+            unsafe {
+                round_extend_avx2(&mut got, src)
+            };
+            assert_eq!(got, want, "rounding, length {len}");
+            let narrow: Vec<f32> = src.iter().map(|&v| (v * 3.0) as f32).collect();
+            let mut want: Vec<f64> = src.to_vec();
+            let mut got = want.clone();
+            add_widened(&mut want, &narrow);
+            #[allow(unsafe_code, reason = "the CPU's AVX2 support was detected")]
+            // SAFETY: `avx2_fma_detected` found AVX2.
+            unsafe {
+                add_widened_avx2(&mut got, &narrow)
+            };
+            assert_eq!(got, want, "widening, length {len}");
         }
     }
 
