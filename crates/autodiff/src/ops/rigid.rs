@@ -613,7 +613,8 @@ fn skin_col_backward_body<P: PosedGrad, D: RestGrad>(
     };
     let mut sw = Sweep {
         tau: [tau[0], tau[1], tau[2], 0.0],
-        acc: vec![[[0.0; 4]; 3]; rows.len()],
+        acc: vec![[[0.0; 4]; 3]; 2 * rows.len()],
+        nj: rows.len(),
         dtau: [0.0; 3],
         gy,
         dx,
@@ -673,8 +674,11 @@ fn skin_col_backward_body<P: PosedGrad, D: RestGrad>(
         }
     }
     let (acc, dtau) = (sw.acc, sw.dtau);
+    let (even, odd) = acc.split_at(acc.len() / 2);
     // Row form `[R_k0, R_k1, R_k2, t_k]` back to the 12-entry layout.
-    for (dt, a) in dt.chunks_exact_mut(12).zip(&acc) {
+    for (dt, (a, b)) in dt.chunks_exact_mut(12).zip(even.iter().zip(odd)) {
+        let mut a = *a;
+        add_scaled(&mut a, 1.0, b);
         for k in 0..3 {
             dt[3 * k] += a[k][0];
             dt[3 * k + 1] += a[k][1];
@@ -689,8 +693,12 @@ fn skin_col_backward_body<P: PosedGrad, D: RestGrad>(
 struct Sweep<'a, P, D> {
     /// The column's offset `τ`, lane 3 zero.
     tau: F4,
-    /// `∂L/∂T_j` per joint, in row form.
+    /// `∂L/∂T_j` per joint, in row form: the blended vertices' contributions go to
+    /// `acc[j]` for even vertices and `acc[nj + j]` for odd ones, so that consecutive
+    /// vertices on the same joints do not wait on each other's update.
     acc: Vec<Rows>,
+    /// The number of joints `J`.
+    nj: usize,
     /// `∂L/∂τ`.
     dtau: [f64; 3],
     gy: &'a mut P,
@@ -718,8 +726,9 @@ impl<P: PosedGrad, D: RestGrad> Sweep<'_, P, D> {
             self.dx.put(v, rotate_back(&r(), g));
         }
         let o = outer_rows(g, xp);
+        let half = self.nj * (v & 1);
         for (j, w) in influences {
-            add_scaled(&mut self.acc[j], w, &o);
+            add_scaled(&mut self.acc[half + j], w, &o);
         }
     }
 }
