@@ -17,8 +17,9 @@
 //!
 //! `f32` products ([`Graph::matmul_add_f32`]) run one part of rows per task: the task
 //! rounds its rows of `A` (or of `∂L/∂Y`) to `f32` while they are in cache, multiplies,
-//! and adds the result into its rows of the `f64` output, so no rounded copy of a whole
-//! matrix is made or kept.
+//! and adds the result into its rows of the `f64` output, so `∂L/∂Y` is never rounded
+//! whole. Forward keeps its rounded rows of `A` for backward's `Aᵀ·∂L/∂Y` (half the
+//! bytes of `A`, read instead of `A` itself).
 
 use std::ops::Range;
 use std::sync::Arc;
@@ -276,9 +277,12 @@ pub struct PendingAffine<V> {
     y1: V,
     /// The rows of `E` that take part (in `f32`: cut into parts).
     rows: Arc<[Range<usize>]>,
-    /// `F` rounded, when the products are in `f32`.
-    f32: Option<Arc<[f32]>>,
+    /// `F` rounded and the parts' rows of `E` rounded, when the products are in `f32`.
+    f32: Option<RoundedFactors>,
 }
+
+/// A pending `f32` product's factors as forward rounded them: `F`, and `E` by parts.
+type RoundedFactors = (Arc<[f32]>, Arc<[Rounded]>);
 
 impl<V: Clone> PendingAffine<V> {
     /// `Y2 = Y1 + E·F` with its value, inputs `[E, F, Y1]`, the rows of `E` and, in
@@ -287,7 +291,7 @@ impl<V: Clone> PendingAffine<V> {
         value: Tensor,
         [e, f, y1]: [&V; 3],
         rows: Arc<[Range<usize>]>,
-        f32: Option<Arc<[f32]>>,
+        f32: Option<RoundedFactors>,
     ) -> Self {
         Self {
             value,
@@ -360,7 +364,7 @@ pub(crate) fn record_pending<G: Graph + ?Sized>(g: &mut G, p: PendingAffine<G::V
     let inputs = [&p.e, &p.f, &p.y1];
     match p.f32 {
         None => record_affine(g, p.value, inputs, false, p.rows),
-        Some(f32s) => record_affine_f32(g, p.value, inputs, false, p.rows, f32s),
+        Some((f32s, e32)) => record_affine_f32(g, p.value, inputs, false, p.rows, f32s, e32),
     }
 }
 
@@ -776,6 +780,41 @@ fn contiguous<T>(c: faer::ColRef<'_, T>) -> &[T] {
     c.try_as_col_major().expect("column-major").as_slice()
 }
 
+/// One slot per part of rows, for the rows of `A` that forward rounds and backward uses
+/// again for `∂L/∂B = Aᵀ·∂L/∂Y` (half the bytes of reading and rounding `A` a second
+/// time).
+fn rounded_slots(parts: &[Range<usize>]) -> Vec<std::sync::OnceLock<Rounded>> {
+    parts.iter().map(|_| std::sync::OnceLock::new()).collect()
+}
+
+/// Rounds rows `r` of `a`, adds `A_r·B` into `out` and keeps the rounded rows in the
+/// slot of the part `r` (one of `parts`).
+fn add_product_keeping(
+    out: MatMut<'_, f64>,
+    a: MatRef<'_, f64>,
+    b32: MatRef<'_, f32>,
+    r: Range<usize>,
+    (parts, slots): (&[Range<usize>], &[std::sync::OnceLock<Rounded>]),
+) {
+    let i = parts.partition_point(|p| p.start < r.start);
+    assert_eq!(
+        parts.get(i),
+        Some(&r),
+        "a product outside the parts of rows"
+    );
+    let a32 = rows_f32(a, &r);
+    add_product_f32(out, a32.as_ref(), b32);
+    assert!(slots[i].set(a32).is_ok(), "a part rounded twice");
+}
+
+/// The kept parts, every one of them filled.
+fn kept(slots: Vec<std::sync::OnceLock<Rounded>>) -> Arc<[Rounded]> {
+    slots
+        .into_iter()
+        .map(|s| s.into_inner().expect("every part is rounded in forward"))
+        .collect()
+}
+
 /// The `f32` product `A·B` (sequential: the callers run one per part of rows).
 fn product_f32(a: MatRef<'_, f32>, b: MatRef<'_, f32>) -> Mat<f32> {
     let mut c = Mat::<f32>::zeros(a.nrows(), b.ncols());
@@ -842,10 +881,10 @@ pub(crate) fn matmul_add_f32<G: Graph + ?Sized>(
 }
 
 /// `D + A·B` with the products in `f32`, by parts of rows ([`row_parts`]): each task
-/// rounds its rows of `A` (forward), or of `∂L/∂Y` and `A` (backward), to `f32` while
-/// they are in cache, multiplies them, and adds the product into its rows of the `f64`
-/// output or gradient. No `f32` copy of a whole matrix is made or kept; `∂L/∂B` sums
-/// the parts' products in `f64`, in part order (the same for any thread count).
+/// rounds its rows of `A` (forward; kept for backward) or of `∂L/∂Y` (backward) to `f32`
+/// while they are in cache, multiplies them, and adds the product into its rows of the
+/// `f64` output or gradient; `∂L/∂B` sums the parts' products in `f64`, in part order
+/// (the same for any thread count).
 pub(crate) fn matmul_add_rows_f32<G: Graph + ?Sized>(
     g: &mut G,
     a: &G::Var,
@@ -859,26 +898,29 @@ pub(crate) fn matmul_add_rows_f32<G: Graph + ?Sized>(
     let parts: Arc<[Range<usize>]> = row_parts(rows).into();
     let b32: Arc<[f32]> = to_f32(bv.as_slice()).into();
     let b32m = MatRef::from_column_major_slice(&b32, k, n);
-    let out = affine_f32_value(av.as_mat(), b32m, dv, broadcast, &parts);
-    record_affine_f32(g, out, [a, b, d], broadcast, parts, b32)
+    let (out, a32) = affine_f32_value(av.as_mat(), b32m, dv, broadcast, &parts);
+    record_affine_f32(g, out, [a, b, d], broadcast, parts, b32, a32)
 }
 
 /// `D + A·B` with `A`'s rows outside `rows` zero, as [`matmul_add_rows_f32`] computes it
-/// (by `parts`, each inside one block of [`ROW_BLOCK`] rows).
+/// (by `parts`, each inside one block of [`ROW_BLOCK`] rows), and the parts' rows of `A`
+/// rounded.
 fn affine_f32_value(
     a: MatRef<'_, f64>,
     b32: MatRef<'_, f32>,
     d: &Tensor,
     broadcast: bool,
     parts: &[Range<usize>],
-) -> Tensor {
-    fill_by_row_blocks(a.nrows(), b32.ncols(), d, broadcast, parts, |out, r| {
-        add_product_f32(out, rows_f32(a, &r).as_ref(), b32);
-    })
+) -> (Tensor, Arc<[Rounded]>) {
+    let slots = rounded_slots(parts);
+    let y = fill_by_row_blocks(a.nrows(), b32.ncols(), d, broadcast, parts, |out, r| {
+        add_product_keeping(out, a, b32, r, (parts, &slots));
+    });
+    (y, kept(slots))
 }
 
-/// Records `Y = D + A·B` (products in `f32`, by `parts`; `B` rounded as `b32`) with its
-/// value `out`.
+/// Records `Y = D + A·B` (products in `f32`, by `parts`; `B` rounded as `b32`, the
+/// parts' rows of `A` as `a32`) with its value `out`.
 fn record_affine_f32<G: Graph + ?Sized>(
     g: &mut G,
     out: Tensor,
@@ -886,6 +928,7 @@ fn record_affine_f32<G: Graph + ?Sized>(
     broadcast: bool,
     parts: Arc<[Range<usize>]>,
     b32: Arc<[f32]>,
+    a32: Arc<[Rounded]>,
 ) -> G::Var {
     g.record(out, &[a, b, d], |v| {
         let (a, b, d) = (v[0], v[1], v[2]);
@@ -897,25 +940,27 @@ fn record_affine_f32<G: Graph + ?Sized>(
                 let b32 = MatRef::from_column_major_slice(&b32, av.ncols(), dy.ncols());
                 // One task per part: `∂A` on its rows in place, its share of `∂B`
                 // returned.
-                let backward_part = |r: &Range<usize>, da: Option<MatMut<'_, f64>>| {
-                    let dy32 = rows_f32(dy, r);
-                    if let Some(da) = da {
-                        add_product_f32(da, dy32.as_ref(), b32.transpose());
-                    }
-                    want_b.then(|| {
-                        let a32 = rows_f32(av, r);
-                        product_f32(a32.as_ref().transpose(), dy32.as_ref())
-                    })
-                };
+                let backward_part =
+                    |(r, a32): (&Range<usize>, &Rounded), da: Option<MatMut<'_, f64>>| {
+                        let dy32 = rows_f32(dy, r);
+                        if let Some(da) = da {
+                            add_product_f32(da, dy32.as_ref(), b32.transpose());
+                        }
+                        want_b.then(|| product_f32(a32.as_ref().transpose(), dy32.as_ref()))
+                    };
                 let shares: Vec<Option<Mat<f32>>> = if want_a {
                     let ga = ctx.grad_mut(a).0.as_mat_mut();
                     disjoint_rows(ga, &parts)
                         .into_par_iter()
-                        .zip(&parts[..])
-                        .map(|(da, r)| backward_part(r, Some(da)))
+                        .zip(parts.par_iter().zip(&a32[..]))
+                        .map(|(da, part)| backward_part(part, Some(da)))
                         .collect()
                 } else {
-                    parts.par_iter().map(|r| backward_part(r, None)).collect()
+                    parts
+                        .par_iter()
+                        .zip(&a32[..])
+                        .map(|part| backward_part(part, None))
+                        .collect()
                 };
                 if want_b {
                     let (gb, _) = ctx.grad_mut(b);
@@ -948,6 +993,7 @@ pub(crate) fn matmul_add_pair_f32<G: Graph + ?Sized>(
     let parts: Arc<[Range<usize>]> = row_parts(rows).into();
     let (b32, f32s): (Arc<[f32]>, Arc<[f32]>) =
         (to_f32(bv.as_slice()).into(), to_f32(fv.as_slice()).into());
+    let (a_slots, e_slots) = (rounded_slots(&all), rounded_slots(&parts));
     let (y1, y2) = {
         let (a, e) = (av.as_mat(), ev.as_mat());
         let b32 = MatRef::from_column_major_slice(&b32, k, n);
@@ -957,12 +1003,12 @@ pub(crate) fn matmul_add_pair_f32<G: Graph + ?Sized>(
             dv,
             broadcast,
             &parts,
-            |y1, r| add_product_f32(y1, rows_f32(a, &r).as_ref(), b32),
-            |y2, r| add_product_f32(y2, rows_f32(e, &r).as_ref(), f32m),
+            |y1, r| add_product_keeping(y1, a, b32, r, (&all, &a_slots)),
+            |y2, r| add_product_keeping(y2, e, f32m, r, (&parts, &e_slots)),
         )
     };
-    let y1 = record_affine_f32(g, y1, [a, b, d], broadcast, all, b32);
-    let pending = PendingAffine::new(y2, [e, f, &y1], parts, Some(f32s));
+    let y1 = record_affine_f32(g, y1, [a, b, d], broadcast, all, b32, kept(a_slots));
+    let pending = PendingAffine::new(y2, [e, f, &y1], parts, Some((f32s, kept(e_slots))));
     (y1, pending)
 }
 
