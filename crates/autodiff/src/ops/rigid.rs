@@ -647,18 +647,37 @@ fn skin_col_backward_body<P: PosedGrad, D: RestGrad>(
                 add_scaled(&mut sw.acc[joint], 1.0, &a);
                 sw.dtau.iter_mut().zip(&a).for_each(|(s, a)| *s += a[3]);
             }
+            // The blended transforms are computed here, where they inline into the
+            // caller's build, and only where needed (constants of the caller); handed
+            // over as closures they compiled to calls into baseline (SSE2) code.
             Span::Blend2 { v, joints, weights } => sw.blended(
                 v,
                 &x[3 * v..3 * v + 3],
-                || blend_lanes(&cols, &joints, &weights),
-                || blend_lanes(&rows, &joints, &weights),
+                if P::NEEDS_POINT {
+                    blend_lanes(&cols, &joints, &weights)
+                } else {
+                    [[0.0; 4]; 4]
+                },
+                if D::WANTED {
+                    blend_lanes(&rows, &joints, &weights)
+                } else {
+                    [[0.0; 4]; 3]
+                },
                 joints.into_iter().zip(weights),
             ),
             Span::Blend3 { v, joints, weights } => sw.blended(
                 v,
                 &x[3 * v..3 * v + 3],
-                || blend_lanes(&cols, &joints, &weights),
-                || blend_lanes(&rows, &joints, &weights),
+                if P::NEEDS_POINT {
+                    blend_lanes(&cols, &joints, &weights)
+                } else {
+                    [[0.0; 4]; 4]
+                },
+                if D::WANTED {
+                    blend_lanes(&rows, &joints, &weights)
+                } else {
+                    [[0.0; 4]; 3]
+                },
                 joints.into_iter().zip(weights),
             ),
             Span::Blend(v) => {
@@ -666,8 +685,16 @@ fn skin_col_backward_body<P: PosedGrad, D: RestGrad>(
                 sw.blended(
                     v,
                     &x[3 * v..3 * v + 3],
-                    || blend_sparse(weights, v, t, columns_of),
-                    || blend_sparse(weights, v, t, rows_of),
+                    if P::NEEDS_POINT {
+                        blend_sparse(weights, v, t, columns_of)
+                    } else {
+                        [[0.0; 4]; 4]
+                    },
+                    if D::WANTED {
+                        blend_sparse(weights, v, t, rows_of)
+                    } else {
+                        [[0.0; 4]; 3]
+                    },
                     js.iter().copied().zip(ws.iter().copied()),
                 );
             }
@@ -707,23 +734,23 @@ struct Sweep<'a, P, D> {
 
 impl<P: PosedGrad, D: RestGrad> Sweep<'_, P, D> {
     /// One blended vertex `v` at rest point `xp`: its blended transform in column form
-    /// from `c` (only if the gradient needs the posed point) and in row form from `r`
-    /// (only if `∂L/∂x` is wanted), its `influences` `(joint, weight)`.
+    /// `c` (zeros unless the gradient needs the posed point) and in row form `r` (zeros
+    /// unless `∂L/∂x` is wanted), its `influences` `(joint, weight)`.
     #[inline(always)]
     fn blended(
         &mut self,
         v: usize,
         xp: &[f64],
-        c: impl FnOnce() -> Columns,
-        r: impl FnOnce() -> Rows,
+        c: Columns,
+        r: Rows,
         influences: impl Iterator<Item = (usize, f64)>,
     ) {
         let g = self
             .gy
-            .grad(v, posed_point(P::NEEDS_POINT, c, xp, &self.tau));
+            .grad(v, posed_point(P::NEEDS_POINT, || c, xp, &self.tau));
         self.dtau.iter_mut().zip(g).for_each(|(s, g)| *s += g);
         if D::WANTED {
-            self.dx.put(v, rotate_back(&r(), g));
+            self.dx.put(v, rotate_back(&r, g));
         }
         let o = outer_rows(g, xp);
         let half = self.nj * (v & 1);
