@@ -405,17 +405,16 @@ with_avx2_build! {
 fn normal_group_forward_body(s: &SurfaceIndex, p: &[Lanes3], t: &[Lanes3]) -> (Vec<Unit>, Lane) {
     let sums = normal_sums_lanes(s, p);
     let mut e = [0.0; LANES];
-    let unit = sums
-        .iter()
-        .zip(t)
-        .map(|(sv, tv)| {
-            let k = inv_norm(sv);
-            let y = lanes::scale3(sv, k);
-            let d = lanes::sub3(&y, tv);
-            e = lanes::add(e, lanes::dot3(&d, &d));
-            (y, k)
-        })
-        .collect();
+    // Loops rather than iterator adapters here and below: a `collect` compiles to a
+    // function of its own, outside the AVX2 build.
+    let mut unit = Vec::with_capacity(sums.len());
+    for (sv, tv) in sums.iter().zip(t) {
+        let k = inv_norm(sv);
+        let y = lanes::scale3(sv, k);
+        let d = lanes::sub3(&y, tv);
+        e = lanes::add(e, lanes::dot3(&d, &d));
+        unit.push((y, k));
+    }
     (unit, e)
 }
 
@@ -432,15 +431,12 @@ fn normal_group_backward_body(
     let first = s.span.start;
     // ∂L/∂s_v: ∂/∂y of ‖y − n̄‖² = 2ḡ(y − n̄), through y = s·k (k = 1/‖s‖) as
     // k (g − y (y·g)).
-    let gs: Vec<Lanes3> = unit
-        .iter()
-        .zip(t)
-        .map(|((y, k), tv)| {
-            let gy = lanes::scale3(&lanes::sub3(y, tv), [2.0 * gbar; LANES]);
-            let yg = lanes::dot3(y, &gy);
-            lanes::scale3(&lanes::sub3(&gy, &lanes::scale3(y, yg)), *k)
-        })
-        .collect();
+    let mut gs: Vec<Lanes3> = Vec::with_capacity(unit.len());
+    for ((y, k), tv) in unit.iter().zip(t) {
+        let gy = lanes::scale3(&lanes::sub3(y, tv), [2.0 * gbar; LANES]);
+        let yg = lanes::dot3(y, &gy);
+        gs.push(lanes::scale3(&lanes::sub3(&gy, &lanes::scale3(y, yg)), *k));
+    }
     let mut dp = vec![lanes::ZERO3; p.len()];
     for (tg, tl) in s.triangles.iter().zip(&s.triangles_local) {
         let [ia, ib, ic] = tg.map(|v| v as usize - first);
