@@ -541,13 +541,53 @@ impl FreshRows {
     }
 }
 
-/// Copies `src` to `dst` (`src.len()` values) with non-temporal stores of 16-byte
-/// aligned pairs where the target has them (SSE2 on x86_64), plain copies otherwise.
+/// Copies `src` to `dst` (`src.len()` values) with non-temporal stores: of whole
+/// 64-byte lines where the CPU has AVX-512, of 16-byte aligned pairs otherwise (SSE2 on
+/// x86_64), plain copies on other targets.
 ///
 /// # Safety
 /// `dst` must be valid for `src.len()` writes and not overlap `src`.
 #[allow(unsafe_code, reason = "raw stores into the caller's buffer")]
 unsafe fn stream_copy(dst: *mut f64, src: &[f64]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the caller's bound; AVX-512F was detected.
+        return unsafe { stream_copy_avx512(dst, src) };
+    }
+    // SAFETY: the caller's bound.
+    unsafe { stream_copy_pairs(dst, src) }
+}
+
+/// [`stream_copy`] with one 64-byte store per line: the values up to the first line
+/// boundary of `dst` and those past the last one are copied plainly.
+///
+/// # Safety
+/// As [`stream_copy`], on a CPU with AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(unsafe_code, reason = "raw stores into the caller's buffer")]
+unsafe fn stream_copy_avx512(dst: *mut f64, src: &[f64]) {
+    use std::arch::x86_64::{_mm512_loadu_pd, _mm512_stream_pd};
+    let head = ((8 - (dst as usize / 8) % 8) % 8).min(src.len());
+    // SAFETY: every store is at `dst + i` for `i < src.len()` (the caller's bound), the
+    // streamed ones at 64-byte aligned addresses; every load is inside `src`.
+    unsafe {
+        std::ptr::copy_nonoverlapping(src.as_ptr(), dst, head);
+        let mut i = head;
+        while i + 8 <= src.len() {
+            _mm512_stream_pd(dst.add(i), _mm512_loadu_pd(src.as_ptr().add(i)));
+            i += 8;
+        }
+        std::ptr::copy_nonoverlapping(src.as_ptr().add(i), dst.add(i), src.len() - i);
+    }
+}
+
+/// [`stream_copy`] by 16-byte pairs (SSE2).
+///
+/// # Safety
+/// As [`stream_copy`].
+#[allow(unsafe_code, reason = "raw stores into the caller's buffer")]
+unsafe fn stream_copy_pairs(dst: *mut f64, src: &[f64]) {
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::x86_64::{_mm_loadu_pd, _mm_stream_pd};
@@ -1029,32 +1069,34 @@ mod tests {
     use super::*;
     use crate::gradcheck::random_tensor;
 
-    /// The streamed copy writes exactly `src` at either alignment and any length, and
-    /// nothing past it.
+    /// The streamed copy, as this CPU dispatches it and by pairs, writes exactly `src` at
+    /// any alignment and length, and nothing past it.
     #[test]
     fn stream_copy_writes_exactly_the_source() {
-        for offset in 0..2 {
-            for len in 0..9 {
-                let src: Vec<f64> = (0..len).map(|i| i as f64 + 0.5).collect();
-                let mut buf = vec![-1.0; len + 4];
-                #[allow(unsafe_code, reason = "the test's buffer holds offset + len values")]
-                // SAFETY: `buf` has `len + 4` values, so `offset + len` fit.
-                unsafe {
-                    stream_copy(buf.as_mut_ptr().add(offset), &src)
-                };
-                #[cfg(target_arch = "x86_64")]
-                #[allow(unsafe_code, reason = "a fence")]
-                // SAFETY: SSE2 is baseline on x86_64.
-                unsafe {
-                    std::arch::x86_64::_mm_sfence()
-                };
-                assert_eq!(
-                    &buf[offset..offset + len],
-                    &src[..],
-                    "offset {offset}, len {len}"
-                );
-                assert!(buf[..offset].iter().all(|&x| x == -1.0));
-                assert!(buf[offset + len..].iter().all(|&x| x == -1.0));
+        #[allow(unsafe_code, reason = "the copies under test")]
+        type Copy = unsafe fn(*mut f64, &[f64]);
+        let copies: [(&str, Copy); 2] = [("dispatched", stream_copy), ("pairs", stream_copy_pairs)];
+        for (name, copy) in copies {
+            for offset in 0..9 {
+                for len in 0..40 {
+                    let src: Vec<f64> = (0..len).map(|i| i as f64 + 0.5).collect();
+                    let mut buf = vec![-1.0; len + 12];
+                    #[allow(unsafe_code, reason = "the test's buffer holds offset + len values")]
+                    // SAFETY: `buf` has `len + 12` values, so `offset + len` fit.
+                    unsafe {
+                        copy(buf.as_mut_ptr().add(offset), &src)
+                    };
+                    #[cfg(target_arch = "x86_64")]
+                    #[allow(unsafe_code, reason = "a fence")]
+                    // SAFETY: SSE2 is baseline on x86_64.
+                    unsafe {
+                        std::arch::x86_64::_mm_sfence()
+                    };
+                    let at = format!("{name}, offset {offset}, len {len}");
+                    assert_eq!(&buf[offset..offset + len], &src[..], "{at}");
+                    assert!(buf[..offset].iter().all(|&x| x == -1.0), "{at}");
+                    assert!(buf[offset + len..].iter().all(|&x| x == -1.0), "{at}");
+                }
             }
         }
     }
