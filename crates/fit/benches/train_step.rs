@@ -263,7 +263,10 @@ fn breakdown() {
         })
     };
     let none = loss_with(&only(w, "none"));
-    eprintln!("breakdown ({threads} threads), ms, each figure the fastest of 5:");
+    eprintln!(
+        "breakdown ({threads} threads, products {:?}), ms, each figure the fastest of 5:",
+        p.products
+    );
     eprintln!("  tape forward F(θ, Φ)        {fwd:8.1}");
     eprintln!("  tape loss with no term      {none:8.1}");
     let mut sum_terms = 0.0;
