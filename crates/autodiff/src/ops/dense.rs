@@ -733,27 +733,32 @@ impl Rounded {
     }
 }
 
+/// `$avx2(args)` where the CPU has AVX2 and FMA (the `#[target_feature]` build of
+/// `$portable`), `$portable(args)` otherwise.
+macro_rules! avx2_or_portable {
+    ($avx2:ident, $portable:ident, $($arg:expr),*) => {{
+        #[cfg(target_arch = "x86_64")]
+        let done = if crate::ops::avx2_fma_detected() {
+            #[allow(unsafe_code, reason = "called only where AVX2 and FMA were detected")]
+            // SAFETY: `avx2_fma_detected` found the features the build is for.
+            let r = unsafe { $avx2($($arg),*) };
+            r
+        } else {
+            $portable($($arg),*)
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let done = $portable($($arg),*);
+        done
+    }};
+}
+
 /// Rows `r` of every column of `x`, rounded to `f32`: a column-major `[|r|, cols]`
 /// matrix, written once (no zero fill first), by the AVX2 build where the CPU has it.
 fn rows_f32(x: MatRef<'_, f64>, r: &Range<usize>) -> Rounded {
-    let avx2 = crate::ops::avx2_fma_detected();
     let mut data = Vec::with_capacity(r.len() * x.ncols());
     for j in 0..x.ncols() {
         let src = &contiguous(x.col(j))[r.clone()];
-        #[cfg(target_arch = "x86_64")]
-        if avx2 {
-            #[allow(
-                unsafe_code,
-                reason = "`avx2` is true only where the CPU's AVX2 support was detected"
-            )]
-            // SAFETY: `avx2_fma_detected` found AVX2, which `round_extend_avx2` is built for.
-            unsafe {
-                round_extend_avx2(&mut data, src)
-            };
-            continue;
-        }
-        let _ = avx2;
-        round_extend(&mut data, src);
+        avx2_or_portable!(round_extend_avx2, round_extend, &mut data, src);
     }
     Rounded {
         data,
@@ -778,25 +783,10 @@ fn round_extend_avx2(dst: &mut Vec<f32>, src: &[f64]) {
 /// `out += c` for an `f32` matrix `c` of the same shape, by the AVX2 build where the CPU
 /// has it.
 fn add_f32(mut out: MatMut<'_, f64>, c: MatRef<'_, f32>) {
-    let avx2 = crate::ops::avx2_fma_detected();
     for j in 0..out.ncols() {
         let dst = out.as_mut().col_mut(j).try_as_col_major_mut();
         let dst = dst.expect("column-major output").as_slice_mut();
-        let src = contiguous(c.col(j));
-        #[cfg(target_arch = "x86_64")]
-        if avx2 {
-            #[allow(
-                unsafe_code,
-                reason = "`avx2` is true only where the CPU's AVX2 support was detected"
-            )]
-            // SAFETY: `avx2_fma_detected` found AVX2, which `add_widened_avx2` is built for.
-            unsafe {
-                add_widened_avx2(dst, src)
-            };
-            continue;
-        }
-        let _ = avx2;
-        add_widened(dst, src);
+        avx2_or_portable!(add_widened_avx2, add_widened, dst, contiguous(c.col(j)));
     }
 }
 

@@ -339,6 +339,29 @@ fn blend_lanes<const M: usize, const L: usize>(
     a
 }
 
+/// A blended vertex's transform in column form (zeros unless `wanted.0`) and in row form
+/// (zeros unless `wanted.1`), from the column's transforms in both forms.
+#[inline(always)]
+fn blend_forms<const M: usize>(
+    cols: &[Columns],
+    rows: &[Rows],
+    joints: &[usize; M],
+    weights: &[f64; M],
+    wanted: (bool, bool),
+) -> (Columns, Rows) {
+    let c = if wanted.0 {
+        blend_lanes(cols, joints, weights)
+    } else {
+        [[0.0; 4]; 4]
+    };
+    let r = if wanted.1 {
+        blend_lanes(rows, joints, weights)
+    } else {
+        [[0.0; 4]; 3]
+    };
+    (c, r)
+}
+
 /// `A x + a_t + τ` for a transform in column form, lane 3 padding.
 #[inline(always)]
 fn apply_columns(c: &Columns, x: &[f64], tau: &F4) -> [f64; 3] {
@@ -619,6 +642,8 @@ fn skin_col_backward_body<P: PosedGrad, D: RestGrad>(
         gy,
         dx,
     };
+    // Which forms of a blended vertex's transform the sweep needs.
+    let wanted = (P::NEEDS_POINT, D::WANTED);
     for span in spans {
         match *span {
             Span::Rigid { start, end, joint } => {
@@ -650,53 +675,30 @@ fn skin_col_backward_body<P: PosedGrad, D: RestGrad>(
             // The blended transforms are computed here, where they inline into the
             // caller's build, and only where needed (constants of the caller); handed
             // over as closures they compiled to calls into baseline (SSE2) code.
-            Span::Blend2 { v, joints, weights } => sw.blended(
-                v,
-                &x[3 * v..3 * v + 3],
-                if P::NEEDS_POINT {
-                    blend_lanes(&cols, &joints, &weights)
-                } else {
-                    [[0.0; 4]; 4]
-                },
-                if D::WANTED {
-                    blend_lanes(&rows, &joints, &weights)
-                } else {
-                    [[0.0; 4]; 3]
-                },
-                joints.into_iter().zip(weights),
-            ),
-            Span::Blend3 { v, joints, weights } => sw.blended(
-                v,
-                &x[3 * v..3 * v + 3],
-                if P::NEEDS_POINT {
-                    blend_lanes(&cols, &joints, &weights)
-                } else {
-                    [[0.0; 4]; 4]
-                },
-                if D::WANTED {
-                    blend_lanes(&rows, &joints, &weights)
-                } else {
-                    [[0.0; 4]; 3]
-                },
-                joints.into_iter().zip(weights),
-            ),
+            Span::Blend2 { v, joints, weights } => {
+                let (c, r) = blend_forms(&cols, &rows, &joints, &weights, wanted);
+                let influences = joints.into_iter().zip(weights);
+                sw.blended(v, &x[3 * v..3 * v + 3], c, r, influences);
+            }
+            Span::Blend3 { v, joints, weights } => {
+                let (c, r) = blend_forms(&cols, &rows, &joints, &weights, wanted);
+                let influences = joints.into_iter().zip(weights);
+                sw.blended(v, &x[3 * v..3 * v + 3], c, r, influences);
+            }
             Span::Blend(v) => {
                 let (js, ws) = weights.row(v);
-                sw.blended(
-                    v,
-                    &x[3 * v..3 * v + 3],
-                    if P::NEEDS_POINT {
-                        blend_sparse(weights, v, t, columns_of)
-                    } else {
-                        [[0.0; 4]; 4]
-                    },
-                    if D::WANTED {
-                        blend_sparse(weights, v, t, rows_of)
-                    } else {
-                        [[0.0; 4]; 3]
-                    },
-                    js.iter().copied().zip(ws.iter().copied()),
-                );
+                let c = if wanted.0 {
+                    blend_sparse(weights, v, t, columns_of)
+                } else {
+                    [[0.0; 4]; 4]
+                };
+                let r = if wanted.1 {
+                    blend_sparse(weights, v, t, rows_of)
+                } else {
+                    [[0.0; 4]; 3]
+                };
+                let influences = js.iter().copied().zip(ws.iter().copied());
+                sw.blended(v, &x[3 * v..3 * v + 3], c, r, influences);
             }
         }
     }
