@@ -722,9 +722,10 @@ fn skin_col_backward_body<P: PosedGrad, D: RestGrad>(
 struct Sweep<'a, P, D> {
     /// The column's offset `τ`, lane 3 zero.
     tau: F4,
-    /// `∂L/∂T_j` per joint, in row form: the blended vertices' contributions go to
-    /// `acc[j]` for even vertices and `acc[nj + j]` for odd ones, so that consecutive
-    /// vertices on the same joints do not wait on each other's update.
+    /// `∂L/∂T_j` per joint, in row form, in two copies summed at the end: rigid runs
+    /// and even blended vertices add into `acc[j]`, odd blended vertices into
+    /// `acc[nj + j]`, so that consecutive vertices on the same joints do not wait on
+    /// each other's update.
     acc: Vec<Rows>,
     /// The number of joints `J`.
     nj: usize,
