@@ -28,8 +28,8 @@ use std::sync::Arc;
 
 use facefit_autodiff::ColumnWriter;
 use facefit_autodiff::lanes::{self, LANES, Lane, Lanes3};
-use facefit_autodiff::ops::avx2_fma_detected;
 use facefit_autodiff::ops::rigid::{AddRestGrad, NoRestGrad, PosedGrad, PosedSink, SkinKernel};
+use facefit_autodiff::with_avx2_build;
 use facefit_autodiff::{Graph, SparseMatrix, Tensor};
 use rayon::prelude::*;
 
@@ -351,36 +351,6 @@ fn group_cols(x: &Tensor, grp: usize) -> Vec<&[f64]> {
 /// `k_v = 1/√(‖s_v‖² + ε)`.
 type Unit = (Lanes3, Lane);
 
-/// The normal term on one group of interleaved columns: points `p` (those of
-/// `s.span`), target normals `t` (surface order); returns the unit normals (kept for
-/// backward) and each lane's misfit `Σ_v ‖y_v − n̄_v‖²`.
-/// Defines the group kernel `$name`, which runs `$body` in its AVX2 and FMA build
-/// `$avx2` (a `#[target_feature]` copy of the same code: the same bits, four lanes per
-/// instruction instead of two) where the CPU has them, and as built otherwise.
-macro_rules! with_avx2_build {
-    ($(#[$doc:meta])* fn $name:ident, $avx2:ident ($($arg:ident: $ty:ty),*) -> $ret:ty = $body:ident) => {
-        $(#[$doc])*
-        fn $name($($arg: $ty),*) -> $ret {
-            #[cfg(target_arch = "x86_64")]
-            if avx2_fma_detected() {
-                #[allow(
-                    unsafe_code,
-                    reason = "`avx2_fma_detected` found the features the build needs"
-                )]
-                // SAFETY: `avx2_fma_detected` found AVX2 and FMA.
-                return unsafe { $avx2($($arg),*) };
-            }
-            $body($($arg),*)
-        }
-
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx2,fma")]
-        fn $avx2($($arg: $ty),*) -> $ret {
-            $body($($arg),*)
-        }
-    };
-}
-
 with_avx2_build! {
     /// The normal term's forward for one group ([`normal_group_forward_body`]).
     fn normal_group_forward, normal_group_forward_avx2(
@@ -401,6 +371,9 @@ with_avx2_build! {
     ) -> Vec<Lanes3> = normal_group_backward_body
 }
 
+/// The normal term on one group of interleaved columns: points `p` (those of
+/// `s.span`), target normals `t` (surface order); returns the unit normals (kept for
+/// backward) and each lane's misfit `Σ_v ‖y_v − n̄_v‖²`.
 #[inline(always)]
 fn normal_group_forward_body(s: &SurfaceIndex, p: &[Lanes3], t: &[Lanes3]) -> (Vec<Unit>, Lane) {
     let sums = normal_sums_lanes(s, p);
@@ -1496,7 +1469,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn the_avx2_group_kernels_give_the_portable_bits() {
-        if !avx2_fma_detected() {
+        if !facefit_autodiff::ops::avx2_fma_detected() {
             return;
         }
         let (s, _, x) = fixture();

@@ -733,32 +733,12 @@ impl Rounded {
     }
 }
 
-/// `$avx2(args)` where the CPU has AVX2 and FMA (the `#[target_feature]` build of
-/// `$portable`), `$portable(args)` otherwise.
-macro_rules! avx2_or_portable {
-    ($avx2:ident, $portable:ident, $($arg:expr),*) => {{
-        #[cfg(target_arch = "x86_64")]
-        let done = if crate::ops::avx2_fma_detected() {
-            #[allow(unsafe_code, reason = "called only where AVX2 and FMA were detected")]
-            // SAFETY: `avx2_fma_detected` found the features the build is for.
-            let r = unsafe { $avx2($($arg),*) };
-            r
-        } else {
-            $portable($($arg),*)
-        };
-        #[cfg(not(target_arch = "x86_64"))]
-        let done = $portable($($arg),*);
-        done
-    }};
-}
-
 /// Rows `r` of every column of `x`, rounded to `f32`: a column-major `[|r|, cols]`
-/// matrix, written once (no zero fill first), by the AVX2 build where the CPU has it.
+/// matrix, written once (no zero fill first).
 fn rows_f32(x: MatRef<'_, f64>, r: &Range<usize>) -> Rounded {
     let mut data = Vec::with_capacity(r.len() * x.ncols());
     for j in 0..x.ncols() {
-        let src = &contiguous(x.col(j))[r.clone()];
-        avx2_or_portable!(round_extend_avx2, round_extend, &mut data, src);
+        round_extend(&mut data, &contiguous(x.col(j))[r.clone()]);
     }
     Rounded {
         data,
@@ -767,42 +747,37 @@ fn rows_f32(x: MatRef<'_, f64>, r: &Range<usize>) -> Rounded {
     }
 }
 
-/// Appends `src` rounded to `f32` to `dst`.
+crate::with_avx2_build! {
+    /// Appends `src` rounded to `f32` to `dst` ([`round_extend_body`]).
+    fn round_extend, round_extend_avx2(dst: &mut Vec<f32>, src: &[f64]) -> () = round_extend_body
+}
+
+/// The body of [`round_extend`].
 #[inline(always)]
-fn round_extend(dst: &mut Vec<f32>, src: &[f64]) {
+fn round_extend_body(dst: &mut Vec<f32>, src: &[f64]) {
     dst.extend(src.iter().map(|&a| a as f32));
 }
 
-/// [`round_extend`] compiled for AVX2 (four conversions per instruction).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn round_extend_avx2(dst: &mut Vec<f32>, src: &[f64]) {
-    round_extend(dst, src);
-}
-
-/// `out += c` for an `f32` matrix `c` of the same shape, by the AVX2 build where the CPU
-/// has it.
+/// `out += c` for an `f32` matrix `c` of the same shape.
 fn add_f32(mut out: MatMut<'_, f64>, c: MatRef<'_, f32>) {
     for j in 0..out.ncols() {
         let dst = out.as_mut().col_mut(j).try_as_col_major_mut();
         let dst = dst.expect("column-major output").as_slice_mut();
-        avx2_or_portable!(add_widened_avx2, add_widened, dst, contiguous(c.col(j)));
+        add_widened(dst, contiguous(c.col(j)));
     }
 }
 
-/// `dst += src`, `src` widened to `f64`.
+crate::with_avx2_build! {
+    /// `dst += src`, `src` widened to `f64` ([`add_widened_body`]).
+    fn add_widened, add_widened_avx2(dst: &mut [f64], src: &[f32]) -> () = add_widened_body
+}
+
+/// The body of [`add_widened`].
 #[inline(always)]
-fn add_widened(dst: &mut [f64], src: &[f32]) {
+fn add_widened_body(dst: &mut [f64], src: &[f32]) {
     for (d, s) in dst.iter_mut().zip(src) {
         *d += f64::from(*s);
     }
-}
-
-/// [`add_widened`] compiled for AVX2.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn add_widened_avx2(dst: &mut [f64], src: &[f32]) {
-    add_widened(dst, src);
 }
 
 /// A column of a column-major matrix as a slice.
@@ -1103,7 +1078,7 @@ mod tests {
             let x = random_tensor(len.max(1), 1, len as u64);
             let src = &x.as_slice()[..len];
             let (mut want, mut got) = (vec![0.5f32], vec![0.5f32]);
-            round_extend(&mut want, src);
+            round_extend_body(&mut want, src);
             #[allow(unsafe_code, reason = "the CPU's AVX2 support was detected")]
             // SAFETY: `avx2_fma_detected` found AVX2.
             unsafe {
@@ -1113,7 +1088,7 @@ mod tests {
             let narrow: Vec<f32> = src.iter().map(|&v| (v * 3.0) as f32).collect();
             let mut want: Vec<f64> = src.to_vec();
             let mut got = want.clone();
-            add_widened(&mut want, &narrow);
+            add_widened_body(&mut want, &narrow);
             #[allow(unsafe_code, reason = "the CPU's AVX2 support was detected")]
             // SAFETY: `avx2_fma_detected` found AVX2.
             unsafe {

@@ -37,6 +37,36 @@ pub fn avx2_fma_detected() -> bool {
     }
 }
 
+/// Defines the kernel `$name`, which runs `$body` in its AVX2 and FMA build `$avx2` (a
+/// `#[target_feature]` copy of the same code: the same bits, four lanes per instruction
+/// instead of two) where [`avx2_fma_detected`] finds the features, and as built
+/// otherwise. `$body` should be `#[inline(always)]` and written as plain loops: closures
+/// and iterator adapters it hands on may compile outside the AVX2 build.
+#[macro_export]
+macro_rules! with_avx2_build {
+    ($(#[$doc:meta])* fn $name:ident, $avx2:ident ($($arg:ident: $ty:ty),*) -> $ret:ty = $body:ident) => {
+        $(#[$doc])*
+        fn $name($($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            if $crate::ops::avx2_fma_detected() {
+                #[allow(
+                    unsafe_code,
+                    reason = "`avx2_fma_detected` found the features the build needs"
+                )]
+                // SAFETY: `avx2_fma_detected` found AVX2 and FMA.
+                return unsafe { $avx2($($arg),*) };
+            }
+            $body($($arg),*)
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        fn $avx2($($arg: $ty),*) -> $ret {
+            $body($($arg),*)
+        }
+    };
+}
+
 /// faer's parallelism for a product of `flops` multiply-adds: threads only when worth it.
 pub(crate) fn gemm_par(flops: usize) -> Par {
     if flops >= 1 << 18 {
