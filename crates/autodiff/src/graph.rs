@@ -34,6 +34,13 @@ pub trait Graph {
     where
         F: FnOnce(&[Var]) -> BackwardFn;
 
+    /// Whether a gradient through `v` is wanted: `v` leads to a param and the graph
+    /// records. An op whose backward would call `record`'s closure exactly when one of
+    /// its inputs wants a gradient can ask this before it computes its value, to compute
+    /// its gradient in the same pass ([`crate::Tape`]: the input's node requires a
+    /// gradient; [`crate::NoTape`]: never).
+    fn wants_grad(&self, v: &Self::Var) -> bool;
+
     /// `(rows, cols)` of a value.
     fn shape(&self, v: &Self::Var) -> (usize, usize) {
         self.value(v).shape()
@@ -167,6 +174,19 @@ pub trait Graph {
     /// the smoothness and L2 penalties of a basis).
     fn sparse_sum_squares_vec3_and_l2(&mut self, s: &SparseMatrix, x: &Self::Var) -> Self::Var {
         sparse::sparse_sum_squares_vec3(self, s, x, None, true, crate::ops::avx2_fma_detected())
+    }
+
+    /// `w_s Σ_j ‖(S ⊗ I₃)·x_j‖² + w_l Σ‖x‖²` (`[1, 1]`) for weights `[w_s, w_l]`, and the
+    /// two sums apart: the penalties of [`Graph::sparse_sum_squares_vec3_and_l2`] as a
+    /// loss takes them. Where `x` wants a gradient it is computed with the value, in one
+    /// pass over `x` (see `ops::sparse`); backward only scales it.
+    fn sparse_energy_and_l2_loss(
+        &mut self,
+        s: &SparseMatrix,
+        x: &Self::Var,
+        weights: [f64; 2],
+    ) -> (Self::Var, [f64; 2]) {
+        sparse::sparse_energy_and_l2_loss(self, s, x, weights, crate::ops::avx2_fma_detected())
     }
 
     /// `a + b`, same shapes.

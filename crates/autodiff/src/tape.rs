@@ -260,6 +260,10 @@ impl Graph for Tape {
         &self.nodes[v.index].value
     }
 
+    fn wants_grad(&self, v: &Var) -> bool {
+        self.nodes[v.index].requires_grad
+    }
+
     fn record<F>(&mut self, value: Tensor, inputs: &[&Var], backward: F) -> Var
     where
         F: FnOnce(&[Var]) -> BackwardFn,
@@ -380,6 +384,10 @@ impl Graph for NoTape {
 
     fn value<'a>(&'a self, v: &'a Tensor) -> &'a Tensor {
         v
+    }
+
+    fn wants_grad(&self, _: &Tensor) -> bool {
+        false
     }
 
     fn record<F>(&mut self, value: Tensor, _inputs: &[&Tensor], _backward: F) -> Tensor

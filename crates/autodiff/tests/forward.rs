@@ -326,6 +326,20 @@ fn constants_get_no_gradient_and_unrelated_params_get_none() {
     assert!(grads.wrt(unused).is_none());
 }
 
+/// What an op that computes its gradient in forward asks first: on a tape, whatever
+/// leads to a param; without one, nothing.
+#[test]
+fn a_gradient_is_wanted_through_whatever_leads_to_a_param() {
+    let mut t = Tape::new();
+    let a = t.param(random_tensor(3, 3, 1));
+    let c = t.constant(random_tensor(3, 3, 3));
+    let cc = t.matmul(&c, &c);
+    let p = t.matmul(&c, &a);
+    assert!(t.wants_grad(&a) && t.wants_grad(&p));
+    assert!(!t.wants_grad(&c) && !t.wants_grad(&cc));
+    assert!(!NoTape.wants_grad(&random_tensor(2, 2, 4)));
+}
+
 #[test]
 fn reshape_shares_storage() {
     let mut g = NoTape;

@@ -166,6 +166,16 @@ proptest! {
             let e = t.rows(&e, 1, 1);
             t.add(&e, &q)
         }, &[rand(3 * c, m, s ^ 5)])?;
+        // Weighted, with the gradient from the forward pass; scaled after, and added to
+        // an earlier gradient.
+        let w = [0.7, 1.3];
+        check(|t, x| t.sparse_energy_and_l2_loss(&sp, &x[0], w).0, &[rand(3 * c, m, s ^ 6)])?;
+        check(|t, x| {
+            let e = t.sparse_energy_and_l2_loss(&sp, &x[0], w).0;
+            let e = t.scale(&e, -0.6);
+            let q = t.sum(&x[0]);
+            t.add(&e, &q)
+        }, &[rand(3 * c, m, s ^ 7)])?;
     }
 
     #[test]

@@ -434,6 +434,24 @@ enum Span {
     Blend(usize),
 }
 
+impl Span {
+    /// The first vertex.
+    fn start(&self) -> usize {
+        match *self {
+            Span::Rigid { start, .. } => start,
+            Span::Blend2 { v, .. } | Span::Blend3 { v, .. } | Span::Blend(v) => v,
+        }
+    }
+
+    /// One past the last vertex.
+    fn end(&self) -> usize {
+        match *self {
+            Span::Rigid { end, .. } => end,
+            Span::Blend2 { v, .. } | Span::Blend3 { v, .. } | Span::Blend(v) => v + 1,
+        }
+    }
+}
+
 fn spans(weights: &SparseMatrix) -> Vec<Span> {
     let mut out: Vec<Span> = Vec::new();
     for v in 0..weights.nrows() {
@@ -496,6 +514,7 @@ fn blend_sparse<const L: usize>(
 fn skin_col_body(
     weights: &SparseMatrix,
     spans: &[Span],
+    clip: std::ops::Range<usize>,
     t: &[f64],
     x: &[f64],
     tau: [f64; 3],
@@ -506,6 +525,7 @@ fn skin_col_body(
     for span in spans {
         match *span {
             Span::Rigid { start, end, joint } => {
+                let (start, end) = (start.max(clip.start), end.min(clip.end));
                 let c = cols[joint];
                 for (i, x) in x[3 * start..3 * end].chunks_exact(3).enumerate() {
                     put.put(start + i, apply_columns(&c, x, &tau));
@@ -769,12 +789,13 @@ impl<P: PosedGrad, D: RestGrad> Sweep<'_, P, D> {
 fn skin_col_avx2(
     weights: &SparseMatrix,
     spans: &[Span],
+    clip: std::ops::Range<usize>,
     t: &[f64],
     x: &[f64],
     tau: [f64; 3],
     put: &mut impl PosedSink,
 ) {
-    skin_col_body(weights, spans, t, x, tau, put);
+    skin_col_body(weights, spans, clip, t, x, tau, put);
 }
 
 /// [`skin_col_backward_body`] compiled for AVX2.
@@ -835,6 +856,44 @@ impl SkinKernel {
     /// Skins one column: transforms `t: [12J]`, rest points `x: [3V]`, offset `τ`;
     /// hands `y_v = Σ_j w_vj (R_j x_v + t_j) + τ` to `put` for `v` in `0..V`.
     pub fn forward(&self, t: &[f64], x: &[f64], tau: [f64; 3], put: &mut impl PosedSink) {
+        self.forward_spans(&self.spans, 0..self.weights.nrows(), t, x, tau, put);
+    }
+
+    /// [`SkinKernel::forward`] for the vertices `vertices` only (in order), for a pass
+    /// that needs part of the posed mesh first.
+    ///
+    /// # Panics
+    /// If `vertices` is not within `0..V`.
+    pub fn forward_range(
+        &self,
+        vertices: std::ops::Range<usize>,
+        t: &[f64],
+        x: &[f64],
+        tau: [f64; 3],
+        put: &mut impl PosedSink,
+    ) {
+        assert!(
+            vertices.start <= vertices.end && vertices.end <= self.weights.nrows(),
+            "SkinKernel::forward_range: {vertices:?} outside 0..{}",
+            self.weights.nrows()
+        );
+        // Spans are in vertex order: those that hold a vertex of the range.
+        let first = self.spans.partition_point(|s| s.end() <= vertices.start);
+        let last = self.spans.partition_point(|s| s.start() < vertices.end);
+        let spans = &self.spans[first..last.max(first)];
+        self.forward_spans(spans, vertices, t, x, tau, put);
+    }
+
+    /// Forward over `spans`, rigid runs clipped to `clip`.
+    fn forward_spans(
+        &self,
+        spans: &[Span],
+        clip: std::ops::Range<usize>,
+        t: &[f64],
+        x: &[f64],
+        tau: [f64; 3],
+        put: &mut impl PosedSink,
+    ) {
         #[cfg(target_arch = "x86_64")]
         if self.avx2 {
             #[allow(
@@ -843,10 +902,10 @@ impl SkinKernel {
             )]
             // SAFETY: `use_avx2` detected AVX2, the only feature `skin_col_avx2` needs.
             unsafe {
-                return skin_col_avx2(&self.weights, &self.spans, t, x, tau, put);
+                return skin_col_avx2(&self.weights, spans, clip, t, x, tau, put);
             }
         }
-        skin_col_body(&self.weights, &self.spans, t, x, tau, put);
+        skin_col_body(&self.weights, spans, clip, t, x, tau, put);
     }
 
     /// Backward of [`SkinKernel::forward`] for one column: `∂L/∂y_v` from `gy` (vertex
@@ -1098,6 +1157,39 @@ mod tests {
         assert_eq!(dt, a.4);
         for (p, s) in pushed.as_slice().iter().zip(&a.3) {
             assert!((p + 1.0 - s).abs() < 1e-12, "{p} vs {s}");
+        }
+    }
+
+    /// Records the points handed to it.
+    struct Points(Vec<(usize, [f64; 3])>);
+
+    impl PosedSink for Points {
+        fn put(&mut self, v: usize, y: [f64; 3]) {
+            self.0.push((v, y));
+        }
+    }
+
+    /// Every range of vertices, inside rigid runs, across span boundaries and empty, in
+    /// both builds: the range's vertices in order, with the points of the whole forward.
+    #[test]
+    fn forward_over_a_range_gives_that_range_of_the_whole() {
+        let w = mixed_weights();
+        let (t, x) = (random_tensor(60, 1, 1), random_tensor(33, 1, 2));
+        let tau = [0.3, -0.2, 0.7];
+        for avx2 in [false, use_avx2()] {
+            let kernel = SkinKernel {
+                avx2,
+                ..SkinKernel::new(&w)
+            };
+            let mut whole = Points(Vec::new());
+            kernel.forward(t.col(0), x.col(0), tau, &mut whole);
+            for start in 0..=11 {
+                for end in start..=11 {
+                    let mut part = Points(Vec::new());
+                    kernel.forward_range(start..end, t.col(0), x.col(0), tau, &mut part);
+                    assert_eq!(part.0, whole.0[start..end], "{start}..{end}, avx2 {avx2}");
+                }
+            }
         }
     }
 

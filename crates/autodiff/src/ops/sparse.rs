@@ -8,6 +8,8 @@
 //! - `sparse_sum_squares_vec3(S, X, c)`: `Σ_j ‖(S ⊗ I₃)·x_j − c‖²` → `[1, 1]` (a
 //!   smoothness energy such as `Σ‖L φ‖²`, or a curvature misfit against a template's
 //!   `c = L x̄`) in one op that keeps nothing but its input for backward.
+//! - `sparse_energy_and_l2_loss(S, X, w)`: `w_s Σ_j ‖(S ⊗ I₃)·x_j‖² + w_l Σ‖X‖²` → `[1, 1]`
+//!   as a loss takes these penalties, its gradient computed with its value in one pass.
 //!
 //! Backward: `∂L/∂X += Sᵀ·∂L/∂Y`, with `Sᵀ` built once (also CSR) when the matrix is
 //! made; for the energy, `2 ((SᵀS ⊗ I₃)·x_j − (Sᵀ ⊗ I₃)·c)` times the output gradient,
@@ -587,6 +589,9 @@ struct GradSink<'a, O> {
     alpha: f64,
     beta: Option<f64>,
     out: O,
+    /// Per lane, `Σ_u x_u·a_u` and `Σ_u ‖x_u‖²` when asked for ([`GradSink::with_sums`]):
+    /// with `a = (SᵀS ⊗ I₃)·x` the first is the energy `Σ‖(S ⊗ I₃)·x‖²` itself.
+    sums: Option<[[f64; 4]; 2]>,
 }
 
 impl<'a, O: GradOut> GradSink<'a, O> {
@@ -597,7 +602,26 @@ impl<'a, O: GradOut> GradSink<'a, O> {
             alpha,
             beta,
             out,
+            sums: None,
         }
+    }
+
+    /// The sink that also sums `x·a` and `‖x‖²` per lane.
+    fn with_sums(mut self) -> Self {
+        self.sums = Some([[0.0; 4]; 2]);
+        self
+    }
+
+    /// [`GradSink::run`] returning the per-lane sums of [`GradSink::with_sums`].
+    fn run_with_sums(
+        mut self,
+        gram: &Csr,
+        avx2: bool,
+        rows: std::ops::Range<usize>,
+    ) -> [[f64; 4]; 2] {
+        let xs = self.xs;
+        for_rows4(gram, avx2, rows, xs, &mut self);
+        self.sums.unwrap_or_default()
     }
 
     /// The gradient at the points `rows` (rows of `gram`, the Gram matrix `SᵀS`).
@@ -619,11 +643,17 @@ impl<O: GradOut> RowSink for GradSink<'_, O> {
             for k in 0..4 {
                 d[k] = self.alpha * (a[k] - b[k]);
             }
-            if let Some(beta) = self.beta {
+            if self.beta.is_some() || self.sums.is_some() {
                 let q = &x[3 * u..3 * u + 3];
                 let q = [q[0], q[1], q[2], 0.0];
-                for k in 0..4 {
-                    d[k] += beta * q[k];
+                if let Some(beta) = self.beta {
+                    for k in 0..4 {
+                        d[k] += beta * q[k];
+                    }
+                }
+                if let Some([xa, xx]) = self.sums.as_mut() {
+                    xa[l] += q[0] * a[0] + q[1] * a[1] + q[2] * a[2];
+                    xx[l] += q[0] * q[0] + q[1] * q[1] + q[2] * q[2];
                 }
             }
             self.out.put(u, l, [d[0], d[1], d[2]]);
@@ -745,11 +775,120 @@ pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
     })
 }
 
+/// `w_s Σ_j ‖(S ⊗ I₃)·x_j‖² + w_l Σ‖x‖²` (`[1, 1]`) and the two sums apart, for a loss
+/// that takes these penalties with the weights `[w_s, w_l]` (a zero turns a penalty off
+/// in the sum, not in the parts). The value of [`sparse_sum_squares_vec3`] with `with_l2`,
+/// weighted; but where `x` wants a gradient, the gradient `2 w_s (SᵀS ⊗ I₃)·x + 2 w_l x`
+/// is computed in forward, in the Gram pass that backward would run, and the energy is
+/// read off the same pass as `Σ_u x_u·((SᵀS ⊗ I₃)·x)_u`: one pass over `x` instead of a
+/// stencil pass forward and a Gram pass backward. Backward scales the stored gradient by
+/// the adjoint (nothing to do when it is 1); a second backward over the same tape runs
+/// the pass again. Without a gradient the value comes from the stencil pass.
+pub(crate) fn sparse_energy_and_l2_loss<G: Graph + ?Sized>(
+    g: &mut G,
+    s: &SparseMatrix,
+    x: &G::Var,
+    weights: [f64; 2],
+    avx2: bool,
+) -> (G::Var, [f64; 2]) {
+    let xv = g.value(x);
+    assert_eq!(
+        xv.rows(),
+        3 * s.ncols(),
+        "sparse_energy_and_l2_loss: [{}, {}] sparse (points) against {:?}",
+        s.nrows(),
+        s.ncols(),
+        xv.shape()
+    );
+    let (parts, grad) = if g.wants_grad(x) {
+        let (parts, dx) = energy_gram_pass(s, xv, weights, avx2);
+        (parts, Some(dx))
+    } else {
+        (energy_stencil_pass(s, xv, avx2), None)
+    };
+    let value = weights[0] * parts[0] + weights[1] * parts[1];
+    let stored = std::sync::Mutex::new(grad);
+    let var = g.record(Tensor::scalar(value), &[x], |v| {
+        let x = v[0];
+        let s = s.clone();
+        Box::new(move |ctx| {
+            let k = ctx.grad_output().item();
+            let taken = stored
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner)
+                .take();
+            let mut dx =
+                taken.unwrap_or_else(|| energy_gram_pass(&s, ctx.value(x), weights, avx2).1);
+            if k != 1.0 {
+                dx.as_mut_slice().par_iter_mut().for_each(|d| *d *= k);
+            }
+            ctx.accumulate(x, dx);
+        })
+    });
+    (var, parts)
+}
+
+/// `[Σ_j ‖(S ⊗ I₃)·x_j‖², Σ‖x‖²]` from the stencil, four columns per task.
+fn energy_stencil_pass(s: &SparseMatrix, xv: &Tensor, avx2: bool) -> [f64; 2] {
+    let fwd = &s.inner.fwd;
+    let n = xv.cols();
+    let mut sums = vec![[0.0f64; 2]; n.div_ceil(4)];
+    sums.par_iter_mut().enumerate().for_each(|(k, sum)| {
+        let xs = quad(xv, k);
+        let lanes = (n - 4 * k).min(4);
+        let mut sink = EnergySink {
+            offset: None,
+            lanes,
+            e: [[0.0; 4]; 4],
+        };
+        for_rows4(fwd, avx2, 0..fwd.nrows, xs, &mut sink);
+        sum[0] = sink.total();
+        sum[1] = xs[..lanes].iter().map(|x| sum_squares_wide(x)).sum();
+    });
+    [
+        sums.iter().map(|s| s[0]).sum(),
+        sums.iter().map(|s| s[1]).sum(),
+    ]
+}
+
+/// `[Σ_j x_j·(SᵀS ⊗ I₃)·x_j, Σ‖x‖²]` and the gradient `2 w_s (SᵀS ⊗ I₃)·x + 2 w_l x`
+/// (fresh, `[3c, m]`), in one pass over `x` with the Gram matrix, four columns per task.
+fn energy_gram_pass(
+    s: &SparseMatrix,
+    xv: &Tensor,
+    weights: [f64; 2],
+    avx2: bool,
+) -> ([f64; 2], Tensor) {
+    let gram = s.inner.gram();
+    let (rows, n) = xv.shape();
+    let mut sums = vec![[0.0f64; 2]; n.div_ceil(4)];
+    let dx =
+        Tensor::from_par_column_groups_push(rows, n, 4, sums.iter_mut().collect(), |k, sum, ws| {
+            let lanes = ws.len();
+            let sink = GradSink::new(
+                quad(xv, k),
+                None,
+                2.0 * weights[0],
+                Some(2.0 * weights[1]),
+                ws,
+            );
+            let [xa, xx] = sink.with_sums().run_with_sums(gram, avx2, 0..rows / 3);
+            *sum = [xa[..lanes].iter().sum(), xx[..lanes].iter().sum()];
+        });
+    (
+        [
+            sums.iter().map(|s| s[0]).sum(),
+            sums.iter().map(|s| s[1]).sum(),
+        ],
+        dx,
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::Tape;
     use crate::gradcheck::random_tensor;
+    use crate::{NoTape, Tape};
 
     /// A random `[r, c]` matrix with about a third of its entries set, always including
     /// the last column (the point the AVX2 kernel loads masked).
@@ -790,6 +929,55 @@ mod tests {
                         "({u}, {w})"
                     );
                 }
+            }
+        }
+    }
+
+    /// The weighted energy op against the `[energy, L2]` op it sums: value, parts,
+    /// gradient (adjoint 1 as in a loss, and another), a second backward over the same
+    /// tape, and the value without a tape (the stencil pass instead of the Gram pass).
+    #[test]
+    fn the_energy_loss_is_the_weighted_energy_and_l2() {
+        for (r, c, m, seed) in [(9, 9, 7, 1), (5, 11, 4, 2), (13, 6, 9, 3)] {
+            let s = random_sparse(r, c, seed);
+            let x = random_tensor(3 * c, m, seed ^ 7);
+            let w = [0.7, 1.3];
+            let close = |a: f64, b: f64| (a - b).abs() <= 1e-12 * b.abs().max(1.0);
+            let kernels = [false, crate::ops::avx2_fma_detected()];
+            for (k, avx2) in [1.0, -0.6]
+                .into_iter()
+                .flat_map(|k| kernels.map(|a| (k, a)))
+            {
+                let mut t = Tape::new();
+                let p = t.param(x.clone());
+                let both = sparse_sum_squares_vec3(&mut t, &s, &p, None, true, avx2);
+                let want = [t.value(&both).get(0, 0), t.value(&both).get(1, 0)];
+                let seed = Tensor::from_vec(2, 1, vec![k * w[0], k * w[1]]);
+                let grad_want = t.backward_with(both, seed).wrt(p).unwrap().clone();
+                let (e, parts) = sparse_energy_and_l2_loss(&mut t, &s, &p, w, avx2);
+                let case = format!("[{r}, {c}], m = {m}, adjoint {k}, avx2 {avx2}");
+                assert!(
+                    close(parts[0], want[0]) && close(parts[1], want[1]),
+                    "{case}"
+                );
+                assert!(
+                    close(t.value(&e).item(), w[0] * want[0] + w[1] * want[1]),
+                    "{case}"
+                );
+                let (none, parts_none) = sparse_energy_and_l2_loss(&mut NoTape, &s, &x, w, avx2);
+                assert!(close(parts_none[0], want[0]) && close(parts_none[1], want[1]));
+                assert!(close(none.item(), t.value(&e).item()), "{case}");
+                let e = t.scale(&e, k);
+                let grad = t.backward(e).wrt(p).unwrap().clone();
+                let scale = grad_want.max_abs();
+                for (a, b) in grad.as_slice().iter().zip(grad_want.as_slice()) {
+                    assert!((a - b).abs() <= 1e-12 * scale, "{case}: {a} vs {b}");
+                }
+                assert_eq!(
+                    t.backward(e).wrt(p).unwrap(),
+                    &grad,
+                    "{case}: second backward"
+                );
             }
         }
     }
