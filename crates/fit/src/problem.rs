@@ -23,12 +23,15 @@
 //! (`face` by default: 9,409 of ICT's 26,719 vertices): it is what is seen. The vertex,
 //! normal and mesh-quality terms are fused ops ([`crate::surface_terms`]): one pass per
 //! scan column each, with no `[3V, N]` temporaries on the tape. Skinning and the two data
-//! terms are one op ([`surface_terms::posed_terms`]), so the loss never stores the posed
-//! meshes whole; [`forward`] still gives them.
+//! terms are one op ([`surface_terms::posed_loss`]), so the loss never stores the posed
+//! meshes whole; [`forward`] still gives them. The data terms, the mesh terms and the
+//! basis penalties each enter the loss as one op's weighted sum, whose gradient is
+//! computed in the same pass as its value (its adjoint is its weight); the terms' own
+//! values are reported from that op's parts.
 
 use std::sync::Arc;
 
-use crate::surface_terms::{self, PosedTargets, PosedTerms, SurfaceIndex};
+use crate::surface_terms::{self, PosedTargets, SurfaceIndex};
 use crate::{FitError, Products, Weights};
 use facefit_autodiff::ops::dense::PendingAffine;
 use facefit_autodiff::ops::rigid::SkinKernel;
@@ -117,7 +120,7 @@ pub struct Problem {
     /// Skinning by [`Problem::skin`], its spans found once.
     pub skin_kernel: Arc<SkinKernel>,
     /// The scans, row weights and scan normals as the fused data terms take them
-    /// ([`surface_terms::posed_terms`]).
+    /// ([`surface_terms::posed_loss`]).
     pub posed_targets: Arc<PosedTargets>,
     /// Arithmetic of the dense products in [`forward`] (`f64` unless set).
     pub products: Products,
@@ -430,10 +433,12 @@ pub fn forward<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>) -> Forward<G:
 pub struct Loss<V> {
     /// Weighted sum of the terms, `[1, 1]`.
     pub total: V,
-    /// `(name, weighted term)`.
+    /// `(name, weighted term)`. Terms that one op weighs and sums (the data terms, the
+    /// mesh terms, the basis penalties) are constants here, that op's parts: their
+    /// gradient flows through `total` only.
     pub terms: Vec<(&'static str, V)>,
     /// The identity meshes `S = V̄0 + Φα`, `[3V, N]` (the posed meshes are not kept:
-    /// see [`surface_terms::posed_terms`]).
+    /// see [`surface_terms::posed_loss`]).
     pub identity: V,
 }
 
@@ -465,6 +470,9 @@ pub fn loss<G: Graph>(
     let s = &p.surface;
     let ns = s.vertices.len() as f64;
     let mut named: Vec<(&'static str, G::Var)> = Vec::new();
+    // Ops that weigh and sum several terms themselves: the terms' names and the op's sum
+    // (their named entries are the parts, for the report).
+    let mut joint: Vec<(Vec<&'static str>, Option<G::Var>)> = Vec::new();
     let mut push = |g: &mut G, name: &'static str, x: G::Var, scale: f64| {
         if scale != 0.0 {
             let y = g.scale(&x, scale);
@@ -476,51 +484,42 @@ pub fn loss<G: Graph>(
     // reaches them after `X = S + Ψβ`: `∂L/∂S` then starts as `∂L/∂X` itself (no zeroed
     // `[3V, N]` buffer, no extra pass adding the two) and these terms add into it.
     let (identity, rest) = identity_and_rest(g, p, v);
-    let which = surface_terms::MeshTerms {
-        edge: w.edge_length != 0.0,
-        curvature: w.curvature != 0.0,
-        degenerate: w.degenerate != 0.0,
-    };
-    if which.edge || which.curvature || which.degenerate {
-        // The three in one pass over the interleaved points: `[edge, curvature, degenerate]`.
-        let mesh = surface_terms::mesh_terms(g, s, &identity, which);
-        let scales = [
-            w.edge_length * 1e4 / (n * s.edges.len().max(1) as f64),
-            w.curvature * 100.0 / (n * ns),
-            w.degenerate / (n * s.triangles.len().max(1) as f64),
-        ];
-        for (row, (name, scale)) in ["edge_length", "curvature", "degenerate"]
+    let scales = [
+        w.edge_length * 1e4 / (n * s.edges.len().max(1) as f64),
+        w.curvature * 100.0 / (n * ns),
+        w.degenerate / (n * s.triangles.len().max(1) as f64),
+    ];
+    if scales.iter().any(|s| *s != 0.0) {
+        // The three in one pass over the interleaved points, their weighted sum; the
+        // edge and curvature gradient is computed in the same pass.
+        let (mesh, parts) = surface_terms::mesh_loss(g, s, &identity, scales);
+        for ((name, part), scale) in ["edge_length", "curvature", "degenerate"]
             .into_iter()
+            .zip(parts)
             .zip(scales)
-            .enumerate()
         {
-            if scale != 0.0 {
-                let e = g.rows(&mesh, row, 1);
-                push(g, name, e, scale);
-            }
+            let x = g.constant(Tensor::scalar(part));
+            push(g, name, x, scale);
         }
+        joint.push((vec!["edge_length", "curvature", "degenerate"], Some(mesh)));
     }
     let (rest, frames) = rest_and_frames(g, p, v, &identity, Some(rest));
-    let data = PosedTerms {
-        vertex: w.vertex != 0.0,
-        normal: w.normal != 0.0,
-    };
-    if data.vertex || data.normal {
-        // Skinning and the two data terms in one op, `[vertex, normal]`: the posed
-        // meshes are not kept whole.
+    let scales = [
+        w.vertex * 100.0 / (n * p.n_data_vertices as f64),
+        w.normal / (n * ns),
+    ];
+    if scales.iter().any(|s| *s != 0.0) {
+        // Skinning and the two data terms in one op, their weighted sum: the posed
+        // meshes are not kept, and the op computes its gradient in the same pass. The
+        // two terms are reported from its parts.
         let (kernel, targets) = (&p.skin_kernel, &p.posed_targets);
-        let e =
-            surface_terms::posed_terms(g, kernel, &frames, &rest, &v.translation, targets, data);
-        let scales = [
-            w.vertex * 100.0 / (n * p.n_data_vertices as f64),
-            w.normal / (n * ns),
-        ];
-        for (row, (name, scale)) in ["vertex", "normal"].into_iter().zip(scales).enumerate() {
-            if scale != 0.0 {
-                let e = g.rows(&e, row, 1);
-                push(g, name, e, scale);
-            }
+        let (e, parts) =
+            surface_terms::posed_loss(g, kernel, &frames, &rest, &v.translation, targets, scales);
+        for ((name, part), scale) in ["vertex", "normal"].into_iter().zip(parts).zip(scales) {
+            let x = g.constant(Tensor::scalar(part));
+            push(g, name, x, scale);
         }
+        joint.push((vec!["vertex", "normal"], Some(e)));
     }
     if w.expression_barrier != 0.0 {
         let b = g.barrier4(&v.expression, 0.0, 1.0);
@@ -553,13 +552,20 @@ pub fn loss<G: Graph>(
             w.smoothness * 100.0 / (nv * k),
         );
         if l2 != 0.0 && smooth != 0.0 {
-            // Both penalties on Φ in one op, `[smoothness, L2]`: one pass each way.
-            // Recorded last, its backward is the first to reach Φ and writes `∂L/∂Φ`
-            // fresh; the basis product then adds into it.
-            let e = g.sparse_sum_squares_vec3_and_l2(&p.laplacian, &v.basis);
-            let (es, el) = (g.rows(&e, 0, 1), g.rows(&e, 1, 1));
-            push(g, "smoothness", es, smooth);
-            push(g, "basis_l2", el, l2);
+            // Both penalties on Φ in one op, their weighted sum, with the gradient
+            // computed in the same pass over Φ. Recorded last, its backward is the first
+            // to reach Φ and hands over `∂L/∂Φ` fresh; the basis product then adds into
+            // it.
+            let (e, parts) = g.sparse_energy_and_l2_loss(&p.laplacian, &v.basis, [smooth, l2]);
+            for ((name, part), scale) in ["smoothness", "basis_l2"]
+                .into_iter()
+                .zip(parts)
+                .zip([smooth, l2])
+            {
+                let x = g.constant(Tensor::scalar(part));
+                push(g, name, x, scale);
+            }
+            joint.push((vec!["smoothness", "basis_l2"], Some(e)));
         } else if l2 != 0.0 {
             let e = g.sum_squares(&v.basis);
             push(g, "basis_l2", e, l2);
@@ -577,8 +583,17 @@ pub fn loss<G: Graph>(
         let z = g.constant(Tensor::scalar(0.0));
         terms.push(("none", z));
     }
-    let mut total = terms[0].1.clone();
-    for (_, x) in &terms[1..] {
+    // Terms that one op weighs and sums enter the total once, as that op's output,
+    // where the first of them is.
+    let mut summands = Vec::with_capacity(terms.len());
+    for (name, x) in &terms {
+        match joint.iter_mut().find(|(names, _)| names.contains(name)) {
+            Some((_, sum)) => summands.extend(sum.take()),
+            None => summands.push(x.clone()),
+        }
+    }
+    let mut total = summands[0].clone();
+    for x in &summands[1..] {
         total = g.add(&total, x);
     }
     Loss {

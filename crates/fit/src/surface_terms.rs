@@ -12,9 +12,15 @@
 //! - [`degenerate_penalty`]: `Σ_t (1 − ‖c_t‖² / m_t)₊²`, `m_t` a tenth of the template
 //!   triangle's squared doubled area;
 //! - [`mesh_terms`]: the last three at once, `[3, 1]`, sharing one pass over the points
-//!   (what the loss uses; the three functions above are its rows);
-//! - [`posed_terms`]: skinning and the first two at once, `[2, 1]`, from the rest points
-//!   and frames, without storing the posed points (what the loss uses).
+//!   (the three functions above are its rows).
+//!
+//! What the loss uses are their weighted sums, each with the gradient computed in the
+//! same pass as the value where the graph records: a loss term's adjoint is its weight,
+//! known before backward, so the pass that has a group of columns in cache forms the
+//! gradient there, and backward only scales it by the adjoint (1 in a loss):
+//! - [`mesh_loss`]: `w · mesh_terms`, `[1, 1]`, and the three parts;
+//! - [`posed_loss`]: skinning and the first two terms at once, `[1, 1]`, from the rest
+//!   points and frames, without storing the posed points, and the two parts.
 //!
 //! The composite versions (gathers, `cross3`, `scatter_add_vec3`, `normalize3`, …) stay the
 //! reference: tests hold each fused op to them and to finite differences. The normal and
@@ -26,9 +32,8 @@
 
 use std::sync::Arc;
 
-use facefit_autodiff::ColumnWriter;
 use facefit_autodiff::lanes::{self, LANES, Lane, Lanes3};
-use facefit_autodiff::ops::rigid::{AddRestGrad, NoRestGrad, PosedGrad, PosedSink, SkinKernel};
+use facefit_autodiff::ops::rigid::{NoRestGrad, PosedGrad, PosedSink, SkinKernel};
 use facefit_autodiff::with_avx2_build;
 use facefit_autodiff::{Graph, SparseMatrix, Tensor};
 use rayon::prelude::*;
@@ -488,7 +493,7 @@ pub fn normal_misfit<G: Graph>(
     })
 }
 
-/// The constant targets of [`posed_terms`], built once per problem.
+/// The constant targets of [`posed_loss`], built once per problem.
 #[derive(Debug)]
 pub struct PosedTargets {
     /// The scans `t`, `[3V, N]`.
@@ -519,14 +524,14 @@ impl PosedTargets {
         assert_eq!(
             row_weights.len(),
             scans.rows(),
-            "posed_terms: one weight per row"
+            "posed_loss: one weight per row"
         );
         assert_eq!(
             normals.shape(),
             (3 * ns, scans.cols()),
-            "posed_terms: target normals are not [3V_s, N]"
+            "posed_loss: target normals are not [3V_s, N]"
         );
-        check_points("posed_terms", scans, surface);
+        check_points("posed_loss", scans, surface);
         Self {
             scans: scans.clone(),
             row_weights: Arc::clone(row_weights),
@@ -539,30 +544,14 @@ impl PosedTargets {
     }
 }
 
-/// Which of the two data terms [`posed_terms`] computes (the other is zero).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct PosedTerms {
-    /// `Σ_r w_r (y_r − t_r)²`.
-    pub vertex: bool,
-    /// `Σ_v ‖n_v(y) − n̄_v‖²`.
-    pub normal: bool,
-}
-
-/// One group's forward state kept for backward: the surface's posed points (interleaved)
-/// and unit normals.
-#[derive(Default)]
-struct PosedGroup {
-    points: Vec<Lanes3>,
-    unit: Vec<Unit>,
-}
-
-/// What [`posed_terms`]' forward does with each posed point `y_v` of a column: the
-/// residual `r = y − t` pushed and its weighted squares summed (vertex term), and the
-/// surface's points written into the group's interleaved array (normal term).
-struct ForwardSink<'a, 'w> {
+/// What [`posed_loss`]' forward without a gradient does with each posed point `y_v` of a
+/// column: the vertex term's weighted squares `w (y − t)²` summed, and the surface's
+/// points written into the group's interleaved array (normal term).
+struct ForwardSink<'a> {
     scan: &'a [f64],
     w: &'a [f64],
-    residual: Option<&'a mut ColumnWriter<'w>>,
+    /// Whether the vertex term is on.
+    vertex: bool,
     /// `Σ w r²` per coordinate, two accumulators (even and odd vertices) so that the
     /// sum is not one long chain of dependent additions.
     e: [[f64; 3]; 2],
@@ -570,13 +559,12 @@ struct ForwardSink<'a, 'w> {
     span: std::ops::Range<usize>,
 }
 
-impl PosedSink for ForwardSink<'_, '_> {
+impl PosedSink for ForwardSink<'_> {
     #[inline(always)]
     fn put(&mut self, v: usize, y: [f64; 3]) {
-        if let Some(r) = self.residual.as_deref_mut() {
+        if self.vertex {
             let (t, w) = (&self.scan[3 * v..3 * v + 3], &self.w[3 * v..3 * v + 3]);
             let d = [y[0] - t[0], y[1] - t[1], y[2] - t[2]];
-            r.push3(d);
             let e = &mut self.e[v & 1];
             for i in 0..3 {
                 e[i] += w[i] * d[i] * d[i];
@@ -593,40 +581,11 @@ impl PosedSink for ForwardSink<'_, '_> {
     }
 }
 
-/// `∂L/∂y_v` of the two data terms: the vertex term's `2ḡ_vertex w r` from the residual
-/// `r = y − t` kept by forward, then the normal term's from its surface gradient `dp`.
-struct DataGrad<'a> {
-    /// `2ḡ_vertex`, or `None` without the vertex term.
-    vertex: Option<f64>,
-    residual: &'a [f64],
-    w: &'a [f64],
-    /// The normal term's `∂L/∂p` of the group and this column's lane.
-    normal: Option<(&'a [Lanes3], usize)>,
-    span: std::ops::Range<usize>,
+/// A column's vertex misfit from its even and odd per-coordinate sums.
+#[inline(always)]
+fn sum_misfit(e: [[f64; 3]; 2]) -> f64 {
+    (e[0][0] + e[0][1] + e[0][2]) + (e[1][0] + e[1][1] + e[1][2])
 }
-
-impl PosedGrad for DataGrad<'_> {
-    const NEEDS_POINT: bool = false;
-    #[inline(always)]
-    fn grad(&mut self, v: usize, _: [f64; 3]) -> [f64; 3] {
-        let mut g = [0.0; 3];
-        if let Some(k) = self.vertex {
-            let (w, r) = (&self.w[3 * v..3 * v + 3], &self.residual[3 * v..3 * v + 3]);
-            g = [k * w[0] * r[0], k * w[1] * r[1], k * w[2] * r[2]];
-        }
-        if let Some((dp, lane)) = self.normal
-            && self.span.contains(&v)
-        {
-            let d = &dp[v - self.span.start];
-            g = [g[0] + d[0][lane], g[1] + d[1][lane], g[2] + d[2][lane]];
-        }
-        g
-    }
-}
-
-/// One column's skinning backward inside a group, `(lane, ∂L/∂y, dt) -> ∂L/∂τ`, with
-/// `∂L/∂x` going where the caller chose.
-type ColumnBackward<'a> = dyn FnMut(usize, &mut DataGrad<'_>, &mut [f64]) -> [f64; 3] + 'a;
 
 /// Per group of [`LANES`] columns, its blocks of the transforms' gradient `[12J, N]` and
 /// of the offsets' `[3, N]`.
@@ -640,190 +599,295 @@ fn group_blocks<'a>(
         .collect()
 }
 
-/// The data terms on the posed meshes together with the skinning that makes them:
-/// `[Σ_r w_r (y_r − t_r)², Σ_v ‖n_v(y) − n̄_v‖²]` (`[2, 1]`, each summed over columns)
-/// for `y = skin(frames, rest) + τ`, with `frames: [12J, N]`, `rest: [3V, N]`,
-/// `translation: [3, N]` and the targets of [`PosedTargets`].
+/// The shape checks of the posed terms: transforms `[12J, N]`, rest points `[3V, N]`
+/// like the scans, offsets `[3, N]`.
+fn check_posed(
+    kernel: &SkinKernel,
+    tv: &Tensor,
+    xv: &Tensor,
+    tau: &Tensor,
+    targets: &PosedTargets,
+) {
+    let (nv, n) = (kernel.weights().nrows(), xv.cols());
+    assert_eq!(
+        xv.shape(),
+        targets.scans.shape(),
+        "posed_loss: rest points and scans differ"
+    );
+    assert_eq!(
+        xv.rows(),
+        3 * nv,
+        "posed_loss: rest points do not fit the skin"
+    );
+    assert_eq!(
+        tv.shape(),
+        (12 * kernel.weights().ncols(), n),
+        "posed_loss: transforms do not fit the skin"
+    );
+    assert_eq!(tau.shape(), (3, n), "posed_loss: offsets are not [3, N]");
+}
+
+/// The gradients of [`posed_loss`]'s value: `∂/∂frames` `[12J, N]`, `∂/∂rest` `[3V, N]`
+/// (when wanted) and `∂/∂translation` `[3, N]`.
+struct PosedGrads {
+    frames: Tensor,
+    rest: Option<Tensor>,
+    translation: Tensor,
+}
+
+/// The surface's posed points of one column written into its lane of the group's
+/// interleaved array (the fused pass's first sweep, over `span` only).
+struct SpanPoints<'a> {
+    points: &'a mut [Lanes3],
+    lane: usize,
+    first: usize,
+}
+
+impl PosedSink for SpanPoints<'_> {
+    #[inline(always)]
+    fn put(&mut self, v: usize, y: [f64; 3]) {
+        let p = &mut self.points[v - self.first];
+        for (i, y) in y.iter().enumerate() {
+            p[i][self.lane] = *y;
+        }
+    }
+}
+
+/// `∂L/∂y_v` of both data terms from the posed point `y_v` that the skinning backward
+/// computes (the fused pass's second sweep): the vertex term's `k w (y − t)` (its misfit
+/// summed on the way, in vertex order, as [`ForwardSink`] sums it) and the normal term's
+/// surface gradient.
+struct FusedGrad<'a> {
+    scan: &'a [f64],
+    w: &'a [f64],
+    /// `2 w_vertex`, or `None` without the vertex term.
+    vertex: Option<f64>,
+    /// `Σ w r²` per coordinate, even and odd vertices apart.
+    e: [[f64; 3]; 2],
+    /// The normal term's `∂L/∂p` of the group and this column's lane.
+    normal: Option<(&'a [Lanes3], usize)>,
+    span: std::ops::Range<usize>,
+}
+
+impl PosedGrad for FusedGrad<'_> {
+    const NEEDS_POINT: bool = true;
+    #[inline(always)]
+    fn grad(&mut self, v: usize, y: [f64; 3]) -> [f64; 3] {
+        let mut g = [0.0; 3];
+        if let Some(k) = self.vertex {
+            let (t, w) = (&self.scan[3 * v..3 * v + 3], &self.w[3 * v..3 * v + 3]);
+            let d = [y[0] - t[0], y[1] - t[1], y[2] - t[2]];
+            let e = &mut self.e[v & 1];
+            for i in 0..3 {
+                e[i] += w[i] * d[i] * d[i];
+                g[i] = k * w[i] * d[i];
+            }
+        }
+        if let Some((dp, lane)) = self.normal
+            && self.span.contains(&v)
+        {
+            let d = &dp[v - self.span.start];
+            g = [g[0] + d[0][lane], g[1] + d[1][lane], g[2] + d[2][lane]];
+        }
+        g
+    }
+}
+
+/// The two posed terms `[vertex, normal]` and, when `wants` any of `[frames, rest,
+/// translation]`, the gradient of `w_vertex·vertex + w_normal·normal` in the same pass
+/// (see [`posed_loss`]). Per group of [`LANES`] columns: with a gradient, the surface's
+/// span skinned, the normal term's forward and backward on it, then each column's
+/// skinning backward, which poses every vertex again for the vertex term; without one,
+/// a forward sweep per column and the normal term's forward.
+#[allow(clippy::too_many_arguments)]
+fn posed_pass(
+    kernel: &SkinKernel,
+    tv: &Tensor,
+    xv: &Tensor,
+    tau: &Tensor,
+    targets: &PosedTargets,
+    weights: [f64; 2],
+    wants: [bool; 3],
+) -> ([f64; 2], Option<PosedGrads>) {
+    check_posed(kernel, tv, xv, tau, targets);
+    // Which of the two terms are on.
+    let which = (weights[0] != 0.0, weights[1] != 0.0);
+    let grad = wants.iter().any(|w| *w);
+    let (nv, nj, n) = (
+        kernel.weights().nrows(),
+        kernel.weights().ncols(),
+        xv.cols(),
+    );
+    let s = &targets.surface;
+    let span = s.span.clone();
+    let offset = |c: usize| [tau.get(0, c), tau.get(1, c), tau.get(2, c)];
+    let n_groups = n.div_ceil(LANES);
+    let mut misfit = vec![[0.0; LANES]; n_groups];
+    let mut normal = vec![0.0; n_groups];
+    let (mut d_t, mut d_tau) = if grad {
+        (vec![0.0; 12 * nj * n], vec![0.0; 3 * n])
+    } else {
+        (Vec::new(), Vec::new())
+    };
+    let blocks: Vec<(&mut [f64], &mut [f64])> = if grad {
+        group_blocks(&mut d_t, &mut d_tau, nj)
+    } else {
+        (0..n_groups).map(|_| (&mut [][..], &mut [][..])).collect()
+    };
+    let items: Vec<_> = misfit.iter_mut().zip(&mut normal).zip(blocks).collect();
+    let dx_rows = if wants[1] { 3 * nv } else { 0 };
+    let dx = Tensor::from_par_column_groups_push(dx_rows, n, LANES, items, |grp, item, ws| {
+        let ((misfit, normal), (dt, dtau)) = item;
+        let cols = grp * LANES..(grp * LANES + LANES).min(n);
+        let mut points = if which.1 {
+            vec![lanes::ZERO3; span.len()]
+        } else {
+            Vec::new()
+        };
+        if !grad {
+            // Forward only: one sweep for the vertex misfit and the surface's points.
+            for (lane, c) in cols.clone().enumerate() {
+                let mut sink = ForwardSink {
+                    scan: targets.scans.col(c),
+                    w: &targets.row_weights,
+                    vertex: which.0,
+                    e: [[0.0; 3]; 2],
+                    points: which.1.then_some((&mut points[..], lane)),
+                    span: span.clone(),
+                };
+                kernel.forward(tv.col(c), xv.col(c), offset(c), &mut sink);
+                misfit[lane] = sum_misfit(sink.e);
+            }
+            if which.1 {
+                let (_, e) = normal_group_forward(s, &points, &targets.normals[grp]);
+                *normal = lanes::sum_lanes(e, cols.len());
+            }
+            return;
+        }
+        // The surface's points first, skinning only its span; then the normal term and
+        // its gradient there.
+        let mut dp = Vec::new();
+        if which.1 {
+            for (lane, c) in cols.clone().enumerate() {
+                let mut sink = SpanPoints {
+                    points: &mut points,
+                    lane,
+                    first: span.start,
+                };
+                kernel.forward_range(span.clone(), tv.col(c), xv.col(c), offset(c), &mut sink);
+            }
+            let t = &targets.normals[grp];
+            let (unit, e) = normal_group_forward(s, &points, t);
+            *normal = lanes::sum_lanes(e, cols.len());
+            dp = normal_group_backward(s, &points, &unit, t, weights[1]);
+        }
+        // Then one sweep per column: the skinning backward poses each vertex again, and
+        // the vertex term and its gradient are formed from that point on the way.
+        for (lane, c) in cols.enumerate() {
+            let gy = &mut FusedGrad {
+                scan: targets.scans.col(c),
+                w: &targets.row_weights,
+                vertex: which.0.then_some(2.0 * weights[0]),
+                e: [[0.0; 3]; 2],
+                normal: which.1.then_some((&dp[..], lane)),
+                span: span.clone(),
+            };
+            let dt = &mut dt[12 * nj * lane..12 * nj * (lane + 1)];
+            let (t, x, o) = (tv.col(c), xv.col(c), offset(c));
+            let sum = if wants[1] {
+                kernel.backward(t, x, o, gy, dt, &mut ws[lane])
+            } else {
+                kernel.backward(t, x, o, gy, dt, &mut NoRestGrad)
+            };
+            misfit[lane] = sum_misfit(gy.e);
+            dtau[3 * lane..3 * lane + 3].copy_from_slice(&sum);
+        }
+    });
+    // Sums in column order (vertex) and group order (normal), as the separate terms.
+    let terms = [misfit.iter().flatten().take(n).sum(), normal.iter().sum()];
+    let grads = grad.then(|| PosedGrads {
+        frames: Tensor::from_vec(12 * nj, n, d_t),
+        rest: wants[1].then_some(dx),
+        translation: Tensor::from_vec(3, n, d_tau),
+    });
+    (terms, grads)
+}
+
+/// `x·k`, in place when the storage is not shared.
+fn scaled(mut x: Tensor, k: f64) -> Tensor {
+    if k != 1.0 {
+        x.as_mut_slice().par_iter_mut().for_each(|v| *v *= k);
+    }
+    x
+}
+
+/// The weighted data terms on the posed meshes, with the skinning that makes them:
+/// `w_vertex Σ_r w_r (y_r − t_r)² + w_normal Σ_v ‖n_v(y) − n̄_v‖²` (`[1, 1]`), and the
+/// two sums apart, unweighted (each summed over columns), for
+/// `y = skin(frames, rest) + τ` with `frames: [12J, N]`, `rest: [3V, N]`,
+/// `translation: [3, N]` and the targets of [`PosedTargets`]. A weight of zero turns its
+/// term off. The value equals [`weighted_misfit`] and [`normal_misfit`] of
+/// [`Graph::skin_translate`], weighted (up to the order of the vertex term's sum).
 ///
-/// The value equals [`weighted_misfit`] and [`normal_misfit`] of
-/// [`Graph::skin_translate`] (up to the order of the vertex term's sum), but the posed
-/// points are not stored: forward keeps the residual `r = y − t` (`[3V, N]`) and the
-/// surface's points, interleaved per group of [`LANES`] columns for the normal term, and
-/// backward takes `∂L/∂y_v` inside the skinning backward, vertex by vertex, from `r` and
-/// the normal term's surface gradient. Against the three ops apart that saves a `[3V, N]`
-/// read in forward and, in backward, the posed points' read and their gradient's write
-/// and read.
+/// The posed points are never stored. Where the graph records and an input wants a
+/// gradient, it is computed in this forward pass, group by group of [`LANES`] columns
+/// (`posed_pass`): the surface's span is skinned first, the normal term and its
+/// surface gradient formed on it, then one skinning backward per column poses every
+/// vertex again and takes `∂L/∂y_v` from that point (the vertex term) and the surface
+/// gradient, while the group's columns are in cache. Nothing of `[3V, N]` size is kept
+/// but `∂L/∂rest` itself; backward only scales the stored gradients by the adjoint `ḡ`
+/// (nothing to do when `ḡ = 1`). A second backward over the same tape computes them
+/// again. Without a gradient, one skinning sweep per column gives both terms' values.
 ///
 /// # Panics
 /// If the shapes disagree with each other or with the targets.
-pub fn posed_terms<G: Graph>(
+pub fn posed_loss<G: Graph>(
     g: &mut G,
     kernel: &Arc<SkinKernel>,
     frames: &G::Var,
     rest: &G::Var,
     translation: &G::Var,
     targets: &Arc<PosedTargets>,
-    which: PosedTerms,
-) -> G::Var {
+    weights: [f64; 2],
+) -> (G::Var, [f64; 2]) {
+    let wants = [frames, rest, translation].map(|v| g.wants_grad(v));
     let (tv, xv, tau) = (g.value(frames), g.value(rest), g.value(translation));
-    let (nv, n) = (kernel.weights().nrows(), xv.cols());
-    assert_eq!(
-        xv.shape(),
-        targets.scans.shape(),
-        "posed_terms: rest points and scans differ"
-    );
-    assert_eq!(
-        xv.rows(),
-        3 * nv,
-        "posed_terms: rest points do not fit the skin"
-    );
-    assert_eq!(
-        tv.shape(),
-        (12 * kernel.weights().ncols(), n),
-        "posed_terms: transforms do not fit the skin"
-    );
-    assert_eq!(tau.shape(), (3, n), "posed_terms: offsets are not [3, N]");
-    let s = &targets.surface;
-    let span = s.span.clone();
-    let offset = |c: usize| [tau.get(0, c), tau.get(1, c), tau.get(2, c)];
-    // Per group: skin each column, pushing its residual and summing its vertex misfit,
-    // and writing the surface's points into the group's interleaved array; then the
-    // normal term on that array.
-    let n_groups = n.div_ceil(LANES);
-    let mut state: Vec<PosedGroup> = (0..n_groups).map(|_| PosedGroup::default()).collect();
-    let mut misfit = vec![[0.0; LANES]; n_groups];
-    let mut normal = vec![0.0; n_groups];
-    let items: Vec<_> = state.iter_mut().zip(&mut misfit).zip(&mut normal).collect();
-    let residual_rows = if which.vertex { 3 * nv } else { 0 };
-    let residual =
-        Tensor::from_par_column_groups_push(residual_rows, n, LANES, items, |grp, item, ws| {
-            let ((st, misfit), normal) = item;
-            if which.normal {
-                st.points = vec![lanes::ZERO3; span.len()];
-            }
-            for (lane, r) in ws.iter_mut().enumerate() {
-                let c = grp * LANES + lane;
-                let mut sink = ForwardSink {
-                    scan: targets.scans.col(c),
-                    w: &targets.row_weights,
-                    residual: which.vertex.then_some(&mut *r),
-                    e: [[0.0; 3]; 2],
-                    points: which.normal.then_some((&mut st.points[..], lane)),
-                    span: span.clone(),
-                };
-                kernel.forward(tv.col(c), xv.col(c), offset(c), &mut sink);
-                let e = sink.e;
-                misfit[lane] = (e[0][0] + e[0][1] + e[0][2]) + (e[1][0] + e[1][1] + e[1][2]);
-            }
-            if which.normal {
-                let (unit, e) = normal_group_forward(s, &st.points, &targets.normals[grp]);
-                st.unit = unit;
-                *normal = lanes::sum_lanes(e, ws.len());
-            }
-        });
-    // Sums in column order (vertex) and group order (normal), as the separate terms.
-    let vertex: f64 = misfit.iter().flatten().take(n).sum();
-    let normal: f64 = normal.iter().sum();
+    let (terms, grads) = posed_pass(kernel, tv, xv, tau, targets, weights, wants);
+    let value = weights[0] * terms[0] + weights[1] * terms[1];
+    let stored = std::sync::Mutex::new(grads);
     let (kernel, targets) = (Arc::clone(kernel), Arc::clone(targets));
-    g.record(
-        Tensor::from_vec(2, 1, vec![vertex, normal]),
+    let var = g.record(
+        Tensor::scalar(value),
         &[frames, rest, translation],
         move |v| {
             let (frames, rest, translation) = (v[0], v[1], v[2]);
             Box::new(move |ctx| {
-                let gbar = ctx.grad_output();
-                let (gv, gn) = (gbar.get(0, 0), gbar.get(1, 0));
-                let (tv, xv) = (ctx.value(frames), ctx.value(rest));
-                let (nv, nj, n) = (
-                    kernel.weights().nrows(),
-                    kernel.weights().ncols(),
-                    xv.cols(),
-                );
-                let s = &targets.surface;
-                let mut d_t = vec![0.0; 12 * nj * n];
-                let mut d_tau = vec![0.0; 3 * n];
-                // One group: the normal term's surface gradient, then each column's
-                // skinning backward, `∂L/∂x` into `dx(lane, ..)`.
-                let group = |grp: usize,
-                             dt: &mut [f64],
-                             dtau: &mut [f64],
-                             dx: &mut ColumnBackward<'_>| {
-                    let dp = if which.normal {
-                        let st = &state[grp];
-                        normal_group_backward(s, &st.points, &st.unit, &targets.normals[grp], gn)
-                    } else {
-                        Vec::new()
-                    };
-                    let cols = grp * LANES..(grp * LANES + LANES).min(n);
-                    for (lane, c) in cols.enumerate() {
-                        let gy = &mut DataGrad {
-                            vertex: which.vertex.then_some(2.0 * gv),
-                            residual: residual.col(c),
-                            w: &targets.row_weights,
-                            normal: which.normal.then_some((&dp[..], lane)),
-                            span: s.span.clone(),
-                        };
-                        let dt = &mut dt[12 * nj * lane..12 * nj * (lane + 1)];
-                        let sum = dx(lane, gy, dt);
-                        dtau[3 * lane..3 * lane + 3].copy_from_slice(&sum);
-                    }
-                };
-                // The offset does not change the gradients: passed as zero.
-                let at = |c: usize| (tv.col(c), xv.col(c), [0.0; 3]);
-                if ctx.wants(rest) && !ctx.has_grad(rest) {
-                    let items = group_blocks(&mut d_t, &mut d_tau, nj);
-                    let dx = Tensor::from_par_column_groups_push(
-                        3 * nv,
-                        n,
-                        LANES,
-                        items,
-                        |grp, (dt, dtau), ws| {
-                            group(grp, dt, dtau, &mut |lane, gy, dt| {
-                                let (t, x, o) = at(grp * LANES + lane);
-                                kernel.backward(t, x, o, gy, dt, &mut ws[lane])
-                            });
-                        },
-                    );
-                    ctx.accumulate(rest, dx);
-                } else {
-                    let wants = ctx.wants(rest);
-                    let mut none = Tensor::zeros(0, 0);
-                    let dx = if wants {
-                        ctx.grad_mut(rest).0
-                    } else {
-                        &mut none
-                    };
-                    let items = group_blocks(&mut d_t, &mut d_tau, nj);
-                    let mut dx_blocks: Vec<&mut [f64]> = if wants {
-                        dx.as_mut_slice().chunks_mut(3 * nv * LANES).collect()
-                    } else {
-                        (0..items.len()).map(|_| &mut [][..]).collect()
-                    };
-                    items
-                        .into_par_iter()
-                        .zip(dx_blocks.par_iter_mut())
-                        .enumerate()
-                        .for_each(|(grp, ((dt, dtau), dx))| {
-                            group(grp, dt, dtau, &mut |lane, gy, dt| {
-                                let (t, x, o) = at(grp * LANES + lane);
-                                if wants {
-                                    let d = &mut dx[3 * nv * lane..3 * nv * (lane + 1)];
-                                    kernel.backward(t, x, o, gy, dt, &mut AddRestGrad(d))
-                                } else {
-                                    kernel.backward(t, x, o, gy, dt, &mut NoRestGrad)
-                                }
-                            });
-                        });
+                let k = ctx.grad_output().item();
+                let wants = [frames, rest, translation].map(|v| ctx.wants(v));
+                let taken = stored
+                    .lock()
+                    .unwrap_or_else(std::sync::PoisonError::into_inner)
+                    .take();
+                let grads = taken
+                    .or_else(|| {
+                        let (tv, xv, tau) =
+                            (ctx.value(frames), ctx.value(rest), ctx.value(translation));
+                        posed_pass(&kernel, tv, xv, tau, &targets, weights, wants).1
+                    })
+                    .expect("backward runs only when an input wants a gradient");
+                if wants[0] {
+                    ctx.accumulate(frames, scaled(grads.frames, k));
                 }
-                if ctx.wants(frames) {
-                    ctx.accumulate(frames, Tensor::from_vec(12 * nj, n, d_t));
+                if let Some(dx) = grads.rest {
+                    ctx.accumulate(rest, scaled(dx, k));
                 }
-                if ctx.wants(translation) {
-                    ctx.accumulate(translation, Tensor::from_vec(3, n, d_tau));
+                if wants[2] {
+                    ctx.accumulate(translation, scaled(grads.translation, k));
                 }
             })
         },
-    )
+    );
+    (var, terms)
 }
 
 /// Which of the identity-mesh terms [`mesh_terms`] computes (the others are zero).
@@ -859,6 +923,64 @@ struct MeshGroup {
     active: Vec<Vec<u32>>,
 }
 
+/// One group's forward of the identity-mesh terms: the points of columns
+/// `grp·LANES..` interleaved once, the three energies, and what backward needs.
+fn mesh_group(s: &SurfaceIndex, xv: &Tensor, grp: usize, which: MeshTerms) -> MeshGroup {
+    let first = s.span.start;
+    let xs = group_cols(xv, grp);
+    let lanes_used = xs.len();
+    let p = lanes::interleave(&xs, s.span.clone());
+    let mut e = [0.0; LANES];
+    if which.edge {
+        for (&ab, &l0) in s.edges.iter().zip(&s.template_edges_sq) {
+            let q = edge_residual(&p, first, ab, l0).1;
+            e = lanes::add(e, lanes::mul(q, q));
+        }
+    }
+    let edge = lanes::sum_lanes(e, lanes_used);
+    let mut e = [0.0; LANES];
+    let residuals: Vec<Lanes3> = if which.curvature {
+        (0..s.vertices.len())
+            .map(|i| {
+                let y = laplacian_residual(s, &p, first, i, lanes_used);
+                e = lanes::add(e, lanes::dot3(&y, &y));
+                y
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let curvature = lanes::sum_lanes(e, lanes_used);
+    let mut e = [0.0; LANES];
+    let mut active: Vec<Vec<u32>> = vec![Vec::new(); lanes_used];
+    if which.degenerate {
+        for (t, (tg, &inv)) in s.triangles.iter().zip(&s.inv_min_area_sq).enumerate() {
+            let [ia, ib, ic] = tg.map(|v| v as usize - first);
+            let a = &p[ia];
+            let n = lanes::cross3(&lanes::sub3(&p[ib], a), &lanes::sub3(&p[ic], a));
+            let r = lanes::map(lanes::dot3(&n, &n), |q| q * inv);
+            // One test for the group; the penalty is rarely active.
+            if r[..lanes_used].iter().any(|&r| r < 1.0) {
+                for (l, act) in active.iter_mut().enumerate() {
+                    let pen = shrink_penalty(r[l]).0;
+                    if pen > 0.0 {
+                        e[l] += pen;
+                        act.push(t as u32);
+                    }
+                }
+            }
+        }
+    }
+    MeshGroup {
+        edge,
+        curvature,
+        degenerate: lanes::sum_lanes(e, lanes_used),
+        points: if which.edge { p } else { Vec::new() },
+        residuals,
+        active,
+    }
+}
+
 /// The identity-mesh terms of every column of `x: [3V, N]` as one `[3, 1]` value
 /// `[edge, curvature, degenerate]` (see the module docs), in one pass per group of
 /// [`LANES`] columns: the points are interleaved once for all three terms, and backward
@@ -878,60 +1000,7 @@ pub fn mesh_terms<G: Graph>(
     let first = s.span.start;
     let groups: Vec<MeshGroup> = (0..xv.cols().div_ceil(LANES))
         .into_par_iter()
-        .map(|grp| {
-            let xs = group_cols(xv, grp);
-            let lanes_used = xs.len();
-            let p = lanes::interleave(&xs, s.span.clone());
-            let mut e = [0.0; LANES];
-            if which.edge {
-                for (&ab, &l0) in s.edges.iter().zip(&s.template_edges_sq) {
-                    let q = edge_residual(&p, first, ab, l0).1;
-                    e = lanes::add(e, lanes::mul(q, q));
-                }
-            }
-            let edge = lanes::sum_lanes(e, lanes_used);
-            let mut e = [0.0; LANES];
-            let residuals: Vec<Lanes3> = if which.curvature {
-                (0..s.vertices.len())
-                    .map(|i| {
-                        let y = laplacian_residual(s, &p, first, i, lanes_used);
-                        e = lanes::add(e, lanes::dot3(&y, &y));
-                        y
-                    })
-                    .collect()
-            } else {
-                Vec::new()
-            };
-            let curvature = lanes::sum_lanes(e, lanes_used);
-            let mut e = [0.0; LANES];
-            let mut active: Vec<Vec<u32>> = vec![Vec::new(); lanes_used];
-            if which.degenerate {
-                for (t, (tg, &inv)) in s.triangles.iter().zip(&s.inv_min_area_sq).enumerate() {
-                    let [ia, ib, ic] = tg.map(|v| v as usize - first);
-                    let a = &p[ia];
-                    let n = lanes::cross3(&lanes::sub3(&p[ib], a), &lanes::sub3(&p[ic], a));
-                    let r = lanes::map(lanes::dot3(&n, &n), |q| q * inv);
-                    // One test for the group; the penalty is rarely active.
-                    if r[..lanes_used].iter().any(|&r| r < 1.0) {
-                        for (l, act) in active.iter_mut().enumerate() {
-                            let pen = shrink_penalty(r[l]).0;
-                            if pen > 0.0 {
-                                e[l] += pen;
-                                act.push(t as u32);
-                            }
-                        }
-                    }
-                }
-            }
-            MeshGroup {
-                edge,
-                curvature,
-                degenerate: lanes::sum_lanes(e, lanes_used),
-                points: if which.edge { p } else { Vec::new() },
-                residuals,
-                active,
-            }
-        })
+        .map(|grp| mesh_group(s, xv, grp, which))
         .collect();
     let total = |f: fn(&MeshGroup) -> f64| groups.iter().map(f).sum::<f64>();
     let value = Tensor::from_vec(
@@ -970,23 +1039,133 @@ pub fn mesh_terms<G: Graph>(
                         lanes::add_deinterleaved(&dp, first, &mut outs);
                     }
                     if which.degenerate && g_deg != 0.0 {
-                        for (l, (d, act)) in outs.iter_mut().zip(&m.active).enumerate() {
-                            let c = xv.col(grp * LANES + l);
-                            for &t in act {
-                                let (tg, inv) =
-                                    (&s.triangles[t as usize], s.inv_min_area_sq[t as usize]);
-                                let [a, b, cc] = corners(c, tg);
-                                let (u, w) = (sub(b, a), sub(cc, a));
-                                let n = cross(u, w);
-                                let dp = shrink_penalty(dot(n, n) * inv).1;
-                                let gn = scale3(n, g_deg * dp * inv * 2.0);
-                                add_cross_backward(d, tg, u, w, gn);
-                            }
-                        }
+                        add_degenerate_grad(&s, xv, grp, &m.active, g_deg, &mut outs);
                     }
                 });
         })
     })
+}
+
+/// The degenerate-face term's gradient (`g_deg = ∂L/∂degenerate`) of group `grp`'s
+/// columns, on their `active` triangles only, added into the columns `outs`.
+fn add_degenerate_grad(
+    s: &SurfaceIndex,
+    xv: &Tensor,
+    grp: usize,
+    active: &[Vec<u32>],
+    g_deg: f64,
+    outs: &mut [&mut [f64]],
+) {
+    for (l, (d, act)) in outs.iter_mut().zip(active).enumerate() {
+        let c = xv.col(grp * LANES + l);
+        for &t in act {
+            let (tg, inv) = (&s.triangles[t as usize], s.inv_min_area_sq[t as usize]);
+            let [a, b, cc] = corners(c, tg);
+            let (u, w) = (sub(b, a), sub(cc, a));
+            let n = cross(u, w);
+            let dp = shrink_penalty(dot(n, n) * inv).1;
+            let gn = scale3(n, g_deg * dp * inv * 2.0);
+            add_cross_backward(d, tg, u, w, gn);
+        }
+    }
+}
+
+/// One group of [`mesh_loss`]: the three energies, the triangles the degenerate term is
+/// active on per column, and (with a gradient) the edge and curvature terms' weighted
+/// gradient at the group's interleaved points.
+type MeshPart = ([f64; 3], Vec<Vec<u32>>, Vec<Lanes3>);
+
+/// [`mesh_loss`]'s pass over the groups of columns of `xv`.
+fn mesh_pass(
+    s: &SurfaceIndex,
+    xv: &Tensor,
+    which: MeshTerms,
+    weights: [f64; 3],
+    grad: bool,
+) -> Vec<MeshPart> {
+    (0..xv.cols().div_ceil(LANES))
+        .into_par_iter()
+        .map(|grp| {
+            let m = mesh_group(s, xv, grp, which);
+            let dp = if grad && (which.edge || which.curvature) {
+                mesh_group_backward(s, &m, weights[0], weights[1])
+            } else {
+                Vec::new()
+            };
+            ([m.edge, m.curvature, m.degenerate], m.active, dp)
+        })
+        .collect()
+}
+
+/// The identity-mesh terms weighted and summed as the loss takes them:
+/// `w_edge·edge + w_curvature·curvature + w_degenerate·degenerate` (`[1, 1]`), and the
+/// three apart, unweighted, for `x: [3V, N]` (see [`mesh_terms`]; a weight of zero turns
+/// its term off). Where `x` wants a gradient, the edge and curvature terms' gradient is
+/// computed in the forward pass, group by group while the interleaved points are in
+/// cache, and kept interleaved (`[V_s]` points per group) instead of the points and
+/// residuals that backward would read; backward adds it into `∂L/∂x`, scaled by the
+/// adjoint. The degenerate term, active on few triangles if any, is differentiated in
+/// backward as in [`mesh_terms`]. A second backward over the same tape computes the
+/// gradient again.
+///
+/// # Panics
+/// If `x` does not hold the surface's points.
+pub fn mesh_loss<G: Graph>(
+    g: &mut G,
+    s: &Arc<SurfaceIndex>,
+    x: &G::Var,
+    weights: [f64; 3],
+) -> (G::Var, [f64; 3]) {
+    let which = MeshTerms {
+        edge: weights[0] != 0.0,
+        curvature: weights[1] != 0.0,
+        degenerate: weights[2] != 0.0,
+    };
+    let xv = g.value(x);
+    check_points("mesh_loss", xv, s);
+    let grad = g.wants_grad(x);
+    let groups = mesh_pass(s, xv, which, weights, grad);
+    let part = |i: usize| groups.iter().map(|(e, _, _)| e[i]).sum::<f64>();
+    let parts = [part(0), part(1), part(2)];
+    let value = weights[0] * parts[0] + weights[1] * parts[1] + weights[2] * parts[2];
+    let stored = std::sync::Mutex::new(grad.then_some(groups));
+    let s = Arc::clone(s);
+    let var = g.record(Tensor::scalar(value), &[x], move |v| {
+        let x = v[0];
+        Box::new(move |ctx| {
+            let k = ctx.grad_output().item();
+            let xv = ctx.value(x);
+            let rows = xv.rows();
+            let groups = stored
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner)
+                .take()
+                .unwrap_or_else(|| mesh_pass(&s, xv, which, weights, true));
+            let (dx, _) = ctx.grad_mut(x);
+            if rows == 0 {
+                return;
+            }
+            let first = s.span.start;
+            dx.as_mut_slice()
+                .par_chunks_mut(LANES * rows)
+                .zip(groups)
+                .enumerate()
+                .for_each(|(grp, (d, (_, active, mut dp)))| {
+                    let mut outs: Vec<&mut [f64]> = d.chunks_mut(rows).collect();
+                    if !dp.is_empty() {
+                        if k != 1.0 {
+                            dp.iter_mut()
+                                .for_each(|p| *p = lanes::scale3(p, [k; LANES]));
+                        }
+                        lanes::add_deinterleaved(&dp, first, &mut outs);
+                    }
+                    if which.degenerate {
+                        add_degenerate_grad(&s, xv, grp, &active, k * weights[2], &mut outs);
+                    }
+                });
+        })
+    });
+    (var, parts)
 }
 
 with_avx2_build! {
@@ -1342,18 +1521,23 @@ mod tests {
         (weights, frames, tau, targets)
     }
 
+    /// `posed_loss` against skinning then the two terms apart, weighted: the value and
+    /// the parts (with a tape and without), and the gradients for an adjoint of 1 (as in
+    /// a loss) and another, and again from a second backward over the same tape.
     #[test]
-    fn posed_terms_equal_skinning_then_the_two_terms_apart() {
+    fn posed_loss_equals_skinning_then_the_two_terms_apart() {
         let (s, _, x) = fixture();
         let (weights, frames, tau, targets) = posed_fixture(&s, &x);
         let kernel = Arc::new(SkinKernel::new(&weights));
-        let seed = [0.7, -1.3];
-        let all = [(true, true), (true, false), (false, true)];
+        let normals = scan_normals(&targets, x.cols());
+        let all = [[0.7, -1.3], [0.7, 0.0], [0.0, -1.3]];
         // `rest`: a param reached first by this op, a param with an earlier gradient
         // (another term recorded after it), and a constant.
-        for ((vertex, normal), rest_kind) in all.into_iter().flat_map(|w| [(w, 0), (w, 1), (w, 2)])
-        {
-            let which = PosedTerms { vertex, normal };
+        let cases = all
+            .into_iter()
+            .flat_map(|w| [0, 1, 2].map(|r| (w, r)))
+            .flat_map(|(w, r)| [1.0, 0.6].map(|k| (w, r, k)));
+        for (w, rest_kind, k) in cases {
             let run = |fused: bool| {
                 let mut g = Tape::new();
                 let (t, tr) = (g.param(frames.clone()), g.param(tau.clone()));
@@ -1362,18 +1546,15 @@ mod tests {
                 } else {
                     g.param(x.clone())
                 };
-                let e = if fused {
-                    let e = posed_terms(&mut g, &kernel, &t, &xv, &tr, &targets, which);
-                    let (a, b) = (g.rows(&e, 0, 1), g.rows(&e, 1, 1));
-                    let (a, b) = (g.scale(&a, seed[0]), g.scale(&b, seed[1]));
-                    g.add(&a, &b)
+                let (e, parts) = if fused {
+                    posed_loss(&mut g, &kernel, &t, &xv, &tr, &targets, w)
                 } else {
                     let y = g.skin_translate(&t, &xv, &weights, &tr);
                     let a = weighted_misfit(&mut g, &y, &targets.scans, &targets.row_weights);
-                    let b = normal_misfit(&mut g, &s, &y, &scan_normals(&targets, x.cols()));
-                    let a = g.scale(&a, if vertex { seed[0] } else { 0.0 });
-                    let b = g.scale(&b, if normal { seed[1] } else { 0.0 });
-                    g.add(&a, &b)
+                    let b = normal_misfit(&mut g, &s, &y, &normals);
+                    let parts = [g.value(&a).item(), g.value(&b).item()];
+                    let (a, b) = (g.scale(&a, w[0]), g.scale(&b, w[1]));
+                    (g.add(&a, &b), parts)
                 };
                 let e = if rest_kind == 1 {
                     let q = g.sum_squares(&xv);
@@ -1382,18 +1563,41 @@ mod tests {
                     e
                 };
                 let value = g.value(&e).item();
-                let grads = g.backward(e);
-                let get = |v: Var| grads.wrt(v).cloned();
-                (value, [get(t), get(xv), get(tr)])
+                let e = g.scale(&e, k);
+                let grads = [g.backward(e), g.backward(e)];
+                let get = |i: usize, v: Var| grads[i].wrt(v).cloned();
+                let first = [get(0, t), get(0, xv), get(0, tr)];
+                let second = [get(1, t), get(1, xv), get(1, tr)];
+                assert_eq!(first, second, "a second backward gives the same gradients");
+                (value, parts, first)
             };
-            let ((vf, gf), (vc, gc)) = (run(true), run(false));
-            let case = format!("vertex {vertex}, normal {normal}, rest {rest_kind}");
+            let ((vf, pf, gf), (vc, pc, gc)) = (run(true), run(false));
+            let case = format!("weights {w:?}, rest {rest_kind}, adjoint {k}");
             assert!(vc.abs() > 1e-3, "{case}: the terms must be active");
             assert!((vf - vc).abs() <= 1e-12 * vc.abs(), "{case}: {vf} vs {vc}");
+            let (_, none) = posed_loss(&mut NoTape, &kernel, &frames, &x, &tau, &targets, w);
+            for (i, ((a, b), c)) in pf.iter().zip(&pc).zip(&none).enumerate() {
+                if w[i] != 0.0 {
+                    assert!(
+                        (a - c).abs() <= 1e-12 * c.abs(),
+                        "{case}: part {i} {a} vs {c}"
+                    );
+                    assert!(
+                        (a - b).abs() <= 1e-12 * b.abs(),
+                        "{case}: part {i} {a} vs {b}"
+                    );
+                }
+            }
+            // One scale for all inputs: the normal term's gradient of the offset is zero
+            // but for rounding.
+            let scale = gc
+                .iter()
+                .flatten()
+                .map(Tensor::max_abs)
+                .fold(1e-12, f64::max);
             for (i, (a, b)) in gf.iter().zip(&gc).enumerate() {
                 assert_eq!(a.is_some(), b.is_some(), "{case}: input {i}");
                 let (Some(a), Some(b)) = (a, b) else { continue };
-                let scale = b.max_abs().max(1e-12);
                 for (p, q) in a.as_slice().iter().zip(b.as_slice()) {
                     assert!(
                         (p - q).abs() <= 1e-11 * scale,
@@ -1413,21 +1617,86 @@ mod tests {
     }
 
     #[test]
-    fn posed_terms_pass_finite_differences() {
+    fn posed_loss_passes_finite_differences() {
         let (s, _, x) = fixture();
         let (weights, frames, tau, targets) = posed_fixture(&s, &x);
         let kernel = Arc::new(SkinKernel::new(&weights));
-        let which = PosedTerms {
-            vertex: true,
-            normal: true,
-        };
         let cfg = GradCheck {
             rtol: 1e-5,
             ..GradCheck::default()
         };
         check_gradients_with(
-            |g, v| posed_terms(g, &kernel, &v[0], &v[1], &v[2], &targets, which),
+            |g, v| posed_loss(g, &kernel, &v[0], &v[1], &v[2], &targets, [0.7, -1.3]).0,
             &[frames, x, tau],
+            cfg,
+        )
+        .unwrap();
+    }
+
+    /// `mesh_loss` against `mesh_terms` weighted: value and parts (with a tape and
+    /// without), the gradient for adjoints 1 and another, and a second backward; with
+    /// all three terms (the degenerate one active) and with one off.
+    #[test]
+    fn mesh_loss_equals_the_weighted_mesh_terms() {
+        let (s, _, x) = fixture();
+        let x = Tensor::from_fn(x.rows(), x.cols(), |r, c| {
+            (0.3 + 0.2 * c as f64) * x.get(r, c)
+        });
+        for (w, k) in [[0.7, -1.3, 2.1], [0.7, 0.0, 2.1], [0.0, -1.3, 0.0]]
+            .into_iter()
+            .flat_map(|w| [1.0, -0.6].map(|k| (w, k)))
+        {
+            let case = format!("weights {w:?}, adjoint {k}");
+            let mut g = Tape::new();
+            let xv = g.param(x.clone());
+            let all = mesh_terms(&mut g, &s, &xv, MeshTerms::ALL);
+            let want: Vec<f64> = (0..3).map(|r| g.value(&all).get(r, 0)).collect();
+            let seed = Tensor::from_vec(3, 1, w.iter().map(|w| k * w).collect());
+            let grad_want = g.backward_with(all, seed).wrt(xv).unwrap().clone();
+            let (e, parts) = mesh_loss(&mut g, &s, &xv, w);
+            let (_, none) = mesh_loss(&mut NoTape, &s, &x, w);
+            let close = |a: f64, b: f64| (a - b).abs() <= 1e-12 * b.abs().max(1e-300);
+            for i in 0..3 {
+                if w[i] != 0.0 {
+                    assert!(want[i] > 0.0, "{case}: term {i} must be active");
+                    assert!(
+                        close(parts[i], want[i]) && close(none[i], want[i]),
+                        "{case}: {i}"
+                    );
+                }
+            }
+            let value: f64 = (0..3).map(|i| w[i] * want[i]).sum();
+            assert!(close(g.value(&e).item(), value), "{case}: value");
+            let e = g.scale(&e, k);
+            let grad = g.backward(e).wrt(xv).unwrap().clone();
+            let scale = grad_want.max_abs();
+            for (a, b) in grad.as_slice().iter().zip(grad_want.as_slice()) {
+                assert!(
+                    (a - b).abs() <= 1e-12 * scale,
+                    "{case}: gradient {a} vs {b}"
+                );
+            }
+            assert_eq!(
+                g.backward(e).wrt(xv).unwrap(),
+                &grad,
+                "{case}: second backward"
+            );
+        }
+    }
+
+    #[test]
+    fn mesh_loss_passes_finite_differences() {
+        let (s, _, x) = fixture();
+        let small = Tensor::from_fn(x.rows(), x.cols(), |r, c| {
+            (0.3 + 0.2 * c as f64) * x.get(r, c)
+        });
+        let cfg = GradCheck {
+            rtol: 1e-5,
+            ..GradCheck::default()
+        };
+        check_gradients_with(
+            |g, v| mesh_loss(g, &s, &v[0], [0.7, -1.3, 2.1]).0,
+            &[small],
             cfg,
         )
         .unwrap();
