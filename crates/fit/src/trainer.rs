@@ -153,7 +153,7 @@ impl Trainer {
         if handles
             .iter()
             .filter_map(|h| grads.wrt(**h))
-            .any(|g| g.as_slice().par_iter().any(|x| !x.is_finite()))
+            .any(|g| !all_finite(g.as_slice()))
         {
             return Err(FitError::NonFinite {
                 iteration: self.iteration,
@@ -279,4 +279,50 @@ impl Trainer {
 /// The value of a graph handle on the tape (for callers that keep their own tapes).
 pub fn value_of<G: Graph>(g: &G, v: &G::Var) -> f64 {
     g.value(v).item()
+}
+
+/// Whether every element of `x` is finite. Per chunk, `Σ x·0` is zero unless some `x` is
+/// infinite or NaN; summed in eight lanes it runs at the rate memory gives, where a test
+/// per element with an early exit (`any`) ran at a third of it.
+fn all_finite(x: &[f64]) -> bool {
+    x.par_chunks(1 << 14).all(|c| {
+        let mut acc = [0.0f64; 8];
+        let mut parts = c.chunks_exact(8);
+        for p in &mut parts {
+            for (a, v) in acc.iter_mut().zip(p) {
+                *a += v * 0.0;
+            }
+        }
+        let tail: f64 = parts.remainder().iter().map(|v| v * 0.0).sum();
+        acc.iter().sum::<f64>() + tail == 0.0
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Finite values of every size pass; one infinity or NaN anywhere (in a chunk's
+    /// eight-lane body or its tail, in the first chunk or a later one) fails.
+    #[test]
+    fn all_finite_finds_any_non_finite_value() {
+        let n = 3 * (1 << 14) + 13;
+        let x: Vec<f64> = (0..n)
+            .map(|i| match i % 4 {
+                0 => f64::MAX,
+                1 => -f64::MIN_POSITIVE / 8.0,
+                2 => (i as f64).sin(),
+                _ => 0.0,
+            })
+            .collect();
+        assert!(all_finite(&x));
+        assert!(all_finite(&[]));
+        for at in [0, 7, 8, (1 << 14) - 1, 1 << 14, 2 * (1 << 14) + 5, n - 1] {
+            for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+                let mut y = x.clone();
+                y[at] = bad;
+                assert!(!all_finite(&y), "{bad} at {at}");
+            }
+        }
+    }
 }
