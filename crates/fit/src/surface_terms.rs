@@ -699,7 +699,6 @@ impl PosedGrad for FusedGrad<'_> {
 /// span skinned, the normal term's forward and backward on it, then each column's
 /// skinning backward, which poses every vertex again for the vertex term; without one,
 /// a forward sweep per column and the normal term's forward.
-#[allow(clippy::too_many_arguments)]
 fn posed_pass(
     kernel: &SkinKernel,
     tv: &Tensor,
