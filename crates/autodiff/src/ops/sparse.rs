@@ -698,27 +698,8 @@ pub(crate) fn sparse_sum_squares_vec3<G: Graph + ?Sized>(
             3 * s.nrows()
         );
     }
-    let fwd = &s.inner.fwd;
-    let n = xv.cols();
-    // Per group of four columns: Σ‖y‖² and Σ‖x‖².
-    let mut sums = vec![[0.0f64; 2]; n.div_ceil(4)];
-    sums.par_iter_mut().enumerate().for_each(|(k, sum)| {
-        let xs = quad(xv, k);
-        let lanes = (n - 4 * k).min(4);
-        let mut sink = EnergySink {
-            offset,
-            lanes,
-            e: [[0.0; 4]; 4],
-        };
-        for_rows4(fwd, avx2, 0..fwd.nrows, xs, &mut sink);
-        sum[0] = sink.total();
-        if with_l2 {
-            sum[1] = xs[..lanes].iter().map(|x| sum_squares_wide(x)).sum();
-        }
-    });
-    let energy: f64 = sums.iter().map(|s| s[0]).sum();
+    let [energy, l2] = stencil_sums(s, xv, offset, with_l2, avx2);
     let value = if with_l2 {
-        let l2: f64 = sums.iter().map(|s| s[1]).sum();
         Tensor::from_vec(2, 1, vec![energy, l2])
     } else {
         Tensor::scalar(energy)
@@ -804,7 +785,7 @@ pub(crate) fn sparse_energy_and_l2_loss<G: Graph + ?Sized>(
         let (parts, dx) = energy_gram_pass(s, xv, weights, avx2);
         (parts, Some(dx))
     } else {
-        (energy_stencil_pass(s, xv, avx2), None)
+        (stencil_sums(s, xv, None, true, avx2), None)
     };
     let value = weights[0] * parts[0] + weights[1] * parts[1];
     let stored = std::sync::Mutex::new(grad);
@@ -828,8 +809,15 @@ pub(crate) fn sparse_energy_and_l2_loss<G: Graph + ?Sized>(
     (var, parts)
 }
 
-/// `[Σ_j ‖(S ⊗ I₃)·x_j‖², Σ‖x‖²]` from the stencil, four columns per task.
-fn energy_stencil_pass(s: &SparseMatrix, xv: &Tensor, avx2: bool) -> [f64; 2] {
+/// `[Σ_j ‖(S ⊗ I₃)·x_j − c‖², Σ‖x‖²]` from the stencil (the second zero unless
+/// `with_l2`), four columns per task, summed in group order.
+fn stencil_sums(
+    s: &SparseMatrix,
+    xv: &Tensor,
+    offset: Option<&[f64]>,
+    with_l2: bool,
+    avx2: bool,
+) -> [f64; 2] {
     let fwd = &s.inner.fwd;
     let n = xv.cols();
     let mut sums = vec![[0.0f64; 2]; n.div_ceil(4)];
@@ -837,13 +825,15 @@ fn energy_stencil_pass(s: &SparseMatrix, xv: &Tensor, avx2: bool) -> [f64; 2] {
         let xs = quad(xv, k);
         let lanes = (n - 4 * k).min(4);
         let mut sink = EnergySink {
-            offset: None,
+            offset,
             lanes,
             e: [[0.0; 4]; 4],
         };
         for_rows4(fwd, avx2, 0..fwd.nrows, xs, &mut sink);
         sum[0] = sink.total();
-        sum[1] = xs[..lanes].iter().map(|x| sum_squares_wide(x)).sum();
+        if with_l2 {
+            sum[1] = xs[..lanes].iter().map(|x| sum_squares_wide(x)).sum();
+        }
     });
     [
         sums.iter().map(|s| s[0]).sum(),
