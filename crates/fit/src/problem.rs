@@ -456,6 +456,49 @@ pub const TERM_ORDER: [&str; 10] = [
     "degenerate",
 ];
 
+/// The loss's terms as they are recorded: each weighted term by name, and the ops that
+/// weigh and sum several terms themselves (their terms' names and their sum).
+struct Terms<V> {
+    named: Vec<(&'static str, V)>,
+    joint: Vec<(&'static [&'static str], Option<V>)>,
+}
+
+impl<V> Default for Terms<V> {
+    fn default() -> Self {
+        Self {
+            named: Vec::new(),
+            joint: Vec::new(),
+        }
+    }
+}
+
+impl<V> Terms<V> {
+    /// Term `name` as `scale·x` (nothing if `scale` is zero).
+    fn push<G: Graph<Var = V>>(&mut self, g: &mut G, name: &'static str, x: V, scale: f64) {
+        if scale != 0.0 {
+            let y = g.scale(&x, scale);
+            self.named.push((name, y));
+        }
+    }
+
+    /// An op's weighted sum `sum` of the terms `names`: their `parts` are reported by
+    /// name (weighted by `scales`, as constants), and the sum enters the total once.
+    fn push_joint<G: Graph<Var = V>>(
+        &mut self,
+        g: &mut G,
+        names: &'static [&'static str],
+        parts: &[f64],
+        scales: &[f64],
+        sum: V,
+    ) {
+        for ((name, part), scale) in names.iter().zip(parts).zip(scales) {
+            let x = g.constant(Tensor::scalar(*part));
+            self.push(g, name, x, *scale);
+        }
+        self.joint.push((names, Some(sum)));
+    }
+}
+
 /// Builds every term of the loss on `g` (see the module docs for the formulas).
 pub fn loss<G: Graph>(
     g: &mut G,
@@ -469,17 +512,7 @@ pub fn loss<G: Graph>(
     let k = g.shape(&v.basis).1.max(1) as f64;
     let s = &p.surface;
     let ns = s.vertices.len() as f64;
-    let mut named: Vec<(&'static str, G::Var)> = Vec::new();
-    // Ops that weigh and sum several terms themselves: the terms' names and the op's sum
-    // (their named entries are the parts, for the report).
-    let mut joint: Vec<(Vec<&'static str>, Option<G::Var>)> = Vec::new();
-    let mut push = |g: &mut G, name: &'static str, x: G::Var, scale: f64| {
-        if scale != 0.0 {
-            let y = g.scale(&x, scale);
-            named.push((name, y));
-        }
-    };
-
+    let mut t = Terms::default();
     // The terms on the identity meshes are recorded before the pose, so that backward
     // reaches them after `X = S + Ψβ`: `∂L/∂S` then starts as `∂L/∂X` itself (no zeroed
     // `[3V, N]` buffer, no extra pass adding the two) and these terms add into it.
@@ -493,15 +526,8 @@ pub fn loss<G: Graph>(
         // The three in one pass over the interleaved points, their weighted sum; the
         // edge and curvature gradient is computed in the same pass.
         let (mesh, parts) = surface_terms::mesh_loss(g, s, &identity, scales);
-        for ((name, part), scale) in ["edge_length", "curvature", "degenerate"]
-            .into_iter()
-            .zip(parts)
-            .zip(scales)
-        {
-            let x = g.constant(Tensor::scalar(part));
-            push(g, name, x, scale);
-        }
-        joint.push((vec!["edge_length", "curvature", "degenerate"], Some(mesh)));
+        let names = &["edge_length", "curvature", "degenerate"];
+        t.push_joint(g, names, &parts, &scales, mesh);
     }
     let (rest, frames) = rest_and_frames(g, p, v, &identity, Some(rest));
     let scales = [
@@ -515,16 +541,12 @@ pub fn loss<G: Graph>(
         let (kernel, targets) = (&p.skin_kernel, &p.posed_targets);
         let (e, parts) =
             surface_terms::posed_loss(g, kernel, &frames, &rest, &v.translation, targets, scales);
-        for ((name, part), scale) in ["vertex", "normal"].into_iter().zip(parts).zip(scales) {
-            let x = g.constant(Tensor::scalar(part));
-            push(g, name, x, scale);
-        }
-        joint.push((vec!["vertex", "normal"], Some(e)));
+        t.push_joint(g, &["vertex", "normal"], &parts, &scales, e);
     }
     if w.expression_barrier != 0.0 {
         let b = g.barrier4(&v.expression, 0.0, 1.0);
         let e = g.sum(&b);
-        push(g, "expression_barrier", e, w.expression_barrier / n);
+        t.push(g, "expression_barrier", e, w.expression_barrier / n);
     }
     if w.pose_barrier != 0.0 {
         let mut parts = Vec::new();
@@ -540,11 +562,11 @@ pub fn loss<G: Graph>(
         for x in &parts[1..] {
             e = g.add(&e, x);
         }
-        push(g, "pose_barrier", e, w.pose_barrier / n);
+        t.push(g, "pose_barrier", e, w.pose_barrier / n);
     }
     if w.identity_l2 != 0.0 {
         let e = g.sum_squares(&v.identity);
-        push(g, "identity_l2", e, w.identity_l2 / (n * k));
+        t.push(g, "identity_l2", e, w.identity_l2 / (n * k));
     }
     if basis == Basis::Learned {
         let (l2, smooth) = (
@@ -557,27 +579,19 @@ pub fn loss<G: Graph>(
             // to reach Φ and hands over `∂L/∂Φ` fresh; the basis product then adds into
             // it.
             let (e, parts) = g.sparse_energy_and_l2_loss(&p.laplacian, &v.basis, [smooth, l2]);
-            for ((name, part), scale) in ["smoothness", "basis_l2"]
-                .into_iter()
-                .zip(parts)
-                .zip([smooth, l2])
-            {
-                let x = g.constant(Tensor::scalar(part));
-                push(g, name, x, scale);
-            }
-            joint.push((vec!["smoothness", "basis_l2"], Some(e)));
+            t.push_joint(g, &["smoothness", "basis_l2"], &parts, &[smooth, l2], e);
         } else if l2 != 0.0 {
             let e = g.sum_squares(&v.basis);
-            push(g, "basis_l2", e, l2);
+            t.push(g, "basis_l2", e, l2);
         } else if smooth != 0.0 {
             let e = g.sparse_sum_squares_vec3(&p.laplacian, &v.basis, None);
-            push(g, "smoothness", e, smooth);
+            t.push(g, "smoothness", e, smooth);
         }
     }
     // Report and sum the terms in their fixed order, whatever order they were recorded in.
     let mut terms: Vec<(&'static str, G::Var)> = TERM_ORDER
         .iter()
-        .filter_map(|name| named.iter().find(|(n, _)| n == name).cloned())
+        .filter_map(|name| t.named.iter().find(|(n, _)| n == name).cloned())
         .collect();
     if terms.is_empty() {
         let z = g.constant(Tensor::scalar(0.0));
@@ -587,7 +601,7 @@ pub fn loss<G: Graph>(
     // where the first of them is.
     let mut summands = Vec::with_capacity(terms.len());
     for (name, x) in &terms {
-        match joint.iter_mut().find(|(names, _)| names.contains(name)) {
+        match t.joint.iter_mut().find(|(names, _)| names.contains(name)) {
             Some((_, sum)) => summands.extend(sum.take()),
             None => summands.push(x.clone()),
         }
