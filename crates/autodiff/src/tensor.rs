@@ -350,6 +350,21 @@ impl Tensor {
         }
     }
 
+    /// `k·self`, in place when the storage is not shared; nothing to do when `k = 1`
+    /// (the adjoint an op that computed its gradient in forward usually gets).
+    pub fn scaled(mut self, k: f64) -> Self {
+        if k != 1.0 {
+            let a = self.as_mut_slice();
+            if a.len() < PAR_MIN {
+                a.iter_mut().for_each(|x| *x *= k);
+            } else {
+                a.par_chunks_mut(CHUNK)
+                    .for_each(|a| a.iter_mut().for_each(|x| *x *= k));
+            }
+        }
+        self
+    }
+
     /// Adds `other` element-wise into `self` (same shape).
     pub fn add_assign(&mut self, other: &Tensor) {
         assert_eq!(

@@ -812,14 +812,6 @@ fn posed_pass(
     (terms, grads)
 }
 
-/// `x·k`, in place when the storage is not shared.
-fn scaled(mut x: Tensor, k: f64) -> Tensor {
-    if k != 1.0 {
-        x.as_mut_slice().par_iter_mut().for_each(|v| *v *= k);
-    }
-    x
-}
-
 /// The weighted data terms on the posed meshes, with the skinning that makes them:
 /// `w_vertex Σ_r w_r (y_r − t_r)² + w_normal Σ_v ‖n_v(y) − n̄_v‖²` (`[1, 1]`), and the
 /// two sums apart, unweighted (each summed over columns), for
@@ -875,13 +867,13 @@ pub fn posed_loss<G: Graph>(
                     })
                     .expect("backward runs only when an input wants a gradient");
                 if wants[0] {
-                    ctx.accumulate(frames, scaled(grads.frames, k));
+                    ctx.accumulate(frames, grads.frames.scaled(k));
                 }
                 if let Some(dx) = grads.rest {
-                    ctx.accumulate(rest, scaled(dx, k));
+                    ctx.accumulate(rest, dx.scaled(k));
                 }
                 if wants[2] {
-                    ctx.accumulate(translation, scaled(grads.translation, k));
+                    ctx.accumulate(translation, grads.translation.scaled(k));
                 }
             })
         },

@@ -798,12 +798,8 @@ pub(crate) fn sparse_energy_and_l2_loss<G: Graph + ?Sized>(
                 .lock()
                 .unwrap_or_else(std::sync::PoisonError::into_inner)
                 .take();
-            let mut dx =
-                taken.unwrap_or_else(|| energy_gram_pass(&s, ctx.value(x), weights, avx2).1);
-            if k != 1.0 {
-                dx.as_mut_slice().par_iter_mut().for_each(|d| *d *= k);
-            }
-            ctx.accumulate(x, dx);
+            let dx = taken.unwrap_or_else(|| energy_gram_pass(&s, ctx.value(x), weights, avx2).1);
+            ctx.accumulate(x, dx.scaled(k));
         })
     });
     (var, parts)
