@@ -225,13 +225,23 @@ fn only(w: &Weights, name: &str) -> Weights {
 /// Fastest of five timings of `f`, ms (the least disturbed by other work on a shared
 /// machine).
 fn best_ms(mut f: impl FnMut()) -> f64 {
-    (0..5)
+    (0..reps())
         .map(|_| {
             let t = Instant::now();
             f();
             t.elapsed().as_secs_f64() * 1e3
         })
         .fold(f64::INFINITY, f64::min)
+}
+
+/// How many times the breakdown runs each figure, keeping the fastest:
+/// `FACEFIT_BENCH_REPS`, 5 unless set (more on a noisy machine).
+fn reps() -> usize {
+    std::env::var("FACEFIT_BENCH_REPS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .filter(|&n| n > 0)
+        .unwrap_or(5)
 }
 
 /// Prints where one step's time goes, from the public pieces `Trainer::step` is made of.
@@ -264,8 +274,9 @@ fn breakdown() {
     };
     let none = loss_with(&only(w, "none"));
     eprintln!(
-        "breakdown ({threads} threads, products {:?}), ms, each figure the fastest of 5:",
-        p.products
+        "breakdown ({threads} threads, products {:?}), ms, each figure the fastest of {}:",
+        p.products,
+        reps()
     );
     eprintln!("  tape forward F(θ, Φ)        {fwd:8.1}");
     eprintln!("  tape loss with no term      {none:8.1}");
@@ -285,7 +296,7 @@ fn breakdown() {
     let mut params = s.params.clone();
     let (mut tf, mut tb, mut ta, mut tdrop) = (vec![], vec![], vec![], vec![]);
     let mut by_op: Vec<Vec<OpTime>> = Vec::new();
-    for _ in 0..5 {
+    for _ in 0..reps() {
         let t0 = Instant::now();
         let mut tape = Tape::profiled();
         let v = Vars::on(&mut tape, &params, Basis::Learned);
