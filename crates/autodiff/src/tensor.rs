@@ -424,6 +424,19 @@ impl ColumnWriter<'_> {
         self.len += 3;
     }
 
+    /// Appends the twelve values of four points.
+    ///
+    /// # Panics
+    /// If fewer than twelve slots are left.
+    #[inline(always)]
+    pub fn push12(&mut self, p: [f64; 12]) {
+        let s = &mut self.slots[self.len..self.len + 12];
+        for (s, p) in s.iter_mut().zip(p) {
+            s.write(p);
+        }
+        self.len += 12;
+    }
+
     /// Number of values pushed so far.
     pub fn len(&self) -> usize {
         self.len

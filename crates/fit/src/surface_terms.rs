@@ -33,10 +33,16 @@
 use std::sync::Arc;
 
 use facefit_autodiff::lanes::{self, LANES, Lane, Lanes3};
-use facefit_autodiff::ops::rigid::{NoRestGrad, PosedGrad, PosedSink, SkinKernel};
+#[cfg(target_arch = "x86_64")]
+use facefit_autodiff::ops::rigid::deinterleave4_avx2;
+use facefit_autodiff::ops::rigid::{
+    NoRestGrad, Points4, PosedGrad, PosedSink, SkinKernel, deinterleave4,
+};
 use facefit_autodiff::with_avx2_build;
 use facefit_autodiff::{Graph, SparseMatrix, Tensor};
 use rayon::prelude::*;
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::__m256d;
 
 /// Connectivity of the surface region in global vertex indices, shared by the fused ops'
 /// backward rules.
@@ -664,6 +670,9 @@ struct FusedGrad<'a> {
     vertex: Option<f64>,
     /// `Σ w r²` per coordinate, even and odd vertices apart.
     e: [[f64; 3]; 2],
+    /// The same sums of the vertices taken four at a time ([`PosedGrad::grad4`]), per
+    /// coordinate and lane.
+    e4: Points4,
     /// The normal term's `∂L/∂p` of the group and this column's lane.
     normal: Option<(&'a [Lanes3], usize)>,
     span: std::ops::Range<usize>,
@@ -690,6 +699,90 @@ impl PosedGrad for FusedGrad<'_> {
             g = [g[0] + d[0][lane], g[1] + d[1][lane], g[2] + d[2][lane]];
         }
         g
+    }
+
+    /// [`FusedGrad::grad`] for four vertices, coordinate by coordinate (the misfit
+    /// summed in lanes of its own, [`FusedGrad::e4`]).
+    #[inline(always)]
+    fn grad4(&mut self, v: usize, y: Points4) -> Points4 {
+        let mut g = [[0.0; 4]; 3];
+        if let Some(k) = self.vertex {
+            let t = deinterleave4(&self.scan[3 * v..3 * v + 12]);
+            let w = deinterleave4(&self.w[3 * v..3 * v + 12]);
+            for c in 0..3 {
+                for i in 0..4 {
+                    let d = y[c][i] - t[c][i];
+                    self.e4[c][i] += w[c][i] * d * d;
+                    g[c][i] = k * w[c][i] * d;
+                }
+            }
+        }
+        if let Some(s) = self.surface4(v) {
+            for c in 0..3 {
+                for i in 0..4 {
+                    g[c][i] += s[c][i];
+                }
+            }
+        }
+        g
+    }
+
+    /// [`FusedGrad::grad4`] in AVX2 vectors: the same operations in the same order.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    #[allow(unsafe_code, reason = "the skinning kernel's AVX2 build")]
+    unsafe fn grad4_avx2(&mut self, v: usize, y: [__m256d; 3]) -> [__m256d; 3] {
+        use std::arch::x86_64::{
+            _mm256_add_pd, _mm256_loadu_pd, _mm256_mul_pd, _mm256_set1_pd, _mm256_setzero_pd,
+            _mm256_storeu_pd, _mm256_sub_pd,
+        };
+        // SAFETY (every intrinsic here): the caller's contract, that the CPU has AVX2.
+        unsafe {
+            let mut g = [_mm256_setzero_pd(); 3];
+            if let Some(k) = self.vertex {
+                let t = deinterleave4_avx2(&self.scan[3 * v..3 * v + 12]);
+                let w = deinterleave4_avx2(&self.w[3 * v..3 * v + 12]);
+                let k = _mm256_set1_pd(k);
+                for c in 0..3 {
+                    let d = _mm256_sub_pd(y[c], t[c]);
+                    // `e4` is four values per coordinate, the width of the load and store.
+                    let e = _mm256_loadu_pd(self.e4[c].as_ptr());
+                    let e = _mm256_add_pd(e, _mm256_mul_pd(_mm256_mul_pd(w[c], d), d));
+                    _mm256_storeu_pd(self.e4[c].as_mut_ptr(), e);
+                    g[c] = _mm256_mul_pd(_mm256_mul_pd(k, w[c]), d);
+                }
+            }
+            if let Some(s) = self.surface4(v) {
+                for c in 0..3 {
+                    g[c] = _mm256_add_pd(g[c], _mm256_loadu_pd(s[c].as_ptr()));
+                }
+            }
+            g
+        }
+    }
+}
+
+impl FusedGrad<'_> {
+    /// The normal term's surface gradient of the vertices `v..v + 4`, coordinate by
+    /// coordinate, zero off the surface's span; `None` when none of them is on it (or
+    /// the term is off).
+    #[inline(always)]
+    fn surface4(&self, v: usize) -> Option<Points4> {
+        let (dp, lane) = self.normal?;
+        let span = &self.span;
+        if v + 4 <= span.start || v >= span.end {
+            return None;
+        }
+        let mut s = [[0.0; 4]; 3];
+        for i in 0..4 {
+            if span.contains(&(v + i)) {
+                let d = &dp[v + i - span.start];
+                for c in 0..3 {
+                    s[c][i] = d[c][lane];
+                }
+            }
+        }
+        Some(s)
     }
 }
 
@@ -788,6 +881,7 @@ fn posed_pass(
                 w: &targets.row_weights,
                 vertex: which.0.then_some(2.0 * weights[0]),
                 e: [[0.0; 3]; 2],
+                e4: [[0.0; 4]; 3],
                 normal: which.1.then_some((&dp[..], lane)),
                 span: span.clone(),
             };
@@ -798,7 +892,7 @@ fn posed_pass(
             } else {
                 kernel.backward(t, x, o, gy, dt, &mut NoRestGrad)
             };
-            misfit[lane] = sum_misfit(gy.e);
+            misfit[lane] = sum_misfit(gy.e) + gy.e4.iter().flatten().sum::<f64>();
             dtau[3 * lane..3 * lane + 3].copy_from_slice(&sum);
         }
     });
@@ -1494,11 +1588,17 @@ mod tests {
     ) -> (SparseMatrix, Tensor, Tensor, Arc<PosedTargets>) {
         let (nv, n) = (x.rows() / 3, x.cols());
         let mut trip = Vec::new();
+        // Runs of 6 rigid and 7 blended vertices on the same two joints (the kernel's
+        // four-vertex steps and the vertices left over), a vertex of three influences
+        // and two rigid ones on another joint, repeated.
         for v in 0..nv {
-            match v % 5 {
-                0 | 1 => trip.push((v, v % 2, 1.0)),
-                2 => trip.extend([(v, 0, 0.3), (v, 2, 0.7)]),
-                3 => trip.extend([(v, 0, 0.2), (v, 1, 0.5), (v, 2, 0.3)]),
+            match v % 16 {
+                0..6 => trip.push((v, 0, 1.0)),
+                6..13 => {
+                    let w = 0.2 + 0.09 * (v % 16) as f64;
+                    trip.extend([(v, 0, w), (v, 2, 1.0 - w)])
+                }
+                13 => trip.extend([(v, 0, 0.2), (v, 1, 0.5), (v, 2, 0.3)]),
                 _ => trip.push((v, 2, 1.0)),
             }
         }
@@ -1597,6 +1697,33 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// `posed_loss` with the skinning kernel's AVX2 build and its portable one: the same
+    /// value, parts and gradients, bit for bit.
+    #[test]
+    fn posed_loss_is_the_same_in_both_kernel_builds() {
+        let (s, _, x) = fixture();
+        let (weights, frames, tau, targets) = posed_fixture(&s, &x);
+        let run = |avx2: bool| {
+            let kernel = Arc::new(SkinKernel::new(&weights).with_avx2(avx2));
+            let mut g = Tape::new();
+            let vars = [&frames, &x, &tau].map(|t| g.param(t.clone()));
+            let (e, parts) = posed_loss(
+                &mut g,
+                &kernel,
+                &vars[0],
+                &vars[1],
+                &vars[2],
+                &targets,
+                [0.7, -1.3],
+            );
+            let value = g.value(&e).item();
+            let grads = g.backward(e);
+            let grads = vars.map(|v| grads.wrt(v).cloned());
+            (value, parts, grads)
+        };
+        assert_eq!(run(true), run(false));
     }
 
     /// The scan normals of `targets` back as a `[3V_s, N]` tensor.

@@ -21,6 +21,19 @@
 //! **Skinning**: `y_v = Σ_j w_vj (R_j x_v + t_j)` with constant sparse weights `W: [V, J]`,
 //! optionally plus a per-column offset `τ` (`y_v + τ`, the scan's translation) in the same
 //! pass.
+//!
+//! **Kernels** ([`SkinKernel`]): one column at a time, over runs of vertices that share
+//! their transforms. The backward sweep takes a run's vertices four at a time, coordinate
+//! by coordinate ([`Points4`]: three loads and six shuffles turn four interleaved points
+//! into x, y and z of four vertices), so that each operation is four vertices wide. Its
+//! AVX2 build is written in vector intrinsics and its portable build in plain Rust, the
+//! same operations in the same order: the two give the same bits (a test holds them to
+//! each other), and the optimiser is not relied on to find the vector form.
+
+#![allow(
+    unsafe_code,
+    reason = "the AVX2 builds of the skinning kernels: shuffles and their detection"
+)]
 
 use std::sync::Arc;
 
@@ -28,6 +41,8 @@ use rayon::prelude::*;
 
 use crate::ops::sparse::SparseMatrix;
 use crate::{ColumnWriter, Graph, Tensor};
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::__m256d;
 
 type M3 = [f64; 9];
 
@@ -292,6 +307,148 @@ pub(crate) fn rigid_chain<G: Graph + ?Sized>(
 /// one vector operation per line (lane 3 is padding where only three are meaningful).
 type F4 = [f64; 4];
 
+/// Four consecutive points `v..v + 4` coordinate by coordinate: `p[k][i]` is coordinate
+/// `k` of point `v + i`. The rigid runs of the skinning backward work on these, so that
+/// every operation is four vertices wide instead of one vertex's three coordinates.
+pub type Points4 = [[f64; 4]; 3];
+
+/// The four points of `x[..12]` (xyz interleaved) coordinate by coordinate.
+///
+/// # Panics
+/// If `x` holds fewer than 12 values.
+#[inline(always)]
+pub fn deinterleave4(x: &[f64]) -> Points4 {
+    let x = &x[..12];
+    let mut p = [[0.0; 4]; 3];
+    for (i, q) in x.chunks_exact(3).enumerate() {
+        for k in 0..3 {
+            p[k][i] = q[k];
+        }
+    }
+    p
+}
+
+/// The four points of `p` interleaved again (xyz per point).
+#[inline(always)]
+pub fn interleave4(p: &Points4) -> [f64; 12] {
+    let mut x = [0.0; 12];
+    for (i, q) in x.chunks_exact_mut(3).enumerate() {
+        for k in 0..3 {
+            q[k] = p[k][i];
+        }
+    }
+    x
+}
+
+/// [`deinterleave4`] with AVX2 shuffles: three loads, three lane swaps and three
+/// in-lane shuffles (the same values).
+///
+/// # Safety
+/// The CPU must support AVX2.
+///
+/// # Panics
+/// If `x` holds fewer than 12 values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+pub unsafe fn deinterleave4_avx2(x: &[f64]) -> [__m256d; 3] {
+    use std::arch::x86_64::{_mm256_loadu_pd, _mm256_permute2f128_pd, _mm256_shuffle_pd};
+    let x = &x[..12];
+    // SAFETY: `x` holds 12 values, the three loads' width.
+    let (a, b, c) = unsafe {
+        (
+            _mm256_loadu_pd(x.as_ptr()),
+            _mm256_loadu_pd(x.as_ptr().add(4)),
+            _mm256_loadu_pd(x.as_ptr().add(8)),
+        )
+    };
+    // a = x0 y0 z0 x1, b = y1 z1 x2 y2, c = z2 x3 y3 z3.
+    let u = _mm256_permute2f128_pd(a, b, 0x30); // x0 y0 x2 y2
+    let w = _mm256_permute2f128_pd(a, c, 0x21); // z0 x1 z2 x3
+    let z = _mm256_permute2f128_pd(b, c, 0x30); // y1 z1 y3 z3
+    [
+        _mm256_shuffle_pd(u, w, 0b1010),
+        _mm256_shuffle_pd(u, z, 0b0101),
+        _mm256_shuffle_pd(w, z, 0b1010),
+    ]
+}
+
+/// [`interleave4`] with AVX2 shuffles (the same values).
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+pub unsafe fn interleave4_avx2(p: [__m256d; 3]) -> [f64; 12] {
+    use std::arch::x86_64::{_mm256_permute2f128_pd, _mm256_shuffle_pd, _mm256_storeu_pd};
+    let [x, y, z] = p;
+    let u = _mm256_shuffle_pd(x, y, 0b0000); // x0 y0 x2 y2
+    let w = _mm256_shuffle_pd(z, x, 0b1010); // z0 x1 z2 x3
+    let v = _mm256_shuffle_pd(y, z, 0b1111); // y1 z1 y3 z3
+    let mut out = [0.0; 12];
+    // SAFETY: `out` holds 12 values, the three stores' width.
+    unsafe {
+        _mm256_storeu_pd(out.as_mut_ptr(), _mm256_permute2f128_pd(u, w, 0x20));
+        _mm256_storeu_pd(out.as_mut_ptr().add(4), _mm256_permute2f128_pd(v, u, 0x30));
+        _mm256_storeu_pd(out.as_mut_ptr().add(8), _mm256_permute2f128_pd(w, v, 0x31));
+    }
+    out
+}
+
+/// The two weights of vertex `v`, a vertex of two influences.
+#[inline(always)]
+fn pair_weights(weights: &SparseMatrix, v: usize) -> [f64; 2] {
+    let w = weights.row(v).1;
+    [w[0], w[1]]
+}
+
+/// The two weights of the vertices `v..v + 4`, each of two influences, by influence.
+#[inline(always)]
+#[allow(
+    clippy::needless_range_loop,
+    reason = "both influences' lanes filled from one vertex"
+)]
+fn pair_weights4(weights: &SparseMatrix, v: usize) -> [F4; 2] {
+    let mut w = [[0.0; 4]; 2];
+    for i in 0..4 {
+        let p = pair_weights(weights, v + i);
+        w[0][i] = p[0];
+        w[1][i] = p[1];
+    }
+    w
+}
+
+/// Point `i` of `p`.
+#[inline(always)]
+fn point_of(p: &Points4, i: usize) -> [f64; 3] {
+    [p[0][i], p[1][i], p[2][i]]
+}
+
+/// [`apply_columns`] for four points at once (the same operations in the same order).
+#[inline(always)]
+fn apply_columns4(c: &Columns, x: &Points4, tau: &F4) -> Points4 {
+    let mut y = [[0.0; 4]; 3];
+    for (k, y) in y.iter_mut().enumerate() {
+        for i in 0..4 {
+            y[i] = c[0][k] * x[0][i] + c[1][k] * x[1][i] + c[2][k] * x[2][i] + c[3][k] + tau[k];
+        }
+    }
+    y
+}
+
+/// [`rotate_back`] for four gradients at once (the same operations in the same order).
+#[inline(always)]
+fn rotate_back4(r: &Rows, g: &Points4) -> Points4 {
+    let mut d = [[0.0; 4]; 3];
+    for (k, d) in d.iter_mut().enumerate() {
+        for i in 0..4 {
+            d[i] = r[0][k] * g[0][i] + r[1][k] * g[1][i] + r[2][k] * g[2][i];
+        }
+    }
+    d
+}
+
 /// A transform `[R | t]` (12 entries, see the module docs) as the four columns of the
 /// 3×4 matrix, lane 3 zero: `y = c0·x + c1·y + c2·z + c3`.
 type Columns = [F4; 4];
@@ -408,7 +565,9 @@ fn add_scaled(acc: &mut Rows, w: f64, o: &Rows) {
 /// The vertices in skinning order, covering `0..V` front to back: maximal runs of
 /// consecutive vertices moved rigidly by one transform (a single influence of weight 1:
 /// most vertices of a face rig, whose loops then keep that transform and its gradient
-/// in registers), and blended vertices by their number of influences.
+/// in registers), maximal runs of consecutive vertices blended from the same two
+/// transforms, and the other blended vertices one by one. The backward sweep takes both
+/// kinds of run four vertices at a time ([`Points4`]).
 #[derive(Clone, Copy, Debug)]
 enum Span {
     /// Vertices `start..end`, all with weight 1 on transform `joint`.
@@ -417,11 +576,12 @@ enum Span {
         end: usize,
         joint: usize,
     },
-    /// One vertex with two influences (most blended vertices of a face rig).
+    /// Vertices `start..end`, each with two influences, on the same two transforms
+    /// `joints` (most blended vertices of a face rig; their weights are the matrix's).
     Blend2 {
-        v: usize,
+        start: usize,
+        end: usize,
         joints: [usize; 2],
-        weights: [f64; 2],
     },
     /// One vertex with three influences (or one influence of weight other than 1,
     /// padded with weight 0).
@@ -438,16 +598,16 @@ impl Span {
     /// The first vertex.
     fn start(&self) -> usize {
         match *self {
-            Span::Rigid { start, .. } => start,
-            Span::Blend2 { v, .. } | Span::Blend3 { v, .. } | Span::Blend(v) => v,
+            Span::Rigid { start, .. } | Span::Blend2 { start, .. } => start,
+            Span::Blend3 { v, .. } | Span::Blend(v) => v,
         }
     }
 
     /// One past the last vertex.
     fn end(&self) -> usize {
         match *self {
-            Span::Rigid { end, .. } => end,
-            Span::Blend2 { v, .. } | Span::Blend3 { v, .. } | Span::Blend(v) => v + 1,
+            Span::Rigid { end, .. } | Span::Blend2 { end, .. } => end,
+            Span::Blend3 { v, .. } | Span::Blend(v) => v + 1,
         }
     }
 }
@@ -465,11 +625,16 @@ fn spans(weights: &SparseMatrix) -> Vec<Span> {
                     joint: *j,
                 }),
             },
-            (&[j0, j1], &[w0, w1]) => out.push(Span::Blend2 {
-                v,
-                joints: [j0, j1],
-                weights: [w0, w1],
-            }),
+            (&[j0, j1], _) => match out.last_mut() {
+                Some(Span::Blend2 { end, joints, .. }) if *end == v && *joints == [j0, j1] => {
+                    *end += 1
+                }
+                _ => out.push(Span::Blend2 {
+                    start: v,
+                    end: v + 1,
+                    joints: [j0, j1],
+                }),
+            },
             _ if joints.len() <= 3 => {
                 let (mut j3, mut w3) = ([0; 3], [0.0; 3]);
                 j3[..joints.len()].copy_from_slice(joints);
@@ -531,9 +696,11 @@ fn skin_col_body(
                     put.put(start + i, apply_columns(&c, x, &tau));
                 }
             }
-            Span::Blend2 { v, joints, weights } => {
-                let c = blend_lanes(&cols, &joints, &weights);
-                put.put(v, apply_columns(&c, &x[3 * v..3 * v + 3], &tau));
+            Span::Blend2 { start, end, joints } => {
+                for v in start.max(clip.start)..end.min(clip.end) {
+                    let c = blend_lanes(&cols, &joints, &pair_weights(weights, v));
+                    put.put(v, apply_columns(&c, &x[3 * v..3 * v + 3], &tau));
+                }
             }
             Span::Blend3 { v, joints, weights } => {
                 let c = blend_lanes(&cols, &joints, &weights);
@@ -579,6 +746,38 @@ pub trait PosedGrad {
     const NEEDS_POINT: bool;
     /// `∂L/∂y_v` for vertex `v` at its posed position `y_v`.
     fn grad(&mut self, v: usize, y: [f64; 3]) -> [f64; 3];
+    /// `∂L/∂y` for the four vertices `v..v + 4` at their posed points `y` (zeros unless
+    /// [`PosedGrad::NEEDS_POINT`]), coordinate by coordinate; by default
+    /// [`PosedGrad::grad`] for each in order.
+    #[inline(always)]
+    #[allow(
+        clippy::needless_range_loop,
+        reason = "each vertex's three coordinates go to its lane"
+    )]
+    fn grad4(&mut self, v: usize, y: Points4) -> Points4 {
+        let mut g = [[0.0; 4]; 3];
+        for i in 0..4 {
+            let gi = self.grad(v + i, point_of(&y, i));
+            for k in 0..3 {
+                g[k][i] = gi[k];
+            }
+        }
+        g
+    }
+    /// [`PosedGrad::grad4`] on AVX2 vectors, for the kernels' AVX2 build: the same
+    /// values (by default it is [`PosedGrad::grad4`]).
+    ///
+    /// # Safety
+    /// The CPU must support AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn grad4_avx2(&mut self, v: usize, y: [__m256d; 3]) -> [__m256d; 3] {
+        // SAFETY: `__m256d` and `[f64; 4]` have the same size and every bit pattern is
+        // a valid value of both.
+        unsafe {
+            std::mem::transmute(self.grad4(v, std::mem::transmute::<[__m256d; 3], Points4>(y)))
+        }
+    }
 }
 
 /// `∂L/∂y` given as a point column `[3V]`.
@@ -591,6 +790,16 @@ impl PosedGrad for GradColumn<'_> {
         let g = &self.0[3 * v..3 * v + 3];
         [g[0], g[1], g[2]]
     }
+    #[inline(always)]
+    fn grad4(&mut self, v: usize, _: Points4) -> Points4 {
+        deinterleave4(&self.0[3 * v..3 * v + 12])
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn grad4_avx2(&mut self, v: usize, _: [__m256d; 3]) -> [__m256d; 3] {
+        // SAFETY: the caller's contract.
+        unsafe { deinterleave4_avx2(&self.0[3 * v..3 * v + 12]) }
+    }
 }
 
 /// Where backward skinning puts `∂L/∂x_v`, vertex by vertex in order `0..V`.
@@ -599,6 +808,26 @@ pub trait RestGrad {
     const WANTED: bool;
     /// Takes `∂L/∂x_v`.
     fn put(&mut self, v: usize, d: [f64; 3]);
+    /// Takes `∂L/∂x` of the four vertices `v..v + 4`, coordinate by coordinate; by
+    /// default [`RestGrad::put`] for each in order.
+    #[inline(always)]
+    fn put4(&mut self, v: usize, d: Points4) {
+        for i in 0..4 {
+            self.put(v + i, point_of(&d, i));
+        }
+    }
+    /// [`RestGrad::put4`] from AVX2 vectors (by default, it).
+    ///
+    /// # Safety
+    /// The CPU must support AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn put4_avx2(&mut self, v: usize, d: [__m256d; 3]) {
+        // SAFETY: as in `PosedGrad::grad4_avx2`.
+        self.put4(v, unsafe {
+            std::mem::transmute::<[__m256d; 3], Points4>(d)
+        });
+    }
 }
 
 /// `∂L/∂x` not wanted.
@@ -616,6 +845,16 @@ impl RestGrad for ColumnWriter<'_> {
     #[inline(always)]
     fn put(&mut self, _: usize, d: [f64; 3]) {
         self.push3(d);
+    }
+    #[inline(always)]
+    fn put4(&mut self, _: usize, d: Points4) {
+        self.push12(interleave4(&d));
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn put4_avx2(&mut self, _: usize, d: [__m256d; 3]) {
+        // SAFETY: the caller's contract.
+        self.push12(unsafe { interleave4_avx2(d) });
     }
 }
 
@@ -638,7 +877,7 @@ impl RestGrad for AddRestGrad<'_> {
 /// (`∂L/∂τ`).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn skin_col_backward_body<P: PosedGrad, D: RestGrad>(
+unsafe fn skin_col_backward_body<P: PosedGrad, D: RestGrad, const AVX2: bool>(
     weights: &SparseMatrix,
     spans: &[Span],
     t: &[f64],
@@ -673,8 +912,26 @@ fn skin_col_backward_body<P: PosedGrad, D: RestGrad>(
                 } else {
                     [[0.0; 4]; 4]
                 };
+                // Four vertices at a time, coordinate by coordinate: lane `i` of
+                // `a4[k][m]` sums `g_k·[x, 1]_m` over every fourth vertex of the run.
+                let quads = (end - start) / 4;
+                let vs = start..start + 4 * quads;
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: the caller's contract (`AVX2` only where the CPU has it).
+                let a4 = if AVX2 {
+                    unsafe { rigid_quads_avx2(&mut sw, vs, &c, &r, x) }
+                } else {
+                    rigid_quads(&mut sw, vs, &c, &r, x)
+                };
+                #[cfg(not(target_arch = "x86_64"))]
+                let a4 = rigid_quads(&mut sw, vs, &c, &r, x);
                 let mut a: Rows = [[0.0; 4]; 3];
-                for v in start..end {
+                for (a, a4) in a.iter_mut().zip(&a4) {
+                    for m in 0..4 {
+                        a[m] = (a4[m][0] + a4[m][1]) + (a4[m][2] + a4[m][3]);
+                    }
+                }
+                for v in start + 4 * quads..end {
                     let xp = &x[3 * v..3 * v + 3];
                     let g = sw
                         .gy
@@ -695,10 +952,27 @@ fn skin_col_backward_body<P: PosedGrad, D: RestGrad>(
             // The blended transforms are computed here, where they inline into the
             // caller's build, and only where needed (constants of the caller); handed
             // over as closures they compiled to calls into baseline (SSE2) code.
-            Span::Blend2 { v, joints, weights } => {
-                let (c, r) = blend_forms(&cols, &rows, &joints, &weights, wanted);
-                let influences = joints.into_iter().zip(weights);
-                sw.blended(v, &x[3 * v..3 * v + 3], c, r, influences);
+            Span::Blend2 { start, end, joints } => {
+                let quads = (end - start) / 4;
+                if quads > 0 {
+                    let vs = start..start + 4 * quads;
+                    let forms = (&cols[..], &rows[..]);
+                    #[cfg(target_arch = "x86_64")]
+                    if AVX2 {
+                        // SAFETY: the caller's contract (`AVX2` only where the CPU has it).
+                        unsafe { blended_quads_avx2(&mut sw, weights, vs, joints, x, forms) };
+                    } else {
+                        sw.blended_quads(weights, vs, joints, x, forms);
+                    }
+                    #[cfg(not(target_arch = "x86_64"))]
+                    sw.blended_quads(weights, vs, joints, x, forms);
+                }
+                for v in start + 4 * quads..end {
+                    let w = pair_weights(weights, v);
+                    let (c, r) = blend_forms(&cols, &rows, &joints, &w, wanted);
+                    let influences = joints.into_iter().zip(w);
+                    sw.blended(v, &x[3 * v..3 * v + 3], c, r, influences);
+                }
             }
             Span::Blend3 { v, joints, weights } => {
                 let (c, r) = blend_forms(&cols, &rows, &joints, &weights, wanted);
@@ -756,6 +1030,87 @@ struct Sweep<'a, P, D> {
 }
 
 impl<P: PosedGrad, D: RestGrad> Sweep<'_, P, D> {
+    /// The vertices `vs` (a multiple of four, all on the two transforms `joints`) four
+    /// at a time, coordinate by coordinate, from the column's transforms in both forms
+    /// (`forms`): the same blended transforms and posed points as [`Sweep::blended`],
+    /// and the transforms' gradient summed in lanes, added at the end.
+    #[inline(always)]
+    fn blended_quads(
+        &mut self,
+        weights: &SparseMatrix,
+        vs: std::ops::Range<usize>,
+        joints: [usize; 2],
+        x: &[f64],
+        forms: (&[Columns], &[Rows]),
+    ) {
+        let [j0, j1] = joints;
+        // `a4[n][k][m]`: lanes of `w_n g_k [x, 1]_m`; `g4[k]`: lanes of `g_k`.
+        let mut a4 = [[[[0.0; 4]; 4]; 3]; 2];
+        let mut g4 = [[0.0; 4]; 3];
+        for v in vs.step_by(4) {
+            let w = pair_weights4(weights, v);
+            let xp = deinterleave4(&x[3 * v..3 * v + 12]);
+            let y = if P::NEEDS_POINT {
+                let (c0, c1) = (&forms.0[j0], &forms.0[j1]);
+                let mut y = [[0.0; 4]; 3];
+                for (k, y) in y.iter_mut().enumerate() {
+                    for i in 0..4 {
+                        // As `blend_lanes` then `apply_columns`, lane by lane.
+                        let c = |m: usize| w[0][i] * c0[m][k] + w[1][i] * c1[m][k];
+                        y[i] = c(0) * xp[0][i]
+                            + c(1) * xp[1][i]
+                            + c(2) * xp[2][i]
+                            + c(3)
+                            + self.tau[k];
+                    }
+                }
+                y
+            } else {
+                [[0.0; 4]; 3]
+            };
+            let g = self.gy.grad4(v, y);
+            if D::WANTED {
+                let (r0, r1) = (&forms.1[j0], &forms.1[j1]);
+                let mut d = [[0.0; 4]; 3];
+                for (k, d) in d.iter_mut().enumerate() {
+                    for i in 0..4 {
+                        // As `blend_lanes` then `rotate_back`, lane by lane.
+                        let r = |m: usize| w[0][i] * r0[m][k] + w[1][i] * r1[m][k];
+                        d[i] = r(0) * g[0][i] + r(1) * g[1][i] + r(2) * g[2][i];
+                    }
+                }
+                self.dx.put4(v, d);
+            }
+            for (s, g) in g4.iter_mut().zip(&g) {
+                for i in 0..4 {
+                    s[i] += g[i];
+                }
+            }
+            for (a, w) in a4.iter_mut().zip(&w) {
+                for (a, g) in a.iter_mut().zip(&g) {
+                    for i in 0..4 {
+                        let wg = w[i] * g[i];
+                        a[0][i] += wg * xp[0][i];
+                        a[1][i] += wg * xp[1][i];
+                        a[2][i] += wg * xp[2][i];
+                        a[3][i] += wg;
+                    }
+                }
+            }
+        }
+        for (j, a4) in joints.into_iter().zip(&a4) {
+            let acc = &mut self.acc[j];
+            for (acc, a4) in acc.iter_mut().zip(a4) {
+                for m in 0..4 {
+                    acc[m] += (a4[m][0] + a4[m][1]) + (a4[m][2] + a4[m][3]);
+                }
+            }
+        }
+        for (s, g) in self.dtau.iter_mut().zip(&g4) {
+            *s += (g[0] + g[1]) + (g[2] + g[3]);
+        }
+    }
+
     /// One blended vertex `v` at rest point `xp`: its blended transform in column form
     /// `c` (zeros unless the gradient needs the posed point) and in row form `r` (zeros
     /// unless `∂L/∂x` is wanted), its `influences` `(joint, weight)`.
@@ -780,6 +1135,208 @@ impl<P: PosedGrad, D: RestGrad> Sweep<'_, P, D> {
         for (j, w) in influences {
             add_scaled(&mut self.acc[half + j], w, &o);
         }
+    }
+}
+
+/// `g_k·[x, 1]_m` summed in lanes over a rigid run's quads: `a4[k][m][i]` sums every
+/// fourth vertex of `vs` (a multiple of four vertices, on one transform: `c` its column
+/// form, `r` its row form), which are posed, handed to the gradient and pushed back
+/// four at a time.
+#[inline(always)]
+fn rigid_quads<P: PosedGrad, D: RestGrad>(
+    sw: &mut Sweep<'_, P, D>,
+    vs: std::ops::Range<usize>,
+    c: &Columns,
+    r: &Rows,
+    x: &[f64],
+) -> [[F4; 4]; 3] {
+    let mut a4 = [[[0.0; 4]; 4]; 3];
+    for v in vs.step_by(4) {
+        let xp = deinterleave4(&x[3 * v..3 * v + 12]);
+        let y = if P::NEEDS_POINT {
+            apply_columns4(c, &xp, &sw.tau)
+        } else {
+            [[0.0; 4]; 3]
+        };
+        let g = sw.gy.grad4(v, y);
+        if D::WANTED {
+            sw.dx.put4(v, rotate_back4(r, &g));
+        }
+        for (a, g) in a4.iter_mut().zip(&g) {
+            for i in 0..4 {
+                a[0][i] += g[i] * xp[0][i];
+                a[1][i] += g[i] * xp[1][i];
+                a[2][i] += g[i] * xp[2][i];
+                a[3][i] += g[i];
+            }
+        }
+    }
+    a4
+}
+
+/// [`rigid_quads`] in AVX2 vectors: the same operations in the same order, so the same
+/// bits.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn rigid_quads_avx2<P: PosedGrad, D: RestGrad>(
+    sw: &mut Sweep<'_, P, D>,
+    vs: std::ops::Range<usize>,
+    c: &Columns,
+    r: &Rows,
+    x: &[f64],
+) -> [[F4; 4]; 3] {
+    use std::arch::x86_64::{
+        _mm256_add_pd, _mm256_mul_pd, _mm256_set1_pd, _mm256_setzero_pd, _mm256_storeu_pd,
+    };
+    let b = |x: f64| _mm256_set1_pd(x);
+    let tau = sw.tau.map(b);
+    let cb: [[__m256d; 3]; 4] = c.map(|c| [b(c[0]), b(c[1]), b(c[2])]);
+    let rb: [[__m256d; 3]; 3] = r.map(|r| [b(r[0]), b(r[1]), b(r[2])]);
+    let mut a = [[_mm256_setzero_pd(); 4]; 3];
+    for v in vs.step_by(4) {
+        // SAFETY (this block): the caller's contract; the slice holds four points.
+        let xp = unsafe { deinterleave4_avx2(&x[3 * v..3 * v + 12]) };
+        let y = if P::NEEDS_POINT {
+            std::array::from_fn(|k| {
+                let s = _mm256_add_pd(
+                    _mm256_mul_pd(cb[0][k], xp[0]),
+                    _mm256_mul_pd(cb[1][k], xp[1]),
+                );
+                let s = _mm256_add_pd(s, _mm256_mul_pd(cb[2][k], xp[2]));
+                _mm256_add_pd(_mm256_add_pd(s, cb[3][k]), tau[k])
+            })
+        } else {
+            [_mm256_setzero_pd(); 3]
+        };
+        // SAFETY: the caller's contract.
+        let g = unsafe { sw.gy.grad4_avx2(v, y) };
+        if D::WANTED {
+            let d = std::array::from_fn(|k| {
+                let s = _mm256_add_pd(_mm256_mul_pd(rb[0][k], g[0]), _mm256_mul_pd(rb[1][k], g[1]));
+                _mm256_add_pd(s, _mm256_mul_pd(rb[2][k], g[2]))
+            });
+            // SAFETY: the caller's contract.
+            unsafe { sw.dx.put4_avx2(v, d) };
+        }
+        for (a, g) in a.iter_mut().zip(g) {
+            a[0] = _mm256_add_pd(a[0], _mm256_mul_pd(g, xp[0]));
+            a[1] = _mm256_add_pd(a[1], _mm256_mul_pd(g, xp[1]));
+            a[2] = _mm256_add_pd(a[2], _mm256_mul_pd(g, xp[2]));
+            a[3] = _mm256_add_pd(a[3], g);
+        }
+    }
+    let mut out = [[[0.0; 4]; 4]; 3];
+    for (o, a) in out.iter_mut().zip(a) {
+        for (o, a) in o.iter_mut().zip(a) {
+            // SAFETY: `o` is four values, the store's width.
+            unsafe { _mm256_storeu_pd(o.as_mut_ptr(), a) };
+        }
+    }
+    out
+}
+
+/// [`Sweep::blended_quads`] in AVX2 vectors: the same operations in the same order, so
+/// the same bits.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn blended_quads_avx2<P: PosedGrad, D: RestGrad>(
+    sw: &mut Sweep<'_, P, D>,
+    weights: &SparseMatrix,
+    vs: std::ops::Range<usize>,
+    joints: [usize; 2],
+    x: &[f64],
+    forms: (&[Columns], &[Rows]),
+) {
+    use std::arch::x86_64::{
+        _mm256_add_pd, _mm256_loadu_pd, _mm256_mul_pd, _mm256_set1_pd, _mm256_setzero_pd,
+        _mm256_storeu_pd,
+    };
+    let [j0, j1] = joints;
+    let b = |x: f64| _mm256_set1_pd(x);
+    let tau = sw.tau.map(b);
+    // The column form is there only when the gradient needs the posed points.
+    let (c0, c1) = if P::NEEDS_POINT {
+        (forms.0[j0].map(|c| c.map(b)), forms.0[j1].map(|c| c.map(b)))
+    } else {
+        ([[_mm256_setzero_pd(); 4]; 4], [[_mm256_setzero_pd(); 4]; 4])
+    };
+    let (r0, r1) = (forms.1[j0].map(|r| r.map(b)), forms.1[j1].map(|r| r.map(b)));
+    let mut a4 = [[[_mm256_setzero_pd(); 4]; 3]; 2];
+    let mut g4 = [_mm256_setzero_pd(); 3];
+    for v in vs.step_by(4) {
+        let w = pair_weights4(weights, v);
+        // SAFETY: `w` is two rows of four values, the loads' width.
+        let w = unsafe {
+            [
+                _mm256_loadu_pd(w[0].as_ptr()),
+                _mm256_loadu_pd(w[1].as_ptr()),
+            ]
+        };
+        let blend = |m0: __m256d, m1: __m256d| {
+            _mm256_add_pd(_mm256_mul_pd(w[0], m0), _mm256_mul_pd(w[1], m1))
+        };
+        // SAFETY (this block): the caller's contract; the slice holds four points.
+        let xp = unsafe { deinterleave4_avx2(&x[3 * v..3 * v + 12]) };
+        let y = if P::NEEDS_POINT {
+            std::array::from_fn(|k| {
+                let c = |m: usize| blend(c0[m][k], c1[m][k]);
+                let s = _mm256_add_pd(_mm256_mul_pd(c(0), xp[0]), _mm256_mul_pd(c(1), xp[1]));
+                let s = _mm256_add_pd(s, _mm256_mul_pd(c(2), xp[2]));
+                _mm256_add_pd(_mm256_add_pd(s, c(3)), tau[k])
+            })
+        } else {
+            [_mm256_setzero_pd(); 3]
+        };
+        // SAFETY: the caller's contract.
+        let g = unsafe { sw.gy.grad4_avx2(v, y) };
+        if D::WANTED {
+            let d = std::array::from_fn(|k| {
+                let r = |m: usize| blend(r0[m][k], r1[m][k]);
+                let s = _mm256_add_pd(_mm256_mul_pd(r(0), g[0]), _mm256_mul_pd(r(1), g[1]));
+                _mm256_add_pd(s, _mm256_mul_pd(r(2), g[2]))
+            });
+            // SAFETY: the caller's contract.
+            unsafe { sw.dx.put4_avx2(v, d) };
+        }
+        for (s, g) in g4.iter_mut().zip(g) {
+            *s = _mm256_add_pd(*s, g);
+        }
+        for (a, w) in a4.iter_mut().zip(w) {
+            for (a, g) in a.iter_mut().zip(g) {
+                let wg = _mm256_mul_pd(w, g);
+                a[0] = _mm256_add_pd(a[0], _mm256_mul_pd(wg, xp[0]));
+                a[1] = _mm256_add_pd(a[1], _mm256_mul_pd(wg, xp[1]));
+                a[2] = _mm256_add_pd(a[2], _mm256_mul_pd(wg, xp[2]));
+                a[3] = _mm256_add_pd(a[3], wg);
+            }
+        }
+    }
+    let lanes = |v: __m256d| {
+        let mut o = [0.0; 4];
+        // SAFETY: `o` is four values, the store's width.
+        unsafe { _mm256_storeu_pd(o.as_mut_ptr(), v) };
+        o
+    };
+    for (j, a4) in joints.into_iter().zip(a4) {
+        let acc = &mut sw.acc[j];
+        for (acc, a4) in acc.iter_mut().zip(a4) {
+            for m in 0..4 {
+                let l = lanes(a4[m]);
+                acc[m] += (l[0] + l[1]) + (l[2] + l[3]);
+            }
+        }
+    }
+    for (s, g) in sw.dtau.iter_mut().zip(g4) {
+        let l = lanes(g);
+        *s += (l[0] + l[1]) + (l[2] + l[3]);
     }
 }
 
@@ -812,7 +1369,8 @@ fn skin_col_backward_avx2<P: PosedGrad, D: RestGrad>(
     dt: &mut [f64],
     dx: &mut D,
 ) -> [f64; 3] {
-    skin_col_backward_body(weights, spans, t, x, tau, gy, dt, dx)
+    // SAFETY: this build runs only where AVX2 was detected.
+    unsafe { skin_col_backward_body::<P, D, true>(weights, spans, t, x, tau, gy, dt, dx) }
 }
 
 /// Whether the AVX2 builds of the kernels may run.
@@ -846,6 +1404,13 @@ impl SkinKernel {
             spans: spans(weights).into(),
             avx2: use_avx2(),
         }
+    }
+
+    /// The same kernel with its AVX2 build off when `on` is false (it is on only where
+    /// the CPU has AVX2 in any case): for tests that hold the two builds to each other.
+    pub fn with_avx2(mut self, on: bool) -> Self {
+        self.avx2 &= on;
+        self
     }
 
     /// The skinning weights `[V, J]`.
@@ -932,7 +1497,8 @@ impl SkinKernel {
                 return skin_col_backward_avx2(w, s, t, x, tau, gy, dt, dx);
             }
         }
-        skin_col_backward_body(w, s, t, x, tau, gy, dt, dx)
+        // SAFETY: the portable build asks nothing of the CPU.
+        unsafe { skin_col_backward_body::<P, D, false>(w, s, t, x, tau, gy, dt, dx) }
     }
 }
 
@@ -1062,7 +1628,9 @@ mod tests {
     use crate::gradcheck::random_tensor;
 
     /// Weights `[V, 5]` with every span kind: rigid runs on two joints, then vertices
-    /// with 2, 3 and 4 influences and one with a single influence of weight 0.5.
+    /// with 2, 3 and 4 influences and one with a single influence of weight 0.5, then a
+    /// run of six vertices on the same two joints and a rigid run of five (so that the
+    /// kernels' four-vertex steps run, with the vertices left over).
     fn mixed_weights() -> SparseMatrix {
         let mut trip = Vec::new();
         for v in 0..7 {
@@ -1079,7 +1647,14 @@ mod tests {
                 trip.push((7 + i, j, w));
             }
         }
-        SparseMatrix::from_triplets(11, 5, &trip).expect("weights")
+        for i in 0..6 {
+            let w = 0.1 + 0.13 * i as f64;
+            trip.extend([(11 + i, 1, w), (11 + i, 3, 1.0 - w)]);
+        }
+        for v in 17..22 {
+            trip.push((v, 4, 1.0));
+        }
+        SparseMatrix::from_triplets(22, 5, &trip).expect("weights")
     }
 
     /// `∂L/∂y = y` (the loss `½‖y‖²`), recording the points it is given.
@@ -1103,8 +1678,8 @@ mod tests {
         let w = mixed_weights();
         let (t, x, gy) = (
             random_tensor(60, 1, 1),
-            random_tensor(33, 1, 2),
-            random_tensor(33, 1, 3),
+            random_tensor(66, 1, 2),
+            random_tensor(66, 1, 3),
         );
         let tau = [0.3, -0.2, 0.7];
         let kernel = |avx2: bool| SkinKernel {
@@ -1112,7 +1687,7 @@ mod tests {
             ..SkinKernel::new(&w)
         };
         let forward = |avx2: bool| {
-            Tensor::from_par_columns_push(33, 1, |_, o| {
+            Tensor::from_par_columns_push(66, 1, |_, o| {
                 kernel(avx2).forward(t.col(0), x.col(0), tau, o)
             })
         };
@@ -1123,11 +1698,11 @@ mod tests {
             let mut dt = vec![0.5; 60];
             let mut dtau = [[0.0; 3]];
             let items: Vec<(&mut [f64], &mut [f64; 3])> = vec![(&mut dt, &mut dtau[0])];
-            let dx = Tensor::from_par_columns_push_with(33, items, |_, (dt, dtau), d| {
+            let dx = Tensor::from_par_columns_push_with(66, items, |_, (dt, dtau), d| {
                 let g = &mut GradColumn(gy.col(0));
                 *dtau = k.backward(t.col(0), x.col(0), tau, g, dt, d);
             });
-            let mut added = vec![1.0; 33];
+            let mut added = vec![1.0; 66];
             let mut dt2 = vec![0.0; 60];
             let mut from_point = SquaredNorm(Vec::new());
             let d = &mut AddRestGrad(&mut added);
@@ -1150,7 +1725,7 @@ mod tests {
         // less what it was added to.
         let k = kernel(false);
         let mut dt = vec![0.0; 60];
-        let pushed = Tensor::from_par_columns_push_with(33, vec![&mut dt], |_, dt, d| {
+        let pushed = Tensor::from_par_columns_push_with(66, vec![&mut dt], |_, dt, d| {
             let g = &mut GradColumn(posed.col(0));
             k.backward(t.col(0), x.col(0), tau, g, dt, d);
         });
@@ -1174,7 +1749,7 @@ mod tests {
     #[test]
     fn forward_over_a_range_gives_that_range_of_the_whole() {
         let w = mixed_weights();
-        let (t, x) = (random_tensor(60, 1, 1), random_tensor(33, 1, 2));
+        let (t, x) = (random_tensor(60, 1, 1), random_tensor(66, 1, 2));
         let tau = [0.3, -0.2, 0.7];
         for avx2 in [false, use_avx2()] {
             let kernel = SkinKernel {
@@ -1183,11 +1758,83 @@ mod tests {
             };
             let mut whole = Points(Vec::new());
             kernel.forward(t.col(0), x.col(0), tau, &mut whole);
-            for start in 0..=11 {
-                for end in start..=11 {
+            for start in 0..=22 {
+                for end in start..=22 {
                     let mut part = Points(Vec::new());
                     kernel.forward_range(start..end, t.col(0), x.col(0), tau, &mut part);
                     assert_eq!(part.0, whole.0[start..end], "{start}..{end}, avx2 {avx2}");
+                }
+            }
+        }
+    }
+
+    /// The posed points' gradient `∂L/∂y = y` (`L = ½Σ‖y‖²`) through the kernel's
+    /// backward, against the formulas vertex by vertex with each vertex's blended
+    /// transform `T_v = Σ_j w_vj T_j`: `∂L/∂x_v = R_vᵀ g_v`, `∂L/∂T_j = Σ_v w_vj [g_v x_vᵀ |
+    /// g_v]`, `∂L/∂τ = Σ_v g_v`; in both builds, over the mixed weights (whose runs take
+    /// the four-vertex steps) and over every prefix of them.
+    #[test]
+    fn backward_equals_the_blended_transform_formulas() {
+        let w = mixed_weights();
+        let (t, x) = (random_tensor(60, 1, 4), random_tensor(66, 1, 5));
+        let tau = [0.3, -0.2, 0.7];
+        for nv in [1, 4, 5, 11, 14, 15, 16, 17, 20, 21, 22] {
+            let mut trip = Vec::new();
+            for v in 0..nv {
+                let (j, ws) = w.row(v);
+                trip.extend(j.iter().zip(ws).map(|(&j, &a)| (v, j, a)));
+            }
+            let w = SparseMatrix::from_triplets(nv, 5, &trip).expect("weights");
+            let (t, x) = (t.col(0), &x.col(0)[..3 * nv]);
+            let mut dt = vec![0.0; 60];
+            let (mut dx, mut dtau) = (vec![0.0; 3 * nv], [0.0; 3]);
+            for v in 0..nv {
+                let mut tv = [0.0; 12];
+                let (js, ws) = w.row(v);
+                for (&j, &a) in js.iter().zip(ws) {
+                    tv.iter_mut()
+                        .zip(&t[12 * j..])
+                        .for_each(|(s, t)| *s += a * t);
+                }
+                let xv = &x[3 * v..3 * v + 3];
+                let y: [f64; 3] = std::array::from_fn(|k| {
+                    (0..3).map(|m| tv[3 * k + m] * xv[m]).sum::<f64>() + tv[9 + k] + tau[k]
+                });
+                for m in 0..3 {
+                    dx[3 * v + m] = (0..3).map(|k| tv[3 * k + m] * y[k]).sum();
+                }
+                for (&j, &a) in js.iter().zip(ws) {
+                    for k in 0..3 {
+                        for m in 0..3 {
+                            dt[12 * j + 3 * k + m] += a * y[k] * xv[m];
+                        }
+                        dt[12 * j + 9 + k] += a * y[k];
+                    }
+                }
+                (0..3).for_each(|k| dtau[k] += y[k]);
+            }
+            for avx2 in [false, use_avx2()] {
+                let k = SkinKernel {
+                    avx2,
+                    ..SkinKernel::new(&w)
+                };
+                let mut got_dt = vec![0.0; 60];
+                let mut added = vec![0.0; 3 * nv];
+                let mut g = SquaredNorm(Vec::new());
+                let got_tau =
+                    k.backward(t, x, tau, &mut g, &mut got_dt, &mut AddRestGrad(&mut added));
+                let case = format!("{nv} vertices, avx2 {avx2}");
+                for (name, a, b) in [
+                    ("transforms", &got_dt[..], &dt[..]),
+                    ("rest points", &added[..], &dx[..]),
+                    ("offset", &got_tau[..], &dtau[..]),
+                ] {
+                    for (i, (a, b)) in a.iter().zip(b).enumerate() {
+                        assert!(
+                            (a - b).abs() <= 1e-12 * (1.0 + b.abs()),
+                            "{case}: {name} {i}: {a} vs {b}"
+                        );
+                    }
                 }
             }
         }
@@ -1207,7 +1854,9 @@ mod tests {
             .collect();
         assert_eq!(
             kinds,
-            ["rigid", "rigid", "blend2", "blend3", "blend", "blend3"]
+            [
+                "rigid", "rigid", "blend2", "blend3", "blend", "blend3", "blend2", "rigid"
+            ]
         );
     }
 }
