@@ -403,20 +403,12 @@ fn pair_weights(weights: &SparseMatrix, v: usize) -> [f64; 2] {
     [w[0], w[1]]
 }
 
-/// The two weights of the vertices `v..v + 4`, each of two influences, by influence.
+/// The two weights of the vertices `v..v + 4`, each of two influences, by influence
+/// (their eight values are consecutive in the matrix, vertex after vertex).
 #[inline(always)]
-#[allow(
-    clippy::needless_range_loop,
-    reason = "both influences' lanes filled from one vertex"
-)]
 fn pair_weights4(weights: &SparseMatrix, v: usize) -> [F4; 2] {
-    let mut w = [[0.0; 4]; 2];
-    for i in 0..4 {
-        let p = pair_weights(weights, v + i);
-        w[0][i] = p[0];
-        w[1][i] = p[1];
-    }
-    w
+    let w = &weights.row_values(v..v + 4)[..8];
+    [[w[0], w[2], w[4], w[6]], [w[1], w[3], w[5], w[7]]]
 }
 
 /// Point `i` of `p`.

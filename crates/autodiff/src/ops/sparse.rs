@@ -323,7 +323,15 @@ impl SparseMatrix {
         self.inner.fwd.val.len()
     }
 
+    /// The values of the rows `rows`, row after row (each row's in column order).
+    #[inline]
+    pub(crate) fn row_values(&self, rows: std::ops::Range<usize>) -> &[f64] {
+        let s = &self.inner.fwd;
+        &s.val[s.row_ptr[rows.start]..s.row_ptr[rows.end]]
+    }
+
     /// Row `i` as (column indices ascending, values).
+    #[inline]
     pub fn row(&self, i: usize) -> (&[usize], &[f64]) {
         let s = &self.inner.fwd;
         let r = s.row_ptr[i]..s.row_ptr[i + 1];
