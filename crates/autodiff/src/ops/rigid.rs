@@ -411,6 +411,16 @@ fn pair_weights4(weights: &SparseMatrix, v: usize) -> [F4; 2] {
     [[w[0], w[2], w[4], w[6]], [w[1], w[3], w[5], w[7]]]
 }
 
+/// The sum of four lanes, pairwise (the order every four-vertex sum is reduced in).
+#[inline(always)]
+fn sum_lanes(l: &F4) -> f64 {
+    (l[0] + l[1]) + (l[2] + l[3])
+}
+
+/// The lanes of the four-vertex steps over a run of two-influence vertices:
+/// `[n][k][m]` those of `w_n g_k [x, 1]_m`, and those of `g_k`.
+type PairLanes = ([[[F4; 4]; 3]; 2], [F4; 3]);
+
 /// Point `i` of `p`.
 #[inline(always)]
 fn point_of(p: &Points4, i: usize) -> [f64; 3] {
@@ -920,7 +930,7 @@ unsafe fn skin_col_backward_body<P: PosedGrad, D: RestGrad, const AVX2: bool>(
                 let mut a: Rows = [[0.0; 4]; 3];
                 for (a, a4) in a.iter_mut().zip(&a4) {
                     for m in 0..4 {
-                        a[m] = (a4[m][0] + a4[m][1]) + (a4[m][2] + a4[m][3]);
+                        a[m] = sum_lanes(&a4[m]);
                     }
                 }
                 for v in start + 4 * quads..end {
@@ -950,14 +960,24 @@ unsafe fn skin_col_backward_body<P: PosedGrad, D: RestGrad, const AVX2: bool>(
                     let vs = start..start + 4 * quads;
                     let forms = (&cols[..], &rows[..]);
                     #[cfg(target_arch = "x86_64")]
-                    if AVX2 {
-                        // SAFETY: the caller's contract (`AVX2` only where the CPU has it).
-                        unsafe { blended_quads_avx2(&mut sw, weights, vs, joints, x, forms) };
+                    // SAFETY: the caller's contract (`AVX2` only where the CPU has it).
+                    let (a4, g4) = if AVX2 {
+                        unsafe { blended_quads_avx2(&mut sw, weights, vs, joints, x, forms) }
                     } else {
-                        sw.blended_quads(weights, vs, joints, x, forms);
-                    }
+                        blended_quads(&mut sw, weights, vs, joints, x, forms)
+                    };
                     #[cfg(not(target_arch = "x86_64"))]
-                    sw.blended_quads(weights, vs, joints, x, forms);
+                    let (a4, g4) = blended_quads(&mut sw, weights, vs, joints, x, forms);
+                    for (j, a4) in joints.into_iter().zip(&a4) {
+                        for (acc, a4) in sw.acc[j].iter_mut().zip(a4) {
+                            for m in 0..4 {
+                                acc[m] += sum_lanes(&a4[m]);
+                            }
+                        }
+                    }
+                    for (s, g) in sw.dtau.iter_mut().zip(&g4) {
+                        *s += sum_lanes(g);
+                    }
                 }
                 for v in start + 4 * quads..end {
                     let w = pair_weights(weights, v);
@@ -1022,87 +1042,6 @@ struct Sweep<'a, P, D> {
 }
 
 impl<P: PosedGrad, D: RestGrad> Sweep<'_, P, D> {
-    /// The vertices `vs` (a multiple of four, all on the two transforms `joints`) four
-    /// at a time, coordinate by coordinate, from the column's transforms in both forms
-    /// (`forms`): the same blended transforms and posed points as [`Sweep::blended`],
-    /// and the transforms' gradient summed in lanes, added at the end.
-    #[inline(always)]
-    fn blended_quads(
-        &mut self,
-        weights: &SparseMatrix,
-        vs: std::ops::Range<usize>,
-        joints: [usize; 2],
-        x: &[f64],
-        forms: (&[Columns], &[Rows]),
-    ) {
-        let [j0, j1] = joints;
-        // `a4[n][k][m]`: lanes of `w_n g_k [x, 1]_m`; `g4[k]`: lanes of `g_k`.
-        let mut a4 = [[[[0.0; 4]; 4]; 3]; 2];
-        let mut g4 = [[0.0; 4]; 3];
-        for v in vs.step_by(4) {
-            let w = pair_weights4(weights, v);
-            let xp = deinterleave4(&x[3 * v..3 * v + 12]);
-            let y = if P::NEEDS_POINT {
-                let (c0, c1) = (&forms.0[j0], &forms.0[j1]);
-                let mut y = [[0.0; 4]; 3];
-                for (k, y) in y.iter_mut().enumerate() {
-                    for i in 0..4 {
-                        // As `blend_lanes` then `apply_columns`, lane by lane.
-                        let c = |m: usize| w[0][i] * c0[m][k] + w[1][i] * c1[m][k];
-                        y[i] = c(0) * xp[0][i]
-                            + c(1) * xp[1][i]
-                            + c(2) * xp[2][i]
-                            + c(3)
-                            + self.tau[k];
-                    }
-                }
-                y
-            } else {
-                [[0.0; 4]; 3]
-            };
-            let g = self.gy.grad4(v, y);
-            if D::WANTED {
-                let (r0, r1) = (&forms.1[j0], &forms.1[j1]);
-                let mut d = [[0.0; 4]; 3];
-                for (k, d) in d.iter_mut().enumerate() {
-                    for i in 0..4 {
-                        // As `blend_lanes` then `rotate_back`, lane by lane.
-                        let r = |m: usize| w[0][i] * r0[m][k] + w[1][i] * r1[m][k];
-                        d[i] = r(0) * g[0][i] + r(1) * g[1][i] + r(2) * g[2][i];
-                    }
-                }
-                self.dx.put4(v, d);
-            }
-            for (s, g) in g4.iter_mut().zip(&g) {
-                for i in 0..4 {
-                    s[i] += g[i];
-                }
-            }
-            for (a, w) in a4.iter_mut().zip(&w) {
-                for (a, g) in a.iter_mut().zip(&g) {
-                    for i in 0..4 {
-                        let wg = w[i] * g[i];
-                        a[0][i] += wg * xp[0][i];
-                        a[1][i] += wg * xp[1][i];
-                        a[2][i] += wg * xp[2][i];
-                        a[3][i] += wg;
-                    }
-                }
-            }
-        }
-        for (j, a4) in joints.into_iter().zip(&a4) {
-            let acc = &mut self.acc[j];
-            for (acc, a4) in acc.iter_mut().zip(a4) {
-                for m in 0..4 {
-                    acc[m] += (a4[m][0] + a4[m][1]) + (a4[m][2] + a4[m][3]);
-                }
-            }
-        }
-        for (s, g) in self.dtau.iter_mut().zip(&g4) {
-            *s += (g[0] + g[1]) + (g[2] + g[3]);
-        }
-    }
-
     /// One blended vertex `v` at rest point `xp`: its blended transform in column form
     /// `c` (zeros unless the gradient needs the posed point) and in row form `r` (zeros
     /// unless `∂L/∂x` is wanted), its `influences` `(joint, weight)`.
@@ -1128,6 +1067,73 @@ impl<P: PosedGrad, D: RestGrad> Sweep<'_, P, D> {
             add_scaled(&mut self.acc[half + j], w, &o);
         }
     }
+}
+
+/// The two-influence vertices `vs` (a multiple of four, all on the two transforms
+/// `joints`) four at a time, coordinate by coordinate, from the column's transforms in
+/// both forms (`forms`): the same blended transforms and posed points as
+/// [`Sweep::blended`]; the transforms' and the offset's gradient come back in lanes.
+#[inline(always)]
+fn blended_quads<P: PosedGrad, D: RestGrad>(
+    sw: &mut Sweep<'_, P, D>,
+    weights: &SparseMatrix,
+    vs: std::ops::Range<usize>,
+    joints: [usize; 2],
+    x: &[f64],
+    forms: (&[Columns], &[Rows]),
+) -> PairLanes {
+    let [j0, j1] = joints;
+    // `a4[n][k][m]`: lanes of `w_n g_k [x, 1]_m`; `g4[k]`: lanes of `g_k`.
+    let mut a4 = [[[[0.0; 4]; 4]; 3]; 2];
+    let mut g4 = [[0.0; 4]; 3];
+    for v in vs.step_by(4) {
+        let w = pair_weights4(weights, v);
+        let xp = deinterleave4(&x[3 * v..3 * v + 12]);
+        let y = if P::NEEDS_POINT {
+            let (c0, c1) = (&forms.0[j0], &forms.0[j1]);
+            let mut y = [[0.0; 4]; 3];
+            for (k, y) in y.iter_mut().enumerate() {
+                for i in 0..4 {
+                    // As `blend_lanes` then `apply_columns`, lane by lane.
+                    let c = |m: usize| w[0][i] * c0[m][k] + w[1][i] * c1[m][k];
+                    y[i] = c(0) * xp[0][i] + c(1) * xp[1][i] + c(2) * xp[2][i] + c(3) + sw.tau[k];
+                }
+            }
+            y
+        } else {
+            [[0.0; 4]; 3]
+        };
+        let g = sw.gy.grad4(v, y);
+        if D::WANTED {
+            let (r0, r1) = (&forms.1[j0], &forms.1[j1]);
+            let mut d = [[0.0; 4]; 3];
+            for (k, d) in d.iter_mut().enumerate() {
+                for i in 0..4 {
+                    // As `blend_lanes` then `rotate_back`, lane by lane.
+                    let r = |m: usize| w[0][i] * r0[m][k] + w[1][i] * r1[m][k];
+                    d[i] = r(0) * g[0][i] + r(1) * g[1][i] + r(2) * g[2][i];
+                }
+            }
+            sw.dx.put4(v, d);
+        }
+        for (s, g) in g4.iter_mut().zip(&g) {
+            for i in 0..4 {
+                s[i] += g[i];
+            }
+        }
+        for (a, w) in a4.iter_mut().zip(&w) {
+            for (a, g) in a.iter_mut().zip(&g) {
+                for i in 0..4 {
+                    let wg = w[i] * g[i];
+                    a[0][i] += wg * xp[0][i];
+                    a[1][i] += wg * xp[1][i];
+                    a[2][i] += wg * xp[2][i];
+                    a[3][i] += wg;
+                }
+            }
+        }
+    }
+    (a4, g4)
 }
 
 /// `g_k·[x, 1]_m` summed in lanes over a rigid run's quads: `a4[k][m][i]` sums every
@@ -1231,8 +1237,8 @@ unsafe fn rigid_quads_avx2<P: PosedGrad, D: RestGrad>(
     out
 }
 
-/// [`Sweep::blended_quads`] in AVX2 vectors: the same operations in the same order, so
-/// the same bits.
+/// [`blended_quads`] in AVX2 vectors: the same operations in the same order, so the
+/// same bits.
 ///
 /// # Safety
 /// The CPU must support AVX2.
@@ -1246,7 +1252,7 @@ unsafe fn blended_quads_avx2<P: PosedGrad, D: RestGrad>(
     joints: [usize; 2],
     x: &[f64],
     forms: (&[Columns], &[Rows]),
-) {
+) -> PairLanes {
     use std::arch::x86_64::{
         _mm256_add_pd, _mm256_loadu_pd, _mm256_mul_pd, _mm256_set1_pd, _mm256_setzero_pd,
         _mm256_storeu_pd,
@@ -1317,19 +1323,7 @@ unsafe fn blended_quads_avx2<P: PosedGrad, D: RestGrad>(
         unsafe { _mm256_storeu_pd(o.as_mut_ptr(), v) };
         o
     };
-    for (j, a4) in joints.into_iter().zip(a4) {
-        let acc = &mut sw.acc[j];
-        for (acc, a4) in acc.iter_mut().zip(a4) {
-            for m in 0..4 {
-                let l = lanes(a4[m]);
-                acc[m] += (l[0] + l[1]) + (l[2] + l[3]);
-            }
-        }
-    }
-    for (s, g) in sw.dtau.iter_mut().zip(g4) {
-        let l = lanes(g);
-        *s += (l[0] + l[1]) + (l[2] + l[3]);
-    }
+    (a4.map(|a| a.map(|a| a.map(lanes))), g4.map(lanes))
 }
 
 /// [`skin_col_body`] compiled for AVX2 (four lanes per instruction instead of two).
