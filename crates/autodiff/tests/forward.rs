@@ -677,6 +677,60 @@ fn f32_products_do_not_depend_on_the_thread_count() {
     assert_eq!(run(1), run(3));
 }
 
+/// The tall `f64` backward (one pass over row blocks for `∂A` and `∂B`) equals the
+/// formulas written out as loops, `∂A_i = ∂C_i·Bᵀ` on the ranges' rows (added to a
+/// gradient `A` already has, zero elsewhere) and `∂B = Σ_i A_iᵀ·∂C_i` over them, and
+/// gives the same bits on any thread count.
+#[test]
+fn tall_f64_backward_equals_the_formulas_on_any_thread_count() {
+    let (m, k, n) = (9000, 7, 5);
+    let rows = [2..3000, 3001..3002, 4100..8990];
+    let (a, b) = (random_tensor(m, k, 41), random_tensor(k, n, 42));
+    let d = random_tensor(m, n, 43);
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("a pool");
+        pool.install(|| {
+            let mut t = Tape::new();
+            let (av, bv, dv) = (t.param(a.clone()), t.param(b.clone()), t.param(d.clone()));
+            let y = t.matmul_add_rows(&av, &bv, &dv, &rows);
+            // Recorded after the product, so backward reaches it first: `∂A` then
+            // accumulates into the gradient this term gave.
+            let q = t.sum_squares(&av);
+            let w = t.sum_squares(&y);
+            let l = t.add(&w, &q);
+            let yv = t.value(&y).clone();
+            let g = t.backward(l);
+            (yv, g.wrt(av).unwrap().clone(), g.wrt(bv).unwrap().clone())
+        })
+    };
+    let (y, da, db) = run(1);
+    assert_eq!((y.clone(), da.clone(), db.clone()), run(3));
+    let inside = |i: usize| rows.iter().any(|r| r.contains(&i));
+    // ∂L/∂Y = 2Y for L = Σ Y² + Σ A².
+    let dc = |i: usize, j: usize| 2.0 * y.get(i, j);
+    for i in [0, 2, 2999, 3000, 3001, 3002, 5000, 8989, 8990, 8999] {
+        for c in 0..k {
+            let mut want = 2.0 * a.get(i, c);
+            if inside(i) {
+                want += (0..n).map(|j| dc(i, j) * b.get(c, j)).sum::<f64>();
+            }
+            assert_relative_eq!(da.get(i, c), want, max_relative = 1e-12, epsilon = 1e-12);
+        }
+    }
+    for c in 0..k {
+        for j in 0..n {
+            let want: f64 = (0..m)
+                .filter(|&i| inside(i))
+                .map(|i| a.get(i, c) * dc(i, j))
+                .sum();
+            assert_relative_eq!(db.get(c, j), want, max_relative = 1e-11);
+        }
+    }
+}
+
 /// `matmul_add_pair` equals `matmul_add` then `matmul_add_rows`, in value and in every
 /// input's gradient, with an op on `Y1` recorded between its two outputs, for a tall
 /// problem (the row-block path) and a small one; `matmul_add_pair_f32` gives the bits

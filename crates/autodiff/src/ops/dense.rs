@@ -13,7 +13,11 @@
 //! into independent blocks, each a sequential faer product on one rayon thread, runs the
 //! same products 1.3–1.7× faster. Tall outputs are split by rows; a small output with a
 //! tall inner dimension (`Aᵀ·B`) is split along the inner dimension into one partial
-//! product per thread, added in a fixed order.
+//! product per thread, added in a fixed order. The affine ops' backward runs its two
+//! products, `∂A = ∂Y·Bᵀ` and `∂B = Aᵀ·∂Y`, in one pass over blocks of 1,024 rows
+//! instead: each block of `∂Y` is read from memory once for both, and each block's part
+//! of `∂B` is kept and the parts summed in block order, so the bits do not depend on the
+//! thread count.
 //!
 //! `f32` products ([`Graph::matmul_add_f32`]) run one part of rows per task: the task
 //! rounds its rows of `A` (or of `∂L/∂Y`) to `f32` while they are in cache, multiplies,
@@ -369,7 +373,8 @@ pub(crate) fn record_pending<G: Graph + ?Sized>(g: &mut G, p: PendingAffine<G::V
 }
 
 /// The backward products of `A·B` with `A`'s rows outside `rows` taken as zero:
-/// `∂A = ∂C·Bᵀ` on those rows only, `∂B = Σ_r A_rᵀ·∂C_r`.
+/// `∂A = ∂C·Bᵀ` on those rows only, `∂B = Σ_r A_rᵀ·∂C_r`. Where `∂B` is wanted and `A`
+/// is tall, both come from one pass over row blocks ([`by_row_blocks_backward`]).
 fn rows_product_backward(
     ctx: &mut crate::BackwardCtx<'_>,
     a: crate::Var,
@@ -377,6 +382,30 @@ fn rows_product_backward(
     rows: &[Range<usize>],
 ) {
     let dc = ctx.grad_output();
+    let (m, k, n) = (dc.rows(), ctx.value(a).cols(), dc.cols());
+    if ctx.wants(b) && m >= 2 * ROW_BLOCK && m * k * n >= 1 << 18 {
+        let (av, bv) = (ctx.value(a), ctx.value(b));
+        let da = if ctx.wants(a) {
+            let (da, accum) = ctx.grad_mut(a);
+            Some((da.as_mat_mut(), accum))
+        } else {
+            None
+        };
+        let partials = by_row_blocks_backward(da, av.as_mat(), bv.as_mat(), dc, rows);
+        let (db, accum) = ctx.grad_mut(b);
+        let db = db.as_mut_slice();
+        let mut parts = partials.iter();
+        if accum == Accum::Replace {
+            match parts.next() {
+                Some(p) => db.copy_from_slice(p),
+                None => db.fill(0.0),
+            }
+        }
+        for p in parts {
+            db.iter_mut().zip(p).for_each(|(d, &q)| *d += q);
+        }
+        return;
+    }
     if ctx.wants(a) {
         let bv = ctx.value(b);
         let (da, accum) = ctx.grad_mut(a);
@@ -396,6 +425,79 @@ fn rows_product_backward(
             accum = Accum::Add;
         }
     }
+}
+
+/// Rows per block of [`by_row_blocks_backward`]: its block of `∂C` (`[rows, n]`) is read by
+/// both products, so it should stay in cache between them.
+const BOTH_BLOCK: usize = 1024;
+
+/// The backward products of `A·B` in one pass over blocks of [`BOTH_BLOCK`] rows, one
+/// task per block: `∂A_r (accum)= ∂C_r·Bᵀ` into `da`'s rows when `da` is given, and the
+/// block's part of `∂B`, `Σ_{r in block} A_rᵀ·∂C_r` (`[k, n]`, column-major), returned
+/// in block order for the caller to sum in that order, so that the bits do not depend
+/// on the thread count. Each block of `∂C` is read from memory once, for both products.
+/// Rows outside `rows` are skipped (`da`'s stay as they are).
+fn by_row_blocks_backward(
+    da: Option<(MatMut<'_, f64>, Accum)>,
+    a: MatRef<'_, f64>,
+    b: MatRef<'_, f64>,
+    dc: &Tensor,
+    rows: &[Range<usize>],
+) -> Vec<Vec<f64>> {
+    let (m, k, n) = (a.nrows(), a.ncols(), b.ncols());
+    let dc = dc.as_mat();
+    let mut blocks: Vec<(usize, Option<MatMut<'_, f64>>)> =
+        Vec::with_capacity(m.div_ceil(BOTH_BLOCK));
+    let (mut rest, accum) = match da {
+        Some((da, accum)) => (Some(da), accum),
+        None => (None, Accum::Add),
+    };
+    let mut r0 = 0;
+    while r0 < m {
+        let len = (m - r0).min(BOTH_BLOCK);
+        let head = rest.take().map(|o| {
+            let (head, tail) = o.split_at_row_mut(len);
+            rest = Some(tail);
+            head
+        });
+        blocks.push((r0, head));
+        r0 += len;
+    }
+    blocks
+        .into_par_iter()
+        .map(|(r0, mut o)| {
+            let mut part = vec![0.0; k * n];
+            let mut part_accum = Accum::Replace;
+            let end = (r0 + BOTH_BLOCK).min(m);
+            for r in rows {
+                let (lo, hi) = (r.start.max(r0), r.end.min(end));
+                if lo >= hi {
+                    continue;
+                }
+                let dcr = dc.subrows(lo, hi - lo);
+                if let Some(o) = o.as_mut() {
+                    gemm(
+                        o.as_mut().subrows_mut(lo - r0, hi - lo),
+                        accum,
+                        dcr,
+                        b.transpose(),
+                        1.0,
+                        Par::Seq,
+                    );
+                }
+                gemm(
+                    MatMut::from_column_major_slice_mut(&mut part, k, n),
+                    part_accum,
+                    a.subrows(lo, hi - lo).transpose(),
+                    dcr,
+                    1.0,
+                    Par::Seq,
+                );
+                part_accum = Accum::Add;
+            }
+            part
+        })
+        .collect()
 }
 
 /// A pointer that may cross to rayon's threads: each task writes only its own rows.
