@@ -429,9 +429,9 @@ fn rows_product_backward(
 
 /// Rows per block of [`by_row_blocks_backward`]: its block of `∂C` (`[rows, n]`) is read by
 /// both products, so it should stay in cache between them.
-const BOTH_BLOCK: usize = 1024;
+const BACKWARD_BLOCK: usize = 1024;
 
-/// The backward products of `A·B` in one pass over blocks of [`BOTH_BLOCK`] rows, one
+/// The backward products of `A·B` in one pass over blocks of [`BACKWARD_BLOCK`] rows, one
 /// task per block: `∂A_r (accum)= ∂C_r·Bᵀ` into `da`'s rows when `da` is given, and the
 /// block's part of `∂B`, `Σ_{r in block} A_rᵀ·∂C_r` (`[k, n]`, column-major), returned
 /// in block order for the caller to sum in that order, so that the bits do not depend
@@ -447,14 +447,14 @@ fn by_row_blocks_backward(
     let (m, k, n) = (a.nrows(), a.ncols(), b.ncols());
     let dc = dc.as_mat();
     let mut blocks: Vec<(usize, Option<MatMut<'_, f64>>)> =
-        Vec::with_capacity(m.div_ceil(BOTH_BLOCK));
+        Vec::with_capacity(m.div_ceil(BACKWARD_BLOCK));
     let (mut rest, accum) = match da {
         Some((da, accum)) => (Some(da), accum),
         None => (None, Accum::Add),
     };
     let mut r0 = 0;
     while r0 < m {
-        let len = (m - r0).min(BOTH_BLOCK);
+        let len = (m - r0).min(BACKWARD_BLOCK);
         let head = rest.take().map(|o| {
             let (head, tail) = o.split_at_row_mut(len);
             rest = Some(tail);
@@ -466,9 +466,9 @@ fn by_row_blocks_backward(
     blocks
         .into_par_iter()
         .map(|(r0, mut o)| {
+            // Zeros, so that every part of `rows` in the block adds into it.
             let mut part = vec![0.0; k * n];
-            let mut part_accum = Accum::Replace;
-            let end = (r0 + BOTH_BLOCK).min(m);
+            let end = (r0 + BACKWARD_BLOCK).min(m);
             for r in rows {
                 let (lo, hi) = (r.start.max(r0), r.end.min(end));
                 if lo >= hi {
@@ -487,13 +487,12 @@ fn by_row_blocks_backward(
                 }
                 gemm(
                     MatMut::from_column_major_slice_mut(&mut part, k, n),
-                    part_accum,
+                    Accum::Add,
                     a.subrows(lo, hi - lo).transpose(),
                     dcr,
                     1.0,
                     Par::Seq,
                 );
-                part_accum = Accum::Add;
             }
             part
         })
