@@ -19,6 +19,10 @@
 //! of `∂B` is kept and the parts summed in block order, so the bits do not depend on the
 //! thread count.
 //!
+//! In `f64` the row blocks' tall, thin products with a small right factor — the affine
+//! forward's `A_r·B` and the backward's `∂Y_r·Bᵀ` — run on this crate's own kernel
+//! (`ops/tall.rs`), which reads `A` in place; `Aᵀ·∂Y` stays on faer.
+//!
 //! `f32` products ([`Graph::matmul_add_f32`]) run one part of rows per task: the task
 //! rounds its rows of `A` (or of `∂L/∂Y`) to `f32` while they are in cache, multiplies,
 //! and adds the result into its rows of the `f64` output, so `∂L/∂Y` is never rounded
@@ -33,6 +37,7 @@ use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
 use super::gemm_par;
+use super::tall::{PackedB, add_product};
 use crate::{Graph, Tensor};
 
 /// Rows per block of a row-split product.
@@ -452,6 +457,7 @@ fn by_row_blocks_backward(
         Some((da, accum)) => (Some(da), accum),
         None => (None, Accum::Add),
     };
+    let bt = PackedB::new(b.transpose());
     let mut r0 = 0;
     while r0 < m {
         let len = (m - r0).min(BACKWARD_BLOCK);
@@ -476,14 +482,7 @@ fn by_row_blocks_backward(
                 }
                 let dcr = dc.subrows(lo, hi - lo);
                 if let Some(o) = o.as_mut() {
-                    gemm(
-                        o.as_mut().subrows_mut(lo - r0, hi - lo),
-                        accum,
-                        dcr,
-                        b.transpose(),
-                        1.0,
-                        Par::Seq,
-                    );
+                    add_product(o.as_mut().subrows_mut(lo - r0, hi - lo), accum, dcr, &bt);
                 }
                 gemm(
                     MatMut::from_column_major_slice_mut(&mut part, k, n),
@@ -529,15 +528,10 @@ fn affine_by_row_blocks(
     broadcast: bool,
     rows: &[Range<usize>],
 ) -> Tensor {
-    fill_by_row_blocks(a.nrows(), b.ncols(), d, broadcast, rows, |out, r| {
-        gemm(
-            out,
-            Accum::Add,
-            a.subrows(r.start, r.len()),
-            b,
-            1.0,
-            Par::Seq,
-        );
+    let n = b.ncols();
+    let b = PackedB::new(b);
+    fill_by_row_blocks(a.nrows(), n, d, broadcast, rows, |out, r| {
+        add_product(out, Accum::Add, a.subrows(r.start, r.len()), &b);
     })
 }
 
@@ -760,31 +754,15 @@ fn affine_pair_by_row_blocks(
     [e, f]: [MatRef<'_, f64>; 2],
     rows: &[Range<usize>],
 ) -> (Tensor, Tensor) {
+    let n = b.ncols();
+    let (b, f) = (PackedB::new(b), PackedB::new(f));
     pair_by_row_blocks(
-        (a.nrows(), b.ncols()),
+        (a.nrows(), n),
         d,
         broadcast,
         rows,
-        |y1, r| {
-            gemm(
-                y1,
-                Accum::Add,
-                a.subrows(r.start, r.len()),
-                b,
-                1.0,
-                Par::Seq,
-            )
-        },
-        |y2, r| {
-            gemm(
-                y2,
-                Accum::Add,
-                e.subrows(r.start, r.len()),
-                f,
-                1.0,
-                Par::Seq,
-            )
-        },
+        |y1, r| add_product(y1, Accum::Add, a.subrows(r.start, r.len()), &b),
+        |y2, r| add_product(y2, Accum::Add, e.subrows(r.start, r.len()), &f),
     )
 }
 

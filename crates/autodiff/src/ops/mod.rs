@@ -12,6 +12,7 @@ pub mod reduce;
 pub mod rigid;
 pub mod shape;
 pub mod sparse;
+pub(crate) mod tall;
 
 use faer::Par;
 use rayon::prelude::*;

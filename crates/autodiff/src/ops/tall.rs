@@ -1,0 +1,299 @@
+//! The product kernel for the training step's tall, thin shapes: `C (+)= A·B` with
+//! `A: [r, k]` and `C: [r, n]` column-major blocks of rows of tall matrices and `B: [k, n]`
+//! small (`k`, `n` ≈ 50–100: `Φα`, `Ψβ` and `∂S·αᵀ`).
+//!
+//! faer's GEMM packs each block of `A` into its own layout before multiplying; with an
+//! inner dimension of only 53 that copy is a large part of the work. Here `A` is read in
+//! place: a micro-tile of 8 rows × 6 columns of `C` keeps twelve 4-lane accumulators in
+//! registers, loads the tile's 8 rows of each column of `A` (two loads; the same 53 lines
+//! then serve all of `C`'s column tiles from L1, and the next rows are prefetched while
+//! the first tile runs) and broadcasts `B`'s values from a copy packed tile by tile
+//! ([`PackedB`], made once per product). The rows of `C` a tile adds into next are
+//! prefetched too, which matters where `C` is in memory (the backward's `∂Φ`).
+//!
+//! On one Zen 3 core, over all 80,157 rows by blocks: `D + Φα` (`k` = 53, `n` = 101,
+//! blocks of 2,048 rows in a scratch copy) at 33–35 GFLOP/s against faer's 30–31, and
+//! `∂Φ += ∂S·αᵀ` (`k` = 101, `n` = 53, blocks of 1,024 rows, `∂Φ` in memory) at
+//! 37–38 GFLOP/s against faer's 19.
+//!
+//! Every element is `c + Σ_p a_ip·b_pj`: the sum over `p` in order by fused multiply-adds
+//! from zero, then added to `c` (or stored, replacing it). The portable build does the
+//! same operations in the same order, so the two builds give the same bits.
+
+use faer::{Accum, MatMut, MatRef};
+
+/// Rows of a micro-tile (two 4-lane registers).
+const MR: usize = 8;
+/// Columns of a micro-tile.
+const NR: usize = 6;
+
+/// `B: [k, n]` packed for [`add_product`]: tile `t` (columns `6t..6t + 6`) is `k` rows
+/// of six values, `[t][p][6]`, the columns past `n` zero.
+pub(crate) struct PackedB {
+    k: usize,
+    n: usize,
+    tiles: Vec<f64>,
+}
+
+impl PackedB {
+    /// Packs `b` (any strides).
+    pub(crate) fn new(b: MatRef<'_, f64>) -> Self {
+        let (k, n) = (b.nrows(), b.ncols());
+        let mut tiles = vec![0.0; n.div_ceil(NR) * k * NR];
+        for j in 0..n {
+            let (t, jj) = (j / NR, j % NR);
+            for p in 0..k {
+                tiles[(t * k + p) * NR + jj] = b[(p, j)];
+            }
+        }
+        Self { k, n, tiles }
+    }
+
+    /// `B[p, j]`.
+    fn get(&self, p: usize, j: usize) -> f64 {
+        self.tiles[((j / NR) * self.k + p) * NR + j % NR]
+    }
+}
+
+/// `C = A·B` ([`Accum::Replace`]) or `C += A·B` ([`Accum::Add`]) on the calling thread.
+///
+/// # Panics
+/// If the shapes do not match, or `A` or `C` is not column-major (row stride 1).
+pub(crate) fn add_product(c: MatMut<'_, f64>, accum: Accum, a: MatRef<'_, f64>, b: &PackedB) {
+    let (r, k, n) = (a.nrows(), b.k, b.n);
+    assert_eq!(
+        (a.ncols(), c.nrows(), c.ncols()),
+        (k, r, n),
+        "tall product: [{r}, {}]·[{k}, {n}] into [{}, {}]",
+        a.ncols(),
+        c.nrows(),
+        c.ncols()
+    );
+    if r == 0 || n == 0 {
+        return;
+    }
+    assert!(
+        a.row_stride() == 1 && c.row_stride() == 1,
+        "tall product: A and C must be column-major"
+    );
+    let replace = accum == Accum::Replace;
+    let (lda, ldc) = (stride(a.col_stride(), k), stride(c.col_stride(), n));
+    let (ap, cp) = (a.as_ptr(), c.as_ptr_mut());
+    #[cfg(target_arch = "x86_64")]
+    if super::avx2_fma_detected() && k > 0 {
+        #[allow(unsafe_code, reason = "pointers and strides checked above")]
+        // SAFETY: AVX2 and FMA were detected; `A` is `[r, k]` and `C` `[r, n]` with row
+        // stride 1 and column strides `lda`, `ldc`, so every row `< r` of every column is
+        // in bounds; `b` holds `n.div_ceil(6)` tiles of `k` rows of six.
+        let done = unsafe { panels_avx2(cp, ldc, ap, lda, &b.tiles, r, k, n, replace) };
+        rows_portable(
+            c.subrows_mut(done, r - done),
+            a.subrows(done, r - done),
+            b,
+            replace,
+        );
+        return;
+    }
+    rows_portable(c, a, b, replace);
+}
+
+/// A column stride as `usize` (a single column may report any stride).
+fn stride(s: isize, cols: usize) -> usize {
+    if cols <= 1 {
+        0
+    } else {
+        usize::try_from(s).expect("tall product: a negative column stride")
+    }
+}
+
+/// The rows of `C` one by one, each element's sum over `p` in order by `mul_add` from
+/// zero: the same operations as the AVX2 lanes.
+fn rows_portable(mut c: MatMut<'_, f64>, a: MatRef<'_, f64>, b: &PackedB, replace: bool) {
+    for j in 0..b.n {
+        for i in 0..a.nrows() {
+            let mut s = 0.0f64;
+            for p in 0..b.k {
+                s = a[(i, p)].mul_add(b.get(p, j), s);
+            }
+            let o = &mut c[(i, j)];
+            *o = if replace { s } else { *o + s };
+        }
+    }
+}
+
+/// The whole 8-row panels of `C`, returning the rows done (`r` rounded down to 8).
+///
+/// # Safety
+/// AVX2 and FMA; `a` valid for rows `0..r` of `k` columns `lda` apart, `c` for rows
+/// `0..r` of `n` columns `ldc` apart; `tiles` `n.div_ceil(6)·k·6` values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(
+    unsafe_code,
+    reason = "raw loads and stores within the caller's bounds"
+)]
+#[allow(clippy::too_many_arguments, reason = "a kernel's pointers and strides")]
+unsafe fn panels_avx2(
+    c: *mut f64,
+    ldc: usize,
+    a: *const f64,
+    lda: usize,
+    tiles: &[f64],
+    r: usize,
+    k: usize,
+    n: usize,
+    replace: bool,
+) -> usize {
+    use std::arch::x86_64::{
+        _MM_HINT_T0, _mm_prefetch, _mm256_add_pd, _mm256_broadcast_sd, _mm256_fmadd_pd,
+        _mm256_loadu_pd, _mm256_setzero_pd, _mm256_storeu_pd,
+    };
+    let panels = r / MR;
+    let nt = n.div_ceil(NR);
+    debug_assert!(tiles.len() >= nt * k * NR);
+    for panel in 0..panels {
+        let i = panel * MR;
+        for t in 0..nt {
+            // The next panel's rows of this tile of `C`, so that they are in cache when
+            // that tile adds into them (a hint: it may point past the end).
+            for jj in 0..NR.min(n - t * NR) {
+                let next = c.wrapping_add((t * NR + jj) * ldc + i + MR);
+                _mm_prefetch::<_MM_HINT_T0>(next.cast_const().cast());
+                _mm_prefetch::<_MM_HINT_T0>(next.wrapping_add(MR - 1).cast_const().cast());
+            }
+            let mut acc = [[_mm256_setzero_pd(); NR]; 2];
+            let bt = &tiles[t * k * NR..(t + 1) * k * NR];
+            for p in 0..k {
+                // SAFETY: row `i + 7 < r` of column `p < k` (the caller's bound); the
+                // prefetch only hints and may point past the end.
+                let (a0, a1) = unsafe {
+                    let ap = a.add(p * lda + i);
+                    if t == 0 {
+                        _mm_prefetch::<_MM_HINT_T0>(ap.wrapping_add(2 * MR).cast());
+                    }
+                    (_mm256_loadu_pd(ap), _mm256_loadu_pd(ap.add(4)))
+                };
+                let bp = &bt[p * NR..(p + 1) * NR];
+                for jj in 0..NR {
+                    let b = _mm256_broadcast_sd(&bp[jj]);
+                    acc[0][jj] = _mm256_fmadd_pd(a0, b, acc[0][jj]);
+                    acc[1][jj] = _mm256_fmadd_pd(a1, b, acc[1][jj]);
+                }
+            }
+            let [lo, hi] = acc;
+            for (jj, (s0, s1)) in lo.into_iter().zip(hi).enumerate().take(n - t * NR) {
+                // SAFETY: rows `i..i + 8 ≤ r` of column `6t + jj < n`.
+                unsafe {
+                    let cp = c.add((t * NR + jj) * ldc + i);
+                    let (c0, c1) = if replace {
+                        (s0, s1)
+                    } else {
+                        (
+                            _mm256_add_pd(_mm256_loadu_pd(cp), s0),
+                            _mm256_add_pd(_mm256_loadu_pd(cp.add(4)), s1),
+                        )
+                    };
+                    _mm256_storeu_pd(cp, c0);
+                    _mm256_storeu_pd(cp.add(4), c1);
+                }
+            }
+        }
+    }
+    panels * MR
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gradcheck::random_tensor;
+
+    /// `C0 (+)= A·B` by the formula, each sum in order of `p` by `mul_add` from zero.
+    fn formula(
+        c0: &crate::Tensor,
+        a: &crate::Tensor,
+        b: &crate::Tensor,
+        replace: bool,
+    ) -> Vec<f64> {
+        let (r, k, n) = (a.rows(), a.cols(), b.cols());
+        let mut out = c0.as_slice().to_vec();
+        for j in 0..n {
+            for i in 0..r {
+                let mut s = 0.0f64;
+                for p in 0..k {
+                    s = a.get(i, p).mul_add(b.get(p, j), s);
+                }
+                let o = &mut out[j * r + i];
+                *o = if replace { s } else { *o + s };
+            }
+        }
+        out
+    }
+
+    /// Shapes with and without whole panels and tiles, `k` from 1, a `C` that is a block
+    /// of rows of a taller matrix (column stride past its rows) and both accumulations:
+    /// the kernel (AVX2 where the CPU has it) and the portable rows give the formula's
+    /// bits exactly.
+    #[test]
+    fn kernel_and_portable_rows_give_the_formulas_bits() {
+        for (r, k, n, seed) in [(37, 5, 13, 1), (8, 1, 6, 2), (64, 53, 101, 3), (5, 3, 2, 4)] {
+            let a_tall = random_tensor(r + 9, k, seed);
+            let b = random_tensor(k, n, seed + 10);
+            let packed = PackedB::new(b.as_mat());
+            let a = a_tall.as_mat().subrows(4, r);
+            let a_own = crate::Tensor::from_fn(r, k, |i, p| a_tall.get(i + 4, p));
+            for accum in [Accum::Replace, Accum::Add] {
+                let replace = accum == Accum::Replace;
+                let c_tall = random_tensor(r + 3, n, seed + 20);
+                let c_own = crate::Tensor::from_fn(r, n, |i, j| c_tall.get(i + 1, j));
+                let want = formula(&c_own, &a_own, &b, replace);
+                let mut got = c_tall.clone();
+                add_product(got.as_mat_mut().subrows_mut(1, r), accum, a, &packed);
+                let mut portable = c_tall.clone();
+                rows_portable(portable.as_mat_mut().subrows_mut(1, r), a, &packed, replace);
+                for j in 0..n {
+                    for i in 0..r + 3 {
+                        let w = if (1..=r).contains(&i) {
+                            want[j * r + i - 1]
+                        } else {
+                            c_tall.get(i, j)
+                        };
+                        assert_eq!(
+                            got.get(i, j).to_bits(),
+                            w.to_bits(),
+                            "kernel ({i}, {j}) of [{r}, {k}, {n}]"
+                        );
+                        assert_eq!(
+                            portable.get(i, j).to_bits(),
+                            w.to_bits(),
+                            "portable ({i}, {j})"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// And the formula is the product: against faer's within rounding.
+    #[test]
+    fn kernel_matches_faer() {
+        let (r, k, n) = (203, 53, 101);
+        let (a, b) = (random_tensor(r, k, 7), random_tensor(k, n, 8));
+        let mut got = crate::Tensor::zeros(r, n);
+        add_product(
+            got.as_mat_mut(),
+            Accum::Replace,
+            a.as_mat(),
+            &PackedB::new(b.as_mat()),
+        );
+        let want = a.as_mat() * b.as_mat();
+        for j in 0..n {
+            for i in 0..r {
+                let (g, w) = (got.get(i, j), want[(i, j)]);
+                assert!(
+                    (g - w).abs() <= 1e-12 * (1.0 + w.abs()),
+                    "({i}, {j}): {g} vs {w}"
+                );
+            }
+        }
+    }
+}
