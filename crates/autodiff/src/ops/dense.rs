@@ -37,7 +37,7 @@ use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
 use super::gemm_par;
-use super::tall::{PackedB, add_product};
+use super::tall::{Base, PackedB, add_product};
 use crate::{Graph, Tensor};
 
 /// Rows per block of a row-split product.
@@ -482,7 +482,12 @@ fn by_row_blocks_backward(
                 }
                 let dcr = dc.subrows(lo, hi - lo);
                 if let Some(o) = o.as_mut() {
-                    add_product(o.as_mut().subrows_mut(lo - r0, hi - lo), accum, dcr, &bt);
+                    add_product(
+                        o.as_mut().subrows_mut(lo - r0, hi - lo),
+                        accum.into(),
+                        dcr,
+                        &bt,
+                    );
                 }
                 gemm(
                     MatMut::from_column_major_slice_mut(&mut part, k, n),
@@ -531,7 +536,7 @@ fn affine_by_row_blocks(
     let n = b.ncols();
     let b = PackedB::new(b);
     fill_by_row_blocks(a.nrows(), n, d, broadcast, rows, |out, r| {
-        add_product(out, Accum::Add, a.subrows(r.start, r.len()), &b);
+        add_product(out, Base::Output, a.subrows(r.start, r.len()), &b);
     })
 }
 
@@ -551,22 +556,42 @@ fn fill_by_row_blocks(
     // SAFETY: the task streams its block into the one output.
     let [y] = unsafe {
         fresh_by_row_blocks((m, n), |[out], blk| {
-            let mut block = addend_block(d, broadcast, &blk, n);
-            add_parts(block_view(&mut block, &blk, n), blk.start, rows, &add);
-            out.streamed_from(&block);
+            with_block(blk.len() * n, |block| {
+                copy_addend(block, d, broadcast, &blk);
+                add_parts(block_view(block, &blk, n), blk.start, rows, &add);
+                out.streamed_from(block);
+            });
         })
     };
     y
 }
 
-/// A task's rows `r` of every column of `D` (or of its broadcast column), column-major
-/// `[r.len(), n]`: the block its products then update in cache.
-fn addend_block(d: &Tensor, broadcast: bool, r: &Range<usize>, n: usize) -> Vec<f64> {
-    let mut block = Vec::with_capacity(r.len() * n);
-    for j in 0..n {
-        block.extend_from_slice(addend_rows(d, broadcast, j, r));
+/// Copies a task's rows `r` of every column of `D` (or of its broadcast column) into
+/// `block` (`[r.len(), n]`, column-major): the block its products then update in cache.
+fn copy_addend(block: &mut [f64], d: &Tensor, broadcast: bool, r: &Range<usize>) {
+    for (j, col) in block.chunks_exact_mut(r.len()).enumerate() {
+        col.copy_from_slice(addend_rows(d, broadcast, j, r));
     }
-    block
+}
+
+thread_local! {
+    /// Each thread's scratch block for the row-block tasks ([`with_block`]).
+    static BLOCK_SCRATCH: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// `task(block)` on `len` values of the thread's scratch, reused from one task to the
+/// next (neither allocated nor zeroed per block; it holds the last task's values, so
+/// `task` must write before it reads). A fresh buffer if the scratch is in use.
+fn with_block<R>(len: usize, task: impl FnOnce(&mut [f64]) -> R) -> R {
+    BLOCK_SCRATCH.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut scratch) => {
+            if scratch.len() < len {
+                scratch.resize(len, 0.0);
+            }
+            task(&mut scratch[..len])
+        }
+        Err(_) => task(&mut vec![0.0; len]),
+    })
 }
 
 /// A task's block of rows `r` (`[r.len(), n]`, column-major) as a matrix view.
@@ -758,37 +783,44 @@ fn affine_pair_by_row_blocks(
     let (b, f) = (PackedB::new(b), PackedB::new(f));
     pair_by_row_blocks(
         (a.nrows(), n),
-        d,
-        broadcast,
         rows,
-        |y1, r| add_product(y1, Accum::Add, a.subrows(r.start, r.len()), &b),
-        |y2, r| add_product(y2, Accum::Add, e.subrows(r.start, r.len()), &f),
+        |block, r| {
+            let ar = a.subrows(r.start, r.len());
+            if broadcast {
+                // `D`'s column is added as the product is stored: no copy of it first.
+                let d = &d.col(0)[r.clone()];
+                add_product(block_view(block, &r, n), Base::Column(d), ar, &b);
+            } else {
+                copy_addend(block, d, false, &r);
+                add_product(block_view(block, &r, n), Base::Output, ar, &b);
+            }
+        },
+        |y2, r| add_product(y2, Base::Output, e.subrows(r.start, r.len()), &f),
     )
 }
 
-/// Two fresh `[m, n]` matrices `Y1 = D + P1` and `Y2 = Y1 + P2`, one block of
-/// [`ROW_BLOCK`] rows per task: the task copies its rows of `D` into a scratch block,
-/// calls `add1(view, its rows)` on it and streams it into `Y1`, then calls `add2(view, r)`
-/// on the same block for every part `r` of `rows` inside it and streams it into `Y2`. The
-/// block stays in cache throughout, and neither output is read from memory before it is
-/// written.
+/// Two fresh `[m, n]` matrices `Y1` and `Y2 = Y1 + P2`, one block of [`ROW_BLOCK`] rows
+/// per task: the task has `first(block, its rows)` write its rows of `Y1` into a scratch
+/// block (`[rows, n]`, column-major, holding anything before) and streams it into `Y1`,
+/// then calls `add2(view, r)` on the same block for every part `r` of `rows` inside it
+/// and streams it into `Y2`. The block stays in cache throughout, and neither output is
+/// read from memory before it is written.
 fn pair_by_row_blocks(
     (m, n): (usize, usize),
-    d: &Tensor,
-    broadcast: bool,
     rows: &[Range<usize>],
-    add1: impl Fn(MatMut<'_, f64>, Range<usize>) + Sync,
+    first: impl Fn(&mut [f64], Range<usize>) + Sync,
     add2: impl Fn(MatMut<'_, f64>, Range<usize>) + Sync,
 ) -> (Tensor, Tensor) {
     #[allow(unsafe_code, reason = "see the SAFETY comment")]
     // SAFETY: the task streams its block into `Y1` and then into `Y2`.
     let [y1, y2] = unsafe {
         fresh_by_row_blocks((m, n), |[o1, o2], blk| {
-            let mut block = addend_block(d, broadcast, &blk, n);
-            add1(block_view(&mut block, &blk, n), blk.clone());
-            o1.streamed_from(&block);
-            add_parts(block_view(&mut block, &blk, n), blk.start, rows, &add2);
-            o2.streamed_from(&block);
+            with_block(blk.len() * n, |block| {
+                first(block, blk.clone());
+                o1.streamed_from(block);
+                add_parts(block_view(block, &blk, n), blk.start, rows, &add2);
+                o2.streamed_from(block);
+            });
         })
     };
     (y1, y2)
@@ -1084,10 +1116,12 @@ pub(crate) fn matmul_add_pair_f32<G: Graph + ?Sized>(
         let f32m = MatRef::from_column_major_slice(&f32s, ev.cols(), n);
         pair_by_row_blocks(
             (m, n),
-            dv,
-            broadcast,
             &parts,
-            |y1, r| add_product_keeping(y1, a, b32, r, (&all, &a_slots)),
+            |block, r| {
+                copy_addend(block, dv, broadcast, &r);
+                let y1 = block_view(block, &r, n);
+                add_product_keeping(y1, a, b32, r, (&all, &a_slots));
+            },
             |y2, r| add_product_keeping(y2, e, f32m, r, (&parts, &e_slots)),
         )
     };

@@ -55,11 +55,43 @@ impl PackedB {
     }
 }
 
-/// `C = A·B` ([`Accum::Replace`]) or `C += A·B` ([`Accum::Add`]) on the calling thread.
+/// What [`add_product`] adds the product to.
+#[derive(Clone, Copy, Debug)]
+pub(crate) enum Base<'a> {
+    /// Nothing: `C = A·B`.
+    Zero,
+    /// `C` itself: `C += A·B`.
+    Output,
+    /// A column added to every column, one value per row of `C`: `C = d·1ᵀ + A·B`, with
+    /// `C`'s values not read (so `C` may hold anything before).
+    Column(&'a [f64]),
+}
+
+impl From<Accum> for Base<'_> {
+    fn from(accum: Accum) -> Self {
+        match accum {
+            Accum::Replace => Base::Zero,
+            Accum::Add => Base::Output,
+        }
+    }
+}
+
+impl Base<'_> {
+    /// The base of rows `r0..` (a column base's values from `r0` on).
+    fn past_rows(self, r0: usize) -> Self {
+        match self {
+            Base::Column(d) => Base::Column(&d[r0..]),
+            other => other,
+        }
+    }
+}
+
+/// `C = base + A·B` on the calling thread ([`Base`]).
 ///
 /// # Panics
-/// If the shapes do not match, or `A` or `C` is not column-major (row stride 1).
-pub(crate) fn add_product(c: MatMut<'_, f64>, accum: Accum, a: MatRef<'_, f64>, b: &PackedB) {
+/// If the shapes do not match (a column base must have `C`'s rows), or `A` or `C` is not
+/// column-major (row stride 1).
+pub(crate) fn add_product(c: MatMut<'_, f64>, base: Base<'_>, a: MatRef<'_, f64>, b: &PackedB) {
     let (r, k, n) = (a.nrows(), b.k, b.n);
     assert_eq!(
         (a.ncols(), c.nrows(), c.ncols()),
@@ -69,6 +101,14 @@ pub(crate) fn add_product(c: MatMut<'_, f64>, accum: Accum, a: MatRef<'_, f64>, 
         c.nrows(),
         c.ncols()
     );
+    if let Base::Column(d) = base {
+        assert_eq!(
+            d.len(),
+            r,
+            "tall product: a base column of {} for {r} rows",
+            d.len()
+        );
+    }
     if r == 0 || n == 0 {
         return;
     }
@@ -76,7 +116,6 @@ pub(crate) fn add_product(c: MatMut<'_, f64>, accum: Accum, a: MatRef<'_, f64>, 
         a.row_stride() == 1 && c.row_stride() == 1,
         "tall product: A and C must be column-major"
     );
-    let replace = accum == Accum::Replace;
     let (lda, ldc) = (stride(a.col_stride(), k), stride(c.col_stride(), n));
     let (ap, cp) = (a.as_ptr(), c.as_ptr_mut());
     #[cfg(target_arch = "x86_64")]
@@ -84,17 +123,18 @@ pub(crate) fn add_product(c: MatMut<'_, f64>, accum: Accum, a: MatRef<'_, f64>, 
         #[allow(unsafe_code, reason = "pointers and strides checked above")]
         // SAFETY: AVX2 and FMA were detected; `A` is `[r, k]` and `C` `[r, n]` with row
         // stride 1 and column strides `lda`, `ldc`, so every row `< r` of every column is
-        // in bounds; `b` holds `n.div_ceil(6)` tiles of `k` rows of six.
-        let done = unsafe { panels_avx2(cp, ldc, ap, lda, &b.tiles, r, k, n, replace) };
+        // in bounds; `b` holds `n.div_ceil(6)` tiles of `k` rows of six; a column base
+        // has `r` values.
+        let done = unsafe { panels_avx2(cp, ldc, ap, lda, &b.tiles, (r, k, n), base) };
         rows_portable(
             c.subrows_mut(done, r - done),
             a.subrows(done, r - done),
             b,
-            replace,
+            base.past_rows(done),
         );
         return;
     }
-    rows_portable(c, a, b, replace);
+    rows_portable(c, a, b, base);
 }
 
 /// A column stride as `usize` (a single column may report any stride).
@@ -107,8 +147,8 @@ fn stride(s: isize, cols: usize) -> usize {
 }
 
 /// The rows of `C` one by one, each element's sum over `p` in order by `mul_add` from
-/// zero: the same operations as the AVX2 lanes.
-fn rows_portable(mut c: MatMut<'_, f64>, a: MatRef<'_, f64>, b: &PackedB, replace: bool) {
+/// zero, then added to its base: the same operations as the AVX2 lanes.
+fn rows_portable(mut c: MatMut<'_, f64>, a: MatRef<'_, f64>, b: &PackedB, base: Base<'_>) {
     for j in 0..b.n {
         for i in 0..a.nrows() {
             let mut s = 0.0f64;
@@ -116,7 +156,11 @@ fn rows_portable(mut c: MatMut<'_, f64>, a: MatRef<'_, f64>, b: &PackedB, replac
                 s = a[(i, p)].mul_add(b.get(p, j), s);
             }
             let o = &mut c[(i, j)];
-            *o = if replace { s } else { *o + s };
+            *o = match base {
+                Base::Zero => s,
+                Base::Output => *o + s,
+                Base::Column(d) => d[i] + s,
+            };
         }
     }
 }
@@ -125,24 +169,22 @@ fn rows_portable(mut c: MatMut<'_, f64>, a: MatRef<'_, f64>, b: &PackedB, replac
 ///
 /// # Safety
 /// AVX2 and FMA; `a` valid for rows `0..r` of `k` columns `lda` apart, `c` for rows
-/// `0..r` of `n` columns `ldc` apart; `tiles` `n.div_ceil(6)·k·6` values.
+/// `0..r` of `n` columns `ldc` apart; `tiles` `n.div_ceil(6)·k·6` values; a column base
+/// `r` values.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(
     unsafe_code,
     reason = "raw loads and stores within the caller's bounds"
 )]
-#[allow(clippy::too_many_arguments, reason = "a kernel's pointers and strides")]
 unsafe fn panels_avx2(
     c: *mut f64,
     ldc: usize,
     a: *const f64,
     lda: usize,
     tiles: &[f64],
-    r: usize,
-    k: usize,
-    n: usize,
-    replace: bool,
+    (r, k, n): (usize, usize, usize),
+    base: Base<'_>,
 ) -> usize {
     use std::arch::x86_64::{
         _MM_HINT_T0, _mm_prefetch, _mm256_add_pd, _mm256_broadcast_sd, _mm256_fmadd_pd,
@@ -182,16 +224,20 @@ unsafe fn panels_avx2(
             }
             let [lo, hi] = acc;
             for (jj, (s0, s1)) in lo.into_iter().zip(hi).enumerate().take(n - t * NR) {
-                // SAFETY: rows `i..i + 8 ≤ r` of column `6t + jj < n`.
+                // SAFETY: rows `i..i + 8 ≤ r` of column `6t + jj < n`, and of a column
+                // base.
                 unsafe {
                     let cp = c.add((t * NR + jj) * ldc + i);
-                    let (c0, c1) = if replace {
-                        (s0, s1)
-                    } else {
-                        (
+                    let (c0, c1) = match base {
+                        Base::Zero => (s0, s1),
+                        Base::Output => (
                             _mm256_add_pd(_mm256_loadu_pd(cp), s0),
                             _mm256_add_pd(_mm256_loadu_pd(cp.add(4)), s1),
-                        )
+                        ),
+                        Base::Column(d) => (
+                            _mm256_add_pd(_mm256_loadu_pd(d.as_ptr().add(i)), s0),
+                            _mm256_add_pd(_mm256_loadu_pd(d.as_ptr().add(i + 4)), s1),
+                        ),
                     };
                     _mm256_storeu_pd(cp, c0);
                     _mm256_storeu_pd(cp.add(4), c1);
@@ -205,15 +251,12 @@ unsafe fn panels_avx2(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::Tensor;
     use crate::gradcheck::random_tensor;
 
-    /// `C0 (+)= A·B` by the formula, each sum in order of `p` by `mul_add` from zero.
-    fn formula(
-        c0: &crate::Tensor,
-        a: &crate::Tensor,
-        b: &crate::Tensor,
-        replace: bool,
-    ) -> Vec<f64> {
+    /// `base + A·B` by the formula, each sum in order of `p` by `mul_add` from zero
+    /// (`c0`: `C` before, read for [`Base::Output`]).
+    fn formula(c0: &Tensor, a: &Tensor, b: &Tensor, base: Base<'_>) -> Vec<f64> {
         let (r, k, n) = (a.rows(), a.cols(), b.cols());
         let mut out = c0.as_slice().to_vec();
         for j in 0..n {
@@ -223,33 +266,37 @@ mod tests {
                     s = a.get(i, p).mul_add(b.get(p, j), s);
                 }
                 let o = &mut out[j * r + i];
-                *o = if replace { s } else { *o + s };
+                *o = match base {
+                    Base::Zero => s,
+                    Base::Output => *o + s,
+                    Base::Column(d) => d[i] + s,
+                };
             }
         }
         out
     }
 
     /// Shapes with and without whole panels and tiles, `k` from 1, a `C` that is a block
-    /// of rows of a taller matrix (column stride past its rows) and both accumulations:
-    /// the kernel (AVX2 where the CPU has it) and the portable rows give the formula's
-    /// bits exactly.
+    /// of rows of a taller matrix (column stride past its rows) and every base: the
+    /// kernel (AVX2 where the CPU has it) and the portable rows give the formula's bits
+    /// exactly, and leave the rows outside the block as they were.
     #[test]
     fn kernel_and_portable_rows_give_the_formulas_bits() {
         for (r, k, n, seed) in [(37, 5, 13, 1), (8, 1, 6, 2), (64, 53, 101, 3), (5, 3, 2, 4)] {
             let a_tall = random_tensor(r + 9, k, seed);
             let b = random_tensor(k, n, seed + 10);
+            let d = random_tensor(r, 1, seed + 30);
             let packed = PackedB::new(b.as_mat());
             let a = a_tall.as_mat().subrows(4, r);
-            let a_own = crate::Tensor::from_fn(r, k, |i, p| a_tall.get(i + 4, p));
-            for accum in [Accum::Replace, Accum::Add] {
-                let replace = accum == Accum::Replace;
+            let a_own = Tensor::from_fn(r, k, |i, p| a_tall.get(i + 4, p));
+            for base in [Base::Zero, Base::Output, Base::Column(d.as_slice())] {
                 let c_tall = random_tensor(r + 3, n, seed + 20);
-                let c_own = crate::Tensor::from_fn(r, n, |i, j| c_tall.get(i + 1, j));
-                let want = formula(&c_own, &a_own, &b, replace);
+                let c_own = Tensor::from_fn(r, n, |i, j| c_tall.get(i + 1, j));
+                let want = formula(&c_own, &a_own, &b, base);
                 let mut got = c_tall.clone();
-                add_product(got.as_mat_mut().subrows_mut(1, r), accum, a, &packed);
+                add_product(got.as_mat_mut().subrows_mut(1, r), base, a, &packed);
                 let mut portable = c_tall.clone();
-                rows_portable(portable.as_mat_mut().subrows_mut(1, r), a, &packed, replace);
+                rows_portable(portable.as_mat_mut().subrows_mut(1, r), a, &packed, base);
                 for j in 0..n {
                     for i in 0..r + 3 {
                         let w = if (1..=r).contains(&i) {
@@ -257,16 +304,9 @@ mod tests {
                         } else {
                             c_tall.get(i, j)
                         };
-                        assert_eq!(
-                            got.get(i, j).to_bits(),
-                            w.to_bits(),
-                            "kernel ({i}, {j}) of [{r}, {k}, {n}]"
-                        );
-                        assert_eq!(
-                            portable.get(i, j).to_bits(),
-                            w.to_bits(),
-                            "portable ({i}, {j})"
-                        );
+                        let at = format!("({i}, {j}) of [{r}, {k}, {n}], {base:?}");
+                        assert_eq!(got.get(i, j).to_bits(), w.to_bits(), "kernel {at}");
+                        assert_eq!(portable.get(i, j).to_bits(), w.to_bits(), "portable {at}");
                     }
                 }
             }
@@ -278,10 +318,10 @@ mod tests {
     fn kernel_matches_faer() {
         let (r, k, n) = (203, 53, 101);
         let (a, b) = (random_tensor(r, k, 7), random_tensor(k, n, 8));
-        let mut got = crate::Tensor::zeros(r, n);
+        let mut got = Tensor::zeros(r, n);
         add_product(
             got.as_mat_mut(),
-            Accum::Replace,
+            Base::Zero,
             a.as_mat(),
             &PackedB::new(b.as_mat()),
         );
