@@ -2,19 +2,24 @@
 //! `A: [r, k]` and `C: [r, n]` column-major blocks of rows of tall matrices and `B: [k, n]`
 //! small (`k`, `n` ≈ 50–100: `Φα`, `Ψβ` and `∂S·αᵀ`).
 //!
-//! faer's GEMM packs each block of `A` into its own layout before multiplying; with an
-//! inner dimension of only 53 that copy is a large part of the work. Here `A` is read in
-//! place: a micro-tile of 8 rows × 6 columns of `C` keeps twelve 4-lane accumulators in
-//! registers, loads the tile's 8 rows of each column of `A` (two loads; the same 53 lines
-//! then serve all of `C`'s column tiles from L1, and the next rows are prefetched while
-//! the first tile runs) and broadcasts `B`'s values from a copy packed tile by tile
-//! ([`PackedB`], made once per product). The rows of `C` a tile adds into next are
-//! prefetched too, which matters where `C` is in memory (the backward's `∂Φ`).
+//! faer's GEMM packs each block of `A` into its own layout before multiplying, in
+//! blocks sized for square products; with an inner dimension of only 53 that copy is a
+//! large part of its work. Here a micro-tile of 8 rows × 6 columns of `C` keeps twelve
+//! 4-lane accumulators in registers and broadcasts `B`'s values from a copy packed tile
+//! by tile ([`PackedB`], made once per product). `A` is copied a chunk of 32 panels (256
+//! rows) at a time into a small buffer, each panel's column one cache line (the copy
+//! prefetches the next chunk's rows), and each tile of `C` is then swept down the chunk:
+//! the micro-tile's loads of `A` come from one place in L2 instead of from `k` pages
+//! `lda` apart (more pages than the L1 TLB holds), and a tile's six columns of `C` are
+//! written in order. The rows of `C` a tile adds into next are prefetched too, which
+//! matters where `C` is in memory (the backward's `∂Φ`).
 //!
-//! On one Zen 3 core, over all 80,157 rows by blocks: `D + Φα` (`k` = 53, `n` = 101,
-//! blocks of 2,048 rows in a scratch copy) at 33–35 GFLOP/s against faer's 30–31, and
-//! `∂Φ += ∂S·αᵀ` (`k` = 101, `n` = 53, blocks of 1,024 rows, `∂Φ` in memory) at
-//! 37–38 GFLOP/s against faer's 19.
+//! On one Zen 3 core, over all 80,157 rows by blocks, with `A` read in place (before the
+//! chunked copy): `D + Φα` (`k` = 53, `n` = 101, blocks of 2,048 rows in a scratch copy)
+//! at 33–35 GFLOP/s against faer's 30–31, and `∂Φ += ∂S·αᵀ` (`k` = 101, `n` = 53, blocks
+//! of 1,024 rows, `∂Φ` in memory) at 37–38 GFLOP/s against faer's 19. The chunked copy
+//! then took the training step's `S = V̄0 + Φα`, `X = S + Ψβ` from 54.4–54.6 to 47.2–48.7
+//! ms at one thread.
 //!
 //! Every element is `c + Σ_p a_ip·b_pj`: the sum over `p` in order by fused multiply-adds
 //! from zero, then added to `c` (or stored, replacing it). The portable build does the
@@ -26,6 +31,13 @@ use faer::{Accum, MatMut, MatRef};
 const MR: usize = 8;
 /// Columns of a micro-tile.
 const NR: usize = 6;
+/// Panels of `A` packed at a time (256 rows).
+const CHUNK: usize = 32;
+
+/// One column of a panel of `A`: eight rows in one cache line.
+#[derive(Clone, Copy)]
+#[repr(C, align(64))]
+struct Line([f64; MR]);
 
 /// `B: [k, n]` packed for [`add_product`]: tile `t` (columns `6t..6t + 6`) is `k` rows
 /// of six values, `[t][p][6]`, the columns past `n` zero.
@@ -188,59 +200,76 @@ unsafe fn panels_avx2(
 ) -> usize {
     use std::arch::x86_64::{
         _MM_HINT_T0, _mm_prefetch, _mm256_add_pd, _mm256_broadcast_sd, _mm256_fmadd_pd,
-        _mm256_loadu_pd, _mm256_setzero_pd, _mm256_storeu_pd,
+        _mm256_load_pd, _mm256_loadu_pd, _mm256_setzero_pd, _mm256_store_pd, _mm256_storeu_pd,
     };
     let panels = r / MR;
     let nt = n.div_ceil(NR);
     debug_assert!(tiles.len() >= nt * k * NR);
-    for panel in 0..panels {
-        let i = panel * MR;
-        for t in 0..nt {
-            // The next panel's rows of this tile of `C`, so that they are in cache when
-            // that tile adds into them (a hint: it may point past the end).
-            for jj in 0..NR.min(n - t * NR) {
-                let next = c.wrapping_add((t * NR + jj) * ldc + i + MR);
-                _mm_prefetch::<_MM_HINT_T0>(next.cast_const().cast());
-                _mm_prefetch::<_MM_HINT_T0>(next.wrapping_add(MR - 1).cast_const().cast());
-            }
-            let mut acc = [[_mm256_setzero_pd(); NR]; 2];
-            let bt = &tiles[t * k * NR..(t + 1) * k * NR];
-            for p in 0..k {
+    // A chunk of panels' rows of `A`, panel by panel, one cache line per column: the
+    // tiles then read `A` from one place (in L2) instead of from `k` pages `lda` apart,
+    // and each tile's columns of `C` are swept down the chunk.
+    let mut pa = vec![Line([0.0; MR]); CHUNK * k];
+    for c0 in (0..panels).step_by(CHUNK) {
+        let np = CHUNK.min(panels - c0);
+        for p in 0..k {
+            for q in 0..np {
+                let i = (c0 + q) * MR;
                 // SAFETY: row `i + 7 < r` of column `p < k` (the caller's bound); the
-                // prefetch only hints and may point past the end.
-                let (a0, a1) = unsafe {
+                // prefetch of the next chunk's rows only hints and may point past the end.
+                unsafe {
                     let ap = a.add(p * lda + i);
-                    if t == 0 {
-                        _mm_prefetch::<_MM_HINT_T0>(ap.wrapping_add(2 * MR).cast());
-                    }
-                    (_mm256_loadu_pd(ap), _mm256_loadu_pd(ap.add(4)))
-                };
-                let bp = &bt[p * NR..(p + 1) * NR];
-                for jj in 0..NR {
-                    let b = _mm256_broadcast_sd(&bp[jj]);
-                    acc[0][jj] = _mm256_fmadd_pd(a0, b, acc[0][jj]);
-                    acc[1][jj] = _mm256_fmadd_pd(a1, b, acc[1][jj]);
+                    _mm_prefetch::<_MM_HINT_T0>(ap.wrapping_add(CHUNK * MR).cast());
+                    let dst = pa[q * k + p].0.as_mut_ptr();
+                    _mm256_store_pd(dst, _mm256_loadu_pd(ap));
+                    _mm256_store_pd(dst.add(4), _mm256_loadu_pd(ap.add(4)));
                 }
             }
-            let [lo, hi] = acc;
-            for (jj, (s0, s1)) in lo.into_iter().zip(hi).enumerate().take(n - t * NR) {
-                // SAFETY: rows `i..i + 8 ≤ r` of column `6t + jj < n`, and of a column
-                // base.
-                unsafe {
-                    let cp = c.add((t * NR + jj) * ldc + i);
-                    let (c0, c1) = match base {
-                        Base::Zero => (s0, s1),
-                        Base::Output => (
-                            _mm256_add_pd(_mm256_loadu_pd(cp), s0),
-                            _mm256_add_pd(_mm256_loadu_pd(cp.add(4)), s1),
-                        ),
-                        Base::Column(d) => (
-                            _mm256_add_pd(_mm256_loadu_pd(d.as_ptr().add(i)), s0),
-                            _mm256_add_pd(_mm256_loadu_pd(d.as_ptr().add(i + 4)), s1),
-                        ),
+        }
+        for t in 0..nt {
+            for q in 0..np {
+                let i = (c0 + q) * MR;
+                // The next panel's rows of this tile of `C`, so that they are in cache when
+                // that tile adds into them (a hint: it may point past the end).
+                for jj in 0..NR.min(n - t * NR) {
+                    let next = c.wrapping_add((t * NR + jj) * ldc + i + MR);
+                    _mm_prefetch::<_MM_HINT_T0>(next.cast_const().cast());
+                    _mm_prefetch::<_MM_HINT_T0>(next.wrapping_add(MR - 1).cast_const().cast());
+                }
+                let mut acc = [[_mm256_setzero_pd(); NR]; 2];
+                let bt = &tiles[t * k * NR..(t + 1) * k * NR];
+                for (p, line) in pa[q * k..(q + 1) * k].iter().enumerate() {
+                    // SAFETY: a line is 64-byte aligned and holds eight values.
+                    let (a0, a1) = unsafe {
+                        let ap = line.0.as_ptr();
+                        (_mm256_load_pd(ap), _mm256_load_pd(ap.add(4)))
                     };
-                    _mm256_storeu_pd(cp, c0);
-                    _mm256_storeu_pd(cp.add(4), c1);
+                    let bp = &bt[p * NR..(p + 1) * NR];
+                    for jj in 0..NR {
+                        let b = _mm256_broadcast_sd(&bp[jj]);
+                        acc[0][jj] = _mm256_fmadd_pd(a0, b, acc[0][jj]);
+                        acc[1][jj] = _mm256_fmadd_pd(a1, b, acc[1][jj]);
+                    }
+                }
+                let [lo, hi] = acc;
+                for (jj, (s0, s1)) in lo.into_iter().zip(hi).enumerate().take(n - t * NR) {
+                    // SAFETY: rows `i..i + 8 ≤ r` of column `6t + jj < n`, and of a column
+                    // base.
+                    unsafe {
+                        let cp = c.add((t * NR + jj) * ldc + i);
+                        let (c0, c1) = match base {
+                            Base::Zero => (s0, s1),
+                            Base::Output => (
+                                _mm256_add_pd(_mm256_loadu_pd(cp), s0),
+                                _mm256_add_pd(_mm256_loadu_pd(cp.add(4)), s1),
+                            ),
+                            Base::Column(d) => (
+                                _mm256_add_pd(_mm256_loadu_pd(d.as_ptr().add(i)), s0),
+                                _mm256_add_pd(_mm256_loadu_pd(d.as_ptr().add(i + 4)), s1),
+                            ),
+                        };
+                        _mm256_storeu_pd(cp, c0);
+                        _mm256_storeu_pd(cp.add(4), c1);
+                    }
                 }
             }
         }
@@ -276,13 +305,19 @@ mod tests {
         out
     }
 
-    /// Shapes with and without whole panels and tiles, `k` from 1, a `C` that is a block
+    /// Shapes with and without whole panels, tiles and chunks, `k` from 1, a `C` that is a block
     /// of rows of a taller matrix (column stride past its rows) and every base: the
     /// kernel (AVX2 where the CPU has it) and the portable rows give the formula's bits
     /// exactly, and leave the rows outside the block as they were.
     #[test]
     fn kernel_and_portable_rows_give_the_formulas_bits() {
-        for (r, k, n, seed) in [(37, 5, 13, 1), (8, 1, 6, 2), (64, 53, 101, 3), (5, 3, 2, 4)] {
+        for (r, k, n, seed) in [
+            (37, 5, 13, 1),
+            (8, 1, 6, 2),
+            (64, 53, 101, 3),
+            (5, 3, 2, 4),
+            (611, 7, 8, 5),
+        ] {
             let a_tall = random_tensor(r + 9, k, seed);
             let b = random_tensor(k, n, seed + 10);
             let d = random_tensor(r, 1, seed + 30);
