@@ -36,8 +36,8 @@ use faer::linalg::matmul::matmul as gemm;
 use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
-use super::gemm_par;
 use super::tall::{Base, PackedB, add_product};
+use super::{gemm_par, with_scratch};
 use crate::{Graph, Tensor};
 
 /// Rows per block of a row-split product.
@@ -575,23 +575,13 @@ fn copy_addend(block: &mut [f64], d: &Tensor, broadcast: bool, r: &Range<usize>)
 }
 
 thread_local! {
-    /// Each thread's scratch block for the row-block tasks ([`with_block`]).
+    /// Each thread's scratch block for the row-block tasks.
     static BLOCK_SCRATCH: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
-/// `task(block)` on `len` values of the thread's scratch, reused from one task to the
-/// next (neither allocated nor zeroed per block; it holds the last task's values, so
-/// `task` must write before it reads). A fresh buffer if the scratch is in use.
+/// `task(block)` on `len` values of the thread's scratch block ([`with_scratch`]).
 fn with_block<R>(len: usize, task: impl FnOnce(&mut [f64]) -> R) -> R {
-    BLOCK_SCRATCH.with(|cell| match cell.try_borrow_mut() {
-        Ok(mut scratch) => {
-            if scratch.len() < len {
-                scratch.resize(len, 0.0);
-            }
-            task(&mut scratch[..len])
-        }
-        Err(_) => task(&mut vec![0.0; len]),
-    })
+    with_scratch(&BLOCK_SCRATCH, len, 0.0, task)
 }
 
 /// A task's block of rows `r` (`[r.len(), n]`, column-major) as a matrix view.

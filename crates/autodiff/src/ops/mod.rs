@@ -68,6 +68,30 @@ macro_rules! with_avx2_build {
     };
 }
 
+/// A thread's scratch buffer: see [`with_scratch`].
+pub(crate) type Scratch<T> = std::thread::LocalKey<std::cell::RefCell<Vec<T>>>;
+
+/// `task(buffer)` on `len` values of the thread's `scratch`, reused from one call to the
+/// next: neither allocated nor filled per call, it holds the last call's values (grown
+/// with `fill`), so `task` must write before it reads. A fresh buffer if the thread's is
+/// in use.
+pub(crate) fn with_scratch<T: Clone, R>(
+    scratch: &'static Scratch<T>,
+    len: usize,
+    fill: T,
+    task: impl FnOnce(&mut [T]) -> R,
+) -> R {
+    scratch.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut buf) => {
+            if buf.len() < len {
+                buf.resize(len, fill);
+            }
+            task(&mut buf[..len])
+        }
+        Err(_) => task(&mut vec![fill; len]),
+    })
+}
+
 /// faer's parallelism for a product of `flops` multiply-adds: threads only when worth it.
 pub(crate) fn gemm_par(flops: usize) -> Par {
     if flops >= 1 << 18 {

@@ -27,6 +27,8 @@
 
 use faer::{Accum, MatMut, MatRef};
 
+use super::with_scratch;
+
 /// Rows of a micro-tile (two 4-lane registers).
 const MR: usize = 8;
 /// Columns of a micro-tile.
@@ -132,12 +134,15 @@ pub(crate) fn add_product(c: MatMut<'_, f64>, base: Base<'_>, a: MatRef<'_, f64>
     let (ap, cp) = (a.as_ptr(), c.as_ptr_mut());
     #[cfg(target_arch = "x86_64")]
     if super::avx2_fma_detected() && k > 0 {
+        let len = CHUNK.min(r / MR) * k;
         #[allow(unsafe_code, reason = "pointers and strides checked above")]
-        // SAFETY: AVX2 and FMA were detected; `A` is `[r, k]` and `C` `[r, n]` with row
-        // stride 1 and column strides `lda`, `ldc`, so every row `< r` of every column is
-        // in bounds; `b` holds `n.div_ceil(6)` tiles of `k` rows of six; a column base
-        // has `r` values.
-        let done = unsafe { panels_avx2(cp, ldc, ap, lda, &b.tiles, (r, k, n), base) };
+        let done = with_scratch(&CHUNK_SCRATCH, len, Line([0.0; MR]), |pa| {
+            // SAFETY: AVX2 and FMA were detected; `A` is `[r, k]` and `C` `[r, n]` with
+            // row stride 1 and column strides `lda`, `ldc`, so every row `< r` of every
+            // column is in bounds; `b` holds `n.div_ceil(6)` tiles of `k` rows of six; a
+            // column base has `r` values; `pa` has `min(32, r / 8)·k` lines.
+            unsafe { panels_avx2((cp, ldc), (ap, lda), &b.tiles, (r, k, n), base, pa) }
+        });
         rows_portable(
             c.subrows_mut(done, r - done),
             a.subrows(done, r - done),
@@ -147,6 +152,11 @@ pub(crate) fn add_product(c: MatMut<'_, f64>, base: Base<'_>, a: MatRef<'_, f64>
         return;
     }
     rows_portable(c, a, b, base);
+}
+
+thread_local! {
+    /// Each thread's buffer for a chunk of `A`, reused from one product to the next.
+    static CHUNK_SCRATCH: std::cell::RefCell<Vec<Line>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// A column stride as `usize` (a single column may report any stride).
@@ -182,7 +192,7 @@ fn rows_portable(mut c: MatMut<'_, f64>, a: MatRef<'_, f64>, b: &PackedB, base: 
 /// # Safety
 /// AVX2 and FMA; `a` valid for rows `0..r` of `k` columns `lda` apart, `c` for rows
 /// `0..r` of `n` columns `ldc` apart; `tiles` `n.div_ceil(6)·k·6` values; a column base
-/// `r` values.
+/// `r` values; `pa` at least `min(32, r / 8)·k` lines.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(
@@ -190,13 +200,12 @@ fn rows_portable(mut c: MatMut<'_, f64>, a: MatRef<'_, f64>, b: &PackedB, base: 
     reason = "raw loads and stores within the caller's bounds"
 )]
 unsafe fn panels_avx2(
-    c: *mut f64,
-    ldc: usize,
-    a: *const f64,
-    lda: usize,
+    (c, ldc): (*mut f64, usize),
+    (a, lda): (*const f64, usize),
     tiles: &[f64],
     (r, k, n): (usize, usize, usize),
     base: Base<'_>,
+    pa: &mut [Line],
 ) -> usize {
     use std::arch::x86_64::{
         _MM_HINT_T0, _mm_prefetch, _mm256_add_pd, _mm256_broadcast_sd, _mm256_fmadd_pd,
@@ -205,10 +214,10 @@ unsafe fn panels_avx2(
     let panels = r / MR;
     let nt = n.div_ceil(NR);
     debug_assert!(tiles.len() >= nt * k * NR);
-    // A chunk of panels' rows of `A`, panel by panel, one cache line per column: the
-    // tiles then read `A` from one place (in L2) instead of from `k` pages `lda` apart,
-    // and each tile's columns of `C` are swept down the chunk.
-    let mut pa = vec![Line([0.0; MR]); CHUNK * k];
+    // `pa` takes a chunk of panels' rows of `A`, panel by panel, one cache line per
+    // column: the tiles then read `A` from one place (in L2) instead of from `k` pages
+    // `lda` apart, and each tile's columns of `C` are swept down the chunk.
+    debug_assert!(pa.len() >= CHUNK.min(panels) * k);
     for c0 in (0..panels).step_by(CHUNK) {
         let np = CHUNK.min(panels - c0);
         for p in 0..k {
