@@ -21,7 +21,8 @@
 //!
 //! In `f64` the row blocks' tall, thin products with a small right factor — the affine
 //! forward's `A_r·B` and the backward's `∂Y_r·Bᵀ` — run on this crate's own kernel
-//! (`ops/tall.rs`), which reads `A` in place; `Aᵀ·∂Y` stays on faer.
+//! (`ops/tall.rs`), which copies `A` in small chunks instead of packing whole blocks;
+//! `Aᵀ·∂Y` stays on faer.
 //!
 //! `f32` products ([`Graph::matmul_add_f32`]) run one part of rows per task: the task
 //! rounds its rows of `A` (or of `∂L/∂Y`) to `f32` while they are in cache, multiplies,
