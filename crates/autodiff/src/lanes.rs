@@ -17,11 +17,31 @@ pub const LANES: usize = 4;
 /// One value in each of the group's columns.
 pub type Lane = [f64; LANES];
 
-/// One point in each of the group's columns: `[coordinate][lane]`.
-pub type Lanes3 = [Lane; 3];
+/// One point in each of the group's columns: `[coordinate][lane]`, 96 bytes aligned to
+/// 32 so that no 4-wide load of a coordinate splits a cache line (at the 16-byte
+/// alignment large blocks get from the system allocator, half of them did). It derefs
+/// to its `[Lane; 3]`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[repr(C, align(32))]
+pub struct Lanes3(pub [Lane; 3]);
+
+impl std::ops::Deref for Lanes3 {
+    type Target = [Lane; 3];
+    #[inline(always)]
+    fn deref(&self) -> &[Lane; 3] {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for Lanes3 {
+    #[inline(always)]
+    fn deref_mut(&mut self) -> &mut [Lane; 3] {
+        &mut self.0
+    }
+}
 
 /// The zero point.
-pub const ZERO3: Lanes3 = [[0.0; LANES]; 3];
+pub const ZERO3: Lanes3 = Lanes3([[0.0; LANES]; 3]);
 
 /// Points `span` of the point columns `xs` (at most [`LANES`], each `[3P]`), interleaved:
 /// entry `p − span.start` holds point `p` of every column, and lanes past `xs.len()` are
@@ -144,19 +164,19 @@ pub fn sub(a: Lane, b: Lane) -> Lane {
 /// `a + b` for points.
 #[inline(always)]
 pub fn add3(a: &Lanes3, b: &Lanes3) -> Lanes3 {
-    [add(a[0], b[0]), add(a[1], b[1]), add(a[2], b[2])]
+    Lanes3([add(a[0], b[0]), add(a[1], b[1]), add(a[2], b[2])])
 }
 
 /// `a − b` for points.
 #[inline(always)]
 pub fn sub3(a: &Lanes3, b: &Lanes3) -> Lanes3 {
-    [sub(a[0], b[0]), sub(a[1], b[1]), sub(a[2], b[2])]
+    Lanes3([sub(a[0], b[0]), sub(a[1], b[1]), sub(a[2], b[2])])
 }
 
 /// `k·a` for points, `k` per lane.
 #[inline(always)]
 pub fn scale3(a: &Lanes3, k: Lane) -> Lanes3 {
-    [mul(a[0], k), mul(a[1], k), mul(a[2], k)]
+    Lanes3([mul(a[0], k), mul(a[1], k), mul(a[2], k)])
 }
 
 /// `a += b` for points.
@@ -180,11 +200,11 @@ pub fn dot3(a: &Lanes3, b: &Lanes3) -> Lane {
 /// `a × b` for points, per lane.
 #[inline(always)]
 pub fn cross3(a: &Lanes3, b: &Lanes3) -> Lanes3 {
-    [
+    Lanes3([
         sub(mul(a[1], b[2]), mul(a[2], b[1])),
         sub(mul(a[2], b[0]), mul(a[0], b[2])),
         sub(mul(a[0], b[1]), mul(a[1], b[0])),
-    ]
+    ])
 }
 
 /// The sum of the first `lanes` lanes (the group's real columns), in lane order.
@@ -219,16 +239,16 @@ mod tests {
 
     #[test]
     fn lane_arithmetic_matches_scalar_vectors() {
-        let a: Lanes3 = [
+        let a = Lanes3([
             [1.0, 2.0, 0.0, -1.0],
             [0.5, 0.0, 3.0, 2.0],
             [2.0, 1.0, 1.0, 0.0],
-        ];
-        let b: Lanes3 = [
+        ]);
+        let b = Lanes3([
             [0.0, 1.0, 2.0, 1.0],
             [1.0, -1.0, 0.5, 3.0],
             [4.0, 2.0, -2.0, 1.0],
-        ];
+        ]);
         let c = cross3(&a, &b);
         let d = dot3(&a, &b);
         for l in 0..LANES {

@@ -451,9 +451,9 @@ fn weighted_gather_sums_the_stencil_row() {
     use facefit_autodiff::lanes::{Lanes3, weighted_gather};
     let pts: Vec<Lanes3> = (0..5)
         .map(|i| {
-            std::array::from_fn(|d| {
+            Lanes3(std::array::from_fn(|d| {
                 std::array::from_fn(|l| (i * 12 + d * 4 + l) as f64 * 0.1 - 2.0)
-            })
+            }))
         })
         .collect();
     let terms = [(3, 0.5), (0, -1.25), (3, 2.0), (4, 0.75)];
@@ -464,7 +464,10 @@ fn weighted_gather_sums_the_stencil_row() {
             assert_relative_eq!(got[d][l], want, max_relative = 1e-15, epsilon = 1e-15);
         }
     }
-    assert_eq!(weighted_gather(&pts, std::iter::empty()), [[0.0; 4]; 3]);
+    assert_eq!(
+        weighted_gather(&pts, std::iter::empty()),
+        Lanes3([[0.0; 4]; 3])
+    );
 }
 
 /// The `f32` products agree with the `f64` ones to `f32` rounding, in value and in every
