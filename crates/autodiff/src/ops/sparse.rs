@@ -24,6 +24,8 @@ use rayon::prelude::*;
 use crate::tensor::ColumnWriter;
 use crate::{Graph, Tensor};
 
+mod gram_pass;
+
 /// Why a sparse matrix could not be built.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum SparseError {
@@ -597,9 +599,6 @@ struct GradSink<'a, O> {
     alpha: f64,
     beta: Option<f64>,
     out: O,
-    /// Per lane, `Σ_u x_u·a_u` and `Σ_u ‖x_u‖²` when asked for ([`GradSink::with_sums`]):
-    /// with `a = (SᵀS ⊗ I₃)·x` the first is the energy `Σ‖(S ⊗ I₃)·x‖²` itself.
-    sums: Option<[[f64; 4]; 2]>,
 }
 
 impl<'a, O: GradOut> GradSink<'a, O> {
@@ -610,26 +609,7 @@ impl<'a, O: GradOut> GradSink<'a, O> {
             alpha,
             beta,
             out,
-            sums: None,
         }
-    }
-
-    /// The sink that also sums `x·a` and `‖x‖²` per lane.
-    fn with_sums(mut self) -> Self {
-        self.sums = Some([[0.0; 4]; 2]);
-        self
-    }
-
-    /// [`GradSink::run`] returning the per-lane sums of [`GradSink::with_sums`].
-    fn run_with_sums(
-        mut self,
-        gram: &Csr,
-        avx2: bool,
-        rows: std::ops::Range<usize>,
-    ) -> [[f64; 4]; 2] {
-        let xs = self.xs;
-        for_rows4(gram, avx2, rows, xs, &mut self);
-        self.sums.unwrap_or_default()
     }
 
     /// The gradient at the points `rows` (rows of `gram`, the Gram matrix `SᵀS`).
@@ -651,17 +631,11 @@ impl<O: GradOut> RowSink for GradSink<'_, O> {
             for k in 0..4 {
                 d[k] = self.alpha * (a[k] - b[k]);
             }
-            if self.beta.is_some() || self.sums.is_some() {
+            if let Some(beta) = self.beta {
                 let q = &x[3 * u..3 * u + 3];
                 let q = [q[0], q[1], q[2], 0.0];
-                if let Some(beta) = self.beta {
-                    for k in 0..4 {
-                        d[k] += beta * q[k];
-                    }
-                }
-                if let Some([xa, xx]) = self.sums.as_mut() {
-                    xa[l] += q[0] * a[0] + q[1] * a[1] + q[2] * a[2];
-                    xx[l] += q[0] * q[0] + q[1] * q[1] + q[2] * q[2];
+                for k in 0..4 {
+                    d[k] += beta * q[k];
                 }
             }
             self.out.put(u, l, [d[0], d[1], d[2]]);
@@ -846,36 +820,16 @@ fn stencil_sums(
 }
 
 /// `[Σ_j x_j·(SᵀS ⊗ I₃)·x_j, Σ‖x‖²]` and the gradient `2 w_s (SᵀS ⊗ I₃)·x + 2 w_l x`
-/// (fresh, `[3c, m]`), in one pass over `x` with the Gram matrix, four columns per task.
+/// (fresh, `[3c, m]`), in one pass over `x` with the Gram matrix, four columns per task
+/// interleaved ([`gram_pass`]).
 fn energy_gram_pass(
     s: &SparseMatrix,
     xv: &Tensor,
     weights: [f64; 2],
     avx2: bool,
 ) -> ([f64; 2], Tensor) {
-    let gram = s.inner.gram();
-    let (rows, n) = xv.shape();
-    let mut sums = vec![[0.0f64; 2]; n.div_ceil(4)];
-    let dx =
-        Tensor::from_par_column_groups_push(rows, n, 4, sums.iter_mut().collect(), |k, sum, ws| {
-            let lanes = ws.len();
-            let sink = GradSink::new(
-                quad(xv, k),
-                None,
-                2.0 * weights[0],
-                Some(2.0 * weights[1]),
-                ws,
-            );
-            let [xa, xx] = sink.with_sums().run_with_sums(gram, avx2, 0..rows / 3);
-            *sum = [xa[..lanes].iter().sum(), xx[..lanes].iter().sum()];
-        });
-    (
-        [
-            sums.iter().map(|s| s[0]).sum(),
-            sums.iter().map(|s| s[1]).sum(),
-        ],
-        dx,
-    )
+    let ab = [2.0 * weights[0], 2.0 * weights[1]];
+    gram_pass::energy_gram_pass(s.inner.gram(), xv, ab, avx2)
 }
 
 #[cfg(test)]
@@ -886,7 +840,7 @@ mod tests {
 
     /// A random `[r, c]` matrix with about a third of its entries set, always including
     /// the last column (the point the AVX2 kernel loads masked).
-    fn random_sparse(r: usize, c: usize, seed: u64) -> SparseMatrix {
+    pub(super) fn random_sparse(r: usize, c: usize, seed: u64) -> SparseMatrix {
         let v = random_tensor(r, c, seed);
         let mut t = Vec::new();
         for i in 0..r {
