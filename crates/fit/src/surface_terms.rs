@@ -1008,9 +1008,20 @@ struct MeshGroup {
     active: Vec<Vec<u32>>,
 }
 
+with_avx2_build! {
+    /// One group's forward of the identity-mesh terms ([`mesh_group_body`]).
+    fn mesh_group, mesh_group_avx2(
+        s: &SurfaceIndex,
+        xv: &Tensor,
+        grp: usize,
+        which: MeshTerms
+    ) -> MeshGroup = mesh_group_body
+}
+
 /// One group's forward of the identity-mesh terms: the points of columns
 /// `grp·LANES..` interleaved once, the three energies, and what backward needs.
-fn mesh_group(s: &SurfaceIndex, xv: &Tensor, grp: usize, which: MeshTerms) -> MeshGroup {
+#[inline(always)]
+fn mesh_group_body(s: &SurfaceIndex, xv: &Tensor, grp: usize, which: MeshTerms) -> MeshGroup {
     let first = s.span.start;
     let xs = group_cols(xv, grp);
     let lanes_used = xs.len();
@@ -1893,6 +1904,20 @@ mod tests {
         // SAFETY: `avx2_fma_detected` found both features.
         let dp = unsafe { mesh_group_backward_avx2(&s, &m, 0.3, -1.1) };
         assert_eq!(dp, mesh_group_backward_body(&s, &m, 0.3, -1.1));
+        // And their forward, every term on.
+        let all = MeshTerms {
+            edge: true,
+            curvature: true,
+            degenerate: true,
+        };
+        #[allow(unsafe_code, reason = "the AVX2 build, on a CPU that has AVX2 and FMA")]
+        // SAFETY: `avx2_fma_detected` found both features.
+        let m = unsafe { mesh_group_avx2(&s, &x, 0, all) };
+        let m_p = mesh_group_body(&s, &x, 0, all);
+        let bits = |m: &MeshGroup| [m.edge, m.curvature, m.degenerate].map(f64::to_bits);
+        assert_eq!(bits(&m), bits(&m_p));
+        assert_eq!((&m.points, &m.residuals), (&m_p.points, &m_p.residuals));
+        assert_eq!(m.active, m_p.active);
     }
 
     #[test]
