@@ -37,7 +37,7 @@ use faer::linalg::matmul::matmul as gemm;
 use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
-use super::tall::{Base, PackedB, add_product};
+use super::tall::{Base, Line, PackedB, add_product};
 use super::{gemm_par, with_scratch};
 use crate::{Graph, Tensor};
 
@@ -575,17 +575,12 @@ fn copy_addend(block: &mut [f64], d: &Tensor, broadcast: bool, r: &Range<usize>)
     }
 }
 
-/// Eight values on one cache line: the unit of the row-block tasks' scratch, so that
-/// the block starts on a line (and so does each of its columns when the block's rows are
-/// a multiple of eight, as [`ROW_BLOCK`] is): the tall kernel's 4-wide loads and stores
-/// of `C` then never split a line.
-#[derive(Clone, Copy)]
-#[repr(C, align(64))]
-struct BlockLine([f64; 8]);
-
 thread_local! {
-    /// Each thread's scratch block for the row-block tasks.
-    static BLOCK_SCRATCH: std::cell::RefCell<Vec<BlockLine>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// Each thread's scratch block for the row-block tasks, in cache lines ([`Line`]), so
+    /// that the block starts on a line (and so does each of its columns when the block's
+    /// rows are a multiple of eight, as [`ROW_BLOCK`] is): the tall kernel's 4-wide loads
+    /// and stores of `C` then never split a line.
+    static BLOCK_SCRATCH: std::cell::RefCell<Vec<Line>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// `task(block)` on `len` values of the thread's scratch block ([`with_scratch`]),
@@ -595,19 +590,14 @@ thread_local! {
     reason = "a slice of lines of eight f64 viewed as the f64 it holds"
 )]
 fn with_block<R>(len: usize, task: impl FnOnce(&mut [f64]) -> R) -> R {
-    with_scratch(
-        &BLOCK_SCRATCH,
-        len.div_ceil(8),
-        BlockLine([0.0; 8]),
-        |lines| {
-            // SAFETY: `BlockLine` is `repr(C)` eight `f64` with no padding, so the lines are
-            // `8·lines.len() ≥ len` contiguous, initialised `f64`, borrowed mutably here.
-            let values = unsafe {
-                std::slice::from_raw_parts_mut(lines.as_mut_ptr().cast::<f64>(), 8 * lines.len())
-            };
-            task(&mut values[..len])
-        },
-    )
+    with_scratch(&BLOCK_SCRATCH, len.div_ceil(8), Line([0.0; 8]), |lines| {
+        // SAFETY: `Line` is `repr(C)` eight `f64` with no padding, so the lines are
+        // `8·lines.len() ≥ len` contiguous, initialised `f64`, borrowed mutably here.
+        let values = unsafe {
+            std::slice::from_raw_parts_mut(lines.as_mut_ptr().cast::<f64>(), 8 * lines.len())
+        };
+        task(&mut values[..len])
+    })
 }
 
 /// A task's block of rows `r` (`[r.len(), n]`, column-major) as a matrix view.

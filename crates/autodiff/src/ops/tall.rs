@@ -36,10 +36,11 @@ const NR: usize = 6;
 /// Panels of `A` packed at a time (256 rows).
 const CHUNK: usize = 32;
 
-/// One column of a panel of `A`: eight rows in one cache line.
+/// Eight values on one cache line: one column of a panel of `A` (eight rows), and the
+/// unit of the row-block tasks' line-aligned scratch (`ops::dense`).
 #[derive(Clone, Copy)]
 #[repr(C, align(64))]
-struct Line([f64; MR]);
+pub(crate) struct Line(pub(crate) [f64; MR]);
 
 /// `B: [k, n]` packed for [`add_product`]: tile `t` (columns `6t..6t + 6`) is `k` rows
 /// of six values, `[t][p][6]`, the columns past `n` zero.
