@@ -137,6 +137,41 @@ pub fn weighted_gather(x: &[Lanes3], terms: impl Iterator<Item = (usize, f64)>) 
     }
 }
 
+/// [`weighted_gather`] in AVX2 vectors, the sum's three coordinates left in registers:
+/// one 4-wide multiply and add per coordinate and term, the same operations in the same
+/// order, so the same bits.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+#[allow(unsafe_code, reason = "AVX2 loads of aligned points")]
+pub unsafe fn weighted_gather_avx2(
+    x: &[Lanes3],
+    terms: impl Iterator<Item = (usize, f64)>,
+) -> [std::arch::x86_64::__m256d; 3] {
+    use std::arch::x86_64::{
+        _mm256_add_pd, _mm256_load_pd, _mm256_mul_pd, _mm256_set1_pd, _mm256_setzero_pd,
+    };
+    let (mut a0, mut a1, mut a2) = (
+        _mm256_setzero_pd(),
+        _mm256_setzero_pd(),
+        _mm256_setzero_pd(),
+    );
+    for (i, w) in terms {
+        let p = &x[i];
+        let w = _mm256_set1_pd(w);
+        // SAFETY: a coordinate's lanes are four values, 32-byte aligned (`Lanes3`).
+        unsafe {
+            a0 = _mm256_add_pd(a0, _mm256_mul_pd(w, _mm256_load_pd(p[0].as_ptr())));
+            a1 = _mm256_add_pd(a1, _mm256_mul_pd(w, _mm256_load_pd(p[1].as_ptr())));
+            a2 = _mm256_add_pd(a2, _mm256_mul_pd(w, _mm256_load_pd(p[2].as_ptr())));
+        }
+    }
+    [a0, a1, a2]
+}
+
 /// `f` applied lane by lane.
 #[inline(always)]
 pub fn map(a: Lane, f: impl Fn(f64) -> f64) -> Lane {

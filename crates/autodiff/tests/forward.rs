@@ -468,6 +468,22 @@ fn weighted_gather_sums_the_stencil_row() {
         weighted_gather(&pts, std::iter::empty()),
         Lanes3([[0.0; 4]; 3])
     );
+    // The AVX2 build gives the same bits.
+    #[cfg(target_arch = "x86_64")]
+    if facefit_autodiff::ops::avx2_fma_detected() {
+        #[allow(unsafe_code, reason = "the AVX2 build, on a CPU that has AVX2")]
+        // SAFETY: AVX2 was detected; the stores write the four lanes of each coordinate.
+        let wide = unsafe {
+            let acc = facefit_autodiff::lanes::weighted_gather_avx2(&pts, terms.iter().copied());
+            let mut out = Lanes3([[0.0; 4]; 3]);
+            for (o, a) in out.0.iter_mut().zip(acc) {
+                std::arch::x86_64::_mm256_storeu_pd(o.as_mut_ptr(), a);
+            }
+            out
+        };
+        let bits = |p: &Lanes3| p.0.map(|c| c.map(f64::to_bits));
+        assert_eq!(bits(&wide), bits(&got));
+    }
 }
 
 /// The `f32` products agree with the `f64` ones to `f32` rounding, in value and in every

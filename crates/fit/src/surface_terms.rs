@@ -1008,55 +1008,93 @@ struct MeshGroup {
     active: Vec<Vec<u32>>,
 }
 
-with_avx2_build! {
-    /// One group's forward of the identity-mesh terms ([`mesh_group_body`]).
-    fn mesh_group, mesh_group_avx2(
-        s: &SurfaceIndex,
-        xv: &Tensor,
-        grp: usize,
-        which: MeshTerms
-    ) -> MeshGroup = mesh_group_body
+/// One group's forward of the identity-mesh terms ([`mesh_group_body`]), compiled for
+/// AVX2 and FMA where the CPU has them.
+fn mesh_group(s: &SurfaceIndex, xv: &Tensor, grp: usize, which: MeshTerms) -> MeshGroup {
+    #[cfg(target_arch = "x86_64")]
+    if facefit_autodiff::ops::avx2_fma_detected() {
+        #[allow(
+            unsafe_code,
+            reason = "`avx2_fma_detected` found the features the build needs"
+        )]
+        // SAFETY: `avx2_fma_detected` found AVX2 and FMA.
+        return unsafe { mesh_group_avx2(s, xv, grp, which) };
+    }
+    mesh_group_body::<false>(s, xv, grp, which)
+}
+
+/// [`mesh_group_body`] compiled for AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn mesh_group_avx2(s: &SurfaceIndex, xv: &Tensor, grp: usize, which: MeshTerms) -> MeshGroup {
+    mesh_group_body::<true>(s, xv, grp, which)
 }
 
 /// One group's forward of the identity-mesh terms: the points of columns
 /// `grp·LANES..` interleaved once, the three energies, and what backward needs.
+/// `AVX2`: the caller is compiled for AVX2 (the Laplacian's gather then runs 4-wide).
 #[inline(always)]
-fn mesh_group_body(s: &SurfaceIndex, xv: &Tensor, grp: usize, which: MeshTerms) -> MeshGroup {
+fn mesh_group_body<const AVX2: bool>(
+    s: &SurfaceIndex,
+    xv: &Tensor,
+    grp: usize,
+    which: MeshTerms,
+) -> MeshGroup {
     let first = s.span.start;
     let xs = group_cols(xv, grp);
     let lanes_used = xs.len();
     let p = lanes::interleave(&xs, s.span.clone());
     let mut e = [0.0; LANES];
     if which.edge {
-        for (&ab, &l0) in s.edges.iter().zip(&s.template_edges_sq) {
-            let q = edge_residual(&p, first, ab, l0).1;
-            e = lanes::add(e, lanes::mul(q, q));
+        #[cfg(target_arch = "x86_64")]
+        if AVX2 {
+            #[allow(unsafe_code, reason = "the caller's build has AVX2")]
+            // SAFETY: `AVX2` is set only in builds for CPUs with AVX2 (`mesh_group_avx2`).
+            unsafe {
+                e = edge_energy_avx2(s, &p);
+            }
+        }
+        if !AVX2 || cfg!(not(target_arch = "x86_64")) {
+            for (&ab, &l0) in s.edges.iter().zip(&s.template_edges_sq) {
+                let q = edge_residual(&p, first, ab, l0).1;
+                e = lanes::add(e, lanes::mul(q, q));
+            }
         }
     }
     let edge = lanes::sum_lanes(e, lanes_used);
     let mut e = [0.0; LANES];
-    let residuals: Vec<Lanes3> = if which.curvature {
-        (0..s.vertices.len())
-            .map(|i| {
-                let y = laplacian_residual(s, &p, first, i, lanes_used);
-                e = lanes::add(e, lanes::dot3(&y, &y));
-                y
-            })
-            .collect()
-    } else {
-        Vec::new()
-    };
+    // A plain loop: `map(..).collect()` runs in the iterator's `fold`, which is not
+    // inlined into the AVX2 build and so would run in the baseline's instructions.
+    let mut residuals: Vec<Lanes3> = Vec::new();
+    if which.curvature {
+        residuals.reserve_exact(s.vertices.len());
+        for i in 0..s.vertices.len() {
+            let y = laplacian_residual::<AVX2>(s, &p, first, i, lanes_used);
+            e = lanes::add(e, lanes::dot3(&y, &y));
+            residuals.push(y);
+        }
+    }
     let curvature = lanes::sum_lanes(e, lanes_used);
     let mut e = [0.0; LANES];
     let mut active: Vec<Vec<u32>> = vec![Vec::new(); lanes_used];
+    let used_mask = (1u32 << lanes_used) - 1;
     if which.degenerate {
         for (t, (tg, &inv)) in s.triangles.iter().zip(&s.inv_min_area_sq).enumerate() {
-            let [ia, ib, ic] = tg.map(|v| v as usize - first);
-            let a = &p[ia];
-            let n = lanes::cross3(&lanes::sub3(&p[ib], a), &lanes::sub3(&p[ic], a));
-            let r = lanes::map(lanes::dot3(&n, &n), |q| q * inv);
+            let [a, b, c] = tg.map(|v| &p[v as usize - first]);
+            #[cfg(target_arch = "x86_64")]
+            let (r, below) = if AVX2 {
+                #[allow(unsafe_code, reason = "the caller's build has AVX2")]
+                // SAFETY: `AVX2` is set only in builds for CPUs with AVX2.
+                unsafe {
+                    shrink_ratio_avx2(a, b, c, inv)
+                }
+            } else {
+                shrink_ratio(a, b, c, inv)
+            };
+            #[cfg(not(target_arch = "x86_64"))]
+            let (r, below) = shrink_ratio(a, b, c, inv);
             // One test for the group; the penalty is rarely active.
-            if r[..lanes_used].iter().any(|&r| r < 1.0) {
+            if below & used_mask != 0 {
                 for (l, act) in active.iter_mut().enumerate() {
                     let pen = shrink_penalty(r[l]).0;
                     if pen > 0.0 {
@@ -1301,6 +1339,88 @@ fn mesh_group_backward_body(s: &SurfaceIndex, m: &MeshGroup, ge: f64, gc: f64) -
     dp
 }
 
+/// A fan triangle's `r = ‖(b − a) × (c − a)‖² / m` per lane (`inv` = `1/m`), and the
+/// mask of the lanes where `r < 1` (bit `l` for lane `l`).
+#[inline(always)]
+fn shrink_ratio(a: &Lanes3, b: &Lanes3, c: &Lanes3, inv: f64) -> (Lane, u32) {
+    let n = lanes::cross3(&lanes::sub3(b, a), &lanes::sub3(c, a));
+    let r = lanes::map(lanes::dot3(&n, &n), |q| q * inv);
+    let below = (0..LANES).fold(0, |m, l| m | (u32::from(r[l] < 1.0) << l));
+    (r, below)
+}
+
+/// [`shrink_ratio`] in AVX2 vectors: the same operations in the same order, so the same
+/// bits, and the mask from one compare.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+#[allow(unsafe_code, reason = "AVX2 loads of aligned points")]
+unsafe fn shrink_ratio_avx2(a: &Lanes3, b: &Lanes3, c: &Lanes3, inv: f64) -> (Lane, u32) {
+    use std::arch::x86_64::{
+        _CMP_LT_OQ, _mm256_add_pd, _mm256_cmp_pd, _mm256_load_pd, _mm256_movemask_pd,
+        _mm256_mul_pd, _mm256_set1_pd, _mm256_storeu_pd, _mm256_sub_pd,
+    };
+    // SAFETY: a coordinate's lanes are four values, 32-byte aligned (`Lanes3`).
+    let ld = |p: &Lanes3, k: usize| unsafe { _mm256_load_pd(p[k].as_ptr()) };
+    let u: [__m256d; 3] = std::array::from_fn(|k| _mm256_sub_pd(ld(b, k), ld(a, k)));
+    let v: [__m256d; 3] = std::array::from_fn(|k| _mm256_sub_pd(ld(c, k), ld(a, k)));
+    let m = _mm256_mul_pd;
+    let n = [
+        _mm256_sub_pd(m(u[1], v[2]), m(u[2], v[1])),
+        _mm256_sub_pd(m(u[2], v[0]), m(u[0], v[2])),
+        _mm256_sub_pd(m(u[0], v[1]), m(u[1], v[0])),
+    ];
+    let q = _mm256_add_pd(_mm256_add_pd(m(n[0], n[0]), m(n[1], n[1])), m(n[2], n[2]));
+    let r = m(q, _mm256_set1_pd(inv));
+    let below = _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(r, _mm256_set1_pd(1.0))) as u32;
+    let mut out = [0.0; LANES];
+    // SAFETY: `out` is four values, the store's width.
+    unsafe { _mm256_storeu_pd(out.as_mut_ptr(), r) };
+    (out, below)
+}
+
+/// `Σ_e q_e²` per lane over the surface's edges, `q_e = ‖x_a − x_b‖² − ℓ_e²`, in AVX2
+/// vectors: the operations of [`edge_residual`] and the sum in [`mesh_group_body`], in
+/// the same order, so the same bits (`p`: the interleaved points of the surface's span).
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+#[allow(unsafe_code, reason = "AVX2 loads of aligned points")]
+unsafe fn edge_energy_avx2(s: &SurfaceIndex, p: &[Lanes3]) -> Lane {
+    use std::arch::x86_64::{
+        _mm256_add_pd, _mm256_load_pd, _mm256_mul_pd, _mm256_set1_pd, _mm256_setzero_pd,
+        _mm256_storeu_pd, _mm256_sub_pd,
+    };
+    let first = s.span.start;
+    let mut e = _mm256_setzero_pd();
+    for (&[a, b], &l0) in s.edges.iter().zip(&s.template_edges_sq) {
+        let (pa, pb) = (&p[a as usize - first], &p[b as usize - first]);
+        // SAFETY: a coordinate's lanes are four values, 32-byte aligned (`Lanes3`).
+        let d: [__m256d; 3] = std::array::from_fn(|k| unsafe {
+            _mm256_sub_pd(
+                _mm256_load_pd(pa[k].as_ptr()),
+                _mm256_load_pd(pb[k].as_ptr()),
+            )
+        });
+        let q = _mm256_add_pd(
+            _mm256_add_pd(_mm256_mul_pd(d[0], d[0]), _mm256_mul_pd(d[1], d[1])),
+            _mm256_mul_pd(d[2], d[2]),
+        );
+        let q = _mm256_sub_pd(q, _mm256_set1_pd(l0));
+        e = _mm256_add_pd(e, _mm256_mul_pd(q, q));
+    }
+    let mut out = [0.0; LANES];
+    // SAFETY: `out` is four values, the store's width.
+    unsafe { _mm256_storeu_pd(out.as_mut_ptr(), e) };
+    out
+}
+
 /// Edge `(a, b)`'s difference `x_a − x_b` and `q = ‖x_a − x_b‖² − ℓ²` per lane (`p`: the
 /// interleaved points from global vertex `first`).
 #[inline(always)]
@@ -1310,8 +1430,9 @@ fn edge_residual(p: &[Lanes3], first: usize, [a, b]: [u32; 2], l0: f64) -> (Lane
 }
 
 /// `(L x)_v − (L x̄)_v` for surface vertex `v` per lane; lanes past `used` are zero.
+/// `AVX2`: the caller is compiled for AVX2 (the same bits either way).
 #[inline(always)]
-fn laplacian_residual(
+fn laplacian_residual<const AVX2: bool>(
     s: &SurfaceIndex,
     p: &[Lanes3],
     first: usize,
@@ -1319,12 +1440,51 @@ fn laplacian_residual(
     used: usize,
 ) -> Lanes3 {
     let (cols, ws) = s.laplacian.row(v);
-    let mut y = lanes::weighted_gather(p, cols.iter().zip(ws).map(|(&c, &w)| (c - first, w)));
+    let terms = cols.iter().zip(ws).map(|(&c, &w)| (c - first, w));
+    #[cfg(target_arch = "x86_64")]
+    if AVX2 {
+        #[allow(unsafe_code, reason = "the caller's build has AVX2")]
+        // SAFETY: `AVX2` is set only in builds for CPUs with AVX2 (`mesh_group_avx2`).
+        return unsafe { laplacian_residual_avx2(p, terms, &s.template_laplacian[3 * v..], used) };
+    }
+    let mut y = lanes::weighted_gather(p, terms);
     for (d, yd) in y.iter_mut().enumerate() {
         let c = s.template_laplacian[3 * v + d];
         for (l, y) in yd.iter_mut().enumerate() {
             *y = if l < used { *y - c } else { 0.0 };
         }
+    }
+    y
+}
+
+/// [`laplacian_residual`] in AVX2 vectors (`c`: the template's `(L x̄)_v` first): the
+/// same operations, so the same bits, with the unused lanes cleared by a mask.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+#[allow(unsafe_code, reason = "AVX2 intrinsics and an aligned store")]
+unsafe fn laplacian_residual_avx2(
+    p: &[Lanes3],
+    terms: impl Iterator<Item = (usize, f64)>,
+    c: &[f64],
+    used: usize,
+) -> Lanes3 {
+    use std::arch::x86_64::{
+        _mm256_and_pd, _mm256_castsi256_pd, _mm256_set_epi64x, _mm256_set1_pd, _mm256_store_pd,
+        _mm256_sub_pd,
+    };
+    // SAFETY: the caller's contract.
+    let acc = unsafe { lanes::weighted_gather_avx2(p, terms) };
+    let on = |l: usize| if l < used { -1 } else { 0 };
+    let keep = _mm256_castsi256_pd(_mm256_set_epi64x(on(3), on(2), on(1), on(0)));
+    let mut y = lanes::ZERO3;
+    for (d, (yd, a)) in y.iter_mut().zip(acc).enumerate() {
+        let r = _mm256_and_pd(_mm256_sub_pd(a, _mm256_set1_pd(c[d])), keep);
+        // SAFETY: a coordinate's lanes are four values, 32-byte aligned (`Lanes3`).
+        unsafe { _mm256_store_pd(yd.as_mut_ptr(), r) };
     }
     y
 }
@@ -1910,14 +2070,25 @@ mod tests {
             curvature: true,
             degenerate: true,
         };
-        #[allow(unsafe_code, reason = "the AVX2 build, on a CPU that has AVX2 and FMA")]
-        // SAFETY: `avx2_fma_detected` found both features.
-        let m = unsafe { mesh_group_avx2(&s, &x, 0, all) };
-        let m_p = mesh_group_body(&s, &x, 0, all);
-        let bits = |m: &MeshGroup| [m.edge, m.curvature, m.degenerate].map(f64::to_bits);
-        assert_eq!(bits(&m), bits(&m_p));
-        assert_eq!((&m.points, &m.residuals), (&m_p.points, &m_p.residuals));
-        assert_eq!(m.active, m_p.active);
+        // Both groups: four columns and a partial group of two (the lanes past it masked),
+        // the columns shrunk as in `mesh_loss_equals_the_weighted_mesh_terms` so that the
+        // degenerate term is active.
+        let x = Tensor::from_fn(x.rows(), x.cols(), |r, c| {
+            (0.3 + 0.2 * c as f64) * x.get(r, c)
+        });
+        let mut active = 0;
+        for grp in 0..2 {
+            #[allow(unsafe_code, reason = "the AVX2 build, on a CPU that has AVX2 and FMA")]
+            // SAFETY: `avx2_fma_detected` found both features.
+            let m = unsafe { mesh_group_avx2(&s, &x, grp, all) };
+            let m_p = mesh_group_body::<false>(&s, &x, grp, all);
+            let bits = |m: &MeshGroup| [m.edge, m.curvature, m.degenerate].map(f64::to_bits);
+            assert_eq!(bits(&m), bits(&m_p), "group {grp}");
+            assert_eq!((&m.points, &m.residuals), (&m_p.points, &m_p.residuals));
+            assert_eq!(m.active, m_p.active, "group {grp}");
+            active += m.active.iter().map(Vec::len).sum::<usize>();
+        }
+        assert!(active > 0, "the degenerate term must be active somewhere");
     }
 
     #[test]
