@@ -676,9 +676,12 @@ fn blend_sparse<const L: usize>(
 }
 
 /// Forward skinning of one column: `y_v = T_v x_v + τ` (`τ` the column's offset), handed
-/// to `put(v, y_v)` in vertex order `0..V`.
+/// to `put(v, y_v)` in vertex order `0..V`. `AVX2`: the caller is compiled for AVX2, and
+/// the rigid runs and two-influence vertices run in explicit 4-wide vectors (the same
+/// operations in the same order, so the same bits; the optimiser kept the portable
+/// loops' transforms in scalars).
 #[inline(always)]
-fn skin_col_body(
+fn skin_col_body<const AVX2: bool>(
     weights: &SparseMatrix,
     spans: &[Span],
     clip: std::ops::Range<usize>,
@@ -694,12 +697,32 @@ fn skin_col_body(
             Span::Rigid { start, end, joint } => {
                 let (start, end) = (start.max(clip.start), end.min(clip.end));
                 let c = cols[joint];
+                #[cfg(target_arch = "x86_64")]
+                if AVX2 {
+                    #[allow(unsafe_code, reason = "the caller's build has AVX2")]
+                    // SAFETY: `AVX2` is set only in the AVX2 build (`skin_col_avx2`).
+                    unsafe {
+                        rigid_run_avx2(&c, &tau, x, start..end, put)
+                    };
+                    continue;
+                }
                 for (i, x) in x[3 * start..3 * end].chunks_exact(3).enumerate() {
                     put.put(start + i, apply_columns(&c, x, &tau));
                 }
             }
             Span::Blend2 { start, end, joints } => {
-                for v in start.max(clip.start)..end.min(clip.end) {
+                let vs = start.max(clip.start)..end.min(clip.end);
+                #[cfg(target_arch = "x86_64")]
+                if AVX2 {
+                    let pair = (&cols[joints[0]], &cols[joints[1]]);
+                    #[allow(unsafe_code, reason = "the caller's build has AVX2")]
+                    // SAFETY: `AVX2` is set only in the AVX2 build (`skin_col_avx2`).
+                    unsafe {
+                        blend2_run_avx2(pair, weights, &tau, x, vs, put)
+                    };
+                    continue;
+                }
+                for v in vs {
                     let c = blend_lanes(&cols, &joints, &pair_weights(weights, v));
                     put.put(v, apply_columns(&c, &x[3 * v..3 * v + 3], &tau));
                 }
@@ -1326,6 +1349,97 @@ unsafe fn blended_quads_avx2<P: PosedGrad, D: RestGrad>(
     (a4.map(|a| a.map(|a| a.map(lanes))), g4.map(lanes))
 }
 
+/// [`apply_columns`] in AVX2 vectors, the transform's columns `c` and the offset `tau`
+/// in registers: the same operations in the same order, so the same bits.
+///
+/// # Safety
+/// The CPU must support AVX2; `x` holds at least three values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+#[allow(unsafe_code, reason = "AVX2 intrinsics on the caller's values")]
+unsafe fn apply_columns_avx2(c: &[__m256d; 4], x: &[f64], tau: __m256d) -> [f64; 3] {
+    use std::arch::x86_64::{_mm256_add_pd, _mm256_mul_pd, _mm256_set1_pd, _mm256_storeu_pd};
+    let m = |k: usize| _mm256_mul_pd(c[k], _mm256_set1_pd(x[k]));
+    let y = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(m(0), m(1)), m(2)), c[3]);
+    let mut o = [0.0; 4];
+    // SAFETY: `o` is four values, the store's width.
+    unsafe { _mm256_storeu_pd(o.as_mut_ptr(), _mm256_add_pd(y, tau)) };
+    [o[0], o[1], o[2]]
+}
+
+/// A transform's columns in registers.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+#[allow(unsafe_code, reason = "AVX2 loads of the caller's values")]
+unsafe fn columns_avx2(c: &Columns) -> [__m256d; 4] {
+    // SAFETY: each column is four values, the load's width.
+    c.map(|c| unsafe { std::arch::x86_64::_mm256_loadu_pd(c.as_ptr()) })
+}
+
+/// The rigid run `vs` on one transform (column form `c`) posed and handed to `put`: as
+/// the portable loop of [`skin_col_body`], in AVX2 vectors.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+#[allow(unsafe_code, reason = "AVX2 intrinsics on the caller's values")]
+unsafe fn rigid_run_avx2(
+    c: &Columns,
+    tau: &F4,
+    x: &[f64],
+    vs: std::ops::Range<usize>,
+    put: &mut impl PosedSink,
+) {
+    // SAFETY (this function): the caller's contract.
+    let c = unsafe { columns_avx2(c) };
+    let tau = unsafe { std::arch::x86_64::_mm256_loadu_pd(tau.as_ptr()) };
+    for v in vs {
+        put.put(v, unsafe {
+            apply_columns_avx2(&c, &x[3 * v..3 * v + 3], tau)
+        });
+    }
+}
+
+/// The two-influence vertices `vs` on the transforms `pair` (column form) blended by
+/// their weights, posed and handed to `put`: as the portable loop of [`skin_col_body`]
+/// ([`blend_lanes`] then [`apply_columns`]), in AVX2 vectors.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+#[allow(unsafe_code, reason = "AVX2 intrinsics on the caller's values")]
+unsafe fn blend2_run_avx2(
+    pair: (&Columns, &Columns),
+    weights: &SparseMatrix,
+    tau: &F4,
+    x: &[f64],
+    vs: std::ops::Range<usize>,
+    put: &mut impl PosedSink,
+) {
+    use std::arch::x86_64::{_mm256_add_pd, _mm256_mul_pd, _mm256_set1_pd};
+    // SAFETY (this function): the caller's contract.
+    let (c0, c1) = unsafe { (columns_avx2(pair.0), columns_avx2(pair.1)) };
+    let tau = unsafe { std::arch::x86_64::_mm256_loadu_pd(tau.as_ptr()) };
+    for v in vs {
+        let [w0, w1] = pair_weights(weights, v).map(|w| _mm256_set1_pd(w));
+        let c: [__m256d; 4] = std::array::from_fn(|m| {
+            _mm256_add_pd(_mm256_mul_pd(w0, c0[m]), _mm256_mul_pd(w1, c1[m]))
+        });
+        put.put(v, unsafe {
+            apply_columns_avx2(&c, &x[3 * v..3 * v + 3], tau)
+        });
+    }
+}
+
 /// [`skin_col_body`] compiled for AVX2 (four lanes per instruction instead of two).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
@@ -1338,7 +1452,7 @@ fn skin_col_avx2(
     tau: [f64; 3],
     put: &mut impl PosedSink,
 ) {
-    skin_col_body(weights, spans, clip, t, x, tau, put);
+    skin_col_body::<true>(weights, spans, clip, t, x, tau, put);
 }
 
 /// [`skin_col_backward_body`] compiled for AVX2.
@@ -1456,7 +1570,7 @@ impl SkinKernel {
                 return skin_col_avx2(&self.weights, spans, clip, t, x, tau, put);
             }
         }
-        skin_col_body(&self.weights, spans, clip, t, x, tau, put);
+        skin_col_body::<false>(&self.weights, spans, clip, t, x, tau, put);
     }
 
     /// Backward of [`SkinKernel::forward`] for one column: `∂L/∂y_v` from `gy` (vertex
