@@ -1210,13 +1210,11 @@ unsafe fn rigid_quads_avx2<P: PosedGrad, D: RestGrad>(
     r: &Rows,
     x: &[f64],
 ) -> [[F4; 4]; 3] {
-    use std::arch::x86_64::{
-        _mm256_add_pd, _mm256_mul_pd, _mm256_set1_pd, _mm256_setzero_pd, _mm256_storeu_pd,
-    };
-    let b = |x: f64| _mm256_set1_pd(x);
-    let tau = sw.tau.map(b);
-    let cb: [[__m256d; 3]; 4] = c.map(|c| [b(c[0]), b(c[1]), b(c[2])]);
-    let rb: [[__m256d; 3]; 3] = r.map(|r| [b(r[0]), b(r[1]), b(r[2])]);
+    use std::arch::x86_64::{_mm256_add_pd, _mm256_mul_pd, _mm256_setzero_pd, _mm256_storeu_pd};
+    // SAFETY (these three): the caller's contract.
+    let tau = unsafe { splat_avx2(&[sw.tau]) }[0];
+    let cb = unsafe { splat_avx2(c) };
+    let rb = unsafe { splat_avx2(r) };
     let mut a = [[_mm256_setzero_pd(); 4]; 3];
     for v in vs.step_by(4) {
         // SAFETY (this block): the caller's contract; the slice holds four points.
@@ -1260,6 +1258,25 @@ unsafe fn rigid_quads_avx2<P: PosedGrad, D: RestGrad>(
     out
 }
 
+/// Every value of `m` broadcast to a vector, by plain loops (nested `map`s over
+/// closures compiled to calls outside the AVX2 build, once per run).
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn splat_avx2<const L: usize>(m: &[F4; L]) -> [[__m256d; 4]; L] {
+    use std::arch::x86_64::{_mm256_set1_pd, _mm256_setzero_pd};
+    let mut out = [[_mm256_setzero_pd(); 4]; L];
+    for (o, m) in out.iter_mut().zip(m) {
+        for (o, &m) in o.iter_mut().zip(m) {
+            *o = _mm256_set1_pd(m);
+        }
+    }
+    out
+}
+
 /// [`blended_quads`] in AVX2 vectors: the same operations in the same order, so the
 /// same bits.
 ///
@@ -1277,19 +1294,18 @@ unsafe fn blended_quads_avx2<P: PosedGrad, D: RestGrad>(
     forms: (&[Columns], &[Rows]),
 ) -> PairLanes {
     use std::arch::x86_64::{
-        _mm256_add_pd, _mm256_loadu_pd, _mm256_mul_pd, _mm256_set1_pd, _mm256_setzero_pd,
-        _mm256_storeu_pd,
+        _mm256_add_pd, _mm256_loadu_pd, _mm256_mul_pd, _mm256_setzero_pd, _mm256_storeu_pd,
     };
     let [j0, j1] = joints;
-    let b = |x: f64| _mm256_set1_pd(x);
-    let tau = sw.tau.map(b);
+    // SAFETY (these four): the caller's contract.
+    let tau = unsafe { splat_avx2(&[sw.tau]) }[0];
     // The column form is there only when the gradient needs the posed points.
     let (c0, c1) = if P::NEEDS_POINT {
-        (forms.0[j0].map(|c| c.map(b)), forms.0[j1].map(|c| c.map(b)))
+        unsafe { (splat_avx2(&forms.0[j0]), splat_avx2(&forms.0[j1])) }
     } else {
         ([[_mm256_setzero_pd(); 4]; 4], [[_mm256_setzero_pd(); 4]; 4])
     };
-    let (r0, r1) = (forms.1[j0].map(|r| r.map(b)), forms.1[j1].map(|r| r.map(b)));
+    let (r0, r1) = unsafe { (splat_avx2(&forms.1[j0]), splat_avx2(&forms.1[j1])) };
     let mut a4 = [[[_mm256_setzero_pd(); 4]; 3]; 2];
     let mut g4 = [_mm256_setzero_pd(); 3];
     for v in vs.step_by(4) {
@@ -1340,13 +1356,22 @@ unsafe fn blended_quads_avx2<P: PosedGrad, D: RestGrad>(
             }
         }
     }
-    let lanes = |v: __m256d| {
-        let mut o = [0.0; 4];
-        // SAFETY: `o` is four values, the store's width.
-        unsafe { _mm256_storeu_pd(o.as_mut_ptr(), v) };
-        o
-    };
-    (a4.map(|a| a.map(|a| a.map(lanes))), g4.map(lanes))
+    // Stored by plain loops: nested `map`s compiled to calls outside the AVX2 build, once
+    // per run (runs are short).
+    let mut out: PairLanes = ([[[[0.0; 4]; 4]; 3]; 2], [[0.0; 4]; 3]);
+    for (o, a) in out.0.iter_mut().zip(&a4) {
+        for (o, a) in o.iter_mut().zip(a) {
+            for (o, a) in o.iter_mut().zip(a) {
+                // SAFETY: `o` is four values, the store's width.
+                unsafe { _mm256_storeu_pd(o.as_mut_ptr(), *a) };
+            }
+        }
+    }
+    for (o, g) in out.1.iter_mut().zip(&g4) {
+        // SAFETY: as above.
+        unsafe { _mm256_storeu_pd(o.as_mut_ptr(), *g) };
+    }
+    out
 }
 
 /// [`apply_columns`] in AVX2 vectors, the transform's columns `c` and the offset `tau`
