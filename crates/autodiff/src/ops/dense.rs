@@ -14,7 +14,7 @@
 //! same products 1.3–1.7× faster. Tall outputs are split by rows; a small output with a
 //! tall inner dimension (`Aᵀ·B`) is split along the inner dimension into one partial
 //! product per thread, added in a fixed order. The affine ops' backward runs its two
-//! products, `∂A = ∂Y·Bᵀ` and `∂B = Aᵀ·∂Y`, in one pass over blocks of 1,024 rows
+//! products, `∂A = ∂Y·Bᵀ` and `∂B = Aᵀ·∂Y`, in one pass over blocks of 2,048 rows
 //! instead: each block of `∂Y` is read from memory once for both, and each block's part
 //! of `∂B` is kept and the parts summed in block order, so the bits do not depend on the
 //! thread count.
@@ -434,8 +434,11 @@ fn rows_product_backward(
 }
 
 /// Rows per block of [`by_row_blocks_backward`]: its block of `∂C` (`[rows, n]`) is read by
-/// both products, so it should stay in cache between them.
-const BACKWARD_BLOCK: usize = 1024;
+/// both products, so it should stay in cache (L3 at this size) between them. On Zen 3,
+/// 2,048 rows ran the training step's backward products 1–1.5 ms faster than 1,024 (the
+/// block's `Aᵀ·∂C` on faer has a longer inner dimension, and there are half as many parts
+/// of `∂B` to add), and 512 or 256 rows 3–10 ms slower.
+const BACKWARD_BLOCK: usize = 2048;
 
 /// The backward products of `A·B` in one pass over blocks of [`BACKWARD_BLOCK`] rows, one
 /// task per block: `∂A_r (accum)= ∂C_r·Bᵀ` into `da`'s rows when `da` is given, and the
