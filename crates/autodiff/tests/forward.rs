@@ -539,6 +539,7 @@ fn f32_products_agree_with_f64_to_rounding() {
 
 /// Point products over many columns (four columns per matrix pass) equal the same
 /// products column by column, and their backward is the adjoint: ⟨S x, y⟩ = ⟨x, Sᵀ y⟩.
+/// Some rows of `S` and of `Sᵀ` are empty, as most of a joint regressor's transpose is.
 #[test]
 fn grouped_point_products_match_column_products_and_their_adjoint() {
     let mut t = Vec::new();
@@ -546,7 +547,7 @@ fn grouped_point_products_match_column_products_and_their_adjoint() {
     let vals = random_tensor(r, c, 21);
     for i in 0..r {
         for j in 0..c {
-            if (i * 7 + j * 3) % 5 == 0 {
+            if (i * 7 + j * 3) % 5 == 0 && i % 4 != 1 && j % 6 != 2 {
                 t.push((i, j, vals.get(i, j)));
             }
         }

@@ -62,6 +62,16 @@ struct Csr {
     row_ptr: Vec<usize>,
     col_idx: Vec<usize>,
     val: Vec<f64>,
+    /// The rows that hold an entry, in order (a joint regressor's transpose has 2,057 of
+    /// ICT's 26,719, so its products visit only these).
+    filled: Vec<usize>,
+}
+
+/// The rows of `row_ptr` that hold an entry.
+fn filled_rows(row_ptr: &[usize]) -> Vec<usize> {
+    (0..row_ptr.len().saturating_sub(1))
+        .filter(|&i| row_ptr[i + 1] > row_ptr[i])
+        .collect()
 }
 
 impl Csr {
@@ -88,6 +98,7 @@ impl Csr {
         Self {
             nrows,
             ncols,
+            filled: filled_rows(&row_ptr),
             row_ptr,
             col_idx,
             val,
@@ -124,6 +135,7 @@ impl Csr {
         Self {
             nrows: c,
             ncols: c,
+            filled: filled_rows(&row_ptr),
             row_ptr,
             col_idx,
             val,
@@ -180,12 +192,9 @@ impl Csr {
         const MAX: usize = 4;
         debug_assert!(xs.len() == outs.len() && xs.len() <= MAX);
         let nc = xs.len();
-        for i in 0..self.nrows {
+        // Empty rows (most of a joint regressor's transpose) leave `out` untouched.
+        for &i in &self.filled {
             let r = self.row_ptr[i]..self.row_ptr[i + 1];
-            if r.is_empty() {
-                // Empty rows (most of a joint regressor's transpose) leave `out` untouched.
-                continue;
-            }
             let mut acc = [[0.0; 3]; MAX];
             for (&col, &w) in self.col_idx[r.clone()].iter().zip(&self.val[r]) {
                 for (a, x) in acc.iter_mut().zip(xs) {
