@@ -81,9 +81,15 @@ pub fn add_deinterleaved(points: &[Lanes3], first: usize, outs: &mut [&mut [f64]
         "add_deinterleaved: {} columns",
         outs.len()
     );
-    for (lane, o) in outs.iter_mut().enumerate() {
-        let o = &mut o[3 * first..3 * (first + points.len())];
-        for (o, p) in o.chunks_exact_mut(3).zip(points) {
+    // One pass over the points, each added into every column (the points are read once,
+    // not once per column).
+    let mut cols: Vec<&mut [f64]> = outs
+        .iter_mut()
+        .map(|o| &mut o[3 * first..3 * (first + points.len())])
+        .collect();
+    for (i, p) in points.iter().enumerate() {
+        for (lane, o) in cols.iter_mut().enumerate() {
+            let o = &mut o[3 * i..3 * i + 3];
             o[0] += p[0][lane];
             o[1] += p[1][lane];
             o[2] += p[2][lane];
