@@ -1008,31 +1008,20 @@ struct MeshGroup {
     active: Vec<Vec<u32>>,
 }
 
-/// One group's forward of the identity-mesh terms ([`mesh_group_body`]), compiled for
-/// AVX2 and FMA where the CPU has them.
-fn mesh_group(s: &SurfaceIndex, xv: &Tensor, grp: usize, which: MeshTerms) -> MeshGroup {
-    #[cfg(target_arch = "x86_64")]
-    if facefit_autodiff::ops::avx2_fma_detected() {
-        #[allow(
-            unsafe_code,
-            reason = "`avx2_fma_detected` found the features the build needs"
-        )]
-        // SAFETY: `avx2_fma_detected` found AVX2 and FMA.
-        return unsafe { mesh_group_avx2(s, xv, grp, which) };
-    }
-    mesh_group_body::<false>(s, xv, grp, which)
-}
-
-/// [`mesh_group_body`] compiled for AVX2 and FMA.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn mesh_group_avx2(s: &SurfaceIndex, xv: &Tensor, grp: usize, which: MeshTerms) -> MeshGroup {
-    mesh_group_body::<true>(s, xv, grp, which)
+with_avx2_build! {
+    /// One group's forward of the identity-mesh terms ([`mesh_group_body`]).
+    fn mesh_group, mesh_group_avx2(
+        s: &SurfaceIndex,
+        xv: &Tensor,
+        grp: usize,
+        which: MeshTerms
+    ) -> MeshGroup = mesh_group_body::<AVX2>
 }
 
 /// One group's forward of the identity-mesh terms: the points of columns
 /// `grp·LANES..` interleaved once, the three energies, and what backward needs.
-/// `AVX2`: the caller is compiled for AVX2 (the Laplacian's gather then runs 4-wide).
+/// `AVX2`: the caller is compiled for AVX2 (the edge sum, the Laplacian's gather and the
+/// shrink test then run in intrinsics).
 #[inline(always)]
 fn mesh_group_body<const AVX2: bool>(
     s: &SurfaceIndex,
@@ -1044,24 +1033,23 @@ fn mesh_group_body<const AVX2: bool>(
     let xs = group_cols(xv, grp);
     let lanes_used = xs.len();
     let p = lanes::interleave(&xs, s.span.clone());
-    let mut e = [0.0; LANES];
-    if which.edge {
+    let edge = if which.edge {
         #[cfg(target_arch = "x86_64")]
-        if AVX2 {
+        let sum = if AVX2 {
             #[allow(unsafe_code, reason = "the caller's build has AVX2")]
             // SAFETY: `AVX2` is set only in builds for CPUs with AVX2 (`mesh_group_avx2`).
             unsafe {
-                e = edge_energy_avx2(s, &p);
+                edge_energy_avx2(s, &p)
             }
-        }
-        if !AVX2 || cfg!(not(target_arch = "x86_64")) {
-            for (&ab, &l0) in s.edges.iter().zip(&s.template_edges_sq) {
-                let q = edge_residual(&p, first, ab, l0).1;
-                e = lanes::add(e, lanes::mul(q, q));
-            }
-        }
-    }
-    let edge = lanes::sum_lanes(e, lanes_used);
+        } else {
+            edge_energy(s, &p)
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let sum = edge_energy(s, &p);
+        lanes::sum_lanes(sum, lanes_used)
+    } else {
+        0.0
+    };
     let mut e = [0.0; LANES];
     // A plain loop: `map(..).collect()` runs in the iterator's `fold`, which is not
     // inlined into the AVX2 build and so would run in the baseline's instructions.
@@ -1382,9 +1370,20 @@ unsafe fn shrink_ratio_avx2(a: &Lanes3, b: &Lanes3, c: &Lanes3, inv: f64) -> (La
     (out, below)
 }
 
-/// `Σ_e q_e²` per lane over the surface's edges, `q_e = ‖x_a − x_b‖² − ℓ_e²`, in AVX2
-/// vectors: the operations of [`edge_residual`] and the sum in [`mesh_group_body`], in
-/// the same order, so the same bits (`p`: the interleaved points of the surface's span).
+/// `Σ_e q_e²` per lane over the surface's edges, `q_e = ‖x_a − x_b‖² − ℓ_e²` (`p`: the
+/// interleaved points of the surface's span).
+#[inline(always)]
+fn edge_energy(s: &SurfaceIndex, p: &[Lanes3]) -> Lane {
+    let mut e = [0.0; LANES];
+    for (&ab, &l0) in s.edges.iter().zip(&s.template_edges_sq) {
+        let q = edge_residual(p, s.span.start, ab, l0).1;
+        e = lanes::add(e, lanes::mul(q, q));
+    }
+    e
+}
+
+/// [`edge_energy`] in AVX2 vectors: the operations of [`edge_residual`] and the sum in
+/// the same order, so the same bits.
 ///
 /// # Safety
 /// The CPU must support AVX2.
@@ -1445,7 +1444,9 @@ fn laplacian_residual<const AVX2: bool>(
     if AVX2 {
         #[allow(unsafe_code, reason = "the caller's build has AVX2")]
         // SAFETY: `AVX2` is set only in builds for CPUs with AVX2 (`mesh_group_avx2`).
-        return unsafe { laplacian_residual_avx2(p, terms, &s.template_laplacian[3 * v..], used) };
+        return unsafe {
+            laplacian_residual_avx2(p, terms, &s.template_laplacian[3 * v..3 * v + 3], used)
+        };
     }
     let mut y = lanes::weighted_gather(p, terms);
     for (d, yd) in y.iter_mut().enumerate() {
@@ -1457,7 +1458,7 @@ fn laplacian_residual<const AVX2: bool>(
     y
 }
 
-/// [`laplacian_residual`] in AVX2 vectors (`c`: the template's `(L x̄)_v` first): the
+/// [`laplacian_residual`] in AVX2 vectors (`c`: the template's `(L x̄)_v`): the
 /// same operations, so the same bits, with the unused lanes cleared by a mask.
 ///
 /// # Safety

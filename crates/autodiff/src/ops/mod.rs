@@ -42,9 +42,32 @@ pub fn avx2_fma_detected() -> bool {
 /// `#[target_feature]` copy of the same code: the same bits, four lanes per instruction
 /// instead of two) where [`avx2_fma_detected`] finds the features, and as built
 /// otherwise. `$body` should be `#[inline(always)]` and written as plain loops: closures
-/// and iterator adapters it hands on may compile outside the AVX2 build.
+/// and iterator adapters it hands on may compile outside the AVX2 build. Written
+/// `= $body::<AVX2>`, the body takes a `const AVX2: bool`, true in the AVX2 build (for
+/// kernels that call intrinsics there).
 #[macro_export]
 macro_rules! with_avx2_build {
+    ($(#[$doc:meta])* fn $name:ident, $avx2:ident ($($arg:ident: $ty:ty),*) -> $ret:ty = $body:ident::<AVX2>) => {
+        $(#[$doc])*
+        fn $name($($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            if $crate::ops::avx2_fma_detected() {
+                #[allow(
+                    unsafe_code,
+                    reason = "`avx2_fma_detected` found the features the build needs"
+                )]
+                // SAFETY: `avx2_fma_detected` found AVX2 and FMA.
+                return unsafe { $avx2($($arg),*) };
+            }
+            $body::<false>($($arg),*)
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        fn $avx2($($arg: $ty),*) -> $ret {
+            $body::<true>($($arg),*)
+        }
+    };
     ($(#[$doc:meta])* fn $name:ident, $avx2:ident ($($arg:ident: $ty:ty),*) -> $ret:ty = $body:ident) => {
         $(#[$doc])*
         fn $name($($arg: $ty),*) -> $ret {
