@@ -7,8 +7,9 @@
 //! large part of its work. Here a micro-tile of 8 rows × 6 columns of `C` keeps twelve
 //! 4-lane accumulators in registers and broadcasts `B`'s values from a copy packed tile
 //! by tile ([`PackedB`], made once per product). `A` is copied a chunk of 32 panels (256
-//! rows) at a time into a small buffer, each panel's column one cache line (the copy
-//! prefetches the next chunk's rows), and each tile of `C` is then swept down the chunk:
+//! rows) at a time into a small buffer, each panel's column one cache line (the chunk's
+//! micro-tiles prefetch the next chunk's rows, a few lines each), and each tile of `C`
+//! is then swept down the chunk:
 //! the micro-tile's loads of `A` come from one place in L2 instead of from `k` pages
 //! `lda` apart (more pages than the L1 TLB holds), and a tile's six columns of `C` are
 //! written in order. The rows of `C` a tile adds into next are prefetched too, which
@@ -224,20 +225,35 @@ unsafe fn panels_avx2(
         for p in 0..k {
             for q in 0..np {
                 let i = (c0 + q) * MR;
-                // SAFETY: row `i + 7 < r` of column `p < k` (the caller's bound); the
-                // prefetch of the next chunk's rows only hints and may point past the end.
+                // SAFETY: row `i + 7 < r` of column `p < k` (the caller's bound).
                 unsafe {
                     let ap = a.add(p * lda + i);
-                    _mm_prefetch::<_MM_HINT_T0>(ap.wrapping_add(CHUNK * MR).cast());
                     let dst = pa[q * k + p].0.as_mut_ptr();
                     _mm256_store_pd(dst, _mm256_loadu_pd(ap));
                     _mm256_store_pd(dst.add(4), _mm256_loadu_pd(ap.add(4)));
                 }
             }
         }
+        // The next chunk's rows of `A`, a few lines per micro-tile, so that its copy
+        // finds them in cache. Prefetched all at once during the copy instead, they left
+        // the copy waiting on memory for 11% of the kernel's time on Zen 3 (6% so).
+        let next = NextChunk::new(c0 + np, CHUNK.min(panels - c0 - np), k, nt * np);
+        let mut fetch = (0, 0);
         for t in 0..nt {
             for q in 0..np {
                 let i = (c0 + q) * MR;
+                for _ in 0..next.per_tile {
+                    let (p, qq) = fetch;
+                    if p < k {
+                        let ap = a.wrapping_add(p * lda + (next.first + qq) * MR);
+                        _mm_prefetch::<_MM_HINT_T0>(ap.cast());
+                        fetch = if qq + 1 < next.panels {
+                            (p, qq + 1)
+                        } else {
+                            (p + 1, 0)
+                        };
+                    }
+                }
                 // The next panel's rows of this tile of `C`, so that they are in cache when
                 // that tile adds into them (a hint: it may point past the end).
                 for jj in 0..NR.min(n - t * NR) {
@@ -285,6 +301,33 @@ unsafe fn panels_avx2(
         }
     }
     panels * MR
+}
+
+/// The panels of the chunk after the current one, and how many of its lines (one per
+/// panel and column of `A`) each of the current chunk's micro-tiles prefetches.
+#[derive(Clone, Copy)]
+struct NextChunk {
+    /// Its first panel.
+    first: usize,
+    /// Its panels (0 past the last chunk).
+    panels: usize,
+    /// Lines per micro-tile: all `panels · k` of them spread over `tiles`.
+    per_tile: usize,
+}
+
+impl NextChunk {
+    fn new(first: usize, panels: usize, k: usize, tiles: usize) -> Self {
+        let per_tile = if panels == 0 {
+            0
+        } else {
+            (panels * k).div_ceil(tiles.max(1))
+        };
+        Self {
+            first,
+            panels,
+            per_tile,
+        }
+    }
 }
 
 #[cfg(test)]
