@@ -235,8 +235,8 @@ unsafe fn panels_avx2(
             }
         }
         // The next chunk's rows of `A`, a few lines per micro-tile, so that its copy
-        // finds them in cache. Prefetched all at once during the copy instead, they left
-        // the copy waiting on memory for 11% of the kernel's time on Zen 3 (6% so).
+        // finds them in cache. Prefetched all at once during the copy, they left the copy
+        // waiting on memory for 11% of the kernel's time on Zen 3; spread out, 6%.
         let next = NextChunk::new(c0 + np, CHUNK.min(panels - c0 - np), k, nt * np);
         let mut fetch = (0, 0);
         for t in 0..nt {
