@@ -7,15 +7,22 @@
 //! [V,5]` (`f8`, or `f4` on read), `landmarks [68] i8`, `face_offsets [F+1] i8`,
 //! `face_vertices [C] i4`, `uvs [T,2] f8`, `face_uvs [C] i4`. Files are written to a
 //! temporary file in the target folder and renamed into place.
+//!
+//! An `.npz` is a zip archive of `.npy` files named after their arrays; numpy writes its
+//! entries stored or deflated, and those are the two methods read here.
 
 use crate::skeleton::{JOINT_NAMES, JOINT_PARENTS, N_INFLUENCES, N_JOINTS, Skeleton};
 use crate::{FaceModel, ModelError, Region};
 use facefit_mesh::{MaterialGroup, Topology};
 use faer::Mat;
 use npyz::WriterBuilder;
-use npyz::npz::{NpzArchive, NpzWriter};
 use std::io::{Read, Seek, Write};
 use std::path::Path;
+
+/// The archive being written: the `.npy` entries go in one by one.
+type NpzWriter<W> = zip::ZipWriter<W>;
+/// The archive being read.
+type NpzArchive<R> = zip::ZipArchive<R>;
 
 /// Format name stored in the metadata.
 pub const FORMAT: &str = "facefit-model";
@@ -68,7 +75,7 @@ pub fn save_as(model: &FaceModel, path: &Path, precision: Precision) -> Result<(
     facefit_mesh::write_atomic(path, |w| {
         let mut npz = NpzWriter::new(w);
         write_all(model, &mut npz, precision)?;
-        npz.zip_writer().finish()?;
+        npz.finish()?;
         Ok(())
     })?;
     Ok(())
@@ -95,9 +102,8 @@ fn array<W: Write + Seek, T: npyz::AutoSerialize>(
     let opts = zip::write::FileOptions::default()
         .compression_method(zip::CompressionMethod::Deflated)
         .compression_level(Some(1));
-    let zip = npz.zip_writer();
-    zip.start_file(npyz::npz::file_name_from_array_name(name), opts)?;
-    zip.write_all(&bytes)
+    npz.start_file(format!("{name}.npy"), opts)?;
+    npz.write_all(&bytes)
 }
 
 fn floats<W: Write + Seek>(
@@ -251,14 +257,25 @@ fn entry<'a, R: Read + Seek>(
     path: &Path,
     name: &str,
 ) -> Result<npyz::NpyFile<zip::read::ZipFile<'a>>, ModelError> {
-    npz.by_name(name)
-        .map_err(|e| ModelError::invalid(path, name, e.to_string()))?
-        .ok_or_else(|| ModelError::invalid(path, name, "array missing from the model file"))
+    let file = match npz.by_name(&format!("{name}.npy")) {
+        Ok(f) => f,
+        Err(zip::result::ZipError::FileNotFound) => {
+            return Err(ModelError::invalid(
+                path,
+                name,
+                "array missing from the model file",
+            ));
+        }
+        Err(e) => return Err(ModelError::invalid(path, name, e.to_string())),
+    };
+    npyz::NpyFile::new(file).map_err(|e| ModelError::invalid(path, name, e.to_string()))
 }
 
 /// Reads a model file written by [`save`] (or by numpy following `data_schema/model.md`).
 pub fn load(path: &Path) -> Result<FaceModel, ModelError> {
-    let npz = NpzArchive::open(path).map_err(|e| ModelError::io(path, e))?;
+    let file = std::fs::File::open(path).map_err(|e| ModelError::io(path, e))?;
+    let npz = NpzArchive::new(std::io::BufReader::new(file))
+        .map_err(|e| ModelError::io(path, e.into()))?;
     let mut r = Reader { npz, path };
     let (meta_bytes, _) = r.read::<u8, u8>("metadata_json", &[None])?;
     let meta: Metadata =

@@ -180,6 +180,98 @@ fn model_file_round_trips() {
     assert_eq!(&back, m);
 }
 
+/// A Python with numpy: `$FACEFIT_PYTHON`, else `.venv/bin/python` (scripts/setup-python.sh).
+fn python_with_numpy() -> Option<std::path::PathBuf> {
+    std::env::var_os("FACEFIT_PYTHON")
+        .map(std::path::PathBuf::from)
+        .into_iter()
+        .chain([facefit_testdata::workspace_root().join(".venv/bin/python")])
+        .find(|p| {
+            std::process::Command::new(p)
+                .args(["-c", "import numpy"])
+                .output()
+                .is_ok_and(|o| o.status.success())
+        })
+}
+
+/// The model file is what `numpy.load` reads, and what numpy writes back is a model file:
+/// numpy opens ours and finds every array with its shape and values (the template's sum and
+/// one basis entry, to 1e-12), and the arrays re-saved by `np.savez` (stored entries) and
+/// `np.savez_compressed` (deflated) load back equal to the original.
+#[test]
+fn numpy_reads_the_model_file_and_writes_one_back() {
+    let Some(python) = python_with_numpy() else {
+        if std::env::var("FACEFIT_SKIP_SKLEARN").is_ok_and(|v| v == "1") {
+            return;
+        }
+        panic!(
+            "no Python with numpy (tried $FACEFIT_PYTHON and .venv/bin/python): run \
+             `scripts/setup-python.sh`, or set FACEFIT_SKIP_SKLEARN=1 to skip this test"
+        );
+    };
+    let (m, _) = model();
+    let dir = tempfile::tempdir().unwrap();
+    let ours = dir.path().join("ours.npz");
+    file::save(m, &ours).unwrap();
+    let script = r#"
+import json, sys
+import numpy as np
+src, stored, deflated = sys.argv[1:4]
+with np.load(src) as z:
+    arrays = {k: z[k] for k in z.files}
+np.savez(stored, **arrays)
+np.savez_compressed(deflated, **arrays)
+print(json.dumps({
+    "shapes": {k: list(v.shape) for k, v in arrays.items()},
+    "template_sum": float(arrays["template"].sum()),
+    "identity_3_100_1": float(arrays["identity_basis"][3, 100, 1]),
+    "metadata": json.loads(arrays["metadata_json"].tobytes())["format"],
+}))
+"#;
+    let (stored, deflated) = (
+        dir.path().join("stored.npz"),
+        dir.path().join("deflated.npz"),
+    );
+    let out = std::process::Command::new(&python)
+        .args(["-c", script])
+        .args([&ours, &stored, &deflated])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "numpy failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let got: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = m.n_vertices();
+    let shape =
+        |name: &str| -> Vec<usize> { serde_json::from_value(got["shapes"][name].clone()).unwrap() };
+    assert_eq!(shape("template"), [v, 3]);
+    assert_eq!(shape("identity_basis"), [m.n_identity(), v, 3]);
+    assert_eq!(shape("expression_basis"), [m.n_expressions(), v, 3]);
+    assert_eq!(shape("joint_regressor"), [4, v]);
+    assert_eq!(shape("skin_weights"), [v, 5]);
+    assert_eq!(shape("landmarks"), [68]);
+    assert_eq!(got["metadata"], "facefit-model");
+    let sum: f64 = m.template.iter().flatten().sum();
+    assert_abs_diff_eq!(
+        got["template_sum"].as_f64().unwrap(),
+        sum,
+        epsilon = 1e-12 * sum.abs()
+    );
+    // Row 3·100 + 1 of the `[3V, K]` basis is vertex 100's y.
+    let want = m.identity_basis[(3 * 100 + 1, 3)];
+    assert_abs_diff_eq!(
+        got["identity_3_100_1"].as_f64().unwrap(),
+        want,
+        epsilon = 1e-12
+    );
+    for path in [&stored, &deflated] {
+        let back = file::load(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert!(&back == m, "{} differs from the model", path.display());
+    }
+}
+
 #[test]
 fn batch_and_f32_agree_with_single_f64() {
     let (m, _) = model();
