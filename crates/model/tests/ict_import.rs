@@ -180,27 +180,13 @@ fn model_file_round_trips() {
     assert_eq!(&back, m);
 }
 
-/// A Python with numpy: `$FACEFIT_PYTHON`, else `.venv/bin/python` (scripts/setup-python.sh).
-fn python_with_numpy() -> Option<std::path::PathBuf> {
-    std::env::var_os("FACEFIT_PYTHON")
-        .map(std::path::PathBuf::from)
-        .into_iter()
-        .chain([facefit_testdata::workspace_root().join(".venv/bin/python")])
-        .find(|p| {
-            std::process::Command::new(p)
-                .args(["-c", "import numpy"])
-                .output()
-                .is_ok_and(|o| o.status.success())
-        })
-}
-
 /// The model file is what `numpy.load` reads, and what numpy writes back is a model file:
 /// numpy opens ours and finds every array with its shape and values (the template's sum and
 /// one basis entry, to 1e-12), and the arrays re-saved by `np.savez` (stored entries) and
 /// `np.savez_compressed` (deflated) load back equal to the original.
 #[test]
 fn numpy_reads_the_model_file_and_writes_one_back() {
-    let Some(python) = python_with_numpy() else {
+    let Some(python) = facefit_testdata::python_with("numpy") else {
         if std::env::var("FACEFIT_SKIP_SKLEARN").is_ok_and(|v| v == "1") {
             return;
         }

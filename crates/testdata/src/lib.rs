@@ -1,5 +1,5 @@
 //! Test support only: finds the real ICT-FaceKit `FaceXModel/` folder for tests and
-//! benchmarks.
+//! benchmarks, and the Python that oracle scripts run in.
 //!
 //! Order: `$FACEFIT_ICT_DIR` if set; else `<workspace>/target/ict/FaceXModel`, unpacked on
 //! first use from `<workspace>/../shared/ict-facekit/FaceXModel.tar.xz` (read-only; never
@@ -23,6 +23,23 @@ pub fn workspace_root() -> PathBuf {
         .find(|d| d.join("Cargo.lock").is_file())
         .unwrap_or(&start)
         .to_path_buf()
+}
+
+/// A Python interpreter for oracle scripts that can `import {modules}` (for example
+/// `"numpy"` or `"sklearn, numpy"`): `$FACEFIT_PYTHON` if it can, else the project's
+/// `.venv/bin/python` (`scripts/setup-python.sh`); `None` if neither can.
+pub fn python_with(modules: &str) -> Option<PathBuf> {
+    let import = format!("import {modules}");
+    std::env::var_os("FACEFIT_PYTHON")
+        .map(PathBuf::from)
+        .into_iter()
+        .chain([workspace_root().join(".venv/bin/python")])
+        .find(|p| {
+            Command::new(p)
+                .args(["-c", &import])
+                .output()
+                .is_ok_and(|o| o.status.success())
+        })
 }
 
 /// The shared data folder beside the checkout (`<root>/../shared`).

@@ -120,18 +120,7 @@ pub fn workspace_root() -> PathBuf {
 /// The Python interpreter for oracle scripts: `FACEFIT_PYTHON`, else the project venv.
 /// Returns `None` when neither has scikit-learn.
 pub fn python_with_sklearn() -> Option<PathBuf> {
-    let candidates: Vec<PathBuf> = std::env::var_os("FACEFIT_PYTHON")
-        .map(PathBuf::from)
-        .into_iter()
-        .chain(std::iter::once(workspace_root().join(".venv/bin/python")))
-        .collect();
-    candidates.into_iter().find(|p| {
-        Command::new(p)
-            .args(["-c", "import sklearn, numpy"])
-            .output()
-            .map(|o| o.status.success())
-            .unwrap_or(false)
-    })
+    facefit_testdata::python_with("sklearn, numpy")
 }
 
 /// Whether the sklearn oracle may be skipped (`FACEFIT_SKIP_SKLEARN=1`).
