@@ -751,8 +751,8 @@ fn tall_f64_backward_equals_the_formulas_on_any_thread_count() {
     }
 }
 
-/// `matmul_add_pair` equals `matmul_add` then `matmul_add_rows`, in value and in every
-/// input's gradient, with an op on `Y1` recorded between its two outputs, for a tall
+/// `matmul_add_pair` equals `matmul_add` then `matmul_add_rows`, in both values and in
+/// every input's gradient, with an op on `Y1` recorded between its two outputs, for a tall
 /// problem (the row-block path) and a small one; `matmul_add_pair_f32` gives the bits
 /// of `matmul_add_f32` then `matmul_add_rows_f32`.
 #[test]
@@ -770,7 +770,7 @@ fn the_affine_pair_equals_the_two_products_apart() {
         let run = |pair: bool| {
             let mut g = Tape::new();
             let v: Vec<Var> = inputs.iter().map(|x| g.param(x.clone())).collect();
-            let (y1, y2) = if pair {
+            let (y1v, y1, y2) = if pair {
                 let (a, e) = ([&v[0], &v[1], &v[2]], [&v[3], &v[4]]);
                 let (y1, pending) = if f32 {
                     g.matmul_add_pair_f32(a, e, &rows)
@@ -778,17 +778,19 @@ fn the_affine_pair_equals_the_two_products_apart() {
                     g.matmul_add_pair(a, e, &rows)
                 };
                 let q = g.sum_squares(&y1);
-                (q, g.record_pending(pending))
+                (g.value(&y1).clone(), q, g.record_pending(pending))
             } else if f32 {
                 let y1 = g.matmul_add_f32(&v[0], &v[1], &v[2]);
                 let q = g.sum_squares(&y1);
-                (q, g.matmul_add_rows_f32(&v[3], &v[4], &y1, &rows))
+                let y2 = g.matmul_add_rows_f32(&v[3], &v[4], &y1, &rows);
+                (g.value(&y1).clone(), q, y2)
             } else {
                 let y1 = g.matmul_add(&v[0], &v[1], &v[2]);
                 let q = g.sum_squares(&y1);
-                (q, g.matmul_add_rows(&v[3], &v[4], &y1, &rows))
+                let y2 = g.matmul_add_rows(&v[3], &v[4], &y1, &rows);
+                (g.value(&y1).clone(), q, y2)
             };
-            let y2v = g.value(&y2).clone();
+            let y2v = [y1v, g.value(&y2).clone()];
             let s = g.sum_squares(&y2);
             let l = g.add(&s, &y1);
             let grads = g.backward(l);
@@ -801,8 +803,10 @@ fn the_affine_pair_equals_the_two_products_apart() {
             assert_eq!(g_pair, g_apart, "m {m}: f32 gradients");
             continue;
         }
-        for (a, b) in y_pair.as_slice().iter().zip(y_apart.as_slice()) {
-            assert_relative_eq!(*a, *b, max_relative = 1e-12, epsilon = 1e-12);
+        for (yp, ya) in y_pair.iter().zip(&y_apart) {
+            for (a, b) in yp.as_slice().iter().zip(ya.as_slice()) {
+                assert_relative_eq!(*a, *b, max_relative = 1e-12, epsilon = 1e-12);
+            }
         }
         for (i, (ga, gb)) in g_pair.iter().zip(&g_apart).enumerate() {
             let scale = gb.max_abs();
