@@ -181,9 +181,9 @@ fn model_file_round_trips() {
 }
 
 /// The model file is what `numpy.load` reads, and what numpy writes back is a model file:
-/// numpy opens ours and finds every array with its shape and values (the template's sum and
-/// one basis entry, to 1e-12), and the arrays re-saved by `np.savez` (stored entries) and
-/// `np.savez_compressed` (deflated) load back equal to the original.
+/// numpy opens ours and finds every array with its shape and values (the template's sum
+/// to rounding, one basis entry to 1e-12), and the arrays re-saved by `np.savez` (stored
+/// entries) and `np.savez_compressed` (deflated) load back equal to the original.
 #[test]
 fn numpy_reads_the_model_file_and_writes_one_back() {
     let Some(python) = facefit_testdata::python_with("numpy") else {
@@ -239,11 +239,14 @@ print(json.dumps({
     assert_eq!(shape("skin_weights"), [v, 5]);
     assert_eq!(shape("landmarks"), [68]);
     assert_eq!(got["metadata"], "facefit-model");
+    // numpy sums pairwise and this in order: they differ by rounding, at most about
+    // `3V·ε·Σ|x|` (2e-11 of it).
     let sum: f64 = m.template.iter().flatten().sum();
+    let abs: f64 = m.template.iter().flatten().map(|x| x.abs()).sum();
     assert_abs_diff_eq!(
         got["template_sum"].as_f64().unwrap(),
         sum,
-        epsilon = 1e-12 * sum.abs()
+        epsilon = 1e-10 * abs
     );
     // Row 3·100 + 1 of the `[3V, K]` basis is vertex 100's y.
     let want = m.identity_basis[(3 * 100 + 1, 3)];
