@@ -109,8 +109,25 @@ pub trait Graph {
         dense::matmul_add_pair_f32(self, [a, b, d], [e, f], rows)
     }
 
-    /// Records the second output of [`Graph::matmul_add_pair`] or
-    /// [`Graph::matmul_add_pair_f32`].
+    /// [`Graph::matmul_add_pair`] with a constant `E` kept by blocks of rows
+    /// ([`crate::BlockRows`]): `Y2 = Y1 + E·F` runs each block's product on its kept
+    /// columns only, and backward gives `∂F = Eᵀ·∂Y2` block by block (no gradient for
+    /// `E`). The products are those of the matrix the blocks hold
+    /// ([`crate::BlockRows::to_tensor`]).
+    ///
+    /// # Panics
+    /// If the shapes do not fit.
+    fn matmul_add_pair_blocks(
+        &mut self,
+        [a, b, d]: [&Self::Var; 3],
+        e: &std::sync::Arc<crate::BlockRows>,
+        f: &Self::Var,
+    ) -> (Self::Var, dense::PendingAffine<Self::Var>) {
+        dense::matmul_add_pair_blocks(self, [a, b, d], e, f)
+    }
+
+    /// Records the second output of [`Graph::matmul_add_pair`],
+    /// [`Graph::matmul_add_pair_f32`] or [`Graph::matmul_add_pair_blocks`].
     fn record_pending(&mut self, pending: dense::PendingAffine<Self::Var>) -> Self::Var {
         dense::record_pending(self, pending)
     }

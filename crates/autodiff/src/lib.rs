@@ -31,6 +31,7 @@ mod tape;
 mod tensor;
 
 pub use graph::Graph;
+pub use ops::block_rows::BlockRows;
 pub use ops::sparse::{SparseError, SparseMatrix};
 pub use tape::{BackwardCtx, BackwardFn, Grads, NoTape, NodeTime, Tape, Var};
 pub use tensor::{ColumnWriter, Tensor};

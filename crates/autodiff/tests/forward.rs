@@ -819,3 +819,72 @@ fn the_affine_pair_equals_the_two_products_apart() {
         }
     }
 }
+
+/// `matmul_add_pair_blocks` equals `matmul_add_pair` on the matrix its blocks hold, in
+/// both outputs and every input's gradient, for a tall problem (the row-block path) and
+/// a small one, with a broadcast and a full addend; the floor drops what it should.
+#[test]
+fn the_block_pair_equals_the_dense_pair_on_the_kept_matrix() {
+    use facefit_autodiff::BlockRows;
+    use std::sync::Arc;
+    for (m, broadcast) in [(20_000, true), (20_000, false), (40, true), (300, false)] {
+        let (k, ne, n) = (3, 6, 5);
+        // E: zero blocks, blocks of tiny entries and full blocks, by block and column.
+        let r = random_tensor(m, ne, 4);
+        let e = Tensor::from_fn(m, ne, |i, j| match (i / 256 + j) % 3 {
+            0 => 0.0,
+            1 => 1e-6 * r.get(i, j),
+            _ => r.get(i, j),
+        });
+        let blocks = Arc::new(BlockRows::new(&e, 1e-5));
+        let kept = blocks.to_tensor();
+        let dropped = (0..m).flat_map(|i| (0..ne).map(move |j| (i, j)));
+        let max_dropped = dropped
+            .map(|(i, j)| (e.get(i, j) - kept.get(i, j)).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            max_dropped > 0.0 && max_dropped <= 1e-5,
+            "m {m}: {max_dropped}"
+        );
+        let inputs = [
+            random_tensor(m, k, 1),
+            random_tensor(k, n, 2),
+            random_tensor(m, if broadcast { 1 } else { n }, 3),
+            random_tensor(ne, n, 5),
+        ];
+        let run = |with_blocks: bool| {
+            let mut g = Tape::new();
+            let v: Vec<Var> = inputs.iter().map(|x| g.param(x.clone())).collect();
+            let a = [&v[0], &v[1], &v[2]];
+            let (y1, pending) = if with_blocks {
+                g.matmul_add_pair_blocks(a, &blocks, &v[3])
+            } else {
+                let ev = g.constant(kept.clone());
+                g.matmul_add_pair(a, [&ev, &v[3]], std::slice::from_ref(&(0..m)))
+            };
+            let q = g.sum_squares(&y1);
+            let y2 = g.record_pending(pending);
+            let values = [g.value(&y1).clone(), g.value(&y2).clone()];
+            let s = g.sum_squares(&y2);
+            let l = g.add(&s, &q);
+            let grads = g.backward(l);
+            let gs: Vec<Tensor> = v.iter().map(|x| grads.wrt(*x).unwrap().clone()).collect();
+            (values, gs)
+        };
+        let ((y_blocks, g_blocks), (y_dense, g_dense)) = (run(true), run(false));
+        for (yb, yd) in y_blocks.iter().zip(&y_dense) {
+            for (a, b) in yb.as_slice().iter().zip(yd.as_slice()) {
+                assert_relative_eq!(*a, *b, max_relative = 1e-12, epsilon = 1e-12);
+            }
+        }
+        for (i, (ga, gb)) in g_blocks.iter().zip(&g_dense).enumerate() {
+            let scale = gb.max_abs();
+            for (a, b) in ga.as_slice().iter().zip(gb.as_slice()) {
+                assert!(
+                    (a - b).abs() <= 1e-12 * scale,
+                    "m {m}, input {i}: {a} vs {b}"
+                );
+            }
+        }
+    }
+}

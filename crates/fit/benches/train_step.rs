@@ -10,7 +10,9 @@
 //! backward, Adam, and the step op by op, forward and backward, from a profiled tape; then
 //! the products, faer's square-product rate and the memory rate on `[3V, N]` arrays);
 //! set `FACEFIT_BENCH_NO_BREAKDOWN=1` to skip it, `FACEFIT_BENCH_PRODUCTS=f32` to break down
-//! the step with `products = "f32"` instead.
+//! the step with `products = "f32"` instead. `FACEFIT_BENCH_EXPRESSION_FLOOR=0` runs
+//! everything with the exact expression product instead of the recipe's
+//! `expression_floor`.
 //! Threads: run with `RAYON_NUM_THREADS=1` and `=2`.
 //!
 //! `cargo bench -p facefit-fit --bench train_step`
@@ -68,10 +70,14 @@ fn setup() -> &'static Setup {
             .into_par_iter()
             .map(|i| synth_scan(&model, &ev, &opts, i))
             .collect();
-        let config = TrainConfig::default_recipe();
+        let mut config = TrainConfig::default_recipe();
+        if let Ok(floor) = std::env::var("FACEFIT_BENCH_EXPRESSION_FLOOR") {
+            config.expression_floor = floor.parse().expect("a floor in cm, e.g. 0");
+        }
         let positions: Vec<Vec<[f64; 3]>> = scans.iter().map(|s| s.positions.clone()).collect();
-        let problem =
+        let mut problem =
             Problem::new(&model, &positions, None, &config.surface_region).expect("problem");
+        problem.set_expression_floor(config.expression_floor);
         let resolved: Vec<_> = scans
             .iter()
             .map(|s| s.params.to_theta(&model).expect("resolve"))
@@ -85,9 +91,12 @@ fn setup() -> &'static Setup {
             translation: Tensor::from_fn(3, N, |r, c| resolved[c].translation[r]),
         };
         eprintln!(
-            "setup: N = {N}, V = {}, K = {K}, E = {e}, surface V_s = {}, {:.1} s",
+            "setup: N = {N}, V = {}, K = {K}, E = {e}, surface V_s = {}, expression floor {} cm \
+             (Ψβ keeps {:.1}% of Ψ), {:.1} s",
             problem.n_vertices(),
             problem.surface.vertices.len(),
+            config.expression_floor,
+            100.0 * problem.expression_blocks.kept(),
             t0.elapsed().as_secs_f64()
         );
         Setup {

@@ -115,6 +115,10 @@ pub struct TrainConfig {
     pub checkpoint_every: usize,
     /// Arithmetic of the dense products: `f64`, or `f32` for a faster step.
     pub products: Products,
+    /// cm, `≥ 0`: in the loss's `f64` expression product, the expressions whose
+    /// entries of `Ψ` in a block of 256 rows are all at most this are left out there
+    /// ([`crate::Problem::set_expression_floor`]); 0 is exact.
+    pub expression_floor: f64,
 }
 
 impl TrainConfig {
@@ -172,6 +176,7 @@ impl TrainConfig {
             ("final_fraction", self.final_fraction),
             ("tolerance", self.tolerance),
             ("adam.eps", self.adam.eps),
+            ("expression_floor", self.expression_floor),
         ];
         for (k, v) in keys {
             if !v.is_finite() || v < 0.0 {

@@ -35,7 +35,7 @@ use crate::surface_terms::{self, PosedTargets, SurfaceIndex};
 use crate::{FitError, Products, Weights};
 use facefit_autodiff::ops::dense::PendingAffine;
 use facefit_autodiff::ops::rigid::SkinKernel;
-use facefit_autodiff::{Graph, SparseMatrix, Tensor};
+use facefit_autodiff::{BlockRows, Graph, SparseMatrix, Tensor};
 use facefit_model::FaceModel;
 use facefit_model::skeleton::{JOINT_PARENTS, N_INFLUENCES, N_JOINTS};
 use rayon::prelude::*;
@@ -101,6 +101,10 @@ pub struct Problem {
     /// than [`MIN_ZERO_GAP`] are kept inside): `Ψβ` skips the rest (ICT's eyeballs and
     /// most of its teeth, a fifth of the rows).
     pub expression_rows: Arc<[std::ops::Range<usize>]>,
+    /// `Ψ` by blocks of rows, each with the expressions that move it by more than the
+    /// floor ([`Problem::set_expression_floor`]; zero unless set, which keeps every
+    /// non-zero): the training loss's `f64` product `Ψβ` and its gradient run on these.
+    pub expression_blocks: Arc<BlockRows>,
     /// Joint regressor `J`, `[J, V]`.
     pub regressor: SparseMatrix,
     /// Skin weights `[V, 5]` over `[base, neck, jaw, eye_l, eye_r]`.
@@ -237,6 +241,7 @@ impl Problem {
         let mut problem = Problem {
             model: model.clone(),
             template,
+            expression_blocks: Arc::new(BlockRows::new(&expression_basis, 0.0)),
             expression_basis,
             expression_rows,
             regressor,
@@ -271,10 +276,25 @@ impl Problem {
         Ok(problem)
     }
 
+    /// Cuts `Ψ`'s blocks for the training loss's `f64` expression product with `floor`
+    /// (cm, `≥ 0`): in each block of 256 rows an expression whose entries there are all
+    /// at most `floor` in magnitude is left out of `Ψβ` and its gradient
+    /// ([`BlockRows`]), so no entry of `Ψ` moves by more than `floor`. Zero keeps every
+    /// non-zero entry (exact).
+    ///
+    /// # Panics
+    /// If `floor` is negative or not finite (the recipe's validation rejects both).
+    pub fn set_expression_floor(&mut self, floor: f64) {
+        if floor != self.expression_blocks.floor() {
+            self.expression_blocks = Arc::new(BlockRows::new(&self.expression_basis, floor));
+        }
+    }
+
     /// Number of vertices `V`.
     pub fn n_vertices(&self) -> usize {
         self.template.rows() / 3
     }
+
     /// Number of scans `N`.
     pub fn n_scans(&self) -> usize {
         self.scans.cols()
@@ -417,7 +437,7 @@ fn identity_and_rest<G: Graph>(
     let psi = g.constant(p.expression_basis.clone());
     let (s, x) = ([&v.basis, &v.identity, &template], [&psi, &v.expression]);
     match p.products {
-        Products::F64 => g.matmul_add_pair(s, x, &p.expression_rows),
+        Products::F64 => g.matmul_add_pair_blocks(s, &p.expression_blocks, &v.expression),
         Products::F32 => g.matmul_add_pair_f32(s, x, &p.expression_rows),
     }
 }

@@ -47,9 +47,10 @@ pub struct Trainer {
 
 impl Trainer {
     /// A trainer starting at `params`; the problem's dense products follow
-    /// `config.products`.
+    /// `config.products` and `config.expression_floor`.
     pub fn new(mut problem: Problem, config: TrainConfig, params: Params, basis: Basis) -> Self {
         problem.products = config.products;
+        problem.set_expression_floor(config.expression_floor);
         let adam = params
             .groups()
             .iter()

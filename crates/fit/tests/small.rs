@@ -219,6 +219,60 @@ fn whole_loss_gradients_match_finite_differences() {
     .unwrap();
 }
 
+/// With an expression floor the loss and its gradients are those of the model whose `Ψ`
+/// has the dropped entries zero, and only they differ from the exact loss: one
+/// expression's column is scaled below the floor, so the floor drops it.
+#[test]
+fn the_expression_floor_drops_only_what_lies_below_it() {
+    let (k, e, n) = (2, 3, 3);
+    let mut model = small_model(k, e);
+    for r in 0..model.expression_basis.nrows() {
+        model.expression_basis[(r, 1)] *= 1e-5;
+    }
+    let truth = random_params(&model, k, n, 3);
+    let scans = scans_from(&model, &truth);
+    let start = random_params(&model, k, n, 5);
+    let w = all_on();
+    let run = |model: &FaceModel, floor: f64| {
+        let mut problem = Problem::new(model, &scans, None, "face").unwrap();
+        problem.set_expression_floor(floor);
+        let kept = problem.expression_blocks.kept();
+        let mut tape = facefit_autodiff::Tape::new();
+        let v = Vars::on(&mut tape, &start, Basis::Learned);
+        let l = loss(&mut tape, &problem, &v, &w, Basis::Learned);
+        let value = tape.value(&l.total).item();
+        let grads = tape.backward(l.total);
+        let g: Vec<Tensor> = v
+            .groups()
+            .iter()
+            .map(|h| grads.wrt(**h).expect("every group has a gradient").clone())
+            .collect();
+        (kept, value, g)
+    };
+    let (kept, floored, g_floored) = run(&model, 1e-5);
+    assert!((kept - 2.0 / 3.0).abs() < 1e-12, "kept {kept}");
+    let mut zeroed = model.clone();
+    for r in 0..zeroed.expression_basis.nrows() {
+        zeroed.expression_basis[(r, 1)] = 0.0;
+    }
+    let (_, want, g_want) = run(&zeroed, 0.0);
+    assert!(
+        (floored - want).abs() <= 1e-12 * want.abs(),
+        "{floored} against {want}"
+    );
+    for (a, b) in g_floored.iter().zip(&g_want) {
+        let scale = b.max_abs();
+        let same = a.as_slice().iter().zip(b.as_slice());
+        assert!(
+            same.into_iter()
+                .all(|(x, y)| (x - y).abs() <= 1e-12 * scale)
+        );
+    }
+    let (kept_exact, exact, _) = run(&model, 0.0);
+    assert_eq!(kept_exact, 1.0);
+    assert!(exact != floored && (exact - floored).abs() <= 1e-6 * exact.abs());
+}
+
 /// With `products = "f32"` the loss and every group's gradient agree with the `f64`
 /// step to `f32` rounding of the dense products.
 #[test]
@@ -308,6 +362,15 @@ fn config_rejects_unknown_keys_and_negative_weights_naming_them() {
         e.contains("recipe.toml") && e.contains("weights.vertex"),
         "{e}"
     );
+    let bad = text.replace("expression_floor = 1e-4", "expression_floor = -1e-4");
+    let e = TrainConfig::parse(&bad, path).unwrap_err().to_string();
+    assert!(
+        e.contains("recipe.toml") && e.contains("expression_floor"),
+        "{e}"
+    );
+    let missing = text.replace("expression_floor = 1e-4", "");
+    let e = TrainConfig::parse(&missing, path).unwrap_err().to_string();
+    assert!(e.contains("expression_floor"), "{e}");
     let bad = format!("{text}\nbogus_key = 1\n");
     let e = TrainConfig::parse(&bad, path).unwrap_err().to_string();
     assert!(e.contains("recipe.toml") && e.contains("bogus_key"), "{e}");

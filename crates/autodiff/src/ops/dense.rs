@@ -37,6 +37,7 @@ use faer::linalg::matmul::matmul as gemm;
 use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
+use super::block_rows::BlockRows;
 use super::tall::{Base, Line, PackedB, add_product};
 use super::{gemm_par, with_scratch};
 use crate::{Graph, Tensor};
@@ -278,17 +279,29 @@ fn record_affine<G: Graph + ?Sized>(
     })
 }
 
-/// The second product of [`Graph::matmul_add_pair`], computed with the first and
-/// recorded later by [`Graph::record_pending`].
+/// The second product of [`Graph::matmul_add_pair`] (or [`Graph::matmul_add_pair_f32`],
+/// [`Graph::matmul_add_pair_blocks`]), computed with the first and recorded later by
+/// [`Graph::record_pending`].
 pub struct PendingAffine<V> {
     value: Tensor,
-    e: V,
     f: V,
     y1: V,
-    /// The rows of `E` that take part (in `f32`: cut into parts).
-    rows: Arc<[Range<usize>]>,
-    /// `F` rounded and the parts' rows of `E` rounded, when the products are in `f32`.
-    f32: Option<RoundedFactors>,
+    e: SecondFactor<V>,
+}
+
+/// The left factor `E` of a pending product.
+enum SecondFactor<V> {
+    /// `E` on the tape.
+    Dense {
+        e: V,
+        /// The rows of `E` that take part (in `f32`: cut into parts).
+        rows: Arc<[Range<usize>]>,
+        /// `F` rounded and the parts' rows of `E` rounded, when the products are in
+        /// `f32`.
+        f32: Option<RoundedFactors>,
+    },
+    /// A constant `E` by blocks of rows.
+    Blocks(Arc<BlockRows>),
 }
 
 /// A pending `f32` product's factors as forward rounded them: `F`, and `E` by parts.
@@ -305,11 +318,13 @@ impl<V: Clone> PendingAffine<V> {
     ) -> Self {
         Self {
             value,
-            e: e.clone(),
             f: f.clone(),
             y1: y1.clone(),
-            rows,
-            f32,
+            e: SecondFactor::Dense {
+                e: e.clone(),
+                rows,
+                f32,
+            },
         }
     }
 }
@@ -371,11 +386,88 @@ pub(crate) fn matmul_add_pair<G: Graph + ?Sized>(
 }
 
 pub(crate) fn record_pending<G: Graph + ?Sized>(g: &mut G, p: PendingAffine<G::Var>) -> G::Var {
-    let inputs = [&p.e, &p.f, &p.y1];
-    match p.f32 {
-        None => record_affine(g, p.value, inputs, false, p.rows),
-        Some((f32s, e32)) => record_affine_f32(g, p.value, inputs, false, p.rows, f32s, e32),
+    match p.e {
+        SecondFactor::Dense { e, rows, f32 } => {
+            let inputs = [&e, &p.f, &p.y1];
+            match f32 {
+                None => record_affine(g, p.value, inputs, false, rows),
+                Some((f32s, e32)) => record_affine_f32(g, p.value, inputs, false, rows, f32s, e32),
+            }
+        }
+        SecondFactor::Blocks(blocks) => record_blocks(g, p.value, &blocks, [&p.f, &p.y1]),
     }
+}
+
+pub(crate) fn matmul_add_pair_blocks<G: Graph + ?Sized>(
+    g: &mut G,
+    [a, b, d]: [&G::Var; 3],
+    e: &Arc<BlockRows>,
+    f: &G::Var,
+) -> (G::Var, PendingAffine<G::Var>) {
+    let (av, bv, dv) = (g.value(a), g.value(b), g.value(d));
+    let (m, k, n, broadcast) = affine_shapes("matmul_add_pair_blocks", av, bv, dv);
+    let fv = g.value(f).clone();
+    let (em, ek) = e.shape();
+    assert_eq!(
+        (em, ek, fv.cols()),
+        (m, fv.rows(), n),
+        "matmul_add_pair_blocks: [{em}, {ek}]·{:?} does not add to [{m}, {n}]",
+        fv.shape()
+    );
+    let all: Arc<[Range<usize>]> = std::slice::from_ref(&(0..m)).into();
+    let (y1, value) = if m >= 2 * ROW_BLOCK && m * k * n >= 1 << 18 {
+        let packed = PackedB::new(bv.as_mat());
+        let (am, fm) = (av.as_mat(), fv.as_mat());
+        let (y1, y2) = pair_by_row_blocks(
+            (m, n),
+            &e.row_ranges(),
+            |block, r| {
+                let ar = am.subrows(r.start, r.len());
+                if broadcast {
+                    let d = &dv.col(0)[r.clone()];
+                    add_product(block_view(block, &r, n), Base::Column(d), ar, &packed);
+                } else {
+                    copy_addend(block, dv, false, &r);
+                    add_product(block_view(block, &r, n), Base::Output, ar, &packed);
+                }
+            },
+            |y2, r| e.add_rows_product(y2, r, fm),
+        );
+        (record_affine(g, y1, [a, b, d], broadcast, all), y2)
+    } else {
+        let y1 = matmul_add_rows(g, a, b, d, &all);
+        let y2 = e.add_product_to(g.value(&y1), fv.as_mat());
+        (y1, y2)
+    };
+    let pending = PendingAffine {
+        value,
+        f: f.clone(),
+        y1: y1.clone(),
+        e: SecondFactor::Blocks(Arc::clone(e)),
+    };
+    (y1, pending)
+}
+
+/// Records `Y2 = Y1 + E·F` for a constant `E` by blocks of rows, with its value:
+/// backward adds `Eᵀ·∂Y2` into `∂F` and passes `∂Y2` on to `Y1`.
+fn record_blocks<G: Graph + ?Sized>(
+    g: &mut G,
+    value: Tensor,
+    e: &Arc<BlockRows>,
+    [f, y1]: [&G::Var; 2],
+) -> G::Var {
+    let e = Arc::clone(e);
+    g.record(value, &[f, y1], |v| {
+        let (f, y1) = (v[0], v[1]);
+        Box::new(move |ctx| {
+            if ctx.wants(f) {
+                let df = e.transpose_product(ctx.grad_output());
+                let (rows, cols) = f.shape();
+                ctx.accumulate(f, Tensor::from_vec(rows, cols, df));
+            }
+            addend_backward(ctx, y1, false);
+        })
+    })
 }
 
 /// The backward products of `A·B` with `A`'s rows outside `rows` taken as zero:

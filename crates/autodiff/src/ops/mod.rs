@@ -5,6 +5,7 @@
 //! This module holds the element-wise loop drivers the families share: they go parallel
 //! (rayon, fixed chunks) only for arrays large enough to repay the split.
 
+pub mod block_rows;
 pub mod dense;
 pub mod elementwise;
 pub mod geometry;

@@ -65,6 +65,22 @@ impl PackedB {
         Self { k, n, tiles }
     }
 
+    /// Packs the rows `rows` of `b` (any strides), in that order: `B[rows, :]`.
+    ///
+    /// # Panics
+    /// If a row is outside `b`.
+    pub(crate) fn from_rows(b: MatRef<'_, f64>, rows: &[usize]) -> Self {
+        let (k, n) = (rows.len(), b.ncols());
+        let mut tiles = vec![0.0; n.div_ceil(NR) * k * NR];
+        for j in 0..n {
+            let (t, jj) = (j / NR, j % NR);
+            for (p, &row) in rows.iter().enumerate() {
+                tiles[(t * k + p) * NR + jj] = b[(row, j)];
+            }
+        }
+        Self { k, n, tiles }
+    }
+
     /// `B[p, j]`.
     fn get(&self, p: usize, j: usize) -> f64 {
         self.tiles[((j / NR) * self.k + p) * NR + j % NR]
