@@ -126,23 +126,8 @@ pub trait Graph {
         dense::matmul_add_pair_blocks(self, [a, b, d], e, f)
     }
 
-    /// [`Graph::matmul_add_pair_blocks`] with the first product in `f32`, as
-    /// [`Graph::matmul_add_pair_f32`]; the blocks' products stay in `f64`.
-    ///
-    /// # Panics
-    /// If the shapes do not fit.
-    fn matmul_add_pair_blocks_f32(
-        &mut self,
-        [a, b, d]: [&Self::Var; 3],
-        e: &std::sync::Arc<crate::BlockRows>,
-        f: &Self::Var,
-    ) -> (Self::Var, dense::PendingAffine<Self::Var>) {
-        dense::matmul_add_pair_blocks_f32(self, [a, b, d], e, f)
-    }
-
     /// Records the second output of [`Graph::matmul_add_pair`],
-    /// [`Graph::matmul_add_pair_f32`], [`Graph::matmul_add_pair_blocks`] or
-    /// [`Graph::matmul_add_pair_blocks_f32`].
+    /// [`Graph::matmul_add_pair_f32`] or [`Graph::matmul_add_pair_blocks`].
     fn record_pending(&mut self, pending: dense::PendingAffine<Self::Var>) -> Self::Var {
         dense::record_pending(self, pending)
     }

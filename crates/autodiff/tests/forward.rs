@@ -822,15 +822,12 @@ fn the_affine_pair_equals_the_two_products_apart() {
 
 /// `matmul_add_pair_blocks` equals `matmul_add_pair` on the matrix its blocks hold, in
 /// both outputs and every input's gradient, for a tall problem (the row-block path) and
-/// a small one, with a broadcast and a full addend; the floor drops what it should. In
-/// `f32` (`matmul_add_pair_blocks_f32` against `matmul_add_pair_f32`) the two agree to
-/// `f32` rounding, the products' sums being grouped differently.
+/// a small one, with a broadcast and a full addend; the floor drops what it should.
 #[test]
 fn the_block_pair_equals_the_dense_pair_on_the_kept_matrix() {
     use facefit_autodiff::BlockRows;
     use std::sync::Arc;
-    let cases = [(20_000, true), (20_000, false), (40, true), (300, false)];
-    for ((m, broadcast), f32) in cases.into_iter().flat_map(|c| [(c, false), (c, true)]) {
+    for (m, broadcast) in [(20_000, true), (20_000, false), (40, true), (300, false)] {
         let (k, ne, n) = (3, 6, 5);
         // E: zero blocks, blocks of tiny entries and full blocks, by block and column.
         let r = random_tensor(m, ne, 4);
@@ -855,18 +852,15 @@ fn the_block_pair_equals_the_dense_pair_on_the_kept_matrix() {
             random_tensor(m, if broadcast { 1 } else { n }, 3),
             random_tensor(ne, n, 5),
         ];
-        let whole = 0..m;
-        let all = std::slice::from_ref(&whole);
         let run = |with_blocks: bool| {
             let mut g = Tape::new();
             let v: Vec<Var> = inputs.iter().map(|x| g.param(x.clone())).collect();
             let a = [&v[0], &v[1], &v[2]];
-            let ev = g.constant(kept.clone());
-            let (y1, pending) = match (with_blocks, f32) {
-                (true, false) => g.matmul_add_pair_blocks(a, &blocks, &v[3]),
-                (true, true) => g.matmul_add_pair_blocks_f32(a, &blocks, &v[3]),
-                (false, false) => g.matmul_add_pair(a, [&ev, &v[3]], all),
-                (false, true) => g.matmul_add_pair_f32(a, [&ev, &v[3]], all),
+            let (y1, pending) = if with_blocks {
+                g.matmul_add_pair_blocks(a, &blocks, &v[3])
+            } else {
+                let ev = g.constant(kept.clone());
+                g.matmul_add_pair(a, [&ev, &v[3]], std::slice::from_ref(&(0..m)))
             };
             let q = g.sum_squares(&y1);
             let y2 = g.record_pending(pending);
@@ -878,19 +872,17 @@ fn the_block_pair_equals_the_dense_pair_on_the_kept_matrix() {
             (values, gs)
         };
         let ((y_blocks, g_blocks), (y_dense, g_dense)) = (run(true), run(false));
-        let tol = if f32 { 1e-5 } else { 1e-12 };
         for (yb, yd) in y_blocks.iter().zip(&y_dense) {
-            let scale = yd.max_abs();
             for (a, b) in yb.as_slice().iter().zip(yd.as_slice()) {
-                assert!((a - b).abs() <= tol * scale, "m {m}, f32 {f32}: {a} vs {b}");
+                assert_relative_eq!(*a, *b, max_relative = 1e-12, epsilon = 1e-12);
             }
         }
         for (i, (ga, gb)) in g_blocks.iter().zip(&g_dense).enumerate() {
             let scale = gb.max_abs();
             for (a, b) in ga.as_slice().iter().zip(gb.as_slice()) {
                 assert!(
-                    (a - b).abs() <= tol * scale,
-                    "m {m}, f32 {f32}, input {i}: {a} vs {b}"
+                    (a - b).abs() <= 1e-12 * scale,
+                    "m {m}, input {i}: {a} vs {b}"
                 );
             }
         }

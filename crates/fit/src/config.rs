@@ -115,7 +115,7 @@ pub struct TrainConfig {
     pub checkpoint_every: usize,
     /// Arithmetic of the dense products: `f64`, or `f32` for a faster step.
     pub products: Products,
-    /// cm, `≥ 0`: in the loss's expression product, the expressions whose
+    /// cm, `≥ 0`: in the loss's `f64` expression product, the expressions whose
     /// entries of `Ψ` in a block of 256 rows are all at most this are left out there
     /// ([`crate::Problem::set_expression_floor`]); 0 is exact.
     pub expression_floor: f64,

@@ -103,7 +103,7 @@ pub struct Problem {
     pub expression_rows: Arc<[std::ops::Range<usize>]>,
     /// `Ψ` by blocks of rows, each with the expressions that move it by more than the
     /// floor ([`Problem::set_expression_floor`]; zero unless set, which keeps every
-    /// non-zero): the training loss's product `Ψβ` and its gradient run on these.
+    /// non-zero): the training loss's `f64` product `Ψβ` and its gradient run on these.
     pub expression_blocks: Arc<BlockRows>,
     /// Joint regressor `J`, `[J, V]`.
     pub regressor: SparseMatrix,
@@ -276,7 +276,7 @@ impl Problem {
         Ok(problem)
     }
 
-    /// Cuts `Ψ`'s blocks for the training loss's expression product with `floor`
+    /// Cuts `Ψ`'s blocks for the training loss's `f64` expression product with `floor`
     /// (cm, `≥ 0`): in each block of 256 rows an expression whose entries there are all
     /// at most `floor` in magnitude is left out of `Ψβ` and its gradient
     /// ([`BlockRows`]), so no entry of `Ψ` moves by more than `floor`. Zero keeps every
@@ -427,19 +427,18 @@ fn rest_and_frames<G: Graph>(
 
 /// The identity meshes `S` (recorded) and the rest points `X = S + Ψβ`, computed in the
 /// same pass over row blocks and left pending, to be recorded after the terms on `S`
-/// ([`Graph::matmul_add_pair_blocks`], [`Graph::matmul_add_pair_blocks_f32`]): `Ψβ` on
-/// `Ψ`'s blocks ([`Problem::expression_blocks`]).
+/// ([`Graph::matmul_add_pair`], [`Graph::matmul_add_pair_f32`]).
 fn identity_and_rest<G: Graph>(
     g: &mut G,
     p: &Problem,
     v: &Vars<G::Var>,
 ) -> (G::Var, PendingAffine<G::Var>) {
     let template = g.constant(p.template.clone());
-    let s = [&v.basis, &v.identity, &template];
-    let (psi, beta) = (&p.expression_blocks, &v.expression);
+    let psi = g.constant(p.expression_basis.clone());
+    let (s, x) = ([&v.basis, &v.identity, &template], [&psi, &v.expression]);
     match p.products {
-        Products::F64 => g.matmul_add_pair_blocks(s, psi, beta),
-        Products::F32 => g.matmul_add_pair_blocks_f32(s, psi, beta),
+        Products::F64 => g.matmul_add_pair_blocks(s, &p.expression_blocks, &v.expression),
+        Products::F32 => g.matmul_add_pair_f32(s, x, &p.expression_rows),
     }
 }
 

@@ -1,9 +1,7 @@
 //! A constant matrix `E: [m, k]` kept by blocks of rows, each block holding only the
 //! columns in which some entry exceeds a floor ([`BlockRows`]), and its products with a
 //! dense factor: `Y += E·F` block by block on the tall kernel (`ops/tall.rs`), and
-//! `∂F = Eᵀ·∂Y` as one part per task of [`BACKWARD_ROWS`] rows, summed in task order.
-//! They stay in `f64` beside `f32` products too: a block's product is small (about 33
-//! columns of 256 rows against 101), and rounding it to `f32` saved nothing there.
+//! `∂F = Eᵀ·∂Y` as one part per block of [`BACKWARD_ROWS`] rows, summed in block order.
 //!
 //! An expression basis is the case it serves: a blendshape moves few vertices, and a
 //! block of 85 vertices is moved by about half of ICT's 53 expressions by more than 1 µm,

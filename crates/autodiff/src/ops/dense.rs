@@ -300,7 +300,7 @@ enum SecondFactor<V> {
         /// `f32`.
         f32: Option<RoundedFactors>,
     },
-    /// A constant `E` by blocks of rows (its products in `f64`).
+    /// A constant `E` by blocks of rows.
     Blocks(Arc<BlockRows>),
 }
 
@@ -394,7 +394,7 @@ pub(crate) fn record_pending<G: Graph + ?Sized>(g: &mut G, p: PendingAffine<G::V
                 Some((f32s, e32)) => record_affine_f32(g, p.value, inputs, false, rows, f32s, e32),
             }
         }
-        SecondFactor::Blocks(e) => record_blocks(g, p.value, &e, [&p.f, &p.y1]),
+        SecondFactor::Blocks(blocks) => record_blocks(g, p.value, &blocks, [&p.f, &p.y1]),
     }
 }
 
@@ -1228,52 +1228,6 @@ pub(crate) fn matmul_add_pair_f32<G: Graph + ?Sized>(
     };
     let y1 = record_affine_f32(g, y1, [a, b, d], broadcast, all, b32, kept(a_slots));
     let pending = PendingAffine::new(y2, [e, f, &y1], parts, Some((f32s, kept(e_slots))));
-    (y1, pending)
-}
-
-/// [`Graph::matmul_add_pair_blocks`] with `Y1 = D + A·B` in `f32`, as in
-/// [`matmul_add_pair_f32`]; `Y2 = Y1 + E·F` stays on `E`'s blocks in `f64` (small
-/// products, where rounding saves nothing).
-pub(crate) fn matmul_add_pair_blocks_f32<G: Graph + ?Sized>(
-    g: &mut G,
-    [a, b, d]: [&G::Var; 3],
-    e: &Arc<BlockRows>,
-    f: &G::Var,
-) -> (G::Var, PendingAffine<G::Var>) {
-    let (av, bv, dv) = (g.value(a), g.value(b), g.value(d));
-    let (m, k, n, broadcast) = affine_shapes("matmul_add_pair_blocks_f32", av, bv, dv);
-    let fv = g.value(f);
-    let (em, ek) = e.shape();
-    assert_eq!(
-        (em, ek, fv.cols()),
-        (m, fv.rows(), n),
-        "matmul_add_pair_blocks_f32: [{em}, {ek}]·{:?} does not add to [{m}, {n}]",
-        fv.shape()
-    );
-    let all: Arc<[Range<usize>]> = row_parts(std::slice::from_ref(&(0..m))).into();
-    let b32 = to_f32(bv.as_slice());
-    let a_slots = rounded_slots(&all);
-    let (y1, y2) = {
-        let (a, f) = (av.as_mat(), fv.as_mat());
-        let b32 = MatRef::from_column_major_slice(&b32, k, n);
-        pair_by_row_blocks(
-            (m, n),
-            &e.row_ranges(),
-            |block, r| {
-                copy_addend(block, dv, broadcast, &r);
-                let y1 = block_view(block, &r, n);
-                add_product_keeping(y1, a, b32, r, (&all, &a_slots));
-            },
-            |y2, r| e.add_rows_product(y2, r, f),
-        )
-    };
-    let y1 = record_affine_f32(g, y1, [a, b, d], broadcast, all, b32.into(), kept(a_slots));
-    let pending = PendingAffine {
-        value: y2,
-        f: f.clone(),
-        y1: y1.clone(),
-        e: SecondFactor::Blocks(Arc::clone(e)),
-    };
     (y1, pending)
 }
 
