@@ -22,7 +22,9 @@
 //! In `f64` the row blocks' tall, thin products with a small right factor — the affine
 //! forward's `A_r·B` and the backward's `∂Y_r·Bᵀ` — run on this crate's own kernel
 //! (`ops/tall.rs`), which copies `A` in small chunks instead of packing whole blocks;
-//! `Aᵀ·∂Y` stays on faer.
+//! `Aᵀ·∂Y` stays on faer. The pair's second product may instead take a constant `E`
+//! kept by blocks of rows, each with the columns above a floor ([`BlockRows`],
+//! `ops/block_rows.rs`), and multiply block by block.
 //!
 //! `f32` products ([`Graph::matmul_add_f32`]) run one part of rows per task: the task
 //! rounds its rows of `A` (or of `∂L/∂Y`) to `f32` while they are in cache, multiplies,
@@ -366,13 +368,11 @@ pub(crate) fn matmul_add_pair<G: Graph + ?Sized>(
     let rows: Arc<[Range<usize>]> = rows.into();
     let all: Arc<[Range<usize>]> = std::slice::from_ref(&(0..m)).into();
     let (y1, value) = if m >= 2 * ROW_BLOCK && m * k * n >= 1 << 18 {
-        let (y1, y2) = affine_pair_by_row_blocks(
-            [av.as_mat(), bv.as_mat()],
-            dv,
-            broadcast,
-            [ev.as_mat(), fv.as_mat()],
-            &rows,
-        );
+        let (e, f) = (ev.as_mat(), PackedB::new(fv.as_mat()));
+        let (y1, y2) =
+            affine_pair_by_row_blocks([av.as_mat(), bv.as_mat()], dv, broadcast, &rows, |y2, r| {
+                add_product(y2, Base::Output, e.subrows(r.start, r.len()), &f)
+            });
         (record_affine(g, y1, [a, b, d], broadcast, all), y2)
     } else {
         // Small: the two products one after the other.
@@ -416,21 +416,12 @@ pub(crate) fn matmul_add_pair_blocks<G: Graph + ?Sized>(
     );
     let all: Arc<[Range<usize>]> = std::slice::from_ref(&(0..m)).into();
     let (y1, value) = if m >= 2 * ROW_BLOCK && m * k * n >= 1 << 18 {
-        let packed = PackedB::new(bv.as_mat());
-        let (am, fm) = (av.as_mat(), fv.as_mat());
-        let (y1, y2) = pair_by_row_blocks(
-            (m, n),
+        let fm = fv.as_mat();
+        let (y1, y2) = affine_pair_by_row_blocks(
+            [av.as_mat(), bv.as_mat()],
+            dv,
+            broadcast,
             &e.row_ranges(),
-            |block, r| {
-                let ar = am.subrows(r.start, r.len());
-                if broadcast {
-                    let d = &dv.col(0)[r.clone()];
-                    add_product(block_view(block, &r, n), Base::Column(d), ar, &packed);
-                } else {
-                    copy_addend(block, dv, false, &r);
-                    add_product(block_view(block, &r, n), Base::Output, ar, &packed);
-                }
-            },
             |y2, r| e.add_rows_product(y2, r, fm),
         );
         (record_affine(g, y1, [a, b, d], broadcast, all), y2)
@@ -871,17 +862,18 @@ unsafe fn fresh_by_row_blocks<const K: usize>(
     })
 }
 
-/// `Y1 = D + A·B` and `Y2 = Y1 + E·F` (rows of `E` outside `rows` zero) into fresh
-/// storage, as [`pair_by_row_blocks`] with the products in `f64`.
+/// `Y1 = D + A·B` and `Y2 = Y1 + P2` into fresh storage, as [`pair_by_row_blocks`] with
+/// the first product in `f64` on the tall kernel and `add2(view, r)` adding `P2`'s rows
+/// `r` for every part `r` of `rows`.
 fn affine_pair_by_row_blocks(
     [a, b]: [MatRef<'_, f64>; 2],
     d: &Tensor,
     broadcast: bool,
-    [e, f]: [MatRef<'_, f64>; 2],
     rows: &[Range<usize>],
+    add2: impl Fn(MatMut<'_, f64>, Range<usize>) + Sync,
 ) -> (Tensor, Tensor) {
     let n = b.ncols();
-    let (b, f) = (PackedB::new(b), PackedB::new(f));
+    let b = PackedB::new(b);
     pair_by_row_blocks(
         (a.nrows(), n),
         rows,
@@ -896,7 +888,7 @@ fn affine_pair_by_row_blocks(
                 add_product(block_view(block, &r, n), Base::Output, ar, &b);
             }
         },
-        |y2, r| add_product(y2, Base::Output, e.subrows(r.start, r.len()), &f),
+        add2,
     )
 }
 
