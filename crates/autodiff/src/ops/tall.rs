@@ -124,6 +124,18 @@ impl Base<'_> {
 /// If the shapes do not match (a column base must have `C`'s rows), or `A` or `C` is not
 /// column-major (row stride 1).
 pub(crate) fn add_product(c: MatMut<'_, f64>, base: Base<'_>, a: MatRef<'_, f64>, b: &PackedB) {
+    add_product_on(Kernel::detected(), c, base, a, b);
+}
+
+/// [`add_product`] on the build `kernel`, which the CPU must run (a narrower one than
+/// [`Kernel::detected`] is always fine).
+fn add_product_on(
+    kernel: Kernel,
+    c: MatMut<'_, f64>,
+    base: Base<'_>,
+    a: MatRef<'_, f64>,
+    b: &PackedB,
+) {
     let (r, k, n) = (a.nrows(), b.k, b.n);
     assert_eq!(
         (a.ncols(), c.nrows(), c.ncols()),
@@ -150,16 +162,25 @@ pub(crate) fn add_product(c: MatMut<'_, f64>, base: Base<'_>, a: MatRef<'_, f64>
     );
     let (lda, ldc) = (stride(a.col_stride(), k), stride(c.col_stride(), n));
     let (ap, cp) = (a.as_ptr(), c.as_ptr_mut());
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = kernel;
     #[cfg(target_arch = "x86_64")]
-    if super::avx2_fma_detected() && k > 0 {
+    if kernel != Kernel::Portable && k > 0 {
         let len = CHUNK.min(r / MR) * k;
         #[allow(unsafe_code, reason = "pointers and strides checked above")]
         let done = with_scratch(&CHUNK_SCRATCH, len, Line([0.0; MR]), |pa| {
-            // SAFETY: AVX2 and FMA were detected; `A` is `[r, k]` and `C` `[r, n]` with
-            // row stride 1 and column strides `lda`, `ldc`, so every row `< r` of every
-            // column is in bounds; `b` holds `n.div_ceil(6)` tiles of `k` rows of six; a
-            // column base has `r` values; `pa` has `min(32, r / 8)·k` lines.
-            unsafe { panels_avx2((cp, ldc), (ap, lda), &b.tiles, (r, k, n), base, pa) }
+            let (c, a, shape) = ((cp, ldc), (ap, lda), (r, k, n));
+            // SAFETY: the kernel's features were detected (`Kernel::detected`, or the
+            // caller's test); `A` is `[r, k]` and `C` `[r, n]` with row stride 1 and
+            // column strides `lda`, `ldc`, so every row `< r` of every column is in
+            // bounds; `b` holds `n.div_ceil(6)` tiles of `k` rows of six; a column base
+            // has `r` values; `pa` has `min(32, r / 8)·k` lines.
+            unsafe {
+                match kernel {
+                    Kernel::Avx512 => panels_avx512(c, a, &b.tiles, shape, base, pa),
+                    _ => panels_avx2(c, a, &b.tiles, shape, base, pa),
+                }
+            }
         });
         rows_portable(
             c.subrows_mut(done, r - done),
@@ -170,6 +191,48 @@ pub(crate) fn add_product(c: MatMut<'_, f64>, base: Base<'_>, a: MatRef<'_, f64>
         return;
     }
     rows_portable(c, a, b, base);
+}
+
+/// Which build of the micro-kernel [`add_product`] runs: all three give the same bits.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Kernel {
+    /// Plain scalar loops ([`rows_portable`]).
+    Portable,
+    /// 8 rows × 6 columns in twelve 4-lane registers (AVX2 and FMA).
+    Avx2,
+    /// 16 rows × 6 columns in twelve 8-lane registers (AVX-512F): each `A` line one
+    /// register, two panels per micro-tile, twice the flops per instruction of AVX2.
+    Avx512,
+}
+
+impl Kernel {
+    /// The widest build this CPU runs (detected once, then cached).
+    pub(crate) fn detected() -> Self {
+        static DETECTED: std::sync::OnceLock<Kernel> = std::sync::OnceLock::new();
+        *DETECTED.get_or_init(|| {
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Kernel::Avx512;
+            }
+            if super::avx2_fma_detected() {
+                Kernel::Avx2
+            } else {
+                Kernel::Portable
+            }
+        })
+    }
+
+    /// This build and the narrower ones: what a test can run here.
+    #[cfg(test)]
+    fn available() -> Vec<Self> {
+        let all = [Kernel::Portable, Kernel::Avx2, Kernel::Avx512];
+        let n = match Self::detected() {
+            Kernel::Portable => 1,
+            Kernel::Avx2 => 2,
+            Kernel::Avx512 => 3,
+        };
+        all[..n].to_vec()
+    }
 }
 
 thread_local! {
@@ -319,6 +382,145 @@ unsafe fn panels_avx2(
     panels * MR
 }
 
+/// [`panels_avx2`] with 8-lane registers: each micro-tile is two panels (16 rows) × 6
+/// columns of `C` in twelve registers, one `A` line per register (a chunk's odd last
+/// panel alone, in six). The same chunked copy and prefetches, the same sums in the same
+/// order.
+///
+/// # Safety
+/// As [`panels_avx2`], on a CPU with AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(
+    unsafe_code,
+    reason = "raw loads and stores within the caller's bounds"
+)]
+unsafe fn panels_avx512(
+    (c, ldc): (*mut f64, usize),
+    (a, lda): (*const f64, usize),
+    tiles: &[f64],
+    (r, k, n): (usize, usize, usize),
+    base: Base<'_>,
+    pa: &mut [Line],
+) -> usize {
+    use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch, _mm512_loadu_pd, _mm512_store_pd};
+    let panels = r / MR;
+    let nt = n.div_ceil(NR);
+    debug_assert!(tiles.len() >= nt * k * NR);
+    debug_assert!(pa.len() >= CHUNK.min(panels) * k);
+    for c0 in (0..panels).step_by(CHUNK) {
+        let np = CHUNK.min(panels - c0);
+        for p in 0..k {
+            for q in 0..np {
+                // SAFETY: rows `i..i + 8 ≤ r` of column `p < k` (the caller's bound).
+                unsafe {
+                    let ap = a.add(p * lda + (c0 + q) * MR);
+                    _mm512_store_pd(pa[q * k + p].0.as_mut_ptr(), _mm512_loadu_pd(ap));
+                }
+            }
+        }
+        let pairs = np.div_ceil(2);
+        let next = NextChunk::new(c0 + np, CHUNK.min(panels - c0 - np), k, nt * pairs);
+        let mut fetch = (0, 0);
+        for t in 0..nt {
+            let cols = NR.min(n - t * NR);
+            let bt = &tiles[t * k * NR..(t + 1) * k * NR];
+            for q in (0..np).step_by(2) {
+                let i = (c0 + q) * MR;
+                for _ in 0..next.per_tile {
+                    let (p, qq) = fetch;
+                    if p < k {
+                        let ap = a.wrapping_add(p * lda + (next.first + qq) * MR);
+                        _mm_prefetch::<_MM_HINT_T0>(ap.cast());
+                        fetch = if qq + 1 < next.panels {
+                            (p, qq + 1)
+                        } else {
+                            (p + 1, 0)
+                        };
+                    }
+                }
+                let tile = (c.wrapping_add(t * NR * ldc), ldc, i, cols);
+                // SAFETY: panels `q` (and `q + 1` for a pair) are in the chunk: rows
+                // `i..i + 8·R ≤ r` of the caller's `C` and base.
+                unsafe {
+                    if q + 1 < np {
+                        micro_tile_avx512::<2>(tile, &pa[q * k..(q + 2) * k], k, bt, base);
+                    } else {
+                        micro_tile_avx512::<1>(tile, &pa[q * k..(q + 1) * k], k, bt, base);
+                    }
+                }
+            }
+        }
+    }
+    panels * MR
+}
+
+/// One micro-tile of [`panels_avx512`]: rows `i..i + 8·R` × columns `6t..6t + cols` of
+/// `C` from `R` panels of the chunk (`lines`: `R·k`, panel by panel) and tile `bt` of `B`.
+///
+/// # Safety
+/// AVX-512F; rows `i..i + 8·R` of columns `6t..6t + cols` of `C` (and of a column base)
+/// in bounds, `c` already offset to column `6t`; `lines` holds `R·k` lines, `bt` `k·6`
+/// values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+#[allow(
+    unsafe_code,
+    reason = "raw loads and stores within the caller's bounds"
+)]
+unsafe fn micro_tile_avx512<const R: usize>(
+    (c, ldc, i, cols): (*mut f64, usize, usize, usize),
+    lines: &[Line],
+    k: usize,
+    bt: &[f64],
+    base: Base<'_>,
+) {
+    use std::arch::x86_64::{
+        _MM_HINT_T0, _mm_prefetch, _mm512_add_pd, _mm512_fmadd_pd, _mm512_load_pd, _mm512_loadu_pd,
+        _mm512_set1_pd, _mm512_setzero_pd, _mm512_storeu_pd,
+    };
+    debug_assert!(lines.len() == R * k && bt.len() >= k * NR);
+    // The next micro-tile's rows of these columns of `C`, as in `panels_avx2`.
+    for jj in 0..cols {
+        let next = c.wrapping_add(jj * ldc + i + R * MR);
+        for l in 0..R {
+            _mm_prefetch::<_MM_HINT_T0>(next.wrapping_add(l * MR).cast_const().cast());
+        }
+    }
+    let mut acc = [[_mm512_setzero_pd(); NR]; R];
+    for p in 0..k {
+        let bp = &bt[p * NR..(p + 1) * NR];
+        let mut av = [_mm512_setzero_pd(); R];
+        for (l, v) in av.iter_mut().enumerate() {
+            // SAFETY: a line is 64-byte aligned and holds eight values.
+            *v = unsafe { _mm512_load_pd(lines[l * k + p].0.as_ptr()) };
+        }
+        for jj in 0..NR {
+            let b = _mm512_set1_pd(bp[jj]);
+            for l in 0..R {
+                acc[l][jj] = _mm512_fmadd_pd(av[l], b, acc[l][jj]);
+            }
+        }
+    }
+    for jj in 0..cols {
+        for (l, row) in acc.iter().enumerate() {
+            let s = row[jj];
+            let at = i + l * MR;
+            // SAFETY: rows `at..at + 8` of column `jj < cols` of `C` and of a column base.
+            unsafe {
+                let cp = c.add(jj * ldc + at);
+                let v = match base {
+                    Base::Zero => s,
+                    Base::Output => _mm512_add_pd(_mm512_loadu_pd(cp), s),
+                    Base::Column(d) => _mm512_add_pd(_mm512_loadu_pd(d.as_ptr().add(at)), s),
+                };
+                _mm512_storeu_pd(cp, v);
+            }
+        }
+    }
+}
+
 /// The panels of the chunk after the current one, and how many of its lines (one per
 /// panel and column of `A`) each of the current chunk's micro-tiles prefetches.
 #[derive(Clone, Copy)]
@@ -374,10 +576,11 @@ mod tests {
         out
     }
 
-    /// Shapes with and without whole panels, tiles and chunks, `k` from 1, a `C` that is a block
-    /// of rows of a taller matrix (column stride past its rows) and every base: the
-    /// kernel (AVX2 where the CPU has it) and the portable rows give the formula's bits
-    /// exactly, and leave the rows outside the block as they were.
+    /// Shapes with and without whole panels, tiles and chunks (a chunk with an odd last
+    /// panel among them), `k` from 1, a `C` that is a block of rows of a taller matrix
+    /// (column stride past its rows) and every base: each build this CPU runs (portable,
+    /// AVX2, AVX-512) gives the formula's bits exactly, and leaves the rows outside the
+    /// block as they were.
     #[test]
     fn kernel_and_portable_rows_give_the_formulas_bits() {
         for (r, k, n, seed) in [
@@ -386,6 +589,7 @@ mod tests {
             (64, 53, 101, 3),
             (5, 3, 2, 4),
             (611, 7, 8, 5),
+            (8 * 45 + 3, 11, 19, 6),
         ] {
             let a_tall = random_tensor(r + 9, k, seed);
             let b = random_tensor(k, n, seed + 10);
@@ -397,20 +601,19 @@ mod tests {
                 let c_tall = random_tensor(r + 3, n, seed + 20);
                 let c_own = Tensor::from_fn(r, n, |i, j| c_tall.get(i + 1, j));
                 let want = formula(&c_own, &a_own, &b, base);
-                let mut got = c_tall.clone();
-                add_product(got.as_mat_mut().subrows_mut(1, r), base, a, &packed);
-                let mut portable = c_tall.clone();
-                rows_portable(portable.as_mat_mut().subrows_mut(1, r), a, &packed, base);
-                for j in 0..n {
-                    for i in 0..r + 3 {
-                        let w = if (1..=r).contains(&i) {
-                            want[j * r + i - 1]
-                        } else {
-                            c_tall.get(i, j)
-                        };
-                        let at = format!("({i}, {j}) of [{r}, {k}, {n}], {base:?}");
-                        assert_eq!(got.get(i, j).to_bits(), w.to_bits(), "kernel {at}");
-                        assert_eq!(portable.get(i, j).to_bits(), w.to_bits(), "portable {at}");
+                for kernel in Kernel::available() {
+                    let mut got = c_tall.clone();
+                    add_product_on(kernel, got.as_mat_mut().subrows_mut(1, r), base, a, &packed);
+                    for j in 0..n {
+                        for i in 0..r + 3 {
+                            let w = if (1..=r).contains(&i) {
+                                want[j * r + i - 1]
+                            } else {
+                                c_tall.get(i, j)
+                            };
+                            let at = format!("({i}, {j}) of [{r}, {k}, {n}], {base:?}");
+                            assert_eq!(got.get(i, j).to_bits(), w.to_bits(), "{kernel:?} {at}");
+                        }
                     }
                 }
             }
