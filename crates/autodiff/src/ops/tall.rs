@@ -323,18 +323,7 @@ unsafe fn panels_avx2(
         for t in 0..nt {
             for q in 0..np {
                 let i = (c0 + q) * MR;
-                for _ in 0..next.per_tile {
-                    let (p, qq) = fetch;
-                    if p < k {
-                        let ap = a.wrapping_add(p * lda + (next.first + qq) * MR);
-                        _mm_prefetch::<_MM_HINT_T0>(ap.cast());
-                        fetch = if qq + 1 < next.panels {
-                            (p, qq + 1)
-                        } else {
-                            (p + 1, 0)
-                        };
-                    }
-                }
+                next.prefetch(&mut fetch, (a, lda), k);
                 // The next panel's rows of this tile of `C`, so that they are in cache when
                 // that tile adds into them (a hint: it may point past the end).
                 for jj in 0..NR.min(n - t * NR) {
@@ -405,7 +394,7 @@ unsafe fn panels_avx512(
     base: Base<'_>,
     pa: &mut [Line],
 ) -> usize {
-    use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch, _mm512_loadu_pd, _mm512_store_pd};
+    use std::arch::x86_64::{_mm512_loadu_pd, _mm512_store_pd};
     let panels = r / MR;
     let nt = n.div_ceil(NR);
     debug_assert!(tiles.len() >= nt * k * NR);
@@ -429,18 +418,7 @@ unsafe fn panels_avx512(
             let bt = &tiles[t * k * NR..(t + 1) * k * NR];
             for q in (0..np).step_by(2) {
                 let i = (c0 + q) * MR;
-                for _ in 0..next.per_tile {
-                    let (p, qq) = fetch;
-                    if p < k {
-                        let ap = a.wrapping_add(p * lda + (next.first + qq) * MR);
-                        _mm_prefetch::<_MM_HINT_T0>(ap.cast());
-                        fetch = if qq + 1 < next.panels {
-                            (p, qq + 1)
-                        } else {
-                            (p + 1, 0)
-                        };
-                    }
-                }
+                next.prefetch(&mut fetch, (a, lda), k);
                 let tile = (c.wrapping_add(t * NR * ldc), ldc, i, cols);
                 // SAFETY: panels `q` (and `q + 1` for a pair) are in the chunk: rows
                 // `i..i + 8·R ≤ r` of the caller's `C` and base.
@@ -536,6 +514,30 @@ struct NextChunk {
 }
 
 impl NextChunk {
+    /// Prefetches this micro-tile's share of the lines (`per_tile`), from `fetch` (the
+    /// next line's column and panel), which it advances; past the last line, nothing.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    fn prefetch(&self, fetch: &mut (usize, usize), (a, lda): (*const f64, usize), k: usize) {
+        use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+        for _ in 0..self.per_tile {
+            let (p, qq) = *fetch;
+            if p < k {
+                let ap = a.wrapping_add(p * lda + (self.first + qq) * MR);
+                // SAFETY: a prefetch is a hint; it reads nothing and may point anywhere.
+                #[allow(unsafe_code, reason = "a prefetch hint")]
+                unsafe {
+                    _mm_prefetch::<_MM_HINT_T0>(ap.cast())
+                };
+                *fetch = if qq + 1 < self.panels {
+                    (p, qq + 1)
+                } else {
+                    (p + 1, 0)
+                };
+            }
+        }
+    }
+
     fn new(first: usize, panels: usize, k: usize, tiles: usize) -> Self {
         let per_tile = if panels == 0 {
             0
