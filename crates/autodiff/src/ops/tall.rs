@@ -197,6 +197,10 @@ fn add_product_on(
 
 /// Which build of the micro-kernel [`add_product`] runs: all three give the same bits.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(
+    not(target_arch = "x86_64"),
+    allow(dead_code, reason = "only x86_64 has the SIMD builds")
+)]
 pub(crate) enum Kernel {
     /// Plain scalar loops ([`rows_portable`]).
     Portable,
