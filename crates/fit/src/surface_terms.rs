@@ -439,6 +439,160 @@ fn normal_group_backward_body(
     dp
 }
 
+with_avx2_build! {
+    /// The normal term's value and gradient for one group at once
+    /// ([`normal_group_grad_body`]).
+    fn normal_group_grad, normal_group_grad_avx2(
+        s: &SurfaceIndex,
+        p: &[Lanes3],
+        t: &[Lanes3],
+        gbar: f64,
+        bufs: &mut NormalBuffers
+    ) -> Lane = normal_group_grad_body::<AVX2>
+}
+
+/// The buffers of [`normal_group_grad`], kept by each thread from one group to the
+/// next (so that they are in cache, not fetched and zeroed afresh): the normal sums
+/// `s_v`, overwritten by their gradient `∂L/∂s_v`, and the gradient at the points.
+#[derive(Default)]
+struct NormalBuffers {
+    /// `[V_s]`, surface order.
+    sums: Vec<Lanes3>,
+    /// `[span]`, the gradient at the points of `s.span`.
+    dp: Vec<Lanes3>,
+}
+
+thread_local! {
+    /// Each thread's [`NormalBuffers`] and span points for [`posed_pass`].
+    static POSED_SCRATCH: std::cell::RefCell<(NormalBuffers, Vec<Lanes3>)> =
+        std::cell::RefCell::new((NormalBuffers::default(), Vec::new()));
+}
+
+/// [`normal_group_forward_body`] then [`normal_group_backward_body`] for `ḡ = gbar`,
+/// without the unit normals in between: the same operations in the same order, so the
+/// same bits, with `∂L/∂s_v` formed where `y_v` is. Returns each lane's misfit; the
+/// gradient at the points of `s.span` is left in `bufs.dp`.
+/// `AVX2`: the caller is compiled for AVX2 (the step from `s_v` to `∂L/∂s_v` then runs
+/// in intrinsics, [`unit_grad_avx2`]).
+#[inline(always)]
+fn normal_group_grad_body<const AVX2: bool>(
+    s: &SurfaceIndex,
+    p: &[Lanes3],
+    t: &[Lanes3],
+    gbar: f64,
+    bufs: &mut NormalBuffers,
+) -> Lane {
+    let first = s.span.start;
+    let sums = &mut bufs.sums;
+    sums.clear();
+    sums.resize(s.vertices.len(), lanes::ZERO3);
+    for (tg, tl) in s.triangles.iter().zip(&s.triangles_local) {
+        let a = &p[tg[0] as usize - first];
+        let n = lanes::cross3(
+            &lanes::sub3(&p[tg[1] as usize - first], a),
+            &lanes::sub3(&p[tg[2] as usize - first], a),
+        );
+        for &l in tl {
+            lanes::add_assign3(&mut sums[l as usize], &n);
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    let e = if AVX2 {
+        #[allow(unsafe_code, reason = "the caller's build has AVX2")]
+        // SAFETY: `AVX2` is set only in builds for CPUs with AVX2 (`normal_group_grad_avx2`).
+        unsafe {
+            unit_grad_avx2(sums, t, gbar)
+        }
+    } else {
+        unit_grad(sums, t, gbar)
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let e = unit_grad(sums, t, gbar);
+    let (gs, dp) = (&bufs.sums, &mut bufs.dp);
+    dp.clear();
+    dp.resize(p.len(), lanes::ZERO3);
+    for (tg, tl) in s.triangles.iter().zip(&s.triangles_local) {
+        let [ia, ib, ic] = tg.map(|v| v as usize - first);
+        let u = lanes::sub3(&p[ib], &p[ia]);
+        let w = lanes::sub3(&p[ic], &p[ia]);
+        let mut gn = gs[tl[0] as usize];
+        lanes::add_assign3(&mut gn, &gs[tl[1] as usize]);
+        lanes::add_assign3(&mut gn, &gs[tl[2] as usize]);
+        let gu = lanes::cross3(&w, &gn);
+        let gw = lanes::cross3(&gn, &u);
+        lanes::add_assign3(&mut dp[ib], &gu);
+        lanes::add_assign3(&mut dp[ic], &gw);
+        lanes::sub_assign3(&mut dp[ia], &lanes::add3(&gu, &gw));
+    }
+    e
+}
+
+/// Each normal sum `s_v` replaced by `∂L/∂s_v` for `L = ḡ Σ_v ‖y_v − n̄_v‖²`,
+/// `y_v = k_v s_v`, `k_v = 1/√(‖s_v‖² + ε)`: `∂L/∂s_v = k_v (g − y_v (y_v·g))` with
+/// `g = 2ḡ(y_v − n̄_v)`, targets `t` in surface order; returns each lane's misfit
+/// `Σ_v ‖y_v − n̄_v‖²` (the operations of [`normal_group_forward_body`] and
+/// [`normal_group_backward_body`], in their order).
+#[inline(always)]
+fn unit_grad(sums: &mut [Lanes3], t: &[Lanes3], gbar: f64) -> Lane {
+    let mut e = [0.0; LANES];
+    for (sv, tv) in sums.iter_mut().zip(t) {
+        let k = inv_norm(sv);
+        let y = lanes::scale3(sv, k);
+        let d = lanes::sub3(&y, tv);
+        e = lanes::add(e, lanes::dot3(&d, &d));
+        let gy = lanes::scale3(&d, [2.0 * gbar; LANES]);
+        let yg = lanes::dot3(&y, &gy);
+        *sv = lanes::scale3(&lanes::sub3(&gy, &lanes::scale3(&y, yg)), k);
+    }
+    e
+}
+
+/// [`unit_grad`] in AVX2 vectors: the same operations in the same order (square root
+/// and division are exact in both), so the same bits. Written with plain lane arrays,
+/// the optimiser split the step into two-lane and scalar pieces.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+#[allow(unsafe_code, reason = "AVX2 loads and stores of aligned points")]
+unsafe fn unit_grad_avx2(sums: &mut [Lanes3], t: &[Lanes3], gbar: f64) -> Lane {
+    use std::arch::x86_64::{
+        _mm256_add_pd, _mm256_div_pd, _mm256_load_pd, _mm256_mul_pd, _mm256_set1_pd,
+        _mm256_setzero_pd, _mm256_sqrt_pd, _mm256_store_pd, _mm256_storeu_pd, _mm256_sub_pd,
+    };
+    let (m, a, sb) = (_mm256_mul_pd, _mm256_add_pd, _mm256_sub_pd);
+    let dot =
+        |p: &[__m256d; 3], q: &[__m256d; 3]| a(a(m(p[0], q[0]), m(p[1], q[1])), m(p[2], q[2]));
+    let (eps, one, g2) = (
+        _mm256_set1_pd(NORMAL_EPS),
+        _mm256_set1_pd(1.0),
+        _mm256_set1_pd(2.0 * gbar),
+    );
+    let mut e = _mm256_setzero_pd();
+    for (sv, tv) in sums.iter_mut().zip(t) {
+        // SAFETY: a coordinate's lanes are four values, 32-byte aligned (`Lanes3`).
+        let sp: [__m256d; 3] = std::array::from_fn(|c| unsafe { _mm256_load_pd(sv[c].as_ptr()) });
+        let tp: [__m256d; 3] = std::array::from_fn(|c| unsafe { _mm256_load_pd(tv[c].as_ptr()) });
+        let k = _mm256_div_pd(one, _mm256_sqrt_pd(a(dot(&sp, &sp), eps)));
+        let y: [__m256d; 3] = std::array::from_fn(|c| m(sp[c], k));
+        let d: [__m256d; 3] = std::array::from_fn(|c| sb(y[c], tp[c]));
+        e = a(e, dot(&d, &d));
+        let gy: [__m256d; 3] = std::array::from_fn(|c| m(d[c], g2));
+        let yg = dot(&y, &gy);
+        for c in 0..3 {
+            let g = m(sb(gy[c], m(y[c], yg)), k);
+            // SAFETY: as the loads.
+            unsafe { _mm256_store_pd(sv[c].as_mut_ptr(), g) };
+        }
+    }
+    let mut out = [0.0; LANES];
+    // SAFETY: `out` is four values, the store's width.
+    unsafe { _mm256_storeu_pd(out.as_mut_ptr(), e) };
+    out
+}
+
 /// `Σ_v ‖n_v(x) − n̄_v‖²` over every column: points `x: [3V, N]`, target unit normals
 /// `n̄: [3V_s, N]` (surface order). Columns run in groups of [`LANES`], interleaved
 /// ([`facefit_autodiff::lanes`]), so each triangle's cross product and scatter serve four
@@ -789,7 +943,8 @@ impl FusedGrad<'_> {
 /// The two posed terms `[vertex, normal]` and, when `wants` any of `[frames, rest,
 /// translation]`, the gradient of `w_vertex·vertex + w_normal·normal` in the same pass
 /// (see [`posed_loss`]). Per group of [`LANES`] columns: with a gradient, the surface's
-/// span skinned, the normal term's forward and backward on it, then each column's
+/// span skinned, the normal term's value and gradient on it (one pass, [`normal_group_grad`],
+/// in the thread's buffers), then each column's
 /// skinning backward, which poses every vertex again for the vertex term; without one,
 /// a forward sweep per column and the normal term's forward.
 fn posed_pass(
@@ -831,12 +986,12 @@ fn posed_pass(
     let dx = Tensor::from_par_column_groups_push(dx_rows, n, LANES, items, |grp, item, ws| {
         let ((misfit, normal), (dt, dtau)) = item;
         let cols = grp * LANES..(grp * LANES + LANES).min(n);
-        let mut points = if which.1 {
-            vec![lanes::ZERO3; span.len()]
-        } else {
-            Vec::new()
-        };
         if !grad {
+            let mut points = if which.1 {
+                vec![lanes::ZERO3; span.len()]
+            } else {
+                Vec::new()
+            };
             // Forward only: one sweep for the vertex misfit and the surface's points.
             for (lane, c) in cols.clone().enumerate() {
                 let mut sink = ForwardSink {
@@ -857,22 +1012,24 @@ fn posed_pass(
             return;
         }
         // The surface's points first, skinning only its span; then the normal term and
-        // its gradient there.
-        let mut dp = Vec::new();
+        // its gradient there, in the thread's buffers.
+        let mut scratch = POSED_SCRATCH.with(|c| c.take());
+        let (bufs, points) = &mut scratch;
         if which.1 {
+            points.clear();
+            points.resize(span.len(), lanes::ZERO3);
             for (lane, c) in cols.clone().enumerate() {
                 let mut sink = SpanPoints {
-                    points: &mut points,
+                    points,
                     lane,
                     first: span.start,
                 };
                 kernel.forward_range(span.clone(), tv.col(c), xv.col(c), offset(c), &mut sink);
             }
-            let t = &targets.normals[grp];
-            let (unit, e) = normal_group_forward(s, &points, t);
+            let e = normal_group_grad(s, points, &targets.normals[grp], weights[1], bufs);
             *normal = lanes::sum_lanes(e, cols.len());
-            dp = normal_group_backward(s, &points, &unit, t, weights[1]);
         }
+        let dp = &bufs.dp;
         // Then one sweep per column: the skinning backward poses each vertex again, and
         // the vertex term and its gradient are formed from that point on the way.
         for (lane, c) in cols.enumerate() {
@@ -895,6 +1052,7 @@ fn posed_pass(
             misfit[lane] = sum_misfit(gy.e) + gy.e4.iter().flatten().sum::<f64>();
             dtau[3 * lane..3 * lane + 3].copy_from_slice(&sum);
         }
+        POSED_SCRATCH.with(|c| c.replace(scratch));
     });
     // Sums in column order (vertex) and group order (normal), as the separate terms.
     let terms = [misfit.iter().flatten().take(n).sum(), normal.iter().sum()];
@@ -2052,6 +2210,26 @@ mod tests {
         // SAFETY: `avx2_fma_detected` found both features.
         let dp = unsafe { normal_group_backward_avx2(&s, &p, &unit, &t, 0.7) };
         assert_eq!(dp, normal_group_backward_body(&s, &p, &unit, &t, 0.7));
+        // The fused value and gradient, in both builds, give the bits of the two apart
+        // (in buffers that hold an earlier group's values).
+        let bits = |d: &[Lanes3]| -> Vec<u64> {
+            d.iter()
+                .flat_map(|q| q.as_flattened().iter().map(|v| v.to_bits()))
+                .collect()
+        };
+        let stale = || NormalBuffers {
+            sums: vec![Lanes3([[1.5; LANES]; 3]); ns + 3],
+            dp: vec![Lanes3([[-2.5; LANES]; 3]); 7],
+        };
+        let (mut fused, mut fused_p) = (stale(), stale());
+        #[allow(unsafe_code, reason = "the AVX2 build, on a CPU that has AVX2 and FMA")]
+        // SAFETY: `avx2_fma_detected` found both features.
+        let e_f = unsafe { normal_group_grad_avx2(&s, &p, &t, 0.7, &mut fused) };
+        let e_fp = normal_group_grad_body::<false>(&s, &p, &t, 0.7, &mut fused_p);
+        assert_eq!(e_f.map(f64::to_bits), e_p.map(f64::to_bits));
+        assert_eq!(e_fp.map(f64::to_bits), e_p.map(f64::to_bits));
+        assert_eq!(bits(&fused.dp), bits(&dp));
+        assert_eq!(bits(&fused_p.dp), bits(&dp));
         // The mesh terms' backward, from a group's points and some curvature residuals.
         let m = MeshGroup {
             edge: 0.0,
