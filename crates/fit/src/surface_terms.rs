@@ -73,6 +73,17 @@ pub struct SurfaceIndex {
     pub template_laplacian: Vec<f64>,
     /// `1 / m_t`, `m_t = 0.01‖c_t(V̄0)‖²` (cm⁻⁴), `[T]`.
     pub inv_min_area_sq: Vec<f64>,
+    /// Per point of `span` (entry `u` is global vertex `span.start + u`), the edges at
+    /// it, for the mesh terms' gradient gathered point by point: `(row start, entries)`
+    /// in CSR form, `edge_row_ptr: [span + 1]`.
+    pub edge_row_ptr: Vec<usize>,
+    /// The edges' other ends (span index) and template squared lengths `ℓ²_e` (cm²).
+    pub edge_entries: Vec<(u32, f64)>,
+    /// `Lᵀ` per point of `span`: the surface vertices `v` (local index) whose Laplacian
+    /// row holds the point, and `L_vu`, in CSR form, `lap_t_row_ptr: [span + 1]`.
+    pub lap_t_row_ptr: Vec<usize>,
+    /// `Lᵀ`'s entries `(local row v, weight)`.
+    pub lap_t_entries: Vec<(u32, f64)>,
 }
 
 impl SurfaceIndex {
@@ -153,6 +164,39 @@ impl SurfaceIndex {
             (Some(&a), Some(&b)) => a as usize..b as usize + 1,
             _ => 0..0,
         };
+        // Both transposed structures in CSR form over the span, entries in the order
+        // their sources list them.
+        let csr = |pairs: Vec<(usize, (u32, f64))>| {
+            let mut ptr = vec![0; span.len() + 1];
+            for &(u, _) in &pairs {
+                ptr[u + 1] += 1;
+            }
+            for i in 0..span.len() {
+                ptr[i + 1] += ptr[i];
+            }
+            let mut next = ptr.clone();
+            let mut entries = vec![(0, 0.0); pairs.len()];
+            for (u, e) in pairs {
+                entries[next[u]] = e;
+                next[u] += 1;
+            }
+            (ptr, entries)
+        };
+        let at_span = |v: u32| v - span.start as u32;
+        let (edge_row_ptr, edge_entries) = csr(edges
+            .iter()
+            .zip(&template_edges_sq)
+            .flat_map(|(&[a, b], &l0)| {
+                [
+                    (at_span(a) as usize, (at_span(b), l0)),
+                    (at_span(b) as usize, (at_span(a), l0)),
+                ]
+            })
+            .collect());
+        let (lap_t_row_ptr, lap_t_entries) = csr(global_entries
+            .iter()
+            .map(|&(v, c, w)| (c - span.start, (v as u32, w)))
+            .collect());
         Self {
             vertices,
             span,
@@ -165,6 +209,10 @@ impl SurfaceIndex {
             laplacian,
             template_laplacian,
             inv_min_area_sq,
+            edge_row_ptr,
+            edge_entries,
+            lap_t_row_ptr,
+            lap_t_entries,
         }
     }
 }
@@ -1208,16 +1256,27 @@ fn mesh_group_body<const AVX2: bool>(
     } else {
         0.0
     };
-    let mut e = [0.0; LANES];
-    // A plain loop: `map(..).collect()` runs in the iterator's `fold`, which is not
-    // inlined into the AVX2 build and so would run in the baseline's instructions.
+    // Filled in place by a plain loop: `map(..).collect()` runs in the iterator's `fold`,
+    // which is not inlined into the AVX2 build, and around a push's growth path (a call)
+    // the optimiser kept the running sum on the stack.
     let mut residuals: Vec<Lanes3> = Vec::new();
+    let mut e = [0.0; LANES];
     if which.curvature {
-        residuals.reserve_exact(s.vertices.len());
-        for i in 0..s.vertices.len() {
-            let y = laplacian_residual::<AVX2>(s, &p, first, i, lanes_used);
-            e = lanes::add(e, lanes::dot3(&y, &y));
-            residuals.push(y);
+        residuals = vec![lanes::ZERO3; s.vertices.len()];
+        #[cfg(target_arch = "x86_64")]
+        if AVX2 {
+            #[allow(unsafe_code, reason = "the caller's build has AVX2")]
+            // SAFETY: `AVX2` is set only in builds for CPUs with AVX2 (`mesh_group_avx2`).
+            unsafe {
+                e = laplacian_residuals_avx2(s, &p, lanes_used, &mut residuals);
+            }
+        }
+        if !AVX2 {
+            for (i, r) in residuals.iter_mut().enumerate() {
+                let y = laplacian_residual::<false>(s, &p, first, i, lanes_used);
+                e = lanes::add(e, lanes::dot3(&y, &y));
+                *r = y;
+            }
         }
     }
     let curvature = lanes::sum_lanes(e, lanes_used);
@@ -1456,33 +1515,142 @@ with_avx2_build! {
         m: &MeshGroup,
         ge: f64,
         gc: f64
-    ) -> Vec<Lanes3> = mesh_group_backward_body
+    ) -> Vec<Lanes3> = mesh_group_backward_body::<AVX2>
 }
 
-/// The body of [`mesh_group_backward`].
+/// The body of [`mesh_group_backward`]: gathered point by point (the edges at the point,
+/// then the Laplacian rows that hold it), so that each point's gradient is summed in
+/// registers and written once, with no scatter that waits on the last one. `AVX2`: the caller is compiled for AVX2 (the point's sum then runs in
+/// intrinsics, [`mesh_point_grad_avx2`]; the same bits).
 #[inline(always)]
-fn mesh_group_backward_body(s: &SurfaceIndex, m: &MeshGroup, ge: f64, gc: f64) -> Vec<Lanes3> {
-    let (first, p) = (s.span.start, &m.points);
+fn mesh_group_backward_body<const AVX2: bool>(
+    s: &SurfaceIndex,
+    m: &MeshGroup,
+    ge: f64,
+    gc: f64,
+) -> Vec<Lanes3> {
+    // Filled in place rather than pushed: the push's growth path is a call, and around
+    // it the optimiser kept the point's sum on the stack.
     let mut dp = vec![lanes::ZERO3; s.span.len()];
-    if ge != 0.0 {
-        for (&ab, &l0) in s.edges.iter().zip(&s.template_edges_sq) {
-            let (e, q) = edge_residual(p, first, ab, l0);
-            let g = lanes::scale3(&e, lanes::map(q, |q| 4.0 * ge * q));
-            lanes::add_assign3(&mut dp[ab[0] as usize - first], &g);
-            lanes::sub_assign3(&mut dp[ab[1] as usize - first], &g);
-        }
-    }
-    if gc != 0.0 {
-        // ∂/∂x_u of Σ‖y_v‖² with y_v = Σ_u L_vu x_u − c_v: 2 L_vu y_v.
-        for (i, y) in m.residuals.iter().enumerate() {
-            let gy = lanes::scale3(y, [2.0 * gc; LANES]);
-            let (cols, ws) = s.laplacian.row(i);
-            for (&c, &w) in cols.iter().zip(ws) {
-                lanes::add_assign3(&mut dp[c - first], &lanes::scale3(&gy, [w; LANES]));
+    for (u, out) in dp.iter_mut().enumerate() {
+        let edges = if ge != 0.0 {
+            &s.edge_entries[s.edge_row_ptr[u]..s.edge_row_ptr[u + 1]]
+        } else {
+            &[]
+        };
+        let rows = if gc != 0.0 {
+            &s.lap_t_entries[s.lap_t_row_ptr[u]..s.lap_t_row_ptr[u + 1]]
+        } else {
+            &[]
+        };
+        #[cfg(target_arch = "x86_64")]
+        if AVX2 {
+            #[allow(unsafe_code, reason = "the caller's build has AVX2")]
+            // SAFETY: `AVX2` is set only in builds for CPUs with AVX2
+            // (`mesh_group_backward_avx2`).
+            unsafe {
+                *out = mesh_point_grad_avx2(m, u, edges, rows, ge, gc);
             }
+            continue;
         }
+        *out = mesh_point_grad(m, u, edges, rows, ge, gc);
     }
     dp
+}
+
+/// The edge (`ge = ∂L/∂edge`) and curvature (`gc`) terms' gradient at point `u` of the
+/// group's span, from the `edges` at it (`(other end, ℓ²)`) and the Laplacian `rows` that
+/// hold it (`(v, L_vu)`): `Σ_e 4 ge q_e (x_u − x_o)` with `q_e = ‖x_u − x_o‖² − ℓ²_e`,
+/// then `Σ_v L_vu (2 gc y_v)` with `y_v` the curvature residual.
+#[inline(always)]
+fn mesh_point_grad(
+    m: &MeshGroup,
+    u: usize,
+    edges: &[(u32, f64)],
+    rows: &[(u32, f64)],
+    ge: f64,
+    gc: f64,
+) -> Lanes3 {
+    let p = &m.points;
+    let mut acc = lanes::ZERO3;
+    for &(o, l0) in edges {
+        let d = lanes::sub3(&p[u], &p[o as usize]);
+        let q = lanes::map(lanes::dot3(&d, &d), |q| q - l0);
+        lanes::add_assign3(
+            &mut acc,
+            &lanes::scale3(&d, lanes::map(q, |q| 4.0 * ge * q)),
+        );
+    }
+    for &(v, w) in rows {
+        let gy = lanes::scale3(&m.residuals[v as usize], [2.0 * gc; LANES]);
+        lanes::add_assign3(&mut acc, &lanes::scale3(&gy, [w; LANES]));
+    }
+    acc
+}
+
+/// [`mesh_point_grad`] in AVX2 vectors, the sum in three registers: the same operations
+/// in the same order, so the same bits. (Written with plain lane arrays, the sum lived on
+/// the stack and each term waited on the last one's store.)
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+#[allow(unsafe_code, reason = "AVX2 loads of aligned points")]
+unsafe fn mesh_point_grad_avx2(
+    m: &MeshGroup,
+    u: usize,
+    edges: &[(u32, f64)],
+    rows: &[(u32, f64)],
+    ge: f64,
+    gc: f64,
+) -> Lanes3 {
+    use std::arch::x86_64::{
+        _mm256_add_pd, _mm256_load_pd, _mm256_mul_pd, _mm256_set1_pd, _mm256_setzero_pd,
+        _mm256_store_pd, _mm256_sub_pd,
+    };
+    let (mul, add) = (_mm256_mul_pd, _mm256_add_pd);
+    // SAFETY: a coordinate's lanes are four values, 32-byte aligned (`Lanes3`).
+    let ld = |q: &Lanes3, c: usize| unsafe { _mm256_load_pd(q[c].as_ptr()) };
+    // The sum in three named registers (kept in an array, it lived on the stack).
+    let (mut a0, mut a1, mut a2) = (
+        _mm256_setzero_pd(),
+        _mm256_setzero_pd(),
+        _mm256_setzero_pd(),
+    );
+    if !edges.is_empty() {
+        let pu = &m.points[u];
+        let (u0, u1, u2) = (ld(pu, 0), ld(pu, 1), ld(pu, 2));
+        let k = _mm256_set1_pd(4.0 * ge);
+        for &(o, l0) in edges {
+            let po = &m.points[o as usize];
+            let d0 = _mm256_sub_pd(u0, ld(po, 0));
+            let d1 = _mm256_sub_pd(u1, ld(po, 1));
+            let d2 = _mm256_sub_pd(u2, ld(po, 2));
+            let q = add(add(mul(d0, d0), mul(d1, d1)), mul(d2, d2));
+            let q = mul(k, _mm256_sub_pd(q, _mm256_set1_pd(l0)));
+            a0 = add(a0, mul(d0, q));
+            a1 = add(a1, mul(d1, q));
+            a2 = add(a2, mul(d2, q));
+        }
+    }
+    let g2 = _mm256_set1_pd(2.0 * gc);
+    for &(v, w) in rows {
+        let y = &m.residuals[v as usize];
+        let w = _mm256_set1_pd(w);
+        a0 = add(a0, mul(mul(ld(y, 0), g2), w));
+        a1 = add(a1, mul(mul(ld(y, 1), g2), w));
+        a2 = add(a2, mul(mul(ld(y, 2), g2), w));
+    }
+    let mut out = lanes::ZERO3;
+    // SAFETY: as the loads.
+    unsafe {
+        _mm256_store_pd(out[0].as_mut_ptr(), a0);
+        _mm256_store_pd(out[1].as_mut_ptr(), a1);
+        _mm256_store_pd(out[2].as_mut_ptr(), a2);
+    }
+    out
 }
 
 /// A fan triangle's `r = ‖(b − a) × (c − a)‖² / m` per lane (`inv` = `1/m`), and the
@@ -1646,6 +1814,44 @@ unsafe fn laplacian_residual_avx2(
         unsafe { _mm256_store_pd(yd.as_mut_ptr(), r) };
     }
     y
+}
+
+/// Every surface vertex's [`laplacian_residual`] into `residuals` (`[V_s]`) and each
+/// lane's `Σ_v ‖y_v‖²`, in AVX2 vectors with the sum in a register: the same operations
+/// in the same order as the portable loop, so the same bits.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+#[allow(unsafe_code, reason = "AVX2 loads and stores of aligned points")]
+unsafe fn laplacian_residuals_avx2(
+    s: &SurfaceIndex,
+    p: &[Lanes3],
+    used: usize,
+    residuals: &mut [Lanes3],
+) -> Lane {
+    use std::arch::x86_64::{
+        _mm256_add_pd, _mm256_load_pd, _mm256_mul_pd, _mm256_setzero_pd, _mm256_storeu_pd,
+    };
+    let first = s.span.start;
+    let mut e = _mm256_setzero_pd();
+    for (v, r) in residuals.iter_mut().enumerate() {
+        // `true`: this build has AVX2 (the caller's contract).
+        *r = laplacian_residual::<true>(s, p, first, v, used);
+        // SAFETY: a coordinate's lanes are four values, 32-byte aligned (`Lanes3`).
+        let y: [__m256d; 3] = std::array::from_fn(|c| unsafe { _mm256_load_pd(r[c].as_ptr()) });
+        let q = _mm256_add_pd(
+            _mm256_add_pd(_mm256_mul_pd(y[0], y[0]), _mm256_mul_pd(y[1], y[1])),
+            _mm256_mul_pd(y[2], y[2]),
+        );
+        e = _mm256_add_pd(e, q);
+    }
+    let mut out = [0.0; LANES];
+    // SAFETY: `out` is four values, the store's width.
+    unsafe { _mm256_storeu_pd(out.as_mut_ptr(), e) };
+    out
 }
 
 /// One of [`mesh_terms`], `[1, 1]`.
@@ -2242,7 +2448,7 @@ mod tests {
         #[allow(unsafe_code, reason = "the AVX2 build, on a CPU that has AVX2 and FMA")]
         // SAFETY: `avx2_fma_detected` found both features.
         let dp = unsafe { mesh_group_backward_avx2(&s, &m, 0.3, -1.1) };
-        assert_eq!(dp, mesh_group_backward_body(&s, &m, 0.3, -1.1));
+        assert_eq!(dp, mesh_group_backward_body::<false>(&s, &m, 0.3, -1.1));
         // And their forward, every term on.
         let all = MeshTerms {
             edge: true,
