@@ -11,6 +11,9 @@
 
 use std::ops::Range;
 
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::__m256d;
+
 /// Columns per group: one AVX2 register of `f64`.
 pub const LANES: usize = 4;
 
@@ -50,28 +53,104 @@ pub const ZERO3: Lanes3 = Lanes3([[0.0; LANES]; 3]);
 /// # Panics
 /// If more than [`LANES`] columns are given or a column is shorter than `3·span.end`.
 pub fn interleave(xs: &[&[f64]], span: Range<usize>) -> Vec<Lanes3> {
+    let mut out = vec![ZERO3; span.len()];
+    interleave_into(xs, span.start, &mut out);
+    out
+}
+
+/// [`interleave`] into `out`: entry `i` is point `first + i` of every column of `xs`
+/// (lanes past `xs.len()` zero), for the `out.len()` points from `first`. With four
+/// columns on a CPU with AVX2, four points at a time by shuffles and 4 × 4 transposes
+/// (the same values).
+///
+/// # Panics
+/// If more than [`LANES`] columns are given or a column is too short.
+pub fn interleave_into(xs: &[&[f64]], first: usize, out: &mut [Lanes3]) {
     assert!(xs.len() <= LANES, "interleave: {} columns", xs.len());
     let cols: Vec<&[f64]> = xs
         .iter()
-        .map(|x| &x[3 * span.start..3 * span.end])
+        .map(|x| &x[3 * first..3 * (first + out.len())])
         .collect();
-    // One pass over the points, reading every column's point together (no zero fill).
-    (0..span.len())
-        .map(|i| {
-            let mut p = ZERO3;
-            for (lane, x) in cols.iter().enumerate() {
-                let q = &x[3 * i..3 * i + 3];
-                p[0][lane] = q[0];
-                p[1][lane] = q[1];
-                p[2][lane] = q[2];
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if cols.len() == LANES && crate::ops::avx2_fma_detected() {
+        #[allow(unsafe_code, reason = "AVX2 was detected")]
+        // SAFETY: AVX2 was detected; the columns hold `3·out.len()` values each.
+        {
+            done = unsafe { interleave_quads_avx2([cols[0], cols[1], cols[2], cols[3]], out) };
+        }
+    }
+    // The points left (or every point): one pass, reading every column's point together.
+    for (i, p) in out.iter_mut().enumerate().skip(done) {
+        let mut q = ZERO3;
+        for (lane, x) in cols.iter().enumerate() {
+            let x = &x[3 * i..3 * i + 3];
+            q[0][lane] = x[0];
+            q[1][lane] = x[1];
+            q[2][lane] = x[2];
+        }
+        *p = q;
+    }
+}
+
+/// The 4 × 4 transpose of four vectors (`out[j][i] = r[i][j]`).
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+fn transpose4(r: [__m256d; 4]) -> [__m256d; 4] {
+    use std::arch::x86_64::{_mm256_permute2f128_pd, _mm256_unpackhi_pd, _mm256_unpacklo_pd};
+    let t0 = _mm256_unpacklo_pd(r[0], r[1]); // r0[0] r1[0] r0[2] r1[2]
+    let t1 = _mm256_unpackhi_pd(r[0], r[1]); // r0[1] r1[1] r0[3] r1[3]
+    let t2 = _mm256_unpacklo_pd(r[2], r[3]);
+    let t3 = _mm256_unpackhi_pd(r[2], r[3]);
+    [
+        _mm256_permute2f128_pd(t0, t2, 0x20),
+        _mm256_permute2f128_pd(t1, t3, 0x20),
+        _mm256_permute2f128_pd(t0, t2, 0x31),
+        _mm256_permute2f128_pd(t1, t3, 0x31),
+    ]
+}
+
+/// The whole quads of points of [`interleave_into`] for four columns (each `[3·out.len()]`
+/// values from the first point): each column's four points split into x, y and z
+/// ([`crate::ops::rigid::deinterleave4_avx2`]), then each coordinate's four columns
+/// transposed into the four points' lanes. Returns how many points it wrote.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(
+    unsafe_code,
+    reason = "AVX2 shuffles and aligned stores into the points"
+)]
+unsafe fn interleave_quads_avx2(cols: [&[f64]; 4], out: &mut [Lanes3]) -> usize {
+    use crate::ops::rigid::deinterleave4_avx2;
+    use std::arch::x86_64::_mm256_store_pd;
+    let quads = out.len() / 4;
+    for (q, o) in out.chunks_exact_mut(4).enumerate() {
+        let at = 12 * q;
+        // SAFETY: each column holds `3·out.len() ≥ at + 12` values.
+        let c: [[__m256d; 3]; 4] =
+            std::array::from_fn(|l| unsafe { deinterleave4_avx2(&cols[l][at..at + 12]) });
+        for d in 0..3 {
+            let t = transpose4([c[0][d], c[1][d], c[2][d], c[3][d]]);
+            for (p, t) in o.iter_mut().zip(t) {
+                // SAFETY: a coordinate's lanes are four values, 32-byte aligned (`Lanes3`).
+                unsafe { _mm256_store_pd(p[d].as_mut_ptr(), t) };
             }
-            p
-        })
-        .collect()
+        }
+    }
+    4 * quads
 }
 
 /// `outs[l][3p + d] += p_{p − first}[d][l]` for every lane `l < outs.len()`: interleaved
-/// points (entry `i` is point `first + i`) added back into their columns.
+/// points (entry `i` is point `first + i`) added back into their columns. With four
+/// columns on a CPU with AVX2, four points at a time by 4 × 4 transposes and shuffles
+/// (the same sums).
 ///
 /// # Panics
 /// If more than [`LANES`] columns are given or a column is too short.
@@ -81,13 +160,24 @@ pub fn add_deinterleaved(points: &[Lanes3], first: usize, outs: &mut [&mut [f64]
         "add_deinterleaved: {} columns",
         outs.len()
     );
-    // One pass over the points, each added into every column (the points are read once,
-    // not once per column).
     let mut cols: Vec<&mut [f64]> = outs
         .iter_mut()
         .map(|o| &mut o[3 * first..3 * (first + points.len())])
         .collect();
-    for (i, p) in points.iter().enumerate() {
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if cols.len() == LANES && crate::ops::avx2_fma_detected() {
+        let [a, b, c, d] = &mut cols[..] else {
+            unreachable!("four columns")
+        };
+        #[allow(unsafe_code, reason = "AVX2 was detected")]
+        // SAFETY: AVX2 was detected; the columns hold `3·points.len()` values each.
+        {
+            done = unsafe { add_deinterleaved_quads_avx2(points, [a, b, c, d]) };
+        }
+    }
+    // The points left (or every point), each added into every column.
+    for (i, p) in points.iter().enumerate().skip(done) {
         for (lane, o) in cols.iter_mut().enumerate() {
             let o = &mut o[3 * i..3 * i + 3];
             o[0] += p[0][lane];
@@ -95,6 +185,40 @@ pub fn add_deinterleaved(points: &[Lanes3], first: usize, outs: &mut [&mut [f64]
             o[2] += p[2][lane];
         }
     }
+}
+
+/// The whole quads of points of [`add_deinterleaved`] for four columns: each
+/// coordinate's four points transposed into the four columns' lanes, each column's four
+/// points interleaved ([`crate::ops::rigid::interleave4_avx2`]) and added in. Returns
+/// how many points it added.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(unsafe_code, reason = "AVX2 shuffles, aligned loads of the points")]
+unsafe fn add_deinterleaved_quads_avx2(points: &[Lanes3], mut cols: [&mut &mut [f64]; 4]) -> usize {
+    use crate::ops::rigid::interleave4_avx2;
+    use std::arch::x86_64::_mm256_load_pd;
+    let quads = points.len() / 4;
+    for (q, p) in points.chunks_exact(4).enumerate() {
+        // SAFETY: a coordinate's lanes are four values, 32-byte aligned (`Lanes3`).
+        let t: [[__m256d; 4]; 3] = std::array::from_fn(|d| {
+            transpose4(std::array::from_fn(|i| unsafe {
+                _mm256_load_pd(p[i][d].as_ptr())
+            }))
+        });
+        let at = 12 * q;
+        for (l, col) in cols.iter_mut().enumerate() {
+            // SAFETY: AVX2 (the caller's contract).
+            let v = unsafe { interleave4_avx2([t[0][l], t[1][l], t[2][l]]) };
+            let o = &mut col[at..at + 12];
+            for (o, v) in o.iter_mut().zip(v) {
+                *o += v;
+            }
+        }
+    }
+    4 * quads
 }
 
 /// `Σ_k w_k x[i_k]` over `terms = (i_k, w_k)`: a weighted gather of interleaved points
@@ -274,6 +398,48 @@ mod tests {
             for (i, (o, x)) in o.iter().zip(x).enumerate() {
                 let want = if (6..21).contains(&i) { *x } else { 0.0 };
                 assert_eq!(*o, want, "row {i}");
+            }
+        }
+    }
+
+    /// Both directions against point-by-point copies, with four columns (the quads'
+    /// path where the CPU has AVX2) and fewer, over spans with points left after the
+    /// last quad.
+    #[test]
+    fn interleaving_moves_every_value_to_its_lane() {
+        for (ncols, first, len) in [(4, 0, 13), (4, 3, 8), (4, 1, 2), (3, 2, 9), (1, 0, 5)] {
+            let total = first + len + 2;
+            let cols: Vec<Vec<f64>> = (0..ncols)
+                .map(|c| {
+                    (0..3 * total)
+                        .map(|i| (1000 * c + i) as f64 + 0.5)
+                        .collect()
+                })
+                .collect();
+            let xs: Vec<&[f64]> = cols.iter().map(Vec::as_slice).collect();
+            let mut t = vec![Lanes3([[7.0; LANES]; 3]); len];
+            interleave_into(&xs, first, &mut t);
+            assert_eq!(t, interleave(&xs, first..first + len));
+            for (i, p) in t.iter().enumerate() {
+                for d in 0..3 {
+                    for l in 0..LANES {
+                        let want = if l < ncols {
+                            cols[l][3 * (first + i) + d]
+                        } else {
+                            0.0
+                        };
+                        assert_eq!(p[d][l], want, "point {i}, coordinate {d}, lane {l}");
+                    }
+                }
+            }
+            let mut outs: Vec<Vec<f64>> = vec![vec![1.0; 3 * total]; ncols];
+            let mut refs: Vec<&mut [f64]> = outs.iter_mut().map(Vec::as_mut_slice).collect();
+            add_deinterleaved(&t, first, &mut refs);
+            for (o, x) in outs.iter().zip(&cols) {
+                for (r, (o, x)) in o.iter().zip(x).enumerate() {
+                    let inside = (3 * first..3 * (first + len)).contains(&r);
+                    assert_eq!(*o, if inside { 1.0 + x } else { 1.0 }, "row {r}");
+                }
             }
         }
     }

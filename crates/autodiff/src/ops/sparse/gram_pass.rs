@@ -47,28 +47,13 @@ pub(super) fn energy_gram_pass(
             .map(|j| xv.col(j))
             .collect();
         with_scratch(&GROUP_SCRATCH, c, ZERO3, |p| {
-            interleave_into(&cols, p);
+            crate::lanes::interleave_into(&cols, 0, p);
             let [xa, xx] = gram_rows(gram, p, ab, ws, avx2);
             *sum = [xa[..cols.len()].iter().sum(), xx[..cols.len()].iter().sum()];
         });
     });
     let total = |i: usize| sums.iter().map(|s| s[i]).sum();
     ([total(0), total(1)], dx)
-}
-
-/// Point `u` of each of `cols` (at most four, each `[3c]`) into `p[u]`, lane by column,
-/// the lanes past `cols.len()` zero.
-fn interleave_into(cols: &[&[f64]], p: &mut [Lanes3]) {
-    for (u, q) in p.iter_mut().enumerate() {
-        let mut v = [[0.0; LANES]; 3];
-        for (lane, x) in cols.iter().enumerate() {
-            let x = &x[3 * u..3 * u + 3];
-            v[0][lane] = x[0];
-            v[1][lane] = x[1];
-            v[2][lane] = x[2];
-        }
-        *q = Lanes3(v);
-    }
 }
 
 /// Every row of `(G ⊗ I₃)` on the group's points `p`: the gradient `α a_u + β x_u`
