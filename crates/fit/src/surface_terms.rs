@@ -1207,8 +1207,7 @@ struct MeshGroup {
     edge: f64,
     curvature: f64,
     degenerate: f64,
-    /// The group's interleaved points, kept for the edge term's backward (empty
-    /// without it).
+    /// The group's interleaved points (the edge term's backward reads them).
     points: Vec<Lanes3>,
     residuals: Vec<Lanes3>,
     active: Vec<Vec<u32>>,
@@ -1238,7 +1237,10 @@ fn mesh_group_body<const AVX2: bool>(
     let first = s.span.start;
     let xs = group_cols(xv, grp);
     let lanes_used = xs.len();
-    let p = lanes::interleave(&xs, s.span.clone());
+    // The thread's buffers from its last group where it has them (see `MESH_SCRATCH`).
+    let (mut p, mut residuals) = MESH_SCRATCH.with(|c| c.take());
+    p.resize(s.span.len(), lanes::ZERO3);
+    lanes::interleave_into(&xs, first, &mut p);
     let edge = if which.edge {
         #[cfg(target_arch = "x86_64")]
         let sum = if AVX2 {
@@ -1259,10 +1261,10 @@ fn mesh_group_body<const AVX2: bool>(
     // Filled in place by a plain loop: `map(..).collect()` runs in the iterator's `fold`,
     // which is not inlined into the AVX2 build, and around a push's growth path (a call)
     // the optimiser kept the running sum on the stack.
-    let mut residuals: Vec<Lanes3> = Vec::new();
     let mut e = [0.0; LANES];
+    residuals.clear();
     if which.curvature {
-        residuals = vec![lanes::ZERO3; s.vertices.len()];
+        residuals.resize(s.vertices.len(), lanes::ZERO3);
         #[cfg(target_arch = "x86_64")]
         if AVX2 {
             #[allow(unsafe_code, reason = "the caller's build has AVX2")]
@@ -1314,7 +1316,7 @@ fn mesh_group_body<const AVX2: bool>(
         edge,
         curvature,
         degenerate: lanes::sum_lanes(e, lanes_used),
-        points: if which.edge { p } else { Vec::new() },
+        points: p,
         residuals,
         active,
     }
@@ -1431,9 +1433,19 @@ fn mesh_pass(
             } else {
                 Vec::new()
             };
+            MESH_SCRATCH.with(|c| c.replace((m.points, m.residuals)));
             ([m.edge, m.curvature, m.degenerate], m.active, dp)
         })
         .collect()
+}
+
+thread_local! {
+    /// Each thread's interleaved points and curvature residuals of [`mesh_group`], handed
+    /// back by [`mesh_pass`] once a group's gradient is formed, so that the next group
+    /// on the same thread writes into lines already in its cache instead of a block
+    /// another thread freed (which on two threads made the pass about 40% slower).
+    static MESH_SCRATCH: std::cell::RefCell<(Vec<Lanes3>, Vec<Lanes3>)> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
 }
 
 /// The identity-mesh terms weighted and summed as the loss takes them:
