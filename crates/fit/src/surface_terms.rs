@@ -28,7 +28,10 @@
 //! ([`facefit_autodiff::lanes`]): the surface's points of a group (0.9 MB for ICT's face)
 //! stay in cache, one gather serves four scans and the arithmetic is 4-wide. Groups run in
 //! parallel and their sums are added in group order, so results do not depend on the
-//! thread count.
+//! thread count. The passes that run every training step write into buffers each thread
+//! keeps from one group to the next (blocks fresh from the allocator are often ones the
+//! other thread has just freed, their lines still in its cache), and form the mesh
+//! terms' gradient by gathering each point's terms rather than scattering them.
 
 use std::sync::Arc;
 
