@@ -381,8 +381,16 @@ fn normal_sums_into(s: &SurfaceIndex, x: &[f64], sums: &mut [f64]) {
 /// `s.span`), in surface order.
 #[inline(always)]
 fn normal_sums_lanes(s: &SurfaceIndex, p: &[Lanes3]) -> Vec<Lanes3> {
-    let first = s.span.start;
     let mut sums = vec![lanes::ZERO3; s.vertices.len()];
+    add_normal_sums(s, p, &mut sums);
+    sums
+}
+
+/// Each fan triangle's doubled area vector `c_t` added into the sums of its three
+/// corners (`sums`: surface order; `p`: the points of `s.span`).
+#[inline(always)]
+fn add_normal_sums(s: &SurfaceIndex, p: &[Lanes3], sums: &mut [Lanes3]) {
+    let first = s.span.start;
     for (tg, tl) in s.triangles.iter().zip(&s.triangles_local) {
         let a = &p[tg[0] as usize - first];
         let n = lanes::cross3(
@@ -393,7 +401,27 @@ fn normal_sums_lanes(s: &SurfaceIndex, p: &[Lanes3]) -> Vec<Lanes3> {
             lanes::add_assign3(&mut sums[l as usize], &n);
         }
     }
-    sums
+}
+
+/// Backward of [`add_normal_sums`]: `∂L/∂p` added into `dp` (the points of `s.span`)
+/// from `gs = ∂L/∂s_v` (surface order), through each triangle's `c_t = u × w`
+/// (`∂u = w × g`, `∂w = g × u`, `g` the sum of its corners' `gs`).
+#[inline(always)]
+fn add_normal_sums_backward(s: &SurfaceIndex, p: &[Lanes3], gs: &[Lanes3], dp: &mut [Lanes3]) {
+    let first = s.span.start;
+    for (tg, tl) in s.triangles.iter().zip(&s.triangles_local) {
+        let [ia, ib, ic] = tg.map(|v| v as usize - first);
+        let u = lanes::sub3(&p[ib], &p[ia]);
+        let w = lanes::sub3(&p[ic], &p[ia]);
+        let mut gn = gs[tl[0] as usize];
+        lanes::add_assign3(&mut gn, &gs[tl[1] as usize]);
+        lanes::add_assign3(&mut gn, &gs[tl[2] as usize]);
+        let gu = lanes::cross3(&w, &gn);
+        let gw = lanes::cross3(&gn, &u);
+        lanes::add_assign3(&mut dp[ib], &gu);
+        lanes::add_assign3(&mut dp[ic], &gw);
+        lanes::sub_assign3(&mut dp[ia], &lanes::add3(&gu, &gw));
+    }
 }
 
 /// `1 / √(‖s‖² + ε)` per lane.
@@ -463,7 +491,6 @@ fn normal_group_backward_body(
     t: &[Lanes3],
     gbar: f64,
 ) -> Vec<Lanes3> {
-    let first = s.span.start;
     // ∂L/∂s_v: ∂/∂y of ‖y − n̄‖² = 2ḡ(y − n̄), through y = s·k (k = 1/‖s‖) as
     // k (g − y (y·g)).
     let mut gs: Vec<Lanes3> = Vec::with_capacity(unit.len());
@@ -473,20 +500,7 @@ fn normal_group_backward_body(
         gs.push(lanes::scale3(&lanes::sub3(&gy, &lanes::scale3(y, yg)), *k));
     }
     let mut dp = vec![lanes::ZERO3; p.len()];
-    for (tg, tl) in s.triangles.iter().zip(&s.triangles_local) {
-        let [ia, ib, ic] = tg.map(|v| v as usize - first);
-        let u = lanes::sub3(&p[ib], &p[ia]);
-        let w = lanes::sub3(&p[ic], &p[ia]);
-        let mut gn = gs[tl[0] as usize];
-        lanes::add_assign3(&mut gn, &gs[tl[1] as usize]);
-        lanes::add_assign3(&mut gn, &gs[tl[2] as usize]);
-        // n = u × w: ∂u = w × g, ∂w = g × u.
-        let gu = lanes::cross3(&w, &gn);
-        let gw = lanes::cross3(&gn, &u);
-        lanes::add_assign3(&mut dp[ib], &gu);
-        lanes::add_assign3(&mut dp[ic], &gw);
-        lanes::sub_assign3(&mut dp[ia], &lanes::add3(&gu, &gw));
-    }
+    add_normal_sums_backward(s, p, &gs, &mut dp);
     dp
 }
 
@@ -533,20 +547,10 @@ fn normal_group_grad_body<const AVX2: bool>(
     gbar: f64,
     bufs: &mut NormalBuffers,
 ) -> Lane {
-    let first = s.span.start;
     let sums = &mut bufs.sums;
     sums.clear();
     sums.resize(s.vertices.len(), lanes::ZERO3);
-    for (tg, tl) in s.triangles.iter().zip(&s.triangles_local) {
-        let a = &p[tg[0] as usize - first];
-        let n = lanes::cross3(
-            &lanes::sub3(&p[tg[1] as usize - first], a),
-            &lanes::sub3(&p[tg[2] as usize - first], a),
-        );
-        for &l in tl {
-            lanes::add_assign3(&mut sums[l as usize], &n);
-        }
-    }
+    add_normal_sums(s, p, sums);
     #[cfg(target_arch = "x86_64")]
     let e = if AVX2 {
         #[allow(unsafe_code, reason = "the caller's build has AVX2")]
@@ -562,19 +566,7 @@ fn normal_group_grad_body<const AVX2: bool>(
     let (gs, dp) = (&bufs.sums, &mut bufs.dp);
     dp.clear();
     dp.resize(p.len(), lanes::ZERO3);
-    for (tg, tl) in s.triangles.iter().zip(&s.triangles_local) {
-        let [ia, ib, ic] = tg.map(|v| v as usize - first);
-        let u = lanes::sub3(&p[ib], &p[ia]);
-        let w = lanes::sub3(&p[ic], &p[ia]);
-        let mut gn = gs[tl[0] as usize];
-        lanes::add_assign3(&mut gn, &gs[tl[1] as usize]);
-        lanes::add_assign3(&mut gn, &gs[tl[2] as usize]);
-        let gu = lanes::cross3(&w, &gn);
-        let gw = lanes::cross3(&gn, &u);
-        lanes::add_assign3(&mut dp[ib], &gu);
-        lanes::add_assign3(&mut dp[ic], &gw);
-        lanes::sub_assign3(&mut dp[ia], &lanes::add3(&gu, &gw));
-    }
+    add_normal_sums_backward(s, p, gs, dp);
     e
 }
 
