@@ -256,6 +256,7 @@ impl Problem {
             posed_targets: Arc::new(PosedTargets {
                 scans: Tensor::zeros(0, 0),
                 row_weights: Vec::new().into(),
+                unit_weights: true,
                 surface: Arc::clone(&surface),
                 normals: Vec::new(),
             }),

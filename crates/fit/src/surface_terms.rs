@@ -703,6 +703,9 @@ pub struct PosedTargets {
     pub scans: Tensor,
     /// Per-row weights `w` of the vertex term, `[3V]`.
     pub row_weights: Arc<[f64]>,
+    /// Whether every row weight is 1 (the whole mesh is data): the passes then skip
+    /// the weights, with the same bits (`1·d` is `d`).
+    pub unit_weights: bool,
     /// The surface of the normal term.
     pub surface: Arc<SurfaceIndex>,
     /// The scans' unit normals `n̄` per group of [`LANES`] columns, interleaved
@@ -712,6 +715,11 @@ pub struct PosedTargets {
 }
 
 impl PosedTargets {
+    /// The row weights the passes read: `None` when they are all 1.
+    fn weights(&self) -> Option<&[f64]> {
+        (!self.unit_weights).then_some(&self.row_weights[..])
+    }
+
     /// The targets for scans `[3V, N]`, row weights `[3V]`, and scan normals `[3V_s, N]`
     /// on `surface`.
     ///
@@ -738,6 +746,7 @@ impl PosedTargets {
         Self {
             scans: scans.clone(),
             row_weights: Arc::clone(row_weights),
+            unit_weights: row_weights.iter().all(|&w| w == 1.0),
             surface: Arc::clone(surface),
             normals: (0..scans.cols().div_ceil(LANES))
                 .into_par_iter()
@@ -752,7 +761,8 @@ impl PosedTargets {
 /// points written into the group's interleaved array (normal term).
 struct ForwardSink<'a> {
     scan: &'a [f64],
-    w: &'a [f64],
+    /// The row weights, `None` when all are 1.
+    w: Option<&'a [f64]>,
     /// Whether the vertex term is on.
     vertex: bool,
     /// `Σ w r²` per coordinate, two accumulators (even and odd vertices) so that the
@@ -766,11 +776,21 @@ impl PosedSink for ForwardSink<'_> {
     #[inline(always)]
     fn put(&mut self, v: usize, y: [f64; 3]) {
         if self.vertex {
-            let (t, w) = (&self.scan[3 * v..3 * v + 3], &self.w[3 * v..3 * v + 3]);
+            let t = &self.scan[3 * v..3 * v + 3];
             let d = [y[0] - t[0], y[1] - t[1], y[2] - t[2]];
             let e = &mut self.e[v & 1];
-            for i in 0..3 {
-                e[i] += w[i] * d[i] * d[i];
+            match self.w {
+                Some(w) => {
+                    let w = &w[3 * v..3 * v + 3];
+                    for i in 0..3 {
+                        e[i] += w[i] * d[i] * d[i];
+                    }
+                }
+                None => {
+                    for i in 0..3 {
+                        e[i] += d[i] * d[i];
+                    }
+                }
             }
         }
         if let Some((points, lane)) = self.points.as_mut()
@@ -862,7 +882,8 @@ impl PosedSink for SpanPoints<'_> {
 /// surface gradient.
 struct FusedGrad<'a> {
     scan: &'a [f64],
-    w: &'a [f64],
+    /// The row weights, `None` when all are 1.
+    w: Option<&'a [f64]>,
     /// `2 w_vertex`, or `None` without the vertex term.
     vertex: Option<f64>,
     /// `Σ w r²` per coordinate, even and odd vertices apart.
@@ -881,12 +902,23 @@ impl PosedGrad for FusedGrad<'_> {
     fn grad(&mut self, v: usize, y: [f64; 3]) -> [f64; 3] {
         let mut g = [0.0; 3];
         if let Some(k) = self.vertex {
-            let (t, w) = (&self.scan[3 * v..3 * v + 3], &self.w[3 * v..3 * v + 3]);
+            let t = &self.scan[3 * v..3 * v + 3];
             let d = [y[0] - t[0], y[1] - t[1], y[2] - t[2]];
             let e = &mut self.e[v & 1];
-            for i in 0..3 {
-                e[i] += w[i] * d[i] * d[i];
-                g[i] = k * w[i] * d[i];
+            match self.w {
+                Some(w) => {
+                    let w = &w[3 * v..3 * v + 3];
+                    for i in 0..3 {
+                        e[i] += w[i] * d[i] * d[i];
+                        g[i] = k * w[i] * d[i];
+                    }
+                }
+                None => {
+                    for i in 0..3 {
+                        e[i] += d[i] * d[i];
+                        g[i] = k * d[i];
+                    }
+                }
             }
         }
         if let Some((dp, lane)) = self.normal
@@ -905,12 +937,25 @@ impl PosedGrad for FusedGrad<'_> {
         let mut g = [[0.0; 4]; 3];
         if let Some(k) = self.vertex {
             let t = deinterleave4(&self.scan[3 * v..3 * v + 12]);
-            let w = deinterleave4(&self.w[3 * v..3 * v + 12]);
-            for c in 0..3 {
-                for i in 0..4 {
-                    let d = y[c][i] - t[c][i];
-                    self.e4[c][i] += w[c][i] * d * d;
-                    g[c][i] = k * w[c][i] * d;
+            match self.w {
+                Some(w) => {
+                    let w = deinterleave4(&w[3 * v..3 * v + 12]);
+                    for c in 0..3 {
+                        for i in 0..4 {
+                            let d = y[c][i] - t[c][i];
+                            self.e4[c][i] += w[c][i] * d * d;
+                            g[c][i] = k * w[c][i] * d;
+                        }
+                    }
+                }
+                None => {
+                    for c in 0..3 {
+                        for i in 0..4 {
+                            let d = y[c][i] - t[c][i];
+                            self.e4[c][i] += d * d;
+                            g[c][i] = k * d;
+                        }
+                    }
                 }
             }
         }
@@ -938,15 +983,23 @@ impl PosedGrad for FusedGrad<'_> {
             let mut g = [_mm256_setzero_pd(); 3];
             if let Some(k) = self.vertex {
                 let t = deinterleave4_avx2(&self.scan[3 * v..3 * v + 12]);
-                let w = deinterleave4_avx2(&self.w[3 * v..3 * v + 12]);
+                let w = self.w.map(|w| deinterleave4_avx2(&w[3 * v..3 * v + 12]));
                 let k = _mm256_set1_pd(k);
                 for c in 0..3 {
                     let d = _mm256_sub_pd(y[c], t[c]);
+                    // `w·d`, or `d` itself when every weight is 1.
+                    let wd = match &w {
+                        Some(w) => _mm256_mul_pd(w[c], d),
+                        None => d,
+                    };
                     // `e4` is four values per coordinate, the width of the load and store.
                     let e = _mm256_loadu_pd(self.e4[c].as_ptr());
-                    let e = _mm256_add_pd(e, _mm256_mul_pd(_mm256_mul_pd(w[c], d), d));
+                    let e = _mm256_add_pd(e, _mm256_mul_pd(wd, d));
                     _mm256_storeu_pd(self.e4[c].as_mut_ptr(), e);
-                    g[c] = _mm256_mul_pd(_mm256_mul_pd(k, w[c]), d);
+                    g[c] = match &w {
+                        Some(w) => _mm256_mul_pd(_mm256_mul_pd(k, w[c]), d),
+                        None => _mm256_mul_pd(k, d),
+                    };
                 }
             }
             if let Some(s) = self.surface4(v) {
@@ -1039,7 +1092,7 @@ fn posed_pass(
             for (lane, c) in cols.clone().enumerate() {
                 let mut sink = ForwardSink {
                     scan: targets.scans.col(c),
-                    w: &targets.row_weights,
+                    w: targets.weights(),
                     vertex: which.0,
                     e: [[0.0; 3]; 2],
                     points: which.1.then_some((&mut points[..], lane)),
@@ -1078,7 +1131,7 @@ fn posed_pass(
         for (lane, c) in cols.enumerate() {
             let gy = &mut FusedGrad {
                 scan: targets.scans.col(c),
-                w: &targets.row_weights,
+                w: targets.weights(),
                 vertex: which.0.then_some(2.0 * weights[0]),
                 e: [[0.0; 3]; 2],
                 e4: [[0.0; 4]; 3],
@@ -2267,6 +2320,42 @@ mod tests {
             (value, parts, grads)
         };
         assert_eq!(run(true), run(false));
+    }
+
+    /// With every row weight 1, `posed_loss` skips the weights: the same value, parts
+    /// and gradients, bit for bit, as reading the ones, in both kernel builds, and the
+    /// same values without a tape.
+    #[test]
+    fn unit_row_weights_give_the_bits_of_reading_them() {
+        let (s, _, x) = fixture();
+        let (weights, frames, tau, fixture_targets) = posed_fixture(&s, &x);
+        let normals = scan_normals(&fixture_targets, x.cols());
+        let ones: Arc<[f64]> = vec![1.0; x.rows()].into();
+        let skipped = PosedTargets::new(&fixture_targets.scans, &ones, &s, &normals);
+        assert!(skipped.unit_weights);
+        let read = PosedTargets {
+            unit_weights: false,
+            ..PosedTargets::new(&fixture_targets.scans, &ones, &s, &normals)
+        };
+        let [skipped, read] = [skipped, read].map(Arc::new);
+        for avx2 in [true, false] {
+            let kernel = Arc::new(SkinKernel::new(&weights).with_avx2(avx2));
+            let run = |targets: &Arc<PosedTargets>| {
+                let w = [0.7, -1.3];
+                let mut g = Tape::new();
+                let vars = [&frames, &x, &tau].map(|t| g.param(t.clone()));
+                let (e, parts) =
+                    posed_loss(&mut g, &kernel, &vars[0], &vars[1], &vars[2], targets, w);
+                let value = g.value(&e).item();
+                let grads = g.backward(e);
+                let grads = vars.map(|v| grads.wrt(v).cloned());
+                let (_, none) = posed_loss(&mut NoTape, &kernel, &frames, &x, &tau, targets, w);
+                (value, parts, none, grads)
+            };
+            let (a, b) = (run(&skipped), run(&read));
+            assert!(a.0.abs() > 1e-3, "the terms must be active");
+            assert_eq!(a, b, "AVX2 build {avx2}");
+        }
     }
 
     /// The scan normals of `targets` back as a `[3V_s, N]` tensor.
