@@ -5,7 +5,9 @@
 //!
 //! Forward, per scan column: `S = V̄0 + Φα` (identity mesh), joints `t = J S`,
 //! `X = S + Ψβ`, rotations `R_j = Rx·Ry·Rz(γ_j)`, chain `G_j = G_parent ∘ (R_j about t_j)`,
-//! `V = Σ_i w_vi G_i X_v + τ` with the static base frame as influence 0.
+//! `V = Σ_i w_vi G_i X_v + τ` with the static base frame as influence 0. The loss forms
+//! the joints as `J V̄0 + (J Φ) α`, the same values from the basis's `K` columns rather
+//! than the meshes' `N`.
 //!
 //! Loss terms (each multiplied by its weight in [`crate::Weights`]):
 //! - vertex: `100·Σ‖V − V^k‖² / (N·V)` (mm², on the data vertices);
@@ -391,23 +393,24 @@ fn affine<G: Graph>(g: &mut G, p: &Problem, a: &G::Var, b: &G::Var, d: &G::Var) 
 /// The posed meshes from the identity meshes `S`: joints `t = J S`, `X = S + Ψβ`, the
 /// rotation chain and skinning with the translation.
 pub fn pose<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>, identity: &G::Var) -> G::Var {
-    let (rest, frames) = rest_and_frames(g, p, v, identity, None);
+    let joints = g.sparse_matmul_vec3(&p.regressor, identity);
+    let (rest, frames) = rest_and_frames(g, p, v, identity, &joints, None);
     g.skin_translate(&frames, &rest, &p.skin, &v.translation)
 }
 
-/// What skinning takes, from the identity meshes `S`: the rest points `X = S + Ψβ`
-/// (`[3V, N]`) and the frames `[base, chain(γ, J S)]` (`[12(J + 1), N]`).
-/// `X` is recorded from `pending` when the caller computed it with `S`
-/// ([`identity_and_rest`]).
+/// What skinning takes, from the identity meshes `S` and their joints `t = J S`
+/// (`[3J, N]`): the rest points `X = S + Ψβ` (`[3V, N]`) and the frames
+/// `[base, chain(γ, t)]` (`[12(J + 1), N]`). `X` is recorded from `pending` when the
+/// caller computed it with `S` ([`identity_and_rest`]).
 fn rest_and_frames<G: Graph>(
     g: &mut G,
     p: &Problem,
     v: &Vars<G::Var>,
     identity: &G::Var,
+    joints: &G::Var,
     pending: Option<PendingAffine<G::Var>>,
 ) -> (G::Var, G::Var) {
     let n = g.shape(&v.identity).1;
-    let joints = g.sparse_matmul_vec3(&p.regressor, identity);
     let rest = match (pending, p.products) {
         (Some(x), _) => g.record_pending(x),
         (None, Products::F64) => {
@@ -420,10 +423,20 @@ fn rest_and_frames<G: Graph>(
         }
     };
     let rot = g.euler_to_rotation(&v.pose);
-    let chain = g.rigid_chain(&rot, &joints, &JOINT_PARENTS);
+    let chain = g.rigid_chain(&rot, joints, &JOINT_PARENTS);
     let base = g.constant(base_frame(n));
     let frames = g.concat_rows(&[&base, &chain]);
     (rest, frames)
+}
+
+/// The joints of the identity meshes, `t = J S = J V̄0 + (J Φ) α` (`[3J, N]`), from the
+/// basis rather than from `S`: the regressor's vertices (2,057 of ICT's) are then read,
+/// and in backward written, in the `K` columns of `Φ` instead of the `N` columns of `S`.
+fn joints_of_basis<G: Graph>(g: &mut G, p: &Problem, v: &Vars<G::Var>) -> G::Var {
+    let template = g.constant(p.template.clone());
+    let rest = g.sparse_matmul_vec3(&p.regressor, &template);
+    let basis = g.sparse_matmul_vec3(&p.regressor, &v.basis);
+    g.matmul_add(&basis, &v.identity, &rest)
 }
 
 /// The identity meshes `S` (recorded) and the rest points `X = S + Ψβ`, computed in the
@@ -550,7 +563,8 @@ pub fn loss<G: Graph>(
         let names = &["edge_length", "curvature", "degenerate"];
         t.push_joint(g, names, &parts, &scales, mesh);
     }
-    let (rest, frames) = rest_and_frames(g, p, v, &identity, Some(rest));
+    let joints = joints_of_basis(g, p, v);
+    let (rest, frames) = rest_and_frames(g, p, v, &identity, &joints, Some(rest));
     let scales = [
         w.vertex * 100.0 / (n * p.n_data_vertices as f64),
         w.normal / (n * ns),
