@@ -98,7 +98,8 @@ fn update(k: &Coefficients, x: &mut [f64], m: &mut [f64], v: &mut [f64], g: &[f6
 }
 
 /// [`update`] compiled for AVX2: four lanes per square root and division instead of two
-/// (Adam on Φ's 4.2 M entries is bound by them, not by memory).
+/// (on AVX2-only machines Adam on Φ's 4.2 M entries is bound by them; on Zen 5 it waits
+/// on memory, and an AVX-512 build was no faster).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 fn update_avx2(k: &Coefficients, x: &mut [f64], m: &mut [f64], v: &mut [f64], g: &[f64]) {
