@@ -704,8 +704,9 @@ pub struct PosedTargets {
     /// Per-row weights `w` of the vertex term, `[3V]`.
     pub row_weights: Arc<[f64]>,
     /// Whether every row weight is 1 (the whole mesh is data): the passes then skip
-    /// the weights, with the same bits (`1·d` is `d`).
-    pub unit_weights: bool,
+    /// the weights, with the same bits (`1·d` is `d`). Derived from `row_weights` by
+    /// [`PosedTargets::new`], so not settable outside this crate.
+    pub(crate) unit_weights: bool,
     /// The surface of the normal term.
     pub surface: Arc<SurfaceIndex>,
     /// The scans' unit normals `n̄` per group of [`LANES`] columns, interleaved
