@@ -16,12 +16,12 @@ pub enum MeshError {
         error: std::io::Error,
     },
     /// The file's content is malformed.
-    #[error("{path}:{line}: {message}")]
+    #[error("{path}{at}: {message}", at = line_suffix(*line))]
     Parse {
         /// The file.
         path: PathBuf,
-        /// 1-based line number for text formats; 0 when unknown; for binary PLY the
-        /// message names the element instead.
+        /// 1-based line number for text formats; 0 when unknown (then not shown); for
+        /// binary PLY the message names the element instead.
         line: usize,
         /// What was wrong and what was expected.
         message: String,
@@ -49,4 +49,13 @@ pub enum MeshError {
         /// The file.
         path: PathBuf,
     },
+}
+
+/// `:line` after a file's name, or nothing when the line is unknown (0).
+fn line_suffix(line: usize) -> String {
+    if line == 0 {
+        String::new()
+    } else {
+        format!(":{line}")
+    }
 }

@@ -30,6 +30,8 @@ fn assert_error(bytes: &[u8], needles: &[&str]) {
     let shown = err.to_string();
     assert!(matches!(err, MeshError::Parse { .. }), "{shown}");
     assert!(shown.starts_with("test.ply:"), "{shown}");
+    // A line is shown only where it is known, so never as line 0.
+    assert!(!shown.starts_with("test.ply:0:"), "{shown}");
     for n in needles {
         assert!(shown.contains(n), "'{n}' not in: {shown}");
     }
