@@ -14,7 +14,7 @@ pub enum FitError {
         message: String,
     },
     /// A scan does not fit the model (vertex count, faces, non-finite coordinates).
-    #[error("{0}")]
+    #[error(transparent)]
     Scan(#[from] facefit_mesh::MeshError),
     /// Inputs are inconsistent (shapes, counts, empty folders).
     #[error("{0}")]
