@@ -222,13 +222,13 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
         std::fs::read(d.join("split/params.json")).unwrap()
     );
 
+    // Without `--config`, from a folder with no `fit/` in it: the built-in recipe.
     let fit_out = run(facefit()
+        .current_dir(d)
         .args(["fit", "--max-iters", "1", "--model"])
         .arg(d.join("run/model.npz"))
         .arg("--scans")
         .arg(d.join("held"))
-        .arg("--config")
-        .arg(&config)
         .arg("--out")
         .arg(d.join("fit.json")));
     assert!(fit_out.contains("overall: RMS"), "{fit_out}");
@@ -339,4 +339,26 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
             .arg(d.join("x")),
     );
     assert!(e.contains("nan.obj"), "{e}");
+    // A truncated scan: named once, with the element where its data ran out.
+    std::fs::remove_file(bad_scans.join("nan.obj")).unwrap();
+    let ply = std::fs::read(d.join("train/scan_0001.ply")).unwrap();
+    std::fs::write(bad_scans.join("cut.ply"), &ply[..ply.len() / 2]).unwrap();
+    let e = fails(
+        facefit()
+            .args(["train", "--components", "1", "--model"])
+            .arg(&model)
+            .arg("--scans")
+            .arg(&bad_scans)
+            .arg("--out")
+            .arg(d.join("x")),
+    );
+    assert_eq!(e.matches("cut.ply").count(), 1, "{e}");
+    assert!(
+        e.contains("element '") && e.contains("unexpected end of data"),
+        "{e}"
+    );
+    assert!(
+        !d.join("x").exists(),
+        "a run folder was made before the input was checked"
+    );
 }

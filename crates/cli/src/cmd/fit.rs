@@ -22,9 +22,10 @@ pub struct Args {
     /// Output parameters (JSON).
     #[arg(long)]
     pub out: PathBuf,
-    /// Recipe (TOML).
-    #[arg(long, default_value = "fit/default.toml")]
-    pub config: PathBuf,
+    /// Recipe (TOML); without it, the built-in recipe (`fit/default.toml` of the source
+    /// tree, compiled in).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
     /// Override the recipe's max_iters.
     #[arg(long)]
     pub max_iters: Option<usize>,
@@ -32,7 +33,8 @@ pub struct Args {
 
 /// Fits and prints the errors.
 pub fn run(args: Args) -> Result<()> {
-    let (model, mut config, files, scans) = prepare(&args.model, &args.scans, &args.config)?;
+    let (model, mut config, files, scans) =
+        prepare(&args.model, &args.scans, args.config.as_deref())?;
     if let Some(m) = args.max_iters {
         config.max_iters = m;
     }

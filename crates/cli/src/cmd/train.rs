@@ -26,7 +26,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 /// Arguments of `facefit train`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Example:\n  facefit train --model base.npz --scans scans/ --components 53 --config fit/default.toml --out run/\n  (Ctrl-C writes run/checkpoint.bin; continue with --resume run/)\n\nWrites run/model.npz, params.json, train_log.jsonl and report/: loss.png (each loss term\nper iteration), error.png (per-vertex error heatmap, mm) and report.json (peak memory)."
+    after_help = "Example:\n  facefit train --model base.npz --scans scans/ --components 53 --out run/\n  (the built-in recipe, fit/default.toml; --config recipe.toml trains with another)\n  (Ctrl-C writes run/checkpoint.bin; continue with --resume run/)\n\nWrites run/model.npz, params.json, train_log.jsonl and report/: loss.png (each loss term\nper iteration), error.png (per-vertex error heatmap, mm) and report.json (peak memory)."
 )]
 pub struct Args {
     /// Base model (.npz): template, expressions and rig are kept; the identity basis is learned.
@@ -38,9 +38,10 @@ pub struct Args {
     /// Number of identity components K.
     #[arg(long)]
     pub components: usize,
-    /// Training recipe (TOML).
-    #[arg(long, default_value = "fit/default.toml")]
-    pub config: PathBuf,
+    /// Training recipe (TOML); without it, the built-in recipe (`fit/default.toml` of the
+    /// source tree, compiled in).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
     /// Run folder.
     #[arg(long)]
     pub out: PathBuf,
@@ -89,9 +90,17 @@ pub type Prepared = (
     Vec<Vec<[f64; 3]>>,
 );
 
-/// Reads and checks everything a fit needs before any work.
-pub fn prepare(model_path: &Path, scans_dir: &Path, config_path: &Path) -> Result<Prepared> {
-    let config = TrainConfig::load(config_path)?;
+/// Reads and checks everything a fit needs before any work: the recipe at `config_path`,
+/// or the built-in one ([`TrainConfig::default_recipe`]) when none is given.
+pub fn prepare(
+    model_path: &Path,
+    scans_dir: &Path,
+    config_path: Option<&Path>,
+) -> Result<Prepared> {
+    let config = match config_path {
+        Some(path) => TrainConfig::load(path)?,
+        None => TrainConfig::default_recipe(),
+    };
     let model = facefit_model::file::load(model_path)?;
     let files = facefit_fit::scan_files(scans_dir)?;
     let scans = facefit_fit::read_scans(&model, &files)?;
@@ -460,7 +469,8 @@ pub struct ReportFile {
 
 /// Trains and writes the run folder.
 pub fn run(args: Args) -> Result<()> {
-    let (model, mut config, files, scans) = prepare(&args.model, &args.scans, &args.config)?;
+    let (model, mut config, files, scans) =
+        prepare(&args.model, &args.scans, args.config.as_deref())?;
     if let Some(m) = args.max_iters {
         config.max_iters = m;
     }
