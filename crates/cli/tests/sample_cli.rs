@@ -132,4 +132,29 @@ fn bad_libraries_fail_naming_the_file() {
     ]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("--hdri-dir"), "{err}");
+    // A missing or malformed prior: the file and the reason, each said once.
+    let broken = dir.path().join("broken.json");
+    std::fs::write(&broken, "{\"components\": [").unwrap();
+    for (file, reason) in [
+        (dir.path().join("missing.json"), "No such file"),
+        (broken, "line 1"),
+    ] {
+        let o = facegen(&[
+            "sample",
+            "--model",
+            &model(),
+            "--hdri-dir",
+            &hdri(),
+            "--prior",
+            s(&file),
+            "--count",
+            "2",
+            "--out",
+            s(&out),
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{err}");
+        assert_eq!(err.matches(s(&file)).count(), 1, "{err}");
+        assert_eq!(err.matches(reason).count(), 1, "{err}");
+    }
 }

@@ -21,22 +21,22 @@ pub enum SamplerError {
         message: String,
     },
     /// Reading or writing a file failed.
-    #[error("{}: {source}", .file.display())]
+    #[error("{}: {error}", .file.display())]
     Io {
         /// The file.
         file: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: std::io::Error,
+        /// The underlying error (in the message, and kept out of `source()` so that an
+        /// error chain prints it once).
+        error: std::io::Error,
     },
     /// A document is not valid JSON or does not have the documented shape.
-    #[error("{}: {source}", FileLabel(.file.as_deref()))]
+    #[error("{}: {error}", FileLabel(.file.as_deref()))]
     Json {
         /// File the document came from; `None` for in-memory strings.
         file: Option<PathBuf>,
-        /// The parser's error (it carries line and column).
-        #[source]
-        source: serde_json::Error,
+        /// The parser's error (it carries line and column; in the message, not in
+        /// `source()`, as for [`SamplerError::Io`]).
+        error: serde_json::Error,
     },
     /// EM could not proceed, e.g. a component's covariance became singular.
     #[error("Gaussian-mixture fit failed: {0}")]
@@ -66,9 +66,9 @@ impl SamplerError {
                 field,
                 message,
             },
-            Self::Json { file: None, source } => Self::Json {
+            Self::Json { file: None, error } => Self::Json {
                 file: Some(path.to_path_buf()),
-                source,
+                error,
             },
             other => other,
         }
@@ -99,24 +99,24 @@ impl fmt::Display for FileLabel<'_> {
 
 /// Reads a JSON document from `path` into `T`, naming the file in every error.
 pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
-    let text = std::fs::read_to_string(path).map_err(|source| SamplerError::Io {
+    let text = std::fs::read_to_string(path).map_err(|error| SamplerError::Io {
         file: path.to_path_buf(),
-        source,
+        error,
     })?;
-    serde_json::from_str(&text).map_err(|source| SamplerError::Json {
+    serde_json::from_str(&text).map_err(|error| SamplerError::Json {
         file: Some(path.to_path_buf()),
-        source,
+        error,
     })
 }
 
 /// Writes `value` as pretty JSON to `path`.
 pub(crate) fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
-    let text = serde_json::to_string_pretty(value).map_err(|source| SamplerError::Json {
+    let text = serde_json::to_string_pretty(value).map_err(|error| SamplerError::Json {
         file: Some(path.to_path_buf()),
-        source,
+        error,
     })?;
-    std::fs::write(path, text + "\n").map_err(|source| SamplerError::Io {
+    std::fs::write(path, text + "\n").map_err(|error| SamplerError::Io {
         file: path.to_path_buf(),
-        source,
+        error,
     })
 }

@@ -132,7 +132,8 @@ pub fn run(args: Args) -> Result<()> {
     };
     let prior = gmm.to_prior(Some(args.sigma), Some(summary));
     prior.validate()?;
-    prior.to_json_file(&args.out)?;
+    // Atomically: a prior already at `--out` stays whole until the new one replaces it.
+    crate::write_json(&args.out, &prior)?;
     crate::say(&format!(
         "{} samples × {} dims → {} component(s), mean log-likelihood {:.4} nats, {} EM iterations ({}), {:.2} s; wrote {}",
         n,
