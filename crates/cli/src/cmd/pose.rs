@@ -48,8 +48,7 @@ pub fn run(args: Args) -> Result<()> {
         positions: facefit_model::forward::to_points(&x),
         topology: model.topology.clone(),
     };
-    facefit_mesh::write_mesh(&args.out, &mesh)
-        .with_context(|| format!("writing {}", args.out.display()))?;
+    facefit_mesh::write_mesh(&args.out, &mesh).context("cannot write the posed mesh")?;
     if let Some(p) = &args.picture {
         let grey = vec![[0.75, 0.62, 0.55]; mesh.n_vertices()];
         picture::save_png(
