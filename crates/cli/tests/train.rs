@@ -212,14 +212,44 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
     );
     assert!(v["neck"]["max_deg"].as_f64().unwrap() < 1.0, "{v}");
 
-    // Interrupt after one iteration, resume: ends with the same parameters.
+    // Interrupt after one iteration, resume: ends with the same parameters. The resumed
+    // call names neither the recipe nor `--max-iters`: both come from the checkpoint.
     let stop = run(train("split").arg("--stop-after").arg("1"));
     assert!(stop.contains("interrupted"), "{stop}");
-    let resumed = run(train("split").arg("--resume").arg(d.join("split")));
+    let resumed = run(facefit()
+        .args(["train", "--components", "4", "--model"])
+        .arg(&model)
+        .arg("--scans")
+        .arg(d.join("train"))
+        .arg("--out")
+        .arg(d.join("split"))
+        .arg("--resume")
+        .arg(d.join("split")));
+    assert!(!resumed.contains("differs"), "{resumed}");
     check_report(&d.join("split"), &resumed, 2);
     assert_eq!(
         std::fs::read(d.join("run/params.json")).unwrap(),
         std::fs::read(d.join("split/params.json")).unwrap()
+    );
+    // Resumed with another recipe: said, key by key, before it goes on.
+    let other = d.join("other.toml");
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(&other, text.replace("normal = 0.05", "normal = 0.06")).unwrap();
+    run(train("changed").arg("--stop-after").arg("1"));
+    let resumed = run(facefit()
+        .args(["train", "--components", "4", "--max-iters", "2", "--model"])
+        .arg(&model)
+        .arg("--scans")
+        .arg(d.join("train"))
+        .arg("--config")
+        .arg(&other)
+        .arg("--out")
+        .arg(d.join("changed"))
+        .arg("--resume")
+        .arg(d.join("changed")));
+    assert!(
+        resumed.contains("other.toml differs") && resumed.contains("(weights.normal)"),
+        "{resumed}"
     );
 
     // Without `--config`, from a folder with no `fit/` in it: the built-in recipe.

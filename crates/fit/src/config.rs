@@ -194,6 +194,34 @@ impl TrainConfig {
         Ok(())
     }
 
+    /// The keys whose values differ between `self` and `other`, dotted
+    /// (`weights.normal`, `max_iters`), sorted.
+    pub fn differences(&self, other: &TrainConfig) -> Vec<String> {
+        fn walk(a: &serde_json::Value, b: &serde_json::Value, at: &str, out: &mut Vec<String>) {
+            match (a, b) {
+                (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
+                    for (k, v) in x {
+                        let key = if at.is_empty() {
+                            k.clone()
+                        } else {
+                            format!("{at}.{k}")
+                        };
+                        match y.get(k) {
+                            Some(w) => walk(v, w, &key, out),
+                            None => out.push(key),
+                        }
+                    }
+                }
+                _ if a != b => out.push(at.to_string()),
+                _ => {}
+            }
+        }
+        let json = |c: &TrainConfig| serde_json::to_value(c).expect("a recipe serialises");
+        let mut out = Vec::new();
+        walk(&json(self), &json(other), "", &mut out);
+        out
+    }
+
     /// The schedule's factor at iteration `t` of `max_iters`.
     pub fn lr_factor(&self, t: usize) -> f64 {
         match self.schedule {

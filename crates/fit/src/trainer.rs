@@ -3,7 +3,8 @@
 //! when the loss's relative decrease over `patience` iterations falls below `tolerance`.
 //! The whole state (parameters, Adam moments, iteration, loss history) round-trips
 //! through [`Trainer::checkpoint`] / [`Trainer::restore`], so a resumed run ends where an
-//! uninterrupted one would.
+//! uninterrupted one would; the checkpoint also holds the recipe the run was trained with
+//! ([`checkpoint_config`]), for the resumed run to take up again.
 
 use crate::adam::AdamState;
 use crate::problem::{Basis, GROUP_NAMES, Params, Problem, Vars, loss};
@@ -199,6 +200,7 @@ impl Trainer {
         let header = serde_json::json!({
             "format": "facefit-checkpoint",
             "version": 1,
+            "config": self.config,
             "iteration": self.iteration,
             "history": self.history,
             "adam_t": self.adam.iter().map(|s| s.t).collect::<Vec<_>>(),
@@ -214,21 +216,14 @@ impl Trainer {
         out
     }
 
-    /// Restores a [`Trainer::checkpoint`]; `path` names it in errors.
+    /// Restores a [`Trainer::checkpoint`]; `path` names it in errors. The recipe is the
+    /// trainer's own: [`checkpoint_config`] reads the one the checkpoint was written with.
     pub fn restore(&mut self, bytes: &[u8], path: &std::path::Path) -> Result<(), FitError> {
         let bad = |message: String| FitError::Checkpoint {
             path: path.into(),
             message,
         };
-        let nl = bytes
-            .iter()
-            .position(|&b| b == b'\n')
-            .ok_or_else(|| bad("no header".into()))?;
-        let header: serde_json::Value =
-            serde_json::from_slice(&bytes[..nl]).map_err(|e| bad(e.to_string()))?;
-        if header["format"] != "facefit-checkpoint" {
-            return Err(bad("not a facefit checkpoint".into()));
-        }
+        let (header, nl) = checkpoint_header(bytes, path)?;
         let shapes: Vec<(String, [usize; 2])> =
             serde_json::from_value(header["arrays"].clone()).map_err(|e| bad(e.to_string()))?;
         let mut off = nl + 1;
@@ -274,6 +269,50 @@ impl Trainer {
         self.history =
             serde_json::from_value(header["history"].clone()).map_err(|e| bad(e.to_string()))?;
         Ok(())
+    }
+}
+
+/// A checkpoint's JSON header and the offset of the newline that ends it.
+fn checkpoint_header(
+    bytes: &[u8],
+    path: &std::path::Path,
+) -> Result<(serde_json::Value, usize), FitError> {
+    let bad = |message: String| FitError::Checkpoint {
+        path: path.into(),
+        message,
+    };
+    let nl = bytes
+        .iter()
+        .position(|&b| b == b'\n')
+        .ok_or_else(|| bad("no header".into()))?;
+    let header: serde_json::Value =
+        serde_json::from_slice(&bytes[..nl]).map_err(|e| bad(e.to_string()))?;
+    if header["format"] != "facefit-checkpoint" {
+        return Err(bad("not a facefit checkpoint".into()));
+    }
+    Ok((header, nl))
+}
+
+/// The recipe a [`Trainer::checkpoint`] was written with (after any override of the
+/// caller's, such as `max_iters`), or `None` for a checkpoint that does not record it;
+/// `path` names the checkpoint in errors.
+pub fn checkpoint_config(
+    bytes: &[u8],
+    path: &std::path::Path,
+) -> Result<Option<TrainConfig>, FitError> {
+    let (header, _) = checkpoint_header(bytes, path)?;
+    let bad = |message: String| FitError::Checkpoint {
+        path: path.into(),
+        message: format!("config: {message}"),
+    };
+    match header.get("config") {
+        None => Ok(None),
+        Some(c) => {
+            let config: TrainConfig =
+                serde_json::from_value(c.clone()).map_err(|e| bad(e.to_string()))?;
+            config.validate().map_err(bad)?;
+            Ok(Some(config))
+        }
     }
 }
 

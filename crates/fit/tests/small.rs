@@ -375,3 +375,53 @@ fn config_rejects_unknown_keys_and_negative_weights_naming_them() {
     let e = TrainConfig::parse(&bad, path).unwrap_err().to_string();
     assert!(e.contains("recipe.toml") && e.contains("bogus_key"), "{e}");
 }
+
+/// A checkpoint holds the recipe it was trained with, every value exact (random weights,
+/// so that a float that does not read back shows); one without it reads as `None`, and a
+/// recipe that breaks the contract is refused naming the checkpoint.
+#[test]
+fn a_checkpoint_holds_its_recipe_exactly() {
+    let (k, e, n) = (2, 2, 3);
+    let model = small_model(k, e);
+    let truth = random_params(&model, k, n, 3);
+    let problem = Problem::new(&model, &scans_from(&model, &truth), None, "face").unwrap();
+    let mut config = TrainConfig::default_recipe();
+    let mut s = 17u64;
+    config.weights.normal = rnd(&mut s).abs();
+    config.learning_rates.basis = rnd(&mut s).abs() * 1e-3;
+    config.max_iters = 7;
+    let trainer = facefit_fit::Trainer::new(problem, config.clone(), truth, Basis::Learned);
+    let bytes = trainer.checkpoint();
+    let path = std::path::Path::new("run/checkpoint.bin");
+    let back = facefit_fit::checkpoint_config(&bytes, path).unwrap();
+    assert_eq!(back.as_ref(), Some(&config));
+    assert!(config.differences(back.as_ref().unwrap()).is_empty());
+    let defaults = TrainConfig::default_recipe();
+    assert_eq!(
+        config.differences(&defaults),
+        ["learning_rates.basis", "max_iters", "weights.normal"]
+    );
+
+    // The header without its recipe, and with a negative weight in it.
+    let nl = bytes.iter().position(|&b| b == b'\n').unwrap();
+    let mut header: serde_json::Value = serde_json::from_slice(&bytes[..nl]).unwrap();
+    let with_header = |h: &serde_json::Value| {
+        let mut b = serde_json::to_vec(h).unwrap();
+        b.extend_from_slice(&bytes[nl..]);
+        b
+    };
+    header["config"]["weights"]["vertex"] = serde_json::json!(-1.0);
+    let e = facefit_fit::checkpoint_config(&with_header(&header), path)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("run/checkpoint.bin") && e.contains("weights.vertex"),
+        "{e}"
+    );
+    header.as_object_mut().unwrap().remove("config");
+    assert!(
+        facefit_fit::checkpoint_config(&with_header(&header), path)
+            .unwrap()
+            .is_none()
+    );
+}

@@ -45,7 +45,8 @@ pub struct Args {
     /// Run folder.
     #[arg(long)]
     pub out: PathBuf,
-    /// Continue from RUN/checkpoint.bin.
+    /// Continue from RUN/checkpoint.bin, with the recipe (and max_iters) the run was
+    /// trained with unless --config (or --max-iters) is given.
     #[arg(long)]
     pub resume: Option<PathBuf>,
     /// Override the recipe's max_iters.
@@ -469,10 +470,37 @@ pub struct ReportFile {
 
 /// Trains and writes the run folder.
 pub fn run(args: Args) -> Result<()> {
+    // A resumed run's checkpoint is read first: a bad one fails before any other work, and
+    // the recipe it holds is the one the run goes on with unless `--config` names another.
+    let resume = match &args.resume {
+        Some(dir) => {
+            let path = dir.join("checkpoint.bin");
+            let bytes =
+                std::fs::read(&path).with_context(|| format!("{}: cannot read", path.display()))?;
+            let stored = facefit_fit::checkpoint_config(&bytes, &path)?;
+            Some((path, bytes, stored))
+        }
+        None => None,
+    };
     let (model, mut config, files, scans) =
         prepare(&args.model, &args.scans, args.config.as_deref())?;
+    if let (Some((_, _, Some(stored))), None) = (&resume, &args.config) {
+        config = stored.clone();
+    }
     if let Some(m) = args.max_iters {
         config.max_iters = m;
+    }
+    if let (Some((path, _, Some(stored))), Some(given)) = (&resume, &args.config) {
+        let keys = config.differences(stored);
+        if !keys.is_empty() {
+            crate::say(&format!(
+                "note: {} differs from the recipe {} was trained with ({}); going on with {}",
+                given.display(),
+                path.display(),
+                keys.join(", "),
+                given.display()
+            ));
+        }
     }
     let k = args.components;
     if k == 0 || k > scans.len() {
@@ -487,11 +515,8 @@ pub fn run(args: Args) -> Result<()> {
         args.region.as_deref(),
         &config.surface_region,
     )?;
-    let mut trainer = match &args.resume {
-        Some(dir) => {
-            let path = dir.join("checkpoint.bin");
-            let bytes =
-                std::fs::read(&path).with_context(|| format!("{}: cannot read", path.display()))?;
+    let mut trainer = match resume {
+        Some((path, bytes, _)) => {
             let params = zero_params(&problem, k);
             let mut t = Trainer::new(problem, config.clone(), params, Basis::Learned);
             t.restore(&bytes, &path)?;
