@@ -211,6 +211,29 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
         "learned {learned} mm vs mean face {mean} mm"
     );
     assert!(v["neck"]["max_deg"].as_f64().unwrap() < 1.0, "{v}");
+    // Parameters of scans the truth does not list: refused before any fit is reported.
+    let out = facefit()
+        .args(["evaluate", "--model"])
+        .arg(d.join("run/model.npz"))
+        .arg("--base")
+        .arg(&model)
+        .arg("--train-truth")
+        .arg(d.join("held/truth.json"))
+        .arg("--heldout")
+        .arg(d.join("held"))
+        .arg("--params")
+        .arg(d.join("run/params.json"))
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(!out.status.success() && stdout.is_empty(), "{stdout}");
+    assert!(
+        stderr.contains("params.json: scan_0004.ply not in") && stderr.contains("truth.json"),
+        "{stderr}"
+    );
 
     // Interrupt after one iteration, resume: ends with the same parameters. The resumed
     // call names neither the recipe nor `--max-iters`: both come from the checkpoint.

@@ -637,13 +637,44 @@ pub struct EvaluateArgs {
 
 /// Computes and prints the acceptance figures.
 pub fn evaluate(args: EvaluateArgs) -> Result<()> {
+    // Every input is read and checked before the fits.
     let learned = facefit_model::file::load(&args.model)?;
     let base = facefit_model::file::load(&args.base)?;
     let truth: Truth = crate::read_json(&args.train_truth)?;
     let files = facefit_fit::scan_files(&args.heldout)?;
     let held = facefit_fit::read_scans(&base, &files)?;
-    let k = learned.n_identity();
     let mean = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
+    // Neck angle errors, degrees, of the run's fitted parameters against the truth.
+    let neck_errors = match &args.params {
+        Some(p) => {
+            let fitted: ScanParamsFile = crate::read_json(p)?;
+            let mut errs = Vec::new();
+            for e in &fitted.scans {
+                let t = truth
+                    .scans
+                    .iter()
+                    .find(|t| t.file == e.file)
+                    .with_context(|| {
+                        format!(
+                            "{}: {} not in {}",
+                            p.display(),
+                            e.file,
+                            args.train_truth.display()
+                        )
+                    })?;
+                let (a, b) = (
+                    e.params.pose.get("neck").copied().unwrap_or_default(),
+                    t.params.pose.get("neck").copied().unwrap_or_default(),
+                );
+                for c in 0..3 {
+                    errs.push((a[c] - b[c]).abs().to_degrees());
+                }
+            }
+            Some((errs, fitted.scans.len()))
+        }
+        None => None,
+    };
+    let k = learned.n_identity();
     let alphas: Vec<Vec<f64>> = truth
         .scans
         .iter()
@@ -675,28 +706,11 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
     crate::say(&format!("  ICT first {k}    {r_oracle:.3}"));
     crate::say(&format!("  mean face       {r_mean:.3}"));
     let mut neck = serde_json::Value::Null;
-    if let Some(p) = &args.params {
-        let fitted: ScanParamsFile = crate::read_json(p)?;
-        let mut errs = Vec::new();
-        for e in &fitted.scans {
-            let t = truth
-                .scans
-                .iter()
-                .find(|t| t.file == e.file)
-                .with_context(|| format!("{}: {} not in truth.json", p.display(), e.file))?;
-            let (a, b) = (
-                e.params.pose.get("neck").copied().unwrap_or_default(),
-                t.params.pose.get("neck").copied().unwrap_or_default(),
-            );
-            for c in 0..3 {
-                errs.push((a[c] - b[c]).abs().to_degrees());
-            }
-        }
+    if let Some((errs, n)) = neck_errors {
         let max = errs.iter().fold(0.0f64, |m, x| m.max(*x));
         let rms = mean(&errs);
         crate::say(&format!(
-            "  neck angles: max error {max:.3}°, RMS {rms:.3}° over {} scans",
-            fitted.scans.len()
+            "  neck angles: max error {max:.3}°, RMS {rms:.3}° over {n} scans"
         ));
         neck = serde_json::json!({"max_deg": max, "rms_deg": rms});
     }
@@ -707,7 +721,6 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
                 "oracle_mm": r_oracle, "mean_face_mm": r_mean, "neck": neck}),
         )?;
     }
-    let _ = N_POSE;
     Ok(())
 }
 
