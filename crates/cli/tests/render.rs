@@ -458,14 +458,39 @@ fn resumes_and_isolates_failures() {
 #[test]
 fn missing_venv_says_what_to_run() {
     let tmp = tempfile::tempdir().unwrap();
+    std::fs::write(tmp.path().join("000000.json"), "{}").unwrap();
     let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
-        .args(["render", "--scenes", ".", "--out"])
+        .args(["render", "--scenes"])
         .arg(tmp.path())
+        .arg("--out")
+        .arg(tmp.path().join("out"))
         .args(["--python", "/nonexistent/python"])
         .output()
         .unwrap();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("run scripts/setup-render.sh"));
+}
+
+#[test]
+fn a_folder_without_scenes_is_refused_naming_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scenes = tmp.path().join("nothing-here");
+    std::fs::create_dir_all(&scenes).unwrap();
+    let out = tmp.path().join("out");
+    let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
+        .args(["render", "--scenes"])
+        .arg(&scenes)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("nothing-here") && err.contains("no scene specs"),
+        "{err}"
+    );
+    assert!(!out.exists(), "an output folder was made for no scenes");
 }
 
 #[test]

@@ -866,6 +866,19 @@ fn now_s() -> f64 {
 
 /// Renders every scene of the shard that is not done yet.
 pub fn run(args: Args) -> Result<()> {
+    // The scenes first: a folder without any is the caller's mistake, whatever is installed.
+    let mut specs: Vec<PathBuf> = std::fs::read_dir(&args.scenes)
+        .with_context(|| format!("reading {}", args.scenes.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "json"))
+        .collect();
+    specs.sort();
+    if specs.is_empty() {
+        bail!(
+            "{}: no scene specs (.json) in the folder; facegen sample writes them",
+            args.scenes.display()
+        );
+    }
     let python = find_python(args.python.as_deref())?;
     let script = args
         .script
@@ -879,12 +892,6 @@ pub fn run(args: Args) -> Result<()> {
         .clone()
         .unwrap_or_else(|| repo_root().join("../shared/hdri"));
     let (shard, n_shards) = resolve_shard(args.shard.as_deref(), args.shard_count)?;
-    let mut specs: Vec<PathBuf> = std::fs::read_dir(&args.scenes)
-        .with_context(|| format!("reading {}", args.scenes.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|e| e == "json"))
-        .collect();
-    specs.sort();
     let specs: Vec<PathBuf> = specs
         .into_iter()
         .enumerate()
