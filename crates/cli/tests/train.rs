@@ -286,6 +286,52 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
         .arg(d.join("fit.json")));
     assert!(fit_out.contains("overall: RMS"), "{fit_out}");
 
+    // A loss that turns non-finite (a learning rate that throws the basis to 1e200 in one
+    // step): the run stops saying so, and the checkpoint on disk is the last one whose loss
+    // was finite, from which a sane recipe resumes.
+    let wild = d.join("wild.toml");
+    let text = std::fs::read_to_string(&config).unwrap();
+    let wild_text = text
+        .replace("checkpoint_every = 50", "checkpoint_every = 1")
+        .replacen("basis = ", "basis = 1e200 # ", 1);
+    assert_ne!(wild_text, text);
+    std::fs::write(&wild, wild_text).unwrap();
+    let out = facefit()
+        .args(["train", "--components", "4", "--model"])
+        .arg(&model)
+        .arg("--scans")
+        .arg(d.join("train"))
+        .arg("--config")
+        .arg(&wild)
+        .arg("--out")
+        .arg(d.join("wild"))
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{e}");
+    assert!(
+        e.contains("non-finite at iteration 1")
+            && e.contains("the last good checkpoint, of iteration 0"),
+        "{e}"
+    );
+    let bytes = std::fs::read(d.join("wild/checkpoint.bin")).unwrap();
+    let nl = bytes.iter().position(|&b| b == b'\n').unwrap();
+    let header: serde_json::Value = serde_json::from_slice(&bytes[..nl]).unwrap();
+    assert_eq!(header["iteration"], 0, "{header}");
+    let resumed = run(facefit()
+        .args(["train", "--components", "4", "--max-iters", "1", "--model"])
+        .arg(&model)
+        .arg("--scans")
+        .arg(d.join("train"))
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(d.join("wild"))
+        .arg("--resume")
+        .arg(d.join("wild")));
+    assert!(resumed.contains("learning_rates.basis"), "{resumed}");
+    assert!(d.join("wild/model.npz").is_file());
+
     // Bad input, each named.
     let empty = d.join("empty");
     std::fs::create_dir_all(&empty).unwrap();

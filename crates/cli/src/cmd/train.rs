@@ -157,6 +157,8 @@ pub fn optimise(
     bar.set_prefix(label.to_string());
     bar.set_position(trainer.iteration as u64);
     let mut taken = 0usize;
+    // The iteration of the last checkpoint this call wrote from a step that succeeded.
+    let mut saved: Option<usize> = None;
     while !trainer.done() {
         if stop.load(Ordering::SeqCst) || stop_after.is_some_and(|s| taken >= s) {
             crate::write_atomic(&ckpt, &trainer.checkpoint())?;
@@ -168,15 +170,34 @@ pub fn optimise(
             ));
             return Ok(false);
         }
+        // At a checkpoint iteration the state is held and written only once its step has
+        // succeeded (loss and gradients finite), so that the checkpoint on disk is always
+        // one whose loss was finite: a run that turns non-finite keeps the last good one.
+        let every = trainer.config.checkpoint_every;
+        let pending = (every > 0 && trainer.iteration.is_multiple_of(every))
+            .then(|| (trainer.iteration, trainer.checkpoint()));
         let report = match trainer.step() {
             Ok(r) => r,
             Err(e @ FitError::NonFinite { .. }) => {
-                crate::write_atomic(&ckpt, &trainer.checkpoint())?;
                 bar.abandon();
-                bail!("{e}; the last good state is in {}", ckpt.display());
+                let kept = match saved {
+                    Some(i) => format!(
+                        "the last good checkpoint, of iteration {i}, is kept in {}",
+                        ckpt.display()
+                    ),
+                    None if ckpt.is_file() => {
+                        format!("the checkpoint from before, {}, is kept", ckpt.display())
+                    }
+                    None => "no checkpoint was written before it".to_string(),
+                };
+                bail!("{e}; {kept}");
             }
             Err(e) => return Err(e.into()),
         };
+        if let Some((i, bytes)) = pending {
+            crate::write_atomic(&ckpt, &bytes)?;
+            saved = Some(i);
+        }
         taken += 1;
         let mut line = serde_json::json!({
             "iteration": report.iteration,
@@ -193,10 +214,6 @@ pub fn optimise(
             report.loss, report.seconds
         ));
         bar.inc(1);
-        let every = trainer.config.checkpoint_every;
-        if every > 0 && trainer.iteration.is_multiple_of(every) {
-            crate::write_atomic(&ckpt, &trainer.checkpoint())?;
-        }
     }
     bar.finish();
     crate::write_atomic(&ckpt, &trainer.checkpoint())?;
