@@ -23,11 +23,29 @@ pub fn repo_root() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
+/// A command stopped by Ctrl-C or SIGTERM before it finished, its state saved (the command
+/// has said where): the process exits with [`INTERRUPTED_STATUS`], so that a script's
+/// next step does not run on outputs that were never written.
+#[derive(Debug)]
+pub struct Interrupted;
+
+impl std::fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("interrupted")
+    }
+}
+
+impl std::error::Error for Interrupted {}
+
+/// The exit status of an [`Interrupted`] command (128 + SIGINT, the shells' convention).
+pub const INTERRUPTED_STATUS: u8 = 130;
+
 /// The process exit status for a command's result, printing the error chain (`error: …:
-/// …`) on failure.
+/// …`) on failure; [`INTERRUPTED_STATUS`] without a message for [`Interrupted`].
 pub fn exit_code(result: Result<()>) -> std::process::ExitCode {
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) if e.is::<Interrupted>() => std::process::ExitCode::from(INTERRUPTED_STATUS),
         Err(e) => {
             use std::io::Write;
             let _ = writeln!(std::io::stderr().lock(), "error: {e:#}");

@@ -51,6 +51,18 @@ fn run(cmd: &mut Command) -> String {
     text
 }
 
+/// Runs a command that must stop as on Ctrl-C (exit status 130); its stdout and stderr.
+fn interrupted(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(out.status.code(), Some(130), "{text}");
+    text
+}
+
 fn fails(cmd: &mut Command) -> String {
     let out = cmd.output().unwrap();
     assert!(!out.status.success());
@@ -237,7 +249,7 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
 
     // Interrupt after one iteration, resume: ends with the same parameters. The resumed
     // call names neither the recipe nor `--max-iters`: both come from the checkpoint.
-    let stop = run(train("split").arg("--stop-after").arg("1"));
+    let stop = interrupted(train("split").arg("--stop-after").arg("1"));
     assert!(stop.contains("interrupted"), "{stop}");
     let resumed = run(facefit()
         .args(["train", "--components", "4", "--model"])
@@ -254,11 +266,50 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
         std::fs::read(d.join("run/params.json")).unwrap(),
         std::fs::read(d.join("split/params.json")).unwrap()
     );
+    // A real SIGTERM once the iterations run: a checkpoint, exit status 130.
+    let mut child = facefit()
+        .args([
+            "train",
+            "--components",
+            "4",
+            "--max-iters",
+            "1000000",
+            "--model",
+        ])
+        .arg(&model)
+        .arg("--scans")
+        .arg(d.join("train"))
+        .arg("--out")
+        .arg(d.join("signal"))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut stdout = std::io::BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    while !line.contains("initialised") {
+        line.clear();
+        let n = std::io::BufRead::read_line(&mut stdout, &mut line).unwrap();
+        assert!(n > 0, "train ended before its iterations");
+    }
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let st = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let mut rest = String::new();
+    std::io::Read::read_to_string(&mut stdout, &mut rest).unwrap();
+    assert_eq!(child.wait().unwrap().code(), Some(130), "{rest}");
+    assert!(rest.contains("interrupted at iteration"), "{rest}");
+    assert!(d.join("signal/checkpoint.bin").is_file());
+    assert!(!d.join("signal/model.npz").exists());
+
     // Resumed with another recipe: said, key by key, before it goes on.
     let other = d.join("other.toml");
     let text = std::fs::read_to_string(&config).unwrap();
     std::fs::write(&other, text.replace("normal = 0.05", "normal = 0.06")).unwrap();
-    run(train("changed").arg("--stop-after").arg("1"));
+    interrupted(train("changed").arg("--stop-after").arg("1"));
     let resumed = run(facefit()
         .args(["train", "--components", "4", "--max-iters", "2", "--model"])
         .arg(&model)

@@ -46,7 +46,7 @@ pub fn run(args: Args) -> Result<()> {
     let finished = optimise(&mut trainer, &work, None, "fit")?;
     let _ = std::fs::remove_dir_all(&work);
     if !finished {
-        return Ok(());
+        return Err(crate::Interrupted.into());
     }
     let stats = write_params(&trainer, &files, &args.out)?;
     for (f, s) in files.iter().zip(&stats) {

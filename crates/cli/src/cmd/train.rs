@@ -26,7 +26,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 /// Arguments of `facefit train`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Example:\n  facefit train --model base.npz --scans scans/ --components 53 --out run/\n  (the built-in recipe, fit/default.toml; --config recipe.toml trains with another)\n  (Ctrl-C writes run/checkpoint.bin; continue with --resume run/)\n\nWrites run/model.npz, params.json, train_log.jsonl and report/: loss.png (each loss term\nper iteration), error.png (per-vertex error heatmap, mm) and report.json (peak memory)."
+    after_help = "Example:\n  facefit train --model base.npz --scans scans/ --components 53 --out run/\n  (the built-in recipe, fit/default.toml; --config recipe.toml trains with another)\n  (Ctrl-C or SIGTERM writes run/checkpoint.bin and exits with status 130; continue with --resume run/)\n\nWrites run/model.npz, params.json, train_log.jsonl and report/: loss.png (each loss term\nper iteration), error.png (per-vertex error heatmap, mm) and report.json (peak memory)."
 )]
 pub struct Args {
     /// Base model (.npz): template, expressions and rig are kept; the identity basis is learned.
@@ -571,7 +571,7 @@ pub fn run(args: Args) -> Result<()> {
     let start = std::time::Instant::now();
     let first_iteration = trainer.iteration;
     if !optimise(&mut trainer, &args.out, args.stop_after, "train")? {
-        return Ok(());
+        return Err(crate::Interrupted.into());
     }
     let optimise_seconds = start.elapsed().as_secs_f64();
     // Gauge fix, then write everything.
