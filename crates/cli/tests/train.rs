@@ -337,50 +337,65 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
         .arg(d.join("fit.json")));
     assert!(fit_out.contains("overall: RMS"), "{fit_out}");
 
-    // A loss that turns non-finite (a learning rate that throws the basis to 1e200 in one
-    // step): the run stops saying so, and the checkpoint on disk is the last one whose loss
-    // was finite, from which a sane recipe resumes.
-    let wild = d.join("wild.toml");
+    // A loss that turns non-finite: a run checkpointed at iteration 2 goes on with a
+    // learning rate that throws the basis to 1e200 in one step. It stops saying so, and the
+    // checkpoint on disk is still the last one whose loss was finite, from which a sane
+    // recipe resumes.
     let text = std::fs::read_to_string(&config).unwrap();
-    let wild_text = text
-        .replace("checkpoint_every = 50", "checkpoint_every = 1")
-        .replacen("basis = ", "basis = 1e200 # ", 1);
-    assert_ne!(wild_text, text);
-    std::fs::write(&wild, wild_text).unwrap();
-    let out = facefit()
-        .args(["train", "--components", "4", "--model"])
-        .arg(&model)
-        .arg("--scans")
-        .arg(d.join("train"))
-        .arg("--config")
-        .arg(&wild)
-        .arg("--out")
-        .arg(d.join("wild"))
+    let every = d.join("every.toml");
+    std::fs::write(
+        &every,
+        text.replace("checkpoint_every = 50", "checkpoint_every = 1"),
+    )
+    .unwrap();
+    let wild = d.join("wild.toml");
+    let wild_text =
+        std::fs::read_to_string(&every)
+            .unwrap()
+            .replacen("basis = ", "basis = 1e200 # ", 1);
+    std::fs::write(&wild, &wild_text).unwrap();
+    assert!(wild_text.contains("basis = 1e200"));
+    let wild_run = |cfg: &Path, extra: &[&str]| {
+        let mut c = facefit();
+        c.args(["train", "--components", "4", "--model"])
+            .arg(&model)
+            .arg("--scans")
+            .arg(d.join("train"))
+            .arg("--config")
+            .arg(cfg)
+            .arg("--out")
+            .arg(d.join("wild"))
+            .args(extra);
+        c
+    };
+    let iteration_on_disk = || {
+        let bytes = std::fs::read(d.join("wild/checkpoint.bin")).unwrap();
+        let nl = bytes.iter().position(|&b| b == b'\n').unwrap();
+        let header: serde_json::Value = serde_json::from_slice(&bytes[..nl]).unwrap();
+        header["iteration"].as_u64().unwrap()
+    };
+    interrupted(&mut wild_run(&every, &["--stop-after", "2"]));
+    assert_eq!(iteration_on_disk(), 2);
+    let resume = d.join("wild");
+    let out = wild_run(&wild, &["--resume", resume.to_str().unwrap()])
         .output()
         .unwrap();
     let e = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "{e}");
+    assert_eq!(out.status.code(), Some(1), "{e}");
     assert!(
-        e.contains("non-finite at iteration 1")
-            && e.contains("the last good checkpoint, of iteration 0"),
+        e.contains("non-finite at iteration 3") && e.contains("the checkpoint from before"),
         "{e}"
     );
-    let bytes = std::fs::read(d.join("wild/checkpoint.bin")).unwrap();
-    let nl = bytes.iter().position(|&b| b == b'\n').unwrap();
-    let header: serde_json::Value = serde_json::from_slice(&bytes[..nl]).unwrap();
-    assert_eq!(header["iteration"], 0, "{header}");
-    let resumed = run(facefit()
-        .args(["train", "--components", "4", "--max-iters", "1", "--model"])
-        .arg(&model)
-        .arg("--scans")
-        .arg(d.join("train"))
-        .arg("--config")
-        .arg(&config)
-        .arg("--out")
-        .arg(d.join("wild"))
-        .arg("--resume")
-        .arg(d.join("wild")));
-    assert!(resumed.contains("learning_rates.basis"), "{resumed}");
+    assert_eq!(iteration_on_disk(), 2);
+    let resumed = run(&mut wild_run(
+        &config,
+        &["--max-iters", "3", "--resume", resume.to_str().unwrap()],
+    ));
+    // The checkpoint kept is the one written under every.toml, not wild.toml.
+    assert!(
+        resumed.contains("(checkpoint_every, max_iters)"),
+        "{resumed}"
+    );
     assert!(d.join("wild/model.npz").is_file());
 
     // Bad input, each named.

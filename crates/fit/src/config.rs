@@ -111,8 +111,8 @@ pub struct TrainConfig {
     pub init_smoothing: usize,
     /// Name of the region whose faces carry the normal and mesh-quality terms.
     pub surface_region: String,
-    /// Checkpoint the state of every this many iterations, from 0, once its step has
-    /// succeeded (0 = only at the end or on a signal).
+    /// Checkpoint the state at every multiple of this many iterations past a call's first,
+    /// once its step has succeeded (0 = only at the end or on a signal).
     pub checkpoint_every: usize,
     /// Arithmetic of the dense products: `f64`, or `f32` for a faster step.
     pub products: Products,

@@ -157,6 +157,7 @@ pub fn optimise(
     bar.set_prefix(label.to_string());
     bar.set_position(trainer.iteration as u64);
     let mut taken = 0usize;
+    let first = trainer.iteration;
     // The iteration of the last checkpoint this call wrote from a step that succeeded.
     let mut saved: Option<usize> = None;
     while !trainer.done() {
@@ -170,12 +171,13 @@ pub fn optimise(
             ));
             return Ok(false);
         }
-        // At a checkpoint iteration the state is held and written only once its step has
+        // At a checkpoint iteration (past the call's first: a fresh start is cheap to redo,
+        // a resumed one is on disk) the state is held and written only once its step has
         // succeeded (loss and gradients finite), so that the checkpoint on disk is always
         // one whose loss was finite: a run that turns non-finite keeps the last good one.
-        let every = trainer.config.checkpoint_every;
-        let pending = (every > 0 && trainer.iteration.is_multiple_of(every))
-            .then(|| (trainer.iteration, trainer.checkpoint()));
+        let (every, at) = (trainer.config.checkpoint_every, trainer.iteration);
+        let pending = (every > 0 && at > first && at.is_multiple_of(every))
+            .then(|| (at, trainer.checkpoint()));
         let report = match trainer.step() {
             Ok(r) => r,
             Err(e @ FitError::NonFinite { .. }) => {
