@@ -527,3 +527,39 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
         "a run folder was made before the input was checked"
     );
 }
+
+/// `synth` refuses ranges it cannot draw from, naming the flag, before it writes anything,
+/// and says where an angle range reaches past the model's joint limits.
+#[test]
+fn synth_refuses_impossible_ranges_naming_the_flag() {
+    let tmp = tempfile::tempdir().unwrap();
+    let model = root().join("assets/ict-lite.npz");
+    let out = tmp.path().join("scans");
+    let synth = |extra: &[&str]| {
+        let mut c = facefit();
+        c.args(["synth", "--count", "2", "--model"])
+            .arg(&model)
+            .arg("--out")
+            .arg(&out)
+            .args(extra);
+        c
+    };
+    for (flag, value, want) in [
+        ("--noise-mm", "nan", "finite number ≥ 0"),
+        ("--neck-deg", "-5", "finite number ≥ 0"),
+        ("--translation-cm", "inf", "finite number ≥ 0"),
+        ("--expression-intensity", "1.5", "[0, 1]"),
+        ("--active-expressions", "54", "53 expressions"),
+    ] {
+        let e = fails(&mut synth(&[&format!("{flag}={value}")]));
+        assert!(e.contains(flag) && e.contains(want), "{flag}: {e}");
+        assert!(!out.exists(), "{flag}: wrote before refusing");
+    }
+    let said = run(&mut synth(&["--neck-deg", "60"]));
+    assert!(
+        said.contains("--neck-deg 60 reaches past the neck limits") && said.contains("clamped"),
+        "{said}"
+    );
+    let quiet = run(&mut synth(&["--neck-deg", "10"]));
+    assert!(!quiet.contains("note:"), "{quiet}");
+}

@@ -2,7 +2,7 @@
 //! `facefit_fit::synth`), written as `scan_0000.ply …` plus `truth.json`
 //! (`data_schema/synth_truth.schema.json`).
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use facefit_fit::synth::{SynthOptions, synth_scan};
 use facefit_mesh::Mesh;
 use facefit_model::{Evaluator, PoseParams};
@@ -82,9 +82,74 @@ pub struct Truth {
     pub scans: Vec<TruthScan>,
 }
 
+/// Refuses ranges the draw cannot honour, naming the flag: every length and angle finite
+/// and `≥ 0`, expression weights in `[0, 1]`, no more active expressions than the model
+/// has. Says where an angle range reaches past the model's joint limits, to which the
+/// draws are clamped.
+fn check_ranges(args: &Args, model: &facefit_model::FaceModel) -> Result<()> {
+    for (flag, v) in [
+        ("--noise-mm", args.noise_mm),
+        ("--expression-intensity", args.expression_intensity),
+        ("--neck-deg", args.neck_deg),
+        ("--jaw-deg", args.jaw_deg),
+        ("--eye-deg", args.eye_deg),
+        ("--translation-cm", args.translation_cm),
+    ] {
+        if !v.is_finite() || v < 0.0 {
+            bail!("{flag} {v}: must be a finite number ≥ 0");
+        }
+    }
+    if args.expression_intensity > 1.0 {
+        bail!(
+            "--expression-intensity {}: expression weights lie in [0, 1]",
+            args.expression_intensity
+        );
+    }
+    let e = model.n_expressions();
+    if args.active_expressions > e {
+        bail!(
+            "--active-expressions {}: the model has {e} expressions",
+            args.active_expressions
+        );
+    }
+    if args.neutral {
+        return Ok(());
+    }
+    use facefit_model::skeleton::{EYE_L, JAW, JOINT_NAMES, NECK};
+    let lim = &model.skeleton.limits;
+    for (flag, deg, joint, axes) in [
+        ("--neck-deg", args.neck_deg, NECK, &[0, 1, 2][..]),
+        ("--jaw-deg", args.jaw_deg, JAW, &[0][..]),
+        ("--eye-deg", args.eye_deg, EYE_L, &[0, 1][..]),
+    ] {
+        let reach = deg.to_radians();
+        // The jaw opens one way only: its range is [0, reach], the others ±reach.
+        let low = if joint == JAW { 0.0 } else { -reach };
+        if axes
+            .iter()
+            .any(|&a| low < lim[joint][a][0] || reach > lim[joint][a][1])
+        {
+            let limits: Vec<String> = axes
+                .iter()
+                .map(|&a| {
+                    let [lo, hi] = lim[joint][a];
+                    format!("[{:.1}°, {:.1}°]", lo.to_degrees(), hi.to_degrees())
+                })
+                .collect();
+            crate::say(&format!(
+                "note: {flag} {deg} reaches past the {} limits {}; the draws are clamped to them",
+                JOINT_NAMES[joint],
+                limits.join(" ")
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Draws and writes the scans.
 pub fn run(args: Args) -> Result<()> {
     let model = facefit_model::file::load(&args.model)?;
+    check_ranges(&args, &model)?;
     let ev = Evaluator::<f64>::new(&model);
     let opts = SynthOptions {
         seed: args.seed,
