@@ -135,4 +135,28 @@ fn ragged_or_nan_coefficients_are_rejected() {
         !o.status.success() && err.contains("few.json") && err.contains("--covariance diag"),
         "{err}"
     );
+
+    // Settings EM cannot run with: each refused naming its flag, nothing written.
+    for bad in [
+        ["--components", "0"],
+        ["--max-components", "0"],
+        ["--n-init", "0"],
+        ["--max-iter", "0"],
+        ["--sigma", "0"],
+        ["--sigma", "nan"],
+        ["--reg-covar", "-1e-6"],
+        ["--tol", "inf"],
+    ] {
+        let flag = format!("{}={}", bad[0], bad[1]);
+        let mut args = vec!["gmm", "--coeffs", p.to_str().unwrap(), &flag];
+        if bad[0] == "--max-components" {
+            args.extend(["--components", "auto"]);
+        }
+        args.extend(["--out", out.to_str().unwrap()]);
+        let o = facefit(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(bad[0]), "{flag}: {err}");
+        assert!(!err.contains("<in memory>"), "{flag}: {err}");
+        assert!(!out.exists());
+    }
 }

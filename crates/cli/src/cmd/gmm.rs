@@ -57,8 +57,42 @@ pub enum Covariance {
     Diag,
 }
 
+/// Refuses settings EM cannot run with, naming the flag.
+fn check_flags(args: &Args) -> Result<()> {
+    if args.components != "auto" {
+        let c: usize = args.components.parse().with_context(|| {
+            format!(
+                "--components {}: expected a count or `auto`",
+                args.components
+            )
+        })?;
+        if c == 0 {
+            bail!("--components 0: must be at least 1");
+        }
+    } else if args.max_components == 0 {
+        bail!("--max-components 0: the BIC search needs at least 1");
+    }
+    for (flag, v) in [("--n-init", args.n_init), ("--max-iter", args.max_iter)] {
+        if v == 0 {
+            bail!("{flag} 0: must be at least 1");
+        }
+    }
+    for (flag, v, positive) in [
+        ("--reg-covar", args.reg_covar, false),
+        ("--tol", args.tol, false),
+        ("--sigma", args.sigma, true),
+    ] {
+        if !v.is_finite() || v < 0.0 || (positive && v == 0.0) {
+            let want = if positive { "> 0" } else { "≥ 0" };
+            bail!("{flag} {v}: must be a finite number {want}");
+        }
+    }
+    Ok(())
+}
+
 /// Fits and writes the prior.
 pub fn run(args: Args) -> Result<()> {
+    check_flags(&args)?;
     let data = read_coefficients(&args.coeffs)?;
     let (n, d) = (data.nrows(), data.ncols());
     let mut config = GmmConfig {
@@ -78,7 +112,7 @@ pub fn run(args: Args) -> Result<()> {
     let full = matches!(args.covariance, Covariance::Full);
     let supported = (n / (d + 1)).max(1);
     let (gmm, report) = if args.components == "auto" {
-        let mut max_c = args.max_components.max(1);
+        let mut max_c = args.max_components;
         if full && max_c > supported {
             crate::say(&format!(
                 "note: {n} samples in {d} dimensions support at most {supported} full-covariance \
