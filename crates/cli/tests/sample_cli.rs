@@ -157,4 +157,20 @@ fn bad_libraries_fail_naming_the_file() {
         assert_eq!(err.matches(s(&file)).count(), 1, "{err}");
         assert_eq!(err.matches(reason).count(), 1, "{err}");
     }
+    // Scene indices past u64: refused, not wrapped round to an empty range.
+    let o = facegen(&[
+        "sample",
+        "--model",
+        &model(),
+        "--hdri-dir",
+        &hdri(),
+        "--start",
+        &u64::MAX.to_string(),
+        "--count",
+        "1",
+        "--out",
+        s(&out),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("--start"), "{err}");
 }

@@ -198,6 +198,14 @@ pub fn pose_scene(
 /// Samples and writes the scenes.
 pub fn run(args: Args) -> Result<()> {
     let t0 = std::time::Instant::now();
+    let end = args.start.checked_add(args.count).with_context(|| {
+        format!(
+            "--start {} --count {}: the scene indices pass {}",
+            args.start,
+            args.count,
+            u64::MAX
+        )
+    })?;
     let model = facefit_model::file::load(&args.model)?;
     let config = config_for(&model, &args.model, args.config.as_deref())?;
     let hdri_dir = args
@@ -253,7 +261,7 @@ pub fn run(args: Args) -> Result<()> {
             .expect("valid template"),
     );
     bar.set_message("sampling");
-    let indices: Vec<u64> = (args.start..args.start + args.count).collect();
+    let indices: Vec<u64> = (args.start..end).collect();
     indices.par_iter().try_for_each(|&i| -> Result<()> {
         let spec = sampler.sample(args.seed, i);
         if !args.no_meshes {
@@ -271,7 +279,7 @@ pub fn run(args: Args) -> Result<()> {
     crate::say(&format!(
         "sampled scenes {}..{} (seed {}) into {} in {:.1} s",
         args.start,
-        args.start + args.count,
+        end,
         args.seed,
         args.out.display(),
         t0.elapsed().as_secs_f64()
