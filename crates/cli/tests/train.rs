@@ -504,8 +504,34 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
             .arg(d.join("x")),
     );
     assert!(e.contains("nan.obj"), "{e}");
-    // A truncated scan: named once, with the element where its data ran out.
     std::fs::remove_file(bad_scans.join("nan.obj")).unwrap();
+    // The right vertex count but another face list (the first face's corners swapped).
+    let first_face = t.find("\nf ").unwrap() + 1;
+    let line_end = first_face + t[first_face..].find('\n').unwrap();
+    let mut corners: Vec<&str> = t[first_face + 2..line_end].split(' ').collect();
+    corners.swap(0, 1);
+    std::fs::write(
+        bad_scans.join("faces.obj"),
+        format!(
+            "{}f {}{}",
+            &t[..first_face],
+            corners.join(" "),
+            &t[line_end..]
+        ),
+    )
+    .unwrap();
+    let e = fails(
+        facefit()
+            .args(["train", "--components", "1", "--model"])
+            .arg(&model)
+            .arg("--scans")
+            .arg(&bad_scans)
+            .arg("--out")
+            .arg(d.join("x")),
+    );
+    assert!(e.contains("faces.obj") && e.contains("face 0 is"), "{e}");
+    std::fs::remove_file(bad_scans.join("faces.obj")).unwrap();
+    // A truncated scan: named once, with the element where its data ran out.
     let ply = std::fs::read(d.join("train/scan_0001.ply")).unwrap();
     std::fs::write(bad_scans.join("cut.ply"), &ply[..ply.len() / 2]).unwrap();
     let e = fails(
