@@ -147,6 +147,29 @@ fn bad_params_fail_clearly_and_keep_the_old_output() {
         assert!(!t.contains("panicked"), "{t}");
         assert_eq!(std::fs::read_to_string(&out).unwrap(), "previous output\n");
     }
+    // Outside the model's range: posed as given, and said.
+    let params = dir.path().join("wide.json");
+    std::fs::write(
+        &params,
+        r#"{"pose": {"neck": [0, 0, 1.0]}, "expression": {"mouthSmile_L": 1.5}}"#,
+    )
+    .unwrap();
+    let wide = dir.path().join("wide.obj");
+    let o = facefit(&[
+        "pose",
+        "--model",
+        p(m),
+        "--params",
+        p(&params),
+        "--out",
+        p(&wide),
+    ]);
+    let t = text(&o);
+    assert!(o.status.success() && wide.is_file(), "{t}");
+    assert!(
+        t.contains("neck z = 57.3°") && t.contains("mouthSmile_L = 1.5"),
+        "{t}"
+    );
     let o = facefit(&["info", p(&dir.path().join("missing.npz"))]);
     assert!(!o.status.success() && text(&o).contains("missing.npz"));
     let not_a_model = dir.path().join("not_a_model.npz");

@@ -43,6 +43,7 @@ pub fn run(args: Args) -> Result<()> {
                 .map_or("params".into(), |p| p.display().to_string())
         )
     })?;
+    note_outside_limits(&model, &theta);
     let x = ev.pose(&theta);
     let mesh = Mesh {
         positions: facefit_model::forward::to_points(&x),
@@ -64,4 +65,42 @@ pub fn run(args: Args) -> Result<()> {
     }
     crate::say(&format!("wrote {}", args.out.display()));
     Ok(())
+}
+
+/// Says which joint angles lie outside the model's limits and which expression weights
+/// outside `[0, 1]`: posed as given, but not a face the model describes.
+fn note_outside_limits(
+    model: &facefit_model::FaceModel,
+    theta: &facefit_model::forward::Theta<f64>,
+) {
+    use facefit_model::skeleton::JOINT_NAMES;
+    let mut outside = Vec::new();
+    for (j, name) in JOINT_NAMES.iter().enumerate() {
+        for (a, axis) in ["x", "y", "z"].iter().enumerate() {
+            let [lo, hi] = model.skeleton.limits[j][a];
+            let v = theta.pose[j][a];
+            if v < lo || v > hi {
+                outside.push(format!(
+                    "{name} {axis} = {:.1}° (limits [{:.1}°, {:.1}°])",
+                    v.to_degrees(),
+                    lo.to_degrees(),
+                    hi.to_degrees()
+                ));
+            }
+        }
+    }
+    for (i, &w) in theta.expression.iter().enumerate() {
+        if !(0.0..=1.0).contains(&w) {
+            outside.push(format!(
+                "{} = {w} (weights lie in [0, 1])",
+                model.expression_names[i]
+            ));
+        }
+    }
+    if !outside.is_empty() {
+        crate::say(&format!(
+            "note: outside the model's range, posed as given: {}",
+            outside.join("; ")
+        ));
+    }
 }
