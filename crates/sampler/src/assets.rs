@@ -208,7 +208,8 @@ impl AssetManifest {
         Ok(manifest)
     }
 
-    /// Writes the manifest as pretty JSON.
+    /// Writes the manifest as pretty JSON, atomically (a temporary file beside it, renamed over
+    /// it): a failed write leaves any earlier file whole.
     pub fn to_json_file(&self, path: &Path) -> Result<()> {
         write_json(path, self)
     }

@@ -153,7 +153,8 @@ impl ExpressionLibrary {
         read_json(path)
     }
 
-    /// Writes the library as pretty JSON.
+    /// Writes the library as pretty JSON, atomically (a temporary file beside it, renamed over
+    /// it): a failed write leaves any earlier file whole.
     pub fn to_json_file(&self, path: &Path) -> Result<()> {
         write_json(path, self)
     }

@@ -113,7 +113,8 @@ impl IdentityPrior {
         Ok(prior)
     }
 
-    /// Writes the prior as pretty JSON.
+    /// Writes the prior as pretty JSON, atomically (a temporary file beside it, renamed over
+    /// it): a failed write leaves any earlier file whole.
     pub fn to_json_file(&self, path: &Path) -> Result<()> {
         write_json(path, self)
     }

@@ -223,7 +223,8 @@ impl SceneSpec {
         read_json(path)
     }
 
-    /// Writes the scene spec as pretty JSON.
+    /// Writes the scene spec as pretty JSON, atomically (a temporary file beside it, renamed over
+    /// it): a failed write leaves any earlier file whole.
     pub fn to_json_file(&self, path: &Path) -> Result<()> {
         write_json(path, self)
     }

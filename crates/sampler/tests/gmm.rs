@@ -285,6 +285,24 @@ fn prior_file_errors_name_the_file() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("prior.json"), "{err}");
+
+    // Writes replace the file whole and leave nothing else beside it; a write that
+    // cannot happen names the file and leaves the folder as it was.
+    prior_3d().to_json_file(&path).unwrap();
+    assert_eq!(IdentityPrior::from_json_file(&path).unwrap(), prior_3d());
+    let names = |d: &std::path::Path| -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    };
+    assert_eq!(names(dir.path()), ["prior.json"]);
+    let missing = dir.path().join("no-such-folder/prior.json");
+    let err = prior_3d().to_json_file(&missing).unwrap_err().to_string();
+    assert!(err.contains("no-such-folder/prior.json"), "{err}");
+    assert_eq!(names(dir.path()), ["prior.json"]);
 }
 
 /// A fitted mixture exported as a prior round-trips through JSON and validates.
