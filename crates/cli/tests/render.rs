@@ -491,6 +491,27 @@ fn a_folder_without_scenes_is_refused_naming_it() {
         "{err}"
     );
     assert!(!out.exists(), "an output folder was made for no scenes");
+    // Counts that cannot run (zero workers used to wait forever) or would not fit in
+    // memory, refused by name before anything starts.
+    for (flag, value) in [
+        ("--workers", "0"),
+        ("--samples", "0"),
+        ("--resolution", "0"),
+        ("--shard-count", "0"),
+        ("--subdivision-levels", "6"),
+    ] {
+        let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
+            .args(["render", "--scenes"])
+            .arg(&scenes)
+            .arg("--out")
+            .arg(&out)
+            .args([flag, value])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(flag), "{flag}: {err}");
+        assert!(!out.exists(), "{flag}");
+    }
 }
 
 #[test]

@@ -79,10 +79,10 @@ pub struct Args {
     #[arg(long)]
     pub out: PathBuf,
     /// Image width in pixels (the height keeps the spec's aspect ratio).
-    #[arg(long)]
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
     pub resolution: Option<u32>,
     /// Path-tracing samples per pixel (overrides the spec).
-    #[arg(long)]
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
     pub samples: Option<u32>,
     /// Cycles device (overrides the spec; the spec's `gpu` means cuda).
     #[arg(long, value_enum)]
@@ -93,10 +93,10 @@ pub struct Args {
     #[arg(long)]
     pub shard: Option<String>,
     /// Number of shards for an index taken from JOB_COMPLETION_INDEX.
-    #[arg(long)]
+    #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     pub shard_count: Option<usize>,
     /// Number of long-lived Blender worker processes.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     pub workers: usize,
     /// Blender's Python (else FACEFIT_BLENDER_PYTHON, else `<repo>`/.venv/bin/python).
     #[arg(long)]
@@ -111,8 +111,8 @@ pub struct Args {
     /// (default `<repo>`/../shared/hdri).
     #[arg(long)]
     pub hdri_dir: Option<PathBuf>,
-    /// Catmull-Clark levels at render time.
-    #[arg(long, default_value_t = 3)]
+    /// Catmull-Clark levels at render time, at most 5 (each multiplies the faces by 4).
+    #[arg(long, default_value_t = 3, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(0..=5))]
     pub subdivision_levels: usize,
     /// Preview: at most 64 pixels wide, at most 16 samples, no denoising.
     #[arg(long)]
