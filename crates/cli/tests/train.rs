@@ -437,6 +437,11 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
             format!("{text}\nlearnin_rate = 1\n"),
             "learnin_rate",
         ),
+        (
+            "region.toml",
+            text.replace("surface_region = \"face\"", "surface_region = \"fac\""),
+            "surface_region \"fac\"",
+        ),
     ] {
         let p = d.join(name);
         std::fs::write(&p, bad).unwrap();
@@ -453,6 +458,20 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
         );
         assert!(e.contains(name) && e.contains(want), "{e}");
     }
+    // A data region the model does not have: named, before the scans are read.
+    let e = fails(
+        facefit()
+            .args(["train", "--components", "2", "--region", "nose", "--model"])
+            .arg(&model)
+            .arg("--scans")
+            .arg(d.join("missing"))
+            .arg("--out")
+            .arg(d.join("x")),
+    );
+    assert!(
+        e.contains("--region \"nose\"") && e.contains("no such region"),
+        "{e}"
+    );
     let bad_scans = d.join("bad");
     std::fs::create_dir_all(&bad_scans).unwrap();
     std::fs::copy(d.join("train/scan_0000.ply"), bad_scans.join("a.ply")).unwrap();

@@ -34,7 +34,7 @@ pub struct Args {
 /// Fits and prints the errors.
 pub fn run(args: Args) -> Result<()> {
     let (model, mut config, files, scans) =
-        prepare(&args.model, &args.scans, args.config.as_deref())?;
+        prepare(&args.model, &args.scans, args.config.as_deref(), None)?;
     if let Some(m) = args.max_iters {
         config.max_iters = m;
     }

@@ -97,12 +97,37 @@ pub fn prepare(
     model_path: &Path,
     scans_dir: &Path,
     config_path: Option<&Path>,
+    data_region: Option<&str>,
 ) -> Result<Prepared> {
     let config = match config_path {
         Some(path) => TrainConfig::load(path)?,
         None => TrainConfig::default_recipe(),
     };
     let model = facefit_model::file::load(model_path)?;
+    // The regions are named before the scans are read.
+    let recipe = config_path.map_or("the built-in recipe".into(), |p| p.display().to_string());
+    for (whose, name) in [
+        (
+            format!("{recipe}: surface_region"),
+            Some(config.surface_region.as_str()),
+        ),
+        ("--region".to_string(), data_region),
+    ] {
+        if let Some(name) = name
+            && !model.regions.iter().any(|r| r.name == name)
+        {
+            bail!(
+                "{whose} {name:?}: {} has no such region (it has {})",
+                model_path.display(),
+                model
+                    .regions
+                    .iter()
+                    .map(|r| r.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
+    }
     let files = facefit_fit::scan_files(scans_dir)?;
     let scans = facefit_fit::read_scans(&model, &files)?;
     Ok((model, config, files, scans))
@@ -501,8 +526,12 @@ pub fn run(args: Args) -> Result<()> {
         }
         None => None,
     };
-    let (model, mut config, files, scans) =
-        prepare(&args.model, &args.scans, args.config.as_deref())?;
+    let (model, mut config, files, scans) = prepare(
+        &args.model,
+        &args.scans,
+        args.config.as_deref(),
+        args.region.as_deref(),
+    )?;
     if let (Some((_, _, Some(stored))), None) = (&resume, &args.config) {
         config = stored.clone();
     }
