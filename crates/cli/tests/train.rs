@@ -458,6 +458,27 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
         );
         assert!(e.contains(name) && e.contains(want), "{e}");
     }
+    // A run folder that cannot be made: refused before the initialisation runs.
+    let file = d.join("a-file");
+    std::fs::write(&file, "").unwrap();
+    let out = facefit()
+        .args(["train", "--components", "2", "--model"])
+        .arg(&model)
+        .arg("--scans")
+        .arg(d.join("train"))
+        .arg("--out")
+        .arg(&file)
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(
+        !out.status.success() && stderr.contains("a-file"),
+        "{stderr}"
+    );
+    assert!(!stdout.contains("initialised"), "{stdout}");
     // A data region the model does not have: named, before the scans are read.
     let e = fails(
         facefit()

@@ -563,6 +563,10 @@ pub fn run(args: Args) -> Result<()> {
         args.region.as_deref(),
         &config.surface_region,
     )?;
+    // The run folder before the initialisation's work, so that one that cannot be made
+    // fails first.
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("{}: cannot create the run folder", args.out.display()))?;
     let mut trainer = match resume {
         Some((path, bytes, _)) => {
             let params = zero_params(&problem, k);
