@@ -43,7 +43,8 @@ pub fn run(args: Args) -> Result<()> {
     let params = facefit_fit::init::initialise_fixed(&problem, &basis, config.init_rounds)?;
     let mut trainer = facefit_fit::Trainer::new(problem, config, params, Basis::Frozen);
     let work = std::env::temp_dir().join(format!("facefit-fit-{}", std::process::id()));
-    let finished = optimise(&mut trainer, &work, None, "fit")?;
+    // No checkpoints: a fit is redone from its initialisation rather than resumed.
+    let finished = optimise(&mut trainer, &work, None, "fit", false)?;
     let _ = std::fs::remove_dir_all(&work);
     if !finished {
         return Err(crate::Interrupted.into());

@@ -149,13 +149,14 @@ fn zero_params(problem: &Problem, k: usize) -> Params {
     }
 }
 
-/// Runs Adam to the end with a progress bar, the JSONL log and checkpoints. Returns false
-/// when interrupted (checkpoint written).
+/// Runs Adam to the end with a progress bar, the JSONL log and, with `checkpoints`,
+/// `out/checkpoint.bin`. Returns false when interrupted (the checkpoint written).
 pub fn optimise(
     trainer: &mut Trainer,
     out: &Path,
     stop_after: Option<usize>,
     label: &str,
+    checkpoints: bool,
 ) -> Result<bool> {
     std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
     let stop = Arc::new(AtomicBool::new(false));
@@ -187,13 +188,20 @@ pub fn optimise(
     let mut saved: Option<usize> = None;
     while !trainer.done() {
         if stop.load(Ordering::SeqCst) || stop_after.is_some_and(|s| taken >= s) {
-            crate::write_atomic(&ckpt, &trainer.checkpoint())?;
             bar.abandon_with_message("interrupted");
-            crate::say(&format!(
-                "interrupted at iteration {}: checkpoint {}",
-                trainer.iteration,
-                ckpt.display()
-            ));
+            if checkpoints {
+                crate::write_atomic(&ckpt, &trainer.checkpoint())?;
+                crate::say(&format!(
+                    "interrupted at iteration {}: checkpoint {}",
+                    trainer.iteration,
+                    ckpt.display()
+                ));
+            } else {
+                crate::say(&format!(
+                    "interrupted at iteration {}: nothing written",
+                    trainer.iteration
+                ));
+            }
             return Ok(false);
         }
         // At a checkpoint iteration (past the call's first: a fresh start is cheap to redo,
@@ -201,7 +209,7 @@ pub fn optimise(
         // succeeded (loss and gradients finite), so that the checkpoint on disk is always
         // one whose loss was finite: a run that turns non-finite keeps the last good one.
         let (every, at) = (trainer.config.checkpoint_every, trainer.iteration);
-        let pending = (every > 0 && at > first && at.is_multiple_of(every))
+        let pending = (checkpoints && every > 0 && at > first && at.is_multiple_of(every))
             .then(|| (at, trainer.checkpoint()));
         let report = match trainer.step() {
             Ok(r) => r,
@@ -243,7 +251,9 @@ pub fn optimise(
         bar.inc(1);
     }
     bar.finish();
-    crate::write_atomic(&ckpt, &trainer.checkpoint())?;
+    if checkpoints {
+        crate::write_atomic(&ckpt, &trainer.checkpoint())?;
+    }
     Ok(true)
 }
 
@@ -605,7 +615,7 @@ pub fn run(args: Args) -> Result<()> {
     };
     let start = std::time::Instant::now();
     let first_iteration = trainer.iteration;
-    if !optimise(&mut trainer, &args.out, args.stop_after, "train")? {
+    if !optimise(&mut trainer, &args.out, args.stop_after, "train", true)? {
         return Err(crate::Interrupted.into());
     }
     let optimise_seconds = start.elapsed().as_secs_f64();
