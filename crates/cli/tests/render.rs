@@ -450,6 +450,12 @@ fn resumes_and_isolates_failures() {
         .collect();
     assert!(logs.contains("HDRI 'no_such_hdri' not found"), "{logs}");
     assert!(logs.contains("does not match the model"), "{logs}");
+    // The bad mesh is named once in its failure, not once per layer of the error.
+    let failed = logs
+        .lines()
+        .find(|l| l.contains("\"failed\"") && l.contains("d_bad_mesh"))
+        .unwrap();
+    assert_eq!(failed.matches("d_bad_mesh.ply").count(), 1, "{failed}");
     // Re-run: nothing left but the two bad scenes.
     let o = facegen(&scenes, &out, &["--preview", "--subdivision-levels", "1"]);
     assert!(String::from_utf8_lossy(&o.stdout).contains("rendered 0, already done 2, failed 2"));

@@ -573,12 +573,11 @@ fn prepare(
     }
     let md = &models[&model_path];
     let mesh_path = resolve(base, &spec.mesh);
-    let mesh = facefit_mesh::read_mesh(&mesh_path)
-        .with_context(|| format!("reading the posed mesh {}", mesh_path.display()))?;
+    // The mesh errors name the file themselves.
+    let mesh = facefit_mesh::read_mesh(&mesh_path).context("the scene's posed mesh")?;
     facefit_mesh::check_topology(&mesh, &md.model.topology, &mesh_path).with_context(|| {
         format!(
-            "mesh {} does not match the model {}",
-            mesh_path.display(),
+            "the scene's posed mesh does not match the model {}",
             model_path.display()
         )
     })?;
