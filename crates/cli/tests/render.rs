@@ -518,6 +518,25 @@ fn a_folder_without_scenes_is_refused_naming_it() {
         assert!(!o.status.success() && err.contains(flag), "{flag}: {err}");
         assert!(!out.exists(), "{flag}");
     }
+    // A --model that cannot be read: said once, before any scene starts.
+    let one = tmp.path().join("one-scene");
+    std::fs::create_dir_all(&one).unwrap();
+    std::fs::write(one.join("000000.json"), "{}").unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
+        .args(["render", "--scenes"])
+        .arg(&one)
+        .arg("--out")
+        .arg(&out)
+        .arg("--model")
+        .arg(tmp.path().join("no-model.npz"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("--model") && err.contains("no-model.npz"),
+        "{err}"
+    );
+    assert!(!out.exists());
 }
 
 #[test]

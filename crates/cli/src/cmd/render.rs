@@ -186,8 +186,8 @@ struct ModelData {
 }
 
 fn load_model(path: &Path, levels: usize, work: &Path, key: usize) -> Result<ModelData> {
-    let model = facefit_model::file::load(path)
-        .with_context(|| format!("loading model {}", path.display()))?;
+    // The model file's errors name it themselves.
+    let model = facefit_model::file::load(path).context("the scene's model")?;
     let labels = labels::face_labels(&model);
     let points =
         labels::point_defs(&model, levels).map_err(|e| anyhow!("{}: {e}", path.display()))?;
@@ -877,6 +877,10 @@ pub fn run(args: Args) -> Result<()> {
             "{}: no scene specs (.json) in the folder; facegen sample writes them",
             args.scenes.display()
         );
+    }
+    if let Some(m) = &args.model {
+        // Every scene would fail on it: said once, before any starts.
+        facefit_model::file::load(m).context("--model")?;
     }
     let python = find_python(args.python.as_deref())?;
     let script = args
