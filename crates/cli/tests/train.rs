@@ -144,6 +144,17 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
     let d = tmp.path();
     let model = base(d);
     let config = root().join("fit/default.toml");
+    // `facefit train` with K = `k` on the scans in `scans`, into `out`.
+    let train_cmd = |k: &str, scans: &Path, out: &Path| {
+        let mut c = facefit();
+        c.args(["train", "--components", k, "--model"])
+            .arg(&model)
+            .arg("--scans")
+            .arg(scans)
+            .arg("--out")
+            .arg(out);
+        c
+    };
     run(facefit()
         .args(["synth", "--count", "8", "--seed", "1", "--model"])
         .arg(&model)
@@ -174,15 +185,8 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
     );
 
     let train = |out: &str| {
-        let mut c = facefit();
-        c.args(["train", "--components", "4", "--max-iters", "2", "--model"])
-            .arg(&model)
-            .arg("--scans")
-            .arg(d.join("train"))
-            .arg("--config")
-            .arg(&config)
-            .arg("--out")
-            .arg(d.join(out));
+        let mut c = train_cmd("4", &d.join("train"), &d.join(out));
+        c.args(["--max-iters", "2"]).arg("--config").arg(&config);
         c
     };
     let summary = run(&mut train("run"));
@@ -251,13 +255,7 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
     // call names neither the recipe nor `--max-iters`: both come from the checkpoint.
     let stop = interrupted(train("split").arg("--stop-after").arg("1"));
     assert!(stop.contains("interrupted"), "{stop}");
-    let resumed = run(facefit()
-        .args(["train", "--components", "4", "--model"])
-        .arg(&model)
-        .arg("--scans")
-        .arg(d.join("train"))
-        .arg("--out")
-        .arg(d.join("split"))
+    let resumed = run(train_cmd("4", &d.join("train"), &d.join("split"))
         .arg("--resume")
         .arg(d.join("split")));
     assert!(!resumed.contains("differs"), "{resumed}");
@@ -267,20 +265,8 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
         std::fs::read(d.join("split/params.json")).unwrap()
     );
     // A real SIGTERM once the iterations run: a checkpoint, exit status 130.
-    let mut child = facefit()
-        .args([
-            "train",
-            "--components",
-            "4",
-            "--max-iters",
-            "1000000",
-            "--model",
-        ])
-        .arg(&model)
-        .arg("--scans")
-        .arg(d.join("train"))
-        .arg("--out")
-        .arg(d.join("signal"))
+    let mut child = train_cmd("4", &d.join("train"), &d.join("signal"))
+        .args(["--max-iters", "1000000"])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::null())
         .spawn()
@@ -310,15 +296,10 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
     let text = std::fs::read_to_string(&config).unwrap();
     std::fs::write(&other, text.replace("normal = 0.05", "normal = 0.06")).unwrap();
     interrupted(train("changed").arg("--stop-after").arg("1"));
-    let resumed = run(facefit()
-        .args(["train", "--components", "4", "--max-iters", "2", "--model"])
-        .arg(&model)
-        .arg("--scans")
-        .arg(d.join("train"))
+    let resumed = run(train_cmd("4", &d.join("train"), &d.join("changed"))
+        .args(["--max-iters", "2"])
         .arg("--config")
         .arg(&other)
-        .arg("--out")
-        .arg(d.join("changed"))
         .arg("--resume")
         .arg(d.join("changed")));
     assert!(
@@ -356,16 +337,8 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
     std::fs::write(&wild, &wild_text).unwrap();
     assert!(wild_text.contains("basis = 1e200"));
     let wild_run = |cfg: &Path, extra: &[&str]| {
-        let mut c = facefit();
-        c.args(["train", "--components", "4", "--model"])
-            .arg(&model)
-            .arg("--scans")
-            .arg(d.join("train"))
-            .arg("--config")
-            .arg(cfg)
-            .arg("--out")
-            .arg(d.join("wild"))
-            .args(extra);
+        let mut c = train_cmd("4", &d.join("train"), &d.join("wild"));
+        c.arg("--config").arg(cfg).args(extra);
         c
     };
     let iteration_on_disk = || {
@@ -402,27 +375,15 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
     let empty = d.join("empty");
     std::fs::create_dir_all(&empty).unwrap();
     let e = fails(
-        facefit()
-            .args(["train", "--components", "2", "--model"])
-            .arg(&model)
-            .arg("--scans")
-            .arg(&empty)
+        train_cmd("2", &empty, &d.join("x"))
             .arg("--config")
-            .arg(&config)
-            .arg("--out")
-            .arg(d.join("x")),
+            .arg(&config),
     );
     assert!(e.contains("empty") && e.contains("no .obj or .ply"), "{e}");
     let e = fails(
-        facefit()
-            .args(["train", "--components", "2", "--model"])
-            .arg(&model)
-            .arg("--scans")
-            .arg(d.join("missing"))
+        train_cmd("2", &d.join("missing"), &d.join("x"))
             .arg("--config")
-            .arg(&config)
-            .arg("--out")
-            .arg(d.join("x")),
+            .arg(&config),
     );
     assert!(e.contains("missing"), "{e}");
     let text = std::fs::read_to_string(&config).unwrap();
@@ -446,30 +407,16 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
         let p = d.join(name);
         std::fs::write(&p, bad).unwrap();
         let e = fails(
-            facefit()
-                .args(["train", "--components", "2", "--model"])
-                .arg(&model)
-                .arg("--scans")
-                .arg(d.join("train"))
+            train_cmd("2", &d.join("train"), &d.join("x"))
                 .arg("--config")
-                .arg(&p)
-                .arg("--out")
-                .arg(d.join("x")),
+                .arg(&p),
         );
         assert!(e.contains(name) && e.contains(want), "{e}");
     }
     // A run folder that cannot be made: refused before the initialisation runs.
     let file = d.join("a-file");
     std::fs::write(&file, "").unwrap();
-    let out = facefit()
-        .args(["train", "--components", "2", "--model"])
-        .arg(&model)
-        .arg("--scans")
-        .arg(d.join("train"))
-        .arg("--out")
-        .arg(&file)
-        .output()
-        .unwrap();
+    let out = train_cmd("2", &d.join("train"), &file).output().unwrap();
     let (stdout, stderr) = (
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr),
@@ -480,15 +427,7 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
     );
     assert!(!stdout.contains("initialised"), "{stdout}");
     // A data region the model does not have: named, before the scans are read.
-    let e = fails(
-        facefit()
-            .args(["train", "--components", "2", "--region", "nose", "--model"])
-            .arg(&model)
-            .arg("--scans")
-            .arg(d.join("missing"))
-            .arg("--out")
-            .arg(d.join("x")),
-    );
+    let e = fails(train_cmd("2", &d.join("missing"), &d.join("x")).args(["--region", "nose"]));
     assert!(
         e.contains("--region \"nose\"") && e.contains("no such region"),
         "{e}"
@@ -502,15 +441,9 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
     )
     .unwrap();
     let e = fails(
-        facefit()
-            .args(["train", "--components", "1", "--model"])
-            .arg(&model)
-            .arg("--scans")
-            .arg(&bad_scans)
+        train_cmd("1", &bad_scans, &d.join("x"))
             .arg("--config")
-            .arg(&config)
-            .arg("--out")
-            .arg(d.join("x")),
+            .arg(&config),
     );
     assert!(e.contains("b.obj") && e.contains("vertices"), "{e}");
     std::fs::remove_file(bad_scans.join("b.obj")).unwrap();
@@ -533,15 +466,9 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
     .unwrap();
     std::fs::rename(&obj, bad_scans.join("nan.obj")).unwrap();
     let e = fails(
-        facefit()
-            .args(["train", "--components", "1", "--model"])
-            .arg(&model)
-            .arg("--scans")
-            .arg(&bad_scans)
+        train_cmd("1", &bad_scans, &d.join("x"))
             .arg("--config")
-            .arg(&config)
-            .arg("--out")
-            .arg(d.join("x")),
+            .arg(&config),
     );
     assert!(e.contains("nan.obj"), "{e}");
     std::fs::remove_file(bad_scans.join("nan.obj")).unwrap();
@@ -560,29 +487,13 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
         ),
     )
     .unwrap();
-    let e = fails(
-        facefit()
-            .args(["train", "--components", "1", "--model"])
-            .arg(&model)
-            .arg("--scans")
-            .arg(&bad_scans)
-            .arg("--out")
-            .arg(d.join("x")),
-    );
+    let e = fails(&mut train_cmd("1", &bad_scans, &d.join("x")));
     assert!(e.contains("faces.obj") && e.contains("face 0 is"), "{e}");
     std::fs::remove_file(bad_scans.join("faces.obj")).unwrap();
     // A truncated scan: named once, with the element where its data ran out.
     let ply = std::fs::read(d.join("train/scan_0001.ply")).unwrap();
     std::fs::write(bad_scans.join("cut.ply"), &ply[..ply.len() / 2]).unwrap();
-    let e = fails(
-        facefit()
-            .args(["train", "--components", "1", "--model"])
-            .arg(&model)
-            .arg("--scans")
-            .arg(&bad_scans)
-            .arg("--out")
-            .arg(d.join("x")),
-    );
+    let e = fails(&mut train_cmd("1", &bad_scans, &d.join("x")));
     assert_eq!(e.matches("cut.ply").count(), 1, "{e}");
     assert!(
         e.contains("element '") && e.contains("unexpected end of data"),
