@@ -401,7 +401,7 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
         (
             "region.toml",
             text.replace("surface_region = \"face\"", "surface_region = \"fac\""),
-            "surface_region \"fac\"",
+            "surface_region: region \"fac\" is not in the model",
         ),
     ] {
         let p = d.join(name);
@@ -429,7 +429,7 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
     // A data region the model does not have: named, before the scans are read.
     let e = fails(train_cmd("2", &d.join("missing"), &d.join("x")).args(["--region", "nose"]));
     assert!(
-        e.contains("--region \"nose\"") && e.contains("no such region"),
+        e.contains("--region: region \"nose\" is not in the model"),
         "{e}"
     );
     let bad_scans = d.join("bad");

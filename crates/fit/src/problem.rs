@@ -159,6 +159,12 @@ fn base_frame(n: usize) -> Tensor {
     Tensor::from_fn(12, n, |r, _| id[r])
 }
 
+/// Whether `model` has a region `name` (an error listing the regions it has, if not): what
+/// [`Problem::new`] requires of its data and surface regions, for a caller to check first.
+pub fn check_region(model: &FaceModel, name: &str) -> Result<(), FitError> {
+    region_range(model, name).map(|_| ())
+}
+
 fn region_range(model: &FaceModel, name: &str) -> Result<std::ops::RangeInclusive<u32>, FitError> {
     model
         .regions

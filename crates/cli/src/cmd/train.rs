@@ -106,27 +106,10 @@ pub fn prepare(
     let model = facefit_model::file::load(model_path)?;
     // The regions are named before the scans are read.
     let recipe = config_path.map_or("the built-in recipe".into(), |p| p.display().to_string());
-    for (whose, name) in [
-        (
-            format!("{recipe}: surface_region"),
-            Some(config.surface_region.as_str()),
-        ),
-        ("--region".to_string(), data_region),
-    ] {
-        if let Some(name) = name
-            && !model.regions.iter().any(|r| r.name == name)
-        {
-            bail!(
-                "{whose} {name:?}: {} has no such region (it has {})",
-                model_path.display(),
-                model
-                    .regions
-                    .iter()
-                    .map(|r| r.name.as_str())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            );
-        }
+    facefit_fit::problem::check_region(&model, &config.surface_region)
+        .with_context(|| format!("{recipe}: surface_region"))?;
+    if let Some(name) = data_region {
+        facefit_fit::problem::check_region(&model, name).context("--region")?;
     }
     let files = facefit_fit::scan_files(scans_dir)?;
     let scans = facefit_fit::read_scans(&model, &files)?;
