@@ -100,19 +100,15 @@ fn bad_libraries_fail_naming_the_file() {
         .to_json_file(&prior)
         .unwrap();
     let out = dir.path().join("out");
-    let o = facegen(&[
-        "sample",
-        "--model",
-        &model(),
-        "--hdri-dir",
-        &hdri(),
-        "--prior",
-        s(&prior),
-        "--count",
-        "2",
-        "--out",
-        s(&out),
-    ]);
+    let (m, h) = (model(), hdri());
+    // `facegen sample` of the vendored model with the shared panoramas, into `out`.
+    let sample = |extra: &[&str]| {
+        let mut args = vec!["sample", "--model", &m, "--hdri-dir", &h];
+        args.extend(extra);
+        args.extend(["--out", s(&out)]);
+        facegen(&args)
+    };
+    let o = sample(&["--prior", s(&prior), "--count", "2"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         !o.status.success() && err.contains("prior.json") && err.contains("20"),
@@ -139,38 +135,15 @@ fn bad_libraries_fail_naming_the_file() {
         (dir.path().join("missing.json"), "No such file"),
         (broken, "line 1"),
     ] {
-        let o = facegen(&[
-            "sample",
-            "--model",
-            &model(),
-            "--hdri-dir",
-            &hdri(),
-            "--prior",
-            s(&file),
-            "--count",
-            "2",
-            "--out",
-            s(&out),
-        ]);
+        let o = sample(&["--prior", s(&file), "--count", "2"]);
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success(), "{err}");
         assert_eq!(err.matches(s(&file)).count(), 1, "{err}");
         assert_eq!(err.matches(reason).count(), 1, "{err}");
     }
     // Scene indices past u64: refused, not wrapped round to an empty range.
-    let o = facegen(&[
-        "sample",
-        "--model",
-        &model(),
-        "--hdri-dir",
-        &hdri(),
-        "--start",
-        &u64::MAX.to_string(),
-        "--count",
-        "1",
-        "--out",
-        s(&out),
-    ]);
+    let start = u64::MAX.to_string();
+    let o = sample(&["--start", &start, "--count", "1"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("--start"), "{err}");
 }

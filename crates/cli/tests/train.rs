@@ -202,20 +202,24 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
         assert!(d.join("run").join(f).is_file(), "{f} missing");
     }
     check_report(&d.join("run"), &summary, 2);
+    // `facefit evaluate` of the run against the held-out scans, with `truth` as the
+    // training truth.
+    let evaluate = |truth: &str| {
+        let mut c = facefit();
+        c.args(["evaluate", "--model"])
+            .arg(d.join("run/model.npz"))
+            .arg("--base")
+            .arg(&model)
+            .arg("--train-truth")
+            .arg(d.join(truth))
+            .arg("--heldout")
+            .arg(d.join("held"))
+            .arg("--params")
+            .arg(d.join("run/params.json"));
+        c
+    };
     let json = d.join("eval.json");
-    run(facefit()
-        .args(["evaluate", "--model"])
-        .arg(d.join("run/model.npz"))
-        .arg("--base")
-        .arg(&model)
-        .arg("--train-truth")
-        .arg(d.join("train/truth.json"))
-        .arg("--heldout")
-        .arg(d.join("held"))
-        .arg("--params")
-        .arg(d.join("run/params.json"))
-        .arg("--out")
-        .arg(&json));
+    run(evaluate("train/truth.json").arg("--out").arg(&json));
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let (learned, mean) = (
@@ -228,19 +232,7 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
     );
     assert!(v["neck"]["max_deg"].as_f64().unwrap() < 1.0, "{v}");
     // Parameters of scans the truth does not list: refused before any fit is reported.
-    let out = facefit()
-        .args(["evaluate", "--model"])
-        .arg(d.join("run/model.npz"))
-        .arg("--base")
-        .arg(&model)
-        .arg("--train-truth")
-        .arg(d.join("held/truth.json"))
-        .arg("--heldout")
-        .arg(d.join("held"))
-        .arg("--params")
-        .arg(d.join("run/params.json"))
-        .output()
-        .unwrap();
+    let out = evaluate("held/truth.json").output().unwrap();
     let (stdout, stderr) = (
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr),
