@@ -1,9 +1,11 @@
 //! Rotations, rigid-transform chains and linear blend skinning, batched over columns
 //! (one column = one pose / one scan).
 //!
-//! **Euler convention** (the one place it is stated): angles `(a, b, c)` in radians give
-//! `R = Rx(a)·Ry(b)·Rz(c)`, applied to column vectors (`x' = R x`): intrinsic rotations
-//! about X, then the new Y, then the new Z. Equivalently extrinsic Z, then Y, then X.
+//! **Euler convention** (the face model's, stated in `facefit-model`'s `skeleton` and
+//! restated here because this crate knows nothing of faces; a test of the fit crate holds
+//! the two together): angles `(a, b, c)` in radians give `R = Rx(a)·Ry(b)·Rz(c)`, applied
+//! to column vectors (`x' = R x`): intrinsic rotations about X, then the new Y, then the
+//! new Z. Equivalently extrinsic Z, then Y, then X.
 //!
 //! **Layouts.**
 //! - Angles `[3J, N]`: joint `j`'s `(a, b, c)` at rows `3j..3j + 3`.
