@@ -468,8 +468,15 @@ fn resumes_and_isolates_failures() {
         return;
     }
     let tmp = tempfile::tempdir().unwrap();
+    let scenes = tmp.path().join("scenes");
+    let out = tmp.path().join("out");
+    // One scene rendered before the batch: it must not be rendered again.
     write_scene(tmp.path(), "a", 0, "studio", 64);
-    write_scene(tmp.path(), "b", 1, "forest", 64);
+    let flags = ["--preview", "--subdivision-levels", "1"];
+    let o = facegen(&scenes, &out, &flags);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let a_done = std::fs::read_to_string(out.join("a/annotation.json")).unwrap();
+    let b = write_scene(tmp.path(), "b", 1, "forest", 64);
     write_scene(tmp.path(), "c_missing_hdri", 2, "no_such_hdri", 64);
     write_scene(tmp.path(), "d_bad_mesh", 3, "studio", 64);
     // A mesh that does not match the model: one triangle.
@@ -484,12 +491,19 @@ fn resumes_and_isolates_failures() {
     let mut spec = read(&gpu);
     spec["render"]["device"] = json!("gpu");
     std::fs::write(&gpu, spec.to_string()).unwrap();
+    // A spec without its mesh is posed from its parameters; a mesh that is not the spec's
+    // parameters, and a panorama path that is a folder, fail their scenes.
+    write_scene(tmp.path(), "f_no_mesh", 5, "studio", 64);
+    std::fs::remove_file(scenes.join("f_no_mesh.ply")).unwrap();
+    let g = write_scene(tmp.path(), "g_other_mesh", 6, "studio", 64);
+    let mut spec = read(&g);
+    spec["identity"] = json!([0.5]);
+    std::fs::write(&g, spec.to_string()).unwrap();
+    let h = write_scene(tmp.path(), "h_hdri_folder", 7, "studio", 64);
+    let mut spec = read(&h);
+    spec["illumination"]["hdri_path"] = json!(tmp.path().display().to_string());
+    std::fs::write(&h, spec.to_string()).unwrap();
     let cuda = has_cuda();
-    let scenes = tmp.path().join("scenes");
-    let out = tmp.path().join("out");
-    // One scene done before the batch: it must not be rendered again.
-    std::fs::create_dir_all(out.join("a")).unwrap();
-    std::fs::write(out.join("a/annotation.json"), "{\"done\": true}").unwrap();
     let o = facegen(
         &scenes,
         &out,
@@ -497,7 +511,7 @@ fn resumes_and_isolates_failures() {
     );
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success());
-    let (rendered, failed) = if cuda { (2, 2) } else { (1, 3) };
+    let (rendered, failed) = if cuda { (3, 4) } else { (2, 5) };
     assert!(
         stderr.contains(&format!("{failed} scene(s) failed")),
         "{stderr}"
@@ -512,7 +526,7 @@ fn resumes_and_isolates_failures() {
     assert_eq!(out.join("e_gpu").exists(), cuda);
     assert_eq!(
         std::fs::read_to_string(out.join("a/annotation.json")).unwrap(),
-        "{\"done\": true}"
+        a_done
     );
     assert!(out.join("b/annotation.json").is_file());
     let logs: String = std::fs::read_dir(&out)
@@ -523,6 +537,16 @@ fn resumes_and_isolates_failures() {
         .collect();
     assert!(logs.contains("HDRI 'no_such_hdri' not found"), "{logs}");
     assert!(logs.contains("does not match the model"), "{logs}");
+    assert!(
+        logs.contains("g_other_mesh.ply: the mesh is not the spec's identity, expression and pose"),
+        "{logs}"
+    );
+    assert!(
+        logs.contains("illumination.hdri_path") && logs.contains("is not a file"),
+        "{logs}"
+    );
+    assert!(out.join("f_no_mesh/annotation.json").is_file());
+    assert!(!out.join("f_no_mesh/.mesh.tmp.ply").exists());
     if !cuda {
         assert!(
             logs.contains(
@@ -538,13 +562,37 @@ fn resumes_and_isolates_failures() {
         .unwrap();
     assert_eq!(bad_mesh.matches("d_bad_mesh.ply").count(), 1, "{bad_mesh}");
     // Re-run: nothing left but the bad scenes.
-    let o = facegen(&scenes, &out, &["--preview", "--subdivision-levels", "1"]);
+    let o = facegen(&scenes, &out, &flags);
     let done = 1 + rendered;
     assert!(
         String::from_utf8_lossy(&o.stdout)
             .contains(&format!("rendered 0, already done {done}, failed {failed}")),
         "{}",
         String::from_utf8_lossy(&o.stdout)
+    );
+    // A spec that changed since its render (sampled again, say) is rendered again, and
+    // so is every scene under other flags; the others stay done.
+    let mut spec = read(&b);
+    spec["illumination"]["intensity"] = json!(1.5);
+    std::fs::write(&b, spec.to_string()).unwrap();
+    let o = facegen(&scenes, &out, &flags);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains("1 scene(s)")
+            && stdout.contains("another spec or with other flags")
+            && stdout.contains(&format!(
+                "rendered 1, already done {}, failed {failed}",
+                done - 1
+            )),
+        "{stdout}"
+    );
+    assert_eq!(
+        read(&out.join("b/annotation.json"))["scene_parameters"],
+        spec
+    );
+    assert_eq!(
+        std::fs::read_to_string(out.join("a/annotation.json")).unwrap(),
+        a_done
     );
 }
 

@@ -147,3 +147,85 @@ fn bad_libraries_fail_naming_the_file() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("--start"), "{err}");
 }
+
+/// Sampling into a folder again: the same command changes nothing; another seed over the
+/// same scenes, or grooms of another density, is refused before anything is written
+/// unless `--overwrite`; the paths a spec holds do not depend on the working directory.
+#[test]
+fn sampling_again_never_mixes_two_batches() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("scenes");
+    let m = model();
+    let h = hdri();
+    let sample = |extra: &[&str]| {
+        let mut args = vec![
+            "sample",
+            "--model",
+            &m,
+            "--hdri-dir",
+            &h,
+            "--count",
+            "2",
+            "--hair-density",
+            "0.05",
+            "--out",
+            s(&out),
+        ];
+        args.extend_from_slice(extra);
+        facegen(&args)
+    };
+    let o = sample(&["--seed", "1"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let before = std::fs::read(out.join("000001.json")).unwrap();
+    let groom = std::fs::read(out.join("grooms/beard.json")).unwrap();
+    let o = sample(&["--seed", "1"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(std::fs::read(out.join("000001.json")).unwrap(), before);
+
+    let o = sample(&["--seed", "9"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("000000.json") && err.contains("--overwrite"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(out.join("000001.json")).unwrap(), before);
+    // Other indices with the same grooms are a new slice of the folder, not a clash.
+    let o = sample(&["--seed", "9", "--start", "2"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Grooms of another density would change the scenes already sampled.
+    let o = facegen(&[
+        "sample",
+        "--model",
+        &m,
+        "--hdri-dir",
+        &h,
+        "--count",
+        "1",
+        "--start",
+        "5",
+        "--hair-density",
+        "0.1",
+        "--out",
+        s(&out),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("grooms"), "{err}");
+    assert_eq!(std::fs::read(out.join("grooms/beard.json")).unwrap(), groom);
+    assert!(!out.join("000005.json").exists());
+
+    let o = sample(&["--seed", "9", "--overwrite"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let spec = facefit_sampler::SceneSpec::from_json_file(&out.join("000001.json")).unwrap();
+    assert_eq!(spec.seed, 9);
+    assert!(
+        Path::new(&spec.model.path).is_absolute(),
+        "{}",
+        spec.model.path
+    );
+    assert!(
+        Path::new(&spec.illumination.hdri_path).is_absolute(),
+        "{}",
+        spec.illumination.hdri_path
+    );
+}

@@ -201,11 +201,68 @@ pub struct AssetChoice {
 }
 
 impl AssetManifest {
-    /// Reads and validates a manifest; errors name the file and field.
+    /// Reads and validates a manifest, and resolves its files: a relative path is relative
+    /// to the manifest's folder and becomes absolute, so that the scene specs that copy it
+    /// render from any working directory, and every file named must exist (errors name the
+    /// file and field, e.g. `hdris[0].path`).
     pub fn from_json_file(path: &Path) -> Result<Self> {
-        let manifest: Self = read_json(path)?;
+        let mut manifest: Self = read_json(path)?;
         manifest.validate().map_err(|e| e.in_file(path))?;
+        let dir = path.parent().unwrap_or(Path::new(""));
+        manifest.resolve_files(dir).map_err(|e| e.in_file(path))?;
         Ok(manifest)
+    }
+
+    /// Makes every file path absolute (relative ones from `dir`) and checks that it names a
+    /// file; built-in assets (an empty path or `builtin:…`) are left as they are.
+    pub fn resolve_files(&mut self, dir: &Path) -> Result<()> {
+        let resolve = |field: String, p: &mut String| -> Result<()> {
+            if p.is_empty() || p.starts_with("builtin:") {
+                return Ok(());
+            }
+            let full = std::path::absolute(dir.join(p.as_str()))
+                .map_err(|e| SamplerError::invalid(field.clone(), format!("'{p}': {e}")))?;
+            if !full.is_file() {
+                return Err(SamplerError::invalid(
+                    field,
+                    format!(
+                        "'{p}' is not a file (looked for {}; relative paths are relative to the manifest's folder)",
+                        full.display()
+                    ),
+                ));
+            }
+            *p = full.display().to_string();
+            Ok(())
+        };
+        for (i, t) in self.textures.iter_mut().enumerate() {
+            resolve(format!("textures[{i}].diffuse"), &mut t.diffuse)?;
+            resolve(
+                format!("textures[{i}].displacement_coarse"),
+                &mut t.displacement_coarse,
+            )?;
+            resolve(
+                format!("textures[{i}].displacement_fine"),
+                &mut t.displacement_fine,
+            )?;
+            resolve(format!("textures[{i}].roughness"), &mut t.roughness)?;
+        }
+        let lists: [(&str, &mut Vec<Asset>); 9] = [
+            ("eye_colours", &mut self.eye_colours),
+            ("mouth_textures", &mut self.mouth_textures),
+            ("teeth_textures", &mut self.teeth_textures),
+            ("tongue_textures", &mut self.tongue_textures),
+            ("hair.scalp", &mut self.hair.scalp),
+            ("hair.eyebrows", &mut self.hair.eyebrows),
+            ("hair.beard", &mut self.hair.beard),
+            ("hair.eyelashes", &mut self.hair.eyelashes),
+            ("hdris", &mut self.hdris),
+        ];
+        for (name, list) in lists {
+            for (i, a) in list.iter_mut().enumerate() {
+                resolve(format!("{name}[{i}].path"), &mut a.path)?;
+            }
+        }
+        Ok(())
     }
 
     /// Writes the manifest as pretty JSON, atomically (a temporary file beside it, renamed over

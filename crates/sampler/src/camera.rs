@@ -255,6 +255,9 @@ pub enum RenderDevice {
     Gpu,
 }
 
+/// The smallest image side Blender renders, pixels.
+pub const MIN_RESOLUTION: u32 = 4;
+
 /// Render settings copied into every scene.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -281,12 +284,16 @@ impl Default for RenderSettings {
 }
 
 impl RenderSettings {
-    /// Resolution and samples at least 1; errors name `prefix.field`.
+    /// Resolution at least [`MIN_RESOLUTION`] pixels a side and samples at least 1; errors
+    /// name `prefix.field`.
     pub fn validate(&self, prefix: &str) -> Result<()> {
-        if self.resolution.contains(&0) {
+        if self.resolution.iter().any(|&r| r < MIN_RESOLUTION) {
             return Err(SamplerError::invalid(
                 format!("{prefix}.resolution"),
-                "must be at least 1 × 1",
+                format!(
+                    "{:?}: Blender renders at least {MIN_RESOLUTION} × {MIN_RESOLUTION} pixels",
+                    self.resolution
+                ),
             ));
         }
         if self.samples == 0 {

@@ -152,6 +152,25 @@ impl Libraries {
         expressions: Option<&Path>,
         assets: &Path,
     ) -> Result<Self> {
+        let mut l = Self::with_manifest(
+            config,
+            prior,
+            expressions,
+            AssetManifest::from_json_file(assets)?,
+        )?;
+        l.files.assets = Some(assets.to_path_buf());
+        Ok(l)
+    }
+
+    /// As [`Libraries::load`], with an asset manifest already in memory (validated here;
+    /// its paths are kept as they are).
+    pub fn with_manifest(
+        config: &SamplerConfig,
+        prior: Option<&Path>,
+        expressions: Option<&Path>,
+        assets: AssetManifest,
+    ) -> Result<Self> {
+        assets.validate()?;
         Ok(Self {
             prior: match prior {
                 Some(p) => IdentityPrior::from_json_file(p)?,
@@ -161,12 +180,12 @@ impl Libraries {
                 Some(p) => ExpressionLibrary::from_json_file(p)?,
                 None => ExpressionLibrary::default_for(&config.expression_names),
             },
-            assets: AssetManifest::from_json_file(assets)?,
+            assets,
             files: LibraryFiles {
                 config: None,
                 prior: prior.map(Path::to_path_buf),
                 expressions: expressions.map(Path::to_path_buf),
-                assets: Some(assets.to_path_buf()),
+                assets: None,
             },
         })
     }
@@ -218,9 +237,143 @@ pub struct SceneSpec {
 }
 
 impl SceneSpec {
-    /// Reads a scene spec.
+    /// Reads a scene spec and checks it ([`SceneSpec::validate`]); errors name the file
+    /// and the field.
     pub fn from_json_file(path: &Path) -> Result<Self> {
-        read_json(path)
+        let spec: Self = read_json(path)?;
+        spec.validate().map_err(|e| e.in_file(path))?;
+        Ok(spec)
+    }
+
+    /// Checks what `data_schema/scene.schema.json` states and the renderer relies on:
+    /// version 1, finite numbers, weights and hair colour in [0, 1], a positive lighting
+    /// intensity, a positive focal length, sensor width and distance, a rotation (orthonormal
+    /// rows, determinant +1, to 1e-6), intrinsics that agree with the focal length, sensor
+    /// and resolution (to 1e-9 relative), and render settings the renderer can honour.
+    /// Errors name the field, e.g. `camera.focal_length_mm`.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |field: &str, message: String| Err(SamplerError::invalid(field, message));
+        if self.version != SCENE_VERSION {
+            return bad(
+                "version",
+                format!(
+                    "unsupported version {}, expected {SCENE_VERSION}",
+                    self.version
+                ),
+            );
+        }
+        if let Some(i) = self.identity.iter().position(|a| !a.is_finite()) {
+            return bad(&format!("identity[{i}]"), "must be a finite number".into());
+        }
+        let unit = |field: String, v: f64| -> Result<()> {
+            if (0.0..=1.0).contains(&v) {
+                Ok(())
+            } else {
+                Err(SamplerError::invalid(
+                    field,
+                    format!("{v} is outside [0, 1]"),
+                ))
+            }
+        };
+        for (name, &w) in &self.expression_weights {
+            unit(format!("expression_weights.{name}"), w)?;
+        }
+        for (name, &w) in &self.eyelid_correction.added_weights {
+            unit(format!("eyelid_correction.added_weights.{name}"), w)?;
+        }
+        let finite = |field: String, v: &[f64]| -> Result<()> {
+            match v.iter().position(|x| !x.is_finite()) {
+                Some(k) => Err(SamplerError::invalid(
+                    format!("{field}[{k}]"),
+                    "must be a finite number",
+                )),
+                None => Ok(()),
+            }
+        };
+        for (name, angles) in &self.pose.joints {
+            finite(format!("pose.joints.{name}"), angles)?;
+        }
+        finite("pose.translation_cm".into(), &self.pose.translation_cm)?;
+        let h = &self.assets.hair_colour;
+        unit("assets.hair_colour.melanin".into(), h.melanin)?;
+        unit(
+            "assets.hair_colour.melanin_redness".into(),
+            h.melanin_redness,
+        )?;
+        unit("assets.hair_colour.grey_fraction".into(), h.grey_fraction)?;
+        let il = &self.illumination;
+        if !(0.0..std::f64::consts::TAU).contains(&il.rotation_rad) {
+            return bad(
+                "illumination.rotation_rad",
+                format!("{} is outside [0, 2π)", il.rotation_rad),
+            );
+        }
+        if !(il.intensity.is_finite() && il.intensity > 0.0) {
+            return bad(
+                "illumination.intensity",
+                format!("{} must be a finite number > 0", il.intensity),
+            );
+        }
+        let c = &self.camera;
+        for (field, v) in [
+            ("camera.focal_length_mm", c.focal_length_mm),
+            ("camera.sensor_width_mm", c.sensor_width_mm),
+            ("camera.distance_cm", c.distance_cm),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(field, format!("{v} must be a finite number > 0"));
+            }
+        }
+        finite("camera.position_cm".into(), &c.position_cm)?;
+        finite("camera.target_cm".into(), &c.target_cm)?;
+        finite(
+            "camera.world_to_camera_translation_cm".into(),
+            &c.world_to_camera_translation_cm,
+        )?;
+        let r = &c.world_to_camera_rotation;
+        for (i, row) in r.iter().enumerate() {
+            finite(format!("camera.world_to_camera_rotation[{i}]"), row)?;
+        }
+        let dot = |a: &[f64; 3], b: &[f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+        let det = r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1])
+            - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+            + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]);
+        let orthonormal = (0..3).all(|i| {
+            (0..3).all(|j| (dot(&r[i], &r[j]) - f64::from(u8::from(i == j))).abs() <= 1e-6)
+        });
+        if !orthonormal || (det - 1.0).abs() > 1e-6 {
+            return bad(
+                "camera.world_to_camera_rotation",
+                format!(
+                    "not a rotation (rows must be orthonormal with determinant +1; determinant {det})"
+                ),
+            );
+        }
+        self.render.validate("render")?;
+        if c.resolution != self.render.resolution {
+            return bad(
+                "camera.resolution",
+                format!(
+                    "{:?} differs from render.resolution {:?}",
+                    c.resolution, self.render.resolution
+                ),
+            );
+        }
+        let [w, h] = c.resolution.map(f64::from);
+        let f = c.focal_length_mm / c.sensor_width_mm * w;
+        let want = [[f, 0.0, w / 2.0], [0.0, f, h / 2.0], [0.0, 0.0, 1.0]];
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * b.abs().max(1.0);
+        let agrees = (0..3).all(|i| (0..3).all(|j| close(c.intrinsics_px[i][j], want[i][j])));
+        if !agrees {
+            return bad(
+                "camera.intrinsics_px",
+                format!(
+                    "{:?} disagrees with focal_length_mm, sensor_width_mm and resolution, which give {want:?}",
+                    c.intrinsics_px
+                ),
+            );
+        }
+        Ok(())
     }
 
     /// Writes the scene spec as pretty JSON, atomically (a temporary file beside it, renamed over

@@ -342,3 +342,133 @@ fn default_expression_library_contents() {
     );
     assert_eq!(lib.entries.len(), 1 + 4 * n_shapes + 3 + 1);
 }
+
+/// Every sampled spec passes the checks a renderer applies to specs it reads, and each
+/// value the renderer could not honour is refused naming its field.
+#[test]
+fn spec_checks_accept_sampled_specs_and_name_each_bad_field() {
+    let sampler = SceneSampler::new(&config(), &libraries()).unwrap();
+    for i in 0..200 {
+        let spec = sampler.sample(3, i);
+        spec.validate()
+            .unwrap_or_else(|e| panic!("scene {i} fails its own checks: {e}"));
+    }
+    let good = sampler.sample(3, 0);
+    type Edit = fn(&mut SceneSpec);
+    let cases: [(&str, Edit); 14] = [
+        ("version", |s| s.version = 2),
+        ("identity[1]", |s| s.identity[1] = f64::NAN),
+        ("expression_weights.jawOpen", |s| {
+            s.expression_weights.insert("jawOpen".into(), 1e6);
+        }),
+        ("pose.translation_cm[2]", |s| {
+            s.pose.translation_cm[2] = f64::INFINITY
+        }),
+        ("assets.hair_colour.melanin", |s| {
+            s.assets.hair_colour.melanin = 7.0
+        }),
+        ("assets.hair_colour.grey_fraction", |s| {
+            s.assets.hair_colour.grey_fraction = -3.0
+        }),
+        ("illumination.intensity", |s| {
+            s.illumination.intensity = -1.0
+        }),
+        ("illumination.rotation_rad", |s| {
+            s.illumination.rotation_rad = 7.0
+        }),
+        ("camera.focal_length_mm", |s| s.camera.focal_length_mm = 0.0),
+        ("camera.sensor_width_mm", |s| s.camera.sensor_width_mm = 0.0),
+        ("camera.world_to_camera_rotation", |s| {
+            for row in &mut s.camera.world_to_camera_rotation {
+                for x in row.iter_mut() {
+                    *x *= 2.0;
+                }
+            }
+        }),
+        ("camera.intrinsics_px", |s| {
+            s.camera.intrinsics_px[0][0] *= 1.01
+        }),
+        ("render.samples", |s| s.render.samples = 0),
+        ("render.resolution", |s| {
+            s.render.resolution = [3, 3];
+            s.camera.resolution = [3, 3];
+        }),
+    ];
+    for (field, edit) in cases {
+        let mut spec = good.clone();
+        edit(&mut spec);
+        let e = spec.validate().expect_err(field);
+        assert_eq!(e.field(), Some(field), "{e}");
+    }
+    // A mirror image is not a rotation either.
+    let mut spec = good.clone();
+    spec.camera.world_to_camera_rotation[0] = spec.camera.world_to_camera_rotation[0].map(|x| -x);
+    assert_eq!(
+        spec.validate().unwrap_err().field(),
+        Some("camera.world_to_camera_rotation")
+    );
+    // Read from a file, the error names the file too.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("000000.json");
+    let mut spec = good;
+    spec.camera.focal_length_mm = -50.0;
+    spec.to_json_file(&path).unwrap();
+    let e = SceneSpec::from_json_file(&path).unwrap_err();
+    assert!(
+        e.to_string().contains("000000.json") && e.field() == Some("camera.focal_length_mm"),
+        "{e}"
+    );
+}
+
+/// A manifest's relative paths are taken from its own folder and made absolute, and a
+/// file it names that is not there is refused at load, naming the field.
+#[test]
+fn manifest_paths_are_resolved_from_its_folder_and_must_exist() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut m = manifest();
+    m.hdris = vec![Asset {
+        id: "sky".into(),
+        path: "skies/sky.hdr".into(),
+    }];
+    let mut paths: Vec<String> = Vec::new();
+    for t in &m.textures {
+        paths.extend([
+            t.diffuse.clone(),
+            t.displacement_coarse.clone(),
+            t.displacement_fine.clone(),
+        ]);
+    }
+    for list in [
+        &m.eye_colours,
+        &m.mouth_textures,
+        &m.teeth_textures,
+        &m.tongue_textures,
+        &m.hair.scalp,
+        &m.hair.eyebrows,
+        &m.hair.beard,
+        &m.hair.eyelashes,
+        &m.hdris,
+    ] {
+        paths.extend(list.iter().map(|a| a.path.clone()));
+    }
+    for p in &paths {
+        let f = dir.path().join(p);
+        std::fs::create_dir_all(f.parent().unwrap()).unwrap();
+        std::fs::write(&f, b"x").unwrap();
+    }
+    let path = dir.path().join("manifest.json");
+    m.to_json_file(&path).unwrap();
+    let loaded = AssetManifest::from_json_file(&path).unwrap();
+    let sky = Path::new(&loaded.hdris[0].path);
+    assert!(sky.is_absolute(), "{}", sky.display());
+    assert_eq!(
+        sky.canonicalize().unwrap(),
+        dir.path().join("skies/sky.hdr").canonicalize().unwrap()
+    );
+    assert!(Path::new(&loaded.textures[2].displacement_fine).is_absolute());
+
+    std::fs::remove_file(dir.path().join("skies/sky.hdr")).unwrap();
+    let e = AssetManifest::from_json_file(&path).unwrap_err();
+    assert_eq!(e.field(), Some("hdris[0].path"), "{e}");
+    assert!(e.to_string().contains("manifest.json"), "{e}");
+}

@@ -18,19 +18,20 @@
 pub mod labels;
 pub mod worker;
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result, anyhow, bail};
-use facefit_model::FaceModel;
 use facefit_model::groom::{Groom, GroomRegion, mirror_map};
-use facefit_sampler::{GroomChoice, Panorama, RenderDevice, SceneSpec};
+use facefit_model::{Evaluator, FaceModel};
+use facefit_sampler::{GroomChoice, MIN_RESOLUTION, Panorama, RenderDevice, SceneSpec};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{Value, json};
 
+use super::sample::pose_scene;
 use labels::{FaceLabels, Landmark, PinholeCamera, PointDef, Shader};
 
 /// A landmark is visible when the first opaque surface along its camera ray lies within
@@ -40,6 +41,11 @@ pub const VISIBILITY_TOLERANCE_CM: f64 = 0.2;
 /// cosine between the face normal and the camera ray (cos 70°): at grazing incidence a
 /// pixel covers centimetres of surface and the label cannot be pinned to one pixel.
 pub const VISIBILITY_MIN_COSINE: f64 = 0.342;
+/// How far a spec's mesh may lie from the spec's own identity, expression and pose (cm):
+/// 1 µm, far above the rounding of a mesh file and far below anything visible.
+pub const MESH_TOLERANCE_CM: f64 = 1e-4;
+/// The posed mesh of a spec whose mesh file is absent, in its scene folder while it renders.
+const POSED_MESH_TMP: &str = ".mesh.tmp.ply";
 /// Annotation format version.
 pub const ANNOTATION_VERSION: u32 = 1;
 /// Render job format version.
@@ -78,8 +84,8 @@ pub struct Args {
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
-    /// Image width in pixels (the height keeps the spec's aspect ratio).
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+    /// Image width in pixels, at least 4 (the height keeps the spec's aspect ratio).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(i64::from(MIN_RESOLUTION)..))]
     pub resolution: Option<u32>,
     /// Path-tracing samples per pixel (overrides the spec).
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
@@ -107,8 +113,8 @@ pub struct Args {
     /// Model file (default: each spec's `model.path`).
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// Folder of HDR panoramas `ID.hdr`, used when a spec's `hdri_path` does not exist
-    /// (default `<repo>`/../shared/hdri).
+    /// Folder of HDR panoramas `ID.hdr`, used (with a note) when a spec's `hdri_path` does
+    /// not exist on this machine (default `<repo>`/../shared/hdri).
     #[arg(long)]
     pub hdri_dir: Option<PathBuf>,
     /// Catmull-Clark levels at render time, at most 5 (each multiplies the faces by 4).
@@ -151,12 +157,35 @@ pub fn resolve_shard(flag: Option<&str>, count: Option<usize>) -> Result<(usize,
             .split_once('/')
             .with_context(|| format!("--shard '{s}': expected i/N, for example 0/4"))?;
         (parse(i, "--shard")?, parse(n, "--shard")?)
-    } else if let Ok(i) = std::env::var("SLURM_ARRAY_TASK_ID") {
+    } else if let Ok(id) = std::env::var("SLURM_ARRAY_TASK_ID") {
         let n = match std::env::var("SLURM_ARRAY_TASK_COUNT") {
             Ok(n) => parse(&n, "SLURM_ARRAY_TASK_COUNT")?,
             Err(_) => count.context("SLURM_ARRAY_TASK_ID is set but not SLURM_ARRAY_TASK_COUNT")?,
         };
-        (parse(&i, "SLURM_ARRAY_TASK_ID")?, n)
+        // The task's place in its array, whatever the array's first index and step
+        // (`--array=1-10`, `--array=0-98:2`).
+        let id = parse(&id, "SLURM_ARRAY_TASK_ID")?;
+        let env = |name: &str, default: usize| -> Result<usize> {
+            std::env::var(name).map_or(Ok(default), |v| parse(&v, name))
+        };
+        let (min, step) = (
+            env("SLURM_ARRAY_TASK_MIN", 0)?,
+            env("SLURM_ARRAY_TASK_STEP", 1)?,
+        );
+        if id < min || step == 0 || (id - min) % step != 0 {
+            bail!(
+                "SLURM_ARRAY_TASK_ID {id} is not in the array that SLURM_ARRAY_TASK_MIN {min} \
+                 and SLURM_ARRAY_TASK_STEP {step} describe"
+            );
+        }
+        let i = (id - min) / step;
+        if i >= n {
+            bail!(
+                "SLURM_ARRAY_TASK_ID {id}: task {i} of an array of SLURM_ARRAY_TASK_COUNT {n} \
+                 tasks (from {min}, step {step}); the array's tasks must be consecutive"
+            );
+        }
+        (i, n)
     } else if let Ok(i) = std::env::var("JOB_COMPLETION_INDEX") {
         let n = match (count, std::env::var("FACEGEN_SHARD_COUNT")) {
             (Some(n), _) => n,
@@ -183,6 +212,8 @@ struct ModelData {
     topology_file: PathBuf,
     /// The template's vertex symmetry, for mirrored grooms.
     mirror: Vec<u32>,
+    /// The model's forward pass, to pose each spec's parameters.
+    evaluator: Evaluator<f64>,
 }
 
 fn load_model(path: &Path, levels: usize, work: &Path, key: usize) -> Result<ModelData> {
@@ -205,7 +236,9 @@ fn load_model(path: &Path, levels: usize, work: &Path, key: usize) -> Result<Mod
         }),
     )?;
     let mirror = mirror_map(&model.template);
+    let evaluator = Evaluator::new(&model);
     Ok(ModelData {
+        evaluator,
         model,
         labels,
         points,
@@ -532,14 +565,23 @@ fn appearance(materials: &[Value]) -> Value {
     json!({"skin_albedo": colour("skin."), "iris_albedo": colour("iris.")})
 }
 
-fn hdri_path(spec: &SceneSpec, base: &Path, dir: &Path) -> Result<PathBuf> {
+/// The scene's panorama: its `hdri_path`, or, where that path does not exist on this
+/// machine (specs sampled elsewhere), `dir/ID.hdr`, with `true` for such a stand-in. A
+/// path that exists but is not a file is an error, not a reason to light with another sky.
+fn hdri_path(spec: &SceneSpec, base: &Path, dir: &Path) -> Result<(PathBuf, bool)> {
     let given = resolve(base, &spec.illumination.hdri_path);
     if given.is_file() {
-        return Ok(given);
+        return Ok((given, false));
+    }
+    if given.exists() {
+        bail!(
+            "illumination.hdri_path: {} is not a file (a panorama .hdr or .exr was expected)",
+            given.display()
+        );
     }
     let by_id = dir.join(format!("{}.hdr", spec.illumination.hdri_id));
     if by_id.is_file() {
-        return Ok(by_id);
+        return Ok((by_id, true));
     }
     bail!(
         "HDRI '{}' not found: {} (nor {})",
@@ -549,20 +591,51 @@ fn hdri_path(spec: &SceneSpec, base: &Path, dir: &Path) -> Result<PathBuf> {
     )
 }
 
+/// The samples per pixel and denoising a scene renders with: the spec's, under the flags.
+fn samples_and_denoise(args: &Args, spec: &SceneSpec) -> (u32, bool) {
+    let samples = args.samples.unwrap_or(spec.render.samples);
+    if args.preview {
+        (samples.min(16), false)
+    } else {
+        (samples, spec.render.denoise)
+    }
+}
+
+/// Whether the scene folder `dir` holds a finished render of this spec with these flags:
+/// its annotation (written last) records the same spec, resolution, samples, denoising and
+/// subdivision levels. A spec sampled again, or other flags, make the scene render again.
+fn rendered_already(args: &Args, spec_path: &Path, dir: &Path) -> bool {
+    let Ok(annotation) = crate::read_json::<Value>(&dir.join("annotation.json")) else {
+        return false;
+    };
+    let Ok(spec_json) = crate::read_json::<Value>(spec_path) else {
+        return false;
+    };
+    let Ok(spec) = serde_json::from_value::<SceneSpec>(spec_json.clone()) else {
+        return false;
+    };
+    let (samples, denoise) = samples_and_denoise(args, &spec);
+    annotation["scene_parameters"] == spec_json
+        && annotation["resolution"] == json!(render_resolution(args, &spec))
+        && annotation["subdivision_levels"] == json!(args.subdivision_levels)
+        && annotation["render"]["samples"] == json!(samples)
+        && annotation["render"]["denoise"] == json!(denoise)
+}
+
 fn render_resolution(args: &Args, spec: &SceneSpec) -> [u32; 2] {
     let [w, h] = spec.render.resolution;
     let [w, h] = match args.resolution {
         Some(r) => [
             r,
-            ((f64::from(r) * f64::from(h) / f64::from(w)).round() as u32).max(1),
+            ((f64::from(r) * f64::from(h) / f64::from(w)).round() as u32).max(MIN_RESOLUTION),
         ],
         None => [w, h],
     };
     if args.preview && w.max(h) > 64 {
         let s = 64.0 / f64::from(w.max(h));
         [
-            ((f64::from(w) * s).round() as u32).max(1),
-            ((f64::from(h) * s).round() as u32).max(1),
+            ((f64::from(w) * s).round() as u32).max(MIN_RESOLUTION),
+            ((f64::from(h) * s).round() as u32).max(MIN_RESOLUTION),
         ]
     } else {
         [w, h]
@@ -577,6 +650,24 @@ struct Shared {
     /// HDR panoramas by path, box-filtered to about [`PANORAMA_WIDTH`] pixels wide.
     panoramas: HashMap<PathBuf, Arc<Panorama>>,
     devices: Devices,
+    /// The specs' `hdri_path`s that were not on this machine and were lit by `--hdri-dir`
+    /// instead (each noted once).
+    stand_ins: HashSet<String>,
+}
+
+/// The vertex of `a` farthest from its counterpart in `b`, and that distance (NaN where
+/// a coordinate is not finite).
+fn max_distance(a: &[[f64; 3]], b: &[[f64; 3]]) -> (usize, f64) {
+    a.iter()
+        .zip(b)
+        .map(|(p, q)| {
+            ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+        })
+        .enumerate()
+        .fold(
+            (0, 0.0),
+            |(vi, d), (v, e)| if e > d || e.is_nan() { (v, e) } else { (vi, d) },
+        )
 }
 
 /// The width the panoramas are box-filtered down to, or just above, for their lighting
@@ -689,9 +780,9 @@ fn prepare(
     work: &Path,
     hdri_dir: &Path,
 ) -> Result<Prepared> {
+    // Parsed from the file (so that errors give its line) and checked, then kept verbatim.
+    let spec = SceneSpec::from_json_file(spec_path).context("not a valid scene spec")?;
     let spec_json: Value = crate::read_json(spec_path)?;
-    let spec: SceneSpec = serde_json::from_value(spec_json.clone())
-        .with_context(|| format!("{}: not a valid scene spec", spec_path.display()))?;
     let device = scene_device(args, &spec);
     shared.devices.check(
         device,
@@ -708,19 +799,58 @@ fn prepare(
         models.insert(model_path.clone(), data);
     }
     let md = &models[&model_path];
-    let mesh_path = resolve(base, &spec.mesh);
-    // The mesh errors name the file themselves.
-    let mesh = facefit_mesh::read_mesh(&mesh_path).context("the scene's posed mesh")?;
-    facefit_mesh::check_topology(&mesh, &md.model.topology, &mesh_path).with_context(|| {
+    // The spec's identity, expression and pose, posed here: the labels follow the spec
+    // whether or not `facegen sample` wrote its mesh.
+    let posed = pose_scene(&md.model, &md.evaluator, &spec).with_context(|| {
         format!(
-            "the scene's posed mesh does not match the model {}",
+            "the scene's parameters do not fit the model {}",
             model_path.display()
         )
     })?;
-    mesh.check_finite()
-        .with_context(|| format!("mesh {}", mesh_path.display()))?;
-    let hdri = hdri_path(&spec, base, hdri_dir)?;
-    let lighting = lighting_sh2(&mut shared.panoramas, &hdri, &spec)?;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let named_mesh = resolve(base, &spec.mesh);
+    let mesh_path = if named_mesh.exists() {
+        // The mesh errors name the file themselves.
+        let mesh = facefit_mesh::read_mesh(&named_mesh).context("the scene's posed mesh")?;
+        facefit_mesh::check_topology(&mesh, &md.model.topology, &named_mesh).with_context(
+            || {
+                format!(
+                    "the scene's posed mesh does not match the model {}",
+                    model_path.display()
+                )
+            },
+        )?;
+        mesh.check_finite()
+            .with_context(|| format!("mesh {}", named_mesh.display()))?;
+        let (v, d) = max_distance(&mesh.positions, &posed);
+        if d.is_nan() || d > MESH_TOLERANCE_CM {
+            bail!(
+                "{}: the mesh is not the spec's identity, expression and pose (vertex {v} lies \
+                 {d:.3e} cm from where the spec puts it; at most {MESH_TOLERANCE_CM:e} cm is \
+                 allowed): sample the scene again, or delete the mesh to pose it from the spec",
+                named_mesh.display()
+            );
+        }
+        named_mesh
+    } else {
+        let path = dir.join(POSED_MESH_TMP);
+        let mesh = facefit_mesh::Mesh {
+            positions: posed.clone(),
+            topology: md.model.topology.clone(),
+        };
+        facefit_mesh::write_mesh(&path, &mesh)?;
+        path
+    };
+    let (hdri, stand_in) = hdri_path(&spec, base, hdri_dir)?;
+    if stand_in && shared.stand_ins.insert(spec.illumination.hdri_path.clone()) {
+        crate::say(&format!(
+            "note: {}: illumination.hdri_path {} is not on this machine; lighting with {} (by its hdri_id)",
+            spec_path.display(),
+            spec.illumination.hdri_path,
+            hdri.display()
+        ));
+    }
+    let mut lighting = lighting_sh2(&mut shared.panoramas, &hdri, &spec)?;
 
     let resolution = render_resolution(args, &spec);
     let cam = &spec.camera;
@@ -743,7 +873,7 @@ fn prepare(
         ],
         resolution,
     };
-    let positions = labels::evaluate(&md.points, &mesh.positions);
+    let positions = labels::evaluate(&md.points, &posed);
     let landmarks: Vec<Landmark> = md
         .points
         .iter()
@@ -761,20 +891,15 @@ fn prepare(
         })
         .collect();
 
-    let samples = args.samples.unwrap_or(spec.render.samples);
-    let (samples, denoise) = if args.preview {
-        (samples.min(16), false)
-    } else {
-        (samples, spec.render.denoise)
-    };
+    let (samples, denoise) = samples_and_denoise(args, &spec);
     let abs = |p: &Path| -> Result<String> {
         Ok(std::path::absolute(p)
             .with_context(|| p.display().to_string())?
             .display()
             .to_string())
     };
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let (hair_job, hair) = hair_jobs(&spec, base, dir, md, &mesh.positions, grooms)?;
+    lighting["panorama"] = json!(abs(&hdri)?);
+    let (hair_job, hair) = hair_jobs(&spec, base, dir, md, &posed, grooms)?;
     let lash_strands = hair_job.iter().any(|h| h["region"] == "eyelashes");
     let job_materials = materials(&md.labels.materials, &spec, base, lash_strands)?;
     let appearance = appearance(&job_materials);
@@ -980,6 +1105,7 @@ fn finish(p: &Prepared, result: &Value) -> Result<Value> {
     });
     crate::write_json(&p.dir.join("annotation.json"), &annotation)?;
     let _ = std::fs::remove_file(&p.job_path);
+    let _ = std::fs::remove_file(p.dir.join(POSED_MESH_TMP));
     remove_strand_files(&p.job);
     Ok(result["timings"].clone())
 }
@@ -1060,22 +1186,33 @@ pub fn run(args: Args) -> Result<()> {
         let _ = writeln!(log, "{v}");
     };
 
+    let mut n_stale = 0usize;
     let todo: Vec<(PathBuf, PathBuf)> = specs
         .iter()
         .filter_map(|s| {
             let name = s.file_stem()?.to_string_lossy().to_string();
             let dir = args.out.join(&name);
-            if dir.join("annotation.json").is_file() {
-                None
-            } else {
-                Some((s.clone(), dir))
+            if rendered_already(&args, s, &dir) {
+                return None;
             }
+            if dir.join("annotation.json").is_file() {
+                n_stale += 1;
+            }
+            Some((s.clone(), dir))
         })
         .collect();
     let n_skipped = specs.len() - todo.len();
+    if n_stale > 0 {
+        crate::say(&format!(
+            "note: {n_stale} scene(s) in {} were rendered from another spec or with other \
+             flags; rendering them again",
+            args.out.display()
+        ));
+    }
     write_log(
         json!({"event": "start", "time": now_s(), "scenes": specs.len(),
-        "already_done": n_skipped, "shard": [shard, n_shards], "workers": args.workers}),
+        "already_done": n_skipped, "stale": n_stale, "shard": [shard, n_shards],
+        "workers": args.workers}),
     );
 
     let bar = ProgressBar::new(todo.len() as u64);
@@ -1092,6 +1229,7 @@ pub fn run(args: Args) -> Result<()> {
         grooms: HashMap::new(),
         panoramas: HashMap::new(),
         devices,
+        stand_ins: HashSet::new(),
     };
 
     let (job_tx, job_rx) = mpsc::channel::<usize>();

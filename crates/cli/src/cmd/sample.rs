@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 /// Arguments of `facegen sample`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Examples:\n  facegen sample --model base.npz --count 100 --seed 7 --out scenes/\n  facegen sample --model run/model.npz --prior prior.json --expressions lib.json \\\n      --assets assets/manifest.json --start 1000 --count 1000 --seed 7 --out scenes/\n\nWrites OUT/NNNNNN.json (data_schema/scene.schema.json) and OUT/meshes/NNNNNN.ply.\nWithout --assets, the built-in starter library is used: procedural skin, eye and mouth\nmaterials (`builtin:` assets), the starter grooms (short and medium hair, beard, eyebrows,\neyelashes; written to OUT/grooms/) and the 8 HDR panoramas of --hdri-dir."
+    after_help = "Examples:\n  facegen sample --model base.npz --count 100 --seed 7 --out scenes/\n  facegen sample --model run/model.npz --prior prior.json --expressions lib.json \\\n      --assets assets/manifest.json --start 1000 --count 1000 --seed 7 --out scenes/\n\nWrites OUT/NNNNNN.json (data_schema/scene.schema.json) and OUT/meshes/NNNNNN.ply.\nWithout --assets, the built-in starter library is used: procedural skin, eye and mouth\nmaterials (`builtin:` assets), the starter grooms (short and medium hair, beard, eyebrows,\neyelashes; written to OUT/grooms/) and the 8 HDR panoramas of --hdri-dir.\nSampling again into OUT is safe: the same command rewrites nothing that differs, and an\nOUT holding other specs for these scenes (another seed, model or library) or other\ngrooms is refused unless --overwrite."
 )]
 pub struct Args {
     /// Model file (.npz).
@@ -39,7 +39,7 @@ pub struct Args {
     #[arg(long)]
     pub hdri_dir: Option<PathBuf>,
     /// Number of scenes.
-    #[arg(long)]
+    #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<u64>::new().range(1..))]
     pub count: u64,
     /// First scene index.
     #[arg(long, default_value_t = 0)]
@@ -50,7 +50,8 @@ pub struct Args {
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
-    /// Write the scene specs only (no posed meshes).
+    /// Write the scene specs only (no posed meshes: `facegen render` poses each spec's
+    /// parameters itself).
     #[arg(long)]
     pub no_meshes: bool,
     /// Starter library only: strand counts of the starter grooms relative to their
@@ -58,14 +59,25 @@ pub struct Args {
     /// grow by 1/√f so the coverage stays about the same.
     #[arg(long, default_value_t = 1.0)]
     pub hair_density: f64,
+    /// Replace scene specs (and the starter grooms) in OUT that differ from what this
+    /// command samples; without it such a folder is refused before anything is written.
+    #[arg(long)]
+    pub overwrite: bool,
 }
 
 /// Seed of the starter grooms: the library is the same for every sampling seed.
 pub const STARTER_GROOM_SEED: u64 = 1;
 
 /// Writes the starter grooms for `model` into `dir` (`ID.json`, data_schema/groom.md),
-/// with strand counts scaled by `density`.
-pub fn write_starter_grooms(model: &FaceModel, dir: &Path, density: f64) -> Result<()> {
+/// with strand counts scaled by `density`. A groom file already there with the same
+/// content is kept; one that differs (another model or density: the scenes sampled into
+/// the folder before use it) is refused unless `overwrite`.
+pub fn write_starter_grooms(
+    model: &FaceModel,
+    dir: &Path,
+    density: f64,
+    overwrite: bool,
+) -> Result<()> {
     use facefit_model::groom::starter::{StarterGroom, starter_groom};
     if !(density.is_finite() && density > 0.0 && density <= 10.0) {
         bail!("--hair-density {density}: expected 0 < f <= 10");
@@ -79,7 +91,20 @@ pub fn write_starter_grooms(model: &FaceModel, dir: &Path, density: f64) -> Resu
                 .map_err(|e| anyhow::anyhow!("starter groom {}: {e}", kind.id()))?;
             g.root_radius_cm /= density.sqrt();
             g.tip_radius_cm /= density.sqrt();
-            g.write(&dir.join(format!("{}.json", kind.id())))?;
+            let path = dir.join(format!("{}.json", kind.id()));
+            if path.exists() && !overwrite {
+                let new = serde_json::to_vec(&g)?;
+                if std::fs::read(&path).ok().as_deref() == Some(&new[..]) {
+                    return Ok(());
+                }
+                bail!(
+                    "{} holds another groom than this model and --hair-density {density} give; \
+                     the scenes already sampled into this folder use it: sample into another \
+                     folder, or pass --overwrite to replace it",
+                    path.display()
+                );
+            }
+            g.write(&path)?;
             Ok(())
         })
 }
@@ -139,6 +164,9 @@ pub fn config_for(
         Some(p) => SamplerConfig::from_json_file(p)?,
         None => SamplerConfig::default(),
     };
+    // Absolute, so that the specs render from any working directory.
+    let model_path = std::path::absolute(model_path)
+        .with_context(|| format!("--model {}", model_path.display()))?;
     c.model = ModelRef {
         path: model_path.display().to_string(),
         hash: None,
@@ -212,6 +240,9 @@ pub fn run(args: Args) -> Result<()> {
         .hdri_dir
         .clone()
         .unwrap_or_else(|| crate::repo_root().join("../shared/hdri"));
+    // Absolute, as the model's path: a spec's paths must not depend on where it is rendered.
+    let hdri_dir = std::path::absolute(&hdri_dir)
+        .with_context(|| format!("--hdri-dir {}", hdri_dir.display()))?;
     let libraries = match &args.assets {
         Some(a) => Libraries::load(
             &config,
@@ -220,7 +251,6 @@ pub fn run(args: Args) -> Result<()> {
             a,
         )?,
         None => {
-            write_starter_grooms(&model, &args.out.join("grooms"), args.hair_density)?;
             let manifest = starter_manifest(&hdri_dir, "grooms");
             if let Some(missing) = manifest
                 .hdris
@@ -232,17 +262,12 @@ pub fn run(args: Args) -> Result<()> {
                     missing.path
                 );
             }
-            let dir = tempfile::tempdir()?;
-            let path = dir.path().join("starter_manifest.json");
-            manifest.to_json_file(&path)?;
-            let mut l = Libraries::load(
+            Libraries::with_manifest(
                 &config,
                 args.prior.as_deref(),
                 args.expressions.as_deref(),
-                &path,
-            )?;
-            l.files.assets = None;
-            l
+                manifest,
+            )?
         }
     };
     libraries
@@ -253,25 +278,42 @@ pub fn run(args: Args) -> Result<()> {
             None => e.into(),
         })?;
     let sampler = SceneSampler::new(&config, &libraries)?;
-    std::fs::create_dir_all(args.out.join("meshes"))
-        .with_context(|| format!("{}: cannot create", args.out.display()))?;
+    let indices: Vec<u64> = (args.start..end).collect();
+    let specs: Vec<SceneSpec> = indices
+        .par_iter()
+        .map(|&i| sampler.sample(args.seed, i))
+        .collect();
+    if !args.overwrite {
+        refuse_other_specs(&args.out, &specs)?;
+    }
+    if args.assets.is_none() {
+        write_starter_grooms(
+            &model,
+            &args.out.join("grooms"),
+            args.hair_density,
+            args.overwrite,
+        )?;
+    }
+    if !args.no_meshes {
+        std::fs::create_dir_all(args.out.join("meshes"))
+            .with_context(|| format!("{}: cannot create", args.out.display()))?;
+    }
     let ev = Evaluator::<f64>::new(&model);
     let bar = ProgressBar::new(args.count).with_style(
         ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} scenes, {per_sec}, ETA {eta}")
             .expect("valid template"),
     );
     bar.set_message("sampling");
-    let indices: Vec<u64> = (args.start..end).collect();
-    indices.par_iter().try_for_each(|&i| -> Result<()> {
-        let spec = sampler.sample(args.seed, i);
+    specs.par_iter().try_for_each(|spec| -> Result<()> {
+        let i = spec.index;
         if !args.no_meshes {
             let mesh = facefit_mesh::Mesh {
-                positions: pose_scene(&model, &ev, &spec)?,
+                positions: pose_scene(&model, &ev, spec)?,
                 topology: model.topology.clone(),
             };
             facefit_mesh::write_mesh(args.out.join(&spec.mesh), &mesh)?;
         }
-        crate::write_json_unsynced(&args.out.join(format!("{i:06}.json")), &spec)?;
+        crate::write_json_unsynced(&args.out.join(spec_file_name(i)), spec)?;
         bar.inc(1);
         Ok(())
     })?;
@@ -284,5 +326,33 @@ pub fn run(args: Args) -> Result<()> {
         args.out.display(),
         t0.elapsed().as_secs_f64()
     ));
+    Ok(())
+}
+
+/// The file name of scene `index`'s spec.
+fn spec_file_name(index: u64) -> String {
+    format!("{index:06}.json")
+}
+
+/// Refuses, before anything is written, an `out` folder holding a spec for one of these
+/// scenes that differs from it (sampled with another seed, model or library): replacing
+/// it would leave renders and specs of two batches side by side. Specs that are the same
+/// (the same command run again) are fine.
+fn refuse_other_specs(out: &Path, specs: &[SceneSpec]) -> Result<()> {
+    let clash = specs.par_iter().find_first(|spec| {
+        let path = out.join(spec_file_name(spec.index));
+        path.exists() && SceneSpec::from_json_file(&path).ok().as_ref() != Some(spec)
+    });
+    if let Some(spec) = clash {
+        bail!(
+            "{} already holds a different spec for scene {} (another seed, model or library); \
+             sample into another folder, or pass --overwrite to replace the specs of scenes \
+             {}..{} (their renders are redone by the next facegen render)",
+            out.join(spec_file_name(spec.index)).display(),
+            spec.index,
+            specs[0].index,
+            specs[specs.len() - 1].index + 1
+        );
+    }
     Ok(())
 }
