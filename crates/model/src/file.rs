@@ -2,14 +2,18 @@
 //! [`FaceModel`] plus a `metadata_json` byte array (UTF-8 JSON: format, version, units,
 //! Euler convention, names). Documented in `data_schema/model.md`.
 //!
-//! Arrays (C order): `template [V,3] f8`, `identity_basis [K,V,3]`, `expression_basis
-//! [E,V,3]`, `joint_regressor [J,V]`, `joint_limits [J,3,2]` (radians), `skin_weights
-//! [V,5]` (`f8`, or `f4` on read), `landmarks [68] i8`, `face_offsets [F+1] i8`,
-//! `face_vertices [C] i4`, `uvs [T,2] f8`, `face_uvs [C] i4`. Files are written to a
-//! temporary file in the target folder and renamed into place.
+//! Arrays (written in C order, read in C or Fortran order): `template [V,3] f8`,
+//! `identity_basis [K,V,3]`, `expression_basis [E,V,3]`, `joint_regressor [J,V]`,
+//! `joint_limits [J,3,2]` (radians), `skin_weights [V,5]` (`f8`, or `f4` on read),
+//! `landmarks [68] i8`, `face_offsets [F+1] i8`, `face_vertices [C] i4`, `uvs [T,2] f8`,
+//! `face_uvs [C] i4`. Files are written to a temporary file in the target folder and
+//! renamed into place.
 //!
 //! An `.npz` is a zip archive of `.npy` files named after their arrays; numpy writes its
-//! entries stored or deflated, and those are the two methods read here.
+//! entries stored or deflated, and those are the two methods read here. Each entry is read
+//! to its end, so that its CRC-32 is checked, and its header's shape and dtype are checked
+//! against its size before its data is decoded. [`load`] then checks the metadata's
+//! conventions and [`FaceModel::validate`] the rest (limits, ranges, indices, names).
 
 use crate::skeleton::{JOINT_NAMES, JOINT_PARENTS, N_INFLUENCES, N_JOINTS, Skeleton};
 use crate::{FaceModel, ModelError, Region};
@@ -212,68 +216,188 @@ struct Reader<'p, R: Read + Seek> {
     path: &'p Path,
 }
 
+/// numpy's name of a scalar type, for messages.
+fn numpy_name<T>() -> &'static str {
+    match std::any::type_name::<T>() {
+        "f64" => "f8",
+        "f32" => "f4",
+        "i64" => "i8",
+        "i32" => "i4",
+        "u8" => "u1",
+        other => other,
+    }
+}
+
 impl<R: Read + Seek> Reader<'_, R> {
     fn bad(&self, field: &str, message: impl Into<String>) -> ModelError {
         ModelError::invalid(self.path, field, message)
     }
 
-    /// Reads array `name` as `T`, converting from `alt` storage when the file used it, and
-    /// checks its shape.
-    fn read<T: npyz::Deserialize, A: npyz::Deserialize + Into<T>>(
+    /// Reads array `name` as `T` (or from `A` storage, converted, when the file used it)
+    /// in C order, whichever order the file stores it in, and checks its shape.
+    fn read<T: npyz::Deserialize + Copy, A: npyz::Deserialize + Into<T>>(
         &mut self,
         name: &str,
         shape: &[Option<usize>],
     ) -> Result<(Vec<T>, Vec<usize>), ModelError> {
-        let path = self.path;
-        let file = entry(&mut self.npz, path, name)?;
-        let got: Vec<usize> = file.shape().iter().map(|&s| s as usize).collect();
+        let bytes = self.entry(name)?;
+        let mut cursor = std::io::Cursor::new(&bytes[..]);
+        let header = npyz::NpyHeader::from_reader(&mut cursor)
+            .map_err(|e| self.bad(name, format!("not a .npy array: {e}")))?;
+        let body = &bytes[cursor.position() as usize..];
+        let got: Vec<usize> = header.shape().iter().map(|&s| s as usize).collect();
         let ok = got.len() == shape.len()
             && got
                 .iter()
                 .zip(shape)
                 .all(|(g, s)| s.is_none_or(|s| s == *g));
         if !ok {
-            return Err(ModelError::invalid(
-                path,
+            return Err(self.bad(
                 name,
                 format!("shape {got:?}, expected {shape:?} (None = any)"),
             ));
         }
-        let data = match file.into_vec::<T>() {
-            Ok(d) => d,
-            Err(_) => entry(&mut self.npz, path, name)?
-                .into_vec::<A>()
-                .map_err(|e| ModelError::invalid(path, name, format!("unreadable data: {e}")))?
-                .into_iter()
-                .map(Into::into)
-                .collect(),
+        let dtype = header.dtype();
+        // The element count and byte size from the header, checked before anything is
+        // allocated for them.
+        let size = header
+            .shape()
+            .iter()
+            .try_fold(1u64, |n, &s| n.checked_mul(s))
+            .zip(dtype.num_bytes())
+            .and_then(|(n, b)| n.checked_mul(b as u64));
+        if size != Some(body.len() as u64) {
+            return Err(self.bad(
+                name,
+                format!(
+                    "{} bytes of data, but shape {got:?} of {} needs {} (the file is \
+                     truncated or corrupt)",
+                    body.len(),
+                    dtype.descr(),
+                    size.map_or("more than can be counted".into(), |s| s.to_string())
+                ),
+            ));
+        }
+        let order = header.order();
+        let file = npyz::NpyFile::with_header(header, body);
+        let data: std::io::Result<Vec<T>> = match file.try_data::<T>() {
+            Ok(r) => r.collect(),
+            Err(file) => match file.try_data::<A>() {
+                Ok(r) => r.map(|x| x.map(Into::into)).collect(),
+                Err(_) => {
+                    let (t, a) = (numpy_name::<T>(), numpy_name::<A>());
+                    let want = if t == a {
+                        t.to_string()
+                    } else {
+                        format!("{t} or {a}")
+                    };
+                    return Err(self.bad(name, format!("dtype {}, expected {want}", dtype.descr())));
+                }
+            },
+        };
+        let data = data.map_err(|e| self.bad(name, format!("unreadable data: {e}")))?;
+        let data = match order {
+            npyz::Order::C => data,
+            npyz::Order::Fortran => fortran_to_c(&data, &got),
         };
         Ok((data, got))
     }
+
+    /// The bytes of entry `name.npy`, read to its end so that the archive's checksum of
+    /// the entry is checked.
+    fn entry(&mut self, name: &str) -> Result<Vec<u8>, ModelError> {
+        let path = self.path;
+        let mut file = match self.npz.by_name(&format!("{name}.npy")) {
+            Ok(f) => f,
+            Err(zip::result::ZipError::FileNotFound) => {
+                return Err(ModelError::invalid(
+                    path,
+                    name,
+                    "array missing from the model file",
+                ));
+            }
+            Err(e) => return Err(ModelError::invalid(path, name, e.to_string())),
+        };
+        // The declared size is only a hint: a corrupt archive may claim any size.
+        let mut bytes = Vec::with_capacity(file.size().min(1 << 28) as usize);
+        let field = format!("array {name}");
+        match file.read_to_end(&mut bytes) {
+            Ok(_) => Ok(bytes),
+            // zip's reader reports a CRC-32 mismatch at the entry's end in these words.
+            Err(e) if e.to_string() == "Invalid checksum" => Err(ModelError::invalid(
+                path,
+                field,
+                "the archive's checksum does not match (the file is corrupt)",
+            )),
+            Err(e) => Err(ModelError::invalid(
+                path,
+                field,
+                format!("the archive's entry cannot be read (the file is corrupt): {e}"),
+            )),
+        }
+    }
 }
 
-fn entry<'a, R: Read + Seek>(
-    npz: &'a mut NpzArchive<R>,
-    path: &Path,
-    name: &str,
-) -> Result<npyz::NpyFile<zip::read::ZipFile<'a>>, ModelError> {
-    let file = match npz.by_name(&format!("{name}.npy")) {
-        Ok(f) => f,
-        Err(zip::result::ZipError::FileNotFound) => {
-            return Err(ModelError::invalid(
-                path,
-                name,
-                "array missing from the model file",
-            ));
+/// Reorders `data`, an array of `shape` stored in Fortran order (first index fastest),
+/// into C order (last index fastest).
+fn fortran_to_c<T: Copy>(data: &[T], shape: &[usize]) -> Vec<T> {
+    if shape.len() < 2 {
+        return data.to_vec();
+    }
+    // Offset in `data` of C index `idx`: Σ idx[k] · stride[k], stride[k] = Π shape[..k].
+    let mut stride = Vec::with_capacity(shape.len());
+    let mut s = 1;
+    for &n in shape {
+        stride.push(s);
+        s *= n;
+    }
+    let mut idx = vec![0; shape.len()];
+    let mut offset = 0;
+    let mut out = Vec::with_capacity(data.len());
+    for _ in 0..data.len() {
+        out.push(data[offset]);
+        for k in (0..shape.len()).rev() {
+            idx[k] += 1;
+            offset += stride[k];
+            if idx[k] < shape[k] {
+                break;
+            }
+            offset -= stride[k] * shape[k];
+            idx[k] = 0;
         }
-        Err(e) => return Err(ModelError::invalid(path, name, e.to_string())),
-    };
-    npyz::NpyFile::new(file).map_err(|e| ModelError::invalid(path, name, e.to_string()))
+    }
+    out
+}
+
+/// The field name of an [`Inconsistency`](crate::Inconsistency) as the file has it: the
+/// names, regions and material groups live in `metadata_json`.
+fn file_field(field: &str) -> String {
+    let in_metadata = ["expression_names", "regions", "material_groups", "mtllib"]
+        .iter()
+        .any(|m| {
+            field
+                .strip_prefix(m)
+                .is_some_and(|rest| !rest.starts_with('_'))
+        });
+    if in_metadata {
+        format!("metadata_json.{field}")
+    } else {
+        field.to_string()
+    }
 }
 
 /// Reads a model file written by [`save`] (or by numpy following `data_schema/model.md`).
 pub fn load(path: &Path) -> Result<FaceModel, ModelError> {
     let file = std::fs::File::open(path).map_err(|e| ModelError::io(path, e))?;
+    if file.metadata().is_ok_and(|m| m.is_dir()) {
+        return Err(ModelError::io(
+            path,
+            std::io::Error::new(
+                std::io::ErrorKind::IsADirectory,
+                "a directory, not a model file (.npz)",
+            ),
+        ));
+    }
     let npz = NpzArchive::new(std::io::BufReader::new(file)).map_err(|e| match e {
         zip::result::ZipError::Io(e) => ModelError::io(path, e),
         e => ModelError::io(
@@ -297,12 +421,8 @@ pub fn load(path: &Path) -> Result<FaceModel, ModelError> {
             ),
         ));
     }
-    if meta.joint_names != JOINT_NAMES || meta.skin_influences != influence_names() {
-        return Err(r.bad(
-            "metadata_json.joint_names",
-            format!("expected joints {JOINT_NAMES:?}"),
-        ));
-    }
+    check_metadata(&meta)
+        .map_err(|(field, message)| r.bad(&format!("metadata_json.{field}"), message))?;
     let (template, s) = r.read::<f64, f32>("template", &[None, Some(3)])?;
     let v = s[0];
     let mut basis = |name: &str| -> Result<Mat<f64>, ModelError> {
@@ -409,6 +529,89 @@ pub fn load(path: &Path) -> Result<FaceModel, ModelError> {
     };
     model
         .validate()
-        .map_err(|m| ModelError::invalid(path, "model", m))?;
+        .map_err(|e| ModelError::invalid(path, file_field(&e.field), e.message))?;
     Ok(model)
+}
+
+/// Checks the metadata fields that state conventions of the format (units, Euler angles,
+/// the skeleton): the reader does not convert, so a file that states others is refused.
+/// The error is `(field, message)`.
+fn check_metadata(meta: &Metadata) -> Result<(), (&'static str, String)> {
+    if meta.units != "cm" {
+        return Err((
+            "units",
+            format!(
+                "{:?}, expected \"cm\" (the only unit models are stored in)",
+                meta.units
+            ),
+        ));
+    }
+    if meta.euler_convention != EULER_CONVENTION {
+        return Err((
+            "euler_convention",
+            format!("{:?}, expected {EULER_CONVENTION:?}", meta.euler_convention),
+        ));
+    }
+    if meta.joint_names != JOINT_NAMES {
+        return Err((
+            "joint_names",
+            format!("{:?}, expected {JOINT_NAMES:?}", meta.joint_names),
+        ));
+    }
+    if meta.joint_parents != JOINT_PARENTS {
+        let show = |p: &[Option<usize>]| {
+            let items: Vec<String> = p
+                .iter()
+                .map(|p| p.map_or("null".into(), |p| p.to_string()))
+                .collect();
+            format!("[{}]", items.join(", "))
+        };
+        return Err((
+            "joint_parents",
+            format!(
+                "{}, expected {} (the skeleton is fixed: neck the root, the others its \
+                 children)",
+                show(&meta.joint_parents),
+                show(&JOINT_PARENTS)
+            ),
+        ));
+    }
+    if meta.skin_influences != influence_names() {
+        return Err((
+            "skin_influences",
+            format!(
+                "{:?}, expected {:?}",
+                meta.skin_influences,
+                influence_names()
+            ),
+        ));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::fortran_to_c;
+
+    #[test]
+    fn fortran_order_becomes_c_order() {
+        // A [2, 3, 2] array with element (i, j, k) = 100 i + 10 j + k, laid out with the
+        // first index fastest, comes back with the last index fastest.
+        let shape = [2, 3, 2];
+        let mut fortran = vec![0; 12];
+        for i in 0..2 {
+            for j in 0..3 {
+                for k in 0..2 {
+                    fortran[i + 2 * j + 6 * k] = 100 * i + 10 * j + k;
+                }
+            }
+        }
+        let c = fortran_to_c(&fortran, &shape);
+        let want: Vec<usize> = (0..2)
+            .flat_map(|i| (0..3).flat_map(move |j| (0..2).map(move |k| 100 * i + 10 * j + k)))
+            .collect();
+        assert_eq!(c, want);
+        assert_eq!(fortran_to_c(&[1, 2, 3], &[3]), [1, 2, 3]);
+        assert!(fortran_to_c::<u8>(&[], &[0, 3]).is_empty());
+    }
 }

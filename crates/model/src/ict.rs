@@ -226,7 +226,7 @@ pub fn import(dir: &Path, n_identity: usize) -> Result<(FaceModel, RigReport), M
     };
     model
         .validate()
-        .map_err(|m| ModelError::invalid(dir, "model", m))?;
+        .map_err(|e| ModelError::invalid(dir, format!("derived model: {}", e.field), e.message))?;
     Ok((model, report))
 }
 

@@ -28,6 +28,29 @@ pub use skeleton::{N_INFLUENCES, N_JOINTS, Skeleton};
 use facefit_mesh::Topology;
 use faer::Mat;
 
+/// Number of landmarks: the 68 Multi-PIE points, in their order.
+pub const N_LANDMARKS: usize = 68;
+
+/// What [`FaceModel::validate`] found wrong: the array or metadata field at fault (as
+/// `data_schema/model.md` names it, with an index where one applies) and the problem.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{field}: {message}")]
+pub struct Inconsistency {
+    /// The array or field, e.g. `joint_limits[1][0]` or `regions[0] (face)`.
+    pub field: String,
+    /// What is wrong and what was expected.
+    pub message: String,
+}
+
+impl Inconsistency {
+    fn new(field: &str, message: String) -> Self {
+        Inconsistency {
+            field: field.into(),
+            message,
+        }
+    }
+}
+
 /// A named, inclusive range of vertex indices (for example `"face"`, `0..=9408`).
 #[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Region {
@@ -57,7 +80,7 @@ pub struct FaceModel {
     pub skeleton: Skeleton,
     /// `[V][5]` skin weights over `[base, neck, jaw, eye_l, eye_r]`; each row sums to 1.
     pub skin_weights: Vec<[f64; N_INFLUENCES]>,
-    /// `[68]` vertex indices of the 68 Multi-PIE landmarks.
+    /// `[68]` vertex indices of the 68 Multi-PIE landmarks ([`N_LANDMARKS`]).
     pub landmarks: Vec<u32>,
     /// Named vertex regions.
     pub regions: Vec<Region>,
@@ -84,69 +107,110 @@ impl FaceModel {
         self.expression_names.iter().position(|n| n == name)
     }
 
-    /// Checks internal consistency (shapes, finite values, weights summing to 1, indices in
-    /// range); every loader calls it so later code can rely on it.
-    pub fn validate(&self) -> Result<(), String> {
+    /// Checks internal consistency (shapes, finite values, weights summing to 1, limits
+    /// ordered, indices and ranges in bounds, names unique); every loader calls it so later
+    /// code can rely on it. The error names the array or metadata field at fault.
+    pub fn validate(&self) -> Result<(), Inconsistency> {
+        let bad = |field: &str, message: String| Err(Inconsistency::new(field, message));
         let v = self.n_vertices();
-        if self.identity_basis.nrows() != 3 * v {
-            return Err(format!(
-                "identity_basis has {} rows, expected 3·V = {}",
-                self.identity_basis.nrows(),
-                3 * v
-            ));
-        }
-        if self.expression_basis.nrows() != 3 * v {
-            return Err(format!(
-                "expression_basis has {} rows, expected 3·V = {}",
-                self.expression_basis.nrows(),
-                3 * v
-            ));
-        }
-        if self.expression_names.len() != self.n_expressions() {
-            return Err(format!(
-                "{} expression names for {} expression columns",
-                self.expression_names.len(),
-                self.n_expressions()
-            ));
-        }
-        if self.skin_weights.len() != v {
-            return Err(format!(
-                "skin_weights has {} rows, expected V = {v}",
-                self.skin_weights.len()
-            ));
-        }
-        for (i, w) in self.skin_weights.iter().enumerate() {
-            let s: f64 = w.iter().sum();
-            if (s - 1.0).abs() > 1e-6 || w.iter().any(|x| !x.is_finite() || *x < -1e-9) {
-                return Err(format!(
-                    "skin_weights[{i}] = {w:?}: expected non-negative weights summing to 1"
-                ));
-            }
-        }
-        if let Some(x) = self.template.iter().flatten().find(|x| !x.is_finite()) {
-            return Err(format!("template holds a non-finite coordinate ({x})"));
-        }
         for (name, m) in [
             ("identity_basis", &self.identity_basis),
             ("expression_basis", &self.expression_basis),
         ] {
+            if m.nrows() != 3 * v {
+                return bad(
+                    name,
+                    format!("{} rows, expected 3·V = {}", m.nrows(), 3 * v),
+                );
+            }
             for c in 0..m.ncols() {
                 if m.col(c).iter().any(|x| !x.is_finite()) {
-                    return Err(format!("{name} column {c} holds a non-finite value"));
+                    return bad(name, format!("column {c} holds a non-finite value"));
                 }
             }
         }
-        for (j, row) in self.skeleton.regressor.iter().enumerate() {
-            if row.iter().any(|&(i, _)| i as usize >= v) {
-                return Err(format!("joint_regressor row {j} names a vertex ≥ V = {v}"));
-            }
-            let s: f64 = row.iter().map(|p| p.1).sum();
-            if (s - 1.0).abs() > 1e-6 {
-                return Err(format!("joint_regressor row {j} sums to {s}, expected 1"));
+        if self.expression_names.len() != self.n_expressions() {
+            return bad(
+                "expression_names",
+                format!(
+                    "{} names for {} expression columns",
+                    self.expression_names.len(),
+                    self.n_expressions()
+                ),
+            );
+        }
+        let mut seen = std::collections::HashSet::new();
+        if let Some(n) = self.expression_names.iter().find(|n| !seen.insert(*n)) {
+            return bad(
+                "expression_names",
+                format!("{n:?} appears twice (names must be unique: parameters name expressions)"),
+            );
+        }
+        if self.skin_weights.len() != v {
+            return bad(
+                "skin_weights",
+                format!("{} rows, expected V = {v}", self.skin_weights.len()),
+            );
+        }
+        for (i, w) in self.skin_weights.iter().enumerate() {
+            let s: f64 = w.iter().sum();
+            if !s.is_finite()
+                || (s - 1.0).abs() > 1e-6
+                || w.iter().any(|x| !x.is_finite() || *x < -1e-9)
+            {
+                return bad(
+                    &format!("skin_weights[{i}]"),
+                    format!("{w:?}: expected non-negative weights summing to 1"),
+                );
             }
         }
-        if let Some(&i) = self.landmarks.iter().find(|&&i| i as usize >= v) {
-            return Err(format!("landmark vertex {i} ≥ V = {v}"));
+        if let Some(x) = self.template.iter().flatten().find(|x| !x.is_finite()) {
+            return bad("template", format!("holds a non-finite coordinate ({x})"));
+        }
+        for (j, row) in self.skeleton.regressor.iter().enumerate() {
+            let field = format!("joint_regressor[{j}] ({})", skeleton::JOINT_NAMES[j]);
+            if let Some(&(i, _)) = row.iter().find(|&&(i, _)| i as usize >= v) {
+                return bad(&field, format!("names vertex {i} ≥ V = {v}"));
+            }
+            if let Some(&(i, w)) = row.iter().find(|p| !p.1.is_finite()) {
+                return bad(&field, format!("weight of vertex {i} is {w}"));
+            }
+            let s: f64 = row.iter().map(|p| p.1).sum();
+            if !s.is_finite() || (s - 1.0).abs() > 1e-6 {
+                return bad(&field, format!("sums to {s}, expected 1"));
+            }
+        }
+        for (j, axes) in self.skeleton.limits.iter().enumerate() {
+            for (a, &[lo, hi]) in axes.iter().enumerate() {
+                if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+                    return bad(
+                        &format!("joint_limits[{j}][{a}]"),
+                        format!(
+                            "joint {}, axis {a} ({}): limits lo = {lo}, hi = {hi} rad, \
+                             expected finite limits with lo ≤ hi",
+                            skeleton::JOINT_NAMES[j],
+                            ["angle a, about X", "angle b, about Y", "angle c, about Z"][a]
+                        ),
+                    );
+                }
+            }
+        }
+        if self.landmarks.len() != N_LANDMARKS {
+            return bad(
+                "landmarks",
+                format!(
+                    "{} landmarks, expected the {N_LANDMARKS} Multi-PIE landmarks",
+                    self.landmarks.len()
+                ),
+            );
+        }
+        if let Some((k, &i)) = self
+            .landmarks
+            .iter()
+            .enumerate()
+            .find(|&(_, &i)| i as usize >= v)
+        {
+            return bad(&format!("landmarks[{k}]"), format!("vertex {i} ≥ V = {v}"));
         }
         if let Some(f) = self
             .topology
@@ -154,7 +218,59 @@ impl FaceModel {
             .iter()
             .find(|&&i| i as usize >= v)
         {
-            return Err(format!("face list names vertex {f} ≥ V = {v}"));
+            return bad("face_vertices", format!("names vertex {f} ≥ V = {v}"));
+        }
+        if let Some(x) = self.topology.uvs.iter().flatten().find(|x| !x.is_finite()) {
+            return bad("uvs", format!("holds a non-finite coordinate ({x})"));
+        }
+        let mut names = std::collections::HashSet::new();
+        for (k, r) in self.regions.iter().enumerate() {
+            let field = format!("regions[{k}] ({})", r.name);
+            if r.first > r.last || r.last as usize >= v {
+                return bad(
+                    &field,
+                    format!(
+                        "vertex range {}..={} is not within the vertices 0..={} (V = {v})",
+                        r.first,
+                        r.last,
+                        v as i64 - 1
+                    ),
+                );
+            }
+            if !names.insert(&r.name) {
+                return bad(
+                    &field,
+                    "a second region of this name (names must be unique)".into(),
+                );
+            }
+        }
+        let n_faces = self.topology.n_faces();
+        let mut end = 0;
+        for (k, g) in self.topology.groups.iter().enumerate() {
+            let field = format!("material_groups[{k}] ({})", g.name);
+            let last = g.first_face.checked_add(g.n_faces);
+            if g.first_face < end || last.is_none_or(|l| l > n_faces) {
+                return bad(
+                    &field,
+                    format!(
+                        "faces {} + {} overlap the previous group or run past the {n_faces} \
+                         faces",
+                        g.first_face, g.n_faces
+                    ),
+                );
+            }
+            if g.name.contains(['\n', '\r']) {
+                return bad(&field, "a line break in the name".into());
+            }
+            end = g.first_face + g.n_faces;
+        }
+        if self
+            .topology
+            .mtllib
+            .as_ref()
+            .is_some_and(|m| m.contains(['\n', '\r']))
+        {
+            return bad("mtllib", "a line break in the name".into());
         }
         Ok(())
     }
