@@ -238,3 +238,55 @@ fn subdivide_gives_blenders_counts_and_rejects_bad_meshes() {
     );
     assert!(!off.exists());
 }
+
+/// Model files that would have misled the commands are refused by each of them with the
+/// file and the field named, never a panic: joint limits with lo > hi (which `synth`
+/// clamps draws into), and a folder given as the model.
+#[test]
+fn inconsistent_model_files_are_refused_by_every_command() {
+    let dir = tempfile::tempdir().unwrap();
+    let lite = facefit_testdata::workspace_root().join("assets/ict-lite.npz");
+    let mut m = facefit_model::file::load(&lite).unwrap();
+    // The writer writes what it is given; the reader checks.
+    m.skeleton.limits[1][0] = [0.6, 0.1];
+    let bad = dir.path().join("bad_limits.npz");
+    facefit_model::file::save(&m, &bad).unwrap();
+    let out = dir.path().join("scans");
+    let folder = dir.path().join("dir.npz");
+    std::fs::create_dir(&folder).unwrap();
+    for (model, expect) in [
+        (
+            &bad,
+            "bad_limits.npz: joint_limits[1][0]: joint jaw, axis 0",
+        ),
+        (&folder, "dir.npz: a directory, not a model file (.npz)"),
+    ] {
+        for args in [
+            vec!["info", p(model)],
+            vec![
+                "synth",
+                "--model",
+                p(model),
+                "--count",
+                "2",
+                "--out",
+                p(&out),
+            ],
+            vec![
+                "pose",
+                "--model",
+                p(model),
+                "--out",
+                p(&dir.path().join("x.obj")),
+            ],
+        ] {
+            let o = facefit(&args);
+            let t = text(&o);
+            assert!(
+                !o.status.success() && t.contains(expect) && !t.contains("panicked"),
+                "{args:?}: {t}"
+            );
+        }
+    }
+    assert!(!out.exists() && !dir.path().join("x.obj").exists());
+}
