@@ -16,7 +16,8 @@ Modes:
 - `--job JOB`: render one job, print one JSON result line.
 - `--worker`: read job paths from stdin, one per line; render each and print one JSON line
   per job, `{"job": path, "ok": true, "timings": {...}, "probes": [...]}` or
-  `{"job": path, "ok": false, "error": "..."}`. Blender starts once for many images.
+  `{"job": path, "ok": false, "error": "..."}`. Blender starts once for many images. A
+  worker exits within a second of the process that started it, even mid-render.
 - `--preview`: override the job with 16 samples, no denoising, at most 64 x 64 pixels.
 - `--devices TYPE`: list the Cycles devices of backend TYPE (CUDA, OPTIX) this machine
   has, as one result line `{"type": TYPE, "devices": [names], "error": null or why}`;
@@ -43,6 +44,9 @@ import os
 import sys
 import time
 import traceback
+
+# The process that started this one, taken before Blender loads (seconds), for watch_parent.
+PARENT_PID = os.getppid()
 
 import bpy
 import numpy as np
@@ -590,10 +594,27 @@ def main():
         result = run_one(args.job, args.preview)
         emit(result)
         sys.exit(0 if result["ok"] else 1)
+    watch_parent()
     for line in sys.stdin:
         path = line.strip()
         if path:
             emit(run_one(path, args.preview))
+
+
+def watch_parent(period_s=1.0):
+    """A worker lives only as long as the facegen that started it: when facegen is gone
+    (Ctrl-C, SIGTERM, a crash), the worker is re-parented, and it exits at once rather than
+    render on for nobody."""
+    import threading
+
+
+    def watch():
+        while True:
+            if os.getppid() != PARENT_PID:
+                os._exit(3)
+            time.sleep(period_s)
+
+    threading.Thread(target=watch, daemon=True).start()
 
 
 # Blender prints progress on stdout; results use a duplicate of the original stdout

@@ -1029,3 +1029,50 @@ fn lighting_command_prints_the_annotation_coefficients() {
         "{e}"
     );
 }
+
+/// A Blender worker does not outlive the process that started it (facegen interrupted by
+/// Ctrl-C or SIGTERM, or killed): it notices within a second or two and exits, rather than
+/// render on for nobody.
+#[test]
+fn a_worker_ends_with_the_process_that_started_it() {
+    if skip() {
+        return;
+    }
+    let script = facefit_testdata::workspace_root().join("scripts/render.py");
+    // The worker's parent is this shell; its stdin stays open (an idle pipe).
+    let mut shell = Command::new("sh")
+        .arg("-c")
+        .arg(format!(
+            "sleep 60 | '{}' '{}' -- --worker >/dev/null 2>&1 & echo $!; wait",
+            venv_python().display(),
+            script.display()
+        ))
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufRead::read_line(
+        &mut std::io::BufReader::new(shell.stdout.take().unwrap()),
+        &mut line,
+    )
+    .unwrap();
+    let pid: u32 = line.trim().parse().unwrap();
+    let alive = |pid: u32| {
+        std::fs::read_to_string(format!("/proc/{pid}/stat"))
+            .is_ok_and(|s| !s.rsplit(')').next().unwrap_or("").trim_start().starts_with('Z'))
+    };
+    // Killed while Blender is still loading, and again once it waits for jobs.
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    assert!(alive(pid), "the worker did not start");
+    shell.kill().unwrap();
+    shell.wait().unwrap();
+    let t = std::time::Instant::now();
+    while alive(pid) && t.elapsed().as_secs() < 30 {
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+    assert!(
+        !alive(pid),
+        "the worker outlived its parent by {:.1} s",
+        t.elapsed().as_secs_f64()
+    );
+}
