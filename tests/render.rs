@@ -1058,8 +1058,13 @@ fn a_worker_ends_with_the_process_that_started_it() {
     .unwrap();
     let pid: u32 = line.trim().parse().unwrap();
     let alive = |pid: u32| {
-        std::fs::read_to_string(format!("/proc/{pid}/stat"))
-            .is_ok_and(|s| !s.rsplit(')').next().unwrap_or("").trim_start().starts_with('Z'))
+        std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| {
+            !s.rsplit(')')
+                .next()
+                .unwrap_or("")
+                .trim_start()
+                .starts_with('Z')
+        })
     };
     // Killed while Blender is still loading, and again once it waits for jobs.
     std::thread::sleep(std::time::Duration::from_secs(2));
@@ -1074,5 +1079,51 @@ fn a_worker_ends_with_the_process_that_started_it() {
         !alive(pid),
         "the worker outlived its parent by {:.1} s",
         t.elapsed().as_secs_f64()
+    );
+}
+
+/// A worker that dies fails its scene with its exit status and the last lines of its
+/// stderr, which say why (here an interpreter without Blender's module).
+#[test]
+fn a_dead_worker_says_why() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scenes = tmp.path().join("scenes");
+    let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
+        .args(["sample", "--model"])
+        .arg(facefit_testdata::workspace_root().join("assets/ict-lite.npz"))
+        .arg("--hdri-dir")
+        .arg(facefit_testdata::shared_dir().join("hdri"))
+        .args(["--count", "1", "--hair-density", "0.05", "--out"])
+        .arg(&scenes)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let python = tmp.path().join("python");
+    std::fs::write(
+        &python,
+        "#!/bin/sh\necho 'ModuleNotFoundError: No module named bpy' >&2\nexit 7\n",
+    )
+    .unwrap();
+    std::fs::set_permissions(&python, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    let out = tmp.path().join("out");
+    let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
+        .args(["render", "--preview", "--scenes"])
+        .arg(&scenes)
+        .arg("--out")
+        .arg(&out)
+        .arg("--python")
+        .arg(&python)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let log: String = std::fs::read_dir(&out)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".jsonl"))
+        .map(|e| std::fs::read_to_string(e.path()).unwrap())
+        .collect();
+    assert!(
+        log.contains("exit status: 7") && log.contains("No module named bpy"),
+        "{log}"
     );
 }
