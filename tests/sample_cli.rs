@@ -111,9 +111,10 @@ fn bad_libraries_fail_naming_the_file() {
     let o = sample(&["--prior", s(&prior), "--count", "2"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
-        !o.status.success() && err.contains("prior.json") && err.contains("20"),
+        !o.status.success() && err.contains("prior.json: dim: ") && err.contains("20"),
         "{err}"
     );
+    assert!(!err.contains("<in memory>"), "{err}");
     assert!(!out.join("000000.json").exists());
     let o = facegen(&[
         "sample",

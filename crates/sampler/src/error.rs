@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 pub enum SamplerError {
     /// A value in an input (prior, expression library, asset manifest, configuration, scene
     /// spec) breaks the contract documented in `data_schema/`.
-    #[error("{}: {field}: {message}", FileLabel(.file.as_deref()))]
+    #[error("{}{field}: {message}", FilePrefix(.file.as_deref()))]
     Invalid {
         /// File the value came from; `None` for in-memory values.
         file: Option<PathBuf>,
@@ -30,7 +30,7 @@ pub enum SamplerError {
         error: std::io::Error,
     },
     /// A document is not valid JSON or does not have the documented shape.
-    #[error("{}: {error}", FileLabel(.file.as_deref()))]
+    #[error("{}{error}", FilePrefix(.file.as_deref()))]
     Json {
         /// File the document came from; `None` for in-memory strings.
         file: Option<PathBuf>,
@@ -86,13 +86,15 @@ impl SamplerError {
 /// Result alias of the crate.
 pub type Result<T, E = SamplerError> = std::result::Result<T, E>;
 
-struct FileLabel<'a>(Option<&'a Path>);
+/// `"<file>: "` before a message, or nothing for a value that came from no file: the caller
+/// that knows the file attaches it with [`SamplerError::in_file`].
+struct FilePrefix<'a>(Option<&'a Path>);
 
-impl fmt::Display for FileLabel<'_> {
+impl fmt::Display for FilePrefix<'_> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self.0 {
-            Some(path) => write!(f, "{}", path.display()),
-            None => f.write_str("<in memory>"),
+            Some(path) => write!(f, "{}: ", path.display()),
+            None => Ok(()),
         }
     }
 }
@@ -150,4 +152,29 @@ pub(crate) fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<
         let _ = std::fs::remove_file(&tmp);
     }
     written.map_err(io)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An error of an in-memory value says the field and the message and no placeholder
+    /// for the file; once a file is attached it leads the message, once.
+    #[test]
+    fn in_memory_errors_name_no_file_until_one_is_attached() {
+        let e = SamplerError::invalid("dim", "must be at least 1");
+        assert_eq!(e.to_string(), "dim: must be at least 1");
+        let e = e.in_file(Path::new("dir/prior5.json"));
+        assert_eq!(e.to_string(), "dir/prior5.json: dim: must be at least 1");
+        let e = e.in_file(Path::new("other.json"));
+        assert_eq!(e.to_string(), "dir/prior5.json: dim: must be at least 1");
+        let json = serde_json::from_str::<u32>("x").unwrap_err();
+        let e = SamplerError::Json {
+            file: None,
+            error: json,
+        };
+        assert!(e.to_string().starts_with("expected value"), "{e}");
+        let e = e.in_file(Path::new("p.json"));
+        assert!(e.to_string().starts_with("p.json: expected value"), "{e}");
+    }
 }

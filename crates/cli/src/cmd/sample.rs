@@ -249,8 +249,8 @@ pub fn run(args: Args) -> Result<()> {
         .prior
         .check_dim(model.n_identity())
         .map_err(|e| match &args.prior {
-            Some(p) => anyhow::anyhow!("{}: {e}", p.display()),
-            None => e.into(),
+            Some(p) => e.in_file(p),
+            None => e,
         })?;
     let sampler = SceneSampler::new(&config, &libraries)?;
     std::fs::create_dir_all(args.out.join("meshes"))
