@@ -1,5 +1,6 @@
 //! `facefit gmm` end to end: reads .npy and per-scan JSON coefficients, recovers a
-//! two-component mixture by BIC, and rejects ragged or non-finite input naming the file.
+//! two-component mixture by BIC, and rejects ragged, non-finite or truncated input naming
+//! the file.
 
 use std::process::Command;
 
@@ -8,6 +9,22 @@ fn facefit(args: &[&str]) -> std::process::Output {
         .args(args)
         .output()
         .unwrap()
+}
+
+/// Writes `values` as a C-ordered [rows, len / rows] .npy array of `T`.
+fn write_npy<T: npyz::AutoSerialize>(path: &std::path::Path, rows: u64, values: Vec<T>) {
+    use npyz::WriterBuilder;
+    let cols = values.len() as u64 / rows;
+    let mut w = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(&[rows, cols])
+        .writer(std::io::BufWriter::new(
+            std::fs::File::create(path).unwrap(),
+        ))
+        .begin_nd()
+        .unwrap();
+    w.extend(values).unwrap();
+    w.finish().unwrap();
 }
 
 /// Two well-separated Gaussian clusters in 3 dimensions (weights 1/4, 3/4), drawn with a
@@ -34,20 +51,7 @@ fn data() -> Vec<[f64; 3]> {
 fn bic_finds_two_components_from_npy_and_json() {
     let dir = tempfile::tempdir().unwrap();
     let npy = dir.path().join("alpha.npy");
-    let flat: Vec<f64> = data().iter().flatten().copied().collect();
-    {
-        use npyz::WriterBuilder;
-        let mut w = npyz::WriteOptions::new()
-            .default_dtype()
-            .shape(&[400, 3])
-            .writer(std::io::BufWriter::new(
-                std::fs::File::create(&npy).unwrap(),
-            ))
-            .begin_nd()
-            .unwrap();
-        w.extend(flat).unwrap();
-        w.finish().unwrap();
-    }
+    write_npy(&npy, 400, data().iter().flatten().copied().collect());
     let out = dir.path().join("prior.json");
     let o = facefit(&[
         "gmm",
@@ -177,6 +181,48 @@ fn ragged_or_nan_coefficients_are_rejected() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success() && err.contains(bad[0]), "{flag}: {err}");
         assert!(!err.contains("<in memory>"), "{flag}: {err}");
+        assert!(!out.exists());
+    }
+}
+
+/// A .npy cut short says so, with the bytes it needs and finds; a dtype that is not a
+/// float is named.
+#[test]
+fn truncated_or_integer_npy_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("prior.json");
+    let full = dir.path().join("full.npy");
+    write_npy(&full, 200, (0..600).map(|i| i as f64 * 0.01).collect());
+    let bytes = std::fs::read(&full).unwrap();
+    let header = bytes.len() - 4800;
+    let trunc = dir.path().join("trunc.npy");
+    std::fs::write(&trunc, &bytes[..500]).unwrap();
+    let ints = dir.path().join("ints.npy");
+    write_npy(&ints, 3, vec![1i32; 6]);
+    for (file, expect) in [
+        (
+            &trunc,
+            format!(
+                "trunc.npy: truncated: a '<f8' array of shape [200, 3] needs 4800 bytes of \
+                 data after its header, found {}",
+                500 - header
+            ),
+        ),
+        (
+            &ints,
+            "ints.npy: dtype '<i4': expected float64 or float32 data".to_string(),
+        ),
+    ] {
+        let o = facefit(&[
+            "gmm",
+            "--coeffs",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(&expect), "{err}");
+        assert!(!err.contains("type-string"), "{err}");
         assert!(!out.exists());
     }
 }

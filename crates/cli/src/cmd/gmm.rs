@@ -193,28 +193,7 @@ pub fn read_coefficients(path: &Path) -> Result<Mat<f64>> {
     let rows: Vec<Vec<f64>> = if is_npy {
         let bytes =
             std::fs::read(path).with_context(|| format!("{}: cannot read", path.display()))?;
-        let npy = npyz::NpyFile::new(&bytes[..])
-            .with_context(|| format!("{}: not a .npy file", path.display()))?;
-        let shape = npy.shape().to_vec();
-        if shape.len() != 2 {
-            bail!("{}: shape {shape:?}, expected [N, K]", path.display());
-        }
-        let k = shape[1] as usize;
-        let flat: Vec<f64> = match npy.into_vec::<f64>() {
-            Ok(v) => v,
-            Err(_) => npyz::NpyFile::new(&bytes[..])?
-                .into_vec::<f32>()
-                .with_context(|| format!("{}: expected float64 or float32 data", path.display()))?
-                .into_iter()
-                .map(f64::from)
-                .collect(),
-        };
-        if npy_is_fortran(&bytes) {
-            bail!(
-                "{}: Fortran-ordered arrays are not supported; save with np.ascontiguousarray",
-                path.display()
-            );
-        }
+        let (k, flat) = read_npy_f64(&bytes).with_context(|| path.display().to_string())?;
         flat.chunks(k.max(1)).map(<[f64]>::to_vec).collect()
     } else {
         let v: serde_json::Value = crate::read_json(path)?;
@@ -262,9 +241,47 @@ pub fn read_coefficients(path: &Path) -> Result<Mat<f64>> {
     Ok(Mat::from_fn(n, k, |r, c| rows[r][c]))
 }
 
-fn npy_is_fortran(bytes: &[u8]) -> bool {
-    let head = &bytes[..bytes.len().min(256)];
-    String::from_utf8_lossy(head).contains("'fortran_order': True")
+/// A C-ordered 2-D float64 or float32 `.npy` array as (K, its N·K values as f64); the
+/// errors say what is wrong with the array (the caller names the file).
+fn read_npy_f64(bytes: &[u8]) -> Result<(usize, Vec<f64>)> {
+    let npy = npyz::NpyFile::new(bytes).context("not a .npy file (its header cannot be read)")?;
+    let shape = npy.shape().to_vec();
+    if shape.len() != 2 {
+        bail!("shape {shape:?}, expected [N, K]");
+    }
+    if npy.order() == npyz::Order::Fortran {
+        bail!("Fortran-ordered arrays are not supported; save with np.ascontiguousarray");
+    }
+    let dtype = npy.dtype();
+    let descr = dtype.descr();
+    let item = match &dtype {
+        npyz::DType::Plain(t)
+            if t.type_char() == npyz::TypeChar::Float && matches!(t.size_field(), 4 | 8) =>
+        {
+            t.size_field()
+        }
+        _ => bail!("dtype {descr}: expected float64 or float32 data ('<f8' or '<f4')"),
+    };
+    let header = npy.header().clone();
+    let data = npy.into_inner();
+    let want = shape[0]
+        .checked_mul(shape[1])
+        .and_then(|len| len.checked_mul(item))
+        .with_context(|| format!("shape {shape:?} is too large"))?;
+    if (data.len() as u64) < want {
+        bail!(
+            "truncated: a {descr} array of shape {shape:?} needs {want} bytes of data after \
+             its header, found {}",
+            data.len()
+        );
+    }
+    let npy = npyz::NpyFile::with_header(header, data);
+    let flat = if item == 8 {
+        npy.into_vec::<f64>()?
+    } else {
+        npy.into_vec::<f32>()?.into_iter().map(f64::from).collect()
+    };
+    Ok((shape[1] as usize, flat))
 }
 
 /// A fit's error with the coefficients' file: a value it refused is named as in that file,
