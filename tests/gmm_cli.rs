@@ -1,6 +1,6 @@
 //! `facefit gmm` end to end: reads .npy and per-scan JSON coefficients, recovers a
-//! two-component mixture by BIC, and rejects ragged, non-finite or truncated input naming
-//! the file.
+//! two-component mixture by BIC, rejects ragged, non-finite or truncated input naming the
+//! file, and refuses priors with components too thin to sample from.
 
 use std::process::Command;
 
@@ -153,8 +153,8 @@ fn ragged_or_nan_coefficients_are_rejected() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         !o.status.success()
-            && err.contains("one.json: data: 1 sample(s)")
-            && err.contains("needs at least 2")
+            && err.contains("one.json: 1 sample(s) in 3 dimensions")
+            && err.contains("needs at least 4")
             && !err.contains("<in memory>"),
         "{err}"
     );
@@ -182,6 +182,112 @@ fn ragged_or_nan_coefficients_are_rejected() {
         assert!(!o.status.success() && err.contains(bad[0]), "{flag}: {err}");
         assert!(!err.contains("<in memory>"), "{flag}: {err}");
         assert!(!out.exists());
+    }
+}
+
+/// Too few samples for the components asked for, at every C and for both shapes, and a fit
+/// that ends with a component on one sample: each refused naming the file, the component
+/// and what it needs, nothing written; `--components auto` lists such a C as rejected and
+/// picks a healthy one.
+#[test]
+fn thin_components_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("prior.json");
+    let run = |coeffs: &std::path::Path, extra: &[&str]| {
+        let mut args = vec!["gmm", "--coeffs", coeffs.to_str().unwrap()];
+        args.extend(extra);
+        args.extend(["--out", out.to_str().unwrap()]);
+        facefit(&args)
+    };
+    let four = dir.path().join("params.json");
+    std::fs::write(
+        &four,
+        r#"{"scans": [{"identity": [0.1, 0.2, 0.3]}, {"identity": [1.1, -0.2, 0.5]},
+            {"identity": [0.4, 0.9, -0.3]}, {"identity": [-0.7, 0.2, 1.3]}]}"#,
+    )
+    .unwrap();
+    let two = dir.path().join("two.json");
+    std::fs::write(&two, "[[0.1, 0.2, 0.3], [1.0, -0.5, 0.7]]").unwrap();
+    for (coeffs, extra, expect) in [
+        (
+            &four,
+            &["--components", "3", "--covariance", "diag"][..],
+            "params.json: 4 samples in 3 dimensions cannot support 3 diag components (each \
+             needs at least 2 samples); use at most 2",
+        ),
+        (
+            &two,
+            &[][..],
+            "two.json: 2 sample(s) in 3 dimensions cannot support even one full component \
+             (each needs at least 4); use more samples, or --covariance diag",
+        ),
+    ] {
+        let o = run(coeffs, extra);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(expect), "{err}");
+        assert!(!out.exists());
+    }
+
+    // 60 samples about the origin and one far outlier: two components leave one on it.
+    let mut state = 0x9e37_79b9_7f4a_7c15_u64;
+    let mut next = move || {
+        state = state
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        ((state >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+    };
+    let mut values: Vec<f64> = (0..180).map(|_| next()).collect();
+    values.extend([30.0, 30.0, 30.0]);
+    let outlier = dir.path().join("outlier.npy");
+    write_npy(&outlier, 61, values);
+    for (covariance, need) in [("full", 4), ("diag", 2)] {
+        let o = run(&outlier, &["--components", "2", "--covariance", covariance]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success()
+                && err.contains("fitting ")
+                && err.contains("outlier.npy")
+                && err.contains("of 2 holds 1.00 effective samples")
+                && err.contains(&format!("fewer than the {need}"))
+                && err.contains("--components auto"),
+            "{covariance}: {err}"
+        );
+        assert!(!out.exists());
+
+        let o = run(
+            &outlier,
+            &[
+                "--components",
+                "auto",
+                "--max-components",
+                "3",
+                "--covariance",
+                covariance,
+            ],
+        );
+        assert!(
+            o.status.success(),
+            "{covariance}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let log = String::from_utf8_lossy(&o.stdout);
+        assert!(
+            log.contains(&format!(
+                "rejected: components[1]: 1.0 samples (needs {need})"
+            )) || log.contains(&format!(
+                "rejected: components[0]: 1.0 samples (needs {need})"
+            )),
+            "{covariance}: {log}"
+        );
+        let prior = facefit_sampler::IdentityPrior::from_json_file(&out).unwrap();
+        for (c, comp) in prior.components.iter().enumerate() {
+            assert!(
+                comp.weight * 61.0 > need as f64 - 0.5,
+                "{covariance}: components[{c}] holds {} samples",
+                comp.weight * 61.0
+            );
+        }
+        std::fs::remove_file(&out).unwrap();
     }
 }
 

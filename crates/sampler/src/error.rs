@@ -41,6 +41,10 @@ pub enum SamplerError {
     /// EM could not proceed, e.g. a component's covariance became singular.
     #[error("Gaussian-mixture fit failed: {0}")]
     Fit(String),
+    /// EM ended with a component too thin to serve as a prior component: fewer effective
+    /// samples than its covariance needs, or a spread collapsed onto the covariance floor.
+    #[error("Gaussian-mixture fit failed: {0}")]
+    Degenerate(crate::gmm::DegenerateComponent),
 }
 
 impl SamplerError {

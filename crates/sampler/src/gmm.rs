@@ -14,7 +14,12 @@
 //!   Σ_c = Σ_n r_nc (x_n − μ_c)(x_n − μ_c)ᵀ / N_c + reg_covar·I, w_c = N_c / N;
 //! - the lower bound is the mean log-likelihood per sample before each M-step; EM stops
 //!   when it changes by less than `tol`, or after `max_iter` iterations; of `n_init`
-//!   restarts the one with the largest final lower bound wins.
+//!   restarts the one with the largest final lower bound wins;
+//! - unlike sklearn, a fit needs [`min_samples_per_component`] per component (full: more
+//!   than D, diag: 2), and a restart that ends with a component holding fewer effective
+//!   samples Σ_n r_nc, or with its spread collapsed onto the `reg_covar` floor, is kept only
+//!   when no restart is healthy, and then refused ([`DegenerateComponent`]); BIC selection
+//!   never chooses such a fit.
 //!
 //! Samples are processed in blocks of rows in parallel (rayon); each block does its
 //! dense work as faer GEMMs, so the N×D×C products run near the machine's peak.
@@ -36,6 +41,16 @@ use crate::prior::{CovarianceMatrix, IdentityPrior, PriorComponent, PriorFitSumm
 /// Rows per parallel work item. 128 rows × (C·D ≤ 512) f64 keeps the block's GEMM output
 /// in L2.
 const BLOCK_ROWS: usize = 128;
+
+/// A component's own variance along a direction (its covariance less the `reg_covar` floor)
+/// at or below this fraction of the floor counts as collapsed: along that direction the
+/// component's spread is the floor's, not its samples'.
+const COLLAPSE_FRACTION: f64 = 1e-2;
+
+/// Responsibilities are soft, so a component's effective sample count Σ_n r_nc is checked
+/// against the minimum less this slack: one holding the minimum to within half a sample
+/// passes.
+const EFFECTIVE_SAMPLE_SLACK: f64 = 0.5;
 
 /// Shape of each component's covariance.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -66,6 +81,123 @@ pub enum InitMethod {
     KMeans,
     /// The k-means++ seeds alone as the component means (sklearn's `"k-means++"`).
     KMeansPlusPlus,
+}
+
+/// The fewest samples one component needs: more than D (that is, D + 1) for a full
+/// covariance, since fewer span at most a (D − 1)-dimensional subspace and leave the
+/// covariance singular but for the floor; 2 for a diagonal one, since one sample has no
+/// spread.
+pub fn min_samples_per_component(covariance_type: CovarianceType, dim: usize) -> usize {
+    match covariance_type {
+        CovarianceType::Full => dim + 1,
+        CovarianceType::Diag => 2,
+    }
+}
+
+/// The most components that `n` samples in `dim` dimensions support, each holding
+/// [`min_samples_per_component`] on average: ⌊n / min⌋ (0: not even one).
+pub fn max_supported_components(n: usize, dim: usize, covariance_type: CovarianceType) -> usize {
+    n / min_samples_per_component(covariance_type, dim)
+}
+
+/// A component that EM left too thin to serve in a prior: it holds fewer effective samples
+/// (Σ_n r_nc) than its covariance needs ([`min_samples_per_component`]), or its own spread
+/// along some direction has collapsed onto the `reg_covar` floor, where the data themselves
+/// spread more. Drawn from, such a component gives near-copies of one identity.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DegenerateComponent {
+    /// Index c of the component, as `components[c]` of the prior it would have become.
+    pub component: usize,
+    /// Number of components C of the fit.
+    pub n_components: usize,
+    /// Covariance shape of the fit.
+    pub covariance_type: CovarianceType,
+    /// Σ_n r_nc: the samples the component holds after EM.
+    pub effective_samples: f64,
+    /// The samples a component of this shape needs.
+    pub min_samples: usize,
+    /// The component's own smallest variance (its covariance less the floor), squared data
+    /// units: along coefficient [`Self::smallest_variance_dimension`] (diag) or along its
+    /// covariance's least eigenvector (full).
+    pub smallest_variance: f64,
+    /// The coefficient of the smallest variance (diag); `None` for full covariances.
+    pub smallest_variance_dimension: Option<usize>,
+    /// Whether that variance is at the floor (≤ 1% of `reg_covar`).
+    pub collapsed: bool,
+    /// The covariance floor of the fit.
+    pub reg_covar: f64,
+    /// How many of the C components are degenerate; this one holds the fewest samples.
+    pub n_degenerate: usize,
+}
+
+impl DegenerateComponent {
+    /// Whether the component holds fewer effective samples than it needs.
+    pub fn too_few_samples(&self) -> bool {
+        self.effective_samples < self.min_samples as f64 - EFFECTIVE_SAMPLE_SLACK
+    }
+
+    /// A one-line reason, for tables:
+    /// `components[2]: 1.0 samples (needs 2), variance at the floor`.
+    pub fn summary(&self) -> String {
+        let mut parts = Vec::new();
+        if self.too_few_samples() {
+            parts.push(format!(
+                "{:.1} samples (needs {})",
+                self.effective_samples, self.min_samples
+            ));
+        }
+        if self.collapsed {
+            parts.push("variance at the floor".to_string());
+        }
+        format!("components[{}]: {}", self.component, parts.join(", "))
+    }
+}
+
+impl std::fmt::Display for DegenerateComponent {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "components[{}] of {} holds {:.2} effective samples (Σ_n r_nc)",
+            self.component, self.n_components, self.effective_samples
+        )?;
+        if self.too_few_samples() {
+            match self.covariance_type {
+                CovarianceType::Full => write!(
+                    f,
+                    ", fewer than the {} a full covariance in {} dimensions needs (more than D)",
+                    self.min_samples,
+                    self.min_samples - 1
+                )?,
+                CovarianceType::Diag => write!(
+                    f,
+                    ", fewer than the {} a diagonal covariance needs",
+                    self.min_samples
+                )?,
+            }
+        }
+        if self.collapsed {
+            let along = match self.smallest_variance_dimension {
+                Some(j) => format!("its variance along coefficient {j}"),
+                None => "its covariance's smallest eigenvalue".to_string(),
+            };
+            write!(
+                f,
+                "; {along} is {:.3e}: the covariance floor reg_covar = {:e} plus {:.1e} from its \
+                 samples",
+                self.reg_covar + self.smallest_variance,
+                self.reg_covar,
+                self.smallest_variance
+            )?;
+        }
+        if self.n_degenerate > 1 {
+            write!(f, " ({} more component(s) likewise)", self.n_degenerate - 1)?;
+        }
+        write!(
+            f,
+            "; such a component draws near-copies of one identity: fit fewer components or more \
+             samples"
+        )
+    }
 }
 
 /// Settings of an EM fit. Defaults are scikit-learn's.
@@ -734,20 +866,27 @@ fn check_inputs(x: MatRef<'_, f64>, config: &GmmConfig) -> Result<()> {
     if config.n_components == 0 {
         return Err(SamplerError::invalid("n_components", "must be at least 1"));
     }
-    if n < config.n_components.max(2) {
-        return Err(SamplerError::invalid(
-            "data",
-            format!(
-                "{n} sample(s); a fit of {} component(s) needs at least {}",
-                config.n_components,
-                config.n_components.max(2)
-            ),
-        ));
-    }
     if dim == 0 {
         return Err(SamplerError::invalid(
             "data",
             "samples have zero dimensions",
+        ));
+    }
+    let per = min_samples_per_component(config.covariance_type, dim);
+    if n < config.n_components * per {
+        let why = match config.covariance_type {
+            CovarianceType::Full => format!("a full covariance needs more than D = {dim}"),
+            CovarianceType::Diag => "a diagonal covariance needs at least 2".to_string(),
+        };
+        return Err(SamplerError::invalid(
+            "data",
+            format!(
+                "{n} sample(s) in {dim} dimension(s); a fit of {} {} component(s) needs at least \
+                 {} ({per} per component: {why})",
+                config.n_components,
+                config.covariance_type.as_str(),
+                config.n_components * per
+            ),
         ));
     }
     if config.n_init == 0 {
@@ -772,17 +911,45 @@ fn check_inputs(x: MatRef<'_, f64>, config: &GmmConfig) -> Result<()> {
 }
 
 /// Fits a Gaussian mixture to `data` ([N, D], one sample per row) by EM; returns the
-/// best of `config.n_init` restarts and a report.
+/// best of `config.n_init` restarts and a report. A restart that ends with a degenerate
+/// component (see [`DegenerateComponent`]) or loses positive definiteness is kept only when
+/// no restart is healthy.
 ///
-/// Errors: invalid configuration or non-finite data ([`SamplerError::Invalid`]); a
-/// covariance that loses positive definiteness during EM ([`SamplerError::Fit`]).
+/// Errors: invalid configuration, non-finite data, or fewer samples than
+/// `n_components` × [`min_samples_per_component`] ([`SamplerError::Invalid`]); a covariance
+/// that loses positive definiteness during EM in every restart ([`SamplerError::Fit`]); a
+/// best restart with a degenerate component ([`SamplerError::Degenerate`]).
 pub fn fit(data: MatRef<'_, f64>, config: &GmmConfig) -> Result<(GaussianMixture, FitReport)> {
+    let (mixture, report, degenerate) = fit_checked(data, config)?;
+    match degenerate {
+        Some(d) => Err(SamplerError::Degenerate(d)),
+        None => Ok((mixture, report)),
+    }
+}
+
+/// The restart a fit keeps.
+struct Kept {
+    lower_bound: f64,
+    mixture: GaussianMixture,
+    init: usize,
+    converged: bool,
+    n_iter: usize,
+    degenerate: Option<DegenerateComponent>,
+}
+
+/// [`fit`], returning the kept restart's degeneracy instead of refusing it.
+fn fit_checked(
+    data: MatRef<'_, f64>,
+    config: &GmmConfig,
+) -> Result<(GaussianMixture, FitReport, Option<DegenerateComponent>)> {
     check_inputs(data, config)?;
-    let (n, _) = (data.nrows(), data.ncols());
+    let n = data.nrows();
     let n_comp = config.n_components;
+    let spread = data_spread(data, config.covariance_type);
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     let mut resp = vec![0.0; n * n_comp];
-    let mut best: Option<(f64, GaussianMixture, usize, bool, usize)> = None;
+    let mut best: Option<Kept> = None;
+    let mut failure = None;
     let mut lower_bounds = Vec::with_capacity(config.n_init);
     let (mut init_seconds, mut em_seconds, mut total_iterations) = (0.0, 0.0, 0);
     for init in 0..config.n_init {
@@ -793,8 +960,15 @@ pub fn fit(data: MatRef<'_, f64>, config: &GmmConfig) -> Result<(GaussianMixture
         let mut history = Vec::new();
         let mut lower_bound = f64::NEG_INFINITY;
         let mut converged = false;
+        let mut failed = None;
         for _ in 0..config.max_iter {
-            let prec = Precisions::new(mixture.means.as_ref(), &mixture.covariances)?;
+            let prec = match Precisions::new(mixture.means.as_ref(), &mixture.covariances) {
+                Ok(p) => p,
+                Err(e) => {
+                    failed = Some(e);
+                    break;
+                }
+            };
             let total = e_step(
                 data,
                 &mixture.weights,
@@ -821,26 +995,130 @@ pub fn fit(data: MatRef<'_, f64>, config: &GmmConfig) -> Result<(GaussianMixture
         em_seconds += t1.elapsed().as_secs_f64();
         let n_iter = history.len();
         lower_bounds.push(history);
-        if best.as_ref().is_none_or(|b| lower_bound > b.0) {
-            best = Some((lower_bound, mixture, init, converged, n_iter));
+        if let Some(e) = failed {
+            failure.get_or_insert(e);
+            continue;
+        }
+        let degenerate = degeneracy(&mixture, n, config.reg_covar, &spread);
+        // A healthy restart beats a degenerate one; otherwise the larger lower bound wins.
+        let better =
+            best.as_ref()
+                .is_none_or(|b| match (b.degenerate.is_some(), degenerate.is_some()) {
+                    (true, false) => true,
+                    (false, true) => false,
+                    _ => lower_bound > b.lower_bound,
+                });
+        if better {
+            best = Some(Kept {
+                lower_bound,
+                mixture,
+                init,
+                converged,
+                n_iter,
+                degenerate,
+            });
         }
     }
-    let (lower_bound, mixture, best_init, converged, n_iter) = best.expect("n_init ≥ 1");
-    let mean_log_likelihood = mixture.score(data)?;
+    let Some(kept) = best else {
+        return Err(failure.expect("n_init ≥ 1 restarts, each kept or failed"));
+    };
+    let mean_log_likelihood = kept.mixture.score(data)?;
     Ok((
-        mixture,
+        kept.mixture,
         FitReport {
             lower_bounds,
-            best_init,
-            n_iter,
-            converged,
-            lower_bound,
+            best_init: kept.init,
+            n_iter: kept.n_iter,
+            converged: kept.converged,
+            lower_bound: kept.lower_bound,
             mean_log_likelihood,
             init_seconds,
             em_seconds,
             total_iterations,
         },
+        kept.degenerate,
     ))
+}
+
+/// The data's own spread, against which a component's collapse is judged: the variance of
+/// each coefficient (diag), or the smallest eigenvalue of the data's covariance (full).
+fn data_spread(x: MatRef<'_, f64>, covariance_type: CovarianceType) -> Vec<f64> {
+    let ones = vec![1.0; x.nrows()];
+    match m_step(x, &ones, 1, covariance_type, 0.0).covariances {
+        Covariances::Diag(v) => (0..v.ncols()).map(|j| v[(0, j)]).collect(),
+        Covariances::Full(covs) => vec![smallest_eigenvalue(covs[0].as_ref())],
+    }
+}
+
+/// The smallest eigenvalue of a symmetric matrix; NaN where the decomposition fails.
+fn smallest_eigenvalue(a: MatRef<'_, f64>) -> f64 {
+    a.self_adjoint_eigenvalues(Side::Lower)
+        .ok()
+        .and_then(|v| v.first().copied())
+        .unwrap_or(f64::NAN)
+}
+
+/// The most degenerate component of `mixture` fitted to `n` samples (the fewest effective
+/// samples among those that are degenerate), or `None` when every component is healthy.
+/// `spread` is [`data_spread`] of the same data.
+fn degeneracy(
+    mixture: &GaussianMixture,
+    n: usize,
+    reg_covar: f64,
+    spread: &[f64],
+) -> Option<DegenerateComponent> {
+    let (n_comp, dim) = (mixture.n_components(), mixture.dim());
+    let covariance_type = mixture.covariances.covariance_type();
+    let min_samples = min_samples_per_component(covariance_type, dim);
+    let floor = COLLAPSE_FRACTION * reg_covar;
+    let found: Vec<DegenerateComponent> = (0..n_comp)
+        .filter_map(|c| {
+            // The component's own smallest variance, among the directions in which the
+            // data spread more than the floor (a coefficient the data hold constant is
+            // the data's, not a collapse).
+            let (smallest_variance, smallest_variance_dimension, judged) =
+                match &mixture.covariances {
+                    Covariances::Diag(v) => {
+                        let own = |j: usize| v[(c, j)] - reg_covar;
+                        let pick = |eligible: &dyn Fn(usize) -> bool| {
+                            (0..dim)
+                                .filter(|&j| eligible(j))
+                                .min_by(|&a, &b| own(a).total_cmp(&own(b)))
+                        };
+                        match pick(&|j| spread[j] > floor) {
+                            Some(j) => (own(j), Some(j), true),
+                            None => {
+                                let j = pick(&|_| true).expect("dim ≥ 1");
+                                (own(j), Some(j), false)
+                            }
+                        }
+                    }
+                    Covariances::Full(covs) => (
+                        smallest_eigenvalue(covs[c].as_ref()) - reg_covar,
+                        None,
+                        spread[0] > floor,
+                    ),
+                };
+            let d = DegenerateComponent {
+                component: c,
+                n_components: n_comp,
+                covariance_type,
+                effective_samples: mixture.weights[c] * n as f64,
+                min_samples,
+                smallest_variance,
+                smallest_variance_dimension,
+                collapsed: judged && smallest_variance <= floor,
+                reg_covar,
+                n_degenerate: 0,
+            };
+            (d.too_few_samples() || d.collapsed).then_some(d)
+        })
+        .collect();
+    let n_degenerate = found.len();
+    found
+        .into_iter()
+        .min_by(|a, b| a.effective_samples.total_cmp(&b.effective_samples))
+        .map(|d| DegenerateComponent { n_degenerate, ..d })
 }
 
 /// One EM iteration from `mixture`: E-step, then M-step with `reg_covar`. Returns the
@@ -995,14 +1273,18 @@ impl GaussianMixture {
 pub struct BicRow {
     /// Number of components C.
     pub n_components: usize,
-    /// BIC on the fitted data (lower is better).
+    /// BIC on the fitted data (lower is better); NaN where no fit was made or it failed.
     pub bic: f64,
-    /// Mean log-likelihood per sample, nats.
+    /// Mean log-likelihood per sample, nats; NaN as for `bic`.
     pub mean_log_likelihood: f64,
     /// EM iterations of the kept restart.
     pub n_iter: usize,
     /// Whether the kept restart converged.
     pub converged: bool,
+    /// Why this C cannot be chosen: too few samples for it, a degenerate component
+    /// ([`DegenerateComponent::summary`]), or EM's failure; `None` for a healthy fit.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rejected: Option<String>,
 }
 
 /// The result of [`select_by_bic`].
@@ -1010,7 +1292,7 @@ pub struct BicRow {
 pub struct BicSelection {
     /// One row per C in the range, in increasing C.
     pub table: Vec<BicRow>,
-    /// The C with the lowest BIC.
+    /// The C with the lowest BIC among the healthy fits.
     pub best_n_components: usize,
     /// The mixture fitted with that C.
     pub best: GaussianMixture,
@@ -1019,7 +1301,13 @@ pub struct BicSelection {
 }
 
 /// Fits one mixture per C in `n_components` (other settings from `config`) and picks the
-/// one with the lowest BIC.
+/// one with the lowest BIC. A C whose fit is not healthy is never chosen: more components
+/// than the samples support ([`max_supported_components`]; not fitted), a fit that ends
+/// with a degenerate component, or one whose covariance loses positive definiteness; its
+/// row says why.
+///
+/// Errors: invalid data or configuration, or no healthy C in the range (the error of the
+/// smallest C).
 pub fn select_by_bic(
     data: MatRef<'_, f64>,
     n_components: RangeInclusive<usize>,
@@ -1031,14 +1319,43 @@ pub fn select_by_bic(
             "the range of component counts is empty",
         ));
     }
+    let (n, dim) = (data.nrows(), data.ncols());
+    let supported = max_supported_components(n, dim, config.covariance_type);
     let mut table = Vec::new();
     let mut best: Option<(f64, usize, GaussianMixture, FitReport)> = None;
+    let mut first_error = None;
     for c in n_components {
         let cfg = GmmConfig {
             n_components: c,
             ..config.clone()
         };
-        let (mixture, report) = fit(data, &cfg)?;
+        let rejected_row = |reason: String| BicRow {
+            n_components: c,
+            bic: f64::NAN,
+            mean_log_likelihood: f64::NAN,
+            n_iter: 0,
+            converged: false,
+            rejected: Some(reason),
+        };
+        if let Err(e) = check_inputs(data, &cfg) {
+            if c <= supported {
+                return Err(e);
+            }
+            table.push(rejected_row(format!(
+                "{n} samples support at most {supported} component(s)"
+            )));
+            first_error.get_or_insert(e);
+            continue;
+        }
+        let (mixture, report, degenerate) = match fit_checked(data, &cfg) {
+            Ok(f) => f,
+            Err(e @ SamplerError::Fit(_)) => {
+                table.push(rejected_row(e.to_string()));
+                first_error.get_or_insert(e);
+                continue;
+            }
+            Err(e) => return Err(e),
+        };
         let bic = mixture.bic(data)?;
         table.push(BicRow {
             n_components: c,
@@ -1046,12 +1363,19 @@ pub fn select_by_bic(
             mean_log_likelihood: report.mean_log_likelihood,
             n_iter: report.n_iter,
             converged: report.converged,
+            rejected: degenerate.as_ref().map(DegenerateComponent::summary),
         });
+        if let Some(d) = degenerate {
+            first_error.get_or_insert(SamplerError::Degenerate(d));
+            continue;
+        }
         if best.as_ref().is_none_or(|b| bic < b.0) {
             best = Some((bic, c, mixture, report));
         }
     }
-    let (_, best_n_components, best, best_report) = best.expect("non-empty range");
+    let Some((_, best_n_components, best, best_report)) = best else {
+        return Err(first_error.expect("a non-empty range, each C chosen or rejected"));
+    };
     Ok(BicSelection {
         table,
         best_n_components,

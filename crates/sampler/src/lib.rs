@@ -28,8 +28,9 @@ pub use camera::{
 pub use error::{Result, SamplerError};
 pub use expression::{ExpressionEntry, ExpressionLibrary};
 pub use gmm::{
-    BicRow, BicSelection, CovarianceType, Covariances, FitReport, GaussianMixture, GmmConfig,
-    InitMethod, em_step, fit, select_by_bic,
+    BicRow, BicSelection, CovarianceType, Covariances, DegenerateComponent, FitReport,
+    GaussianMixture, GmmConfig, InitMethod, em_step, fit, max_supported_components,
+    min_samples_per_component, select_by_bic,
 };
 pub use lighting::{Panorama, Sh2, irradiance, irradiance_of_texels, sh2_basis};
 pub use pose::{

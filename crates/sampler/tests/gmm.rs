@@ -3,8 +3,9 @@
 mod support;
 
 use facefit_sampler::{
-    CovarianceMatrix, CovarianceType, GmmConfig, IdentityPrior, PriorComponent, PriorSampler,
-    SamplerError, fit, select_by_bic,
+    CovarianceMatrix, CovarianceType, DegenerateComponent, GmmConfig, IdentityPrior,
+    PriorComponent, PriorSampler, SamplerError, fit, max_supported_components,
+    min_samples_per_component, select_by_bic,
 };
 use faer::Mat;
 use rand::SeedableRng;
@@ -339,4 +340,181 @@ fn fit_rejects_bad_input() {
         ..GmmConfig::default()
     };
     assert_eq!(field_of(fit(x.as_ref(), &config).unwrap_err()), "data");
+}
+
+/// `n` draws of N(0, I) in `dim` dimensions (ChaCha8, `seed`), then `extra` rows.
+fn normal_rows_and(n: usize, dim: usize, seed: u64, extra: &[&[f64]]) -> Mat<f64> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let normal: Vec<f64> = (0..n * dim)
+        .map(|_| rand::RngExt::sample::<f64, _>(&mut rng, rand_distr::StandardNormal))
+        .collect();
+    Mat::from_fn(n + extra.len(), dim, |i, j| {
+        if i < n {
+            normal[i * dim + j]
+        } else {
+            extra[i - n][j]
+        }
+    })
+}
+
+fn degenerate_of(err: SamplerError) -> DegenerateComponent {
+    match err {
+        SamplerError::Degenerate(d) => d,
+        e => panic!("expected a degenerate component, got {e}"),
+    }
+}
+
+/// The sample-count rule holds for every C, one component included: full needs more than
+/// D samples per component, diag 2.
+#[test]
+fn every_component_count_needs_its_samples() {
+    assert_eq!(min_samples_per_component(CovarianceType::Full, 3), 4);
+    assert_eq!(min_samples_per_component(CovarianceType::Diag, 3), 2);
+    assert_eq!(max_supported_components(7, 3, CovarianceType::Full), 1);
+    assert_eq!(max_supported_components(8, 3, CovarianceType::Full), 2);
+    assert_eq!(max_supported_components(3, 3, CovarianceType::Full), 0);
+    assert_eq!(max_supported_components(5, 3, CovarianceType::Diag), 2);
+    let cases = [
+        // (N, D, C, covariance, accepted)
+        (2, 3, 1, CovarianceType::Full, false),
+        (3, 3, 1, CovarianceType::Full, false),
+        (4, 3, 1, CovarianceType::Full, true),
+        (7, 3, 2, CovarianceType::Full, false),
+        (1, 3, 1, CovarianceType::Diag, false),
+        (2, 3, 1, CovarianceType::Diag, true),
+        (4, 3, 3, CovarianceType::Diag, false),
+    ];
+    for (n, dim, c, covariance_type, accepted) in cases {
+        let x = normal_rows_and(n, dim, 5, &[]);
+        let config = GmmConfig {
+            n_components: c,
+            covariance_type,
+            ..GmmConfig::default()
+        };
+        let got = fit(x.as_ref(), &config);
+        let case = format!("N={n} D={dim} C={c} {covariance_type:?}");
+        if accepted {
+            assert!(got.is_ok(), "{case}: {}", got.unwrap_err());
+        } else {
+            let err = got.unwrap_err();
+            let text = err.to_string();
+            let need = c * min_samples_per_component(covariance_type, dim);
+            assert!(
+                text.contains(&format!("needs at least {need}")),
+                "{case}: {text}"
+            );
+            assert_eq!(field_of(err), "data", "{case}");
+        }
+    }
+}
+
+/// A component that ends on one far sample is refused, naming the component, its
+/// effective count and what it needs, with either covariance shape.
+#[test]
+fn a_component_on_one_sample_is_refused() {
+    let x = normal_rows_and(60, 3, 1, &[&[30.0, 30.0, 30.0]]);
+    for (covariance_type, need) in [(CovarianceType::Full, 4), (CovarianceType::Diag, 2)] {
+        let config = GmmConfig {
+            n_components: 2,
+            covariance_type,
+            n_init: 2,
+            ..GmmConfig::default()
+        };
+        let err = fit(x.as_ref(), &config).unwrap_err();
+        let text = err.to_string();
+        let d = degenerate_of(err);
+        assert!(
+            (d.effective_samples - 1.0).abs() < 1e-6,
+            "{covariance_type:?}: {text}"
+        );
+        assert_eq!((d.n_components, d.min_samples), (2, need));
+        assert!(d.too_few_samples() && d.collapsed, "{text}");
+        assert!(
+            text.contains(&format!("components[{}] of 2", d.component))
+                && text.contains("1.00 effective samples")
+                && text.contains(&format!("fewer than the {need}")),
+            "{text}"
+        );
+    }
+}
+
+/// Enough samples, but all the same point: the component's spread is the floor's in every
+/// direction, and it is refused though its count is met.
+#[test]
+fn a_component_collapsed_onto_the_floor_is_refused() {
+    let far: &[f64] = &[30.0, 30.0, 30.0];
+    let x = normal_rows_and(60, 3, 1, &[far; 5]);
+    for covariance_type in [CovarianceType::Full, CovarianceType::Diag] {
+        let config = GmmConfig {
+            n_components: 2,
+            covariance_type,
+            ..GmmConfig::default()
+        };
+        let d = degenerate_of(fit(x.as_ref(), &config).unwrap_err());
+        assert!((d.effective_samples - 5.0).abs() < 1e-6, "{d}");
+        assert!(!d.too_few_samples() && d.collapsed, "{d}");
+        assert!(d.smallest_variance.abs() < 1e-12, "{d}");
+        assert!(
+            d.to_string().contains("covariance floor reg_covar = 1e-6"),
+            "{d}"
+        );
+    }
+}
+
+/// A coefficient the data themselves hold constant is not a collapse: both shapes fit
+/// two clusters whose third coefficient is 0 throughout.
+#[test]
+fn a_coefficient_constant_in_the_data_is_not_a_collapse() {
+    let (x, _) = support::mixture_data(400, 2, 2, 8.0, 4);
+    let x = Mat::from_fn(400, 3, |i, j| if j < 2 { x[(i, j)] } else { 0.0 });
+    for covariance_type in [CovarianceType::Full, CovarianceType::Diag] {
+        let config = GmmConfig {
+            n_components: 2,
+            covariance_type,
+            ..GmmConfig::default()
+        };
+        let (mixture, _) = fit(x.as_ref(), &config).unwrap();
+        let mut w = mixture.weights.clone();
+        w.sort_by(f64::total_cmp);
+        assert!(w[0] > 0.2, "{covariance_type:?}: weights {w:?}");
+    }
+}
+
+/// BIC would favour a component on an outlier (its floor-sized covariance makes the
+/// outlier's density huge); selection rejects it and keeps the two real clusters. Counts
+/// beyond what the samples support are listed as rejected, not fitted.
+#[test]
+fn bic_never_chooses_a_degenerate_fit() {
+    let (x, _) = support::mixture_data(400, 3, 2, 8.0, 9);
+    let x = Mat::from_fn(401, 3, |i, j| if i < 400 { x[(i, j)] } else { 60.0 });
+    let config = GmmConfig {
+        n_init: 2,
+        ..GmmConfig::default()
+    };
+    let sel = select_by_bic(x.as_ref(), 1..=3, &config).unwrap();
+    assert_eq!(sel.best_n_components, 2, "{:?}", sel.table);
+    let three = &sel.table[2];
+    assert!(
+        three.bic < sel.table[1].bic,
+        "the outlier's component should win on BIC alone: {:?}",
+        sel.table
+    );
+    assert!(
+        three
+            .rejected
+            .as_deref()
+            .is_some_and(|r| r.contains("1.0 samples (needs 4)")),
+        "{three:?}"
+    );
+    assert!(sel.table[..2].iter().all(|r| r.rejected.is_none()));
+
+    let small = x.as_ref().subrows(0, 9);
+    let sel = select_by_bic(small, 1..=4, &config).unwrap();
+    assert_eq!(sel.table.len(), 4);
+    for r in &sel.table[2..] {
+        let why = r.rejected.as_deref().unwrap_or_default();
+        assert!(why.contains("support at most 2"), "{r:?}");
+        assert!(r.bic.is_nan());
+    }
+    assert!(sel.best_n_components <= 2);
 }

@@ -2,7 +2,9 @@
 //! initialisation, restarts, a covariance floor; BIC selection with `--components auto`).
 
 use anyhow::{Context, Result, bail};
-use facefit_sampler::{CovarianceType, GmmConfig, PriorFitSummary};
+use facefit_sampler::{
+    CovarianceType, GmmConfig, PriorFitSummary, max_supported_components, min_samples_per_component,
+};
 use faer::Mat;
 use std::path::{Path, PathBuf};
 
@@ -10,7 +12,14 @@ use std::path::{Path, PathBuf};
 #[derive(clap::Args, Debug)]
 #[command(
     after_help = "Examples:\n  facefit gmm --coeffs run/params.json --components 4 --out prior.json\n  facefit gmm --coeffs alpha.npy --components auto --max-components 8 --out prior.json\n\nCoefficients: a .npy array [N, K] (f8 or f4), or JSON: [[...], ...], [{\"identity\": [...]}, ...],\nor {\"scans\": [{\"identity\": [...]} or {\"params\": {\"identity\": [...]}}, ...]}
-(the per-scan parameters facefit train and fit write)."
+(the per-scan parameters facefit train and fit write).
+
+Samples per component: a full covariance over K coefficients needs more than K samples, a
+diagonal one at least 2; C components need C times that. A fit that ends with a component
+holding fewer effective samples (sum of its responsibilities), or whose spread along some
+direction has collapsed onto the --reg-covar floor, is refused naming the component, its
+effective count and what it needs; with --components auto such fits are listed as rejected
+and never chosen."
 )]
 pub struct Args {
     /// Identity coefficients: .npy [N, K] or JSON (see below).
@@ -107,28 +116,46 @@ pub fn run(args: Args) -> Result<()> {
         seed: args.seed,
         ..GmmConfig::default()
     };
-    // A full covariance needs more than D samples per component, or EM collapses it onto
+    // Each component needs more than D samples (full) or 2 (diag), or EM collapses it onto
     // the covariance floor and the likelihood (and BIC) become meaningless.
-    let full = matches!(args.covariance, Covariance::Full);
-    let supported = (n / (d + 1)).max(1);
+    let full = config.covariance_type == CovarianceType::Full;
+    let supported = max_supported_components(n, d, config.covariance_type);
+    let per = min_samples_per_component(config.covariance_type, d);
+    let diag_hint = if full { ", or --covariance diag" } else { "" };
+    if supported == 0 {
+        bail!(
+            "{}: {n} sample(s) in {d} dimensions cannot support even one {} component (each \
+             needs at least {per}); use more samples{diag_hint}",
+            args.coeffs.display(),
+            config.covariance_type.as_str(),
+        );
+    }
     let (gmm, report) = if args.components == "auto" {
         let mut max_c = args.max_components;
-        if full && max_c > supported {
+        if max_c > supported {
             crate::say(&format!(
-                "note: {n} samples in {d} dimensions support at most {supported} full-covariance \
-                 component(s) (more than D samples each); searching 1..={supported} \
-                 (use --covariance diag for more)"
+                "note: {n} samples in {d} dimensions support at most {supported} {} \
+                 component(s) (at least {per} samples each); searching 1..={supported}{}",
+                config.covariance_type.as_str(),
+                if full {
+                    " (use --covariance diag for more)"
+                } else {
+                    ""
+                }
             ));
             max_c = supported;
         }
-        let sel = facefit_sampler::select_by_bic(data.as_ref(), 1..=max_c, &config)
-            .map_err(|e| fit_error(e, &args.coeffs))?;
+        let sel =
+            facefit_sampler::select_by_bic(data.as_ref(), 1..=max_c, &config).map_err(|e| {
+                let hint = format!("no C in 1..={max_c} gives a fit without one");
+                fit_error(e, &args.coeffs, &hint)
+            })?;
         let mut table = String::from("  C          BIC   mean log-lik   iters  converged\n");
         for r in &sel.table {
-            let mark = if r.n_components == sel.best_n_components {
-                "  <- best"
-            } else {
-                ""
+            let mark = match &r.rejected {
+                _ if r.n_components == sel.best_n_components => "  <- best".to_string(),
+                Some(why) => format!("  rejected: {why}"),
+                None => String::new(),
             };
             table += &format!(
                 "  {:<3} {:>12.2} {:>14.4} {:>7} {:>10}{mark}\n",
@@ -144,15 +171,19 @@ pub fn run(args: Args) -> Result<()> {
                 args.components
             )
         })?;
-        if full && config.n_components > supported {
+        if config.n_components > supported {
             bail!(
-                "{}: {n} samples in {d} dimensions cannot support {} full-covariance components \
-                 (each needs more than {d} samples); use at most {supported}, or --covariance diag",
+                "{}: {n} samples in {d} dimensions cannot support {} {} components (each \
+                 needs at least {per} samples); use at most {supported}{diag_hint}",
                 args.coeffs.display(),
-                config.n_components
+                config.n_components,
+                config.covariance_type.as_str(),
             );
         }
-        facefit_sampler::fit(data.as_ref(), &config).map_err(|e| fit_error(e, &args.coeffs))?
+        facefit_sampler::fit(data.as_ref(), &config).map_err(|e| {
+            let hint = "use a smaller --components, or --components auto, which skips such fits";
+            fit_error(e, &args.coeffs, hint)
+        })?
     };
     let summary = PriorFitSummary {
         n_samples: n,
@@ -285,11 +316,15 @@ fn read_npy_f64(bytes: &[u8]) -> Result<(usize, Vec<f64>)> {
 }
 
 /// A fit's error with the coefficients' file: a value it refused is named as in that file,
-/// an EM failure is said to have come from fitting it.
-fn fit_error(e: facefit_sampler::SamplerError, coeffs: &Path) -> anyhow::Error {
+/// an EM failure is said to have come from fitting it; a degenerate component's error ends
+/// with `hint` (what to change on the command line).
+fn fit_error(e: facefit_sampler::SamplerError, coeffs: &Path, hint: &str) -> anyhow::Error {
     use facefit_sampler::SamplerError;
     match e {
         e @ (SamplerError::Invalid { .. } | SamplerError::Json { .. }) => e.in_file(coeffs).into(),
+        e @ SamplerError::Degenerate(_) => {
+            anyhow::anyhow!("fitting {}: {e} ({hint})", coeffs.display())
+        }
         e => anyhow::Error::new(e).context(format!("fitting {}", coeffs.display())),
     }
 }
