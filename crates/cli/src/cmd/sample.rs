@@ -274,8 +274,8 @@ pub fn run(args: Args) -> Result<()> {
         .prior
         .check_dim(model.n_identity())
         .map_err(|e| match &args.prior {
-            Some(p) => anyhow::anyhow!("{}: {e}", p.display()),
-            None => e.into(),
+            Some(p) => e.in_file(p),
+            None => e,
         })?;
     let sampler = SceneSampler::new(&config, &libraries)?;
     let indices: Vec<u64> = (args.start..end).collect();
