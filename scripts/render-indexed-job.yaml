@@ -25,6 +25,8 @@ spec:
           env:
             - name: FACEGEN_SHARD_COUNT
               value: "100"               # = completions
+            - name: FACEFIT_ROOT         # where render.py and .venv are in the image
+              value: /opt/facefit
           resources:
             requests: {cpu: "16", memory: 16Gi}
             # limits: {nvidia.com/gpu: 1}  # and --device optix

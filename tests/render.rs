@@ -1127,3 +1127,26 @@ fn a_dead_worker_says_why() {
         "{log}"
     );
 }
+
+/// `$FACEFIT_ROOT` moves every `<repo>` default (here the interpreter) to another folder.
+#[test]
+fn facefit_root_names_where_the_defaults_are() {
+    let tmp = tempfile::tempdir().unwrap();
+    std::fs::write(tmp.path().join("000000.json"), "{}").unwrap();
+    let root = tmp.path().join("elsewhere");
+    let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
+        .args(["render", "--scenes"])
+        .arg(tmp.path())
+        .arg("--out")
+        .arg(tmp.path().join("out"))
+        .env("FACEFIT_ROOT", &root)
+        .env_remove("FACEFIT_BLENDER_PYTHON")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        err.contains(&format!("{}/.venv/bin/python", root.display())),
+        "{err}"
+    );
+}

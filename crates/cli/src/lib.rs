@@ -17,10 +17,28 @@ pub fn say(text: &str) {
     let _ = writeln!(std::io::stdout().lock(), "{text}");
 }
 
-/// The repository root the binaries were built from (for defaults such as
-/// `<repo>/../shared/hdri` and `<repo>/.venv`).
+/// The repository the defaults come from (`<repo>/scripts/render.py`, `<repo>/.venv`,
+/// `<repo>/../shared/hdri`): `$FACEFIT_ROOT` if set; else the checkout the binary was
+/// built from, if it is still there; else the nearest folder above the executable that
+/// holds `scripts/render.py` (a binary copied into an image beside its repository).
 pub fn repo_root() -> std::path::PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+    if let Some(root) = std::env::var_os("FACEFIT_ROOT") {
+        return root.into();
+    }
+    let built = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let holds_scripts = |p: &Path| p.join("scripts/render.py").is_file();
+    if holds_scripts(&built) {
+        return built;
+    }
+    std::env::current_exe()
+        .ok()
+        .and_then(|exe| {
+            exe.ancestors()
+                .skip(1)
+                .find(|p| holds_scripts(p))
+                .map(Path::to_path_buf)
+        })
+        .unwrap_or(built)
 }
 
 /// A command stopped by Ctrl-C or SIGTERM before it finished, its state saved (the command

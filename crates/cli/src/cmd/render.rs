@@ -32,6 +32,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{Value, json};
 
 use super::sample::pose_scene;
+use crate::repo_root;
 use labels::{FaceLabels, Landmark, PinholeCamera, PointDef, Shader};
 
 /// A landmark is visible when the first opaque surface along its camera ray lies within
@@ -75,7 +76,7 @@ impl Device {
 /// Arguments of `facegen render`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Example:\n  scripts/setup-render.sh\n  facegen render --scenes scenes/ --out renders/ --workers 2\n  facegen render --scenes scenes/ --out renders/ --shard 3/10   # or SLURM_ARRAY_TASK_ID\n\nOutputs per scene (OUT/NAME/): image.png, passes.exr, segmentation.png, annotation.json\n(landmarks, camera, lighting coefficients, skin/iris/hair appearance;\ndata_schema/annotation.schema.json, written last). See docs/rendering.md."
+    after_help = "Example:\n  scripts/setup-render.sh\n  facegen render --scenes scenes/ --out renders/ --workers 2\n  facegen render --scenes scenes/ --out renders/ --shard 3/10   # or SLURM_ARRAY_TASK_ID\n\nOutputs per scene (OUT/NAME/): image.png, passes.exr, segmentation.png, annotation.json\n(landmarks, camera, lighting coefficients, skin/iris/hair appearance;\ndata_schema/annotation.schema.json, written last). See docs/rendering.md.\n\n<repo> below is $FACEFIT_ROOT, else the checkout the binary was built from, else the\nnearest folder above the binary that holds scripts/render.py."
 )]
 pub struct Args {
     /// Folder of scene specs (`*.json`, data_schema/scene.schema.json).
@@ -123,10 +124,6 @@ pub struct Args {
     /// Preview: at most 64 pixels wide, at most 16 samples, no denoising.
     #[arg(long)]
     pub preview: bool,
-}
-
-fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
 /// The Blender interpreter: flag, then FACEFIT_BLENDER_PYTHON, then `<repo>`/.venv.
