@@ -29,8 +29,8 @@ pub use error::FitError;
 pub use facefit_autodiff::Tensor;
 pub use problem::{Basis, Params, Problem};
 pub use trainer::{
-    StepReport, Trainer, TrainingData, checkpoint_config, checkpoint_data, model_fingerprint,
-    scan_fingerprint,
+    StepReport, Trainer, TrainingData, check_checkpoint, checkpoint_config, checkpoint_data,
+    model_fingerprint, scan_fingerprint,
 };
 
 /// Reads scans (OBJ or PLY) and checks each against the model's topology and for finite

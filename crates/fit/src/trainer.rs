@@ -351,67 +351,92 @@ impl Trainer {
         Ok(())
     }
 
-    /// Restores a [`Trainer::checkpoint`]; `path` names it in errors. The recipe is the
-    /// trainer's own: [`checkpoint_config`] reads the one the checkpoint was written with.
+    /// Restores a [`Trainer::checkpoint`]; `path` names it in errors. The file is checked
+    /// whole first ([`check_checkpoint`]'s checks), then against the problem's shapes. The
+    /// recipe is the trainer's own: [`checkpoint_config`] reads the one the checkpoint was
+    /// written with.
     pub fn restore(&mut self, bytes: &[u8], path: &std::path::Path) -> Result<(), FitError> {
-        let bad = |message: String| FitError::Checkpoint {
-            path: path.into(),
-            message,
-        };
-        let (header, nl) = checkpoint_header(bytes, path)?;
-        let shapes: Vec<(String, [usize; 2])> =
-            serde_json::from_value(header["arrays"].clone()).map_err(|e| bad(e.to_string()))?;
-        let mut off = nl + 1;
-        let mut tensors = Vec::new();
-        for (name, [r, c]) in &shapes {
-            let len = r * c * 8;
-            let chunk = bytes
-                .get(off..off + len)
-                .ok_or_else(|| bad(format!("{name}: truncated")))?;
-            off += len;
-            let data = chunk
+        let layout = read_layout(bytes, path)?;
+        for (i, x) in self.params.groups().iter().enumerate() {
+            let (name, [r, c], _) = &layout.arrays[i];
+            if x.shape() != (*r, *c) {
+                return Err(FitError::Checkpoint {
+                    path: path.into(),
+                    message: format!(
+                        "{name}: shape [{r}, {c}], the problem needs [{}, {}]",
+                        x.rows(),
+                        x.cols()
+                    ),
+                });
+            }
+        }
+        let mut it = layout.arrays.iter().map(|(_, [r, c], range)| {
+            let data = bytes[range.clone()]
                 .chunks_exact(8)
                 .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
                 .collect();
-            tensors.push(Tensor::from_vec(*r, *c, data));
-        }
-        if tensors.len() != 15 {
-            return Err(bad(format!("{} arrays, expected 15", tensors.len())));
-        }
-        for (i, x) in self.params.groups().iter().enumerate() {
-            if x.shape() != tensors[i].shape() {
-                return Err(bad(format!(
-                    "{}: shape {:?}, the problem needs {:?}",
-                    GROUP_NAMES[i],
-                    tensors[i].shape(),
-                    x.shape()
-                )));
-            }
-        }
-        let ts: Vec<u64> =
-            serde_json::from_value(header["adam_t"].clone()).map_err(|e| bad(e.to_string()))?;
-        let mut it = tensors.into_iter();
+            Tensor::from_vec(*r, *c, data)
+        });
         for x in self.params.groups_mut() {
             *x = it.next().expect("15 arrays");
         }
-        for (s, t) in self.adam.iter_mut().zip(ts) {
+        for (s, t) in self.adam.iter_mut().zip(&layout.adam_t) {
             s.m = it.next().expect("15 arrays");
             s.v = it.next().expect("15 arrays");
-            s.t = t;
+            s.t = *t;
         }
-        self.iteration =
-            serde_json::from_value(header["iteration"].clone()).map_err(|e| bad(e.to_string()))?;
-        self.history =
-            serde_json::from_value(header["history"].clone()).map_err(|e| bad(e.to_string()))?;
+        self.iteration = layout.iteration;
+        self.history = layout.history;
         Ok(())
     }
 }
 
-/// A checkpoint's JSON header and the offset of the newline that ends it.
-fn checkpoint_header(
-    bytes: &[u8],
-    path: &std::path::Path,
-) -> Result<(serde_json::Value, usize), FitError> {
+/// The checkpoint format's version this reader reads (`data_schema/checkpoint.md`).
+pub const CHECKPOINT_VERSION: u64 = 1;
+
+/// A checkpoint's header and where each array lies, checked against each other.
+struct Layout {
+    header: serde_json::Value,
+    iteration: usize,
+    history: Vec<f64>,
+    adam_t: Vec<u64>,
+    /// Each array's name, shape and byte range in the file, in the order of
+    /// [`array_names`].
+    arrays: Vec<(String, [usize; 2], std::ops::Range<usize>)>,
+}
+
+/// The 15 arrays of a checkpoint in file order: the five groups, then each group's Adam
+/// moments.
+fn array_names() -> Vec<String> {
+    let mut names: Vec<String> = GROUP_NAMES.iter().map(|n| n.to_string()).collect();
+    for n in GROUP_NAMES {
+        names.push(format!("{n}.m"));
+        names.push(format!("{n}.v"));
+    }
+    names
+}
+
+/// One header field as `T`; the error names the field and what was expected.
+fn header_field<T: serde::de::DeserializeOwned>(
+    header: &serde_json::Value,
+    key: &str,
+    what: &str,
+) -> Result<T, String> {
+    match header.get(key) {
+        None => Err(format!("{key}: missing (expected {what})")),
+        Some(v) => {
+            serde_json::from_value(v.clone()).map_err(|e| format!("{key}: expected {what} ({e})"))
+        }
+    }
+}
+
+/// Reads a checkpoint's header and checks the whole file against it: the format and
+/// version, `iteration` against the `history` (one loss per iteration taken), `adam_t`
+/// (one step count per group, none past the iteration), the 15 arrays by name and shape
+/// (the groups agreeing in `K` and `N`, each moment the shape of its group), the file's
+/// length (no byte missing, none after the last array), and every array value finite,
+/// second moments `≥ 0`. Each error names the field.
+fn read_layout(bytes: &[u8], path: &std::path::Path) -> Result<Layout, FitError> {
     let bad = |message: String| FitError::Checkpoint {
         path: path.into(),
         message,
@@ -419,13 +444,154 @@ fn checkpoint_header(
     let nl = bytes
         .iter()
         .position(|&b| b == b'\n')
-        .ok_or_else(|| bad("no header".into()))?;
+        .ok_or_else(|| bad("no header line (a facefit checkpoint starts with one)".into()))?;
     let header: serde_json::Value =
-        serde_json::from_slice(&bytes[..nl]).map_err(|e| bad(e.to_string()))?;
+        serde_json::from_slice(&bytes[..nl]).map_err(|e| bad(format!("header: {e}")))?;
     if header["format"] != "facefit-checkpoint" {
-        return Err(bad("not a facefit checkpoint".into()));
+        return Err(bad(format!(
+            "format {}: not a facefit checkpoint (expected \"facefit-checkpoint\")",
+            header["format"]
+        )));
     }
-    Ok((header, nl))
+    if header["version"].as_u64() != Some(CHECKPOINT_VERSION) {
+        return Err(bad(format!(
+            "version {}: this reader reads version {CHECKPOINT_VERSION}",
+            header["version"]
+        )));
+    }
+    let iteration: usize =
+        header_field(&header, "iteration", "the number of iterations taken").map_err(bad)?;
+    let history: Vec<f64> =
+        header_field(&header, "history", "a list of losses, one per iteration").map_err(bad)?;
+    if history.len() != iteration {
+        return Err(bad(format!(
+            "history: {} losses for iteration {iteration} (one per iteration taken)",
+            history.len()
+        )));
+    }
+    let adam_t: Vec<u64> =
+        header_field(&header, "adam_t", "a list of Adam step counts").map_err(bad)?;
+    if adam_t.len() != GROUP_NAMES.len() {
+        return Err(bad(format!(
+            "adam_t: {} entries, expected {} (one per parameter group: {})",
+            adam_t.len(),
+            GROUP_NAMES.len(),
+            GROUP_NAMES.join(", ")
+        )));
+    }
+    if let Some((g, t)) = adam_t
+        .iter()
+        .enumerate()
+        .find(|(_, t)| **t > iteration as u64)
+    {
+        return Err(bad(format!(
+            "adam_t: {} has taken {t} steps, past iteration {iteration}",
+            GROUP_NAMES[g]
+        )));
+    }
+    let shapes: Vec<(String, [usize; 2])> =
+        header_field(&header, "arrays", "a list of [name, [rows, cols]]").map_err(bad)?;
+    let names = array_names();
+    if shapes.len() != names.len() {
+        return Err(bad(format!(
+            "arrays: {} entries, expected {} ({})",
+            shapes.len(),
+            names.len(),
+            names.join(", ")
+        )));
+    }
+    for (i, ((name, _), want)) in shapes.iter().zip(&names).enumerate() {
+        if name != want {
+            return Err(bad(format!("arrays[{i}]: {name}, expected {want}")));
+        }
+    }
+    // The groups' shapes: basis [3V, K], identity [K, N], expression [E, N], pose [12, N],
+    // translation [3, N]; each moment the shape of its group.
+    let [basis, identity, expression, pose, translation]: [[usize; 2]; 5] =
+        std::array::from_fn(|g| shapes[g].1);
+    let n = identity[1];
+    let agree = [
+        (0, basis[0] % 3 == 0, "3V rows (x, y, z per vertex)"),
+        (1, identity[0] == basis[1], "K rows, as basis has columns"),
+        (2, expression[1] == n, "N columns, as identity has"),
+        (3, pose == [crate::problem::N_POSE, n], "[12, N]"),
+        (4, translation == [3, n], "[3, N]"),
+    ];
+    if let Some((g, _, want)) = agree.iter().find(|a| !a.1) {
+        let [r, c] = shapes[*g].1;
+        return Err(bad(format!(
+            "arrays: {} has shape [{r}, {c}], expected {want}",
+            GROUP_NAMES[*g]
+        )));
+    }
+    for (g, group) in GROUP_NAMES.iter().enumerate() {
+        for m in 0..2 {
+            let (name, [r, c]) = &shapes[GROUP_NAMES.len() + 2 * g + m];
+            let [gr, gc] = shapes[g].1;
+            if [*r, *c] != [gr, gc] {
+                return Err(bad(format!(
+                    "arrays: {name} has shape [{r}, {c}], {group} has [{gr}, {gc}]"
+                )));
+            }
+        }
+    }
+    let mut off = nl + 1;
+    let mut arrays = Vec::with_capacity(shapes.len());
+    for (name, [r, c]) in shapes {
+        let len = r
+            .checked_mul(c)
+            .and_then(|x| x.checked_mul(8))
+            .ok_or_else(|| bad(format!("{name}: shape [{r}, {c}] is too large")))?;
+        let end = off
+            .checked_add(len)
+            .filter(|e| *e <= bytes.len())
+            .ok_or_else(|| {
+                bad(format!(
+                    "{name}: truncated ({len} bytes from offset {off}, the file has {})",
+                    bytes.len()
+                ))
+            })?;
+        arrays.push((name, [r, c], off..end));
+        off = end;
+    }
+    if off != bytes.len() {
+        return Err(bad(format!(
+            "{} bytes after the last array ({}), expected none",
+            bytes.len() - off,
+            arrays.last().map_or("", |a| a.0.as_str())
+        )));
+    }
+    for (name, [r, _], range) in &arrays {
+        let second = name.ends_with(".v");
+        let found = bytes[range.clone()]
+            .chunks_exact(8)
+            .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
+            .enumerate()
+            .find(|(_, x)| !x.is_finite() || (second && *x < 0.0));
+        if let Some((i, x)) = found {
+            let rows = (*r).max(1);
+            let at = format!("row {}, column {}", i % rows, i / rows);
+            return Err(bad(if x.is_finite() {
+                format!("{name}: {x} at {at}; second moments are ≥ 0")
+            } else {
+                format!("{name}: {x} at {at}; a checkpoint holds finite values only")
+            }));
+        }
+    }
+    Ok(Layout {
+        header,
+        iteration,
+        history,
+        adam_t,
+        arrays,
+    })
+}
+
+/// Checks a [`Trainer::checkpoint`] whole, as [`Trainer::restore`] does before it reads
+/// it but without a problem to match it against: for a caller to refuse a bad checkpoint
+/// before other work. Returns the iteration it holds; `path` names it in errors.
+pub fn check_checkpoint(bytes: &[u8], path: &std::path::Path) -> Result<usize, FitError> {
+    read_layout(bytes, path).map(|l| l.iteration)
 }
 
 /// The recipe a [`Trainer::checkpoint`] was written with (after any override of the
@@ -435,7 +601,7 @@ pub fn checkpoint_config(
     bytes: &[u8],
     path: &std::path::Path,
 ) -> Result<Option<TrainConfig>, FitError> {
-    let (header, _) = checkpoint_header(bytes, path)?;
+    let header = read_layout(bytes, path)?.header;
     let bad = |message: String| FitError::Checkpoint {
         path: path.into(),
         message: format!("config: {message}"),
@@ -457,7 +623,7 @@ pub fn checkpoint_data(
     bytes: &[u8],
     path: &std::path::Path,
 ) -> Result<Option<TrainingData>, FitError> {
-    let (header, _) = checkpoint_header(bytes, path)?;
+    let header = read_layout(bytes, path)?.header;
     match header.get("data") {
         None => Ok(None),
         Some(d) => {

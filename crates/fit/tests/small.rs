@@ -544,3 +544,163 @@ fn a_checkpoint_holds_what_its_run_was_trained_on() {
         "{e}"
     );
 }
+
+/// A checkpoint is checked whole when it is read: a header that disagrees with itself or
+/// with the arrays after it (another version, a step count or loss missing, bytes left
+/// over, a moment of another shape), or an array holding a NaN, is refused by every
+/// reader, naming the checkpoint and the field; the checkpoint as written restores
+/// exactly.
+#[test]
+fn a_checkpoint_that_disagrees_with_itself_is_refused_naming_the_field() {
+    let (k, e, n) = (2, 2, 3);
+    let model = small_model(k, e);
+    let truth = random_params(&model, k, n, 9);
+    let scans = scans_from(&model, &truth);
+    let problem = Problem::new(&model, &scans, None, "face").unwrap();
+    let mut trainer = facefit_fit::Trainer::new(
+        problem.clone(),
+        TrainConfig::default_recipe(),
+        truth.clone(),
+        Basis::Learned,
+    );
+    for _ in 0..3 {
+        trainer.step().unwrap();
+    }
+    let bytes = trainer.checkpoint();
+    let path = std::path::Path::new("run/checkpoint.bin");
+    assert_eq!(facefit_fit::check_checkpoint(&bytes, path).unwrap(), 3);
+    let mut back = facefit_fit::Trainer::new(
+        problem.clone(),
+        TrainConfig::default_recipe(),
+        truth.clone(),
+        Basis::Learned,
+    );
+    back.restore(&bytes, path).unwrap();
+    assert_eq!(back.iteration, 3);
+    assert_eq!(back.history, trainer.history);
+    assert_eq!(
+        back.params.basis.as_slice(),
+        trainer.params.basis.as_slice()
+    );
+    assert_eq!(back.adam[4].v.as_slice(), trainer.adam[4].v.as_slice());
+
+    let nl = bytes.iter().position(|&b| b == b'\n').unwrap();
+    let header: serde_json::Value = serde_json::from_slice(&bytes[..nl]).unwrap();
+    let with = |edit: &dyn Fn(&mut serde_json::Value)| {
+        let mut h = header.clone();
+        edit(&mut h);
+        let mut b = serde_json::to_vec(&h).unwrap();
+        b.extend_from_slice(&bytes[nl..]);
+        b
+    };
+    let mut trailing = bytes.clone();
+    trailing.extend_from_slice(&[0u8; 16]);
+    // The first value of identity.v (the fourth array's moments: basis, identity,
+    // expression, pose and translation come first, then basis.m, basis.v, identity.m,
+    // identity.v) set to NaN, and to −1.
+    let offset_of = |array: usize| {
+        let shapes = header["arrays"].as_array().unwrap();
+        nl + 1
+            + shapes[..array]
+                .iter()
+                .map(|s| (s[1][0].as_u64().unwrap() * s[1][1].as_u64().unwrap() * 8) as usize)
+                .sum::<usize>()
+    };
+    assert_eq!(header["arrays"][8][0], "identity.v");
+    let with_value = |array: usize, x: f64| {
+        let mut b = bytes.clone();
+        let at = offset_of(array);
+        b[at..at + 8].copy_from_slice(&x.to_le_bytes());
+        b
+    };
+    let cases: Vec<(&str, Vec<u8>, &str)> = vec![
+        (
+            "version 2",
+            with(&|h| h["version"] = 2.into()),
+            "version 2: this reader reads version 1",
+        ),
+        (
+            "adam_t of 2",
+            with(&|h| h["adam_t"] = serde_json::json!([3, 3])),
+            "adam_t: 2 entries, expected 5",
+        ),
+        (
+            "adam_t past the iteration",
+            with(&|h| h["adam_t"] = serde_json::json!([3, 3, 9, 3, 3])),
+            "adam_t: expression has taken 9 steps, past iteration 3",
+        ),
+        (
+            "16 trailing bytes",
+            trailing,
+            "16 bytes after the last array (translation.v), expected none",
+        ),
+        (
+            "iteration 1",
+            with(&|h| h["iteration"] = 1.into()),
+            "history: 3 losses for iteration 1",
+        ),
+        (
+            "iteration 10^6",
+            with(&|h| h["iteration"] = 1_000_000.into()),
+            "history: 3 losses for iteration 1000000",
+        ),
+        (
+            "iteration -1",
+            with(&|h| h["iteration"] = (-1).into()),
+            "iteration: expected the number of iterations taken",
+        ),
+        (
+            "no history",
+            with(&|h| {
+                h.as_object_mut().unwrap().remove("history");
+            }),
+            "history: missing",
+        ),
+        (
+            "arrays renamed",
+            with(&|h| h["arrays"][2][0] = "expressions".into()),
+            "arrays[2]: expressions, expected expression",
+        ),
+        (
+            "a moment of another shape",
+            with(&|h| h["arrays"][7][1] = serde_json::json!([k, n + 1])),
+            "arrays: identity.m has shape [2, 4], identity has [2, 3]",
+        ),
+        (
+            "a NaN",
+            with_value(8, f64::NAN),
+            "identity.v: NaN at row 0, column 0",
+        ),
+        (
+            "a negative second moment",
+            with_value(8, -1.0),
+            "identity.v: -1 at row 0, column 0; second moments are ≥ 0",
+        ),
+        (
+            "truncated",
+            bytes[..bytes.len() - 8].to_vec(),
+            "translation.v: truncated",
+        ),
+    ];
+    for (what, b, want) in &cases {
+        let e = facefit_fit::check_checkpoint(b, path)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("run/checkpoint.bin: ") && e.contains(want),
+            "{what}: {e}"
+        );
+        let e = back.restore(b, path).unwrap_err().to_string();
+        assert!(e.contains(want), "{what}: restore: {e}");
+        let e = facefit_fit::checkpoint_config(b, path)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(want), "{what}: checkpoint_config: {e}");
+    }
+    // A refused restore leaves the trainer as it was.
+    assert_eq!(back.iteration, 3);
+    assert_eq!(
+        back.params.basis.as_slice(),
+        trainer.params.basis.as_slice()
+    );
+}
