@@ -43,7 +43,7 @@ for name in neutral smile surprise; do
 done
 "$bin/facefit" subdivide --levels 2 "$out/smile.obj" "$out/smile_level2.ply"
 
-"$bin/facefit" synth --model "$model" --count 24 --seed 1 --out "$out/scans"
+"$bin/facefit" synth --model "$model" --count 24 --seed 1 --out "$out/scans" --overwrite
 "$bin/facefit" train --model "$model" --scans "$out/scans" --components 12 --out "$out/run" --max-iters 5 --overwrite
 "$bin/facefit" gmm --coeffs "$out/run/params.json" --components 1 --out "$out/prior.json"
 hdri="$root/../shared/hdri"

@@ -281,6 +281,34 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
         "{stderr}"
     );
 
+    // A base model of another K than the truth's coefficients: refused, naming the field.
+    let ict = std::env::var_os("FACEFIT_ICT_DIR")
+        .map_or_else(|| root().join("target/ict/FaceXModel"), PathBuf::from);
+    let base5 = d.join("base5.npz");
+    run(facefit()
+        .arg("import-ict")
+        .arg(&ict)
+        .arg("--out")
+        .arg(&base5)
+        .args(["--identity-components", "5"]));
+    let mut with_base5 = facefit();
+    with_base5
+        .args(["evaluate", "--model"])
+        .arg(d.join("run/model.npz"))
+        .arg("--base")
+        .arg(&base5)
+        .arg("--train-truth")
+        .arg(d.join("train/truth.json"))
+        .arg("--heldout")
+        .arg(d.join("held"));
+    let e = fails(&mut with_base5);
+    assert!(
+        e.contains(
+            "train/truth.json: scans[0].params.identity: 20 coefficients, the base model has K = 5"
+        ),
+        "{e}"
+    );
+
     // Interrupt after one iteration, resume: ends with the same parameters. The resumed
     // call names neither the recipe nor `--max-iters`: both come from the checkpoint.
     let stop = interrupted(train("split").arg("--stop-after").arg("1"));
@@ -363,8 +391,6 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
     );
     // Resumed with another base model (the same import stored in f32, so every template
     // coordinate moves by its rounding): refused, naming the flag.
-    let ict = std::env::var_os("FACEFIT_ICT_DIR")
-        .map_or_else(|| root().join("target/ict/FaceXModel"), PathBuf::from);
     let rounded = d.join("base_f32.npz");
     run(facefit()
         .arg("import-ict")
@@ -645,6 +671,251 @@ fn synth_refuses_impossible_ranges_naming_the_flag() {
         said.contains("--neck-deg 60 reaches past the neck limits") && said.contains("clamped"),
         "{said}"
     );
-    let quiet = run(&mut synth(&["--neck-deg", "10"]));
+    let quiet = run(&mut synth(&["--neck-deg", "10", "--overwrite"]));
     assert!(!quiet.contains("note:"), "{quiet}");
+}
+
+/// The names of the entries of folder `dir`, sorted.
+fn entries(dir: &Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    names
+}
+
+/// `synth` never mixes two draws in one folder: a folder that holds scans or truth.json
+/// is refused before any work unless --overwrite is given, which removes them first; a
+/// folder with other mesh files is refused either way. A neutral draw refuses the flags
+/// it would ignore and records the ranges it applied (none), and --count is capped.
+#[test]
+fn synth_keeps_one_draw_per_folder() {
+    let tmp = tempfile::tempdir().unwrap();
+    let model = root().join("assets/ict-lite.npz");
+    let out = tmp.path().join("scans");
+    let synth = |args: &[&str]| {
+        let mut c = facefit();
+        c.args(["synth", "--model"])
+            .arg(&model)
+            .arg("--out")
+            .arg(&out)
+            .args(args);
+        c
+    };
+    run(&mut synth(&["--count", "4", "--seed", "1"]));
+    let truth_before = std::fs::read(out.join("truth.json")).unwrap();
+    let e = fails(&mut synth(&["--count", "2", "--seed", "9"]));
+    assert!(
+        e.contains(
+            "holds 4 scans (scan_0000.ply … scan_0003.ply) and truth.json of an earlier draw"
+        ) && e.contains("--overwrite"),
+        "{e}"
+    );
+    assert_eq!(std::fs::read(out.join("truth.json")).unwrap(), truth_before);
+    let said = run(&mut synth(&["--count", "2", "--seed", "9", "--overwrite"]));
+    assert!(
+        said.contains(
+            "--overwrite: removed 4 scans (scan_0000.ply … scan_0003.ply) and truth.json"
+        ),
+        "{said}"
+    );
+    assert_eq!(
+        entries(&out),
+        ["scan_0000.ply", "scan_0001.ply", "truth.json"]
+    );
+    let truth: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("truth.json")).unwrap()).unwrap();
+    assert_eq!(truth["scans"].as_array().unwrap().len(), 2);
+    assert_eq!(truth["options"]["seed"], 9);
+    // truth.json alone counts as a draw; a mesh file of another name is never removed.
+    std::fs::remove_file(out.join("scan_0000.ply")).unwrap();
+    std::fs::remove_file(out.join("scan_0001.ply")).unwrap();
+    let e = fails(&mut synth(&["--count", "2"]));
+    assert!(e.contains("holds truth.json of an earlier draw"), "{e}");
+    std::fs::write(out.join("face.obj"), "v 0 0 0\n").unwrap();
+    let e = fails(&mut synth(&["--count", "2", "--overwrite"]));
+    assert!(
+        e.contains("holds mesh files synth did not write (face.obj)"),
+        "{e}"
+    );
+    assert_eq!(entries(&out), ["face.obj", "truth.json"]);
+
+    // --neutral with a flag it would ignore: refused by the parser, nothing written.
+    let held = tmp.path().join("held");
+    for flag in [
+        "--noise-mm=0.2",
+        "--neck-deg=5",
+        "--translation-cm=1",
+        "--active-expressions=2",
+    ] {
+        let mut c = facefit();
+        c.args(["synth", "--count", "2", "--neutral", flag, "--model"])
+            .arg(&model)
+            .arg("--out")
+            .arg(&held);
+        let e = fails(&mut c);
+        let name = flag.split('=').next().unwrap();
+        assert!(
+            e.contains("'--neutral' cannot be used with") && e.contains(name),
+            "{flag}: {e}"
+        );
+        assert!(!held.exists());
+    }
+    let mut c = facefit();
+    c.args(["synth", "--count", "1", "--neutral", "--model"])
+        .arg(&model)
+        .arg("--out")
+        .arg(&held);
+    run(&mut c);
+    let truth: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(held.join("truth.json")).unwrap()).unwrap();
+    let o = &truth["options"];
+    assert_eq!(o["neutral"], true, "{o}");
+    for key in [
+        "noise_mm",
+        "expression_intensity",
+        "neck_deg",
+        "jaw_deg",
+        "eye_deg",
+        "translation_cm",
+    ] {
+        assert_eq!(o[key].as_f64(), Some(0.0), "{key}: {o}");
+    }
+    assert_eq!(o["active_expressions"], 0, "{o}");
+
+    for count in ["0", "1000001", "18446744073709551615"] {
+        let e = fails(&mut synth(&["--count", count, "--overwrite"]));
+        assert!(e.contains("from 1 to 1000000"), "{count}: {e}");
+    }
+    let file = tmp.path().join("a-file");
+    std::fs::write(&file, "").unwrap();
+    let mut c = facefit();
+    c.args(["synth", "--count", "1", "--model"])
+        .arg(&model)
+        .arg("--out")
+        .arg(&file);
+    let e = fails(&mut c);
+    assert!(e.contains("a-file: not a folder"), "{e}");
+}
+
+/// `evaluate` checks the training truth (and the held-out one) against its schema and
+/// the base model before any fit, naming the file and the field.
+#[test]
+fn evaluate_checks_the_truth_against_the_base_model() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let model = root().join("assets/ict-lite.npz");
+    for (dir, extra) in [("train", &[][..]), ("held", &["--neutral"][..])] {
+        run(facefit()
+            .args(["synth", "--count", "2", "--seed", "3", "--model"])
+            .arg(&model)
+            .arg("--out")
+            .arg(d.join(dir))
+            .args(extra));
+    }
+    let evaluate = |truth: &Path| {
+        let mut c = facefit();
+        c.args(["evaluate", "--model"])
+            .arg(&model)
+            .arg("--base")
+            .arg(&model)
+            .arg("--train-truth")
+            .arg(truth)
+            .arg("--heldout")
+            .arg(d.join("held"));
+        c
+    };
+    let good = run(&mut evaluate(&d.join("train/truth.json")));
+    assert!(good.contains("held-out identities: 2"), "{good}");
+    let truth: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("train/truth.json")).unwrap())
+            .unwrap();
+    type Edit = fn(&mut serde_json::Value);
+    let cases: [(&str, Edit, &str); 9] = [
+        (
+            "short",
+            |t| {
+                t["scans"][0]["params"]["identity"]
+                    .as_array_mut()
+                    .unwrap()
+                    .truncate(3)
+            },
+            "scans[0].params.identity: 3 coefficients, the base model has K = 20",
+        ),
+        (
+            "empty",
+            |t| t["scans"][1]["params"]["identity"] = serde_json::json!([]),
+            "scans[1].params.identity: 0 coefficients, the base model has K = 20",
+        ),
+        (
+            "long",
+            |t| {
+                t["scans"][0]["params"]["identity"]
+                    .as_array_mut()
+                    .unwrap()
+                    .push(0.5.into())
+            },
+            "scans[0].params.identity: 21 coefficients, the base model has K = 20",
+        ),
+        (
+            "format",
+            |t| t["format"] = "facefit-truth".into(),
+            "format: \"facefit-truth\", expected \"facefit-synth-truth\"",
+        ),
+        (
+            "version",
+            |t| t["version"] = 2.into(),
+            "version: 2, this reader reads version 1",
+        ),
+        (
+            "units",
+            |t| t["units"] = "mm".into(),
+            "units: \"mm\", expected \"cm\"",
+        ),
+        (
+            "neck",
+            |t| t["scans"][0]["params"]["pose"]["neck"][1] = 1e308.into(),
+            "scans[0].params.pose.neck[1]: 1e308 rad, expected an angle within ±π",
+        ),
+        (
+            "expression",
+            |t| t["scans"][1]["params"]["expression"]["noSuchShape"] = 0.5.into(),
+            "scans[1].params: expression.noSuchShape: no such expression in the model",
+        ),
+        (
+            "twice",
+            |t| t["scans"][1]["file"] = t["scans"][0]["file"].clone(),
+            "scans[1].file: \"scan_0000.ply\" is listed twice (also scans[0])",
+        ),
+    ];
+    for (name, edit, want) in cases {
+        let mut t = truth.clone();
+        edit(&mut t);
+        let path = d.join(format!("{name}.json"));
+        std::fs::write(&path, serde_json::to_string(&t).unwrap()).unwrap();
+        let out = evaluate(&path).output().unwrap();
+        let (stdout, stderr) = (
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr),
+        );
+        assert!(
+            !out.status.success() && stdout.is_empty(),
+            "{name}: {stdout}"
+        );
+        assert!(
+            stderr.contains(&format!("{name}.json: {want}")),
+            "{name}: {stderr}"
+        );
+    }
+    // The held-out truth is checked as well.
+    let mut t: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("held/truth.json")).unwrap()).unwrap();
+    t["scans"][0]["params"]["identity"] = serde_json::json!([1.0]);
+    std::fs::write(d.join("held/truth.json"), t.to_string()).unwrap();
+    let e = fails(&mut evaluate(&d.join("train/truth.json")));
+    assert!(
+        e.contains("held/truth.json: scans[0].params.identity: 1 coefficients"),
+        "{e}"
+    );
 }

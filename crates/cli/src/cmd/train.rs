@@ -789,7 +789,7 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
     // Every input is read and checked before the fits.
     let learned = facefit_model::file::load(&args.model)?;
     let base = facefit_model::file::load(&args.base)?;
-    let truth: Truth = crate::read_json(&args.train_truth)?;
+    let truth = Truth::read(&args.train_truth, &base)?;
     let files = facefit_fit::scan_files(&args.heldout)?;
     let held = facefit_fit::read_scans(&base, &files)?;
     // What `synth` recorded of the held-out scans, where it did: the figures assume
@@ -797,7 +797,7 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
     let held_truth_path = args.heldout.join("truth.json");
     let held_truth: Option<Truth> = held_truth_path
         .is_file()
-        .then(|| crate::read_json(&held_truth_path))
+        .then(|| Truth::read(&held_truth_path, &base))
         .transpose()?;
     let mean = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
     // Neck angle errors, degrees, of the run's fitted parameters against the truth.
