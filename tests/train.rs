@@ -207,14 +207,18 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
     let model_bytes = std::fs::read(d.join("run/model.npz")).unwrap();
     let e = fails(&mut train("run"));
     assert!(
-        e.contains("holds a training run (checkpoint.bin)")
+        e.contains("holds a training run (checkpoint.bin, model.npz, params.json, train_log.jsonl, report/)")
             && e.contains("--resume")
             && e.contains("--overwrite"),
         "{e}"
     );
     assert_eq!(std::fs::read(d.join("run/model.npz")).unwrap(), model_bytes);
     let again = run(train("run").arg("--overwrite"));
-    assert!(again.contains("trained 2 iterations"), "{again}");
+    assert!(
+        again.contains("trained 2 iterations")
+            && again.contains("--overwrite: removed the earlier run's checkpoint.bin, model.npz, params.json, train_log.jsonl and report/"),
+        "{again}"
+    );
     assert_eq!(std::fs::read(d.join("run/model.npz")).unwrap(), model_bytes);
     // `facefit evaluate` of the run against the held-out scans, with `truth` as the
     // training truth.
@@ -486,7 +490,9 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
     let e = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{e}");
     assert!(
-        e.contains("non-finite at iteration 3") && e.contains("the checkpoint from before"),
+        e.contains("non-finite at iteration 3")
+            && e.contains("the checkpoint it resumed from")
+            && e.contains("wild/checkpoint.bin (iteration 2), is kept"),
         "{e}"
     );
     assert_eq!(iteration_on_disk(), 2);
@@ -683,6 +689,19 @@ fn entries(dir: &Path) -> Vec<String> {
         .collect();
     names.sort();
     names
+}
+
+/// The iterations of a run's log, in file order.
+fn logged(run_dir: &Path) -> Vec<u64> {
+    std::fs::read_to_string(run_dir.join("train_log.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["iteration"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect()
 }
 
 /// `synth` never mixes two draws in one folder: a folder that holds scans or truth.json
@@ -918,4 +937,179 @@ fn evaluate_checks_the_truth_against_the_base_model() {
         e.contains("held/truth.json: scans[0].params.identity: 1 coefficients"),
         "{e}"
     );
+}
+
+/// A run folder holds one run: a fresh run with --overwrite removes the earlier run's
+/// outputs when it starts (so that a failed one leaves only its own log, and its error
+/// speaks of no checkpoint but its own), a run resumed into another folder starts with the
+/// earlier log, and every path the run writes is checked before the training.
+#[test]
+fn a_run_folder_never_mixes_two_runs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let model = root().join("assets/ict-lite.npz");
+    run(facefit()
+        .args(["synth", "--count", "4", "--seed", "1", "--model"])
+        .arg(&model)
+        .arg("--out")
+        .arg(d.join("scans")));
+    let train_for = |out: &str, iters: &str| {
+        let mut c = facefit();
+        c.args([
+            "train",
+            "--components",
+            "2",
+            "--max-iters",
+            iters,
+            "--model",
+        ])
+        .arg(&model)
+        .arg("--scans")
+        .arg(d.join("scans"))
+        .arg("--out")
+        .arg(d.join(out));
+        c
+    };
+    let train = |out: &str| train_for(out, "3");
+    // `--out DIR/` names the outputs as DIR/model.npz, not DIR//model.npz.
+    let first = run(&mut train("run/"));
+    assert!(
+        first.contains("trained 3 iterations in")
+            && first.contains(&format!("wrote {}", d.join("run/model.npz").display()))
+            && !first.contains("//"),
+        "{first}"
+    );
+    let text = std::fs::read_to_string(root().join("fit/default.toml")).unwrap();
+    let wild = d.join("wild.toml");
+    let line = text.lines().find(|l| l.starts_with("identity = ")).unwrap();
+    std::fs::write(&wild, text.replace(line, "identity = 1e300")).unwrap();
+    let out = train("run")
+        .arg("--overwrite")
+        .arg("--config")
+        .arg(&wild)
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(
+        stdout.contains(
+            "--overwrite: removed the earlier run's checkpoint.bin, model.npz, params.json, train_log.jsonl and report/"
+        ),
+        "{stdout}"
+    );
+    assert!(
+        stderr.contains("non-finite at iteration 1")
+            && stderr.contains("this run has no checkpoint")
+            && !stderr.contains("is kept"),
+        "{stderr}"
+    );
+    // Only the failed run's own log is left.
+    assert_eq!(entries(&d.join("run")), ["train_log.jsonl"]);
+    assert_eq!(logged(&d.join("run")), [0]);
+    let e = fails(&mut train("run"));
+    assert!(
+        e.contains("holds the outputs of an earlier run (train_log.jsonl) but no checkpoint.bin to resume from")
+            && !e.contains("--resume"),
+        "{e}"
+    );
+    run(train("run").arg("--overwrite"));
+    assert_eq!(logged(&d.join("run")), [0, 1, 2]);
+
+    // Resumed into another folder: its log starts with the earlier iterations.
+    let resume = |from: &str, out: &str, iters: &str| {
+        let mut c = facefit();
+        c.args([
+            "train",
+            "--components",
+            "2",
+            "--max-iters",
+            iters,
+            "--model",
+        ])
+        .arg(&model)
+        .arg("--scans")
+        .arg(d.join("scans"))
+        .arg("--out")
+        .arg(d.join(out))
+        .arg("--resume")
+        .arg(d.join(from));
+        c
+    };
+    let more = run(&mut resume("run", "more", "5"));
+    assert!(
+        more.contains("copied iterations 0 to 2 of")
+            && more.contains("trained 2 more iterations (5 in all) in"),
+        "{more}"
+    );
+    assert_eq!(logged(&d.join("more")), [0, 1, 2, 3, 4]);
+    check_iterations(&d.join("more"), 5);
+    let again = run(&mut resume("more", "more", "5"));
+    assert!(
+        again.contains("trained 0 more iterations (5 in all) in") && !again.contains("each"),
+        "{again}"
+    );
+    let e = fails(&mut resume("run", "more", "6"));
+    assert!(
+        e.contains("holds the outputs of a run (checkpoint.bin") && e.contains("resume into"),
+        "{e}"
+    );
+
+    // A checkpoint with a NaN: named at load, before any other work.
+    std::fs::create_dir_all(d.join("nan")).unwrap();
+    let mut bytes = std::fs::read(d.join("run/checkpoint.bin")).unwrap();
+    let n = bytes.len();
+    bytes[n - 8..].copy_from_slice(&f64::NAN.to_le_bytes());
+    std::fs::write(d.join("nan/checkpoint.bin"), &bytes).unwrap();
+    let out = resume("nan", "nan", "5").output().unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(
+        !out.status.success()
+            && stderr.contains("nan/checkpoint.bin: translation.v: NaN at row 2, column 3"),
+        "{stderr}"
+    );
+    assert!(stdout.is_empty(), "{stdout}");
+
+    // Paths the run writes, checked before the training: a file where report/ goes, a
+    // stray model.npz with no checkpoint.
+    std::fs::create_dir_all(d.join("rz")).unwrap();
+    std::fs::write(d.join("rz/report"), "").unwrap();
+    let out = train("rz").output().unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(
+        !out.status.success()
+            && stderr.contains("rz/report: a file, where the run writes its report folder"),
+        "{stderr}"
+    );
+    assert!(!stdout.contains("initialised"), "{stdout}");
+    assert_eq!(entries(&d.join("rz")), ["report"]);
+    std::fs::create_dir_all(d.join("stray")).unwrap();
+    std::fs::write(d.join("stray/model.npz"), "").unwrap();
+    let e = fails(&mut train("stray"));
+    assert!(
+        e.contains("holds the outputs of an earlier run (model.npz) but no checkpoint.bin"),
+        "{e}"
+    );
+    // No iteration: no figure per iteration.
+    let none = run(&mut train_for("zero", "0"));
+    assert!(
+        none.contains("trained 0 iterations in") && !none.contains("each"),
+        "{none}"
+    );
+}
+
+/// report.json's iteration count.
+fn check_iterations(run_dir: &Path, iterations: u64) {
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("report/report.json")).unwrap())
+            .unwrap();
+    assert_eq!(v["iterations"], iterations, "{v}");
 }

@@ -44,7 +44,7 @@ pub fn run(args: Args) -> Result<()> {
     let mut trainer = facefit_fit::Trainer::new(problem, config, params, Basis::Frozen);
     let work = std::env::temp_dir().join(format!("facefit-fit-{}", std::process::id()));
     // No checkpoints: a fit is redone from its initialisation rather than resumed.
-    let finished = optimise(&mut trainer, &work, None, "fit", false)?;
+    let finished = optimise(&mut trainer, &work, None, "fit", false, None)?;
     let _ = std::fs::remove_dir_all(&work);
     if !finished {
         return Err(crate::Interrupted.into());

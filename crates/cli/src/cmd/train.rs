@@ -8,7 +8,8 @@
 //! scale, with a legend), `report/error.png` (per-vertex RMS error of the training fit over
 //! the scans, mm, front and side, with a colour bar) and `report/report.json`
 //! (`data_schema/train_report.schema.json`: final loss, error figures and the process's peak
-//! resident memory).
+//! resident memory). A folder holds one run: a fresh run refuses a folder with another's
+//! outputs unless `--overwrite`, which removes them as the new run starts.
 
 use super::synth::Truth;
 use crate::picture::{self, View};
@@ -26,7 +27,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 /// Arguments of `facefit train`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Example:\n  facefit train --model base.npz --scans scans/ --components 53 --out run/\n  (the built-in recipe, fit/default.toml; --config recipe.toml trains with another)\n  (Ctrl-C or SIGTERM writes run/checkpoint.bin and exits with status 130; continue with --resume run/;\n   a folder that holds a run is refused unless --resume or --overwrite is given)\n\nWrites run/model.npz, params.json, train_log.jsonl and report/: loss.png (each loss term\nper iteration), error.png (per-vertex error heatmap, mm) and report.json (peak memory)."
+    after_help = "Example:\n  facefit train --model base.npz --scans scans/ --components 53 --out run/\n  (the built-in recipe, fit/default.toml; --config recipe.toml trains with another)\n  (Ctrl-C or SIGTERM writes run/checkpoint.bin and exits with status 130; continue with --resume run/;\n   a folder that holds a run is refused unless --resume or --overwrite is given;\n   --resume run/ --out other/ continues it in an empty other/, its log starting with run/'s)\n\nWrites run/model.npz, params.json, train_log.jsonl and report/: loss.png (each loss term\nper iteration), error.png (per-vertex error heatmap, mm) and report.json (peak memory)."
 )]
 pub struct Args {
     /// Base model (.npz): template, expressions and rig are kept; the identity basis is learned.
@@ -52,8 +53,9 @@ pub struct Args {
     /// Override the recipe's max_iters.
     #[arg(long)]
     pub max_iters: Option<usize>,
-    /// Start afresh in an --out folder that holds an earlier run (its checkpoint, log,
-    /// model and report are replaced); without it such a folder is refused.
+    /// Start afresh in an --out folder that holds an earlier run's outputs (its checkpoint,
+    /// log, model, parameters and report are removed once the new run's initialisation has
+    /// succeeded); without it such a folder is refused.
     #[arg(long, conflicts_with = "resume")]
     pub overwrite: bool,
     /// Restrict the vertex data term to this model region (e.g. face). A resumed run keeps
@@ -139,12 +141,15 @@ fn zero_params(problem: &Problem, k: usize) -> Params {
 
 /// Runs Adam to the end with a progress bar, the JSONL log and, with `checkpoints`,
 /// `out/checkpoint.bin`. Returns false when interrupted (the checkpoint written).
+/// `resumed_from` is the checkpoint the trainer was restored from and its iteration, for
+/// a loss that turns non-finite to say which checkpoint of this run is left.
 pub fn optimise(
     trainer: &mut Trainer,
     out: &Path,
     stop_after: Option<usize>,
     label: &str,
     checkpoints: bool,
+    resumed_from: Option<(&Path, usize)>,
 ) -> Result<bool> {
     std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
     let stop = Arc::new(AtomicBool::new(false));
@@ -215,15 +220,21 @@ pub fn optimise(
             Ok(r) => r,
             Err(e @ FitError::NonFinite { .. }) => {
                 bar.abandon();
-                let kept = match saved {
-                    Some(i) => format!(
-                        "the last good checkpoint, of iteration {i}, is kept in {}",
+                // Only a checkpoint of this run is spoken of: one this call wrote, or the
+                // one it resumed from.
+                let kept = match (saved, resumed_from) {
+                    _ if !checkpoints => bail!("{e}"),
+                    (Some(i), _) => format!(
+                        "the last good checkpoint of this run, of iteration {i}, is kept in {}",
                         ckpt.display()
                     ),
-                    None if ckpt.is_file() => {
-                        format!("the checkpoint from before, {}, is kept", ckpt.display())
-                    }
-                    None => "no checkpoint was written before it".to_string(),
+                    (None, Some((from, i))) => format!(
+                        "the checkpoint it resumed from, {} (iteration {i}), is kept",
+                        from.display()
+                    ),
+                    (None, None) => format!(
+                        "this run has no checkpoint: none was written before it (checkpoint_every = {every})"
+                    ),
                 };
                 bail!("{e}; {kept}");
             }
@@ -526,18 +537,29 @@ pub struct ReportFile {
 /// Trains and writes the run folder.
 pub fn run(args: Args) -> Result<()> {
     // An earlier run in the folder is not replaced unless asked: hours of training may be
-    // in its checkpoint.
-    if args.resume.is_none()
-        && !args.overwrite
-        && let Some(f) = ["checkpoint.bin", "model.npz"]
-            .iter()
-            .find(|f| args.out.join(f).is_file())
-    {
-        bail!(
-            "{}: holds a training run ({f}); continue it with --resume {}, or pass --overwrite to start afresh",
-            args.out.display(),
-            args.out.display()
-        );
+    // in its checkpoint. Checked before any work, as is every path the run writes.
+    let present = run_outputs(&args.out)?;
+    let into_itself = args
+        .resume
+        .as_deref()
+        .is_some_and(|dir| same_folder(dir, &args.out));
+    if !present.is_empty() && !args.overwrite && !into_itself {
+        let what = present.join(", ");
+        let out = args.out.display();
+        if let Some(dir) = &args.resume {
+            bail!(
+                "{out}: holds the outputs of a run ({what}); resume into {} itself, or into an --out folder that holds no run",
+                dir.display()
+            );
+        } else if present.iter().any(|f| f == "checkpoint.bin") {
+            bail!(
+                "{out}: holds a training run ({what}); continue it with --resume {out}, or pass --overwrite to start afresh"
+            );
+        } else {
+            bail!(
+                "{out}: holds the outputs of an earlier run ({what}) but no checkpoint.bin to resume from; pass --overwrite to replace them, or choose another --out"
+            );
+        }
     }
     // A resumed run's checkpoint is read first: a bad one fails before any other work, and
     // the recipe it holds is the one the run goes on with unless `--config` names another.
@@ -546,9 +568,12 @@ pub fn run(args: Args) -> Result<()> {
             let path = dir.join("checkpoint.bin");
             let bytes =
                 std::fs::read(&path).with_context(|| format!("{}: cannot read", path.display()))?;
+            // The whole file is checked here (header against arrays, every value finite),
+            // before the scans are read.
+            let at = facefit_fit::check_checkpoint(&bytes, &path)?;
             let stored = facefit_fit::checkpoint_config(&bytes, &path)?;
             let data = facefit_fit::checkpoint_data(&bytes, &path)?;
-            Some((path, bytes, stored, data))
+            Some((path, bytes, stored, data, at))
         }
         None => None,
     };
@@ -595,13 +620,13 @@ pub fn run(args: Args) -> Result<()> {
             );
         }
     }
-    if let (Some((_, _, Some(stored), _)), None) = (&resume, &args.config) {
+    if let (Some((_, _, Some(stored), ..)), None) = (&resume, &args.config) {
         config = stored.clone();
     }
     if let Some(m) = args.max_iters {
         config.max_iters = m;
     }
-    if let (Some((path, _, Some(stored), _)), Some(given)) = (&resume, &args.config) {
+    if let (Some((path, _, Some(stored), ..)), Some(given)) = (&resume, &args.config) {
         let keys = config.differences(stored);
         if !keys.is_empty() {
             crate::say(&format!(
@@ -625,6 +650,7 @@ pub fn run(args: Args) -> Result<()> {
     // fails first.
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("{}: cannot create the run folder", args.out.display()))?;
+    let resumed_from = resume.as_ref().map(|r| (r.0.clone(), r.4));
     let mut trainer = match resume {
         Some((path, bytes, ..)) => {
             let params = zero_params(&problem, k);
@@ -638,6 +664,17 @@ pub fn run(args: Args) -> Result<()> {
                     .as_ref()
                     .map_or(String::new(), |r| format!(" (vertex term on region {r})"))
             ));
+            // Resumed into another folder: the log there starts with the earlier
+            // iterations, where the resumed folder's log holds them all.
+            if let Some(dir) = args.resume.as_deref().filter(|_| !into_itself)
+                && let Some(said) = carry_log(
+                    &dir.join("train_log.jsonl"),
+                    &args.out.join("train_log.jsonl"),
+                    t.iteration,
+                )?
+            {
+                crate::say(&said);
+            }
             t
         }
         None => {
@@ -659,15 +696,31 @@ pub fn run(args: Args) -> Result<()> {
                 start.elapsed().as_secs_f64(),
                 t.evaluate().last().map_or(0.0, |x| x.1)
             ));
-            // A fresh run starts a fresh log.
-            let _ = std::fs::remove_file(args.out.join("train_log.jsonl"));
+            // A fresh run starts in a folder that holds no other run's outputs, so that
+            // none is left mixed with this one's (refused above without --overwrite).
+            remove_run_outputs(&args.out)?;
+            if !present.is_empty() {
+                crate::say(&format!(
+                    "--overwrite: removed the earlier run's {} from {}",
+                    and_list(&present),
+                    args.out.display()
+                ));
+            }
             t
         }
     };
     trainer.data = Some(data);
     let start = std::time::Instant::now();
     let first_iteration = trainer.iteration;
-    if !optimise(&mut trainer, &args.out, args.stop_after, "train", true)? {
+    let resumed_from = resumed_from.as_ref().map(|(p, i)| (p.as_path(), *i));
+    if !optimise(
+        &mut trainer,
+        &args.out,
+        args.stop_after,
+        "train",
+        true,
+        resumed_from,
+    )? {
         return Err(crate::Interrupted.into());
     }
     let optimise_seconds = start.elapsed().as_secs_f64();
@@ -710,17 +763,204 @@ pub fn run(args: Args) -> Result<()> {
             peak_resident_bytes: peak,
         },
     )?;
+    let taken = trainer.iteration - first_iteration;
+    let trained = match resumed_from {
+        Some(_) => format!(
+            "trained {taken} more {} ({} in all)",
+            iterations(taken),
+            trainer.iteration
+        ),
+        None => format!("trained {taken} {}", iterations(taken)),
+    };
+    let each = if taken > 0 {
+        format!(" ({:.2} s each)", optimise_seconds / taken as f64)
+    } else {
+        String::new()
+    };
     crate::say(&format!(
-        "trained {} iterations in {optimise_seconds:.1} s ({:.2} s each), then {:.1} s for the gauge fix and outputs; training fit RMS {rms:.3} mm (per vertex: max {:.2} mm, median {:.2} mm); peak memory {}; wrote {}/model.npz, params.json, report/",
-        trainer.iteration,
-        optimise_seconds / (trainer.iteration - first_iteration).max(1) as f64,
+        "{trained} in {optimise_seconds:.1} s{each}, then {:.1} s for the gauge fix and outputs; training fit RMS {rms:.3} mm (per vertex: max {:.2} mm, median {:.2} mm); peak memory {}; wrote {}, {}, {}",
         seconds - optimise_seconds,
         vertex_error.max_mm,
         vertex_error.median_mm,
         describe_bytes(peak),
-        args.out.display()
+        args.out.join("model.npz").display(),
+        args.out.join("params.json").display(),
+        report.join("").display()
     ));
     Ok(())
+}
+
+/// "iteration" or "iterations".
+fn iterations(n: usize) -> &'static str {
+    if n == 1 { "iteration" } else { "iterations" }
+}
+
+/// `a`, `a and b`, `a, b and c`.
+fn and_list(items: &[String]) -> String {
+    match items {
+        [] => String::new(),
+        [one] => one.clone(),
+        [rest @ .., last] => format!("{} and {last}", rest.join(", ")),
+    }
+}
+
+/// The files a run writes into its folder, besides `report/`.
+pub const RUN_FILES: [&str; 4] = [
+    "checkpoint.bin",
+    "model.npz",
+    "params.json",
+    "train_log.jsonl",
+];
+
+/// The files of a run's `report/` folder.
+pub const REPORT_FILES: [&str; 3] = ["loss.png", "error.png", "report.json"];
+
+/// A periodic checkpoint before its step has succeeded (see [`optimise`]).
+const NEXT_CHECKPOINT: &str = ".checkpoint.next.bin";
+
+/// What an earlier run left in the run folder `out`: the [`RUN_FILES`] present, then
+/// `report/` where it holds any of the [`REPORT_FILES`]; empty where `out` does not
+/// exist. Refuses, naming the path and what the run writes there, an `out` that is not
+/// a folder, a folder where a run file goes, and a file where `report/` goes.
+pub fn run_outputs(out: &Path) -> Result<Vec<String>> {
+    let kind = |p: &Path| match std::fs::symlink_metadata(p) {
+        Ok(m) => Ok(Some(m.is_dir() || (m.is_symlink() && p.is_dir()))),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(anyhow::Error::new(e).context(format!("{}: cannot read", p.display()))),
+    };
+    match kind(out)? {
+        None => return Ok(Vec::new()),
+        Some(false) => bail!(
+            "{}: not a folder; --out names the run folder (model.npz, params.json, train_log.jsonl, checkpoint.bin, report/)",
+            out.display()
+        ),
+        Some(true) => {}
+    }
+    let mut present = Vec::new();
+    let as_file = |p: &Path, what: &str| -> Result<bool> {
+        match kind(p)? {
+            Some(true) => bail!(
+                "{}: a folder, where the run writes its {what} file; move it away or choose another --out",
+                p.display()
+            ),
+            found => Ok(found.is_some()),
+        }
+    };
+    for f in RUN_FILES.iter().chain(&[NEXT_CHECKPOINT]) {
+        if as_file(&out.join(f), f)? && *f != NEXT_CHECKPOINT {
+            present.push(f.to_string());
+        }
+    }
+    let report = out.join("report");
+    match kind(&report)? {
+        Some(false) => bail!(
+            "{}: a file, where the run writes its report folder ({}); move it away or choose another --out",
+            report.display(),
+            REPORT_FILES.join(", ")
+        ),
+        Some(true) => {
+            let mut any = false;
+            for f in REPORT_FILES {
+                any |= as_file(&report.join(f), &format!("report/{f}"))?;
+            }
+            if any {
+                present.push("report/".into());
+            }
+        }
+        None => {}
+    }
+    Ok(present)
+}
+
+/// Removes what a run writes into `out` (the [`RUN_FILES`], a periodic checkpoint left
+/// beside the checkpoint, the [`REPORT_FILES`], and `report/` where that leaves it
+/// empty); other files are left alone.
+fn remove_run_outputs(out: &Path) -> Result<()> {
+    let files = RUN_FILES
+        .iter()
+        .chain(&[NEXT_CHECKPOINT])
+        .map(|f| out.join(f))
+        .chain(REPORT_FILES.iter().map(|f| out.join("report").join(f)));
+    for p in files {
+        match std::fs::remove_file(&p) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => {
+                return Err(
+                    anyhow::Error::new(e).context(format!("{}: cannot remove", p.display()))
+                );
+            }
+        }
+    }
+    // Only where empty: a file of the user's in it stays.
+    let _ = std::fs::remove_dir(out.join("report"));
+    Ok(())
+}
+
+/// Whether `a` and `b` name the same existing folder.
+fn same_folder(a: &Path, b: &Path) -> bool {
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => false,
+    }
+}
+
+/// For a run resumed at `iteration` into another folder: writes the lines of iterations
+/// `0..iteration` of the resumed folder's log `from` as the new log `to` (the last line of
+/// an iteration, as [`read_log`] reads it), where `from` holds every one of them. Returns
+/// what it did, or why it copied nothing, for the user; `None` at iteration 0.
+pub fn carry_log(from: &Path, to: &Path, iteration: usize) -> Result<Option<String>> {
+    if iteration == 0 {
+        return Ok(None);
+    }
+    let fresh = format!("{} holds the iterations from {iteration} on", to.display());
+    let text = match std::fs::read_to_string(from) {
+        Ok(t) => t,
+        Err(e) => {
+            return Ok(Some(format!(
+                "note: {}: cannot read ({e}); {fresh}",
+                from.display()
+            )));
+        }
+    };
+    let mut lines = std::collections::BTreeMap::new();
+    for line in text.lines() {
+        if let Ok(v) = serde_json::from_str::<serde_json::Value>(line)
+            && let Some(i) = v["iteration"].as_u64().filter(|i| *i < iteration as u64)
+            && v["loss"].is_number()
+        {
+            lines.insert(i, line);
+        }
+    }
+    if lines.len() != iteration {
+        let missing: Vec<String> = (0..iteration as u64)
+            .filter(|i| !lines.contains_key(i))
+            .take(5)
+            .map(|i| i.to_string())
+            .collect();
+        return Ok(Some(format!(
+            "note: {} lacks iteration {}{} of the {iteration} before the checkpoint, so it is not copied; {fresh}",
+            from.display(),
+            missing.join(", "),
+            if iteration - lines.len() > missing.len() {
+                ", …"
+            } else {
+                ""
+            }
+        )));
+    }
+    let mut out = String::new();
+    for line in lines.values() {
+        out.push_str(line);
+        out.push('\n');
+    }
+    crate::write_atomic(to, out.as_bytes())?;
+    Ok(Some(format!(
+        "copied iterations 0 to {} of {} into {}",
+        iteration - 1,
+        from.display(),
+        to.display()
+    )))
 }
 
 /// What makes the held-out figures mean less than they seem, from the held-out scans'
@@ -929,6 +1169,100 @@ mod tests {
         assert_eq!(got, [(0, 4.0), (1, 3.1), (2, 2.0)]);
         assert_eq!(log[2].terms["vertex"], 2.0);
         assert!(read_log(&dir.path().join("missing.jsonl")).is_empty());
+    }
+
+    /// What an earlier run left is listed (the report only where it holds a report
+    /// file), a path of the wrong kind is refused naming it, and the removal takes the
+    /// run's outputs and nothing else.
+    #[test]
+    fn run_outputs_are_listed_checked_and_removed() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("run");
+        assert!(run_outputs(&out).unwrap().is_empty());
+        std::fs::create_dir_all(out.join("report")).unwrap();
+        assert!(run_outputs(&out).unwrap().is_empty());
+        for f in [
+            "model.npz",
+            "train_log.jsonl",
+            ".checkpoint.next.bin",
+            "notes.txt",
+            "report/loss.png",
+            "report/mine.txt",
+        ] {
+            std::fs::write(out.join(f), b"x").unwrap();
+        }
+        assert_eq!(
+            run_outputs(&out).unwrap(),
+            ["model.npz", "train_log.jsonl", "report/"]
+        );
+        assert_eq!(
+            and_list(&run_outputs(&out).unwrap()),
+            "model.npz, train_log.jsonl and report/"
+        );
+        remove_run_outputs(&out).unwrap();
+        assert!(run_outputs(&out).unwrap().is_empty());
+        assert!(!out.join(".checkpoint.next.bin").exists());
+        // The user's files stay, and with them the report folder.
+        assert!(out.join("notes.txt").is_file() && out.join("report/mine.txt").is_file());
+        std::fs::remove_file(out.join("report/mine.txt")).unwrap();
+        std::fs::write(out.join("report/error.png"), b"x").unwrap();
+        remove_run_outputs(&out).unwrap();
+        assert!(!out.join("report").exists());
+
+        std::fs::write(out.join("report"), b"").unwrap();
+        let e = run_outputs(&out).unwrap_err().to_string();
+        assert!(
+            e.contains("run/report: a file, where the run writes its report folder"),
+            "{e}"
+        );
+        std::fs::remove_file(out.join("report")).unwrap();
+        std::fs::create_dir_all(out.join("params.json")).unwrap();
+        let e = run_outputs(&out).unwrap_err().to_string();
+        assert!(
+            e.contains("run/params.json: a folder, where the run writes its params.json file"),
+            "{e}"
+        );
+        let e = run_outputs(&out.join("notes.txt")).unwrap_err().to_string();
+        assert!(e.contains("notes.txt: not a folder"), "{e}");
+    }
+
+    /// A run resumed into another folder starts its log with the resumed folder's lines of
+    /// the iterations before the checkpoint (the last of each), where every one is there.
+    #[test]
+    fn a_log_is_carried_only_when_it_holds_every_earlier_iteration() {
+        let dir = tempfile::tempdir().unwrap();
+        let (from, to) = (dir.path().join("a.jsonl"), dir.path().join("b/log.jsonl"));
+        let lines = [
+            record(0, &[("vertex", 4.0)]),
+            record(1, &[("vertex", 3.0)]),
+            record(1, &[("vertex", 3.5)]),
+            record(2, &[("vertex", 2.5)]),
+            record(3, &[("vertex", 2.0)]),
+        ];
+        std::fs::write(&from, lines.join("\n")).unwrap();
+        assert_eq!(carry_log(&from, &to, 0).unwrap(), None);
+        let said = carry_log(&from, &to, 3).unwrap().unwrap();
+        assert!(said.starts_with("copied iterations 0 to 2 of"), "{said}");
+        let copied: Vec<(u64, f64)> = read_log(&to)
+            .iter()
+            .map(|r| (r.iteration, r.loss))
+            .collect();
+        assert_eq!(copied, [(0, 4.0), (1, 3.5), (2, 2.5)]);
+        assert_eq!(std::fs::read_to_string(&to).unwrap().lines().count(), 3);
+        // Iteration 1 missing: nothing copied, and said.
+        std::fs::remove_file(&to).unwrap();
+        std::fs::write(&from, [&lines[0], &lines[3]].map(|l| l.as_str()).join("\n")).unwrap();
+        let said = carry_log(&from, &to, 3).unwrap().unwrap();
+        assert!(
+            said.contains("lacks iteration 1 of the 3") && said.contains("from 3 on"),
+            "{said}"
+        );
+        assert!(!to.exists());
+        let said = carry_log(&dir.path().join("none.jsonl"), &to, 3)
+            .unwrap()
+            .unwrap();
+        assert!(said.contains("none.jsonl: cannot read"), "{said}");
+        assert!(!to.exists());
     }
 
     #[test]
