@@ -43,6 +43,15 @@ pub enum MeshError {
         /// Its position.
         position: [f64; 3],
     },
+    /// A file cannot be written there: its folder is missing or not a folder, or the path
+    /// is a folder ([`crate::check_destination`]).
+    #[error("{path}: {message}")]
+    Destination {
+        /// The destination.
+        path: PathBuf,
+        /// What is wrong with it.
+        message: String,
+    },
     /// The file extension names no format we read or write.
     #[error("{path}: unknown mesh format (expected .obj or .ply)")]
     UnknownFormat {

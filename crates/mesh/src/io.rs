@@ -6,7 +6,9 @@
 //! round trip is exact). Every write goes through [`write_atomic`]: the bytes go to a
 //! temporary file in the destination's folder, which is flushed to disk and then renamed
 //! over the destination. A failed or interrupted write therefore leaves either the old file
-//! or the complete new one, never a half-written file.
+//! or the complete new one, never a half-written file. [`stage`] does the same in two steps
+//! (write now, [`Staged::commit`] later), for commands whose outputs must all succeed
+//! before any is replaced, and [`check_destination`] checks a path before any work.
 
 use std::fs::{File, OpenOptions};
 use std::io::{self, BufWriter};
@@ -78,6 +80,7 @@ pub fn write_mesh(path: impl AsRef<Path>, mesh: &Mesh) -> Result<(), MeshError> 
 static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
 
 /// Removes the temporary file unless the write completed.
+#[derive(Debug)]
 struct TempGuard {
     path: PathBuf,
     armed: bool,
@@ -128,6 +131,65 @@ pub fn write_atomic_with<F>(
 where
     F: FnOnce(&mut BufWriter<File>) -> io::Result<()>,
 {
+    stage_with(path, durability, write)?.commit()
+}
+
+/// A complete new version of a file, written to a temporary file in the destination's
+/// folder but not yet renamed over the destination: [`Staged::commit`] replaces the
+/// destination, dropping it removes the temporary file and leaves the destination as it
+/// was.
+///
+/// A command with several outputs stages every output that depends on the others, then
+/// writes its main output and commits the rest, so that a failure on the way replaces
+/// nothing.
+#[derive(Debug)]
+#[must_use = "a staged file is removed unless it is committed"]
+pub struct Staged {
+    guard: TempGuard,
+    dest: PathBuf,
+}
+
+impl Staged {
+    /// The file this will replace.
+    pub fn path(&self) -> &Path {
+        &self.dest
+    }
+
+    /// Renames the temporary file onto the destination.
+    ///
+    /// # Errors
+    /// [`MeshError::Io`] naming the destination; the temporary file is removed then.
+    pub fn commit(mut self) -> Result<(), MeshError> {
+        std::fs::rename(&self.guard.path, &self.dest).map_err(|error| MeshError::Io {
+            path: self.dest.clone(),
+            error,
+        })?;
+        self.guard.armed = false;
+        Ok(())
+    }
+}
+
+/// Writes what `write` produces to a temporary file beside `path`, synced, for a later
+/// [`Staged::commit`]; see [`write_atomic`].
+///
+/// # Errors
+/// [`MeshError::Io`] naming `path`, with the closure's or the file system's error.
+pub fn stage<F>(path: impl AsRef<Path>, write: F) -> Result<Staged, MeshError>
+where
+    F: FnOnce(&mut BufWriter<File>) -> io::Result<()>,
+{
+    stage_with(path, Durability::Synced, write)
+}
+
+/// [`stage`] with an explicit [`Durability`].
+pub fn stage_with<F>(
+    path: impl AsRef<Path>,
+    durability: Durability,
+    write: F,
+) -> Result<Staged, MeshError>
+where
+    F: FnOnce(&mut BufWriter<File>) -> io::Result<()>,
+{
     let path = path.as_ref();
     let io_err = |source: io::Error| MeshError::Io {
         path: path.to_path_buf(),
@@ -139,10 +201,7 @@ where
             "destination has no file name",
         ))
     })?;
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
+    let dir = parent_or_dot(path);
     let (file, guard) = loop {
         let n = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
         let mut tmp_name = std::ffi::OsString::from(".");
@@ -171,10 +230,61 @@ where
         file.sync_all().map_err(io_err)?;
     }
     drop(file);
-    let mut guard = guard;
-    std::fs::rename(&guard.path, path).map_err(io_err)?;
-    guard.armed = false;
+    Ok(Staged {
+        guard,
+        dest: path.to_path_buf(),
+    })
+}
+
+/// The folder `path` lies in (`.` for a bare file name).
+fn parent_or_dot(path: &Path) -> &Path {
+    match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    }
+}
+
+/// Checks, before any work, that [`write_atomic`] can create or replace `path`: it has a
+/// file name, its folder exists and is a folder, and `path` itself is not a folder.
+/// (Permissions and free space are only known when writing.)
+///
+/// # Errors
+/// [`MeshError::Destination`] saying which of these fails.
+pub fn check_destination(path: impl AsRef<Path>) -> Result<(), MeshError> {
+    let path = path.as_ref();
+    let bad = |message: String| MeshError::Destination {
+        path: path.to_path_buf(),
+        message,
+    };
+    if path.file_name().is_none() {
+        return Err(bad("names no file (it ends in '..' or '/')".into()));
+    }
+    let dir = parent_or_dot(path);
+    match std::fs::metadata(dir) {
+        Ok(m) if m.is_dir() => {}
+        Ok(_) => {
+            return Err(bad(format!("{} is a file, not a folder", dir.display())));
+        }
+        Err(e) if e.kind() == io::ErrorKind::NotFound => {
+            return Err(bad(format!("the folder {} does not exist", dir.display())));
+        }
+        Err(e) => return Err(bad(format!("cannot use the folder {}: {e}", dir.display()))),
+    }
+    if path.is_dir() {
+        return Err(bad("is a folder; name a file to write".into()));
+    }
     Ok(())
+}
+
+/// [`MeshFormat::from_path`] and [`check_destination`] for a mesh about to be written.
+///
+/// # Errors
+/// [`MeshError::UnknownFormat`] or [`MeshError::Destination`].
+pub fn check_mesh_destination(path: impl AsRef<Path>) -> Result<MeshFormat, MeshError> {
+    let path = path.as_ref();
+    let format = MeshFormat::from_path(path)?;
+    check_destination(path)?;
+    Ok(format)
 }
 
 impl Mesh {

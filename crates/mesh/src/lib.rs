@@ -18,7 +18,8 @@ mod topology;
 pub use edges::Edges;
 pub use error::MeshError;
 pub use io::{
-    Durability, MeshFormat, check_topology, read_mesh, write_atomic, write_atomic_with, write_mesh,
+    Durability, MeshFormat, Staged, check_destination, check_mesh_destination, check_topology,
+    read_mesh, stage, stage_with, write_atomic, write_atomic_with, write_mesh,
 };
 pub use laplacian::{apply_laplacian, cotangent_laplacian, uniform_laplacian};
 pub use normals::{face_vector_areas, vertex_normals};

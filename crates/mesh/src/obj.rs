@@ -14,7 +14,12 @@
 //!   name form one group and groups without faces are dropped.
 //! - `mtllib name`: the first one is kept in [`Topology::mtllib`].
 //! - Comments, `vn`, `o`, `g`, `s`, `l`, `p` and any other statement are skipped. Line
-//!   continuations (`\` at line end) are not supported.
+//!   continuations (`\` at line end) are not supported. A UTF-8 byte-order mark at the
+//!   start is skipped.
+//!
+//! A file without vertices is refused, naming what it is instead where that is clear:
+//! empty, binary data (not a text OBJ file), a PLY file (first line `ply`) or text with no
+//! OBJ statement at all. Unknown statements in a file that has vertices are skipped.
 //!
 //! Numbers are parsed straight from the bytes: every token is checked to end at white
 //! space and is converted with a correctly rounded parser, so the value equals Rust's
@@ -276,6 +281,47 @@ fn parse_f64(token: &[u8]) -> Option<f64> {
     fast_float2::parse::<f64, _>(token).ok()
 }
 
+/// Whether `keyword` starts a statement of the OBJ format other than those parsed (or a
+/// comment).
+fn is_obj_keyword(keyword: &[u8]) -> bool {
+    keyword.starts_with(b"#")
+        || matches!(
+            keyword,
+            b"vn"
+                | b"vp"
+                | b"o"
+                | b"g"
+                | b"s"
+                | b"l"
+                | b"p"
+                | b"mg"
+                | b"cstype"
+                | b"deg"
+                | b"bmat"
+                | b"step"
+                | b"curv"
+                | b"curv2"
+                | b"surf"
+                | b"parm"
+                | b"trim"
+                | b"hole"
+                | b"scrv"
+                | b"sp"
+                | b"end"
+                | b"con"
+                | b"bevel"
+                | b"c_interp"
+                | b"d_interp"
+                | b"lod"
+                | b"maplib"
+                | b"usemap"
+                | b"shadow_obj"
+                | b"trace_obj"
+                | b"ctech"
+                | b"stech"
+        )
+}
+
 /// Splits a face corner `v[/[vt][/vn]]` at its slashes.
 #[inline]
 fn split_corner(token: &[u8]) -> (&[u8], Option<&[u8]>, Option<&[u8]>) {
@@ -328,6 +374,11 @@ struct ObjParser<'p> {
     max_vertex: Option<(u32, usize)>,
     /// The same for texture indices.
     max_uv: Option<(u32, usize)>,
+    /// Whether a skipped line was an OBJ statement or comment (for the message about a
+    /// file without vertices).
+    any_statement: bool,
+    /// Whether a skipped line held anything but white space.
+    any_text: bool,
 }
 
 impl<'p> ObjParser<'p> {
@@ -345,6 +396,8 @@ impl<'p> ObjParser<'p> {
             faces_have_uvs: None,
             max_vertex: None,
             max_uv: None,
+            any_statement: false,
+            any_text: false,
         }
     }
 
@@ -365,6 +418,8 @@ impl<'p> ObjParser<'p> {
     }
 
     fn parse(mut self, bytes: &[u8]) -> Result<Mesh, MeshError> {
+        let bytes = bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(bytes);
+        self.check_text(bytes)?;
         // A rough guess from the ICT files (about 30 bytes per line) saves most regrowth.
         self.positions.reserve(bytes.len() / 100);
         let mut start = 0;
@@ -375,6 +430,34 @@ impl<'p> ObjParser<'p> {
             start = end + 1;
         }
         self.finish()
+    }
+
+    /// Refuses content that is plainly not OBJ text before it is parsed as such (where it
+    /// would be read as unknown statements): a PLY file or binary data, judged from the
+    /// first 8 KiB.
+    fn check_text(&self, bytes: &[u8]) -> Result<(), MeshError> {
+        let not_obj = |message: String| self.error_at(0, message);
+        let first_line = &bytes[..find_newline(bytes, 0)];
+        if first_line.strip_suffix(b"\r").unwrap_or(first_line) == b"ply" {
+            return Err(not_obj(
+                "looks like a PLY file (its first line is 'ply'), not OBJ text; name it .ply"
+                    .into(),
+            ));
+        }
+        let head = &bytes[..bytes.len().min(8192)];
+        // Text has no NUL bytes and hardly any other control characters (an old file may
+        // end in one Ctrl-Z); random bytes have about one in ten.
+        let control = |b: u8| (b < 0x20 && !is_space(b) && b != b'\n') || b == 0x7f;
+        let nul = head.iter().position(|&b| b == 0);
+        let n_control = head.iter().filter(|&&b| control(b)).count();
+        if nul.is_some() || n_control > 8 + head.len() / 100 {
+            let at = nul.unwrap_or_else(|| head.iter().position(|&b| control(b)).unwrap_or(0));
+            return Err(not_obj(format!(
+                "not a text OBJ file: it holds binary data (byte 0x{:02x} at offset {at})",
+                head[at]
+            )));
+        }
+        Ok(())
     }
 
     fn statement(&mut self, line: &[u8]) -> Result<(), MeshError> {
@@ -397,7 +480,13 @@ impl<'p> ObjParser<'p> {
                 }
                 Ok(())
             }
-            _ => Ok(()),
+            other => {
+                self.any_text = true;
+                if !self.any_statement && is_obj_keyword(other) {
+                    self.any_statement = true;
+                }
+                Ok(())
+            }
         }
     }
 
@@ -571,6 +660,30 @@ impl<'p> ObjParser<'p> {
 
     fn finish(mut self) -> Result<Mesh, MeshError> {
         let n_faces = self.face_offsets.len() - 1;
+        if self.positions.is_empty() {
+            let any = self.any_statement
+                || n_faces > 0
+                || !self.uvs.is_empty()
+                || self.mtllib.is_some()
+                || !self.groups.is_empty();
+            return Err(self.error_at(
+                0,
+                if !any && !self.any_text {
+                    "empty file; expected OBJ text with 'v x y z' and 'f' lines".to_string()
+                } else if any {
+                    "no vertices ('v x y z' lines); a mesh needs at least one".to_string()
+                } else {
+                    let lines = match self.line_no {
+                        1 => "its one line is not".to_string(),
+                        n => format!("none of its {n} lines is"),
+                    };
+                    format!(
+                        "not an OBJ file: {lines} an OBJ statement (expected lines such as \
+                         'v x y z' and 'f 1 2 3')"
+                    )
+                },
+            ));
+        }
         if let Some((max, line)) = self.max_vertex
             && max as usize >= self.positions.len()
         {

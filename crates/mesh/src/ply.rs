@@ -21,8 +21,11 @@
 //! checked against the bytes that follow the header: each element needs at least its
 //! fixed binary size (or one byte when it has no fixed part), or two bytes per property in
 //! ASCII. A header claiming 10^12 vertices in a small file is rejected at once, without
-//! allocating for them. Payload errors name the element and its index (and the line, for
-//! ASCII).
+//! allocating for them. Binary payloads are decoded by `ply-rs-bw`; ASCII lines are read
+//! here, each holding exactly the declared properties (integers for integer types) and
+//! nothing after the last element but white space. Payload errors name the element and its
+//! index, for ASCII the line, what the line should hold and, when it fits another element
+//! instead, that the header's count for it looks wrong. A file without vertices is refused.
 //!
 //! Write ([`write_ply`]): `vertex` with `double x, y, z`, `face` with
 //! `list uchar uint vertex_indices` (`uint` counts for faces of more than 255 corners), and,
@@ -91,6 +94,7 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<Mesh, MeshError> {
         .map_err(|e| err(e.line().unwrap_or(0), format!("bad PLY header: {e}")))?;
     let mut payload: &[u8] = reader.into_inner();
     let mut line_no = guard.n_header_lines;
+    check_properties(&header, &guard).map_err(|(line, m)| err(line, m))?;
 
     let mut positions: Vec<[f64; 3]> = Vec::new();
     let mut vertex_uvs: Vec<[f64; 2]> = Vec::new();
@@ -129,16 +133,21 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<Mesh, MeshError> {
         }
         for i in 0..def.count {
             let where_ = |line_no: usize| match header.encoding {
-                Encoding::Ascii => format!("element '{}' {i} (line {line_no})", def.name),
-                _ => format!("element '{}' {i} of {}", def.name, def.count),
+                Encoding::Ascii if line_no > 0 => format!("{} {i}", label(&def.name)),
+                _ => format!("{} {i} of {}", label(&def.name), def.count),
             };
+            // The line's words, for the hint of what an ASCII line looks like.
+            let mut words: Vec<&str> = Vec::new();
             let record = match header.encoding {
                 Encoding::Ascii => {
                     line_no += 1;
                     if payload.is_empty() {
                         return Err(err(
                             line_no,
-                            format!("{}: unexpected end of file", where_(line_no)),
+                            format!(
+                                "the file ends after {i} of the {} the header declares",
+                                plural(&def.name, def.count)
+                            ),
                         ));
                     }
                     let end = payload
@@ -153,8 +162,17 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<Mesh, MeshError> {
                             format!("{}: not valid UTF-8 text", where_(line_no)),
                         )
                     })?;
-                    parser.read_ascii_element(text, def).map_err(|e| {
-                        err(line_no, format!("{}: {}", where_(line_no), one_line(&e)))
+                    words = text.split_ascii_whitespace().collect();
+                    read_ascii(&words, def).map_err(|problem| {
+                        err(
+                            line_no,
+                            format!(
+                                "{}: {problem}; expected {}{}",
+                                where_(line_no),
+                                layout(def),
+                                looks_like(&words, def, &header)
+                            ),
+                        )
                     })?
                 }
                 Encoding::BinaryLittleEndian => parser
@@ -175,6 +193,7 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<Mesh, MeshError> {
             match kind {
                 ElementKind::Vertex => {
                     let [Some(x), Some(y), Some(z)] = record.xyz else {
+                        // The header check makes this unreachable for a vertex element.
                         return Err(err(
                             line,
                             format!("{}: missing property x, y or z", where_(line_no)),
@@ -183,10 +202,7 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<Mesh, MeshError> {
                     if ![x, y, z].iter().all(|c| c.is_finite()) {
                         return Err(err(
                             line,
-                            format!(
-                                "{}: vertex {i} has a non-finite coordinate [{x}, {y}, {z}]",
-                                where_(line_no)
-                            ),
+                            format!("{}: non-finite coordinate [{x}, {y}, {z}]", where_(line_no)),
                         ));
                     }
                     positions.push([x, y, z]);
@@ -211,9 +227,10 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<Mesh, MeshError> {
                         return Err(err(
                             line,
                             format!(
-                                "{}: face has {} corners, expected at least 3",
+                                "{}: {} corner(s), expected at least 3{}",
                                 where_(line_no),
-                                indices.len()
+                                indices.len(),
+                                looks_like(&words, def, &header)
                             ),
                         ));
                     }
@@ -248,7 +265,50 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<Mesh, MeshError> {
             }
         }
     }
+    if header.encoding == Encoding::Ascii {
+        let extra = payload
+            .split(|&b| b == b'\n')
+            .enumerate()
+            .find(|(_, l)| !l.iter().all(u8::is_ascii_whitespace));
+        if let Some((k, text)) = extra {
+            let text = String::from_utf8_lossy(text);
+            let words: Vec<&str> = text.split_ascii_whitespace().collect();
+            let declared: Vec<String> = header
+                .elements
+                .values()
+                .map(|d| plural(&d.name, d.count))
+                .collect();
+            let hint = header
+                .elements
+                .values()
+                .find(|d| read_ascii(&words, d).is_ok())
+                .map_or(String::new(), |d| {
+                    format!(
+                        "; the line looks like one more {}: is the header's count of {} right?",
+                        label(&d.name),
+                        plural(&d.name, d.count)
+                    )
+                });
+            return Err(err(
+                line_no + k + 1,
+                format!(
+                    "'{}' follows all the data the header declares ({}){hint}",
+                    shorten(&text),
+                    declared.join(", ")
+                ),
+            ));
+        }
+    }
     let n_vertices = positions.len();
+    if n_vertices == 0 {
+        return Err(err(
+            0,
+            match header.elements.get("vertex") {
+                Some(_) => "the header declares 0 vertices; a mesh needs at least one".into(),
+                None => "the header declares no 'vertex' element; a mesh needs vertices".into(),
+            },
+        ));
+    }
     if let Some(c) = face_vertices.iter().position(|&v| v as usize >= n_vertices) {
         let f = face_offsets.partition_point(|&o| o <= c) - 1;
         let line = if header.encoding == Encoding::Ascii {
@@ -260,8 +320,7 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<Mesh, MeshError> {
         return Err(err(
             line,
             format!(
-                "element 'face' {f}: vertex index {} out of range (the file has {n_vertices} \
-                 vertices)",
+                "face {f}: vertex index {} out of range (the file has {n_vertices} vertices)",
                 face_vertices[c]
             ),
         ));
@@ -323,6 +382,240 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<Mesh, MeshError> {
             mtllib,
         },
     })
+}
+
+/// How an element is named in messages: `vertex 3`, `face 0`, `element 'edge' 1`.
+fn label(name: &str) -> String {
+    match name {
+        "vertex" | "face" => name.to_string(),
+        _ => format!("element '{name}'"),
+    }
+}
+
+/// `10 vertices`, `1 face`, `2 'edge' elements`.
+fn plural(name: &str, count: usize) -> String {
+    match (name, count) {
+        ("vertex", 1) | ("face", 1) => format!("1 {name}"),
+        ("vertex", _) => format!("{count} vertices"),
+        ("face", _) => format!("{count} faces"),
+        (_, 1) => format!("1 '{name}' element"),
+        _ => format!("{count} '{name}' elements"),
+    }
+}
+
+/// The PLY name of a scalar type.
+fn type_name(t: &ScalarType) -> &'static str {
+    match t {
+        ScalarType::Char => "char",
+        ScalarType::UChar => "uchar",
+        ScalarType::Short => "short",
+        ScalarType::UShort => "ushort",
+        ScalarType::Int => "int",
+        ScalarType::UInt => "uint",
+        ScalarType::Float => "float",
+        ScalarType::Double => "double",
+    }
+}
+
+/// What one ASCII line of `def` holds, for messages: `3 numbers x y z`, `a corner count n,
+/// then n vertex indices`.
+fn layout(def: &ElementDef) -> String {
+    let mut parts: Vec<String> = Vec::new();
+    let mut scalars: Vec<&str> = Vec::new();
+    let flush = |scalars: &mut Vec<&str>, parts: &mut Vec<String>| {
+        if !scalars.is_empty() {
+            let n = scalars.len();
+            let noun = if n == 1 { "number" } else { "numbers" };
+            parts.push(format!("{n} {noun} {}", scalars.join(" ")));
+            scalars.clear();
+        }
+    };
+    for (name, p) in &def.properties {
+        match p.data_type {
+            PropertyType::Scalar(_) => scalars.push(name),
+            PropertyType::List(..) => {
+                flush(&mut scalars, &mut parts);
+                parts.push(match name.as_str() {
+                    "vertex_indices" | "vertex_index" => {
+                        "a corner count n, then n vertex indices".to_string()
+                    }
+                    _ => format!("a count n, then n values of {name}"),
+                });
+            }
+        }
+    }
+    flush(&mut scalars, &mut parts);
+    if parts.is_empty() {
+        "an empty line (the element has no properties)".into()
+    } else {
+        parts.join(", then ")
+    }
+}
+
+/// `text` cut to a length that reads well inside a message.
+fn shorten(text: &str) -> String {
+    let text = text.trim();
+    match text.char_indices().nth(60) {
+        Some((k, _)) => format!("{}…", &text[..k]),
+        None => text.to_string(),
+    }
+}
+
+/// Parses one ASCII value of type `t`; the error says why it is not one.
+fn ascii_scalar(token: &str, t: &ScalarType, name: &str) -> Result<Property, String> {
+    fn int<T: TryFrom<i64>>(token: &str, t: &ScalarType, name: &str) -> Result<T, String> {
+        match token.parse::<i64>() {
+            Ok(v) => T::try_from(v).map_err(|_| {
+                format!(
+                    "{token} does not fit property {name}, of type {}",
+                    type_name(t)
+                )
+            }),
+            Err(_) if token.parse::<f64>().is_ok() => Err(format!(
+                "'{token}' is not a whole number (property {name}, of type {})",
+                type_name(t)
+            )),
+            Err(_) => Err(format!("'{}' is not a number", shorten(token))),
+        }
+    }
+    let float = |token: &str| {
+        token
+            .parse::<f64>()
+            .map_err(|_| format!("'{}' is not a number", shorten(token)))
+    };
+    Ok(match t {
+        ScalarType::Char => Property::Char(int(token, t, name)?),
+        ScalarType::UChar => Property::UChar(int(token, t, name)?),
+        ScalarType::Short => Property::Short(int(token, t, name)?),
+        ScalarType::UShort => Property::UShort(int(token, t, name)?),
+        ScalarType::Int => Property::Int(int(token, t, name)?),
+        ScalarType::UInt => Property::UInt(int(token, t, name)?),
+        // Parsed as f32 directly (not rounded twice through f64), as a binary float would be
+        // stored.
+        ScalarType::Float => Property::Float(
+            token
+                .parse::<f32>()
+                .map_err(|_| format!("'{}' is not a number", shorten(token)))?,
+        ),
+        ScalarType::Double => Property::Double(float(token)?),
+    })
+}
+
+/// A list of ASCII values of type `t`.
+fn ascii_list(tokens: &[&str], t: &ScalarType, name: &str) -> Result<Property, String> {
+    let values = tokens
+        .iter()
+        .map(|w| ascii_scalar(w, t, name))
+        .collect::<Result<Vec<_>, _>>()?;
+    macro_rules! collect {
+        ($variant:ident, $list:ident) => {
+            Property::$list(
+                values
+                    .into_iter()
+                    .map(|p| match p {
+                        Property::$variant(v) => v,
+                        _ => unreachable!("ascii_scalar gives the requested type"),
+                    })
+                    .collect(),
+            )
+        };
+    }
+    Ok(match t {
+        ScalarType::Char => collect!(Char, ListChar),
+        ScalarType::UChar => collect!(UChar, ListUChar),
+        ScalarType::Short => collect!(Short, ListShort),
+        ScalarType::UShort => collect!(UShort, ListUShort),
+        ScalarType::Int => collect!(Int, ListInt),
+        ScalarType::UInt => collect!(UInt, ListUInt),
+        ScalarType::Float => collect!(Float, ListFloat),
+        ScalarType::Double => collect!(Double, ListDouble),
+    })
+}
+
+/// Reads the words of one ASCII line as element `def`: every property in header order,
+/// nothing left over. The error says what does not fit, without the expected layout.
+fn read_ascii(words: &[&str], def: &ElementDef) -> Result<PlyRecord, String> {
+    let found = || match words.len() {
+        0 => "an empty line".to_string(),
+        1 => format!("1 value '{}'", shorten(words[0])),
+        n => format!("{n} values '{}'", shorten(&words.join(" "))),
+    };
+    let mut record = PlyRecord::default();
+    let mut k = 0;
+    for (name, p) in &def.properties {
+        let Some(&word) = words.get(k) else {
+            return Err(found());
+        };
+        k += 1;
+        let property = match &p.data_type {
+            PropertyType::Scalar(t) => ascii_scalar(word, t, name)?,
+            PropertyType::List(count_type, t) => {
+                let count = match ascii_scalar(word, count_type, name)? {
+                    Property::Char(n) => i64::from(n),
+                    Property::UChar(n) => i64::from(n),
+                    Property::Short(n) => i64::from(n),
+                    Property::UShort(n) => i64::from(n),
+                    Property::Int(n) => i64::from(n),
+                    Property::UInt(n) => i64::from(n),
+                    _ => {
+                        return Err(format!(
+                            "the count of list {name} has a non-integer type {}",
+                            type_name(count_type)
+                        ));
+                    }
+                };
+                let n = usize::try_from(count)
+                    .map_err(|_| format!("list {name} has the negative count {count}"))?;
+                let Some(items) = words.get(k..k + n) else {
+                    return Err(format!("{} for a list of {n}", found()));
+                };
+                k += n;
+                ascii_list(items, t, name)?
+            }
+        };
+        record.set_property(name, property);
+    }
+    if k < words.len() {
+        return Err(format!(
+            "{}, {} more than expected",
+            found(),
+            words.len() - k
+        ));
+    }
+    Ok(record)
+}
+
+/// `. The line looks like a face: …` when an ASCII line that does not fit `def` fits
+/// another element of the header, which points at a wrong count in the header; empty
+/// otherwise.
+fn looks_like(words: &[&str], def: &ElementDef, header: &Header) -> String {
+    let names: Vec<&String> = header.elements.keys().collect();
+    let here = names.iter().position(|n| **n == def.name).unwrap_or(0);
+    for (k, other) in header.elements.values().enumerate() {
+        if other.name == def.name || read_ascii(words, other).is_err() {
+            continue;
+        }
+        let what = label(&other.name);
+        let article = if what.starts_with(['a', 'e', 'i', 'o', 'u']) {
+            "an"
+        } else {
+            "a"
+        };
+        return if k > here {
+            format!(
+                ". The line looks like {article} {what}: the header declares {}; does the \
+                 file hold fewer?",
+                plural(&def.name, def.count)
+            )
+        } else {
+            format!(
+                ". The line looks like {article} {what}: the header declares {}; does the \
+                 file hold more?",
+                plural(&other.name, other.count)
+            )
+        };
+    }
+    String::new()
 }
 
 /// A `ply-rs-bw` message on one line (it spreads its messages over indented lines).
@@ -462,15 +755,16 @@ fn write_element<W: Write, E: PropertyAccess>(
 struct GuardInfo {
     /// Lines up to and including `end_header`.
     n_header_lines: usize,
-    /// Element names and counts in order, for line numbers of ASCII faces.
-    elements: Vec<(String, usize)>,
+    /// Element names, counts and header lines in order, for line numbers of ASCII faces
+    /// and of header errors.
+    elements: Vec<(String, usize, usize)>,
 }
 
 impl GuardInfo {
     /// The 1-based line of ASCII face `f`, when every element before it is one line each.
     fn face_line(&self, f: usize) -> Option<usize> {
         let mut line = self.n_header_lines;
-        for (name, count) in &self.elements {
+        for (name, count, _) in &self.elements {
             if name == "face" {
                 return Some(line + f + 1);
             }
@@ -478,6 +772,52 @@ impl GuardInfo {
         }
         None
     }
+}
+
+/// Checks that a `vertex` element has the properties `x`, `y` and `z` and that a `face`
+/// element has a vertex index list, when they hold any items; errors name the element's
+/// header line.
+fn check_properties(header: &Header, guard: &GuardInfo) -> Result<(), (usize, String)> {
+    for def in header.elements.values() {
+        let line = guard
+            .elements
+            .iter()
+            .find(|e| e.0 == def.name)
+            .map_or(0, |e| e.2);
+        if def.count == 0 {
+            continue;
+        }
+        match def.name.as_str() {
+            "vertex" => {
+                let missing: Vec<&str> = ["x", "y", "z"]
+                    .into_iter()
+                    .filter(|n| !def.properties.contains_key(*n))
+                    .collect();
+                if !missing.is_empty() {
+                    return Err((
+                        line,
+                        format!(
+                            "the vertex element has no property {}; expected properties x, \
+                             y and z",
+                            missing.join(", ")
+                        ),
+                    ));
+                }
+            }
+            "face"
+                if !["vertex_indices", "vertex_index"]
+                    .iter()
+                    .any(|n| def.properties.contains_key(*n)) =>
+            {
+                return Err((
+                    line,
+                    "the face element has no list property vertex_indices".into(),
+                ));
+            }
+            _ => {}
+        }
+    }
+    Ok(())
 }
 
 /// Parses the header on its own and checks every element count against the bytes after
@@ -508,7 +848,17 @@ fn guard_header(bytes: &[u8]) -> Result<GuardInfo, (usize, String)> {
         let first = words.next();
         if line_no == 1 {
             if line.trim() != "ply" {
-                return Err((1, "not a PLY file (first line is not 'ply')".into()));
+                let obj = bytes.split(|&b| b == b'\n').take(50).any(|l| {
+                    [&b"v "[..], b"vt ", b"f ", b"mtllib ", b"usemtl "]
+                        .iter()
+                        .any(|k| l.starts_with(k))
+                });
+                let hint = if obj {
+                    "; it looks like an OBJ file, name it .obj"
+                } else {
+                    ""
+                };
+                return Err((1, format!("not a PLY file (first line is not 'ply'){hint}")));
             }
             continue;
         }
@@ -518,7 +868,17 @@ fn guard_header(bytes: &[u8]) -> Result<GuardInfo, (usize, String)> {
                     Some("ascii") => false,
                     Some("binary_little_endian" | "binary_big_endian") => true,
                     other => {
-                        return Err((line_no, format!("unknown PLY format {other:?}")));
+                        let found = match other {
+                            Some(f) => format!("unknown PLY format '{f}'"),
+                            None => "the format line names no format".to_string(),
+                        };
+                        return Err((
+                            line_no,
+                            format!(
+                                "{found} (expected ascii, binary_little_endian or \
+                                 binary_big_endian)"
+                            ),
+                        ));
                     }
                 });
             }
@@ -577,7 +937,7 @@ fn guard_header(bytes: &[u8]) -> Result<GuardInfo, (usize, String)> {
         n_header_lines: line_no,
         elements: elements
             .into_iter()
-            .map(|(name, count, ..)| (name, count as usize))
+            .map(|(name, count, line, ..)| (name, count as usize, line))
             .collect(),
     })
 }

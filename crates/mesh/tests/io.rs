@@ -4,7 +4,10 @@ mod fixtures;
 
 use std::io::Write;
 
-use facefit_mesh::{MeshError, check_topology, read_mesh, read_obj, write_atomic, write_mesh};
+use facefit_mesh::{
+    MeshError, check_destination, check_mesh_destination, check_topology, read_mesh, read_obj,
+    stage, write_atomic, write_mesh,
+};
 use fixtures::*;
 
 #[test]
@@ -129,4 +132,68 @@ fn different_face_list_names_the_first_differing_face() {
             .contains("26383 faces, the template has 26384"),
         "{err}"
     );
+}
+
+#[test]
+fn destinations_are_checked_before_any_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::create_dir(d.join("pic.png")).unwrap();
+    std::fs::write(d.join("file"), b"x").unwrap();
+    let refused = |path: std::path::PathBuf, needle: &str| {
+        let err = check_destination(&path).unwrap_err();
+        assert!(matches!(err, MeshError::Destination { .. }), "{err}");
+        let shown = err.to_string();
+        assert!(
+            shown.starts_with(&format!("{}: ", path.display())) && shown.contains(needle),
+            "'{needle}' not in: {shown}"
+        );
+    };
+    refused(d.join("missing/out.png"), "does not exist");
+    refused(d.join("file/out.png"), "is a file, not a folder");
+    refused(d.join("pic.png"), "is a folder");
+    refused(d.join(".."), "names no file");
+    check_destination(d.join("new.png")).unwrap();
+    check_destination("relative.png").unwrap();
+    std::fs::write(d.join("old.obj"), b"keep").unwrap();
+    check_destination(d.join("old.obj")).unwrap();
+    // Mesh destinations: the format first, then the place.
+    assert!(matches!(
+        check_mesh_destination(d.join("x.stl")),
+        Err(MeshError::UnknownFormat { .. })
+    ));
+    assert!(matches!(
+        check_mesh_destination(d.join("missing/x.obj")),
+        Err(MeshError::Destination { .. })
+    ));
+    assert_eq!(
+        check_mesh_destination(d.join("x.PLY")).unwrap(),
+        facefit_mesh::MeshFormat::Ply
+    );
+    // Nothing was created by the checks.
+    assert_eq!(std::fs::read_dir(d).unwrap().count(), 3);
+}
+
+#[test]
+fn a_staged_file_replaces_its_destination_only_when_committed() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("pic.png");
+    std::fs::write(&path, b"old").unwrap();
+    let staged = stage(&path, |w| w.write_all(b"new")).unwrap();
+    assert_eq!(staged.path(), path);
+    assert_eq!(std::fs::read(&path).unwrap(), b"old");
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2);
+    // Dropped: the temporary file goes, the old file stays.
+    drop(staged);
+    assert_eq!(std::fs::read(&path).unwrap(), b"old");
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    stage(&path, |w| w.write_all(b"new"))
+        .unwrap()
+        .commit()
+        .unwrap();
+    assert_eq!(std::fs::read(&path).unwrap(), b"new");
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    // A failing closure stages nothing.
+    assert!(stage(&path, |_| Err(std::io::Error::other("no"))).is_err());
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
 }

@@ -272,10 +272,69 @@ fn writer_refuses_inconsistent_meshes_before_writing() {
     assert!(write_obj(&mut Vec::new(), &mesh).is_err());
 }
 
+/// Asserts an error naming `test.obj` without a line, with every needle in the message.
+fn assert_refused(bytes: &[u8], needles: &[&str]) {
+    let err = parse_obj(bytes, Path::new("test.obj")).expect_err("must be refused");
+    let shown = err.to_string();
+    assert!(matches!(err, MeshError::Parse { line: 0, .. }), "{shown}");
+    assert!(shown.starts_with("test.obj: "), "{shown}");
+    for n in needles {
+        assert!(shown.contains(n), "'{n}' not in: {shown}");
+    }
+}
+
 #[test]
-fn empty_input_is_an_empty_mesh() {
-    let mesh = parse_str("").unwrap();
-    assert_eq!(mesh.n_vertices(), 0);
-    assert_eq!(mesh.topology.n_faces(), 0);
+fn content_that_is_not_obj_is_refused_not_read_as_an_empty_mesh() {
+    assert_refused(b"", &["empty file"]);
+    assert_refused(b"\n  \n\t\n", &["empty file"]);
+    // A PLY file given an .obj name, in either line-break convention.
+    let mut ply = Vec::new();
+    facefit_mesh::write_ply(&mut ply, &cube(), facefit_mesh::PlyEncoding::Ascii).unwrap();
+    assert_refused(&ply, &["looks like a PLY file"]);
+    assert_refused(b"ply\r\nformat ascii 1.0\r\n", &["looks like a PLY file"]);
+    // Binary data: random bytes (NULs included), and control characters without a NUL.
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let garbage: Vec<u8> = (0..2500)
+        .map(|_| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 56) as u8
+        })
+        .collect();
+    assert_refused(&garbage, &["not a text OBJ file", "binary data"]);
+    let controls: Vec<u8> = (0..400u32)
+        .map(|i| [b'a', 0x01, 0x02, b' '][i as usize % 4])
+        .collect();
+    assert_refused(&controls, &["not a text OBJ file", "byte 0x01 at offset 1"]);
+    // Text with no OBJ statement at all, and OBJ statements without vertices.
+    assert_refused(
+        b"hello\nthis is a letter\n",
+        &["not an OBJ file", "none of its 2 lines"],
+    );
+    assert_refused(b"# only a comment\ng head\n", &["no vertices"]);
+    assert_refused(b"vt 0 0\nf 1/1 2/1 3/1\n", &["no vertices"]);
+}
+
+#[test]
+fn real_obj_statements_and_unknown_ones_are_skipped_in_a_file_with_vertices() {
+    let text = "# exported\nmtllib m.mtl\no head\ng skin\ns 1\nv 0 0 0\nv 1 0 0\nv 0 1 0\n\
+        vn 0 0 1\nvt 0 0\nusemtl skin\nf 1//1 2//1 3//1\nl 1 2\np 3\nfoo bar\n\x1a";
+    let mesh = parse_str(text).unwrap();
+    assert_eq!(mesh.n_vertices(), 3);
+    assert_eq!(mesh.topology.face(0), &[0, 1, 2]);
+    assert_eq!(mesh.topology.groups[0].name, "skin");
+    assert_eq!(mesh.topology.mtllib.as_deref(), Some("m.mtl"));
+}
+
+#[test]
+fn a_byte_order_mark_does_not_hide_the_first_vertex() {
+    let mesh = parse_obj(
+        b"\xEF\xBB\xBFv 1 2 3\nv 0 0 0\nv 0 1 0\nf 1 2 3\n",
+        Path::new("bom.obj"),
+    )
+    .unwrap();
+    assert_eq!(mesh.n_vertices(), 3);
+    assert_eq!(mesh.positions[0], [1.0, 2.0, 3.0]);
     assert_eq!(Topology::default().n_faces(), 0);
 }

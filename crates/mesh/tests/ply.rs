@@ -113,10 +113,7 @@ fn truncated_binary_names_the_element_and_index() {
     // Cut inside the face data: the guard passes (each face needs ≥ 1 byte), the reader
     // runs out of data.
     let cut = &bytes[..bytes.len() - 1000];
-    assert_error(
-        cut,
-        &["element 'face' ", "of 26384", "unexpected end of data"],
-    );
+    assert_error(cut, &["face ", "of 26384", "unexpected end of data"]);
     // Cut inside the vertices: the fixed vertex size already exceeds the data left.
     let header_len = bytes
         .windows(11)
@@ -141,8 +138,7 @@ fn truncated_ascii_names_the_element_and_line() {
         cut.as_bytes(),
         &[
             &format!(":{line}:"),
-            "element 'face' 3",
-            "unexpected end of file",
+            "the file ends after 3 of the 6 faces the header declares",
         ],
     );
 }
@@ -190,26 +186,20 @@ fn bad_headers_and_data_are_rejected() {
     );
     let inf = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n\
         property float z\nend_header\n0 1e999 0\n";
-    assert_error(inf, &[":8:", "element 'vertex' 0", "non-finite"]);
+    assert_error(inf, &[":8:", "vertex 0: non-finite"]);
     let mut nan = b"ply\nformat binary_little_endian 1.0\nelement vertex 2\nproperty double x\n\
         property double y\nproperty double z\nend_header\n"
         .to_vec();
     for x in [0.0, 0.0, 0.0, 1.0, f64::NAN, 0.0] {
         nan.extend_from_slice(&f64::to_le_bytes(x));
     }
-    assert_error(
-        &nan,
-        &[
-            "element 'vertex' 1 of 2",
-            "vertex 1 has a non-finite coordinate",
-        ],
-    );
+    assert_error(&nan, &["vertex 1 of 2: non-finite coordinate [1, NaN, 0]"]);
     let out_of_range = b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n\
         property float y\nproperty float z\nelement face 2\nproperty list uchar int vertex_indices\n\
         end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n3 0 1 3\n";
     assert_error(
         out_of_range,
-        &[":14:", "element 'face' 1", "vertex index 3 out of range"],
+        &[":14:", "face 1: vertex index 3 out of range"],
     );
     let negative = b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n\
         property float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\n\
@@ -221,5 +211,118 @@ fn bad_headers_and_data_are_rejected() {
     assert_error(float_indices, &["integer list"]);
     let no_z = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n\
         end_header\n0 0\n";
-    assert_error(no_z, &["missing property x, y or z"]);
+    assert_error(no_z, &[":3:", "vertex element has no property z"]);
+}
+
+/// An ASCII cube with `n_vertices` declared in the header and `vertex_lines` vertex lines
+/// (of its 8), then its 6 quads: the header is 9 lines, vertex `i` is on line 10 + i.
+fn ascii_cube(n_vertices: usize, vertex_lines: usize) -> String {
+    let mut text = format!(
+        "ply\nformat ascii 1.0\nelement vertex {n_vertices}\nproperty float x\n\
+         property float y\nproperty float z\nelement face 6\n\
+         property list uchar int vertex_indices\nend_header\n"
+    );
+    let mesh = cube();
+    for p in mesh.positions.iter().take(vertex_lines) {
+        text += &format!("{} {} {}\n", p[0], p[1], p[2]);
+    }
+    for f in mesh.topology.faces() {
+        let corners: Vec<String> = f.iter().map(u32::to_string).collect();
+        text += &format!("{} {}\n", f.len(), corners.join(" "));
+    }
+    text
+}
+
+#[test]
+fn ascii_errors_name_line_element_and_expected_layout_in_plain_words() {
+    let good = ascii_cube(8, 8);
+    assert_eq!(parse(good.as_bytes()).unwrap().n_vertices(), 8);
+    let internals = [
+        "Couldn't parse",
+        "String:",
+        "Error:",
+        "expected one of",
+        "Some(",
+    ];
+    let check = |text: &str, needles: &[&str]| {
+        assert_error(text.as_bytes(), needles);
+        let shown = parse(text.as_bytes()).unwrap_err().to_string();
+        for i in internals {
+            assert!(!shown.contains(i), "'{i}' in: {shown}");
+        }
+    };
+    // A word that is not a number.
+    let bad_number = good.replacen("\n0 0 0\n", "\nx 0 0\n", 1);
+    check(
+        &bad_number,
+        &["test.ply:10: vertex 0: 'x' is not a number; expected 3 numbers x y z"],
+    );
+    // Too few vertex lines for the count: the first face line is read as vertex 8.
+    let first_face = good.lines().nth(9 + 8).unwrap();
+    check(
+        &ascii_cube(10, 8),
+        &[
+            "test.ply:18: vertex 8: 5 values",
+            first_face,
+            "expected 3 numbers x y z",
+            "looks like a face: the header declares 10 vertices; does the file hold fewer?",
+        ],
+    );
+    // More vertex lines than the count: vertex 6 is read as face 0.
+    check(
+        &ascii_cube(6, 8),
+        &[
+            "test.ply:16: face 0: 3 values",
+            "expected a corner count n, then n vertex indices",
+            "looks like a vertex: the header declares 6 vertices; does the file hold more?",
+        ],
+    );
+    // Whole numbers, their ranges and counts that do not match the values.
+    check(
+        &good.replacen("4 0 2 3 1", "4 0 2 3 1.5", 1),
+        &["'1.5' is not a whole number (property vertex_indices, of type int)"],
+    );
+    let faces_at = good.find("\n4 ").unwrap() + 1;
+    let mut over = good.clone();
+    over.replace_range(faces_at..faces_at + 1, "300");
+    check(
+        &over,
+        &["300 does not fit property vertex_indices, of type uchar"],
+    );
+    let mut short = good.clone();
+    short.replace_range(faces_at..faces_at + 1, "5");
+    check(&short, &["face 0: 5 values", "for a list of 5"]);
+    // Lines after everything the header declares.
+    check(
+        &format!("{good}3 0 1 2\n"),
+        &[
+            "test.ply:24: '3 0 1 2' follows all the data the header declares",
+            "looks like one more face",
+        ],
+    );
+    assert!(parse(format!("{good}\n  \n").as_bytes()).is_ok());
+    // The format line.
+    check(
+        &good.replace("format ascii", "format binary_middle_endian"),
+        &[
+            "test.ply:2: unknown PLY format 'binary_middle_endian' (expected ascii, \
+             binary_little_endian or binary_big_endian)",
+        ],
+    );
+    check(
+        &good.replace("format ascii 1.0", "format"),
+        &["names no format"],
+    );
+}
+
+#[test]
+fn files_without_vertices_or_not_ply_are_refused() {
+    let empty = "ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\n\
+        property float z\nend_header\n";
+    assert_error(empty.as_bytes(), &["declares 0 vertices"]);
+    let none = "ply\nformat ascii 1.0\nelement junk 1\nproperty float a\nend_header\n1\n";
+    assert_error(none.as_bytes(), &["no 'vertex' element"]);
+    let mut obj = Vec::new();
+    facefit_mesh::write_obj(&mut obj, &cube()).unwrap();
+    assert_error(&obj, &["not a PLY file", "looks like an OBJ file"]);
 }
