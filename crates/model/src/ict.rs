@@ -124,7 +124,7 @@ fn region(name: &str) -> std::ops::RangeInclusive<usize> {
 pub fn import(dir: &Path, n_identity: usize) -> Result<(FaceModel, RigReport), ModelError> {
     let json_path = dir.join("vertex_indices.json");
     let text = std::fs::read_to_string(&json_path).map_err(|e| ModelError::io(&json_path, e))?;
-    let idx: VertexIndices = serde_json::from_str(&text)
+    let idx: VertexIndices = crate::json_from_str(&text)
         .map_err(|e| ModelError::invalid(&json_path, "json", e.to_string()))?;
     let neutral_path = dir.join("generic_neutral_mesh.obj");
     let neutral = read_mesh(&neutral_path)?;

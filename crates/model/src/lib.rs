@@ -28,6 +28,13 @@ pub use skeleton::{N_INFLUENCES, N_JOINTS, Skeleton};
 use facefit_mesh::Topology;
 use faer::Mat;
 
+/// `serde_json::from_str` after skipping a UTF-8 byte-order mark, which some editors write
+/// at the start of a file and which serde_json refuses as "expected value"; the JSON files
+/// this crate reads go through it.
+pub fn json_from_str<T: serde::de::DeserializeOwned>(text: &str) -> serde_json::Result<T> {
+    serde_json::from_str(text.strip_prefix('\u{feff}').unwrap_or(text))
+}
+
 /// A named, inclusive range of vertex indices (for example `"face"`, `0..=9408`).
 #[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Region {

@@ -1,10 +1,13 @@
 //! Pose parameters as users write them (`facefit pose --params P.json`): identity
 //! coefficients, expression weights by name, per-joint Euler angles (radians) and a global
 //! translation (cm). Absent fields are zero. Schema: `data_schema/pose_params.schema.json`.
+//! Reading checks the length of every `[x, y, z]` with the field's name, which a fixed-size
+//! array would report as "trailing characters" or "invalid length".
 
-use crate::FaceModel;
 use crate::skeleton::{JOINT_NAMES, N_JOINTS};
+use crate::{FaceModel, ModelError};
 use std::collections::BTreeMap;
+use std::path::Path;
 
 /// Parameters of one posed mesh, as stored in JSON.
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -17,11 +20,35 @@ pub struct PoseParams {
     #[serde(default)]
     pub expression: BTreeMap<String, f64>,
     /// `γ`: Euler angles per joint name (`neck`, `jaw`, `eye_l`, `eye_r`), radians.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "pose")]
     pub pose: BTreeMap<String, [f64; 3]>,
     /// `τ`: global translation (cm).
-    #[serde(default)]
+    #[serde(default, deserialize_with = "translation")]
     pub translation: [f64; 3],
+}
+
+/// `v` as `[x, y, z]`; the error names `field` and what its numbers are.
+fn vec3(v: &[f64], field: &str, what: &str) -> Result<[f64; 3], String> {
+    <[f64; 3]>::try_from(v).map_err(|_| format!("{field}: expected 3 {what}, found {}", v.len()))
+}
+
+/// Reads `translation`, checking its length (in the struct's visitor, so that the JSON
+/// error has a line and column).
+fn translation<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[f64; 3], D::Error> {
+    let v = <Vec<f64> as serde::Deserialize>::deserialize(d)?;
+    vec3(&v, "translation", "numbers [x, y, z] (cm)").map_err(serde::de::Error::custom)
+}
+
+/// Reads `pose`, checking the length of each joint's angles.
+fn pose<'de, D: serde::Deserializer<'de>>(d: D) -> Result<BTreeMap<String, [f64; 3]>, D::Error> {
+    let raw = <BTreeMap<String, Vec<f64>> as serde::Deserialize>::deserialize(d)?;
+    raw.into_iter()
+        .map(|(name, v)| {
+            let angles = vec3(&v, &format!("pose.{name}"), "angles [x, y, z] (radians)")
+                .map_err(serde::de::Error::custom)?;
+            Ok((name, angles))
+        })
+        .collect()
 }
 
 /// Parameters resolved against a model: dense arrays in model order (f64).
@@ -38,6 +65,24 @@ pub struct ResolvedParams {
 }
 
 impl PoseParams {
+    /// Reads a parameter file (a leading UTF-8 byte-order mark is skipped); errors name the
+    /// file, the line and column, and the field where it is known.
+    ///
+    /// # Errors
+    /// [`ModelError::Io`] when the file cannot be read, [`ModelError::Invalid`] for JSON
+    /// that is not pose parameters.
+    pub fn read(path: &Path) -> Result<Self, ModelError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
+        crate::json_from_str(&text).map_err(|e| {
+            let shown = e.to_string();
+            let at = format!(" at line {} column {}", e.line(), e.column());
+            match shown.strip_suffix(&at) {
+                Some(message) => ModelError::invalid(path, at.trim_start_matches(" at "), message),
+                None => ModelError::invalid(path, "pose parameters", shown),
+            }
+        })
+    }
+
     /// Resolves names against `model`; the error names the offending field.
     pub fn to_theta(&self, model: &FaceModel) -> Result<ResolvedParams, String> {
         let k = model.n_identity();
@@ -77,5 +122,56 @@ impl PoseParams {
             pose,
             translation: self.translation,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(text: &str) -> Result<PoseParams, String> {
+        crate::json_from_str(text).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn vectors_of_the_wrong_length_name_the_field_and_the_count() {
+        let e = parse(r#"{"translation": [1, 2, 3, 4]}"#).unwrap_err();
+        assert!(
+            e.starts_with("translation: expected 3 numbers [x, y, z] (cm), found 4"),
+            "{e}"
+        );
+        let e = parse(r#"{"pose": {"jaw": [0.1, 0.2]}}"#).unwrap_err();
+        assert!(
+            e.starts_with("pose.jaw: expected 3 angles [x, y, z] (radians), found 2"),
+            "{e}"
+        );
+        let e = parse(r#"{"translaton": [1, 2, 3]}"#).unwrap_err();
+        assert!(e.contains("unknown field `translaton`"), "{e}");
+        let p = parse(r#"{"pose": {"jaw": [0.1, 0, 0]}, "translation": [1, 2, 3]}"#).unwrap();
+        assert_eq!(p.pose["jaw"], [0.1, 0.0, 0.0]);
+        assert_eq!(p.translation, [1.0, 2.0, 3.0]);
+        // Absent fields are zero, and what is written reads back the same.
+        assert_eq!(parse("{}").unwrap(), PoseParams::default());
+        assert_eq!(parse(&serde_json::to_string(&p).unwrap()).unwrap(), p);
+    }
+
+    #[test]
+    fn files_are_read_with_a_byte_order_mark_and_errors_name_file_line_and_field() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("p.json");
+        std::fs::write(&path, "\u{feff}{\"expression\": {\"jawOpen\": 0.5}}").unwrap();
+        assert_eq!(PoseParams::read(&path).unwrap().expression["jawOpen"], 0.5);
+        std::fs::write(&path, r#"{"translation": [1, 2, 3, 4]}"#).unwrap();
+        let shown = PoseParams::read(&path).unwrap_err().to_string();
+        assert_eq!(
+            shown,
+            format!(
+                "{}: line 1 column 29: translation: expected 3 numbers [x, y, z] (cm), found 4",
+                path.display()
+            )
+        );
+        let missing = dir.path().join("missing.json");
+        let shown = PoseParams::read(&missing).unwrap_err().to_string();
+        assert!(shown.starts_with(&missing.display().to_string()), "{shown}");
     }
 }

@@ -115,7 +115,7 @@ impl Groom {
     /// the field (or the line and column of a JSON syntax error).
     pub fn read(path: &Path) -> Result<Self, ModelError> {
         let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
-        let groom: Groom = serde_json::from_str(&text).map_err(|e| {
+        let groom: Groom = crate::json_from_str(&text).map_err(|e| {
             invalid(
                 path,
                 "groom",
