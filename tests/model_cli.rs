@@ -126,6 +126,14 @@ fn bad_params_fail_clearly_and_keep_the_old_output() {
         (r#"{"identiti": [1]}"#, "unknown field"),
         (r#"{"identity": [1, 2"#, "line 1"),
         (r#"{"identity": [0,0,0,0,0,0,0,0,0,0,0,1]}"#, "K = 10"),
+        (
+            r#"{"translation": [1, 2, 3, 4]}"#,
+            "line 1 column 29: translation: expected 3 numbers [x, y, z] (cm), found 4",
+        ),
+        (
+            r#"{"pose": {"jaw": [0.1]}}"#,
+            "pose.jaw: expected 3 angles [x, y, z] (radians), found 1",
+        ),
     ] {
         let params = dir.path().join("bad.json");
         std::fs::write(&params, body).unwrap();
@@ -237,4 +245,112 @@ fn subdivide_gives_blenders_counts_and_rejects_bad_meshes() {
         "{t}"
     );
     assert!(!off.exists());
+}
+
+#[test]
+fn bad_output_paths_are_refused_before_any_work_and_keep_earlier_outputs() {
+    let (dir, m) = model();
+    let d = dir.path().join("outputs");
+    std::fs::create_dir_all(d.join("picdir.png")).unwrap();
+    let keep_obj = d.join("keep3.obj");
+    std::fs::write(&keep_obj, "precious\n").unwrap();
+    let missing = d.join("no/such/folder/p.png");
+    let folder = d.join("picdir.png");
+    for (picture, expect) in [(&missing, "does not exist"), (&folder, "is a folder")] {
+        let o = facefit(&[
+            "pose",
+            "--model",
+            p(m),
+            "--out",
+            p(&keep_obj),
+            "--picture",
+            p(picture),
+        ]);
+        let t = text(&o);
+        assert!(
+            !o.status.success() && t.contains("--picture") && t.contains(expect),
+            "{t}"
+        );
+        assert_eq!(std::fs::read_to_string(&keep_obj).unwrap(), "precious\n");
+    }
+    let o = facefit(&["pose", "--model", p(m), "--out", p(&d.join("no/x.obj"))]);
+    let t = text(&o);
+    assert!(
+        !o.status.success() && t.contains("--out") && t.contains("does not exist"),
+        "{t}"
+    );
+    // import-ict: a bad picture path, a model name that is not .npz, a rig report path that
+    // is a folder; the earlier model stays.
+    let keep_npz = d.join("keep2.npz");
+    std::fs::write(&keep_npz, "precious\n").unwrap();
+    let ict = facefit_testdata::ict_dir();
+    let import = |out: &Path, picture: Option<&Path>| {
+        let mut args = vec!["import-ict", p(&ict), "--out", p(out)];
+        if let Some(pic) = picture {
+            args.extend(["--picture", p(pic)]);
+        }
+        facefit(&args)
+    };
+    for (out, picture, expect) in [
+        (&keep_npz, Some(missing.as_path()), "--picture"),
+        (&keep_npz, Some(folder.as_path()), "is a folder"),
+        (&d.join("keep2.model"), None, "name the file .npz"),
+    ] {
+        let o = import(out, picture);
+        let t = text(&o);
+        assert!(!o.status.success() && t.contains(expect), "{t}");
+        assert!(!t.contains("imported"), "no import ran: {t}");
+    }
+    std::fs::create_dir(d.join("keep2_rig.json")).unwrap();
+    let o = import(&keep_npz, None);
+    let t = text(&o);
+    assert!(
+        !o.status.success() && t.contains("keep2_rig.json: is a folder"),
+        "{t}"
+    );
+    assert_eq!(std::fs::read_to_string(&keep_npz).unwrap(), "precious\n");
+    assert!(!d.join("keep2.model").exists() && !d.join("keep2_skin.png").exists());
+    // A good picture path: both outputs are written, and no temporary file is left.
+    let pic = d.join("posed.png");
+    let o = facefit(&[
+        "pose",
+        "--model",
+        p(m),
+        "--out",
+        p(&keep_obj),
+        "--picture",
+        p(&pic),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(facefit_mesh::read_mesh(&keep_obj).is_ok());
+    assert_eq!(image::open(&pic).unwrap().width(), 1024);
+    let names: Vec<String> = std::fs::read_dir(&d)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(!names.iter().any(|n| n.ends_with(".tmp")), "{names:?}");
+}
+
+#[test]
+fn pose_reads_a_byte_order_mark_and_prints_huge_values_compactly() {
+    let (dir, m) = model();
+    let params = dir.path().join("bom.json");
+    std::fs::write(&params, "\u{feff}{\"expression\": {\"jawOpen\": 1e300}}").unwrap();
+    let out = dir.path().join("huge.obj");
+    let o = facefit(&[
+        "pose",
+        "--model",
+        p(m),
+        "--params",
+        p(&params),
+        "--out",
+        p(&out),
+    ]);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(
+        t.contains("jawOpen = 1.000e300 (weights lie in [0, 1])"),
+        "{t}"
+    );
+    assert!(t.lines().all(|l| l.len() < 300), "{t}");
 }

@@ -61,6 +61,25 @@ pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     serde_json::from_str(&text).with_context(|| format!("{}: invalid", path.display()))
 }
 
+/// Checks an output path before any work ([`facefit_mesh::check_destination`]): its folder
+/// exists and it is not itself a folder. `flag` names the argument in the error.
+pub fn check_output(path: &Path, flag: &str) -> Result<()> {
+    facefit_mesh::check_destination(path).with_context(|| flag.to_string())
+}
+
+/// [`check_output`] for a mesh, with its format (`.obj` or `.ply`) from the extension.
+pub fn check_mesh_output(path: &Path, flag: &str) -> Result<facefit_mesh::MeshFormat> {
+    facefit_mesh::check_mesh_destination(path).with_context(|| flag.to_string())
+}
+
+/// Stages pretty JSON ([`facefit_mesh::stage`]): written beside `path`, in place once
+/// committed. The folder must exist.
+pub fn stage_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<facefit_mesh::Staged> {
+    use std::io::Write;
+    let text = serde_json::to_string_pretty(value)?;
+    Ok(facefit_mesh::stage(path, |w| w.write_all(text.as_bytes()))?)
+}
+
 /// Writes pretty JSON atomically (temporary file in the same folder, then rename).
 pub fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
     let text = serde_json::to_string_pretty(value)?;

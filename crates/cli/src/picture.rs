@@ -161,8 +161,9 @@ fn normalise(a: [f64; 3]) -> [f64; 3] {
 }
 
 /// `Ok` if `path` names a PNG file (`.png`, any letter case), which is what
-/// [`save_png`] writes; `flag` names the argument in the error. Checked before the work
-/// whose picture it is.
+/// [`save_png`] writes, in a folder that exists, and is not itself a folder
+/// ([`crate::check_output`]); `flag` names the argument in the error. Every command that
+/// writes a picture checks it so before the work whose picture it is.
 pub fn check_png_path(path: &std::path::Path, flag: &str) -> anyhow::Result<()> {
     let png = path
         .extension()
@@ -174,7 +175,7 @@ pub fn check_png_path(path: &std::path::Path, flag: &str) -> anyhow::Result<()> 
             path.display()
         );
     }
-    Ok(())
+    crate::check_output(path, flag)
 }
 
 /// Writes a PNG atomically (temporary file in the same folder, then rename).
@@ -184,4 +185,14 @@ pub fn save_png(img: &RgbImage, path: &std::path::Path) -> anyhow::Result<()> {
             .map_err(std::io::Error::other)
     })?;
     Ok(())
+}
+
+/// Encodes a PNG into a temporary file beside `path` ([`facefit_mesh::stage`]), in place
+/// once committed: for a picture that must not replace an older one unless the command's
+/// other outputs are written too.
+pub fn stage_png(img: &RgbImage, path: &std::path::Path) -> anyhow::Result<facefit_mesh::Staged> {
+    Ok(facefit_mesh::stage(path, |w| {
+        img.write_to(w, image::ImageFormat::Png)
+            .map_err(std::io::Error::other)
+    })?)
 }

@@ -41,9 +41,26 @@ pub const INFLUENCE_COLOURS: [[f64; 3]; N_INFLUENCES] = [
 
 /// Runs the import.
 pub fn run(args: Args) -> Result<()> {
-    if let Some(p) = &args.picture {
-        picture::check_png_path(p, "--picture")?;
+    // Every output before any work: extension, folder, not a folder.
+    let npz = args
+        .out
+        .extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case("npz"));
+    if !npz {
+        anyhow::bail!(
+            "--out {}: model files are NumPy archives; name the file .npz",
+            args.out.display()
+        );
     }
+    crate::check_output(&args.out, "--out")?;
+    let (picture, picture_flag) = match &args.picture {
+        Some(p) => (p.clone(), "--picture"),
+        None => (sibling(&args.out, "_skin.png"), "--out (its skin picture)"),
+    };
+    picture::check_png_path(&picture, picture_flag)?;
+    let report_path = sibling(&args.out, "_rig.json");
+    crate::check_output(&report_path, "--out (its rig report)")?;
     let t0 = std::time::Instant::now();
     let (model, report) = ict::import(&args.dir, args.identity_components)
         .with_context(|| format!("importing {}", args.dir.display()))?;
@@ -52,14 +69,16 @@ pub fn run(args: Args) -> Result<()> {
     } else {
         file::Precision::F64
     };
+    // The picture and the report are staged before the model is written and put in place
+    // after it, so that a failure on the way replaces none of the three.
+    let staged = [
+        picture::stage_png(&skin_image(&model), &picture)?,
+        crate::stage_json(&report_path, &report)?,
+    ];
     file::save_as(&model, &args.out, precision)?;
-    let picture = args
-        .picture
-        .clone()
-        .unwrap_or_else(|| sibling(&args.out, "_skin.png"));
-    skin_picture(&model, &picture)?;
-    let report_path = sibling(&args.out, "_rig.json");
-    crate::write_json(&report_path, &report)?;
+    for s in staged {
+        s.commit()?;
+    }
     crate::say(&format!(
         "imported {} in {:.1} s: V = {}, {} faces, K = {}, E = {}\n\
          eye spheres: L centre {:.3?} r {:.3} cm (rms {:.3} mm), R centre {:.3?} r {:.3} cm (rms {:.3} mm)\n\
@@ -92,8 +111,8 @@ pub fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
-/// Paints the skin weights (front and side views) into a PNG.
-pub fn skin_picture(model: &FaceModel, path: &std::path::Path) -> Result<()> {
+/// Paints the skin weights (front and side views).
+pub fn skin_image(model: &FaceModel) -> image::RgbImage {
     let colours: Vec<[f64; 3]> = model
         .skin_weights
         .iter()
@@ -105,14 +124,13 @@ pub fn skin_picture(model: &FaceModel, path: &std::path::Path) -> Result<()> {
             })
         })
         .collect();
-    let img = picture::render(
+    picture::render(
         &model.template,
         &visible_shell(model),
         &colours,
         &[View::Front, View::Side],
         512,
-    );
-    picture::save_png(&img, path)
+    )
 }
 
 /// The faces a picture should show: without the transparent layers over the eyes

@@ -29,14 +29,14 @@ pub struct Args {
 
 /// Poses and writes the mesh.
 pub fn run(args: Args) -> Result<()> {
-    // The outputs' formats before any work.
-    facefit_mesh::MeshFormat::from_path(&args.out).context("--out")?;
+    // Every output before any work: format, folder, not a folder.
+    crate::check_mesh_output(&args.out, "--out")?;
     if let Some(p) = &args.picture {
         picture::check_png_path(p, "--picture")?;
     }
     let model = facefit_model::file::load(&args.model)?;
-    let params: PoseParams = match &args.params {
-        Some(p) => crate::read_json(p)?,
+    let params = match &args.params {
+        Some(p) => PoseParams::read(p)?,
         None => PoseParams::default(),
     };
     let ev = Evaluator::<f64>::new(&model);
@@ -54,19 +54,25 @@ pub fn run(args: Args) -> Result<()> {
         positions: facefit_model::forward::to_points(&x),
         topology: model.topology.clone(),
     };
-    facefit_mesh::write_mesh(&args.out, &mesh).context("cannot write the posed mesh")?;
-    if let Some(p) = &args.picture {
-        let grey = vec![[0.75, 0.62, 0.55]; mesh.n_vertices()];
-        picture::save_png(
-            &picture::render(
+    // The picture is staged before the mesh is written and put in place after it, so that
+    // a failure on the way replaces neither.
+    let staged = match &args.picture {
+        Some(p) => {
+            let grey = vec![[0.75, 0.62, 0.55]; mesh.n_vertices()];
+            let img = picture::render(
                 &mesh.positions,
                 &super::import_ict::visible_shell(&model),
                 &grey,
                 &[View::Front, View::Side],
                 512,
-            ),
-            p,
-        )?;
+            );
+            Some(picture::stage_png(&img, p)?)
+        }
+        None => None,
+    };
+    facefit_mesh::write_mesh(&args.out, &mesh).context("cannot write the posed mesh")?;
+    if let Some(s) = staged {
+        s.commit()?;
     }
     match &args.picture {
         Some(p) => crate::say(&format!("wrote {} and {}", args.out.display(), p.display())),
@@ -89,8 +95,8 @@ fn note_outside_limits(
             let v = theta.pose[j][a];
             if v < lo || v > hi {
                 outside.push(format!(
-                    "{name} {axis} = {:.1}° (limits [{:.1}°, {:.1}°])",
-                    v.to_degrees(),
+                    "{name} {axis} = {}° (limits [{:.1}°, {:.1}°])",
+                    compact(v.to_degrees(), 1),
                     lo.to_degrees(),
                     hi.to_degrees()
                 ));
@@ -100,8 +106,9 @@ fn note_outside_limits(
     for (i, &w) in theta.expression.iter().enumerate() {
         if !(0.0..=1.0).contains(&w) {
             outside.push(format!(
-                "{} = {w} (weights lie in [0, 1])",
-                model.expression_names[i]
+                "{} = {} (weights lie in [0, 1])",
+                model.expression_names[i],
+                compact(w, usize::MAX)
             ));
         }
     }
@@ -110,5 +117,36 @@ fn note_outside_limits(
             "note: outside the model's range, posed as given: {}",
             outside.join("; ")
         ));
+    }
+}
+
+/// `x` for a message: fixed-point with `decimals` (`usize::MAX`: the shortest form that
+/// reads back the same) from 1e-4 to 1e6, scientific notation beyond, where fixed-point
+/// would print hundreds of digits (1e300).
+fn compact(x: f64, decimals: usize) -> String {
+    if x == 0.0 || (1e-4..1e6).contains(&x.abs()) {
+        if decimals == usize::MAX {
+            format!("{x}")
+        } else {
+            format!("{x:.decimals$}")
+        }
+    } else {
+        format!("{x:.3e}")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::compact;
+
+    #[test]
+    fn huge_and_tiny_values_print_in_scientific_notation() {
+        assert_eq!(compact(1e300, usize::MAX), "1.000e300");
+        assert_eq!(compact(-2.5e-300, usize::MAX), "-2.500e-300");
+        assert_eq!(compact(1.5, usize::MAX), "1.5");
+        assert_eq!(compact(-0.25, usize::MAX), "-0.25");
+        assert_eq!(compact(57.29577951308232, 1), "57.3");
+        assert_eq!(compact(5.7e301, 1), "5.700e301");
+        assert_eq!(compact(0.0, 1), "0.0");
     }
 }
