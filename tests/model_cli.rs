@@ -354,3 +354,56 @@ fn pose_reads_a_byte_order_mark_and_prints_huge_values_compactly() {
     );
     assert!(t.lines().all(|l| l.len() < 300), "{t}");
 }
+
+#[test]
+fn subdivide_refuses_files_that_are_not_meshes_and_levels_beyond_memory() {
+    let (dir, _) = model();
+    let d = dir.path().join("subdivide");
+    std::fs::create_dir_all(&d).unwrap();
+    let ply = d.join("level0.ply");
+    let neutral = facefit_testdata::ict_dir().join("generic_neutral_mesh.obj");
+    facefit_mesh::write_mesh(&ply, &facefit_mesh::read_mesh(&neutral).unwrap()).unwrap();
+    let renamed = d.join("renamed.obj");
+    std::fs::copy(&ply, &renamed).unwrap();
+    let garbage = d.join("garbage.obj");
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let bytes: Vec<u8> = (0..2500)
+        .map(|_| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 56) as u8
+        })
+        .collect();
+    std::fs::write(&garbage, bytes).unwrap();
+    let empty = d.join("empty.obj");
+    std::fs::write(&empty, "").unwrap();
+    let target = d.join("out.obj");
+    for (input, expect) in [
+        (&renamed, "looks like a PLY file"),
+        (&garbage, "not a text OBJ file"),
+        (&empty, "empty file"),
+    ] {
+        let o = facefit(&["subdivide", p(input), p(&target)]);
+        let t = text(&o);
+        assert!(
+            !o.status.success() && t.contains(p(input)) && t.contains(expect),
+            "{t}"
+        );
+        assert!(!target.exists());
+    }
+    // Ten levels of the ICT mesh (about 28 G vertices) fit no machine: refused with the
+    // estimate before any work.
+    let o = facefit(&["subdivide", "--levels", "10", p(&neutral), p(&target)]);
+    let t = text(&o);
+    assert!(
+        !o.status.success()
+            && t.contains("--levels 10")
+            && t.contains("27.5 G vertices")
+            && t.contains("GB of memory"),
+        "{t}"
+    );
+    assert!(!target.exists());
+    let o = facefit(&["subdivide", "--help"]);
+    assert!(text(&o).contains("memory"), "{}", text(&o));
+}
