@@ -134,7 +134,7 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<Mesh, MeshError> {
         for i in 0..def.count {
             let where_ = |line_no: usize| match header.encoding {
                 Encoding::Ascii if line_no > 0 => format!("{} {i}", label(&def.name)),
-                _ => format!("{} {i} of {}", label(&def.name), def.count),
+                _ => format!("element '{}' {i} of {}", def.name, def.count),
             };
             // The line's words, for the hint of what an ASCII line looks like.
             let mut words: Vec<&str> = Vec::new();

@@ -113,7 +113,10 @@ fn truncated_binary_names_the_element_and_index() {
     // Cut inside the face data: the guard passes (each face needs ≥ 1 byte), the reader
     // runs out of data.
     let cut = &bytes[..bytes.len() - 1000];
-    assert_error(cut, &["face ", "of 26384", "unexpected end of data"]);
+    assert_error(
+        cut,
+        &["element 'face' ", "of 26384", "unexpected end of data"],
+    );
     // Cut inside the vertices: the fixed vertex size already exceeds the data left.
     let header_len = bytes
         .windows(11)
@@ -193,7 +196,10 @@ fn bad_headers_and_data_are_rejected() {
     for x in [0.0, 0.0, 0.0, 1.0, f64::NAN, 0.0] {
         nan.extend_from_slice(&f64::to_le_bytes(x));
     }
-    assert_error(&nan, &["vertex 1 of 2: non-finite coordinate [1, NaN, 0]"]);
+    assert_error(
+        &nan,
+        &["element 'vertex' 1 of 2: non-finite coordinate [1, NaN, 0]"],
+    );
     let out_of_range = b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n\
         property float y\nproperty float z\nelement face 2\nproperty list uchar int vertex_indices\n\
         end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n3 0 1 3\n";
