@@ -72,9 +72,9 @@ impl Panorama {
 
     /// The panorama box-filtered by the largest whole factor that divides both its sides
     /// and leaves it at least `min_width` wide (itself if there is none but 1). Each output
-    /// pixel is the mean of its block weighted by solid angle, and every pixel falls in a
-    /// block, so the integrals the projection takes change only by the quadrature's own
-    /// error.
+    /// pixel is the mean of its block weighted by its pixels' exact solid angles, and every
+    /// pixel falls in a block, so the sky's integral (the constant term) is kept up to
+    /// rounding and the other coefficients change only by what the box filter smooths.
     pub fn downsampled(&self, min_width: usize) -> Panorama {
         let most = (self.width / min_width.max(1)).max(1);
         let f = (1..=most)
@@ -90,7 +90,7 @@ impl Panorama {
             for (i, out) in row.iter_mut().enumerate() {
                 let (mut sum, mut weight) = ([0.0f64; 3], 0.0f64);
                 for jj in j * f..(j + 1) * f {
-                    let c = self.row_elevation(jj).cos();
+                    let c = self.row_band(jj);
                     for ii in i * f..(i + 1) * f {
                         let p = self.rgb[jj * self.width + ii];
                         for k in 0..3 {
@@ -112,6 +112,13 @@ impl Panorama {
     /// Elevation of row `j`'s centre above the horizon, radians.
     fn row_elevation(&self, j: usize) -> f64 {
         std::f64::consts::PI * (0.5 - (j as f64 + 0.5) / self.height as f64)
+    }
+
+    /// Row `j`'s solid angle per radian of azimuth, `cos θ₀ − cos θ₁` over its polar
+    /// angles `θ₀ = πj/H`, `θ₁ = π(j+1)/H`.
+    fn row_band(&self, j: usize) -> f64 {
+        let theta = |j: usize| std::f64::consts::PI * j as f64 / self.height as f64;
+        theta(j).cos() - theta(j + 1).cos()
     }
 
     /// The radiance the sky shows along model direction `m` (need not be unit) with the
@@ -147,26 +154,29 @@ impl Panorama {
 
     /// Every pixel as the sky shows it with the panorama turned by `rotation_rad`: its
     /// centre's model direction (unit), its radiance and its solid angle
-    /// `(2π/W)(π/H)·cos(elevation)`, row by row from the top.
+    /// `(2π/W)(cos θ₀ − cos θ₁)` (the exact area of its patch between polar angles
+    /// `θ₀ = πj/H` and `θ₁ = π(j+1)/H`), row by row from the top.
     pub fn texels(
         &self,
         rotation_rad: f64,
     ) -> impl Iterator<Item = ([f64; 3], [f32; 3], f64)> + '_ {
         use std::f64::consts::PI;
-        let (s, c) = rotation_rad.sin_cos();
+        let to_model = lookup_to_model(rotation_rad);
         let d_az = 2.0 * PI / self.width as f64;
-        let d_el = PI / self.height as f64;
         (0..self.height).flat_map(move |j| {
             let (sin_el, cos_el) = self.row_elevation(j).sin_cos();
+            let band = self.row_band(j);
             (0..self.width).map(move |i| {
                 // The lookup direction d' of this pixel, back through the rotation to
                 // Blender's world axes, then to the model's.
                 let az = PI * (1.0 - 2.0 * (i as f64 + 0.5) / self.width as f64);
                 let (sin_az, cos_az) = az.sin_cos();
                 let d = [cos_el * cos_az, cos_el * sin_az, sin_el];
-                let b = [c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]];
-                let m = [b[0], b[2], -b[1]];
-                (m, self.rgb[j * self.width + i], d_az * d_el * cos_el)
+                (
+                    mat_vec(&to_model, d),
+                    self.rgb[j * self.width + i],
+                    d_az * band,
+                )
             })
         })
     }
@@ -174,20 +184,138 @@ impl Panorama {
     /// The order-2 coefficients of the sky (the panorama turned by `rotation_rad`, scaled by
     /// `intensity`) in the frame `x_frame = frame · x_model` (rows of `frame` are the frame's
     /// axes in model coordinates; the identity for the model frame, a camera's
-    /// world-to-camera rotation for the camera frame). Midpoint quadrature over the
-    /// [`Panorama::texels`].
+    /// world-to-camera rotation for the camera frame).
+    ///
+    /// Exact for the panorama as a piecewise-constant sky, each pixel constant over its
+    /// patch of the sphere (a band of polar angle `[πj/H, π(j+1)/H]` and of azimuth
+    /// `2π/W` wide): the basis is a polynomial of degree ≤ 2 in the direction, so each
+    /// coefficient is a combination of the sky's integrals of `1`, `d` and `d dᵀ` over
+    /// the lookup directions `d`, and those have closed forms on each patch. A uniform sky
+    /// of radiance `c` gives `2√π·c` and zeros at any size, up to rounding.
     pub fn project_sh2(&self, rotation_rad: f64, intensity: f64, frame: [[f64; 3]; 3]) -> Sh2 {
+        let moments = self.lookup_moments();
+        // Frame coordinates of a lookup direction: x = A·d.
+        let a = mat_mul(&frame, &lookup_to_model(rotation_rad));
+        let c0 = 0.5 * (1.0 / std::f64::consts::PI).sqrt();
+        let c1 = (3.0 / (4.0 * std::f64::consts::PI)).sqrt();
+        let c2 = 0.5 * (15.0 / std::f64::consts::PI).sqrt();
+        let c20 = 0.25 * (5.0 / std::f64::consts::PI).sqrt();
+        let c22 = 0.25 * (15.0 / std::f64::consts::PI).sqrt();
         let mut out = [[0.0f64; 3]; 9];
-        for (m, p, solid_angle) in self.texels(rotation_rad) {
-            let y = sh2_basis(mat_vec(&frame, m));
-            let weight = intensity * solid_angle;
-            for (o, yl) in out.iter_mut().zip(y) {
-                for k in 0..3 {
-                    o[k] += weight * yl * f64::from(p[k]);
+        for (k, m) in moments.iter().enumerate() {
+            // ∫ L x dω = A·∫ L d dω and ∫ L x xᵀ dω = A·(∫ L d dᵀ dω)·Aᵀ.
+            let m1 = mat_vec(&a, m.first);
+            let m2 = mat_mul(&mat_mul(&a, &m.second), &transpose(&a));
+            let y = [
+                c0 * m.zeroth,
+                c1 * m1[1],
+                c1 * m1[2],
+                c1 * m1[0],
+                c2 * m2[0][1],
+                c2 * m2[1][2],
+                c20 * (3.0 * m2[2][2] - m.zeroth),
+                c2 * m2[0][2],
+                c22 * (m2[0][0] - m2[1][1]),
+            ];
+            for (o, v) in out.iter_mut().zip(y) {
+                o[k] = intensity * v;
+            }
+        }
+        out
+    }
+
+    /// Per RGB channel, the integrals `∫ L dω`, `∫ L d dω` and `∫ L d dᵀ dω` of the
+    /// piecewise-constant sky over the lookup directions `d = (sin θ cos φ, sin θ sin φ,
+    /// cos θ)` (Blender's world axes after the turn; `θ` from the zenith, `φ` the azimuth
+    /// `atan2(d_y, d_x)`), in closed form on each pixel's patch: a polar band factor times
+    /// an azimuth factor.
+    fn lookup_moments(&self) -> [Moments; 3] {
+        use std::f64::consts::PI;
+        let theta = |j: usize| PI * j as f64 / self.height as f64;
+        let phi = |i: usize| PI * (1.0 - 2.0 * i as f64 / self.width as f64);
+        let d_phi = 2.0 * PI / self.width as f64;
+        // Azimuth factors of column i, over φ ∈ [φ(i+1), φ(i)]: ∫1, ∫cos, ∫sin, ∫cos²,
+        // ∫sin², ∫cos·sin.
+        let columns: Vec<[f64; 6]> = (0..self.width)
+            .map(|i| {
+                let (s1, c1) = phi(i).sin_cos();
+                let (s0, c0) = phi(i + 1).sin_cos();
+                let half_sin_2 = 0.5 * (s1 * c1 - s0 * c0);
+                [
+                    d_phi,
+                    s1 - s0,
+                    c0 - c1,
+                    0.5 * d_phi + half_sin_2,
+                    0.5 * d_phi - half_sin_2,
+                    0.5 * (s1 * s1 - s0 * s0),
+                ]
+            })
+            .collect();
+        let mut out = [Moments::default(); 3];
+        for j in 0..self.height {
+            // Polar factors of row j, over θ ∈ [θ(j), θ(j+1)] with dω = sin θ dθ dφ:
+            // ∫sin θ, ∫sin²θ, ∫cos θ sin θ, ∫sin³θ, ∫cos θ sin²θ, ∫cos²θ sin θ.
+            let (t0, t1) = (theta(j), theta(j + 1));
+            let (s0, c0) = t0.sin_cos();
+            let (s1, c1) = t1.sin_cos();
+            let band = c0 - c1;
+            let cubes = (c0 * c0 * c0 - c1 * c1 * c1) / 3.0;
+            let z = [
+                band,
+                0.5 * (t1 - t0) - 0.5 * (s1 * c1 - s0 * c0),
+                0.5 * (s1 * s1 - s0 * s0),
+                band - cubes,
+                (s1 * s1 * s1 - s0 * s0 * s0) / 3.0,
+                cubes,
+            ];
+            // The row's radiance against each azimuth factor.
+            let mut row = [[0.0f64; 6]; 3];
+            for (p, col) in self.rgb[j * self.width..(j + 1) * self.width]
+                .iter()
+                .zip(&columns)
+            {
+                for (k, r) in row.iter_mut().enumerate() {
+                    let l = f64::from(p[k]);
+                    for (r, c) in r.iter_mut().zip(col) {
+                        *r += l * c;
+                    }
+                }
+            }
+            for (m, r) in out.iter_mut().zip(&row) {
+                m.zeroth += z[0] * r[0];
+                m.first[0] += z[1] * r[1];
+                m.first[1] += z[1] * r[2];
+                m.first[2] += z[2] * r[0];
+                let xx = z[3] * r[3];
+                let yy = z[3] * r[4];
+                let xy = z[3] * r[5];
+                let xz = z[4] * r[1];
+                let yz = z[4] * r[2];
+                let zz = z[5] * r[0];
+                for (e, v) in [
+                    ((0, 0), xx),
+                    ((1, 1), yy),
+                    ((2, 2), zz),
+                    ((0, 1), xy),
+                    ((0, 2), xz),
+                    ((1, 2), yz),
+                ] {
+                    m.second[e.0][e.1] += v;
+                    if e.0 != e.1 {
+                        m.second[e.1][e.0] += v;
+                    }
                 }
             }
         }
         out
+    }
+
+    /// The largest magnitude of any pixel's radiance (0 for an all-black panorama).
+    pub fn largest_radiance(&self) -> f64 {
+        self.rgb
+            .iter()
+            .flatten()
+            .fold(0.0f64, |m, c| m.max(f64::from(c.abs())))
     }
 
     /// The exact irradiance `∫ L(ω) max(0, n·ω) dω` at unit model normal `n` of the sky
@@ -216,6 +344,32 @@ pub fn irradiance_of_texels(
         }
     }
     e
+}
+
+/// One channel's integrals of the sky over the lookup directions `d`: `∫ L dω`,
+/// `∫ L d dω`, `∫ L d dᵀ dω`.
+#[derive(Clone, Copy, Debug, Default)]
+struct Moments {
+    zeroth: f64,
+    first: [f64; 3],
+    second: [[f64; 3]; 3],
+}
+
+/// The matrix taking a lookup direction `d'` (Blender's world axes turned by the scene's
+/// `R_z(θ)`) to the model direction it is seen along: `m = P·R_z(θ)ᵀ·d'`, where `P` takes
+/// Blender's `(x, y, z)` to the model's `(x, z, −y)`.
+fn lookup_to_model(rotation_rad: f64) -> [[f64; 3]; 3] {
+    let (s, c) = rotation_rad.sin_cos();
+    // R_z(θ)ᵀ·d' = (c·d₀ + s·d₁, −s·d₀ + c·d₁, d₂); then m = (b₀, b₂, −b₁).
+    [[c, s, 0.0], [0.0, 0.0, 1.0], [s, -c, 0.0]]
+}
+
+fn mat_mul(a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
+    std::array::from_fn(|r| std::array::from_fn(|c| (0..3).map(|k| a[r][k] * b[k][c]).sum()))
+}
+
+fn transpose(a: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
+    std::array::from_fn(|r| std::array::from_fn(|c| a[c][r]))
 }
 
 fn mat_vec(a: &[[f64; 3]; 3], x: [f64; 3]) -> [f64; 3] {
@@ -300,7 +454,7 @@ mod tests {
     }
 
     /// Each basis function, painted as a panorama, projects onto itself alone: the basis is
-    /// orthonormal and the quadrature sees it (1e-3 at 256 × 128).
+    /// orthonormal and the pixels, each its centre's value, see it (1e-3 at 256 × 128).
     #[test]
     fn each_basis_function_projects_onto_itself() {
         for l in 0..9 {
@@ -345,6 +499,101 @@ mod tests {
         }
         let r = p.radiance([0.3, -0.2, 0.9], 2.0);
         assert!((r[2] - 2.0).abs() < 1e-6, "{r:?}");
+    }
+
+    /// A uniform sky projects exactly at any size, the coarsest included, for any turn and
+    /// frame: `L₀₀ = 2√π·c` and every other coefficient 0, within 1e-12 of `L₀₀`. (The
+    /// midpoint quadrature this replaced gave 5.5683 for `c = 1` at 1 × 2 pixels, 3.9374 at
+    /// 2 × 4 and 3.5678 at 8 × 16, against 3.5449.)
+    #[test]
+    fn a_uniform_sky_projects_exactly_at_any_size() {
+        let c = [0.5f32, 1.0, 2.0];
+        for (h, w) in [(1, 2), (2, 4), (3, 6), (8, 16), (1, 1), (5, 7)] {
+            let p = Panorama::new(w, h, vec![c; w * h]).unwrap();
+            for (turn, frame) in [
+                (0.0, IDENTITY),
+                (0.7, rotation(0, 0.4)),
+                (-2.1, mat_mul(&rotation(2, 1.1), &rotation(1, 0.3))),
+            ] {
+                let sh = p.project_sh2(turn, 3.0, frame);
+                for k in 0..3 {
+                    let want = 2.0 * PI.sqrt() * 3.0 * f64::from(c[k]);
+                    assert!(
+                        (sh[0][k] - want).abs() <= 1e-12 * want,
+                        "{h} × {w}: {} vs {want}",
+                        sh[0][k]
+                    );
+                    for (l, row) in sh.iter().enumerate().skip(1) {
+                        assert!(row[k].abs() <= 1e-12 * want, "{h} × {w}: Y{l} {row:?}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// The coefficients of a coarse panorama of random pixels, as a piecewise-constant sky,
+    /// against a brute-force quadrature of that sky: 256 × 256 midpoint sub-samples per
+    /// pixel in polar angle and azimuth (`dω = sin θ dθ dφ`), each sub-sample's model
+    /// direction from the lookup turned back, its pixel found by the documented lookup
+    /// (`u = ½ − atan2(d'_y, d'_x)/2π`, `v = ½ + asin(d'_z)/π`) and the basis taken in the
+    /// frame. They agree within 2e-5 of the largest coefficient (the sub-samples' own
+    /// error is about 1e-6).
+    #[test]
+    fn a_coarse_panorama_projects_as_its_piecewise_constant_sky() {
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let n = 256usize;
+        for (h, w, turn) in [(2usize, 4usize, 0.0), (3, 6, 0.9), (4, 8, -2.4)] {
+            let rgb: Vec<[f32; 3]> = (0..w * h)
+                .map(|_| std::array::from_fn(|_| rng.random::<f32>()))
+                .collect();
+            let p = Panorama::new(w, h, rgb.clone()).unwrap();
+            let frame = mat_mul(&rotation(0, 0.5), &rotation(2, -0.8));
+            let got = p.project_sh2(turn, 1.0, frame);
+            let mut want = [[0.0f64; 3]; 9];
+            let (s, c) = f64::sin_cos(turn);
+            let (d_theta, d_phi) = (PI / (h * n) as f64, 2.0 * PI / (w * n) as f64);
+            for a in 0..h * n {
+                let theta = (a as f64 + 0.5) * d_theta;
+                for b in 0..w * n {
+                    let phi = PI - (b as f64 + 0.5) * d_phi;
+                    let d = [
+                        theta.sin() * phi.cos(),
+                        theta.sin() * phi.sin(),
+                        theta.cos(),
+                    ];
+                    // d' = R_z(θ)·(m_x, −m_z, m_y), turned back.
+                    let bl = [c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]];
+                    let m = [bl[0], bl[2], -bl[1]];
+                    // The documented lookup of m.
+                    let bm = [m[0], -m[2], m[1]];
+                    let dm = [c * bm[0] - s * bm[1], s * bm[0] + c * bm[1], bm[2]];
+                    let u = 0.5 - dm[1].atan2(dm[0]) / (2.0 * PI);
+                    let v = 0.5 + dm[2].clamp(-1.0, 1.0).asin() / PI;
+                    let (i, j) = ((u * w as f64) as usize, ((1.0 - v) * h as f64) as usize);
+                    assert_eq!((i, j), (b / n, a / n), "sub-sample ({b}, {a})");
+                    let l = rgb[j * w + i];
+                    let y = sh2_basis(mat_vec(&frame, m));
+                    let weight = theta.sin() * d_theta * d_phi;
+                    for (o, yl) in want.iter_mut().zip(y) {
+                        for k in 0..3 {
+                            o[k] += weight * yl * f64::from(l[k]);
+                        }
+                    }
+                }
+            }
+            let scale = want.iter().flatten().fold(0.0f64, |m, x| m.max(x.abs()));
+            for (l, (g, r)) in got.iter().zip(&want).enumerate() {
+                for k in 0..3 {
+                    assert!(
+                        (g[k] - r[k]).abs() < 2e-5 * scale,
+                        "{h} × {w}: Y{l} channel {k}: {} vs brute force {}",
+                        g[k],
+                        r[k]
+                    );
+                }
+            }
+        }
     }
 
     /// Irradiance from the nine coefficients against the integral of `L·max(0, n·ω)` over
@@ -421,8 +670,9 @@ mod tests {
         }
     }
 
-    /// Downsampling keeps the coefficients (a smooth sky: 1e-3 of its constant term) and
-    /// the lookup reads a pixel's own value at its centre.
+    /// Downsampling keeps the coefficients (a smooth sky: 1e-2 of its constant term, and
+    /// the constant term itself, the sky's integral, within 1e-6: the rounding of pixels
+    /// stored as f32) and the lookup reads a pixel's own value at its centre.
     #[test]
     fn downsampling_keeps_the_coefficients() {
         let p = panorama_of(512, 256, |m| [1.0 + m[0], 1.0 + m[1] * m[2], 1.5 - m[2]]);
@@ -436,6 +686,9 @@ mod tests {
             for k in 0..3 {
                 assert!((x[k] - y[k]).abs() < 1e-2 * a[0][k], "{a:?} vs {b:?}");
             }
+        }
+        for k in 0..3 {
+            assert!((a[0][k] - b[0][k]).abs() < 1e-6 * a[0][k], "{a:?} vs {b:?}");
         }
         assert_eq!(p.downsampled(1024), p);
         // Only whole blocks: 512 × 256 by 3 would leave a column over, so 2 it is.
