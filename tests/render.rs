@@ -952,7 +952,6 @@ fn lighting_command_prints_the_annotation_coefficients() {
     let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
     let want = facefit_cli::cmd::render::read_panorama(&hdri)
         .unwrap()
-        .downsampled(facefit_cli::cmd::render::PANORAMA_WIDTH)
         .project_sh2(-1.2, 1.5, identity);
     assert_eq!(got, want);
     // Nine coefficients light a diffuse surface within a few per cent of the sky itself.
@@ -980,4 +979,40 @@ fn lighting_command_prints_the_annotation_coefficients() {
         !o.status.success() && e.contains("/nonexistent/sky.hdr"),
         "{e}"
     );
+}
+
+/// A Radiance HDR file of `w × h` pixels, each the RGBE bytes `rgbe` (flat, uncompressed
+/// scanlines).
+fn write_uniform_hdr(path: &Path, w: usize, h: usize, rgbe: [u8; 4]) {
+    let mut bytes = format!("#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y {h} +X {w}\n").into_bytes();
+    for _ in 0..w * h {
+        bytes.extend(rgbe);
+    }
+    std::fs::write(path, bytes).unwrap();
+}
+
+/// `facegen lighting` projects even a 2 × 1 panorama exactly: a uniform sky of 1 has
+/// `Y00 = 2√π` (the midpoint quadrature gave 5.5683) and no other term.
+#[test]
+fn lighting_command_is_exact_for_a_coarse_uniform_sky() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (hdri, json_path) = (tmp.path().join("one.hdr"), tmp.path().join("one.json"));
+    // Mantissa 128, exponent 129: 128 · 2^(129 − 136) = 1.
+    write_uniform_hdr(&hdri, 2, 1, [128, 128, 128, 129]);
+    let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
+        .args(["lighting", "--hdri"])
+        .arg(&hdri)
+        .arg("--out")
+        .arg(&json_path)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let sh: facefit_sampler::Sh2 = serde_json::from_value(read(&json_path)["sh2"].clone()).unwrap();
+    let want = 2.0 * std::f64::consts::PI.sqrt();
+    for k in 0..3 {
+        assert!((sh[0][k] - want).abs() < 1e-12 * want, "{sh:?}");
+        for row in &sh[1..] {
+            assert!(row[k].abs() < 1e-12 * want, "{sh:?}");
+        }
+    }
 }

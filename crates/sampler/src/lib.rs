@@ -31,7 +31,7 @@ pub use gmm::{
     BicRow, BicSelection, CovarianceType, Covariances, FitReport, GaussianMixture, GmmConfig,
     InitMethod, em_step, fit, select_by_bic,
 };
-pub use lighting::{Panorama, Sh2, irradiance, irradiance_of_texels, sh2_basis};
+pub use lighting::{Panorama, Sh2, SkyMoments, irradiance, irradiance_of_texels, sh2_basis};
 pub use pose::{
     AngleDistribution, EyelidConfig, EyelidCorrection, JOINT_NAMES, Pose, PoseConfig, sample_pose,
 };

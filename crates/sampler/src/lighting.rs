@@ -190,38 +190,20 @@ impl Panorama {
     /// patch of the sphere (a band of polar angle `[πj/H, π(j+1)/H]` and of azimuth
     /// `2π/W` wide): the basis is a polynomial of degree ≤ 2 in the direction, so each
     /// coefficient is a combination of the sky's integrals of `1`, `d` and `d dᵀ` over
-    /// the lookup directions `d`, and those have closed forms on each patch. A uniform sky
-    /// of radiance `c` gives `2√π·c` and zeros at any size, up to rounding.
+    /// the lookup directions `d` ([`Panorama::moments`]), and those have closed forms on
+    /// each patch. A uniform sky of radiance `c` gives `2√π·c` and zeros at any size, up
+    /// to rounding.
     pub fn project_sh2(&self, rotation_rad: f64, intensity: f64, frame: [[f64; 3]; 3]) -> Sh2 {
-        let moments = self.lookup_moments();
-        // Frame coordinates of a lookup direction: x = A·d.
-        let a = mat_mul(&frame, &lookup_to_model(rotation_rad));
-        let c0 = 0.5 * (1.0 / std::f64::consts::PI).sqrt();
-        let c1 = (3.0 / (4.0 * std::f64::consts::PI)).sqrt();
-        let c2 = 0.5 * (15.0 / std::f64::consts::PI).sqrt();
-        let c20 = 0.25 * (5.0 / std::f64::consts::PI).sqrt();
-        let c22 = 0.25 * (15.0 / std::f64::consts::PI).sqrt();
-        let mut out = [[0.0f64; 3]; 9];
-        for (k, m) in moments.iter().enumerate() {
-            // ∫ L x dω = A·∫ L d dω and ∫ L x xᵀ dω = A·(∫ L d dᵀ dω)·Aᵀ.
-            let m1 = mat_vec(&a, m.first);
-            let m2 = mat_mul(&mat_mul(&a, &m.second), &transpose(&a));
-            let y = [
-                c0 * m.zeroth,
-                c1 * m1[1],
-                c1 * m1[2],
-                c1 * m1[0],
-                c2 * m2[0][1],
-                c2 * m2[1][2],
-                c20 * (3.0 * m2[2][2] - m.zeroth),
-                c2 * m2[0][2],
-                c22 * (m2[0][0] - m2[1][1]),
-            ];
-            for (o, v) in out.iter_mut().zip(y) {
-                o[k] = intensity * v;
-            }
+        self.moments().project_sh2(rotation_rad, intensity, frame)
+    }
+
+    /// The sky's integrals that its coefficients at any turn, intensity and frame are made
+    /// of ([`SkyMoments::project_sh2`]), once per panorama.
+    pub fn moments(&self) -> SkyMoments {
+        SkyMoments {
+            channels: self.lookup_moments(),
+            largest_radiance: self.largest_radiance(),
         }
-        out
     }
 
     /// Per RGB channel, the integrals `∫ L dω`, `∫ L d dω` and `∫ L d dᵀ dω` of the
@@ -327,6 +309,55 @@ impl Panorama {
     }
 }
 
+/// What a panorama's order-2 coefficients are made of, per RGB channel: the sky's integrals
+/// `∫ L dω`, `∫ L d dω`, `∫ L d dᵀ dω` over the lookup directions `d` (Blender's world axes
+/// after the turn), which neither the turn nor the frame changes; with the panorama's
+/// largest radiance. A few hundred bytes that stand for the whole panorama's lighting.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SkyMoments {
+    channels: [Moments; 3],
+    largest_radiance: f64,
+}
+
+impl SkyMoments {
+    /// The coefficients [`Panorama::project_sh2`] gives for the panorama these are of.
+    pub fn project_sh2(&self, rotation_rad: f64, intensity: f64, frame: [[f64; 3]; 3]) -> Sh2 {
+        // Frame coordinates of a lookup direction: x = A·d.
+        let a = mat_mul(&frame, &lookup_to_model(rotation_rad));
+        let c0 = 0.5 * (1.0 / std::f64::consts::PI).sqrt();
+        let c1 = (3.0 / (4.0 * std::f64::consts::PI)).sqrt();
+        let c2 = 0.5 * (15.0 / std::f64::consts::PI).sqrt();
+        let c20 = 0.25 * (5.0 / std::f64::consts::PI).sqrt();
+        let c22 = 0.25 * (15.0 / std::f64::consts::PI).sqrt();
+        let mut out = [[0.0f64; 3]; 9];
+        for (k, m) in self.channels.iter().enumerate() {
+            // ∫ L x dω = A·∫ L d dω and ∫ L x xᵀ dω = A·(∫ L d dᵀ dω)·Aᵀ.
+            let m1 = mat_vec(&a, m.first);
+            let m2 = mat_mul(&mat_mul(&a, &m.second), &transpose(&a));
+            let y = [
+                c0 * m.zeroth,
+                c1 * m1[1],
+                c1 * m1[2],
+                c1 * m1[0],
+                c2 * m2[0][1],
+                c2 * m2[1][2],
+                c20 * (3.0 * m2[2][2] - m.zeroth),
+                c2 * m2[0][2],
+                c22 * (m2[0][0] - m2[1][1]),
+            ];
+            for (o, v) in out.iter_mut().zip(y) {
+                o[k] = intensity * v;
+            }
+        }
+        out
+    }
+
+    /// The largest magnitude of any pixel's radiance ([`Panorama::largest_radiance`]).
+    pub fn largest_radiance(&self) -> f64 {
+        self.largest_radiance
+    }
+}
+
 /// [`Panorama::irradiance_exact`] from texels collected once from [`Panorama::texels`], for
 /// callers that light many normals with one sky.
 pub fn irradiance_of_texels(
@@ -348,7 +379,7 @@ pub fn irradiance_of_texels(
 
 /// One channel's integrals of the sky over the lookup directions `d`: `∫ L dω`,
 /// `∫ L d dω`, `∫ L d dᵀ dω`.
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
 struct Moments {
     zeroth: f64,
     first: [f64; 3],

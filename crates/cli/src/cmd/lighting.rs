@@ -187,10 +187,9 @@ pub fn run(args: Args) -> Result<()> {
         picture::check_png_path(p, "--picture")?;
     }
     let full = super::render::read_panorama(&args.hdri)?;
-    // The same filtering as the annotations' coefficients.
-    let pano = full.downsampled(super::render::PANORAMA_WIDTH);
+    // The annotations' computation: the whole panorama, each pixel over its patch.
     let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-    let sh = pano.project_sh2(args.rotation, args.intensity, identity);
+    let sh = full.project_sh2(args.rotation, args.intensity, identity);
     // How well nine coefficients light a diffuse surface: against the exact irradiance
     // of a 128-pixel-wide copy, over normals spread on the sphere, relative to the
     // brightest exact irradiance.
@@ -253,7 +252,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     if let Some(p) = &args.picture {
         picture::save_png(
-            &lighting_picture(&pano, &texels, &sh, args.rotation, args.intensity),
+            &lighting_picture(&full, &texels, &sh, args.rotation, args.intensity),
             p,
         )?;
         crate::say(&format!("wrote {}", p.display()));

@@ -27,7 +27,7 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 use anyhow::{Context, Result, anyhow, bail};
 use facefit_model::FaceModel;
 use facefit_model::groom::{Groom, GroomRegion, mirror_map};
-use facefit_sampler::{GroomChoice, Panorama, RenderDevice, SceneSpec};
+use facefit_sampler::{GroomChoice, Panorama, RenderDevice, SceneSpec, SkyMoments};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{Value, json};
 
@@ -574,15 +574,11 @@ fn render_resolution(args: &Args, spec: &SceneSpec) -> [u32; 2] {
 struct Shared {
     models: HashMap<PathBuf, ModelData>,
     grooms: HashMap<PathBuf, Arc<Groom>>,
-    /// HDR panoramas by path, box-filtered to about [`PANORAMA_WIDTH`] pixels wide.
-    panoramas: HashMap<PathBuf, Arc<Panorama>>,
+    /// The lighting of each HDR panorama by path: its integrals at full resolution, all
+    /// its coefficients need at any turn and frame.
+    panoramas: HashMap<PathBuf, SkyMoments>,
     devices: Devices,
 }
-
-/// The width the panoramas are box-filtered down to, or just above, for their lighting
-/// coefficients ([`Panorama::downsampled`]): the order-2 harmonics vary slowly, and at
-/// 512 × 256 the quadrature's error is below 1e-4 of the constant term.
-pub const PANORAMA_WIDTH: usize = 512;
 
 /// An HDR panorama as linear radiance: Radiance `.hdr`, or OpenEXR with `R`, `G`, `B`
 /// channels (of its first layer that has them).
@@ -616,15 +612,15 @@ pub fn read_panorama(path: &Path) -> Result<Panorama> {
 /// scaled as Blender lights the scene), in the model frame and in the camera's (OpenCV:
 /// x right, y down, z forward), for the annotation.
 fn lighting_sh2(
-    panoramas: &mut HashMap<PathBuf, Arc<Panorama>>,
+    panoramas: &mut HashMap<PathBuf, SkyMoments>,
     hdri: &Path,
     spec: &SceneSpec,
 ) -> Result<Value> {
     let pano = match panoramas.get(hdri) {
-        Some(p) => p.clone(),
+        Some(p) => *p,
         None => {
-            let p = Arc::new(read_panorama(hdri)?.downsampled(PANORAMA_WIDTH));
-            panoramas.insert(hdri.to_path_buf(), p.clone());
+            let p = read_panorama(hdri)?.moments();
+            panoramas.insert(hdri.to_path_buf(), p);
             p
         }
     };
