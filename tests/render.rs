@@ -1016,3 +1016,96 @@ fn lighting_command_is_exact_for_a_coarse_uniform_sky() {
         }
     }
 }
+
+/// Bad panorama files are refused with a message that names the file, says what is wrong
+/// and what was expected (and says it once): empty, truncated, a header too large, the
+/// wrong kind of file, and not 2:1.
+#[test]
+fn lighting_command_names_what_is_wrong_with_a_bad_panorama() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let header =
+        |w: usize, h: usize| format!("#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y {h} +X {w}\n");
+    let studio_exr = std::fs::read(facefit_testdata::shared_dir().join("hdri/studio.exr")).unwrap();
+    let png_bytes = {
+        let mut b = Vec::new();
+        image::RgbImage::new(4, 2)
+            .write_to(&mut std::io::Cursor::new(&mut b), image::ImageFormat::Png)
+            .unwrap();
+        b
+    };
+    let mut truncated_hdr = header(8, 4).into_bytes();
+    truncated_hdr.extend([128u8, 128, 128, 129].repeat(10));
+    let cases: Vec<(&str, Vec<u8>, Vec<&str>)> = vec![
+        ("empty.hdr", vec![], vec!["empty (0 bytes)", "Radiance HDR"]),
+        (
+            "header_only.hdr",
+            header(8, 4).into_bytes(),
+            vec!["truncated", "8 × 4 pixels", "pixel data ends early"],
+        ),
+        (
+            "truncated.hdr",
+            truncated_hdr,
+            vec!["truncated", "8 × 4 pixels", "85 bytes"],
+        ),
+        (
+            "huge.hdr",
+            header(99_999_999, 99_999_999).into_bytes(),
+            vec!["99999999 × 99999999 pixels", "too large", "16384 × 8192"],
+        ),
+        (
+            "picture.hdr",
+            png_bytes.clone(),
+            vec!["not a Radiance HDR file", "'#?RADIANCE'", "a PNG file"],
+        ),
+        (
+            "wide.hdr",
+            [
+                header(4000, 2).into_bytes(),
+                [128u8, 128, 128, 129].repeat(8000),
+            ]
+            .concat(),
+            vec!["4000 × 2 pixels", "not an equirectangular panorama", "2:1"],
+        ),
+        ("empty.exr", vec![], vec!["empty (0 bytes)", "OpenEXR"]),
+        (
+            "truncated.exr",
+            studio_exr[..studio_exr.len() / 2].to_vec(),
+            vec!["truncated", "1024 × 512 pixels", "pixel data ends early"],
+        ),
+        (
+            "header.exr",
+            studio_exr[..300].to_vec(),
+            vec!["truncated", "OpenEXR header"],
+        ),
+        (
+            "picture.exr",
+            png_bytes,
+            vec!["not an OpenEXR file", "a PNG file"],
+        ),
+    ];
+    for (name, bytes, want) in cases {
+        let path = dir.join(name);
+        std::fs::write(&path, bytes).unwrap();
+        let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
+            .args(["lighting", "--hdri"])
+            .arg(&path)
+            .output()
+            .unwrap();
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{name}: {e}");
+        assert!(
+            e.contains(&format!("HDRI {}", path.display())),
+            "{name}: {e}"
+        );
+        for w in want {
+            assert!(e.contains(w), "{name}: no '{w}' in {e}");
+        }
+        // Each cause once, not the decoder's words repeated through the error chain.
+        let line = e.trim().trim_start_matches("error: ");
+        let words: Vec<&str> = line.split(": ").collect();
+        for (i, a) in words.iter().enumerate() {
+            assert!(!words[i + 1..].contains(a), "{name}: repeated '{a}' in {e}");
+        }
+    }
+}

@@ -16,6 +16,7 @@
 //! long-lived Blender workers ([`worker`]) so Blender starts once per worker, not per image.
 
 pub mod labels;
+pub mod panorama;
 pub mod worker;
 
 use std::collections::HashMap;
@@ -27,11 +28,12 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 use anyhow::{Context, Result, anyhow, bail};
 use facefit_model::FaceModel;
 use facefit_model::groom::{Groom, GroomRegion, mirror_map};
-use facefit_sampler::{GroomChoice, Panorama, RenderDevice, SceneSpec, SkyMoments};
+use facefit_sampler::{GroomChoice, RenderDevice, SceneSpec, SkyMoments};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{Value, json};
 
 use labels::{FaceLabels, Landmark, PinholeCamera, PointDef, Shader};
+pub use panorama::read_panorama;
 
 /// A landmark is visible when the first opaque surface along its camera ray lies within
 /// this distance of it (cm): 2 mm.
@@ -578,34 +580,6 @@ struct Shared {
     /// its coefficients need at any turn and frame.
     panoramas: HashMap<PathBuf, SkyMoments>,
     devices: Devices,
-}
-
-/// An HDR panorama as linear radiance: Radiance `.hdr`, or OpenEXR with `R`, `G`, `B`
-/// channels (of its first layer that has them).
-pub fn read_panorama(path: &Path) -> Result<Panorama> {
-    let ext = path
-        .extension()
-        .and_then(|e| e.to_str())
-        .map(str::to_ascii_lowercase);
-    let (w, h, rgb) = if ext.as_deref() == Some("exr") {
-        let (channels, [w, h]) = read_exr_channels(path)?;
-        let get = |c: &str| {
-            channels
-                .iter()
-                .find(|(k, _)| *k == c || k.ends_with(&format!(".{c}")))
-                .map(|(_, v)| v.as_slice())
-                .with_context(|| format!("{}: no {c} channel", path.display()))
-        };
-        let (r, g, b) = (get("R")?, get("G")?, get("B")?);
-        (w, h, (0..w * h).map(|i| [r[i], g[i], b[i]]).collect())
-    } else {
-        let img = image::open(path)
-            .with_context(|| format!("reading HDRI {}", path.display()))?
-            .to_rgb32f();
-        let (w, h) = (img.width() as usize, img.height() as usize);
-        (w, h, img.pixels().map(|p| p.0).collect())
-    };
-    Panorama::new(w, h, rgb).map_err(|e| e.in_file(path).into())
 }
 
 /// The scene's lighting as order-2 spherical-harmonic coefficients (the HDRI turned and
