@@ -1017,6 +1017,56 @@ fn lighting_command_is_exact_for_a_coarse_uniform_sky() {
     }
 }
 
+/// An intensity that overflows the panorama's radiance (a valid file of 1.06e37 everywhere,
+/// × 1e300; and × 1e271, where the radiance stays finite but its coefficients would not) is
+/// refused naming the file and the intensity, before anything is printed or written; the
+/// same file at intensity 1 is lit as usual.
+#[test]
+fn lighting_command_refuses_lighting_that_is_not_finite() {
+    let tmp = tempfile::tempdir().unwrap();
+    let hdri = tmp.path().join("huge.hdr");
+    // 128 · 2^(252 − 136) = 2^123 ≈ 1.06e37.
+    write_uniform_hdr(&hdri, 16, 8, [128, 128, 128, 252]);
+    let (json_path, png) = (tmp.path().join("l.json"), tmp.path().join("l.png"));
+    let run = |intensity: &str| {
+        Command::new(env!("CARGO_BIN_EXE_facegen"))
+            .args(["lighting", "--intensity", intensity, "--hdri"])
+            .arg(&hdri)
+            .arg("--out")
+            .arg(&json_path)
+            .arg("--picture")
+            .arg(&png)
+            .output()
+            .unwrap()
+    };
+    for intensity in ["1e300", "1e271"] {
+        let o = run(intensity);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{intensity}: {e}");
+        assert!(
+            e.contains(&hdri.display().to_string())
+                && e.contains(&format!("--intensity {intensity}"))
+                && e.contains("not finite"),
+            "{e}"
+        );
+        // Refused before anything is printed or written.
+        assert!(
+            o.stdout.is_empty(),
+            "{}",
+            String::from_utf8_lossy(&o.stdout)
+        );
+        assert!(
+            !json_path.exists() && !png.exists(),
+            "{intensity}: wrote output"
+        );
+    }
+    let o = run("1");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let sh: facefit_sampler::Sh2 = serde_json::from_value(read(&json_path)["sh2"].clone()).unwrap();
+    let want = 2.0 * std::f64::consts::PI.sqrt() * 2f64.powi(123);
+    assert!((sh[0][0] - want).abs() < 1e-9 * want, "{sh:?}");
+}
+
 /// Bad panorama files are refused with a message that names the file, says what is wrong
 /// and what was expected (and says it once): empty, truncated, a header too large, the
 /// wrong kind of file, and not 2:1.

@@ -213,6 +213,15 @@ pub fn run(args: Args) -> Result<()> {
     }
     let rms = (sum_sq / errors.len() as f64).sqrt();
     let (worst, rms) = (worst / peak.max(1e-300), rms / peak.max(1e-300));
+    // Before anything is printed or written: an intensity that overflows the radiance
+    // would print and write infinities and NaNs (JSON nulls).
+    super::render::panorama::check_finite_lighting(
+        &args.hdri,
+        full.largest_radiance(),
+        args.intensity,
+        "--intensity",
+        sh.iter().flatten().copied().chain([peak, rms, worst]),
+    )?;
     let names = [
         "Y00", "Y1-1 y", "Y10 z", "Y11 x", "Y2-2 xy", "Y2-1 yz", "Y20", "Y21 xz", "Y22",
     ];

@@ -600,10 +600,18 @@ fn lighting_sh2(
     };
     let (rot, gain) = (spec.illumination.rotation_rad, spec.illumination.intensity);
     let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-    Ok(json!({
-        "model": pano.project_sh2(rot, gain, identity),
-        "camera": pano.project_sh2(rot, gain, spec.camera.world_to_camera_rotation),
-    }))
+    let (model, camera) = (
+        pano.project_sh2(rot, gain, identity),
+        pano.project_sh2(rot, gain, spec.camera.world_to_camera_rotation),
+    );
+    panorama::check_finite_lighting(
+        hdri,
+        pano.largest_radiance(),
+        gain,
+        "illumination.intensity",
+        model.iter().chain(&camera).flatten().copied(),
+    )?;
+    Ok(json!({"model": model, "camera": camera}))
 }
 
 /// Whether this machine has the GPUs scenes ask for, asked of Blender once per device

@@ -262,3 +262,42 @@ fn read_exr(path: &Path, bytes: &[u8], expected: &str) -> Result<(usize, usize, 
     }
     bail!("HDRI {shown}: no {w} × {h} layer with R, G and B channels; expected {expected}")
 }
+
+/// `x` as a person reads it: plainly, or in exponent form where plain digits would run
+/// long (`1e300` rather than three hundred digits), to `digits` significant digits in
+/// that form where given.
+fn number(x: f64, digits: Option<usize>) -> String {
+    if x == 0.0 || (1e-4..1e6).contains(&x.abs()) {
+        format!("{x}")
+    } else if let Some(d) = digits {
+        format!("{x:.*e}", d.saturating_sub(1))
+    } else {
+        format!("{x:e}")
+    }
+}
+
+/// Refuses lighting that is not finite: the panorama's largest radiance `peak` scaled by
+/// `intensity` beyond the largest finite number, or any of `values` (the coefficients and
+/// what is computed from them) infinite or NaN. The error names the file and the
+/// intensity, and `origin` says where the intensity came from (`--intensity`, a scene's
+/// `illumination.intensity`).
+pub fn check_finite_lighting(
+    path: &Path,
+    peak: f64,
+    intensity: f64,
+    origin: &str,
+    values: impl IntoIterator<Item = f64>,
+) -> Result<()> {
+    let bad = values.into_iter().filter(|v| !v.is_finite()).count();
+    if !(peak * intensity).is_finite() || bad > 0 {
+        bail!(
+            "HDRI {}: at {origin} {} the lighting is not finite: the panorama's radiance \
+             (up to {}) scaled by it, or the coefficients of that, pass the largest finite \
+             number (about 1.8e308) and would be infinite or NaN; use a smaller intensity",
+            path.display(),
+            number(intensity, None),
+            number(peak, Some(4))
+        );
+    }
+    Ok(())
+}
