@@ -16,7 +16,9 @@
 //! The basis, over a frame's `(x, y, z)`: `Y₀₀ = ½√(1/π)`; `Y₁₋₁, Y₁₀, Y₁₁ = √(3/4π)·(y, z,
 //! x)`; `Y₂₋₂ = ½√(15/π)·xy`, `Y₂₋₁ = ½√(15/π)·yz`, `Y₂₀ = ¼√(5/π)·(3z² − 1)`,
 //! `Y₂₁ = ½√(15/π)·xz`, `Y₂₂ = ¼√(15/π)·(x² − y²)`; coefficients `L_lm = ∫ L(ω) Y_lm(ω) dω`
-//! (radiance × steradians), in that order.
+//! (radiance × steradians), in that order, of the panorama as a piecewise-constant sky
+//! (each pixel constant over its patch of the sphere), integrated exactly at any
+//! resolution ([`Panorama::project_sh2`]).
 
 use crate::{Result, SamplerError};
 
