@@ -1000,7 +1000,6 @@ fn lighting_command_prints_the_annotation_coefficients() {
     let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
     let want = facefit_cli::cmd::render::read_panorama(&hdri)
         .unwrap()
-        .downsampled(facefit_cli::cmd::render::PANORAMA_WIDTH)
         .project_sh2(-1.2, 1.5, identity);
     assert_eq!(got, want);
     // Nine coefficients light a diffuse surface within a few per cent of the sky itself.
@@ -1149,4 +1148,183 @@ fn facefit_root_names_where_the_defaults_are() {
         err.contains(&format!("{}/.venv/bin/python", root.display())),
         "{err}"
     );
+}
+
+/// A Radiance HDR file of `w × h` pixels, each the RGBE bytes `rgbe` (flat, uncompressed
+/// scanlines).
+fn write_uniform_hdr(path: &Path, w: usize, h: usize, rgbe: [u8; 4]) {
+    let mut bytes = format!("#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y {h} +X {w}\n").into_bytes();
+    for _ in 0..w * h {
+        bytes.extend(rgbe);
+    }
+    std::fs::write(path, bytes).unwrap();
+}
+
+/// `facegen lighting` projects even a 2 × 1 panorama exactly: a uniform sky of 1 has
+/// `Y00 = 2√π` (the midpoint quadrature gave 5.5683) and no other term.
+#[test]
+fn lighting_command_is_exact_for_a_coarse_uniform_sky() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (hdri, json_path) = (tmp.path().join("one.hdr"), tmp.path().join("one.json"));
+    // Mantissa 128, exponent 129: 128 · 2^(129 − 136) = 1.
+    write_uniform_hdr(&hdri, 2, 1, [128, 128, 128, 129]);
+    let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
+        .args(["lighting", "--hdri"])
+        .arg(&hdri)
+        .arg("--out")
+        .arg(&json_path)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let sh: facefit_sampler::Sh2 = serde_json::from_value(read(&json_path)["sh2"].clone()).unwrap();
+    let want = 2.0 * std::f64::consts::PI.sqrt();
+    for k in 0..3 {
+        assert!((sh[0][k] - want).abs() < 1e-12 * want, "{sh:?}");
+        for row in &sh[1..] {
+            assert!(row[k].abs() < 1e-12 * want, "{sh:?}");
+        }
+    }
+}
+
+/// An intensity that overflows the panorama's radiance (a valid file of 1.06e37 everywhere,
+/// × 1e300; and × 1e271, where the radiance stays finite but its coefficients would not) is
+/// refused naming the file and the intensity, before anything is printed or written; the
+/// same file at intensity 1 is lit as usual.
+#[test]
+fn lighting_command_refuses_lighting_that_is_not_finite() {
+    let tmp = tempfile::tempdir().unwrap();
+    let hdri = tmp.path().join("huge.hdr");
+    // 128 · 2^(252 − 136) = 2^123 ≈ 1.06e37.
+    write_uniform_hdr(&hdri, 16, 8, [128, 128, 128, 252]);
+    let (json_path, png) = (tmp.path().join("l.json"), tmp.path().join("l.png"));
+    let run = |intensity: &str| {
+        Command::new(env!("CARGO_BIN_EXE_facegen"))
+            .args(["lighting", "--intensity", intensity, "--hdri"])
+            .arg(&hdri)
+            .arg("--out")
+            .arg(&json_path)
+            .arg("--picture")
+            .arg(&png)
+            .output()
+            .unwrap()
+    };
+    for intensity in ["1e300", "1e271"] {
+        let o = run(intensity);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{intensity}: {e}");
+        assert!(
+            e.contains(&hdri.display().to_string())
+                && e.contains(&format!("--intensity {intensity}"))
+                && e.contains("not finite"),
+            "{e}"
+        );
+        // Refused before anything is printed or written.
+        assert!(
+            o.stdout.is_empty(),
+            "{}",
+            String::from_utf8_lossy(&o.stdout)
+        );
+        assert!(
+            !json_path.exists() && !png.exists(),
+            "{intensity}: wrote output"
+        );
+    }
+    let o = run("1");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let sh: facefit_sampler::Sh2 = serde_json::from_value(read(&json_path)["sh2"].clone()).unwrap();
+    let want = 2.0 * std::f64::consts::PI.sqrt() * 2f64.powi(123);
+    assert!((sh[0][0] - want).abs() < 1e-9 * want, "{sh:?}");
+}
+
+/// Bad panorama files are refused with a message that names the file, says what is wrong
+/// and what was expected (and says it once): empty, truncated, a header too large, the
+/// wrong kind of file, and not 2:1.
+#[test]
+fn lighting_command_names_what_is_wrong_with_a_bad_panorama() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let header =
+        |w: usize, h: usize| format!("#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y {h} +X {w}\n");
+    let studio_exr = std::fs::read(facefit_testdata::shared_dir().join("hdri/studio.exr")).unwrap();
+    let png_bytes = {
+        let mut b = Vec::new();
+        image::RgbImage::new(4, 2)
+            .write_to(&mut std::io::Cursor::new(&mut b), image::ImageFormat::Png)
+            .unwrap();
+        b
+    };
+    let mut truncated_hdr = header(8, 4).into_bytes();
+    truncated_hdr.extend([128u8, 128, 128, 129].repeat(10));
+    let cases: Vec<(&str, Vec<u8>, Vec<&str>)> = vec![
+        ("empty.hdr", vec![], vec!["empty (0 bytes)", "Radiance HDR"]),
+        (
+            "header_only.hdr",
+            header(8, 4).into_bytes(),
+            vec!["truncated", "8 × 4 pixels", "pixel data ends early"],
+        ),
+        (
+            "truncated.hdr",
+            truncated_hdr,
+            vec!["truncated", "8 × 4 pixels", "85 bytes"],
+        ),
+        (
+            "huge.hdr",
+            header(99_999_999, 99_999_999).into_bytes(),
+            vec!["99999999 × 99999999 pixels", "too large", "16384 × 8192"],
+        ),
+        (
+            "picture.hdr",
+            png_bytes.clone(),
+            vec!["not a Radiance HDR file", "'#?RADIANCE'", "a PNG file"],
+        ),
+        (
+            "wide.hdr",
+            [
+                header(4000, 2).into_bytes(),
+                [128u8, 128, 128, 129].repeat(8000),
+            ]
+            .concat(),
+            vec!["4000 × 2 pixels", "not an equirectangular panorama", "2:1"],
+        ),
+        ("empty.exr", vec![], vec!["empty (0 bytes)", "OpenEXR"]),
+        (
+            "truncated.exr",
+            studio_exr[..studio_exr.len() / 2].to_vec(),
+            vec!["truncated", "1024 × 512 pixels", "pixel data ends early"],
+        ),
+        (
+            "header.exr",
+            studio_exr[..300].to_vec(),
+            vec!["truncated", "OpenEXR header"],
+        ),
+        (
+            "picture.exr",
+            png_bytes,
+            vec!["not an OpenEXR file", "a PNG file"],
+        ),
+    ];
+    for (name, bytes, want) in cases {
+        let path = dir.join(name);
+        std::fs::write(&path, bytes).unwrap();
+        let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
+            .args(["lighting", "--hdri"])
+            .arg(&path)
+            .output()
+            .unwrap();
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{name}: {e}");
+        assert!(
+            e.contains(&format!("HDRI {}", path.display())),
+            "{name}: {e}"
+        );
+        for w in want {
+            assert!(e.contains(w), "{name}: no '{w}' in {e}");
+        }
+        // Each cause once, not the decoder's words repeated through the error chain.
+        let line = e.trim().trim_start_matches("error: ");
+        let words: Vec<&str> = line.split(": ").collect();
+        for (i, a) in words.iter().enumerate() {
+            assert!(!words[i + 1..].contains(a), "{name}: repeated '{a}' in {e}");
+        }
+    }
 }

@@ -16,6 +16,7 @@
 //! long-lived Blender workers ([`worker`]) so Blender starts once per worker, not per image.
 
 pub mod labels;
+pub mod panorama;
 pub mod worker;
 
 use std::collections::{HashMap, HashSet};
@@ -27,13 +28,14 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 use anyhow::{Context, Result, anyhow, bail};
 use facefit_model::groom::{Groom, GroomRegion, mirror_map};
 use facefit_model::{Evaluator, FaceModel};
-use facefit_sampler::{GroomChoice, MIN_RESOLUTION, Panorama, RenderDevice, SceneSpec};
+use facefit_sampler::{GroomChoice, MIN_RESOLUTION, RenderDevice, SceneSpec, SkyMoments};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{Value, json};
 
 use super::sample::pose_scene;
 use crate::repo_root;
 use labels::{FaceLabels, Landmark, PinholeCamera, PointDef, Shader};
+pub use panorama::read_panorama;
 
 /// A landmark is visible when the first opaque surface along its camera ray lies within
 /// this distance of it (cm): 2 mm.
@@ -644,8 +646,9 @@ fn render_resolution(args: &Args, spec: &SceneSpec) -> [u32; 2] {
 struct Shared {
     models: HashMap<PathBuf, ModelData>,
     grooms: HashMap<PathBuf, Arc<Groom>>,
-    /// HDR panoramas by path, box-filtered to about [`PANORAMA_WIDTH`] pixels wide.
-    panoramas: HashMap<PathBuf, Arc<Panorama>>,
+    /// The lighting of each HDR panorama by path: its integrals at full resolution, all
+    /// its coefficients need at any turn and frame.
+    panoramas: HashMap<PathBuf, SkyMoments>,
     devices: Devices,
     /// The specs' `hdri_path`s that were not on this machine and were lit by `--hdri-dir`
     /// instead (each noted once).
@@ -667,61 +670,36 @@ fn max_distance(a: &[[f64; 3]], b: &[[f64; 3]]) -> (usize, f64) {
         )
 }
 
-/// The width the panoramas are box-filtered down to, or just above, for their lighting
-/// coefficients ([`Panorama::downsampled`]): the order-2 harmonics vary slowly, and at
-/// 512 × 256 the quadrature's error is below 1e-4 of the constant term.
-pub const PANORAMA_WIDTH: usize = 512;
-
-/// An HDR panorama as linear radiance: Radiance `.hdr`, or OpenEXR with `R`, `G`, `B`
-/// channels (of its first layer that has them).
-pub fn read_panorama(path: &Path) -> Result<Panorama> {
-    let ext = path
-        .extension()
-        .and_then(|e| e.to_str())
-        .map(str::to_ascii_lowercase);
-    let (w, h, rgb) = if ext.as_deref() == Some("exr") {
-        let (channels, [w, h]) = read_exr_channels(path)?;
-        let get = |c: &str| {
-            channels
-                .iter()
-                .find(|(k, _)| *k == c || k.ends_with(&format!(".{c}")))
-                .map(|(_, v)| v.as_slice())
-                .with_context(|| format!("{}: no {c} channel", path.display()))
-        };
-        let (r, g, b) = (get("R")?, get("G")?, get("B")?);
-        (w, h, (0..w * h).map(|i| [r[i], g[i], b[i]]).collect())
-    } else {
-        let img = image::open(path)
-            .with_context(|| format!("reading HDRI {}", path.display()))?
-            .to_rgb32f();
-        let (w, h) = (img.width() as usize, img.height() as usize);
-        (w, h, img.pixels().map(|p| p.0).collect())
-    };
-    Panorama::new(w, h, rgb).map_err(|e| e.in_file(path).into())
-}
-
 /// The scene's lighting as order-2 spherical-harmonic coefficients (the HDRI turned and
 /// scaled as Blender lights the scene), in the model frame and in the camera's (OpenCV:
 /// x right, y down, z forward), for the annotation.
 fn lighting_sh2(
-    panoramas: &mut HashMap<PathBuf, Arc<Panorama>>,
+    panoramas: &mut HashMap<PathBuf, SkyMoments>,
     hdri: &Path,
     spec: &SceneSpec,
 ) -> Result<Value> {
     let pano = match panoramas.get(hdri) {
-        Some(p) => p.clone(),
+        Some(p) => *p,
         None => {
-            let p = Arc::new(read_panorama(hdri)?.downsampled(PANORAMA_WIDTH));
-            panoramas.insert(hdri.to_path_buf(), p.clone());
+            let p = read_panorama(hdri)?.moments();
+            panoramas.insert(hdri.to_path_buf(), p);
             p
         }
     };
     let (rot, gain) = (spec.illumination.rotation_rad, spec.illumination.intensity);
     let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-    Ok(json!({
-        "model": pano.project_sh2(rot, gain, identity),
-        "camera": pano.project_sh2(rot, gain, spec.camera.world_to_camera_rotation),
-    }))
+    let (model, camera) = (
+        pano.project_sh2(rot, gain, identity),
+        pano.project_sh2(rot, gain, spec.camera.world_to_camera_rotation),
+    );
+    panorama::check_finite_lighting(
+        hdri,
+        pano.largest_radiance(),
+        gain,
+        "illumination.intensity",
+        model.iter().chain(&camera).flatten().copied(),
+    )?;
+    Ok(json!({"model": model, "camera": camera}))
 }
 
 /// Whether this machine has the GPUs scenes ask for, asked of Blender once per device
