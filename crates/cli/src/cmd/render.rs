@@ -911,30 +911,20 @@ fn finish(p: &Prepared, result: &Value) -> Result<Value> {
     let m = &p.camera.world_to_camera_cm;
     // Camera centre c = −Rᵀt.
     let centre = [0, 1, 2].map(|k| -(m[0][k] * m[0][3] + m[1][k] * m[1][3] + m[2][k] * m[2][3]));
+    let vec3 = |v: &Value| -> Option<[f64; 3]> {
+        let a = v.as_array().filter(|a| a.len() == 3)?;
+        let mut out = [0.0; 3];
+        for (o, x) in out.iter_mut().zip(a) {
+            *o = x.as_f64()?;
+        }
+        Some(out)
+    };
     let mut landmarks = p.landmarks.clone();
     for ((lm, hit), normal) in landmarks.iter_mut().zip(probes).zip(normals) {
-        let ray = [0, 1, 2].map(|k| lm.position_cm[k] - centre[k]);
-        let len = ray.iter().map(|v| v * v).sum::<f64>().sqrt();
-        let facing = normal.as_array().is_some_and(|n| {
-            let c: f64 = n
-                .iter()
-                .zip(ray)
-                .map(|(a, r)| a.as_f64().unwrap_or(0.0) * r / len)
-                .sum();
-            c.abs() >= VISIBILITY_MIN_COSINE
-        });
         let inside = lm.depth_cm > 0.0
             && (0.0..f64::from(w)).contains(&lm.pixel[0])
             && (0.0..f64::from(h)).contains(&lm.pixel[1]);
-        let near = hit.as_array().is_some_and(|a| {
-            let d2: f64 = a
-                .iter()
-                .zip(lm.position_cm)
-                .map(|(x, y)| (x.as_f64().unwrap_or(f64::NAN) - y).powi(2))
-                .sum();
-            d2.sqrt() <= VISIBILITY_TOLERANCE_CM
-        });
-        lm.visible = inside && near && facing;
+        lm.visible = inside && label_visible(lm.position_cm, centre, vec3(hit), vec3(normal));
     }
     for (tmp, name) in [
         (".image.tmp.png", "image.png"),
@@ -982,6 +972,33 @@ fn finish(p: &Prepared, result: &Value) -> Result<Value> {
     let _ = std::fs::remove_file(&p.job_path);
     remove_strand_files(&p.job);
     Ok(result["timings"].clone())
+}
+
+/// Whether a label inside the image is seen (see the annotation schema): `point` is its
+/// position, `camera` the camera centre, `hit` and `hit_normal` the first opaque surface
+/// on the ray from the camera through the point (render.py's probe; `None` where the ray
+/// meets nothing). It is seen where the hit lies within [`VISIBILITY_TOLERANCE_CM`] of it
+/// and faces the camera (|cos| ≥ [`VISIBILITY_MIN_COSINE`] between its normal and the
+/// ray).
+pub fn label_visible(
+    point: [f64; 3],
+    camera: [f64; 3],
+    hit: Option<[f64; 3]>,
+    hit_normal: Option<[f64; 3]>,
+) -> bool {
+    let norm = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+    let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let ray = [0, 1, 2].map(|k| point[k] - camera[k]);
+    let len = norm(ray);
+    if !len.is_normal() {
+        return false;
+    }
+    let ray = ray.map(|v| v / len);
+    let (Some(q), Some(n)) = (hit, hit_normal) else {
+        return false;
+    };
+    let near = norm([0, 1, 2].map(|k| q[k] - point[k])) <= VISIBILITY_TOLERANCE_CM;
+    near && dot(n, ray).abs() >= VISIBILITY_MIN_COSINE
 }
 
 /// Removes the temporary strands files a job named.
@@ -1182,4 +1199,32 @@ pub fn run(args: Args) -> Result<()> {
         bail!("{failures} scene(s) failed; see {}", log_path.display());
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Camera at the origin looking along +z at a point 40 cm away.
+    const CAMERA: [f64; 3] = [0.0, 0.0, 0.0];
+    const POINT: [f64; 3] = [0.0, 0.0, 40.0];
+    const TOWARDS_CAMERA: Option<[f64; 3]> = Some([0.0, 0.0, -1.0]);
+
+    fn at(z: f64) -> Option<[f64; 3]> {
+        Some([0.0, 0.0, z])
+    }
+
+    #[test]
+    fn a_surface_point_is_seen_where_its_ray_first_meets_it_facing_the_camera() {
+        let seen = |hit, normal| label_visible(POINT, CAMERA, hit, normal);
+        assert!(seen(at(40.0), TOWARDS_CAMERA));
+        assert!(seen(at(39.85), TOWARDS_CAMERA));
+        // Hidden by a surface 3 mm in front; a hit 3 mm behind is another surface.
+        assert!(!seen(at(39.7), TOWARDS_CAMERA));
+        assert!(!seen(at(40.3), TOWARDS_CAMERA));
+        assert!(!seen(None, None));
+        // Grazing: 80° between normal and ray.
+        let grazing = Some([80f64.to_radians().sin(), 0.0, -80f64.to_radians().cos()]);
+        assert!(!seen(at(40.0), grazing));
+    }
 }
