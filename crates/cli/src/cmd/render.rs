@@ -33,13 +33,19 @@ use serde_json::{Value, json};
 
 use labels::{FaceLabels, Landmark, PinholeCamera, PointDef, Shader};
 
-/// A landmark is visible when the first opaque surface along its camera ray lies within
-/// this distance of it (cm): 2 mm.
+/// A landmark (a point of the surface) is visible when the first opaque surface along its
+/// camera ray lies within this distance of it (cm): 2 mm. Pupils: [`label_visible`].
 pub const VISIBILITY_TOLERANCE_CM: f64 = 0.2;
 /// A landmark is visible only where its surface faces the camera by more than this
 /// cosine between the face normal and the camera ray (cos 70°): at grazing incidence a
 /// pixel covers centimetres of surface and the label cannot be pinned to one pixel.
 pub const VISIBILITY_MIN_COSINE: f64 = 0.342;
+/// A pupil (an opening, see [`label_visible`]) is hidden by an opaque surface that lies
+/// more than this nearer the camera than the pupil's centre along its ray (cm): 0.5 mm.
+/// Nothing opaque belongs there (the cornea's front is 1.8 mm ahead, a closed lid's skin
+/// 2.4–4 mm on ICT), and the aperture's own rim (±0.27 mm about the centre along the
+/// pupil's axis) meets no ray to the centre within 75° of that axis.
+pub const PUPIL_OCCLUSION_MARGIN_CM: f64 = 0.05;
 /// Annotation format version.
 pub const ANNOTATION_VERSION: u32 = 1;
 /// Render job format version.
@@ -511,6 +517,8 @@ struct Prepared {
     job_path: PathBuf,
     camera: PinholeCamera,
     landmarks: Vec<Landmark>,
+    /// Per landmark, the posed axis of a pupil ([`PointDef::pupil_axis`]).
+    pupil_axes: Vec<Option<[f64; 3]>>,
     spec_json: Value,
     job: Value,
     hair: Vec<Value>,
@@ -744,6 +752,12 @@ fn prepare(
         resolution,
     };
     let positions = labels::evaluate(&md.points, &mesh.positions);
+    let pupil_axes: Vec<Option<[f64; 3]>> = md
+        .points
+        .iter()
+        .zip(&positions)
+        .map(|(d, &p)| d.pupil_axis(p, &mesh.positions))
+        .collect();
     let landmarks: Vec<Landmark> = md
         .points
         .iter()
@@ -822,6 +836,7 @@ fn prepare(
         job_path,
         camera,
         landmarks,
+        pupil_axes,
         spec_json,
         job,
         hair,
@@ -920,11 +935,17 @@ fn finish(p: &Prepared, result: &Value) -> Result<Value> {
         Some(out)
     };
     let mut landmarks = p.landmarks.clone();
-    for ((lm, hit), normal) in landmarks.iter_mut().zip(probes).zip(normals) {
+    for (((lm, hit), normal), axis) in landmarks
+        .iter_mut()
+        .zip(probes)
+        .zip(normals)
+        .zip(&p.pupil_axes)
+    {
         let inside = lm.depth_cm > 0.0
             && (0.0..f64::from(w)).contains(&lm.pixel[0])
             && (0.0..f64::from(h)).contains(&lm.pixel[1]);
-        lm.visible = inside && label_visible(lm.position_cm, centre, vec3(hit), vec3(normal));
+        lm.visible =
+            inside && label_visible(lm.position_cm, centre, vec3(hit), vec3(normal), *axis);
     }
     for (tmp, name) in [
         (".image.tmp.png", "image.png"),
@@ -961,6 +982,7 @@ fn finish(p: &Prepared, result: &Value) -> Result<Value> {
         "subdivision_levels": p.job["subdivision_levels"],
         "visibility_tolerance_cm": VISIBILITY_TOLERANCE_CM,
         "visibility_min_cosine": VISIBILITY_MIN_COSINE,
+        "pupil_occlusion_margin_cm": PUPIL_OCCLUSION_MARGIN_CM,
         "landmarks": landmarks,
         "render": p.job["render"],
         "hair": p.hair,
@@ -977,14 +999,21 @@ fn finish(p: &Prepared, result: &Value) -> Result<Value> {
 /// Whether a label inside the image is seen (see the annotation schema): `point` is its
 /// position, `camera` the camera centre, `hit` and `hit_normal` the first opaque surface
 /// on the ray from the camera through the point (render.py's probe; `None` where the ray
-/// meets nothing). It is seen where the hit lies within [`VISIBILITY_TOLERANCE_CM`] of it
+/// meets nothing), `pupil_axis` a pupil's posed axis (`None` for a surface point).
+///
+/// A surface point is seen where the hit lies within [`VISIBILITY_TOLERANCE_CM`] of it
 /// and faces the camera (|cos| ≥ [`VISIBILITY_MIN_COSINE`] between its normal and the
-/// ray).
+/// ray). A pupil is an opening, on no surface: the ray through its centre meets the inside
+/// of the eyeball behind it. So it is seen where the hit is not nearer the camera than the
+/// pupil by more than [`PUPIL_OCCLUSION_MARGIN_CM`] (no eyelid, lash card or skin in front
+/// of it; no hit at all is nothing in front) and the pupil faces the camera: the cosine
+/// between its axis and the ray back to the camera is at least the same bound.
 pub fn label_visible(
     point: [f64; 3],
     camera: [f64; 3],
     hit: Option<[f64; 3]>,
     hit_normal: Option<[f64; 3]>,
+    pupil_axis: Option<[f64; 3]>,
 ) -> bool {
     let norm = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
     let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
@@ -994,11 +1023,22 @@ pub fn label_visible(
         return false;
     }
     let ray = ray.map(|v| v / len);
-    let (Some(q), Some(n)) = (hit, hit_normal) else {
-        return false;
-    };
-    let near = norm([0, 1, 2].map(|k| q[k] - point[k])) <= VISIBILITY_TOLERANCE_CM;
-    near && dot(n, ray).abs() >= VISIBILITY_MIN_COSINE
+    match pupil_axis {
+        Some(axis) => {
+            let unoccluded = hit.is_none_or(|q| {
+                let along = dot([0, 1, 2].map(|k| q[k] - camera[k]), ray);
+                along >= len - PUPIL_OCCLUSION_MARGIN_CM
+            });
+            unoccluded && -dot(axis, ray) >= VISIBILITY_MIN_COSINE
+        }
+        None => {
+            let (Some(q), Some(n)) = (hit, hit_normal) else {
+                return false;
+            };
+            let near = norm([0, 1, 2].map(|k| q[k] - point[k])) <= VISIBILITY_TOLERANCE_CM;
+            near && dot(n, ray).abs() >= VISIBILITY_MIN_COSINE
+        }
+    }
 }
 
 /// Removes the temporary strands files a job named.
@@ -1216,7 +1256,7 @@ mod tests {
 
     #[test]
     fn a_surface_point_is_seen_where_its_ray_first_meets_it_facing_the_camera() {
-        let seen = |hit, normal| label_visible(POINT, CAMERA, hit, normal);
+        let seen = |hit, normal| label_visible(POINT, CAMERA, hit, normal, None);
         assert!(seen(at(40.0), TOWARDS_CAMERA));
         assert!(seen(at(39.85), TOWARDS_CAMERA));
         // Hidden by a surface 3 mm in front; a hit 3 mm behind is another surface.
@@ -1226,5 +1266,24 @@ mod tests {
         // Grazing: 80° between normal and ray.
         let grazing = Some([80f64.to_radians().sin(), 0.0, -80f64.to_radians().cos()]);
         assert!(!seen(at(40.0), grazing));
+    }
+
+    /// Measured on ICT: the ray through an open eye's pupil meets the inside of the eyeball
+    /// 2.6 cm behind the pupil; a closed lid's skin lies 2.4–4 mm in front of it.
+    #[test]
+    fn a_pupil_is_seen_where_nothing_lies_in_front_of_it() {
+        let seen = |hit, axis| label_visible(POINT, CAMERA, hit, Some([0.0; 3]), axis);
+        // The back of the eyeball, whatever its normal: seen.
+        assert!(seen(at(42.6), TOWARDS_CAMERA));
+        assert!(seen(None, TOWARDS_CAMERA));
+        assert!(seen(at(39.97), TOWARDS_CAMERA));
+        // A closed lid 2.4 mm in front; a lash card 1 mm in front.
+        assert!(!seen(at(39.76), TOWARDS_CAMERA));
+        assert!(!seen(at(39.9), TOWARDS_CAMERA));
+        // The pupil turned 75° from the camera, or away from it.
+        let turned = Some([75f64.to_radians().sin(), 0.0, -75f64.to_radians().cos()]);
+        assert!(!seen(at(42.6), turned));
+        assert!(!seen(at(42.6), Some([0.0, 0.0, 1.0])));
+        assert!(seen(at(42.6), Some([0.6, 0.0, -0.8])));
     }
 }

@@ -7,9 +7,15 @@
 //! control vertex `i`, and its position is row `i` of `S·x` (`S` the level-L stencil of
 //! `facefit_mesh::Subdivider`, which matches Blender's modifier to 1e-5 cm). A landmark at
 //! control vertex `v` is therefore the point `(S·x)[v]`, which lies on the rendered surface;
-//! that point is what gets projected. A pupil centre is the mean of `(S·x)[v]` over the
-//! iris-region vertices `v` within [`PUPIL_HALF_ANGLE_DEG`] of the eye's rest gaze axis
-//! (the pupil disc of ICT's iris sphere), so it turns with the eye joint.
+//! that point is what gets projected.
+//!
+//! Pupils: ICT's pupil is an aperture, a hole through the iris disc (2.8 mm across) whose
+//! rim curls from the iris front to its back; the ray through its centre meets nothing
+//! until the inside of the eyeball, about 2.6 cm behind. The aperture is not centred on the
+//! iris sphere's rest axis +z: it sits 1.4 mm temporal of it (5.5° off). A pupil centre is
+//! the mean of `(S·x)[v]` over the rim vertices `v` (see [`Pupil`]), the centre of the
+//! aperture, so it turns with the eye joint; it lies on no surface, so its visibility is
+//! judged as that of an opening ([`PointKind::Aperture`]).
 //!
 //! Projection (OpenCV): `x_cam = R·x + t` (cm), `u = f·x_cam/z_cam + c_x`,
 //! `v = f·y_cam/z_cam + c_y` with `f = focal_mm / sensor_width_mm · width_px` and
@@ -20,6 +26,7 @@ use std::collections::BTreeMap;
 
 use facefit_mesh::Subdivider;
 use facefit_model::FaceModel;
+use facefit_model::skeleton::{EYE_L, EYE_R};
 use serde::Serialize;
 
 /// Segmentation class ids (the values of the segmentation PNG).
@@ -60,8 +67,16 @@ pub const EYELASHES: u8 = 12;
 pub const CORNEA_HALF_ANGLE_DEG: f64 = 33.0;
 /// Half-angle of the iris disc on the iris sphere (degrees; ≈ 11 mm iris diameter).
 pub const IRIS_HALF_ANGLE_DEG: f64 = 22.0;
-/// Half-angle of the pupil on the iris sphere (degrees; ≈ 3.5 mm pupil).
+/// Half-angle of the pupil shader's cone on the iris sphere, about the rest gaze axis +z
+/// (degrees; ≈ 3.5 mm). ICT's pupil aperture is 5.5° off this axis (see [`Pupil`]), so the
+/// cone covers the aperture's nasal rim and a crescent of iris beside it; the pupil labels
+/// follow the aperture itself.
 pub const PUPIL_HALF_ANGLE_DEG: f64 = 7.0;
+/// A face of the iris disc belongs to the pupil aperture's rim where its normal is within
+/// 40° of perpendicular to the rest gaze axis (|cos| below this): on ICT the rim's wall
+/// faces have |cos| ≤ 0.55, the disc's front and back and the lips where the rim meets
+/// them ≥ 0.78.
+pub const PUPIL_RIM_MAX_COSINE: f64 = 0.65;
 
 /// The shader of a face; each (shader, class) pair is one Blender material.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
@@ -159,6 +174,99 @@ fn gaze_angle(p: [f64; 3], centre: [f64; 3]) -> f64 {
     let d = [p[0] - centre[0], p[1] - centre[1], p[2] - centre[2]];
     let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
     (d[2] / n).clamp(-1.0, 1.0).acos().to_degrees()
+}
+
+/// Unit normal of a polygon (Newell's method), zero for a degenerate one.
+fn polygon_normal(p: &[[f64; 3]]) -> [f64; 3] {
+    let mut n = [0.0; 3];
+    for (i, a) in p.iter().enumerate() {
+        let b = p[(i + 1) % p.len()];
+        n[0] += (a[1] - b[1]) * (a[2] + b[2]);
+        n[1] += (a[2] - b[2]) * (a[0] + b[0]);
+        n[2] += (a[0] - b[0]) * (a[1] + b[1]);
+    }
+    let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+    if len > 0.0 { n.map(|x| x / len) } else { n }
+}
+
+/// The pupil of one eye, on the template: the aperture through the iris disc.
+#[derive(Clone, Debug)]
+pub struct Pupil {
+    /// Control vertices of the aperture's rim: the vertices of the iris faces inside the
+    /// iris cone ([`IRIS_HALF_ANGLE_DEG`] about +z) whose normal is within 40° of
+    /// perpendicular to +z ([`PUPIL_RIM_MAX_COSINE`]). On ICT: 80 vertices, 1.35–1.45 mm
+    /// from the pupil's axis and within ±0.27 mm of the centre along it.
+    pub rim: Vec<u32>,
+    /// The rim's mean: the centre of the aperture, cm.
+    pub centre: [f64; 3],
+    /// The eye joint (the centre of the eye's rotation, the sclera sphere's centre): its
+    /// row of the joint regressor, `(control vertex, weight)`, weights summing to 1.
+    pub eye_joint: Vec<(usize, f64)>,
+    /// Unit rest gaze axis of the pupil: from the eye joint through `centre`.
+    pub axis: [f64; 3],
+}
+
+/// The pupil of the eye whose iris region is `iris` (`iris_r` or `iris_l`).
+pub fn pupil(model: &FaceModel, iris: &str) -> Result<Pupil, String> {
+    let centre = eye_centre(model, iris).ok_or(format!("model has no region {iris}"))?;
+    let joint = if iris.ends_with("_l") { EYE_L } else { EYE_R };
+    let topo = &model.topology;
+    let mut rim: Vec<u32> = Vec::new();
+    for f in 0..topo.n_faces() {
+        let face = topo.face(f);
+        if region_of(model, face[0]) != iris {
+            continue;
+        }
+        let p: Vec<[f64; 3]> = face.iter().map(|&v| model.template[v as usize]).collect();
+        let c = [0, 1, 2].map(|k| p.iter().map(|q| q[k]).sum::<f64>() / p.len() as f64);
+        if gaze_angle(c, centre) < IRIS_HALF_ANGLE_DEG
+            && polygon_normal(&p)[2].abs() < PUPIL_RIM_MAX_COSINE
+        {
+            rim.extend_from_slice(face);
+        }
+    }
+    rim.sort_unstable();
+    rim.dedup();
+    if rim.len() < 8 {
+        return Err(format!(
+            "{iris}: found {} pupil rim vertices, expected an aperture through the iris",
+            rim.len()
+        ));
+    }
+    let n = rim.len() as f64;
+    let centre = [0, 1, 2].map(|k| {
+        rim.iter()
+            .map(|&v| model.template[v as usize][k])
+            .sum::<f64>()
+            / n
+    });
+    let eye_joint: Vec<(usize, f64)> = model.skeleton.regressor[joint]
+        .iter()
+        .map(|&(v, w)| (v as usize, w))
+        .collect();
+    let eye = apply(&eye_joint, &model.template);
+    let d = [0, 1, 2].map(|k| centre[k] - eye[k]);
+    let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+    if !len.is_normal() {
+        return Err(format!("{iris}: the pupil sits at the eye joint"));
+    }
+    Ok(Pupil {
+        rim,
+        centre,
+        eye_joint,
+        axis: d.map(|x| x / len),
+    })
+}
+
+/// `Σ w·x[v]` over a sparse row `(v, w)`.
+pub fn apply(row: &[(usize, f64)], x: &[[f64; 3]]) -> [f64; 3] {
+    let mut p = [0.0; 3];
+    for &(j, w) in row {
+        for k in 0..3 {
+            p[k] += w * x[j][k];
+        }
+    }
+    p
 }
 
 /// Classes and shaders of every face, from the template and its landmarks.
@@ -297,35 +405,66 @@ pub fn face_labels(model: &FaceModel) -> FaceLabels {
     }
 }
 
+/// How a labelled point's visibility is judged (see `render::label_visible`).
+#[derive(Clone, Debug, PartialEq)]
+pub enum PointKind {
+    /// A point of the rendered surface (a landmark): visible where the first opaque
+    /// surface along its camera ray is that point and faces the camera.
+    Surface,
+    /// The centre of a pupil aperture, on no surface: visible where no opaque surface lies
+    /// in front of it along its camera ray and the pupil faces the camera, the pupil's
+    /// axis running from the eye joint (`eye_joint`, its regressor row on the control
+    /// vertices) through the point.
+    Aperture {
+        /// `(control vertex, weight)` of the eye joint.
+        eye_joint: Vec<(usize, f64)>,
+    },
+}
+
 /// One labelled point: a control vertex (landmark) or a mean of several (pupil).
 #[derive(Clone, Debug)]
 pub struct PointDef {
     /// Label name (`"lm00"` … `"lm67"`, `"pupil_r"`, `"pupil_l"`).
     pub name: String,
-    /// Control vertices averaged (one for a landmark).
+    /// Control vertices averaged (one for a landmark, the aperture's rim for a pupil).
     pub vertices: Vec<u32>,
     /// Sparse row of the level-L stencil, `(control vertex, weight)`, of the point.
     pub stencil: Vec<(usize, f64)>,
+    /// How its visibility is judged.
+    pub kind: PointKind,
+}
+
+impl PointDef {
+    /// The unit axis a pupil faces along on the posed control mesh `x`, given the point's
+    /// position `p` on it; `None` for a surface point (its surface's normal decides).
+    pub fn pupil_axis(&self, p: [f64; 3], x: &[[f64; 3]]) -> Option<[f64; 3]> {
+        let PointKind::Aperture { eye_joint } = &self.kind else {
+            return None;
+        };
+        let e = apply(eye_joint, x);
+        let d = [p[0] - e[0], p[1] - e[1], p[2] - e[2]];
+        let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        (len > 0.0).then(|| d.map(|v| v / len))
+    }
 }
 
 /// The 70 labelled points with their stencil rows at `levels` levels of subdivision.
 pub fn point_defs(model: &FaceModel, levels: usize) -> Result<Vec<PointDef>, String> {
-    let mut defs: Vec<(String, Vec<u32>)> = model
+    let mut defs: Vec<(String, Vec<u32>, PointKind)> = model
         .landmarks
         .iter()
         .enumerate()
-        .map(|(i, &v)| (format!("lm{i:02}"), vec![v]))
+        .map(|(i, &v)| (format!("lm{i:02}"), vec![v], PointKind::Surface))
         .collect();
     for (name, iris) in [("pupil_r", "iris_r"), ("pupil_l", "iris_l")] {
-        let centre = eye_centre(model, iris).ok_or(format!("model has no region {iris}"))?;
-        let vs: Vec<u32> = region_vertices(model, iris)
-            .into_iter()
-            .filter(|&v| gaze_angle(model.template[v as usize], centre) < PUPIL_HALF_ANGLE_DEG)
-            .collect();
-        if vs.is_empty() {
-            return Err(format!("no {iris} vertices inside the pupil cone"));
-        }
-        defs.push((name.into(), vs));
+        let p = pupil(model, iris)?;
+        defs.push((
+            name.into(),
+            p.rim,
+            PointKind::Aperture {
+                eye_joint: p.eye_joint,
+            },
+        ));
     }
     let sub = Subdivider::new(&model.topology, levels, model.n_vertices())
         .map_err(|e| format!("subdivision stencil: {e}"))?;
@@ -333,7 +472,7 @@ pub fn point_defs(model: &FaceModel, levels: usize) -> Result<Vec<PointDef>, Str
     let (row_ptr, cols, vals) = (s.symbolic().row_ptr(), s.symbolic().col_idx(), s.val());
     Ok(defs
         .into_iter()
-        .map(|(name, vertices)| {
+        .map(|(name, vertices, kind)| {
             let mut acc: BTreeMap<usize, f64> = BTreeMap::new();
             let w = 1.0 / vertices.len() as f64;
             for &v in &vertices {
@@ -346,6 +485,7 @@ pub fn point_defs(model: &FaceModel, levels: usize) -> Result<Vec<PointDef>, Str
                 name,
                 vertices,
                 stencil: acc.into_iter().collect(),
+                kind,
             }
         })
         .collect())
@@ -385,7 +525,8 @@ pub struct Landmark {
     pub name: String,
     /// Control vertices it is defined on.
     pub vertices: Vec<u32>,
-    /// Position on the rendered surface, model coordinates, cm.
+    /// Position on the rendered surface (a pupil: the centre of its aperture), model
+    /// coordinates, cm.
     pub position_cm: [f64; 3],
     /// Pixel coordinates (x right, y down; pixel centres at +0.5).
     pub pixel: [f64; 2],
@@ -397,15 +538,5 @@ pub struct Landmark {
 
 /// Positions of the points on the surface refined from control positions `x`.
 pub fn evaluate(defs: &[PointDef], x: &[[f64; 3]]) -> Vec<[f64; 3]> {
-    defs.iter()
-        .map(|d| {
-            let mut p = [0.0; 3];
-            for &(j, w) in &d.stencil {
-                for k in 0..3 {
-                    p[k] += w * x[j][k];
-                }
-            }
-            p
-        })
-        .collect()
+    defs.iter().map(|d| apply(&d.stencil, x)).collect()
 }
