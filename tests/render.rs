@@ -44,13 +44,27 @@ fn model() -> &'static Path {
     })
 }
 
-/// A frontal scene spec (data_schema/scene.schema.json) with its posed mesh in `dir`.
+/// A frontal scene spec (data_schema/scene.schema.json) with its posed mesh in `dir`: a
+/// half smile, the head turned 0.15 rad and the eyes 0.2 rad to the model's left.
 fn write_scene(dir: &Path, name: &str, index: u64, hdri: &str, width: u32) -> PathBuf {
+    let smile = json!({"mouthSmile_L": 0.5, "mouthSmile_R": 0.5});
+    write_scene_with(dir, name, index, hdri, width, smile)
+}
+
+/// [`write_scene`] with the expression weights `expression` instead of the half smile.
+fn write_scene_with(
+    dir: &Path,
+    name: &str,
+    index: u64,
+    hdri: &str,
+    width: u32,
+    expression: Value,
+) -> PathBuf {
     let mesh = dir.join(format!("{name}.ply"));
     let params = dir.join(format!("{name}.params.json"));
     std::fs::write(
         &params,
-        json!({"expression": {"mouthSmile_L": 0.5, "mouthSmile_R": 0.5},
+        json!({"expression": expression,
                "pose": {"neck": [0.0, 0.15, 0.0], "eye_l": [0.0, 0.2, 0.0], "eye_r": [0.0, 0.2, 0.0]}})
         .to_string(),
     )
@@ -73,7 +87,7 @@ fn write_scene(dir: &Path, name: &str, index: u64, hdri: &str, width: u32) -> Pa
         "version": 1, "index": index, "seed": 7,
         "model": {"path": model().display().to_string()},
         "identity": [], "expression": {"name": "smile", "library_index": 0},
-        "expression_weights": {"mouthSmile_L": 0.5, "mouthSmile_R": 0.5},
+        "expression_weights": expression,
         "pose": {"joints": {"neck": [0.0, 0.15, 0.0], "jaw": [0.0, 0.0, 0.0],
                             "eye_l": [0.0, 0.2, 0.0], "eye_r": [0.0, 0.2, 0.0]},
                  "translation_cm": [0.0, 0.0, 0.0]},
@@ -258,6 +272,101 @@ fn labels_agree_with_pixels_and_are_reproducible() {
     assert!(o.status.success());
     let ann2 = read(&out2.join("a/annotation.json"));
     assert_eq!(ann["landmarks"], ann2["landmarks"]);
+}
+
+/// The landmark named `name` of an annotation.
+fn landmark<'a>(ann: &'a Value, name: &str) -> &'a Value {
+    ann["landmarks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|l| l["name"] == name)
+        .unwrap()
+}
+
+/// A pupil label is the centre of ICT's pupil aperture: the aperture's rim vertices ring
+/// it 1.35–1.45 mm from the pupil's axis, and that axis, from the eye joint through the
+/// centre, is several degrees off the iris sphere's +z (which the label used to be centred
+/// on, leaving it on the rim's nasal edge).
+#[test]
+fn pupil_label_is_the_centre_of_the_iris_aperture() {
+    use facefit_cli::cmd::render::labels;
+    let m = facefit_model::file::load(model()).unwrap();
+    let defs = labels::point_defs(&m, 0).unwrap();
+    for (name, iris) in [("pupil_r", "iris_r"), ("pupil_l", "iris_l")] {
+        let p = labels::pupil(&m, iris).unwrap();
+        let def = defs.iter().find(|d| d.name == name).unwrap();
+        assert_eq!(def.vertices, p.rim);
+        // At level 0 the label is the mean of the rim's control vertices.
+        let at = labels::evaluate(std::slice::from_ref(def), &m.template)[0];
+        for k in 0..3 {
+            assert!((at[k] - p.centre[k]).abs() < 1e-9, "{name}: {at:?}");
+        }
+        let radius = |v: &u32| {
+            let d: Vec<f64> = (0..3).map(|k| m.template[*v as usize][k] - at[k]).collect();
+            let along: f64 = (0..3).map(|k| d[k] * p.axis[k]).sum();
+            (d.iter().map(|x| x * x).sum::<f64>() - along * along).sqrt()
+        };
+        let r: Vec<f64> = p.rim.iter().map(radius).collect();
+        let (lo, hi) = r
+            .iter()
+            .fold((f64::MAX, 0.0f64), |(a, b), &x| (a.min(x), b.max(x)));
+        assert!(p.rim.len() >= 30, "{name}: {} rim vertices", p.rim.len());
+        assert!(
+            lo > 0.13 && hi < 0.15 && hi - lo < 0.01,
+            "{name}: radii {lo}..{hi} cm"
+        );
+        let off_z = p.axis[2].clamp(-1.0, 1.0).acos().to_degrees();
+        assert!((4.0..10.0).contains(&off_z), "{name}: axis {off_z}° off +z");
+    }
+}
+
+/// ICT's pupil is a hole through the iris: the ray through its centre meets nothing until
+/// the inside of the eyeball, so the pupils are labelled as openings. With open eyes both
+/// are seen (they used to be hidden, judged by that far hit); with the lids closed
+/// (eyeBlink at 1), the lids hide them though they stay in the frame, and the pupils'
+/// pixels are the lids' skin.
+#[test]
+fn pupils_are_seen_through_open_eyes_and_hidden_by_closed_lids() {
+    if skip() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    write_scene(tmp.path(), "open", 0, "studio", 128);
+    let blink = json!({"eyeBlink_L": 1.0, "eyeBlink_R": 1.0});
+    write_scene_with(tmp.path(), "closed", 0, "studio", 128, blink);
+    let out = tmp.path().join("out");
+    let o = facegen(
+        &tmp.path().join("scenes"),
+        &out,
+        &["--samples", "1", "--subdivision-levels", "2"],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for (scene, open) in [("open", true), ("closed", false)] {
+        let ann = read(&out.join(scene).join("annotation.json"));
+        let seg = image::open(out.join(scene).join("segmentation.png"))
+            .unwrap()
+            .into_luma8();
+        for (pupil, eye_class) in [("pupil_r", 3), ("pupil_l", 4)] {
+            let lm = landmark(&ann, pupil);
+            let px = lm["pixel"].as_array().unwrap();
+            let (x, y) = (px[0].as_f64().unwrap(), px[1].as_f64().unwrap());
+            assert!(
+                (0.0..128.0).contains(&x) && (0.0..128.0).contains(&y),
+                "{scene}: {lm}"
+            );
+            assert_eq!(
+                lm["visible"].as_bool(),
+                Some(open),
+                "{scene}: {pupil} should be {}: {lm}",
+                if open { "visible" } else { "hidden" }
+            );
+            // The pixel shows the eye through open lids, the lid's skin (class 1) over
+            // closed ones.
+            let class = seg.get_pixel(x as u32, y as u32)[0];
+            assert_eq!(class, if open { eye_class } else { 1 }, "{scene}: {pupil}");
+        }
+    }
 }
 
 /// Pixels of class `class` in the rows `rows` and columns `cols` of a segmentation.
