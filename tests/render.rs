@@ -1437,3 +1437,29 @@ fn lighting_command_names_what_is_wrong_with_a_bad_panorama() {
         }
     }
 }
+
+/// `facegen lighting` checks where it will write before any work, and writes its picture
+/// and its coefficients both or neither.
+#[test]
+fn lighting_command_checks_its_outputs_first() {
+    let tmp = tempfile::tempdir().unwrap();
+    let picture = tmp.path().join("sky.png");
+    let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
+        .args(["lighting", "--hdri"])
+        .arg(facefit_testdata::shared_dir().join("hdri/studio.hdr"))
+        .arg("--out")
+        .arg(tmp.path().join("no/such/folder/sky.json"))
+        .arg("--picture")
+        .arg(&picture)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("--out") && err.contains("no/such/folder"),
+        "{err}"
+    );
+    assert!(
+        !picture.exists(),
+        "the picture was written for a run that failed"
+    );
+}

@@ -72,11 +72,12 @@ pub fn exit_code(result: Result<()>) -> std::process::ExitCode {
     }
 }
 
-/// Reads and parses a JSON file; errors name the file, line and column.
+/// Reads and parses a JSON file (a leading byte-order mark is skipped); errors name the
+/// file, line and column.
 pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("{}: cannot read", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("{}: invalid", path.display()))
+    facefit_model::json_from_str(&text).with_context(|| format!("{}: invalid", path.display()))
 }
 
 /// Checks an output path before any work ([`facefit_mesh::check_destination`]): its folder

@@ -186,6 +186,9 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(p) = &args.picture {
         picture::check_png_path(p, "--picture")?;
     }
+    if let Some(out) = &args.out {
+        crate::check_output(out, "--out")?;
+    }
     let full = super::render::read_panorama(&args.hdri)?;
     // The annotations' computation: the whole panorama, each pixel over its patch.
     let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
@@ -245,6 +248,14 @@ pub fn run(args: Args) -> Result<()> {
         100.0 * rms,
         100.0 * worst
     ));
+    // Both files, or neither: the picture is staged before the coefficients are written.
+    let picture = match &args.picture {
+        Some(p) => Some(picture::stage_png(
+            &lighting_picture(&full, &texels, &sh, args.rotation, args.intensity),
+            p,
+        )?),
+        None => None,
+    };
     if let Some(out) = &args.out {
         crate::write_json(
             out,
@@ -259,11 +270,8 @@ pub fn run(args: Args) -> Result<()> {
             }),
         )?;
     }
-    if let Some(p) = &args.picture {
-        picture::save_png(
-            &lighting_picture(&full, &texels, &sh, args.rotation, args.intensity),
-            p,
-        )?;
+    if let (Some(staged), Some(p)) = (picture, &args.picture) {
+        staged.commit()?;
         crate::say(&format!("wrote {}", p.display()));
     }
     Ok(())
