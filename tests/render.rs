@@ -137,6 +137,16 @@ fn facegen(scenes: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
         .unwrap()
 }
 
+/// Every render log (`render-log-*.jsonl`) in `out`, one after another.
+fn render_logs(out: &Path) -> String {
+    std::fs::read_dir(out)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".jsonl"))
+        .map(|e| std::fs::read_to_string(e.path()).unwrap())
+        .collect()
+}
+
 fn read(p: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
 }
@@ -516,12 +526,7 @@ fn bad_groom_is_a_failed_scene_naming_file_and_field() {
     let out = tmp.path().join("out");
     let o = facegen(&tmp.path().join("scenes"), &out, &["--preview"]);
     assert!(!o.status.success());
-    let log: String = std::fs::read_dir(&out)
-        .unwrap()
-        .filter_map(|e| e.ok())
-        .filter(|e| e.file_name().to_string_lossy().ends_with(".jsonl"))
-        .map(|e| std::fs::read_to_string(e.path()).unwrap())
-        .collect();
+    let log = render_logs(&out);
     let stderr = log;
     assert!(
         stderr.contains("bad_groom.json")
@@ -638,12 +643,7 @@ fn resumes_and_isolates_failures() {
         a_done
     );
     assert!(out.join("b/annotation.json").is_file());
-    let logs: String = std::fs::read_dir(&out)
-        .unwrap()
-        .filter_map(|e| e.ok())
-        .filter(|e| e.file_name().to_string_lossy().ends_with(".jsonl"))
-        .map(|e| std::fs::read_to_string(e.path()).unwrap())
-        .collect();
+    let logs = render_logs(&out);
     assert!(logs.contains("HDRI 'no_such_hdri' not found"), "{logs}");
     assert!(logs.contains("does not match the model"), "{logs}");
     assert!(
@@ -1224,12 +1224,7 @@ fn a_dead_worker_says_why() {
         .output()
         .unwrap();
     assert!(!o.status.success());
-    let log: String = std::fs::read_dir(&out)
-        .unwrap()
-        .filter_map(|e| e.ok())
-        .filter(|e| e.file_name().to_string_lossy().ends_with(".jsonl"))
-        .map(|e| std::fs::read_to_string(e.path()).unwrap())
-        .collect();
+    let log = render_logs(&out);
     assert!(
         log.contains("exit status: 7") && log.contains("No module named bpy"),
         "{log}"
