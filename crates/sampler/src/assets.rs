@@ -231,7 +231,7 @@ impl AssetManifest {
                     ),
                 ));
             }
-            *p = full.display().to_string();
+            *p = full.canonicalize().unwrap_or(full).display().to_string();
             Ok(())
         };
         for (i, t) in self.textures.iter_mut().enumerate() {

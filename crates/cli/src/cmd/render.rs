@@ -887,7 +887,10 @@ fn prepare(
             .display()
             .to_string())
     };
-    lighting["panorama"] = json!(abs(&hdri)?);
+    lighting["panorama"] = json!(match hdri.canonicalize() {
+        Ok(p) => p.display().to_string(),
+        Err(_) => abs(&hdri)?,
+    });
     let (hair_job, hair) = hair_jobs(&spec, base, dir, md, &posed, grooms)?;
     let lash_strands = hair_job.iter().any(|h| h["region"] == "eyelashes");
     let job_materials = materials(&md.labels.materials, &spec, base, lash_strands)?;

@@ -165,7 +165,7 @@ pub fn config_for(
         None => SamplerConfig::default(),
     };
     // Absolute, so that the specs render from any working directory.
-    let model_path = std::path::absolute(model_path)
+    let model_path = std::fs::canonicalize(model_path)
         .with_context(|| format!("--model {}", model_path.display()))?;
     c.model = ModelRef {
         path: model_path.display().to_string(),
@@ -241,7 +241,8 @@ pub fn run(args: Args) -> Result<()> {
         .clone()
         .unwrap_or_else(|| crate::repo_root().join("../shared/hdri"));
     // Absolute, as the model's path: a spec's paths must not depend on where it is rendered.
-    let hdri_dir = std::path::absolute(&hdri_dir)
+    let hdri_dir = std::fs::canonicalize(&hdri_dir)
+        .or_else(|_| std::path::absolute(&hdri_dir))
         .with_context(|| format!("--hdri-dir {}", hdri_dir.display()))?;
     let libraries = match &args.assets {
         Some(a) => Libraries::load(
