@@ -72,6 +72,16 @@ pub const IRIS_HALF_ANGLE_DEG: f64 = 22.0;
 /// cone covers the aperture's nasal rim and a crescent of iris beside it; the pupil labels
 /// follow the aperture itself.
 pub const PUPIL_HALF_ANGLE_DEG: f64 = 7.0;
+/// Where a model's pupil aperture is found ([`pupil`]), the pupil shader covers the iris
+/// faces within this angle of the aperture's own axis, seen from the eye joint (degrees):
+/// on ICT the aperture's rim (1.35–1.45 mm from the axis, about 1.1 cm from the joint) lies
+/// within 7.5°, the iris disc's front beyond 1.5 mm from the axis outside 8°.
+pub const PUPIL_APERTURE_HALF_ANGLE_DEG: f64 = 8.0;
+/// Where the aperture is found, the sclera faces farther than this from its axis, seen from
+/// the eye joint (degrees), are the eye's dark interior, shaded as the pupil: what the camera
+/// sees through the aperture (a ray entering it at θ off the axis meets the eyeball's back at
+/// 180° − 2θ, so up to 40° off the axis), never seen from outside (the socket hides them).
+pub const EYE_INTERIOR_MIN_ANGLE_DEG: f64 = 100.0;
 /// A face of the iris disc belongs to the pupil aperture's rim where its normal is within
 /// 40° of perpendicular to the rest gaze axis (|cos| below this): on ICT the rim's wall
 /// faces have |cos| ≤ 0.55, the disc's front and back and the lips where the rim meets
@@ -285,7 +295,10 @@ pub fn apply(row: &[(usize, f64)], x: &[[f64; 3]]) -> [f64; 3] {
 /// Other regions: mouth socket, gums, tongue and teeth are mouth interior; the eyeball,
 /// eye socket of each side its eye (ICT `_l` is the subject's left, +x); eyelashes their own.
 /// Eye shaders by angle from the rest gaze axis: the sclera inside the cornea cone is
-/// the cornea; the iris sphere inside the pupil / iris cones is pupil / iris.
+/// the cornea; the iris sphere inside the pupil / iris cones is pupil / iris. Where the
+/// model's pupil is an aperture ([`pupil`]), the pupil shader covers the aperture's rim
+/// instead ([`PUPIL_APERTURE_HALF_ANGLE_DEG`]) and the eyeball's back, the dark interior
+/// seen through it ([`EYE_INTERIOR_MIN_ANGLE_DEG`]).
 pub fn face_labels(model: &FaceModel) -> FaceLabels {
     let topo = &model.topology;
     let lm: Vec<[f64; 3]> = model
@@ -310,6 +323,22 @@ pub fn face_labels(model: &FaceModel) -> FaceLabels {
     let (brow_r, brow_l) = (brow(17..22), brow(22..27));
     let eye_l = eye_centre(model, "iris_l").unwrap_or_default();
     let eye_r = eye_centre(model, "iris_r").unwrap_or_default();
+    // The apertures with the eye joints they turn about, where the model has them.
+    let aperture = |iris: &str| {
+        pupil(model, iris)
+            .ok()
+            .map(|p| (apply(&p.eye_joint, &model.template), p.axis))
+    };
+    let (aperture_l, aperture_r) = (aperture("iris_l"), aperture("iris_r"));
+    // The angle (degrees) at the eye joint between the aperture's axis and the face centre.
+    let off_axis = |c: [f64; 3], (joint, axis): ([f64; 3], [f64; 3])| {
+        let d = [c[0] - joint[0], c[1] - joint[1], c[2] - joint[2]];
+        let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        ((d[0] * axis[0] + d[1] * axis[1] + d[2] * axis[2]) / n)
+            .clamp(-1.0, 1.0)
+            .acos()
+            .to_degrees()
+    };
 
     let skin_class = |c: [f64; 3]| -> u8 {
         let p = [c[0], c[1]];
@@ -361,7 +390,14 @@ pub fn face_labels(model: &FaceModel) -> FaceLabels {
             "eye_socket_l" | "eye_socket_r" => Some((Shader::Skin, side(region))),
             "sclera_l" | "sclera_r" => {
                 let centre = if region.ends_with("_l") { eye_l } else { eye_r };
-                let shader = if gaze_angle(c, centre) < CORNEA_HALF_ANGLE_DEG {
+                let ap = if region.ends_with("_l") {
+                    aperture_l
+                } else {
+                    aperture_r
+                };
+                let shader = if ap.is_some_and(|a| off_axis(c, a) > EYE_INTERIOR_MIN_ANGLE_DEG) {
+                    Shader::Pupil
+                } else if gaze_angle(c, centre) < CORNEA_HALF_ANGLE_DEG {
                     Shader::Cornea
                 } else {
                     Shader::Sclera
@@ -370,8 +406,17 @@ pub fn face_labels(model: &FaceModel) -> FaceLabels {
             }
             "iris_l" | "iris_r" => {
                 let centre = if region.ends_with("_l") { eye_l } else { eye_r };
+                let ap = if region.ends_with("_l") {
+                    aperture_l
+                } else {
+                    aperture_r
+                };
                 let a = gaze_angle(c, centre);
-                let shader = if a < PUPIL_HALF_ANGLE_DEG {
+                let in_pupil = match ap {
+                    Some(ap) => off_axis(c, ap) < PUPIL_APERTURE_HALF_ANGLE_DEG,
+                    None => a < PUPIL_HALF_ANGLE_DEG,
+                };
+                let shader = if in_pupil {
                     Shader::Pupil
                 } else if a < IRIS_HALF_ANGLE_DEG {
                     Shader::Iris
