@@ -1458,3 +1458,48 @@ fn lighting_command_checks_its_outputs_first() {
         "the picture was written for a run that failed"
     );
 }
+
+/// The pupil shader covers the aperture's rim and the back of the eyeball (the dark
+/// interior the aperture shows), centred on the aperture's own axis, and nothing of the
+/// eye's front but the rim.
+#[test]
+fn the_pupil_shader_is_the_aperture_and_the_eye_interior() {
+    use facefit_cli::cmd::render::labels::{self, Shader};
+    let m = facefit_model::file::load(model()).unwrap();
+    let fl = labels::face_labels(&m);
+    for iris in ["iris_r", "iris_l"] {
+        let p = labels::pupil(&m, iris).unwrap();
+        let joint = labels::apply(&p.eye_joint, &m.template);
+        let (mut front, mut back) = (Vec::new(), 0usize);
+        for f in 0..m.topology.n_faces() {
+            let k = fl.face_material[f];
+            if k < 0 || fl.materials[k as usize].0 != Shader::Pupil {
+                continue;
+            }
+            let face = m.topology.face(f);
+            let c = [0, 1, 2].map(|k| {
+                face.iter().map(|&v| m.template[v as usize][k]).sum::<f64>() / face.len() as f64
+            });
+            let d = [0, 1, 2].map(|k| c[k] - joint[k]);
+            let n = d.iter().map(|x| x * x).sum::<f64>().sqrt();
+            if n > 2.0 {
+                continue; // the other eye
+            }
+            let angle = ((0..3).map(|k| d[k] * p.axis[k]).sum::<f64>() / n)
+                .acos()
+                .to_degrees();
+            if angle > 90.0 {
+                back += 1;
+            } else {
+                front.push(angle);
+            }
+        }
+        assert!(back > 50, "{iris}: {back} faces of the eye's interior");
+        assert!(!front.is_empty(), "{iris}: no pupil faces at the front");
+        let worst = front.iter().cloned().fold(0.0f64, f64::max);
+        assert!(
+            worst < labels::PUPIL_APERTURE_HALF_ANGLE_DEG,
+            "{iris}: a pupil face {worst}° off the aperture's axis"
+        );
+    }
+}
