@@ -235,16 +235,27 @@ impl<R: Read + Seek> Reader<'_, R> {
 
     /// Reads array `name` as `T` (or from `A` storage, converted, when the file used it)
     /// in C order, whichever order the file stores it in, and checks its shape.
+    ///
+    /// The entry is streamed: its `.npy` header first, then exactly the bytes its shape
+    /// and dtype need (one more is asked for, to catch extra data), so a header that
+    /// claims more than the entry holds, or an entry that inflates to more than its header
+    /// says, is refused without reading or allocating beyond what the entry holds and the
+    /// header accounts for. Reading on to the entry's end checks the archive's CRC-32.
     fn read<T: npyz::Deserialize + Copy, A: npyz::Deserialize + Into<T>>(
         &mut self,
         name: &str,
         shape: &[Option<usize>],
     ) -> Result<(Vec<T>, Vec<usize>), ModelError> {
-        let bytes = self.entry(name)?;
-        let mut cursor = std::io::Cursor::new(&bytes[..]);
-        let header = npyz::NpyHeader::from_reader(&mut cursor)
-            .map_err(|e| self.bad(name, format!("not a .npy array: {e}")))?;
-        let body = &bytes[cursor.position() as usize..];
+        let path = self.path;
+        let bad = |message: String| ModelError::invalid(path, name, message);
+        let mut file = self.entry(name)?;
+        let header = npyz::NpyHeader::from_reader(&mut file).map_err(|e| {
+            if is_checksum(&e) {
+                entry_error(path, name, &e)
+            } else {
+                bad(format!("not a .npy array: {e}"))
+            }
+        })?;
         let got: Vec<usize> = header.shape().iter().map(|&s| s as usize).collect();
         let ok = got.len() == shape.len()
             && got
@@ -252,10 +263,9 @@ impl<R: Read + Seek> Reader<'_, R> {
                 .zip(shape)
                 .all(|(g, s)| s.is_none_or(|s| s == *g));
         if !ok {
-            return Err(self.bad(
-                name,
-                format!("shape {got:?}, expected {shape:?} (None = any)"),
-            ));
+            return Err(bad(format!(
+                "shape {got:?}, expected {shape:?} (None = any)"
+            )));
         }
         let dtype = header.dtype();
         // The element count and byte size from the header, checked before anything is
@@ -266,20 +276,48 @@ impl<R: Read + Seek> Reader<'_, R> {
             .try_fold(1u64, |n, &s| n.checked_mul(s))
             .zip(dtype.num_bytes())
             .and_then(|(n, b)| n.checked_mul(b as u64));
-        if size != Some(body.len() as u64) {
-            return Err(self.bad(
-                name,
-                format!(
-                    "{} bytes of data, but shape {got:?} of {} needs {} (the file is \
-                     truncated or corrupt)",
-                    body.len(),
-                    dtype.descr(),
-                    size.map_or("more than can be counted".into(), |s| s.to_string())
-                ),
-            ));
+        let Some(size) = size else {
+            return Err(bad(format!(
+                "shape {got:?} of {} needs more bytes than can be counted (the file is \
+                 corrupt)",
+                dtype.descr()
+            )));
+        };
+        let needs = |held: String| {
+            bad(format!(
+                "{held} bytes of data, but shape {got:?} of {} needs {size} (the file is \
+                 truncated or corrupt)",
+                dtype.descr(),
+            ))
+        };
+        // The archive's own size for the entry is only a hint: a corrupt one may claim any.
+        let mut body = Vec::with_capacity(size.min(file.size()).min(1 << 28) as usize);
+        let taken = (&mut file)
+            .take(size + 1)
+            .read_to_end(&mut body)
+            .and_then(|_| {
+                // At the entry's end, the reader checks the archive's CRC-32.
+                let mut rest = [0u8; 1];
+                if body.len() as u64 == size {
+                    file.read(&mut rest)
+                } else {
+                    Ok(0)
+                }
+            });
+        if let Err(e) = taken {
+            return Err(entry_error(path, name, &e));
         }
+        if body.len() as u64 != size {
+            let held = if body.len() as u64 > size {
+                format!("more than {size}")
+            } else {
+                body.len().to_string()
+            };
+            return Err(needs(held));
+        }
+        drop(file);
         let order = header.order();
-        let file = npyz::NpyFile::with_header(header, body);
+        let file = npyz::NpyFile::with_header(header, &body[..]);
         let data: std::io::Result<Vec<T>> = match file.try_data::<T>() {
             Ok(r) => r.collect(),
             Err(file) => match file.try_data::<A>() {
@@ -291,11 +329,11 @@ impl<R: Read + Seek> Reader<'_, R> {
                     } else {
                         format!("{t} or {a}")
                     };
-                    return Err(self.bad(name, format!("dtype {}, expected {want}", dtype.descr())));
+                    return Err(bad(format!("dtype {}, expected {want}", dtype.descr())));
                 }
             },
         };
-        let data = data.map_err(|e| self.bad(name, format!("unreadable data: {e}")))?;
+        let data = data.map_err(|e| bad(format!("unreadable data: {e}")))?;
         let data = match order {
             npyz::Order::C => data,
             npyz::Order::Fortran => fortran_to_c(&data, &got),
@@ -303,38 +341,41 @@ impl<R: Read + Seek> Reader<'_, R> {
         Ok((data, got))
     }
 
-    /// The bytes of entry `name.npy`, read to its end so that the archive's checksum of
-    /// the entry is checked.
-    fn entry(&mut self, name: &str) -> Result<Vec<u8>, ModelError> {
+    /// The archive's entry `name.npy`, open for reading.
+    fn entry(&mut self, name: &str) -> Result<zip::read::ZipFile<'_>, ModelError> {
         let path = self.path;
-        let mut file = match self.npz.by_name(&format!("{name}.npy")) {
-            Ok(f) => f,
-            Err(zip::result::ZipError::FileNotFound) => {
-                return Err(ModelError::invalid(
-                    path,
-                    name,
-                    "array missing from the model file",
-                ));
-            }
-            Err(e) => return Err(ModelError::invalid(path, name, e.to_string())),
-        };
-        // The declared size is only a hint: a corrupt archive may claim any size.
-        let mut bytes = Vec::with_capacity(file.size().min(1 << 28) as usize);
-        let field = format!("array {name}");
-        match file.read_to_end(&mut bytes) {
-            Ok(_) => Ok(bytes),
-            // zip's reader reports a CRC-32 mismatch at the entry's end in these words.
-            Err(e) if e.to_string() == "Invalid checksum" => Err(ModelError::invalid(
+        match self.npz.by_name(&format!("{name}.npy")) {
+            Ok(f) => Ok(f),
+            Err(zip::result::ZipError::FileNotFound) => Err(ModelError::invalid(
                 path,
-                field,
-                "the archive's checksum does not match (the file is corrupt)",
+                name,
+                "array missing from the model file",
             )),
-            Err(e) => Err(ModelError::invalid(
-                path,
-                field,
-                format!("the archive's entry cannot be read (the file is corrupt): {e}"),
-            )),
+            Err(e) => Err(ModelError::invalid(path, name, e.to_string())),
         }
+    }
+}
+
+/// Whether `e` is zip's report of a CRC-32 mismatch at an entry's end (in these words).
+fn is_checksum(e: &std::io::Error) -> bool {
+    e.to_string() == "Invalid checksum"
+}
+
+/// The error for an entry of the archive that cannot be read to its end.
+fn entry_error(path: &Path, name: &str, e: &std::io::Error) -> ModelError {
+    let field = format!("array {name}");
+    if is_checksum(e) {
+        ModelError::invalid(
+            path,
+            field,
+            "the archive's checksum does not match (the file is corrupt)",
+        )
+    } else {
+        ModelError::invalid(
+            path,
+            field,
+            format!("the archive's entry cannot be read (the file is corrupt): {e}"),
+        )
     }
 }
 

@@ -426,3 +426,31 @@ fn a_folder_is_said_to_be_one() {
         format!("{}: a directory, not a model file (.npz)", folder.display())
     );
 }
+
+/// An entry holding more data than its header's shape accounts for is refused (the reader
+/// reads no further than one byte past the shape's size), and a header whose size cannot
+/// be counted in 64 bits is refused before any data is read.
+#[test]
+fn data_beyond_the_shape_and_uncountable_shapes_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut e = entries();
+    let npy = entry(&mut e, "template");
+    npy.extend_from_slice(&[0u8; 12]);
+    load_error(
+        dir.path(),
+        &e,
+        &["template: more than 320628 bytes of data, but shape [26719, 3] of '<f4' needs 320628"],
+    );
+    let mut e = entries();
+    let npy = entry(&mut e, "template");
+    let (dict, body) = split(npy);
+    let dict = dict.replace("(26719, 3, )", "(18446744073709551615, 3, )");
+    *npy = join(&dict, body);
+    load_error(
+        dir.path(),
+        &e,
+        &[
+            "template: shape [18446744073709551615, 3] of '<f4' needs more bytes than can be counted",
+        ],
+    );
+}
