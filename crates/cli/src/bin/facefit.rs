@@ -10,7 +10,7 @@ static ALLOC: facefit_autodiff::alloc::LargeBlockCache = facefit_autodiff::alloc
 
 /// Learn a parametric 3D face model from registered scans, and use it.
 #[derive(Parser, Debug)]
-#[command(name = "facefit", version, about, long_about = None, after_help = "Quick start:\n  facefit import-ict FaceXModel/ --out base.npz\n  facefit info base.npz\n  facefit pose --model base.npz --params p.json --out posed.obj")]
+#[command(name = "facefit", version, long_about = None, after_help = "Quick start:\n  facefit import-ict FaceXModel/ --out base.npz\n  facefit info base.npz\n  facefit pose --model base.npz --params p.json --out posed.obj")]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -5,7 +5,7 @@ use facefit_cli::cmd;
 
 /// Generate labelled synthetic face images from a face model.
 #[derive(Parser, Debug)]
-#[command(name = "facegen", version, about, long_about = None, after_help = "Quick start:\n  facegen sample --model base.npz --count 4 --seed 1 --out scenes/\n  scripts/setup-render.sh\n  facegen render --scenes scenes/ --out renders/ --preview")]
+#[command(name = "facegen", version, long_about = None, after_help = "Quick start:\n  facegen sample --model base.npz --count 4 --seed 1 --out scenes/\n  scripts/setup-render.sh\n  facegen render --scenes scenes/ --out renders/ --preview")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
