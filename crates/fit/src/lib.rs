@@ -92,5 +92,51 @@ pub fn scan_files(dir: &std::path::Path) -> Result<Vec<std::path::PathBuf>, FitE
             dir.display()
         )));
     }
+    // One scan in two formats (a conversion left beside its source) would count twice in
+    // the fit and match one ground-truth entry by name at most.
+    let mut by_name = std::collections::BTreeMap::new();
+    for p in &out {
+        let name = p
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        if let Some(first) = by_name.insert(name, p) {
+            return Err(FitError::Input(format!(
+                "{}: {} and {} are one scan name in two files; keep one of them",
+                dir.display(),
+                file_name(first),
+                file_name(p)
+            )));
+        }
+    }
     Ok(out)
+}
+
+fn file_name(p: &std::path::Path) -> String {
+    p.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_scan_name_in_two_formats_is_refused_naming_both_files() {
+        let dir = tempfile::tempdir().unwrap();
+        for f in ["a.ply", "b.obj", "notes.txt"] {
+            std::fs::write(dir.path().join(f), "").unwrap();
+        }
+        let names: Vec<_> = super::scan_files(dir.path())
+            .unwrap()
+            .iter()
+            .map(|p| super::file_name(p))
+            .collect();
+        assert_eq!(names, ["a.ply", "b.obj"]);
+        std::fs::write(dir.path().join("a.OBJ"), "").unwrap();
+        let e = super::scan_files(dir.path()).unwrap_err().to_string();
+        assert!(
+            e.ends_with(": a.OBJ and a.ply are one scan name in two files; keep one of them"),
+            "{e}"
+        );
+    }
 }
