@@ -134,6 +134,29 @@ fn bad_params_fail_clearly_and_keep_the_old_output() {
             r#"{"pose": {"jaw": [0.1]}}"#,
             "pose.jaw: expected 3 angles [x, y, z] (radians), found 1",
         ),
+        // An array would be read as the fields by position: `[]` posed the template.
+        ("[]", "a JSON array, expected an object"),
+        (
+            r#"{"expression": {"jawopen": 0.5}}"#,
+            "expression.jawopen: no such expression in the model (did you mean jawOpen?)",
+        ),
+        (
+            r#"{"expression": {"smile": 0.5}}"#,
+            "(did you mean mouthSmile_L, mouthSmile_R?)",
+        ),
+        (
+            r#"{"expression": {"zzz": 0.5}}"#,
+            "(the model's 53 expressions are listed by facefit info)",
+        ),
+        (
+            r#"{"identity": [0.5, -1e999]}"#,
+            "line 1 column 25: number out of range (beyond ±1.8e308), expected a finite number",
+        ),
+        // Finite, but posing overflows to infinity.
+        (
+            r#"{"identity": [1.7e308, 1.7e308, 1.7e308, 1.7e308], "translation": [1.7e308, 0, 0]}"#,
+            "bad.json: the parameters are too large to pose: vertex",
+        ),
     ] {
         let params = dir.path().join("bad.json");
         std::fs::write(&params, body).unwrap();
@@ -153,8 +176,29 @@ fn bad_params_fail_clearly_and_keep_the_old_output() {
             "expected {expect:?} and the file name in: {t}"
         );
         assert!(!t.contains("panicked"), "{t}");
+        assert_eq!(t.trim_end().lines().count(), 1, "{t}");
         assert_eq!(std::fs::read_to_string(&out).unwrap(), "previous output\n");
     }
+    // Parameters too large to pose: no picture either.
+    let pic = dir.path().join("overflow.png");
+    let o = facefit(&[
+        "pose",
+        "--model",
+        p(m),
+        "--params",
+        p(&dir.path().join("bad.json")),
+        "--out",
+        p(&out),
+        "--picture",
+        p(&pic),
+    ]);
+    assert!(
+        !o.status.success() && text(&o).contains("too large to pose"),
+        "{}",
+        text(&o)
+    );
+    assert!(!pic.exists());
+    assert_eq!(std::fs::read_to_string(&out).unwrap(), "previous output\n");
     // Outside the model's range: posed as given, and said.
     let params = dir.path().join("wide.json");
     std::fs::write(

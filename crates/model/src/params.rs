@@ -73,8 +73,28 @@ impl PoseParams {
     /// that is not pose parameters.
     pub fn read(path: &Path) -> Result<Self, ModelError> {
         let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
+        // serde reads a struct from an array too, by position: `[]` would pose the template.
+        if let Ok(v) = crate::json_from_str::<serde_json::Value>(&text)
+            && !v.is_object()
+        {
+            return Err(ModelError::invalid(
+                path,
+                "pose parameters",
+                format!(
+                    "{}, expected an object {{\"identity\": …, \"expression\": …, \"pose\": …, \"translation\": …}}",
+                    json_kind(&v)
+                ),
+            ));
+        }
         crate::json_from_str(&text).map_err(|e| {
-            let shown = e.to_string();
+            let mut shown = e.to_string();
+            if shown.starts_with("number out of range") {
+                shown = shown.replacen(
+                    "number out of range",
+                    "number out of range (beyond ±1.8e308), expected a finite number",
+                    1,
+                );
+            }
             let at = format!(" at line {} column {}", e.line(), e.column());
             match shown.strip_suffix(&at) {
                 Some(message) => ModelError::invalid(path, at.trim_start_matches(" at "), message),
@@ -96,9 +116,18 @@ impl PoseParams {
         identity.resize(k, 0.0);
         let mut expression = vec![0.0; model.n_expressions()];
         for (name, &w) in &self.expression {
-            let i = model
-                .expression_index(name)
-                .ok_or_else(|| format!("expression.{name}: no such expression in the model"))?;
+            let i = model.expression_index(name).ok_or_else(|| {
+                let near = near_names(name, &model.expression_names);
+                let hint = if near.is_empty() {
+                    format!(
+                        "the model's {} expressions are listed by facefit info",
+                        model.n_expressions()
+                    )
+                } else {
+                    format!("did you mean {}?", near.join(", "))
+                };
+                format!("expression.{name}: no such expression in the model ({hint})")
+            })?;
             expression[i] = w;
         }
         let mut pose = [[0.0; 3]; N_JOINTS];
@@ -108,13 +137,22 @@ impl PoseParams {
             })?;
             pose[j] = angles;
         }
-        let all = identity
-            .iter()
-            .chain(&expression)
-            .chain(pose.iter().flatten())
-            .chain(&self.translation);
-        if all.clone().any(|x| !x.is_finite()) {
-            return Err("a parameter is NaN or infinite".into());
+        // Not from JSON, which holds no NaN or infinity, but from parameters built in code.
+        let not_finite =
+            |field: String, x: f64| Err(format!("{field}: {x}, expected a finite number"));
+        if let Some(c) = self.identity.iter().position(|x| !x.is_finite()) {
+            return not_finite(format!("identity[{c}]"), self.identity[c]);
+        }
+        if let Some((name, w)) = self.expression.iter().find(|(_, w)| !w.is_finite()) {
+            return not_finite(format!("expression.{name}"), *w);
+        }
+        for (name, angles) in &self.pose {
+            if let Some(a) = angles.iter().position(|x| !x.is_finite()) {
+                return not_finite(format!("pose.{name}[{a}]"), angles[a]);
+            }
+        }
+        if let Some(c) = self.translation.iter().position(|x| !x.is_finite()) {
+            return not_finite(format!("translation[{c}]"), self.translation[c]);
         }
         Ok(ResolvedParams {
             identity,
@@ -123,6 +161,50 @@ impl PoseParams {
             translation: self.translation,
         })
     }
+}
+
+/// What a JSON value is, for a message: "a JSON array", "a number", ….
+fn json_kind(v: &serde_json::Value) -> &'static str {
+    match v {
+        serde_json::Value::Null => "null",
+        serde_json::Value::Bool(_) => "a boolean",
+        serde_json::Value::Number(_) => "a number",
+        serde_json::Value::String(_) => "a string",
+        serde_json::Value::Array(_) => "a JSON array",
+        serde_json::Value::Object(_) => "a JSON object",
+    }
+}
+
+/// The names of `names` that `name` may have meant, nearest first (at most four): equal
+/// but for case, within two edits ignoring case, or holding it (three letters or more).
+fn near_names<'a>(name: &str, names: &'a [String]) -> Vec<&'a str> {
+    let wanted: Vec<char> = name.to_lowercase().chars().collect();
+    let mut near: Vec<(usize, &str)> = names
+        .iter()
+        .filter_map(|n| {
+            let lower = n.to_lowercase();
+            let d = edit_distance(&wanted, &lower.chars().collect::<Vec<_>>());
+            let holds = wanted.len() >= 3 && lower.contains(&name.to_lowercase());
+            (d <= 2 || holds).then_some((d, n.as_str()))
+        })
+        .collect();
+    near.sort();
+    near.into_iter().take(4).map(|(_, n)| n).collect()
+}
+
+/// Levenshtein distance between `a` and `b`.
+fn edit_distance(a: &[char], b: &[char]) -> usize {
+    let mut row: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.iter().enumerate() {
+        let mut diagonal = row[0];
+        row[0] = i + 1;
+        for (j, cb) in b.iter().enumerate() {
+            let substituted = diagonal + usize::from(ca != cb);
+            diagonal = row[j + 1];
+            row[j + 1] = substituted.min(row[j] + 1).min(row[j + 1] + 1);
+        }
+    }
+    row[b.len()]
 }
 
 #[cfg(test)]
@@ -156,6 +238,24 @@ mod tests {
     }
 
     #[test]
+    fn unknown_names_are_answered_with_the_near_ones() {
+        let names: Vec<String> = ["jawOpen", "mouthSmile_L", "mouthSmile_R", "eyeBlink_L"]
+            .map(String::from)
+            .to_vec();
+        assert_eq!(near_names("jawopen", &names), ["jawOpen"]);
+        assert_eq!(
+            near_names("mouthSmileL", &names),
+            ["mouthSmile_L", "mouthSmile_R"]
+        );
+        assert_eq!(
+            near_names("smile", &names),
+            ["mouthSmile_L", "mouthSmile_R"]
+        );
+        assert!(near_names("frown", &names).is_empty());
+        assert_eq!(edit_distance(&['a', 'b'], &[]), 2);
+    }
+
+    #[test]
     fn files_are_read_with_a_byte_order_mark_and_errors_name_file_line_and_field() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("p.json");
@@ -169,6 +269,21 @@ mod tests {
                 "{}: line 1 column 29: translation: expected 3 numbers [x, y, z] (cm), found 4",
                 path.display()
             )
+        );
+        // An array is not read as the struct's fields by position.
+        std::fs::write(&path, "[]").unwrap();
+        let shown = PoseParams::read(&path).unwrap_err().to_string();
+        assert!(
+            shown.contains("a JSON array, expected an object"),
+            "{shown}"
+        );
+        std::fs::write(&path, r#"{"identity": [1e999]}"#).unwrap();
+        let shown = PoseParams::read(&path).unwrap_err().to_string();
+        assert!(
+            shown.contains(
+                "line 1 column 19: number out of range (beyond ±1.8e308), expected a finite number"
+            ),
+            "{shown}"
         );
         let missing = dir.path().join("missing.json");
         let shown = PoseParams::read(&missing).unwrap_err().to_string();

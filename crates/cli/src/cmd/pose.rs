@@ -10,7 +10,7 @@ use std::path::PathBuf;
 /// Arguments of `facefit pose`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Example:\n  echo '{\"expression\": {\"mouthSmile_L\": 0.8, \"mouthSmile_R\": 0.8}, \"pose\": {\"jaw\": [0.2, 0, 0]}}' > p.json\n  facefit pose --model base.npz --params p.json --out smile.obj --picture smile.png\n\nParameters (data_schema/pose_params.schema.json): identity [K], expression {name: w},\npose {neck|jaw|eye_l|eye_r: [x, y, z] radians}, translation [x, y, z] cm; absent = 0."
+    after_help = "Example:\n  echo '{\"expression\": {\"mouthSmile_L\": 0.8, \"mouthSmile_R\": 0.8}, \"pose\": {\"jaw\": [0.2, 0, 0]}}' > p.json\n  facefit pose --model base.npz --params p.json --out smile.obj --picture smile.png\n\nParameters (data_schema/pose_params.schema.json): identity [K], expression {name: w},\npose {neck|jaw|eye_l|eye_r: [x, y, z] radians}, translation [x, y, z] cm; absent = 0.\nExpression weights outside [0, 1] and angles past the joint limits are posed as given,\nwith a note; unknown names, missing or extra numbers and values too large to pose are refused."
 )]
 pub struct Args {
     /// Model file (.npz).
@@ -40,20 +40,23 @@ pub fn run(args: Args) -> Result<()> {
         None => PoseParams::default(),
     };
     let ev = Evaluator::<f64>::new(&model);
-    let theta = ev.theta(&model, &params).map_err(|m| {
-        anyhow::anyhow!(
-            "{}: {m}",
-            args.params
-                .as_ref()
-                .map_or("params".into(), |p| p.display().to_string())
-        )
-    })?;
-    note_outside_limits(&model, &theta);
+    let source = args
+        .params
+        .as_ref()
+        .map_or("params".into(), |p| p.display().to_string());
+    let theta = ev
+        .theta(&model, &params)
+        .map_err(|m| anyhow::anyhow!("{source}: {m}"))?;
     let x = ev.pose(&theta);
     let mesh = Mesh {
         positions: facefit_model::forward::to_points(&x),
         topology: model.topology.clone(),
     };
+    // Finite parameters can still overflow (1e308 times a basis entry): refused here, with
+    // the file named, before the picture is drawn or the mesh written.
+    mesh.check_finite()
+        .map_err(|e| anyhow::anyhow!("{source}: the parameters are too large to pose: {e}"))?;
+    note_outside_limits(&model, &theta);
     // The picture is staged before the mesh is written and put in place after it, so that
     // a failure on the way replaces neither.
     let staged = match &args.picture {
