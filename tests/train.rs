@@ -281,7 +281,8 @@ fn train_learns_a_basis_better_than_the_mean_face_and_rejects_bad_input() {
     );
     assert!(!out.status.success() && stdout.is_empty(), "{stdout}");
     assert!(
-        stderr.contains("params.json: scan_0004.ply not in") && stderr.contains("truth.json"),
+        stderr.contains("params.json: scans[4].file: \"scan_0004.ply\" is not in")
+            && stderr.contains("held/truth.json"),
         "{stderr}"
     );
 
@@ -937,6 +938,250 @@ fn evaluate_checks_the_truth_against_the_base_model() {
         e.contains("held/truth.json: scans[0].params.identity: 1 coefficients"),
         "{e}"
     );
+}
+
+/// Runs a command that must fail before any work: non-zero status, nothing on stdout (no
+/// fit reported), no panic, and `want` in the error; returns the error.
+fn refused(cmd: &mut Command, want: &str) -> String {
+    let out = cmd.output().unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    );
+    assert!(!out.status.success(), "{want}: succeeded: {stdout}");
+    assert!(
+        stderr.contains(want) && !stderr.contains("panicked"),
+        "expected {want:?} in: {stderr}"
+    );
+    assert!(stdout.is_empty(), "{want}: work was done: {stdout}");
+    assert_eq!(stderr.trim_end().lines().count(), 1, "{stderr}");
+    stderr
+}
+
+/// `fit` and `evaluate` refuse input that does not belong together before any work, with
+/// the file, the field and what was expected named, and leave an earlier output as it was:
+/// a scan in two formats, an output folder that is missing or an output that is a folder,
+/// a learned model of another mesh than the base, a file of another format given as the
+/// truth or the parameters, and parameters that do not match the model or the truth.
+#[test]
+fn fit_and_evaluate_refuse_mismatched_input_before_any_work() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let model = root().join("assets/ict-lite.npz");
+    run(facefit()
+        .args(["synth", "--count", "2", "--seed", "3", "--model"])
+        .arg(&model)
+        .arg("--out")
+        .arg(d.join("train")));
+    run(facefit()
+        .args([
+            "synth",
+            "--count",
+            "2",
+            "--seed",
+            "4",
+            "--neutral",
+            "--model",
+        ])
+        .arg(&model)
+        .arg("--out")
+        .arg(d.join("held")));
+    let fit_with = |model: &Path, scans: &Path, out: &Path| {
+        let mut c = facefit();
+        c.args(["fit", "--max-iters", "0", "--model"])
+            .arg(model)
+            .arg("--scans")
+            .arg(scans)
+            .arg("--out")
+            .arg(out);
+        c
+    };
+    let fit = |scans: &Path, out: &Path| fit_with(&model, scans, out);
+    let params = d.join("params.json");
+    let said = run(&mut fit(&d.join("train"), &params));
+    assert!(said.contains("over 2 scans"), "{said}");
+    let keep = d.join("keep.json");
+    std::fs::write(&keep, "earlier output\n").unwrap();
+    let kept = || assert_eq!(std::fs::read_to_string(&keep).unwrap(), "earlier output\n");
+
+    // fit: one scan in two formats, refused naming both files.
+    let twice = d.join("twice");
+    std::fs::create_dir_all(&twice).unwrap();
+    for (from, to) in [
+        ("scan_0000.ply", "scan_0000.ply"),
+        ("scan_0001.ply", "scan_0001.ply"),
+    ] {
+        std::fs::copy(d.join("train").join(from), twice.join(to)).unwrap();
+    }
+    let mesh = facefit_mesh::read_mesh(twice.join("scan_0000.ply")).unwrap();
+    facefit_mesh::write_mesh(twice.join("scan_0000.obj"), &mesh).unwrap();
+    refused(
+        &mut fit(&twice, &keep),
+        "twice: scan_0000.obj and scan_0000.ply are one scan name in two files",
+    );
+    kept();
+    // fit: an output that is a folder, or in a folder that does not exist.
+    refused(&mut fit(&d.join("train"), &twice), "--out: ");
+    let e = refused(
+        &mut fit(&d.join("train"), &d.join("no/params.json")),
+        "--out: ",
+    );
+    assert!(
+        e.contains("no/params.json: the folder") && e.contains("does not exist"),
+        "{e}"
+    );
+    assert!(!d.join("no").exists());
+    // A model with one vertex more than the scans (unused by its faces).
+    let mut m = facefit_model::file::load(&model).unwrap();
+    let v = m.n_vertices();
+    m.template.push([0.0; 3]);
+    m.skin_weights.push(m.skin_weights[0]);
+    for basis in [&mut m.identity_basis, &mut m.expression_basis] {
+        let old = basis.clone();
+        *basis = faer::Mat::from_fn(3 * v + 3, old.ncols(), |r, c| {
+            if r < 3 * v { old[(r, c)] } else { 0.0 }
+        });
+    }
+    let wider = d.join("wider.npz");
+    facefit_model::file::save(&m, &wider).unwrap();
+    refused(
+        &mut fit_with(&wider, &d.join("train"), &keep),
+        &format!(".ply: {v} vertices, the model has {}", v + 1),
+    );
+    kept();
+
+    // evaluate, with the fitted parameters.
+    let evaluate = |learned: &Path, truth: &Path, params: &Path, out: &Path| {
+        let mut c = facefit();
+        c.args(["evaluate", "--base"])
+            .arg(&model)
+            .arg("--model")
+            .arg(learned)
+            .arg("--train-truth")
+            .arg(truth)
+            .arg("--heldout")
+            .arg(d.join("held"))
+            .arg("--params")
+            .arg(params)
+            .arg("--out")
+            .arg(out);
+        c
+    };
+    let truth = d.join("train/truth.json");
+    let good = run(&mut evaluate(&model, &truth, &params, &d.join("eval.json")));
+    assert!(good.contains("neck angles: max error"), "{good}");
+    refused(&mut evaluate(&model, &truth, &params, &twice), "--out: ");
+    refused(
+        &mut evaluate(&model, &truth, &params, &d.join("no/eval.json")),
+        "does not exist",
+    );
+    assert!(!d.join("no").exists());
+    refused(
+        &mut evaluate(&wider, &truth, &params, &keep),
+        &format!("wider.npz: {} vertices and", v + 1),
+    );
+    kept();
+    refused(
+        &mut evaluate(&model, &params, &params, &keep),
+        "params.json: format: \"facefit-scan-params\", expected \"facefit-synth-truth\"",
+    );
+    kept();
+    refused(
+        &mut evaluate(&model, &truth, &truth, &keep),
+        "train/truth.json: format: \"facefit-synth-truth\", expected \"facefit-scan-params\"",
+    );
+    kept();
+    let fitted: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&params).unwrap()).unwrap();
+    type Edit = fn(&mut serde_json::Value);
+    let cases: [(&str, Edit, &str); 9] = [
+        (
+            "version",
+            |p| p["version"] = 2.into(),
+            "version: 2, this reader reads version 1",
+        ),
+        (
+            "empty",
+            |p| p["scans"] = serde_json::json!([]),
+            "scans: empty, expected one entry per training scan",
+        ),
+        (
+            "short",
+            |p| {
+                p["scans"][0]["params"]["identity"]
+                    .as_array_mut()
+                    .unwrap()
+                    .pop();
+            },
+            "scans[0].params.identity: 19 coefficients, --model has K = 20",
+        ),
+        (
+            "other",
+            |p| p["scans"][1]["file"] = "scan_0007.ply".into(),
+            "scans[1].file: \"scan_0007.ply\" is not in",
+        ),
+        (
+            "twice",
+            |p| p["scans"][1]["file"] = p["scans"][0]["file"].clone(),
+            "scans[1].file: \"scan_0000.ply\" is listed twice (also scans[0])",
+        ),
+        (
+            "fewer",
+            |p| {
+                p["scans"].as_array_mut().unwrap().pop();
+            },
+            "scans: 1 entry, ",
+        ),
+        (
+            "neck",
+            |p| {
+                p["scans"][1]["params"]["pose"]
+                    .as_object_mut()
+                    .unwrap()
+                    .remove("neck");
+            },
+            "scans[1].params.pose.neck: absent",
+        ),
+        (
+            "expression",
+            |p| p["scans"][0]["params"]["expression"]["jawOpn"] = 0.5.into(),
+            "scans[0].params: expression.jawOpn: no such expression in the model (did you mean jawOpen?)",
+        ),
+        (
+            "array",
+            |p| *p = serde_json::json!([p.clone()]),
+            "not a JSON object",
+        ),
+    ];
+    for (name, edit, want) in cases {
+        let mut p = fitted.clone();
+        edit(&mut p);
+        let path = d.join(format!("{name}.json"));
+        std::fs::write(&path, serde_json::to_string(&p).unwrap()).unwrap();
+        refused(
+            &mut evaluate(&model, &truth, &path, &keep),
+            &format!("{name}.json: {want}"),
+        );
+        kept();
+    }
+    let e = refused(
+        &mut evaluate(&model, &truth, &d.join("fewer.json"), &keep),
+        "train/truth.json lists 2 scans (scan_0001.ply without one)",
+    );
+    assert!(
+        e.contains("expected the parameters of every training scan"),
+        "{e}"
+    );
+    // A number beyond f64 (how an infinity reads in JSON).
+    let text = serde_json::to_string(&fitted).unwrap();
+    let at = text.find("\"neck\":[").unwrap() + "\"neck\":[".len();
+    let huge = d.join("huge.json");
+    std::fs::write(&huge, format!("{}1e999,{}", &text[..at], &text[at..])).unwrap();
+    refused(
+        &mut evaluate(&model, &truth, &huge, &keep),
+        "huge.json: invalid: number out of range (beyond ±1.8e308), expected a finite number at line 1",
+    );
+    kept();
 }
 
 /// A run folder holds one run: a fresh run with --overwrite removes the earlier run's

@@ -77,7 +77,43 @@ pub fn exit_code(result: Result<()>) -> std::process::ExitCode {
 pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("{}: cannot read", path.display()))?;
-    facefit_model::json_from_str(&text).with_context(|| format!("{}: invalid", path.display()))
+    parse_json(&text, path)
+}
+
+/// Parses JSON text read from `path`; a number beyond f64's range says so.
+fn parse_json<T: serde::de::DeserializeOwned>(text: &str, path: &Path) -> Result<T> {
+    facefit_model::json_from_str(text).map_err(|e| {
+        let shown = e.to_string();
+        let shown = match shown.strip_prefix("number out of range") {
+            Some(rest) => {
+                format!("number out of range (beyond ±1.8e308), expected a finite number{rest}")
+            }
+            None => shown,
+        };
+        anyhow::anyhow!("{}: invalid: {shown}", path.display())
+    })
+}
+
+/// [`read_json`] for a file that says what it is in a top-level `"format"`: a file of
+/// another format (another command's output given by mistake) is refused naming the format
+/// found and the one expected, `what` the file is, before its fields are read.
+pub fn read_json_format<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    format: &str,
+    what: &str,
+) -> Result<T> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read", path.display()))?;
+    let value: serde_json::Value = parse_json(&text, path)?;
+    let found = match value.get("format") {
+        Some(serde_json::Value::String(f)) if f == format => return parse_json(&text, path),
+        Some(f) => format!("format: {f}, expected {format:?}"),
+        None if value.is_object() => {
+            format!("no \"format\" field, expected \"format\": {format:?}")
+        }
+        None => format!("not a JSON object, expected one with \"format\": {format:?}"),
+    };
+    anyhow::bail!("{}: {found} ({what})", path.display())
 }
 
 /// Checks an output path before any work ([`facefit_mesh::check_destination`]): its folder

@@ -16,23 +16,26 @@ pub struct Args {
     /// Model file (.npz).
     #[arg(long)]
     pub model: PathBuf,
-    /// Folder of registered scans.
+    /// Folder of registered scans (.ply/.obj, formats may be mixed) in the model's topology;
+    /// other files are left alone.
     #[arg(long)]
     pub scans: PathBuf,
-    /// Output parameters (JSON).
+    /// Output parameters (JSON); its folder must exist.
     #[arg(long)]
     pub out: PathBuf,
     /// Recipe (TOML); without it, the built-in recipe (`fit/default.toml` of the source
     /// tree, compiled in).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Override the recipe's max_iters.
+    /// Override the recipe's max_iters (0: the closed-form initialisation alone).
     #[arg(long)]
     pub max_iters: Option<usize>,
 }
 
 /// Fits and prints the errors.
 pub fn run(args: Args) -> Result<()> {
+    // The output before any work: its folder exists and it is not a folder.
+    crate::check_output(&args.out, "--out")?;
     let (model, mut config, files, scans) =
         prepare(&args.model, &args.scans, args.config.as_deref(), None)?;
     if let Some(m) = args.max_iters {

@@ -114,7 +114,8 @@ impl Truth {
     /// `base` the scans were drawn from ([`Truth::check`]); errors name the file and the
     /// field.
     pub fn read(path: &Path, base: &facefit_model::FaceModel) -> Result<Truth> {
-        let truth: Truth = crate::read_json(path)?;
+        let truth: Truth =
+            crate::read_json_format(path, TRUTH_FORMAT, "the truth.json that synth writes")?;
         if let Err(e) = truth.check(base) {
             bail!("{}: {e}", path.display());
         }

@@ -78,6 +78,109 @@ pub struct ScanParamsFile {
     pub scans: Vec<ScanEntry>,
 }
 
+/// `params.json`'s `format`.
+pub const PARAMS_FORMAT: &str = "facefit-scan-params";
+/// `params.json`'s `version`.
+pub const PARAMS_VERSION: u32 = 1;
+
+impl ScanParamsFile {
+    /// Reads `params.json` at `path` for `facefit evaluate` and checks it against the
+    /// learned model and the training truth ([`ScanParamsFile::check`]); errors name the
+    /// file and the field.
+    pub fn read(
+        path: &Path,
+        model: &facefit_model::FaceModel,
+        truth: &Truth,
+        truth_path: &Path,
+    ) -> Result<ScanParamsFile> {
+        let file: ScanParamsFile = crate::read_json_format(
+            path,
+            PARAMS_FORMAT,
+            "the params.json that train and fit write",
+        )?;
+        if let Err(e) = file.check(model, truth, truth_path) {
+            bail!("{}: {e}", path.display());
+        }
+        Ok(file)
+    }
+
+    /// Checks what `evaluate` relies on: `version` as
+    /// `data_schema/scan_params.schema.json` says, one entry for each scan of the training
+    /// truth (`truth`, read from `truth_path`) and no other, each listed once, and each
+    /// entry's parameters against the learned `model`: all `K` identity coefficients,
+    /// expressions and joints the model has, every value finite, and the neck angles that
+    /// are compared. The error names the field.
+    pub fn check(
+        &self,
+        model: &facefit_model::FaceModel,
+        truth: &Truth,
+        truth_path: &Path,
+    ) -> Result<(), String> {
+        if self.version != PARAMS_VERSION {
+            return Err(format!(
+                "version: {}, this reader reads version {PARAMS_VERSION}",
+                self.version
+            ));
+        }
+        if self.scans.is_empty() {
+            return Err("scans: empty, expected one entry per training scan".into());
+        }
+        let k = model.n_identity();
+        let mut seen = std::collections::BTreeMap::new();
+        for (i, entry) in self.scans.iter().enumerate() {
+            if let Some(j) = seen.insert(entry.file.as_str(), i) {
+                return Err(format!(
+                    "scans[{i}].file: {:?} is listed twice (also scans[{j}])",
+                    entry.file
+                ));
+            }
+            if !truth.scans.iter().any(|t| t.file == entry.file) {
+                return Err(format!(
+                    "scans[{i}].file: {:?} is not in {}; expected the parameters of the scans it lists",
+                    entry.file,
+                    truth_path.display()
+                ));
+            }
+            let at = format!("scans[{i}].params");
+            let p = &entry.params;
+            if p.identity.len() != k {
+                return Err(format!(
+                    "{at}.identity: {} coefficients, --model has K = {k} (parameters of another model?)",
+                    p.identity.len()
+                ));
+            }
+            p.to_theta(model).map_err(|e| format!("{at}: {e}"))?;
+            if !p.pose.contains_key("neck") {
+                return Err(format!(
+                    "{at}.pose.neck: absent, expected the fitted neck angles (evaluate compares them with the truth's)"
+                ));
+            }
+        }
+        let missing: Vec<&str> = truth
+            .scans
+            .iter()
+            .map(|t| t.file.as_str())
+            .filter(|f| !seen.contains_key(f))
+            .collect();
+        if !missing.is_empty() {
+            return Err(format!(
+                "scans: {} {}, {} lists {} scans ({}{} without one); expected the parameters of every training scan",
+                self.scans.len(),
+                if self.scans.len() == 1 {
+                    "entry"
+                } else {
+                    "entries"
+                },
+                truth_path.display(),
+                truth.scans.len(),
+                missing[..missing.len().min(3)].join(", "),
+                if missing.len() > 3 { ", …" } else { "" }
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// One scan's fitted parameters.
 #[derive(serde::Serialize, serde::Deserialize, Debug)]
 pub struct ScanEntry {
@@ -1016,20 +1119,41 @@ pub struct EvaluateArgs {
     /// Folder of held-out neutral identities.
     #[arg(long)]
     pub heldout: PathBuf,
-    /// params.json of the training run (for the neck-angle error).
+    /// params.json of the training run (for the neck-angle error): an entry for every scan
+    /// of --train-truth, with --model's K identity coefficients.
     #[arg(long)]
     pub params: Option<PathBuf>,
-    /// Write the figures as JSON here.
+    /// Write the figures as JSON here (its folder must exist).
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
 
 /// Computes and prints the acceptance figures.
 pub fn evaluate(args: EvaluateArgs) -> Result<()> {
-    // Every input is read and checked before the fits.
+    // Every input is read and checked before the fits, and the output's folder.
+    if let Some(out) = &args.out {
+        crate::check_output(out, "--out")?;
+    }
     let learned = facefit_model::file::load(&args.model)?;
     let base = facefit_model::file::load(&args.base)?;
+    // The learned basis is measured on the base model's template and topology.
+    if learned.n_vertices() != base.n_vertices() || !learned.topology.same_faces(&base.topology) {
+        bail!(
+            "--model {}: {} vertices and {} faces, --base {} has {} and {}; expected a model learned from scans of the base model",
+            args.model.display(),
+            learned.n_vertices(),
+            learned.topology.n_faces(),
+            args.base.display(),
+            base.n_vertices(),
+            base.topology.n_faces()
+        );
+    }
     let truth = Truth::read(&args.train_truth, &base)?;
+    let fitted = args
+        .params
+        .as_deref()
+        .map(|p| ScanParamsFile::read(p, &learned, &truth, &args.train_truth))
+        .transpose()?;
     let files = facefit_fit::scan_files(&args.heldout)?;
     let held = facefit_fit::read_scans(&base, &files)?;
     // What `synth` recorded of the held-out scans, where it did: the figures assume
@@ -1041,23 +1165,14 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
         .transpose()?;
     let mean = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
     // Neck angle errors, degrees, of the run's fitted parameters against the truth.
-    let neck_errors = match &args.params {
-        Some(p) => {
-            let fitted: ScanParamsFile = crate::read_json(p)?;
+    let neck_errors = match &fitted {
+        Some(fitted) => {
             let mut errs = Vec::new();
             for e in &fitted.scans {
-                let t = truth
-                    .scans
-                    .iter()
-                    .find(|t| t.file == e.file)
-                    .with_context(|| {
-                        format!(
-                            "{}: {} not in {}",
-                            p.display(),
-                            e.file,
-                            args.train_truth.display()
-                        )
-                    })?;
+                // Checked above: every entry is a truth scan's and has its neck angles.
+                let Some(t) = truth.scans.iter().find(|t| t.file == e.file) else {
+                    continue;
+                };
                 let (a, b) = (
                     e.params.pose.get("neck").copied().unwrap_or_default(),
                     t.params.pose.get("neck").copied().unwrap_or_default(),
