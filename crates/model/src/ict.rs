@@ -26,7 +26,7 @@
 use crate::rig::{self, Hinge, Sphere};
 use crate::skeleton::{EYE_L, EYE_R, JAW, N_INFLUENCES, NECK, Skeleton};
 use crate::{FaceModel, ModelError, Region};
-use facefit_mesh::{Mesh, read_mesh};
+use facefit_mesh::{Mesh, MeshError, read_mesh};
 use faer::Mat;
 use rayon::prelude::*;
 use std::path::Path;
@@ -121,20 +121,24 @@ fn region(name: &str) -> std::ops::RangeInclusive<usize> {
 }
 
 /// Imports the ICT `FaceXModel/` folder, keeping the first `n_identity` identity modes.
+///
+/// Every input is checked before the model is built: the folder, `vertex_indices.json`
+/// (expression names that are file names in the folder, landmarks that are vertices of the
+/// neutral), every OBJ (present; the neutral's vertex count and face list; coordinates
+/// within [`MAX_COORDINATE`] cm) and `jawOpen` (a rigid rotation of the lower teeth).
+/// Errors name the file and, where it applies, the line, field or vertex.
 pub fn import(dir: &Path, n_identity: usize) -> Result<(FaceModel, RigReport), ModelError> {
-    let json_path = dir.join("vertex_indices.json");
-    let text = std::fs::read_to_string(&json_path).map_err(|e| ModelError::io(&json_path, e))?;
-    let idx: VertexIndices = crate::json_from_str(&text)
-        .map_err(|e| ModelError::invalid(&json_path, "json", e.to_string()))?;
-    let neutral_path = dir.join("generic_neutral_mesh.obj");
-    let neutral = read_mesh(&neutral_path)?;
-    let v = neutral.n_vertices();
-    let needed = REGIONS.iter().map(|r| r.2 as usize + 1).max().unwrap_or(0);
-    if v < needed {
-        return Err(ModelError::invalid(
-            &neutral_path,
-            "vertices",
-            format!("{v} vertices, ICT's regions need at least {needed}"),
+    let expected =
+        "expected ICT-FaceKit's FaceXModel folder (vertex_indices.json and the OBJ files)";
+    if !dir.is_dir() {
+        let (kind, what) = if dir.exists() {
+            (std::io::ErrorKind::NotADirectory, "not a folder")
+        } else {
+            (std::io::ErrorKind::NotFound, "no such folder")
+        };
+        return Err(ModelError::io(
+            dir,
+            std::io::Error::new(kind, format!("{what}; {expected}")),
         ));
     }
     if n_identity > 100 {
@@ -144,9 +148,88 @@ pub fn import(dir: &Path, n_identity: usize) -> Result<(FaceModel, RigReport), M
             format!("{n_identity} requested, ICT has 100 identity modes"),
         ));
     }
+    let json_path = dir.join("vertex_indices.json");
+    let text = std::fs::read_to_string(&json_path).map_err(|e| {
+        let error = match e.kind() {
+            std::io::ErrorKind::NotFound => {
+                std::io::Error::new(e.kind(), format!("no such file; {expected}"))
+            }
+            _ => e,
+        };
+        ModelError::io(&json_path, error)
+    })?;
+    let idx: VertexIndices = crate::json_from_str(&text)
+        .map_err(|e| ModelError::invalid(&json_path, "json", e.to_string()))?;
+    for (i, n) in idx.expressions.iter().enumerate() {
+        if n.is_empty() || n == "." || n == ".." || n.contains(['/', '\\']) {
+            return Err(ModelError::invalid(
+                &json_path,
+                format!("expressions[{i}]"),
+                format!(
+                    "{n:?} is not a file name; expected a shape name such as \"jawOpen\" \
+                     (file jawOpen.obj in the folder)"
+                ),
+            ));
+        }
+    }
+    let jaw_col = idx
+        .expressions
+        .iter()
+        .position(|n| n == "jawOpen")
+        .ok_or_else(|| {
+            ModelError::invalid(
+                &json_path,
+                "expressions",
+                "no jawOpen, which the jaw rig is fitted to",
+            )
+        })?;
+    let neutral_path = dir.join("generic_neutral_mesh.obj");
+    let neutral = read_mesh(&neutral_path)?;
+    check_extent(&neutral, &neutral_path)?;
+    let v = neutral.n_vertices();
+    let needed = REGIONS.iter().map(|r| r.2 as usize + 1).max().unwrap_or(0);
+    if v < needed {
+        return Err(ModelError::invalid(
+            &neutral_path,
+            "vertices",
+            format!("{v} vertices, ICT's regions need at least {needed}"),
+        ));
+    }
+    // Every shape is compared with the neutral's faces, so those must cover its vertices
+    // (a file cut short in its face list would otherwise fail on the first shape instead).
+    let referenced = neutral.topology.n_referenced_vertices();
+    if referenced != v {
+        let found = match referenced {
+            0 => "no faces".to_string(),
+            r => format!(
+                "{} faces over vertices 0 to {} only",
+                neutral.topology.n_faces(),
+                r - 1
+            ),
+        };
+        return Err(ModelError::invalid(
+            &neutral_path,
+            "faces",
+            format!("{found} of {v}; expected faces over every vertex (is the file cut short?)"),
+        ));
+    }
+    if let Some(&bad) = idx.idx_to_landmark_verts.iter().find(|&&i| i as usize >= v) {
+        return Err(ModelError::invalid(
+            &json_path,
+            "idx_to_landmark_verts",
+            format!("vertex {bad} ≥ {v}"),
+        ));
+    }
     let read_delta = |path: std::path::PathBuf| -> Result<Vec<f64>, ModelError> {
         let m: Mesh = read_mesh(&path)?;
-        facefit_mesh::check_topology(&m, &neutral.topology, &path)?;
+        facefit_mesh::check_topology(&m, &neutral.topology, &path).map_err(|e| match e {
+            MeshError::Mismatch { path, message } => MeshError::Mismatch {
+                path,
+                message: format!("{message} (the template is generic_neutral_mesh.obj)"),
+            },
+            e => e,
+        })?;
+        check_extent(&m, &path)?;
         if m.n_vertices() != v {
             return Err(ModelError::invalid(
                 &path,
@@ -168,6 +251,37 @@ pub fn import(dir: &Path, n_identity: usize) -> Result<(FaceModel, RigReport), M
         .iter()
         .map(|n| dir.join(format!("{n}.obj")))
         .collect();
+    // Missing files are named with the reason they are needed, before any is parsed.
+    let needed_by = |i: usize| {
+        if i < id_paths.len() {
+            format!(
+                "{n_identity} identity modes requested, which need identity000.obj to \
+                 identity{:03}.obj",
+                n_identity - 1
+            )
+        } else {
+            "listed under expressions in vertex_indices.json".to_string()
+        }
+    };
+    if let Some((i, p)) = id_paths
+        .iter()
+        .chain(&ex_paths)
+        .enumerate()
+        .find(|(_, p)| !p.is_file())
+    {
+        let what = if p.exists() {
+            "not a file"
+        } else {
+            "no such file"
+        };
+        return Err(ModelError::io(
+            p,
+            std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                format!("{what}; {}", needed_by(i)),
+            ),
+        ));
+    }
     let load_basis = |paths: &[std::path::PathBuf]| -> Result<Mat<f64>, ModelError> {
         let cols: Vec<Vec<f64>> = paths
             .par_iter()
@@ -177,29 +291,14 @@ pub fn import(dir: &Path, n_identity: usize) -> Result<(FaceModel, RigReport), M
     };
     let identity_basis = load_basis(&id_paths)?;
     let expression_basis = load_basis(&ex_paths)?;
-    if let Some(&bad) = idx.idx_to_landmark_verts.iter().find(|&&i| i as usize >= v) {
-        return Err(ModelError::invalid(
-            &json_path,
-            "idx_to_landmark_verts",
-            format!("vertex {bad} ≥ {v}"),
-        ));
-    }
-    let jaw_col = idx
-        .expressions
-        .iter()
-        .position(|n| n == "jawOpen")
-        .ok_or_else(|| {
-            ModelError::invalid(
-                &json_path,
-                "expressions",
-                "no jawOpen, which the jaw rig is fitted to",
-            )
-        })?;
     let jaw_open: Vec<[f64; 3]> = (0..v)
         .map(|i| std::array::from_fn(|c| expression_basis[(3 * i + c, jaw_col)]))
         .collect();
     let (skeleton, skin_weights, report) =
-        derive_rig(&neutral, &jaw_open).map_err(|m| ModelError::invalid(dir, "rig", m))?;
+        derive_rig(&neutral, &jaw_open).map_err(|e| match e {
+            RigFailure::Neutral(m) => ModelError::invalid(&neutral_path, "rig", m),
+            RigFailure::JawOpen(m) => ModelError::invalid(&ex_paths[jaw_col], "rig", m),
+        })?;
     let regions = REGIONS
         .iter()
         .map(|&(n, a, b)| Region {
@@ -224,15 +323,50 @@ pub fn import(dir: &Path, n_identity: usize) -> Result<(FaceModel, RigReport), M
             "Rig derived by facefit import-ict: eye joints at sclera sphere centres; jaw hinge fitted to jawOpen; neck pivot with smoothstep falloff down the neck.".into(),
         ],
     };
-    model
-        .validate()
-        .map_err(|e| ModelError::invalid(dir, format!("derived model: {}", e.field), e.message))?;
+    model.validate().map_err(|e| match e.field.as_str() {
+        // These two come from vertex_indices.json as they are.
+        "landmarks" => ModelError::invalid(&json_path, "idx_to_landmark_verts", e.message),
+        "expression_names" => ModelError::invalid(&json_path, "expressions", e.message),
+        _ => ModelError::invalid(dir, format!("derived model: {}", e.field), e.message),
+    })?;
     Ok((model, report))
+}
+
+/// Coordinates beyond this (cm, ten metres) are no head in centimetres: refused on import.
+pub const MAX_COORDINATE: f64 = 1000.0;
+
+/// Refuses a mesh with a coordinate beyond [`MAX_COORDINATE`] (naming the 0-based vertex,
+/// as the OBJ reader does).
+fn check_extent(m: &Mesh, path: &Path) -> Result<(), ModelError> {
+    match m
+        .positions
+        .iter()
+        .position(|p| p.iter().any(|x| x.abs() > MAX_COORDINATE))
+    {
+        Some(i) => Err(ModelError::invalid(
+            path,
+            format!("vertex {i}"),
+            format!(
+                "{:?} lies beyond ±{MAX_COORDINATE} cm; expected a head in centimetres",
+                m.positions[i]
+            ),
+        )),
+        None => Ok(()),
+    }
 }
 
 type Rig = (Skeleton, Vec<[f64; N_INFLUENCES]>, RigReport);
 
-fn derive_rig(neutral: &Mesh, jaw_open: &[[f64; 3]]) -> Result<Rig, String> {
+/// Why no rig could be derived, by the input at fault.
+enum RigFailure {
+    /// The neutral mesh's shape (eyes, neck).
+    Neutral(String),
+    /// The `jawOpen` shape.
+    JawOpen(String),
+}
+
+fn derive_rig(neutral: &Mesh, jaw_open: &[[f64; 3]]) -> Result<Rig, RigFailure> {
+    let on_neutral = |m: &str| RigFailure::Neutral(m.into());
     let x = &neutral.positions;
     let v = x.len();
     let pts = |r: std::ops::RangeInclusive<usize>| x[r].to_vec();
@@ -245,10 +379,18 @@ fn derive_rig(neutral: &Mesh, jaw_open: &[[f64; 3]]) -> Result<Rig, String> {
         (EYE_L, "sclera_l", "eyeball_l"),
         (EYE_R, "sclera_r", "eyeball_r"),
     ] {
-        let s = rig::fit_sphere(&pts(region(sclera))).ok_or("eye sphere fit is degenerate")?;
+        let s = rig::fit_sphere(&pts(region(sclera))).ok_or_else(|| {
+            let r = region(sclera);
+            RigFailure::Neutral(format!(
+                "eye sphere fit is degenerate: {sclera} (vertices {} to {}) is no sphere; \
+                 expected ICT's eyeball there",
+                r.start(),
+                r.end()
+            ))
+        })?;
         let range = region(sclera);
         let w = rig::regressor_weights(&pts(range.clone()), s.centre)
-            .ok_or("eye regressor is degenerate")?;
+            .ok_or_else(|| on_neutral("eye regressor is degenerate"))?;
         regressor[joint] = range.zip(w).map(|(i, w)| (i as u32, w)).collect();
         for i in region(eyeball) {
             weights[i] = [0.0; N_INFLUENCES];
@@ -261,10 +403,11 @@ fn derive_rig(neutral: &Mesh, jaw_open: &[[f64; 3]]) -> Result<Rig, String> {
     let moved = |i: usize, tol: f64| jaw_open[i].iter().map(|d| d * d).sum::<f64>() > tol * tol;
     let lower_teeth: Vec<usize> = region("teeth").filter(|&i| moved(i, 0.1)).collect();
     if lower_teeth.len() < 10 {
-        return Err(format!(
-            "jawOpen moves only {} teeth vertices: cannot fit the jaw",
+        return Err(RigFailure::JawOpen(format!(
+            "jawOpen moves only {} teeth vertices by more than 1 mm: cannot fit the jaw \
+             (expected the lower teeth to open with the jaw)",
             lower_teeth.len()
-        ));
+        )));
     }
     let p: Vec<[f64; 3]> = lower_teeth.iter().map(|&i| x[i]).collect();
     let q: Vec<[f64; 3]> = lower_teeth
@@ -273,6 +416,29 @@ fn derive_rig(neutral: &Mesh, jaw_open: &[[f64; 3]]) -> Result<Rig, String> {
         .collect();
     let fit = rig::fit_rigid(&p, &q);
     let hinge: Hinge = rig::hinge_of(&fit);
+    // A hinge needs a rotation, and the lower teeth must move rigidly for one to explain
+    // them (ICT's jawOpen: 25° with 0.1 mm residual over a 31 mm displacement).
+    let disp_rms = (lower_teeth
+        .iter()
+        .map(|&i| dot(jaw_open[i], jaw_open[i]))
+        .sum::<f64>()
+        / lower_teeth.len() as f64)
+        .sqrt();
+    if fit.rms_residual > 0.1 * disp_rms {
+        return Err(RigFailure::JawOpen(format!(
+            "the lower teeth do not move rigidly: a rigid motion leaves {:.2} mm rms of their \
+             {:.2} mm rms displacement (expected under 10%)",
+            10.0 * fit.rms_residual,
+            10.0 * disp_rms
+        )));
+    }
+    if hinge.angle.to_degrees() < 1.0 {
+        return Err(RigFailure::JawOpen(format!(
+            "the lower teeth turn by {:.2}° only: cannot fit the jaw hinge (expected an \
+             opening rotation of at least 1°)",
+            hinge.angle.to_degrees()
+        )));
+    }
     let r_open = rig::axis_angle(hinge.axis, hinge.angle);
     let rotate = |pnt: [f64; 3]| -> [f64; 3] {
         let d = sub(pnt, hinge.pivot);
@@ -316,7 +482,7 @@ fn derive_rig(neutral: &Mesh, jaw_open: &[[f64; 3]]) -> Result<Rig, String> {
         &near_hinge.iter().map(|&i| x[i]).collect::<Vec<_>>(),
         hinge.pivot,
     )
-    .ok_or("jaw regressor is degenerate")?;
+    .ok_or_else(|| on_neutral("jaw regressor is degenerate"))?;
     regressor[JAW] = near_hinge
         .iter()
         .zip(w)
@@ -334,12 +500,12 @@ fn derive_rig(neutral: &Mesh, jaw_open: &[[f64; 3]]) -> Result<Rig, String> {
         .filter(|&i| (x[i][1] - y_pivot).abs() < 0.5)
         .collect();
     if ring.len() < 10 {
-        return Err("no skin ring at the neck pivot".into());
+        return Err(on_neutral("no skin ring at the neck pivot"));
     }
     let z_mid = ring.iter().map(|&i| x[i][2]).sum::<f64>() / ring.len() as f64;
     let neck_pivot = [0.0, y_pivot, z_mid];
     let w = rig::regressor_weights(&ring.iter().map(|&i| x[i]).collect::<Vec<_>>(), neck_pivot)
-        .ok_or("neck regressor is degenerate")?;
+        .ok_or_else(|| on_neutral("neck regressor is degenerate"))?;
     regressor[NECK] = ring.iter().zip(w).map(|(&i, w)| (i as u32, w)).collect();
     let y_lo = y_min + 1.0;
     for i in 0..v {
