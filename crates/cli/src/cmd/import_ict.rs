@@ -18,7 +18,8 @@ pub struct Args {
     /// Output model file (.npz).
     #[arg(long)]
     pub out: PathBuf,
-    /// Keep the first K of ICT's 100 identity modes.
+    /// Keep the first K (0 to 100) of ICT's 100 identity modes; 0 gives the mean face with
+    /// its expressions only.
     #[arg(long, default_value_t = 100)]
     pub identity_components: usize,
     /// Store float arrays as f32 (half the size; about 1e-6 cm error on a face).
