@@ -459,3 +459,339 @@ fn subdivide_refuses_files_that_are_not_meshes_and_levels_beyond_memory() {
     let o = facefit(&["subdivide", "--help"]);
     assert!(text(&o).contains("memory"), "{}", text(&o));
 }
+
+/// A variant of the ICT folder at `root/name`: every file a symbolic link to the real one
+/// (no copies of 160 OBJs), except those in `changes`, which are written with the given
+/// bytes or, for `None`, left out.
+fn ict_variant(root: &Path, name: &str, changes: &[(&str, Option<Vec<u8>>)]) -> PathBuf {
+    let dir = root.join(name);
+    std::fs::create_dir(&dir).unwrap();
+    for entry in std::fs::read_dir(facefit_testdata::ict_dir()).unwrap() {
+        let path = entry.unwrap().path();
+        let file = path.file_name().unwrap().to_str().unwrap().to_string();
+        match changes.iter().find(|c| c.0 == file) {
+            Some((_, Some(bytes))) => std::fs::write(dir.join(&file), bytes).unwrap(),
+            Some((_, None)) => {}
+            None => std::os::unix::fs::symlink(&path, dir.join(&file)).unwrap(),
+        }
+    }
+    dir
+}
+
+/// An ICT file's text with `edit` applied to its `n`-th line (0-based) that starts with
+/// `prefix` (`"v "`, `"f "`), and that line's 1-based number in the file.
+fn edit_line(
+    file: &str,
+    prefix: &str,
+    n: usize,
+    edit: impl Fn(&str) -> String,
+) -> (Vec<u8>, usize) {
+    let text = std::fs::read_to_string(facefit_testdata::ict_dir().join(file)).unwrap();
+    let mut line_no = 0;
+    let mut seen = 0;
+    let lines: Vec<String> = text
+        .lines()
+        .enumerate()
+        .map(|(i, l)| {
+            if l.starts_with(prefix) {
+                seen += 1;
+                if seen == n + 1 {
+                    line_no = i + 1;
+                    return edit(l);
+                }
+            }
+            l.to_string()
+        })
+        .collect();
+    assert!(line_no > 0, "{file} has no {prefix:?} line {n}");
+    ((lines.join("\n") + "\n").into_bytes(), line_no)
+}
+
+/// Bad ICT folders, built from the real one, are refused by `import-ict` with one line that
+/// names the file (and the line or field) and the problem: no panic, and nothing written
+/// (an earlier model at `--out` keeps its bytes, no rig report or picture appears).
+#[test]
+fn import_ict_refuses_bad_folders_and_keeps_the_earlier_model() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path();
+    let ict = facefit_testdata::ict_dir();
+    let read = |f: &str| std::fs::read(ict.join(f)).unwrap();
+    let neutral = "generic_neutral_mesh.obj";
+    let json: serde_json::Value = serde_json::from_slice(&read("vertex_indices.json")).unwrap();
+    let with_json = |edit: &dyn Fn(&mut serde_json::Value)| {
+        let mut j = json.clone();
+        edit(&mut j);
+        Some(serde_json::to_vec(&j).unwrap())
+    };
+    let out_dir = root.join("out");
+    std::fs::create_dir(&out_dir).unwrap();
+    let out = out_dir.join("base.npz");
+    let earlier = b"PK earlier model bytes".to_vec();
+    std::fs::write(&out, &earlier).unwrap();
+
+    // The neutral cut in the first coordinate of its 1000th vertex, and in its face list (a
+    // whole number of lines, so that only the missing faces tell).
+    let n_bytes = read(neutral);
+    let starts = std::iter::once(0).chain(
+        n_bytes
+            .iter()
+            .enumerate()
+            .filter(|b| *b.1 == b'\n')
+            .map(|(i, _)| i + 1),
+    );
+    let (cut_line, cut) = starts
+        .enumerate()
+        .filter(|&(_, i)| n_bytes[i..].starts_with(b"v "))
+        .nth(999)
+        .map(|(line, i)| (line + 1, i + 4))
+        .unwrap();
+    let face_cut = n_bytes.len() - 4000;
+    let face_cut = n_bytes[..face_cut]
+        .iter()
+        .rposition(|&b| b == b'\n')
+        .unwrap()
+        + 1;
+    let (word, word_line) = edit_line(neutral, "v ", 99, |l| {
+        let mut t: Vec<&str> = l.split_whitespace().collect();
+        t[2] = "1.2x";
+        t.join(" ")
+    });
+    let (nan, nan_line) = edit_line(neutral, "v ", 99, |l| l.replacen("v ", "v nan ", 1));
+    let (oob, oob_line) = edit_line(neutral, "f ", 9, |l| {
+        let mut t: Vec<String> = l.split_whitespace().map(String::from).collect();
+        let uv = t[1].split_once('/').map(|(_, uv)| uv.to_string()).unwrap();
+        t[1] = format!("99999/{uv}");
+        t.join(" ")
+    });
+    // identity003 with face 9's first two corners swapped; mouthSmile_L with an extra vertex.
+    let (swapped, _) = edit_line("identity003.obj", "f ", 9, |l| {
+        let mut t: Vec<&str> = l.split_whitespace().collect();
+        t.swap(1, 2);
+        t.join(" ")
+    });
+    let mut extra = read("mouthSmile_L.obj");
+    extra.extend_from_slice(b"v 0 0 0\n");
+    // jawOpen equal to the neutral, and the neutral moved down 5 mm (no rotation).
+    let lowered: String = String::from_utf8(n_bytes.clone())
+        .unwrap()
+        .lines()
+        .map(|l| match l.strip_prefix("v ") {
+            Some(xyz) => {
+                let c: Vec<f64> = xyz.split_whitespace().map(|x| x.parse().unwrap()).collect();
+                format!("v {} {} {}\n", c[0], c[1] - 0.5, c[2])
+            }
+            None => format!("{l}\n"),
+        })
+        .collect();
+    let file = root.join("a_file");
+    std::fs::write(&file, "not a folder\n").unwrap();
+    let k10 = ["--identity-components", "10"];
+
+    let cases: Vec<(PathBuf, &[&str], Vec<String>)> = vec![
+        (
+            root.join("missing"),
+            &[],
+            vec!["missing: no such folder".into(), "FaceXModel".into()],
+        ),
+        (file.clone(), &[], vec!["a_file: not a folder".into()]),
+        (
+            ict_variant(root, "no_json", &[("vertex_indices.json", None)]),
+            &[],
+            vec!["no_json/vertex_indices.json: no such file".into()],
+        ),
+        (
+            ict_variant(
+                root,
+                "not_json",
+                &[("vertex_indices.json", Some(b"{ nope".to_vec()))],
+            ),
+            &[],
+            vec![
+                "vertex_indices.json: json:".into(),
+                "line 1 column 3".into(),
+            ],
+        ),
+        (
+            ict_variant(
+                root,
+                "wrong_type",
+                &[(
+                    "vertex_indices.json",
+                    with_json(&|j| j["expressions"][3] = 7.into()),
+                )],
+            ),
+            &[],
+            vec!["vertex_indices.json: json: invalid type: integer `7`, expected a string".into()],
+        ),
+        (
+            ict_variant(
+                root,
+                "landmark_beyond",
+                &[(
+                    "vertex_indices.json",
+                    with_json(&|j| j["idx_to_landmark_verts"][5] = 99_999.into()),
+                )],
+            ),
+            &[],
+            vec!["vertex_indices.json: idx_to_landmark_verts: vertex 99999 ≥ 26719".into()],
+        ),
+        (
+            ict_variant(
+                root,
+                "unknown_shape",
+                &[(
+                    "vertex_indices.json",
+                    with_json(&|j| j["expressions"][3] = "noSuchShape".into()),
+                )],
+            ),
+            &[],
+            vec![
+                "noSuchShape.obj: no such file; listed under expressions in vertex_indices.json"
+                    .into(),
+            ],
+        ),
+        (
+            ict_variant(root, "no_neutral", &[(neutral, None)]),
+            &[],
+            vec![format!("no_neutral/{neutral}: No such file")],
+        ),
+        (
+            ict_variant(
+                root,
+                "cut_neutral",
+                &[(neutral, Some(n_bytes[..cut].to_vec()))],
+            ),
+            &[],
+            vec![
+                format!("{neutral}:{cut_line}: expected coordinate"),
+                "found end of line".into(),
+            ],
+        ),
+        (
+            ict_variant(
+                root,
+                "cut_faces",
+                &[(neutral, Some(n_bytes[..face_cut].to_vec()))],
+            ),
+            &[],
+            vec![format!("cut_faces/{neutral}: faces:"), "cut short".into()],
+        ),
+        (
+            ict_variant(root, "word", &[(neutral, Some(word))]),
+            &[],
+            vec![format!(
+                "{neutral}:{word_line}: expected coordinate y of vertex 99, found '1.2x'"
+            )],
+        ),
+        (
+            ict_variant(root, "nan", &[(neutral, Some(nan))]),
+            &[],
+            vec![format!(
+                "{neutral}:{nan_line}: coordinate x of vertex 99 is not finite ('nan')"
+            )],
+        ),
+        (
+            ict_variant(root, "face_beyond", &[(neutral, Some(oob))]),
+            &[],
+            vec![format!(
+                "{neutral}:{oob_line}: face refers to vertex 99999 but the file has 26719 vertices"
+            )],
+        ),
+        (
+            ict_variant(root, "faces_differ", &[("identity003.obj", Some(swapped))]),
+            &k10,
+            vec![
+                "identity003.obj: face 9 is".into(),
+                "the template is generic_neutral_mesh.obj".into(),
+            ],
+        ),
+        (
+            ict_variant(root, "count_differs", &[("mouthSmile_L.obj", Some(extra))]),
+            &k10,
+            vec!["mouthSmile_L.obj: mesh has 26720 vertices, the template has 26719".into()],
+        ),
+        (
+            ict_variant(root, "few_identities", &[("identity005.obj", None)]),
+            &k10,
+            vec!["identity005.obj: no such file; 10 identity modes requested".into()],
+        ),
+        (
+            ict.clone(),
+            &["--identity-components", "101"],
+            vec!["101 requested, ICT has 100".into()],
+        ),
+        (
+            ict_variant(root, "jaw_still", &[("jawOpen.obj", Some(n_bytes.clone()))]),
+            &k10,
+            vec!["jaw_still/jawOpen.obj: rig: jawOpen moves only 0 teeth vertices".into()],
+        ),
+        (
+            ict_variant(
+                root,
+                "jaw_slides",
+                &[("jawOpen.obj", Some(lowered.into_bytes()))],
+            ),
+            &k10,
+            vec!["jaw_slides/jawOpen.obj: rig: the lower teeth turn by 0.00° only".into()],
+        ),
+    ];
+    for (dir, extra_args, expect) in &cases {
+        let mut args = vec!["import-ict", p(dir), "--out", p(&out)];
+        args.extend(extra_args.iter());
+        let o = facefit(&args);
+        let t = text(&o);
+        assert!(!o.status.success(), "{dir:?} was imported: {t}");
+        for e in expect {
+            assert!(t.contains(e.as_str()), "expected {e:?} in: {t}");
+        }
+        assert!(
+            !t.contains("panicked") && !t.contains("backtrace") && t.trim().lines().count() == 1,
+            "{t}"
+        );
+        assert_eq!(std::fs::read(&out).unwrap(), earlier, "{t}");
+    }
+    let left: Vec<_> = std::fs::read_dir(&out_dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(left, [std::ffi::OsString::from("base.npz")]);
+}
+
+/// `info` on files that are no model: each refused in one line naming the file and what
+/// it is instead, without a panic.
+#[test]
+fn info_refuses_files_that_are_not_models() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let empty = d.join("empty.npz");
+    std::fs::write(&empty, b"").unwrap();
+    let text_file = d.join("text.npz");
+    std::fs::write(&text_file, "hello\n").unwrap();
+    // An empty zip archive (its end-of-central-directory record alone): a zip, no model.
+    let zip = d.join("zip.npz");
+    let mut eocd = b"PK\x05\x06".to_vec();
+    eocd.resize(22, 0);
+    std::fs::write(&zip, eocd).unwrap();
+    let folder = d.join("folder.npz");
+    std::fs::create_dir(&folder).unwrap();
+    for (path, expect) in [
+        (d.join("missing.npz"), "missing.npz: No such file"),
+        (folder, "folder.npz: a directory, not a model file (.npz)"),
+        (empty, "empty.npz: not a model file (.npz"),
+        (text_file, "text.npz: not a model file (.npz"),
+        (
+            zip,
+            "zip.npz: metadata_json: array missing from the model file",
+        ),
+    ] {
+        let o = facefit(&["info", p(&path)]);
+        let t = text(&o);
+        assert!(
+            !o.status.success()
+                && t.contains(expect)
+                && !t.contains("panicked")
+                && t.trim().lines().count() == 1,
+            "{t}"
+        );
+    }
+}
