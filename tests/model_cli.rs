@@ -821,7 +821,10 @@ fn info_refuses_files_that_are_not_models() {
     for (path, expect) in [
         (d.join("missing.npz"), "missing.npz: No such file"),
         (folder, "folder.npz: a directory, not a model file (.npz)"),
-        (empty, "empty.npz: not a model file (.npz"),
+        (
+            empty,
+            "empty.npz: an empty file, expected a model file (.npz)",
+        ),
         (text_file, "text.npz: not a model file (.npz"),
         (
             zip,

@@ -439,6 +439,15 @@ pub fn load(path: &Path) -> Result<FaceModel, ModelError> {
             ),
         ));
     }
+    if file.metadata().is_ok_and(|m| m.len() == 0) {
+        return Err(ModelError::io(
+            path,
+            std::io::Error::new(
+                std::io::ErrorKind::InvalidData,
+                "an empty file, expected a model file (.npz)",
+            ),
+        ));
+    }
     let npz = NpzArchive::new(std::io::BufReader::new(file)).map_err(|e| match e {
         zip::result::ZipError::Io(e) => ModelError::io(path, e),
         e => ModelError::io(
