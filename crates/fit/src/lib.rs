@@ -86,6 +86,14 @@ pub fn scan_files(dir: &std::path::Path) -> Result<Vec<std::path::PathBuf>, FitE
         })
         .collect();
     out.sort();
+    // A folder named like a scan would otherwise fail in the reader with a bare OS error.
+    if let Some(d) = out.iter().find(|p| p.is_dir()) {
+        return Err(FitError::Input(format!(
+            "{}: {} is a folder, expected a scan file (.obj or .ply); move it out or rename it",
+            dir.display(),
+            file_name(d)
+        )));
+    }
     if out.is_empty() {
         return Err(FitError::Input(format!(
             "{}: no .obj or .ply scans in the folder",
@@ -136,6 +144,19 @@ mod tests {
         let e = super::scan_files(dir.path()).unwrap_err().to_string();
         assert!(
             e.ends_with(": a.OBJ and a.ply are one scan name in two files; keep one of them"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_folder_named_like_a_scan_is_refused_naming_it() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("a.ply"), "").unwrap();
+        std::fs::create_dir(dir.path().join("b.obj")).unwrap();
+        let e = super::scan_files(dir.path()).unwrap_err().to_string();
+        assert!(
+            e.starts_with(&dir.path().display().to_string())
+                && e.contains(": b.obj is a folder, expected a scan file (.obj or .ply)"),
             "{e}"
         );
     }
