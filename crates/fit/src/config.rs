@@ -122,6 +122,24 @@ pub struct TrainConfig {
     pub expression_floor: f64,
 }
 
+/// For an unknown key that the built-in recipe holds in another place (a top-level key
+/// written below a `[table]` header belongs to that table in TOML), where it belongs.
+fn misplaced_key_hint(message: &str) -> Option<String> {
+    let key = message.strip_prefix("unknown field `")?.split('`').next()?;
+    let recipe: toml::Table = toml::from_str(include_str!("../../../fit/default.toml")).ok()?;
+    if recipe.get(key).is_some_and(|v| !v.is_table()) {
+        return Some(format!(
+            "`{key}` is a top-level key: a key below a [table] header belongs to that \
+             table, so put it above the first header"
+        ));
+    }
+    let table = recipe
+        .iter()
+        .find(|(_, v)| v.as_table().is_some_and(|t| t.contains_key(key)))?
+        .0;
+    Some(format!("`{key}` belongs in the [{table}] table"))
+}
+
 impl TrainConfig {
     /// The recipe in `fit/default.toml`, compiled in.
     pub fn default_recipe() -> Self {
@@ -143,9 +161,16 @@ impl TrainConfig {
 
     /// Parses and validates TOML text; `path` names it in errors.
     pub fn parse(text: &str, path: &Path) -> Result<Self, FitError> {
-        let cfg: TrainConfig = toml::from_str(text).map_err(|e| FitError::Config {
-            path: path.into(),
-            message: e.to_string().trim().replace('\n', " "),
+        let cfg: TrainConfig = toml::from_str(text).map_err(|e| {
+            let mut message = e.to_string().trim().replace('\n', " ");
+            if let Some(hint) = misplaced_key_hint(e.message()) {
+                message.push_str("; ");
+                message.push_str(&hint);
+            }
+            FitError::Config {
+                path: path.into(),
+                message,
+            }
         })?;
         cfg.validate().map_err(|message| FitError::Config {
             path: path.into(),

@@ -374,6 +374,19 @@ fn config_rejects_unknown_keys_and_negative_weights_naming_them() {
     let bad = format!("{text}\nbogus_key = 1\n");
     let e = TrainConfig::parse(&bad, path).unwrap_err().to_string();
     assert!(e.contains("recipe.toml") && e.contains("bogus_key"), "{e}");
+    // A top-level key written at the end lands in the last table; the error says where
+    // it belongs, as it does for a table's key written in another table.
+    let bad = format!("{}\nmax_iters = 5\n", text.replace("max_iters = 10", ""));
+    let e = TrainConfig::parse(&bad, path).unwrap_err().to_string();
+    assert!(
+        e.contains("unknown field `max_iters`")
+            && e.contains("`max_iters` is a top-level key")
+            && e.contains("put it above the first header"),
+        "{e}"
+    );
+    let bad = text.replace("[adam]", "[adam]\nnormal = 0.1");
+    let e = TrainConfig::parse(&bad, path).unwrap_err().to_string();
+    assert!(e.contains("`normal` belongs in the [weights] table"), "{e}");
 }
 
 /// A checkpoint holds the recipe it was trained with, every value exact (random weights,
