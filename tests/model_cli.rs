@@ -697,7 +697,9 @@ fn import_ict_refuses_bad_folders_and_keeps_the_earlier_model() {
         (
             ict_variant(root, "no_neutral", &[(neutral, None)]),
             &[],
-            vec![format!("no_neutral/{neutral}: No such file")],
+            vec![format!(
+                "no_neutral/{neutral}: no such file; the neutral mesh is the model's template"
+            )],
         ),
         (
             ict_variant(

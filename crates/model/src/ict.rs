@@ -184,6 +184,20 @@ pub fn import(dir: &Path, n_identity: usize) -> Result<(FaceModel, RigReport), M
             )
         })?;
     let neutral_path = dir.join("generic_neutral_mesh.obj");
+    if !neutral_path.is_file() {
+        let what = if neutral_path.exists() {
+            "not a file"
+        } else {
+            "no such file"
+        };
+        return Err(ModelError::io(
+            &neutral_path,
+            std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                format!("{what}; the neutral mesh is the model's template and topology"),
+            ),
+        ));
+    }
     let neutral = read_mesh(&neutral_path)?;
     check_extent(&neutral, &neutral_path)?;
     let v = neutral.n_vertices();
