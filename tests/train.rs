@@ -852,7 +852,7 @@ fn evaluate_checks_the_truth_against_the_base_model() {
         serde_json::from_str(&std::fs::read_to_string(d.join("train/truth.json")).unwrap())
             .unwrap();
     type Edit = fn(&mut serde_json::Value);
-    let cases: [(&str, Edit, &str); 9] = [
+    let cases: [(&str, Edit, &str); 10] = [
         (
             "short",
             |t| {
@@ -897,6 +897,16 @@ fn evaluate_checks_the_truth_against_the_base_model() {
             "neck",
             |t| t["scans"][0]["params"]["pose"]["neck"][1] = 1e308.into(),
             "scans[0].params.pose.neck[1]: 1e308 rad, expected an angle within ±π",
+        ),
+        (
+            "no_jaw",
+            |t| {
+                t["scans"][1]["params"]["pose"]
+                    .as_object_mut()
+                    .unwrap()
+                    .remove("jaw");
+            },
+            "scans[1].params.pose.jaw: absent, expected the angles of all 4 joints",
         ),
         (
             "expression",

@@ -125,8 +125,9 @@ impl Truth {
     /// Checks what `synth` writes and readers rely on: `format`, `version` and `units` as
     /// `data_schema/synth_truth.schema.json` says, the ranges of `options` `≥ 0`, at least
     /// one scan, each file listed once, and each scan's parameters against `base`: all `K`
-    /// identity coefficients, expressions and joints that `base` has, every value finite,
-    /// expression weights in `[0, 1]` and angles within `±π`. The error names the field.
+    /// identity coefficients, expressions and joints that `base` has, the angles of every
+    /// joint, every value finite, expression weights in `[0, 1]` and angles within `±π`.
+    /// The error names the field.
     pub fn check(&self, base: &facefit_model::FaceModel) -> Result<(), String> {
         if self.format != TRUTH_FORMAT {
             return Err(format!(
@@ -187,6 +188,17 @@ impl Truth {
             }
             // Expression and joint names against the base, and every value finite.
             p.to_theta(base).map_err(|e| format!("{at}: {e}"))?;
+            // An absent joint would read as at rest, and evaluate's neck error would
+            // measure against that.
+            if let Some(joint) = facefit_model::skeleton::JOINT_NAMES
+                .iter()
+                .find(|j| !p.pose.contains_key(**j))
+            {
+                return Err(format!(
+                    "{at}.pose.{joint}: absent, expected the angles of all {} joints (synth writes them)",
+                    facefit_model::skeleton::N_JOINTS
+                ));
+            }
             if let Some((name, w)) = p.expression.iter().find(|(_, w)| !(0.0..=1.0).contains(*w)) {
                 return Err(format!(
                     "{at}.expression.{name}: {}, expected a weight in [0, 1]",

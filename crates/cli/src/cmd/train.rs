@@ -1169,7 +1169,7 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
         Some(fitted) => {
             let mut errs = Vec::new();
             for e in &fitted.scans {
-                // Checked above: every entry is a truth scan's and has its neck angles.
+                // Checked above: every entry is a truth scan's, and both have the neck angles.
                 let Some(t) = truth.scans.iter().find(|t| t.file == e.file) else {
                     continue;
                 };
