@@ -203,7 +203,8 @@ fn bad_params_fail_clearly_and_keep_the_old_output() {
     let params = dir.path().join("wide.json");
     std::fs::write(
         &params,
-        r#"{"pose": {"neck": [0, 0, 1.0]}, "expression": {"mouthSmile_L": 1.5}}"#,
+        r#"{"pose": {"neck": [0, 0, 1.0]}, "expression": {"mouthSmile_L": 1.5},
+            "identity": [0, -7.5], "translation": [0, 0, 2e3]}"#,
     )
     .unwrap();
     let wide = dir.path().join("wide.obj");
@@ -219,7 +220,12 @@ fn bad_params_fail_clearly_and_keep_the_old_output() {
     let t = text(&o);
     assert!(o.status.success() && wide.is_file(), "{t}");
     assert!(
-        t.contains("neck z = 57.3°") && t.contains("mouthSmile_L = 1.5"),
+        t.contains("neck z = 57.3°")
+            && t.contains("mouthSmile_L = 1.5")
+            && t.contains("identity[1] = -7.5 (coefficients have unit variance")
+            && !t.contains("identity[0]")
+            && t.contains("translation z = 2000 cm (beyond ±10 m")
+            && !t.contains("translation x"),
         "{t}"
     );
     // Outputs in formats that are not written: refused before the model is read, and

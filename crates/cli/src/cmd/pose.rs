@@ -10,7 +10,7 @@ use std::path::PathBuf;
 /// Arguments of `facefit pose`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Example:\n  echo '{\"expression\": {\"mouthSmile_L\": 0.8, \"mouthSmile_R\": 0.8}, \"pose\": {\"jaw\": [0.2, 0, 0]}}' > p.json\n  facefit pose --model base.npz --params p.json --out smile.obj --picture smile.png\n\nParameters (data_schema/pose_params.schema.json): identity [K], expression {name: w},\npose {neck|jaw|eye_l|eye_r: [x, y, z] radians}, translation [x, y, z] cm; absent = 0.\nExpression weights outside [0, 1] and angles past the joint limits are posed as given,\nwith a note; unknown names, missing or extra numbers and values too large to pose are refused."
+    after_help = "Example:\n  echo '{\"expression\": {\"mouthSmile_L\": 0.8, \"mouthSmile_R\": 0.8}, \"pose\": {\"jaw\": [0.2, 0, 0]}}' > p.json\n  facefit pose --model base.npz --params p.json --out smile.obj --picture smile.png\n\nParameters (data_schema/pose_params.schema.json): identity [K], expression {name: w},\npose {neck|jaw|eye_l|eye_r: [x, y, z] radians}, translation [x, y, z] cm; absent = 0.\nExpression weights outside [0, 1], angles past the joint limits, identity coefficients past\n±5 (unit variance) and translations past ±10 m are posed as given, with a note; unknown\nnames, missing or extra numbers and values too large to pose are refused."
 )]
 pub struct Args {
     /// Model file (.npz).
@@ -84,8 +84,17 @@ pub fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
-/// Says which joint angles lie outside the model's limits and which expression weights
-/// outside `[0, 1]`: posed as given, but not a face the model describes.
+/// Largest identity coefficient that [`note_outside_limits`] passes without a note, in
+/// standard deviations.
+const MAX_IDENTITY_SIGMA: f64 = 5.0;
+/// Largest translation component, cm, that passes without a note (import-ict's bound on
+/// coordinates).
+const MAX_COORDINATE: f64 = facefit_model::ict::MAX_COORDINATE;
+
+/// Says which joint angles lie outside the model's limits, which expression weights
+/// outside `[0, 1]`, which identity coefficients past [`MAX_IDENTITY_SIGMA`] and which
+/// translation components past [`MAX_COORDINATE`]: posed as given, but not a face the
+/// model describes.
 fn note_outside_limits(
     model: &facefit_model::FaceModel,
     theta: &facefit_model::forward::Theta<f64>,
@@ -112,6 +121,26 @@ fn note_outside_limits(
                 "{} = {} (weights lie in [0, 1])",
                 model.expression_names[i],
                 compact(w, usize::MAX)
+            ));
+        }
+    }
+    // α is unit-variance (synth draws N(0, I), train whitens): past 5σ is no face the
+    // training data held.
+    for (k, &a) in theta.identity.iter().enumerate() {
+        if a.abs() > MAX_IDENTITY_SIGMA {
+            outside.push(format!(
+                "identity[{k}] = {} (coefficients have unit variance; |α| > {MAX_IDENTITY_SIGMA} is past {MAX_IDENTITY_SIGMA}σ)",
+                compact(a, usize::MAX)
+            ));
+        }
+    }
+    let far = MAX_COORDINATE / 100.0;
+    for (c, axis) in ["x", "y", "z"].iter().enumerate() {
+        let t = theta.translation[c];
+        if t.abs() > MAX_COORDINATE {
+            outside.push(format!(
+                "translation {axis} = {} cm (beyond ±{far} m of the origin)",
+                compact(t, usize::MAX)
             ));
         }
     }
