@@ -5,7 +5,10 @@
 //! (ICT's own PCA modes, scale built in: coefficients ~ N(0, 1)); expression basis = the 53
 //! shapes listed under `expressions` in `vertex_indices.json`, minus the neutral. The four
 //! extra expression files (`cheekRaiser_L/R`, `PupilDilate_L/R`) are not in that list and
-//! are left out, so that the expression set is ICT's documented (ARKit) one.
+//! are left out, so that the expression set is ICT's documented (ARKit) one. Of
+//! `vertex_indices.json`'s other lists only `idx_to_landmark_verts` (the 68 landmarks) is
+//! read; the fitting, rigid and Laplacian vertex lists serve ICT's own landmark fitter and
+//! the model does not carry them.
 //!
 //! The rig, derived as follows (figures are returned in [`RigReport`]):
 //! * **Eyes**: each eye joint sits at the least-squares sphere centre of that eyeball's
