@@ -102,8 +102,11 @@ fn ragged_or_nan_coefficients_are_rejected() {
             r#"{"scans": [{"identity": [1, 2]}, {"identity": [1]}]}"#,
             "row 1 has 1",
         ),
-        (r#"[[1, 2], [1, "x"]]"#, "entry 1"),
-        (r#"[]"#, "no coefficient rows"),
+        (
+            r#"[[1, 2], [1, "x"]]"#,
+            "[1][1]: a string, expected a number",
+        ),
+        (r#"[]"#, "an empty array, expected one entry per scan"),
     ] {
         let p = dir.path().join("bad.json");
         std::fs::write(&p, body).unwrap();
@@ -183,6 +186,126 @@ fn ragged_or_nan_coefficients_are_rejected() {
         assert!(!err.contains("<in memory>"), "{flag}: {err}");
         assert!(!out.exists());
     }
+}
+
+/// Files that hold no coefficient rows in the shapes read (another command's output, an
+/// object without `scans`, a params.json of another version, entries without identity,
+/// rows of no coefficients) are refused saying what was found and what was expected,
+/// not as "no coefficient rows".
+#[test]
+fn misshapen_coefficient_files_say_what_was_expected() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("prior.json");
+    let p = dir.path().join("bad.json");
+    for (body, expect) in [
+        ("42", "bad.json: a number, expected [[...], ...]"),
+        (
+            r#"{"scan": [[1, 2]]}"#,
+            r#"bad.json: an object without "scans", expected [[...], ...]"#,
+        ),
+        (
+            r#"{"format": "facefit-train-report", "scans": []}"#,
+            r#"bad.json: format: "facefit-train-report", expected "facefit-scan-params""#,
+        ),
+        (
+            r#"{"format": "facefit-scan-params", "version": 2, "scans": [{"identity": [1]}]}"#,
+            "bad.json: version: 2, this reader reads version 1",
+        ),
+        (
+            r#"{"scans": {}}"#,
+            "bad.json: scans: an object, expected an array",
+        ),
+        (
+            r#"{"scans": []}"#,
+            "bad.json: scans: empty, expected one entry per scan",
+        ),
+        (
+            r#"{"scans": [{"params": {"expression": {}}}]}"#,
+            "bad.json: scans[0].params.identity: absent, expected an array of numbers",
+        ),
+        (
+            "[[], [], []]",
+            "bad.json: 3 rows of 0 coefficients, expected K ≥ 1",
+        ),
+    ] {
+        std::fs::write(&p, body).unwrap();
+        let o = facefit(&[
+            "gmm",
+            "--coeffs",
+            p.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(expect), "{body}: {err}");
+        assert!(!err.contains("no coefficient rows"), "{body}: {err}");
+        assert!(!out.exists());
+    }
+    let npy = dir.path().join("alpha.npy");
+    write_npy::<f64>(&npy, 5, vec![]);
+    let o = facefit(&[
+        "gmm",
+        "--coeffs",
+        npy.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("alpha.npy: shape [5, 0]: rows of 0 coefficients"),
+        "{err}"
+    );
+}
+
+/// `--out` is checked before the fit: a folder or a missing folder is refused naming the
+/// flag, and the coefficients file itself is never replaced by the prior.
+#[test]
+fn out_is_checked_before_the_fit_and_never_replaces_the_coefficients() {
+    let dir = tempfile::tempdir().unwrap();
+    let coeffs = dir.path().join("params.json");
+    let rows: Vec<Vec<f64>> = data().iter().map(|r| r.to_vec()).collect();
+    std::fs::write(&coeffs, serde_json::to_string(&rows).unwrap()).unwrap();
+    let before = std::fs::read(&coeffs).unwrap();
+    let folder = dir.path().join("prior.json");
+    std::fs::create_dir(&folder).unwrap();
+    let missing = dir.path().join("no/prior.json");
+    let same = dir.path().join(".").join("params.json");
+    for (out, expect) in [
+        (
+            &folder,
+            "--out: ".to_string() + folder.to_str().unwrap() + ": is a folder",
+        ),
+        (
+            &missing,
+            format!(
+                "--out: {}: the folder {} does not exist",
+                missing.display(),
+                dir.path().join("no").display()
+            ),
+        ),
+        (
+            &same,
+            format!("--out {}: is the --coeffs file", same.display()),
+        ),
+    ] {
+        let o = facefit(&[
+            "gmm",
+            "--coeffs",
+            coeffs.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(&expect), "{err}");
+        // Refused before the fit, which would print its summary.
+        assert!(
+            o.stdout.is_empty(),
+            "{}",
+            String::from_utf8_lossy(&o.stdout)
+        );
+    }
+    assert_eq!(std::fs::read(&coeffs).unwrap(), before);
+    assert!(!dir.path().join("no").exists());
 }
 
 /// Too few samples for the components asked for, at every C and for both shapes, and a fit

@@ -52,7 +52,8 @@ pub struct Args {
     /// Seed of the initialisation.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Output prior (JSON, data_schema/prior.schema.json).
+    /// Output prior (JSON, data_schema/prior.schema.json); its folder must exist, and a
+    /// file already there is replaced only once the fit has succeeded.
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -102,6 +103,16 @@ fn check_flags(args: &Args) -> Result<()> {
 /// Fits and writes the prior.
 pub fn run(args: Args) -> Result<()> {
     check_flags(&args)?;
+    // Before the fit: a folder, a missing folder or the coefficients themselves at `--out`
+    // are refused before any work, and before the prior replaces anything.
+    crate::check_output(&args.out, "--out")?;
+    if same_file(&args.out, &args.coeffs) {
+        bail!(
+            "--out {}: is the --coeffs file; the prior would replace the coefficients it is \
+             fitted to: name another file",
+            args.out.display()
+        );
+    }
     let data = read_coefficients(&args.coeffs)?;
     let (n, d) = (data.nrows(), data.ncols());
     let mut config = GmmConfig {
@@ -216,6 +227,14 @@ pub fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
+/// Whether `a` and `b` name the same existing file.
+fn same_file(a: &Path, b: &Path) -> bool {
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => false,
+    }
+}
+
 /// Reads coefficients `[N, K]` from `.npy` or JSON; errors name the file and entry.
 pub fn read_coefficients(path: &Path) -> Result<Mat<f64>> {
     let is_npy = path
@@ -228,26 +247,87 @@ pub fn read_coefficients(path: &Path) -> Result<Mat<f64>> {
         flat.chunks(k.max(1)).map(<[f64]>::to_vec).collect()
     } else {
         let v: serde_json::Value = crate::read_json(path)?;
-        let entries = match &v {
-            serde_json::Value::Object(o) => o
-                .get("scans")
-                .and_then(|s| s.as_array())
-                .cloned()
-                .unwrap_or_default(),
-            serde_json::Value::Array(a) => a.clone(),
-            _ => vec![],
+        const SHAPES: &str = "expected [[...], ...], [{\"identity\": [...]}, ...] or \
+                              {\"scans\": [...]} (the params.json that train and fit write)";
+        let (entries, prefix) = match &v {
+            serde_json::Value::Object(o) => {
+                match o.get("format") {
+                    None => {}
+                    Some(serde_json::Value::String(f)) if f == crate::cmd::train::PARAMS_FORMAT => {
+                    }
+                    Some(f) => bail!(
+                        "{}: format: {f}, expected {:?} (the params.json that train and fit \
+                         write) or no \"format\"",
+                        path.display(),
+                        crate::cmd::train::PARAMS_FORMAT
+                    ),
+                }
+                if let Some(ver) = o.get("version")
+                    && ver.as_u64() != Some(u64::from(crate::cmd::train::PARAMS_VERSION))
+                {
+                    bail!(
+                        "{}: version: {ver}, this reader reads version {}",
+                        path.display(),
+                        crate::cmd::train::PARAMS_VERSION
+                    );
+                }
+                match o.get("scans") {
+                    Some(serde_json::Value::Array(a)) => (a, "scans"),
+                    Some(other) => bail!(
+                        "{}: scans: {}, expected an array of per-scan entries",
+                        path.display(),
+                        json_kind(other)
+                    ),
+                    None => bail!("{}: an object without \"scans\", {SHAPES}", path.display()),
+                }
+            }
+            serde_json::Value::Array(a) => (a, ""),
+            other => bail!("{}: {}, {SHAPES}", path.display(), json_kind(other)),
         };
+        if entries.is_empty() {
+            let what = if prefix.is_empty() {
+                "an empty array"
+            } else {
+                "scans: empty"
+            };
+            bail!("{}: {what}, expected one entry per scan", path.display());
+        }
         entries
             .iter()
             .enumerate()
             .map(|(i, e)| {
-                let arr = e
-                    .get("identity")
-                    .or_else(|| e.get("params").and_then(|p| p.get("identity")))
-                    .unwrap_or(e);
-                arr.as_array()
-                    .and_then(|a| a.iter().map(|x| x.as_f64()).collect::<Option<Vec<f64>>>())
-                    .with_context(|| format!("{}: entry {i}: expected an array of numbers or an object with \"identity\"", path.display()))
+                let (arr, field) = match (e.get("identity"), e.get("params")) {
+                    (Some(a), _) => (a, format!("{prefix}[{i}].identity")),
+                    (None, Some(p)) => (
+                        p.get("identity").unwrap_or(&serde_json::Value::Null),
+                        format!("{prefix}[{i}].params.identity"),
+                    ),
+                    (None, None) => (e, format!("{prefix}[{i}]")),
+                };
+                let Some(a) = arr.as_array() else {
+                    let found = if arr.is_null() {
+                        "absent"
+                    } else {
+                        json_kind(arr)
+                    };
+                    bail!(
+                        "{}: {field}: {found}, expected an array of numbers (or an object with \
+                         \"identity\")",
+                        path.display()
+                    );
+                };
+                a.iter()
+                    .enumerate()
+                    .map(|(j, x)| {
+                        x.as_f64().with_context(|| {
+                            format!(
+                                "{}: {field}[{j}]: {}, expected a number",
+                                path.display(),
+                                json_kind(x)
+                            )
+                        })
+                    })
+                    .collect::<Result<Vec<f64>>>()
             })
             .collect::<Result<_>>()?
     };
@@ -256,6 +336,12 @@ pub fn read_coefficients(path: &Path) -> Result<Mat<f64>> {
         bail!("{}: no coefficient rows", path.display());
     }
     let k = rows[0].len();
+    if k == 0 {
+        bail!(
+            "{}: {n} rows of 0 coefficients, expected K ≥ 1 identity coefficients per row",
+            path.display()
+        );
+    }
     if let Some((i, r)) = rows.iter().enumerate().find(|(_, r)| r.len() != k) {
         bail!(
             "{}: row {i} has {} coefficients, row 0 has {k}",
@@ -272,6 +358,18 @@ pub fn read_coefficients(path: &Path) -> Result<Mat<f64>> {
     Ok(Mat::from_fn(n, k, |r, c| rows[r][c]))
 }
 
+/// What a JSON value is, for a message: `a string`, `an object`, `null`.
+fn json_kind(v: &serde_json::Value) -> &'static str {
+    match v {
+        serde_json::Value::Null => "null",
+        serde_json::Value::Bool(_) => "a boolean",
+        serde_json::Value::Number(_) => "a number",
+        serde_json::Value::String(_) => "a string",
+        serde_json::Value::Array(_) => "an array",
+        serde_json::Value::Object(_) => "an object",
+    }
+}
+
 /// A C-ordered 2-D float64 or float32 `.npy` array as (K, its N·K values as f64); the
 /// errors say what is wrong with the array (the caller names the file).
 fn read_npy_f64(bytes: &[u8]) -> Result<(usize, Vec<f64>)> {
@@ -279,6 +377,11 @@ fn read_npy_f64(bytes: &[u8]) -> Result<(usize, Vec<f64>)> {
     let shape = npy.shape().to_vec();
     if shape.len() != 2 {
         bail!("shape {shape:?}, expected [N, K]");
+    }
+    if shape[1] == 0 {
+        bail!(
+            "shape {shape:?}: rows of 0 coefficients, expected K ≥ 1 identity coefficients per row"
+        );
     }
     if npy.order() == npyz::Order::Fortran {
         bail!("Fortran-ordered arrays are not supported; save with np.ascontiguousarray");
