@@ -230,3 +230,66 @@ fn sampling_again_never_mixes_two_batches() {
         spec.illumination.hdri_path
     );
 }
+
+/// A prior whose draws overflow (σ√Σ past f64) would give specs with `null` in place of
+/// numbers, which no reader takes back: refused before anything is written, even with
+/// `--overwrite`, naming the scene, the field and the inputs; an invalid configuration
+/// is named as its file.
+#[test]
+fn overflowing_draws_write_nothing_and_config_errors_name_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("scenes");
+    let (m, h) = (model(), hdri());
+    let sample = |extra: &[&str]| {
+        let mut args = vec![
+            "sample",
+            "--model",
+            &m,
+            "--hdri-dir",
+            &h,
+            "--count",
+            "2",
+            "--no-meshes",
+            "--hair-density",
+            "0.05",
+            "--out",
+            s(&out),
+        ];
+        args.extend_from_slice(extra);
+        facegen(&args)
+    };
+    let o = sample(&[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let before = std::fs::read(out.join("000000.json")).unwrap();
+
+    let mut prior = facefit_sampler::IdentityPrior::standard_normal(20);
+    prior.sigma = Some(1e160);
+    if let facefit_sampler::CovarianceMatrix::Diag(v) = &mut prior.components[0].covariance {
+        v[3] = 1e300;
+    }
+    let p = dir.path().join("wide.json");
+    prior.to_json_file(&p).unwrap();
+    let o = sample(&["--prior", s(&p), "--overwrite"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("scene 0: identity[3]: must be a finite number")
+            && err.contains(&format!("--prior {}", p.display())),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(out.join("000000.json")).unwrap(), before);
+
+    let c = dir.path().join("sampler.json");
+    std::fs::write(&c, r#"{"identity_sigma": -1}"#).unwrap();
+    let o = sample(&["--config", s(&c), "--overwrite"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success()
+            && err.contains(&format!(
+                "{}: identity_sigma: -1 is not a positive finite scale",
+                c.display()
+            )),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(out.join("000000.json")).unwrap(), before);
+}

@@ -99,7 +99,10 @@ impl SamplerConfig {
         if let Some(s) = self.identity_sigma
             && !(s.is_finite() && s > 0.0)
         {
-            return Err(SamplerError::invalid("identity_sigma", "must be positive"));
+            return Err(SamplerError::invalid(
+                "identity_sigma",
+                format!("{s} is not a positive finite scale"),
+            ));
         }
         self.pose.validate("pose", &self.expression_names)?;
         self.lighting.validate("lighting")?;

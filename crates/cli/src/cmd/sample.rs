@@ -17,7 +17,9 @@ use std::path::{Path, PathBuf};
 /// Arguments of `facegen sample`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Examples:\n  facegen sample --model base.npz --count 100 --seed 7 --out scenes/\n  facegen sample --model run/model.npz --prior prior.json --expressions lib.json \\\n      --assets assets/manifest.json --start 1000 --count 1000 --seed 7 --out scenes/\n\nWrites OUT/NNNNNN.json (data_schema/scene.schema.json) and OUT/meshes/NNNNNN.ply.\nWithout --assets, the built-in starter library is used: procedural skin, eye and mouth\nmaterials (`builtin:` assets), the starter grooms (short and medium hair, beard, eyebrows,\neyelashes; written to OUT/grooms/) and the 8 HDR panoramas of --hdri-dir.\nSampling again into OUT is safe: the same command rewrites nothing that differs, and an\nOUT holding other specs for these scenes (another seed, model or library) or other\ngrooms is refused unless --overwrite."
+    after_help = "Examples:\n  facegen sample --model base.npz --count 100 --seed 7 --out scenes/\n  facegen sample --model run/model.npz --prior prior.json --expressions lib.json \\\n      --assets assets/manifest.json --start 1000 --count 1000 --seed 7 --out scenes/\n\nWrites OUT/NNNNNN.json (data_schema/scene.schema.json) and OUT/meshes/NNNNNN.ply.\nWithout --assets, the built-in starter library is used: procedural skin, eye and mouth\nmaterials (`builtin:` assets), the starter grooms (short and medium hair, beard, eyebrows,\neyelashes; written to OUT/grooms/) and the 8 HDR panoramas of --hdri-dir.\nSampling again into OUT is safe: the same command rewrites nothing that differs, and an\nOUT holding other specs for these scenes (another seed, model or library) or other\ngrooms is refused unless --overwrite. A scene whose sampled numbers overflow (a prior's
+mean, variance or sigma, or a configured range, too large) is refused before anything is
+written."
 )]
 pub struct Args {
     /// Model file (.npz).
@@ -244,7 +246,7 @@ pub fn run(args: Args) -> Result<()> {
     let hdri_dir = std::fs::canonicalize(&hdri_dir)
         .or_else(|_| std::path::absolute(&hdri_dir))
         .with_context(|| format!("--hdri-dir {}", hdri_dir.display()))?;
-    let libraries = match &args.assets {
+    let mut libraries = match &args.assets {
         Some(a) => Libraries::load(
             &config,
             args.prior.as_deref(),
@@ -271,6 +273,8 @@ pub fn run(args: Args) -> Result<()> {
             )?
         }
     };
+    // So that the sampler's errors in the configuration name its file.
+    libraries.files.config = args.config.clone();
     libraries
         .prior
         .check_dim(model.n_identity())
@@ -284,6 +288,28 @@ pub fn run(args: Args) -> Result<()> {
         .par_iter()
         .map(|&i| sampler.sample(args.seed, i))
         .collect();
+    // A spec the renderer would refuse (a number that overflowed: a prior's mean, variance
+    // or sigma, or a configured distribution, too large) is refused before anything is
+    // written, naming the scene and the field.
+    if let Some((spec, e)) = specs
+        .par_iter()
+        .find_map_first(|spec| spec.validate().err().map(|e| (spec, e)))
+    {
+        let inputs: Vec<String> = [("--prior", &args.prior), ("--config", &args.config)]
+            .into_iter()
+            .filter_map(|(flag, p)| p.as_ref().map(|p| format!("{flag} {}", p.display())))
+            .collect();
+        bail!(
+            "scene {}: {e}: a sampled value overflowed; a mean, variance, sigma or range in {} \
+             is too large",
+            spec.index,
+            if inputs.is_empty() {
+                "the defaults".to_string()
+            } else {
+                inputs.join(" or ")
+            }
+        );
+    }
     if !args.overwrite {
         refuse_other_specs(&args.out, &specs)?;
     }
@@ -308,11 +334,15 @@ pub fn run(args: Args) -> Result<()> {
     specs.par_iter().try_for_each(|spec| -> Result<()> {
         let i = spec.index;
         if !args.no_meshes {
+            let path = args.out.join(&spec.mesh);
             let mesh = facefit_mesh::Mesh {
-                positions: pose_scene(&model, &ev, spec)?,
+                positions: pose_scene(&model, &ev, spec)
+                    .with_context(|| format!("scene {i}: cannot pose its parameters"))?,
                 topology: model.topology.clone(),
             };
-            facefit_mesh::write_mesh(args.out.join(&spec.mesh), &mesh)?;
+            facefit_mesh::write_mesh(&path, &mesh).with_context(|| {
+                format!("scene {i}: {}: cannot write its posed mesh", path.display())
+            })?;
         }
         crate::write_json_unsynced(&args.out.join(spec_file_name(i)), spec)?;
         bar.inc(1);
