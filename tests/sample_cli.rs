@@ -292,4 +292,18 @@ fn overflowing_draws_write_nothing_and_config_errors_name_the_file() {
         "{err}"
     );
     assert_eq!(std::fs::read(out.join("000000.json")).unwrap(), before);
+
+    // A mesh pattern that leaves OUT would write (over) files outside it.
+    std::fs::write(&c, r#"{"mesh_path_pattern": "../{index}.ply"}"#).unwrap();
+    let o = sample(&["--config", s(&c), "--overwrite"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success()
+            && err.contains(&format!(
+                "{}: mesh_path_pattern: \"../{{index}}.ply\" leaves the scenes' folder",
+                c.display()
+            )),
+        "{err}"
+    );
+    assert!(!dir.path().join("000000.ply").exists());
 }

@@ -66,8 +66,9 @@ pub struct SamplerConfig {
     pub camera: CameraConfig,
     /// Render settings.
     pub render: RenderSettings,
-    /// Path of each scene's posed control mesh; `{index}` becomes the zero-padded
-    /// six-digit scene index (default `meshes/{index}.ply`).
+    /// Path of each scene's posed control mesh, relative to the scenes' folder (no `.`
+    /// or `..`); `{index}` becomes the zero-padded six-digit scene index (default
+    /// `meshes/{index}.ply`).
     pub mesh_path_pattern: Option<String>,
 }
 
@@ -112,6 +113,23 @@ impl SamplerConfig {
             return Err(SamplerError::invalid(
                 "mesh_path_pattern",
                 "must contain {index} so scenes get distinct meshes",
+            ));
+        }
+        // The mesh is written at OUT/<pattern>: an absolute path or `..` would put it (and
+        // overwrite whatever is there) outside the scenes' folder.
+        let pattern = Path::new(self.mesh_pattern());
+        if pattern.is_absolute()
+            || pattern
+                .components()
+                .any(|c| !matches!(c, std::path::Component::Normal(_)))
+        {
+            return Err(SamplerError::invalid(
+                "mesh_path_pattern",
+                format!(
+                    "{:?} leaves the scenes' folder, expected a relative path without `.` or \
+                     `..`, such as \"meshes/{{index}}.ply\"",
+                    self.mesh_pattern()
+                ),
             ));
         }
         Ok(())
