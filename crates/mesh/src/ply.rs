@@ -21,9 +21,10 @@
 //! checked against the bytes that follow the header: each element needs at least its
 //! fixed binary size (or one byte when it has no fixed part), or two bytes per property in
 //! ASCII. A header claiming 10^12 vertices in a small file is rejected at once, without
-//! allocating for them. Binary payloads are decoded by `ply-rs-bw`; ASCII lines are read
-//! here, each holding exactly the declared properties (integers for integer types) and
-//! nothing after the last element but white space. Payload errors name the element and its
+//! allocating for them. A file that ends inside its header is called truncated. Binary
+//! payloads are decoded by `ply-rs-bw`; ASCII lines are read here, each holding exactly the
+//! declared properties (integers for integer types) and nothing after the last element but
+//! white space. Payload errors name the element and its
 //! index, for ASCII the line, what the line should hold and, when it fits another element
 //! instead, that the header's count for it looks wrong. A file without vertices is refused.
 //!
@@ -237,9 +238,16 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<Mesh, MeshError> {
                     for &v in &indices {
                         // Range against the vertex count is checked once all are read.
                         let v = u32::try_from(v).map_err(|_| {
+                            let n = header.elements.get("vertex").map_or(0, |d| d.count);
                             err(
                                 line,
-                                format!("{}: vertex index {v} out of range", where_(line_no)),
+                                format!(
+                                    "{}: vertex index {v} out of range (the header declares \
+                                     {}; expected 0 to {}, 0-based)",
+                                    where_(line_no),
+                                    plural("vertex", n),
+                                    n.saturating_sub(1)
+                                ),
                             )
                         })?;
                         face_vertices.push(v);
@@ -843,6 +851,20 @@ fn guard_header(bytes: &[u8]) -> Result<GuardInfo, (usize, String)> {
         let line = std::str::from_utf8(&bytes[pos..end])
             .map_err(|_| (line_no, "PLY header line is not valid text".to_string()))?
             .trim_end_matches('\r');
+        // A last line without its line break is where a file cut short ends: read as a
+        // header line it would be a keyword cut off ('end_he') or a count cut off.
+        if end == bytes.len() && line_no > 1 && line.trim() != "end_header" {
+            return Err((
+                line_no,
+                format!(
+                    "truncated: the file ends inside the PLY header, in '{}' ({} bytes, no \
+                     'end_header' line); expected the header to end with 'end_header' and \
+                     the data to follow",
+                    shorten(line),
+                    bytes.len()
+                ),
+            ));
+        }
         pos = end + 1;
         let mut words = line.split_ascii_whitespace();
         let first = words.next();

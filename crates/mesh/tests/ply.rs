@@ -210,7 +210,13 @@ fn bad_headers_and_data_are_rejected() {
     let negative = b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n\
         property float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\n\
         end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 -1 2\n";
-    assert_error(negative, &[":13:", "vertex index -1"]);
+    assert_error(
+        negative,
+        &[
+            ":13:",
+            "vertex index -1 out of range (the header declares 3 vertices; expected 0 to 2",
+        ],
+    );
     let float_indices = b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n\
         property float y\nproperty float z\nelement face 1\nproperty list uchar float vertex_indices\n\
         end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n";
@@ -331,4 +337,35 @@ fn files_without_vertices_or_not_ply_are_refused() {
     let mut obj = Vec::new();
     facefit_mesh::write_obj(&mut obj, &cube()).unwrap();
     assert_error(&obj, &["not a PLY file", "looks like an OBJ file"]);
+}
+
+/// A file cut inside its header is called truncated, with the line it ends in, rather than
+/// read as a header line with an unknown keyword (`end_he`) or a bad count (`element fac`).
+#[test]
+fn a_header_cut_short_is_called_truncated() {
+    let bytes = to_ply(&cube(), PlyEncoding::BinaryLittleEndian);
+    let header_len = bytes
+        .windows(11)
+        .position(|w| w == b"end_header\n")
+        .unwrap();
+    let text = std::str::from_utf8(&bytes[..header_len]).unwrap();
+    let face_at = text.find("element face").unwrap();
+    for (cut, inside) in [
+        (header_len + 6, "'end_he'"),
+        (face_at + 11, "'element fac'"),
+    ] {
+        let line = std::str::from_utf8(&bytes[..cut]).unwrap().lines().count();
+        assert_error(
+            &bytes[..cut],
+            &[
+                &format!("test.ply:{line}:"),
+                "truncated: the file ends inside the PLY header",
+                inside,
+                "no 'end_header' line",
+            ],
+        );
+    }
+    // A complete last header line without its line break is still read.
+    let no_break = b"ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nend_header";
+    assert_error(no_break, &["declares 0 vertices"]);
 }
