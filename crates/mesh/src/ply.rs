@@ -23,8 +23,9 @@
 //! ASCII. A header claiming 10^12 vertices in a small file is rejected at once, without
 //! allocating for them. A file that ends inside its header is called truncated. Binary
 //! payloads are decoded by `ply-rs-bw`; ASCII lines are read here, each holding exactly the
-//! declared properties (integers for integer types) and nothing after the last element but
-//! white space. Payload errors name the element and its
+//! declared properties (integers for integer types). In either encoding nothing but white
+//! space may follow the last declared element (more data means a count written too low,
+//! whose elements would otherwise be dropped). Payload errors name the element and its
 //! index, for ASCII the line, what the line should hold and, when it fits another element
 //! instead, that the header's count for it looks wrong. A file without vertices is refused.
 //!
@@ -306,6 +307,51 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<Mesh, MeshError> {
                 ),
             ));
         }
+    } else if !payload.iter().all(u8::is_ascii_whitespace) {
+        // Bytes after the last declared element are elements the header does not count
+        // (a count written too low), which would be dropped without a word.
+        let declared: Vec<String> = header
+            .elements
+            .values()
+            .map(|d| plural(&d.name, d.count))
+            .collect();
+        let hint = header
+            .elements
+            .values()
+            .last()
+            .and_then(|last| {
+                let mut rest = payload;
+                let mut n = 0usize;
+                while !rest.is_empty() {
+                    let before = rest.len();
+                    let read = match header.encoding {
+                        Encoding::BinaryBigEndian => {
+                            parser.read_big_endian_element(&mut rest, last)
+                        }
+                        _ => parser.read_little_endian_element(&mut rest, last),
+                    };
+                    read.ok()?;
+                    if rest.len() == before {
+                        return None; // an element of no bytes: no count to suggest
+                    }
+                    n += 1;
+                }
+                Some(format!(
+                    "; they hold exactly {} more: is the header's count of {} right?",
+                    plural(&last.name, n),
+                    plural(&last.name, last.count)
+                ))
+            })
+            .unwrap_or_default();
+        return Err(err(
+            0,
+            format!(
+                "{} bytes follow all the data the header declares ({}); expected the file \
+                 to end there{hint}",
+                payload.len(),
+                declared.join(", ")
+            ),
+        ));
     }
     let n_vertices = positions.len();
     if n_vertices == 0 {

@@ -369,3 +369,36 @@ fn a_header_cut_short_is_called_truncated() {
     let no_break = b"ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nend_header";
     assert_error(no_break, &["declares 0 vertices"]);
 }
+
+/// Binary data past the elements the header counts (a face count written too low) is
+/// refused, saying how many more elements the bytes hold, instead of dropping them; a
+/// trailing line break is still accepted.
+#[test]
+fn binary_data_beyond_the_declared_counts_is_refused() {
+    for encoding in [
+        PlyEncoding::BinaryLittleEndian,
+        PlyEncoding::BinaryBigEndian,
+    ] {
+        let bytes = to_ply(&cube(), encoding);
+        let at = bytes
+            .windows(15)
+            .position(|w| w == b"element face 6\n")
+            .unwrap();
+        let mut low = bytes.clone();
+        low[at + 13] = b'4';
+        assert_error(
+            &low,
+            &[
+                "bytes follow all the data the header declares (8 vertices, 4 faces)",
+                "they hold exactly 2 faces more",
+                "is the header's count of 4 faces right?",
+            ],
+        );
+        let mut junk = bytes.clone();
+        junk.extend_from_slice(b"\x01\x02junk");
+        assert_error(&junk, &["6 bytes follow all the data the header declares"]);
+        let mut newline = bytes.clone();
+        newline.extend_from_slice(b"\n");
+        assert_eq!(parse(&newline).unwrap().topology.n_faces(), 6);
+    }
+}
