@@ -510,6 +510,41 @@ fn subdivide_refuses_files_that_are_not_meshes_and_levels_beyond_memory() {
     assert!(text(&o).contains("memory"), "{}", text(&o));
 }
 
+/// A mesh without faces (vertices only, in OBJ and in PLY) is refused naming the file and
+/// what a mesh to subdivide needs, and the output of an earlier run is kept; before, its
+/// vertices were written back unchanged as if subdivided.
+#[test]
+fn subdivide_refuses_a_mesh_without_faces_and_keeps_the_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let target = dir.path().join("out.obj");
+    std::fs::write(&target, "earlier output\n").unwrap();
+    let obj = dir.path().join("points.obj");
+    std::fs::write(&obj, "v 0 0 0\nv 1 0 0\nv 0 1 0\n").unwrap();
+    let ply = dir.path().join("points.ply");
+    std::fs::write(
+        &ply,
+        "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n\
+         property float z\nend_header\n0 0 0\n1 0 0\n",
+    )
+    .unwrap();
+    for (input, n) in [(&obj, 3), (&ply, 2)] {
+        for levels in ["0", "2"] {
+            let o = facefit(&["subdivide", "--levels", levels, p(input), p(&target)]);
+            let t = text(&o);
+            assert!(!o.status.success(), "{t}");
+            assert!(
+                t.contains(&format!("{}: {n} vertices and no faces", p(input)))
+                    && t.contains("expected a mesh with at least one"),
+                "{t}"
+            );
+            assert_eq!(
+                std::fs::read_to_string(&target).unwrap(),
+                "earlier output\n"
+            );
+        }
+    }
+}
+
 /// A variant of the ICT folder at `root/name`: every file a symbolic link to the real one
 /// (no copies of 160 OBJs), except those in `changes`, which are written with the given
 /// bytes or, for `None`, left out.

@@ -18,7 +18,7 @@ pub struct Args {
     /// Number of subdivision levels (each multiplies the face count by about 4).
     #[arg(long, default_value_t = 1)]
     pub levels: usize,
-    /// Input mesh (.obj or .ply).
+    /// Input mesh (.obj or .ply), with at least one face.
     pub input: PathBuf,
     /// Output mesh (.obj or .ply), written atomically.
     pub output: PathBuf,
@@ -68,6 +68,15 @@ pub fn run(args: Args) -> Result<()> {
     }
     crate::check_mesh_output(&args.output, "OUTPUT")?;
     let mesh = facefit_mesh::read_mesh(&args.input)?;
+    if mesh.topology.n_faces() == 0 {
+        // Subdivision refines faces: vertices alone would be written back unchanged.
+        anyhow::bail!(
+            "{}: {} vertices and no faces; subdivision refines faces, expected a mesh with \
+             at least one ('f' lines in OBJ, a 'face' element in PLY)",
+            args.input.display(),
+            mesh.n_vertices()
+        );
+    }
     let (limit, limit_says) = match available_bytes() {
         Some(b) => (b, "available"),
         None => (DEFAULT_LIMIT_BYTES, "allowed"),
