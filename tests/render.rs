@@ -1459,6 +1459,53 @@ fn lighting_command_checks_its_outputs_first() {
     );
 }
 
+/// `--out` naming the panorama itself (through another spelling of its path) or the
+/// picture is refused before any work, and both files are left as they were; before, the
+/// JSON was written over the panorama, or the picture over the JSON.
+#[test]
+fn lighting_command_refuses_to_write_over_its_panorama_or_its_picture() {
+    let tmp = tempfile::tempdir().unwrap();
+    let hdri = tmp.path().join("sky.hdr");
+    write_uniform_hdr(&hdri, 16, 8, [128, 128, 128, 129]);
+    let original = std::fs::read(&hdri).unwrap();
+    let picture = tmp.path().join("sky.png");
+    std::fs::write(&picture, "earlier picture").unwrap();
+    let run = |out: &Path, picture: Option<&Path>| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_facegen"));
+        c.args(["lighting", "--hdri"])
+            .arg(&hdri)
+            .arg("--out")
+            .arg(out);
+        if let Some(p) = picture {
+            c.arg("--picture").arg(p);
+        }
+        c.output().unwrap()
+    };
+    let dotted = tmp.path().join(".").join("sky.hdr");
+    for (out, pic, want) in [
+        (&hdri, None, "is the panorama given as --hdri"),
+        (&dotted, None, "is the panorama given as --hdri"),
+        (&picture, Some(&picture), "is also the --picture"),
+    ] {
+        let o = run(out, pic.map(PathBuf::as_path));
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{}: {e}", out.display());
+        assert!(
+            e.contains(&format!("--out {}", out.display())) && e.contains(want),
+            "{e}"
+        );
+        assert!(
+            o.stdout.is_empty(),
+            "{}",
+            String::from_utf8_lossy(&o.stdout)
+        );
+        assert_eq!(std::fs::read(&hdri).unwrap(), original);
+        assert_eq!(std::fs::read(&picture).unwrap(), b"earlier picture");
+    }
+    let o = run(&tmp.path().join("sky.json"), Some(&picture));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
 /// The pupil shader covers the aperture's rim and the back of the eyeball (the dark
 /// interior the aperture shows), centred on the aperture's own axis, and nothing of the
 /// eye's front but the rim.

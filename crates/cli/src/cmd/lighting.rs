@@ -28,7 +28,8 @@ pub struct Args {
     /// Scale of the radiance (a scene spec's illumination.intensity).
     #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
     pub intensity: f64,
-    /// Write the coefficients and the irradiance check as JSON here.
+    /// Write the coefficients and the irradiance check as JSON here (another file than
+    /// --hdri and --picture).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Write a picture here (PNG): the panorama, and below it a grey sphere seen from the
@@ -169,6 +170,24 @@ fn lighting_picture(
     img
 }
 
+/// Whether `a` and `b` name the same file: the same path once their folders are resolved
+/// (either may not exist yet), or, where both exist, the same file.
+fn same_file(a: &std::path::Path, b: &std::path::Path) -> bool {
+    let resolve = |p: &std::path::Path| {
+        p.canonicalize().ok().or_else(|| {
+            let dir = match p.parent() {
+                Some(d) if !d.as_os_str().is_empty() => d,
+                _ => std::path::Path::new("."),
+            };
+            Some(dir.canonicalize().ok()?.join(p.file_name()?))
+        })
+    };
+    match (resolve(a), resolve(b)) {
+        (Some(x), Some(y)) => x == y,
+        _ => a == b,
+    }
+}
+
 /// Computes, prints and writes the coefficients.
 pub fn run(args: Args) -> Result<()> {
     if !args.rotation.is_finite() {
@@ -188,6 +207,24 @@ pub fn run(args: Args) -> Result<()> {
     }
     if let Some(out) = &args.out {
         crate::check_output(out, "--out")?;
+        // Written over the panorama, the JSON would destroy it; written where the picture
+        // goes, the picture would replace it after it was reported written.
+        if same_file(out, &args.hdri) {
+            bail!(
+                "--out {}: is the panorama given as --hdri; name another file for the \
+                 coefficients (such as {})",
+                out.display(),
+                out.with_extension("json").display()
+            );
+        }
+        if let Some(p) = args.picture.as_deref().filter(|p| same_file(out, p)) {
+            bail!(
+                "--out {}: is also the --picture {}; name two files, the coefficients' \
+                 JSON and the PNG",
+                out.display(),
+                p.display()
+            );
+        }
     }
     let full = super::render::read_panorama(&args.hdri)?;
     // The annotations' computation: the whole panorama, each pixel over its patch.
