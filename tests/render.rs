@@ -1459,6 +1459,53 @@ fn lighting_command_checks_its_outputs_first() {
     );
 }
 
+/// An OpenEXR panorama holding negative radiance beyond compression noise (one pixel at
+/// −5 in a sky of 1, or a sky of −1e6 everywhere) is refused naming the file and the
+/// pixel; before, it was lit with negative light (an RMS error of 10^300 % for the second).
+/// A sky negative by 1e-4 of its brightest, as lossy EXRs are, is lit as before.
+#[test]
+fn lighting_command_refuses_negative_radiance() {
+    let tmp = tempfile::tempdir().unwrap();
+    let write = |name: &str, px: fn(usize, usize) -> f32| {
+        let path = tmp.path().join(name);
+        exr::prelude::write_rgb_file(&path, 16, 8, |x, y| {
+            let v = px(x, y);
+            (v, 1.0f32.max(v), 1.0f32)
+        })
+        .unwrap();
+        path
+    };
+    let cases = [
+        (
+            write("one.exr", |x, y| if (x, y) == (3, 2) { -5.0 } else { 1.0 }),
+            "pixel 3 of row 2",
+        ),
+        (write("all.exr", |_, _| -1e6), "pixel 0 of row 0"),
+    ];
+    for (path, at) in cases {
+        let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
+            .args(["lighting", "--hdri"])
+            .arg(&path)
+            .output()
+            .unwrap();
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{e}");
+        assert!(
+            e.contains(&path.display().to_string())
+                && e.contains(at)
+                && e.contains("negative radiance; expected values ≥ 0"),
+            "{e}"
+        );
+    }
+    let noisy = write("noisy.exr", |x, _| if x == 0 { -1e-4 } else { 1.0 });
+    let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
+        .args(["lighting", "--hdri"])
+        .arg(&noisy)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
 /// `--out` naming the panorama itself (through another spelling of its path) or the
 /// picture is refused before any work, and both files are left as they were; before, the
 /// JSON was written over the panorama, or the picture over the JSON.

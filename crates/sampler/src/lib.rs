@@ -33,7 +33,10 @@ pub use gmm::{
     GaussianMixture, GmmConfig, InitMethod, em_step, fit, max_supported_components,
     min_samples_per_component, select_by_bic,
 };
-pub use lighting::{Panorama, Sh2, SkyMoments, irradiance, irradiance_of_texels, sh2_basis};
+pub use lighting::{
+    NEGATIVE_RADIANCE_TOLERANCE, Panorama, Sh2, SkyMoments, irradiance, irradiance_of_texels,
+    sh2_basis,
+};
 pub use pose::{
     AngleDistribution, EyelidConfig, EyelidCorrection, JOINT_NAMES, Pose, PoseConfig, sample_pose,
 };

@@ -31,6 +31,11 @@ pub struct Panorama {
     rgb: Vec<[f32; 3]>,
 }
 
+/// How negative a panorama's value may be, as a fraction of its brightest value, before
+/// [`Panorama::new`] refuses it: lossy compression leaves real panoramas slightly negative
+/// here and there (2e-6 of the brightest in the shared EXRs); more is not a sky.
+pub const NEGATIVE_RADIANCE_TOLERANCE: f32 = 0.01;
+
 /// Nine RGB coefficients of the order-2 real spherical harmonics, in the basis order of the
 /// module's docs.
 pub type Sh2 = [[f64; 3]; 9];
@@ -40,9 +45,12 @@ impl Panorama {
     ///
     /// # Errors
     /// [`SamplerError::Invalid`] (field `panorama`) for an empty image, a pixel count that
-    /// is not `width · height`, or a value that is infinite or NaN. (Slightly negative
-    /// values, which real panoramas hold after their processing, are kept: the renderer
-    /// uses them as they are.)
+    /// is not `width · height`, a value that is infinite or NaN, or a negative value
+    /// beyond [`NEGATIVE_RADIANCE_TOLERANCE`] of the brightest value (radiance is light,
+    /// never negative; a sky of negative values would light a face with a negative
+    /// amount of it). Slightly negative values, which real panoramas hold after lossy
+    /// compression (down to −0.0022 in the shared EXRs, 2e-6 of their brightest pixels),
+    /// are kept: the renderer uses them as they are.
     pub fn new(width: usize, height: usize, rgb: Vec<[f32; 3]>) -> Result<Self> {
         let bad = |m: String| SamplerError::invalid("panorama", m);
         if width == 0 || height == 0 {
@@ -57,6 +65,22 @@ impl Panorama {
                 k % width,
                 k / width,
                 rgb[k]
+            )));
+        }
+        let brightest = rgb.iter().flatten().fold(0.0f32, |m, &c| m.max(c));
+        let floor = -f64::from(NEGATIVE_RADIANCE_TOLERANCE) * f64::from(brightest);
+        if let Some(k) = rgb
+            .iter()
+            .position(|p| p.iter().any(|&c| f64::from(c) < floor))
+        {
+            return Err(bad(format!(
+                "pixel {} of row {} is {:?}: negative radiance; expected values ≥ 0 (slightly \
+                 negative ones, down to {} of the brightest value, {brightest}, are kept as \
+                 compression noise)",
+                k % width,
+                k / width,
+                rgb[k],
+                -NEGATIVE_RADIANCE_TOLERANCE,
             )));
         }
         Ok(Panorama { width, height, rgb })
@@ -770,6 +794,18 @@ mod tests {
             e.contains("pixel 0 of row 0") && e.contains("finite"),
             "{e}"
         );
-        assert!(Panorama::new(1, 1, vec![[-1e-7, 0.0, 0.0]]).is_ok());
+        assert!(Panorama::new(1, 1, vec![[-1e-7, 1.0, 0.0]]).is_ok());
+        // Negative beyond 1% of the brightest value, or with nothing brighter than 0.
+        for (px, at) in [
+            (vec![[1.0, 1.0, 1.0], [1.0, -0.02, 1.0]], "pixel 1 of row 0"),
+            (vec![[-1e6; 3], [-1e6; 3]], "pixel 0 of row 0"),
+        ] {
+            let e = Panorama::new(2, 1, px).unwrap_err().to_string();
+            assert!(
+                e.contains(at) && e.contains("negative radiance; expected values ≥ 0"),
+                "{e}"
+            );
+        }
+        assert!(Panorama::new(2, 1, vec![[1.0; 3], [-0.0099, 1.0, 1.0]]).is_ok());
     }
 }
