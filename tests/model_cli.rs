@@ -545,6 +545,54 @@ fn subdivide_refuses_a_mesh_without_faces_and_keeps_the_output() {
     }
 }
 
+/// A face that names one vertex at two corners (a triangle written as a quad, in OBJ and
+/// in PLY) is refused naming the file, the face and its vertices, and the output of an
+/// earlier run is kept; before, it was subdivided into faces with an edge from a vertex
+/// to itself, a surface neither Catmull-Clark's rules nor Blender define.
+#[test]
+fn subdivide_refuses_a_face_with_a_repeated_vertex() {
+    let dir = tempfile::tempdir().unwrap();
+    let target = dir.path().join("out.ply");
+    std::fs::write(&target, "earlier output\n").unwrap();
+    let obj = dir.path().join("repeated.obj");
+    std::fs::write(
+        &obj,
+        "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf 1 2 4 3\nf 2 4 3 3\n",
+    )
+    .unwrap();
+    let ply = dir.path().join("repeated.ply");
+    std::fs::write(
+        &ply,
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n\
+         property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n\
+         0 0 0\n1 0 0\n0 1 0\n3 0 0 1\n",
+    )
+    .unwrap();
+    for (input, want) in [
+        (
+            &obj,
+            "face 2 of 2 (counting from 1) has vertex 3 at more than one corner (its vertices, counting from 1: 2 4 3 3)",
+        ),
+        (
+            &ply,
+            "face 1 of 1 (counting from 1) has vertex 1 at more than one corner (its vertices, counting from 1: 1 1 2)",
+        ),
+    ] {
+        let o = facefit(&["subdivide", p(input), p(&target)]);
+        let t = text(&o);
+        assert!(!o.status.success(), "{t}");
+        assert!(
+            t.contains(&format!("{}: {want}", p(input)))
+                && t.contains("expected distinct vertices"),
+            "{t}"
+        );
+        assert_eq!(
+            std::fs::read_to_string(&target).unwrap(),
+            "earlier output\n"
+        );
+    }
+}
+
 /// A variant of the ICT folder at `root/name`: every file a symbolic link to the real one
 /// (no copies of 160 OBJs), except those in `changes`, which are written with the given
 /// bytes or, for `None`, left out.

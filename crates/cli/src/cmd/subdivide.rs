@@ -18,7 +18,7 @@ pub struct Args {
     /// Number of subdivision levels (each multiplies the face count by about 4).
     #[arg(long, default_value_t = 1)]
     pub levels: usize,
-    /// Input mesh (.obj or .ply), with at least one face.
+    /// Input mesh (.obj or .ply): at least one face, each of distinct vertices.
     pub input: PathBuf,
     /// Output mesh (.obj or .ply), written atomically.
     pub output: PathBuf,
@@ -49,6 +49,15 @@ fn refined_counts(mesh: &facefit_mesh::Mesh, levels: usize) -> (f64, f64) {
     (v, f)
 }
 
+/// The first face that names a vertex at more than one of its corners, with that vertex.
+fn repeated_corner(topology: &facefit_mesh::Topology) -> Option<(usize, u32)> {
+    (0..topology.n_faces()).find_map(|f| {
+        let mut face = topology.face(f).to_vec();
+        face.sort_unstable();
+        face.windows(2).find(|w| w[0] == w[1]).map(|w| (f, w[0]))
+    })
+}
+
 /// The memory available now (Linux `MemAvailable`), if known.
 fn available_bytes() -> Option<f64> {
     let text = std::fs::read_to_string("/proc/meminfo").ok()?;
@@ -75,6 +84,26 @@ pub fn run(args: Args) -> Result<()> {
              at least one ('f' lines in OBJ, a 'face' element in PLY)",
             args.input.display(),
             mesh.n_vertices()
+        );
+    }
+    if let Some((f, v)) = repeated_corner(&mesh.topology) {
+        // Catmull-Clark's rules (and Blender, whose surface this is) take a face's corners
+        // as distinct vertices: one named twice makes an edge from a vertex to itself.
+        let corners: Vec<String> = mesh
+            .topology
+            .face(f)
+            .iter()
+            .map(|&c| (u64::from(c) + 1).to_string())
+            .collect();
+        anyhow::bail!(
+            "{}: face {} of {} (counting from 1) has vertex {} at more than one corner \
+             (its vertices, counting from 1: {}); expected distinct vertices, as a polygon \
+             has (a triangle written as a quad, 'f 1 2 3 3', is 'f 1 2 3')",
+            args.input.display(),
+            f + 1,
+            mesh.topology.n_faces(),
+            u64::from(v) + 1,
+            corners.join(" ")
         );
     }
     let (limit, limit_says) = match available_bytes() {
