@@ -594,14 +594,30 @@ impl<'p> ObjParser<'p> {
                     String::from_utf8_lossy(token)
                 ),
             };
-            let v_raw = parse_i64(v_part).ok_or_else(bad)?;
+            // Digits too many for i64 are an index too large, not a malformed corner.
+            let too_large = |part: &[u8], what: &str| {
+                let digits = part.strip_prefix(b"-").unwrap_or(part);
+                (!digits.is_empty() && digits.iter().all(u8::is_ascii_digit)).then(|| {
+                    MeshError::Parse {
+                        path: path.to_path_buf(),
+                        line: line_no,
+                        message: format!(
+                            "{what} index {} exceeds the supported 2^32",
+                            String::from_utf8_lossy(part)
+                        ),
+                    }
+                })
+            };
+            let v_raw =
+                parse_i64(v_part).ok_or_else(|| too_large(v_part, "vertex").unwrap_or_else(bad))?;
             let v = self.resolve(v_raw, self.positions.len(), "vertex")?;
             if v_raw > 0 && self.max_vertex.is_none_or(|(m, _)| v > m) {
                 self.max_vertex = Some((v, self.line_no));
             }
             let vt = match vt_part {
                 Some(p) if !p.is_empty() => {
-                    let raw = parse_i64(p).ok_or_else(bad)?;
+                    let raw =
+                        parse_i64(p).ok_or_else(|| too_large(p, "texture").unwrap_or_else(bad))?;
                     let vt = self.resolve(raw, self.uvs.len(), "texture")?;
                     if raw > 0 && self.max_uv.is_none_or(|(m, _)| vt > m) {
                         self.max_uv = Some((vt, self.line_no));

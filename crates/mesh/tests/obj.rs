@@ -237,6 +237,17 @@ fn face_index_out_of_range_names_the_line() {
         5,
         "lacks a texture index",
     );
+    // Indices of more digits than 64 bits hold are too large, not malformed.
+    assert_parse_error(
+        "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 99999999999999999999\n",
+        4,
+        "vertex index 99999999999999999999 exceeds the supported 2^32",
+    );
+    assert_parse_error(
+        "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf 1/1 2/1 3/-99999999999999999999\n",
+        5,
+        "texture index -99999999999999999999 exceeds the supported 2^32",
+    );
 }
 
 #[test]
