@@ -1265,7 +1265,8 @@ fn write_uniform_hdr(path: &Path, w: usize, h: usize, rgbe: [u8; 4]) {
 }
 
 /// `facegen lighting` projects even a 2 × 1 panorama exactly: a uniform sky of 1 has
-/// `Y00 = 2√π` (the midpoint quadrature gave 5.5683) and no other term.
+/// `Y00 = 2√π` (the midpoint quadrature gave 5.5683) and no other term, and its
+/// irradiance check says so.
 #[test]
 fn lighting_command_is_exact_for_a_coarse_uniform_sky() {
     let tmp = tempfile::tempdir().unwrap();
@@ -1280,13 +1281,21 @@ fn lighting_command_is_exact_for_a_coarse_uniform_sky() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let sh: facefit_sampler::Sh2 = serde_json::from_value(read(&json_path)["sh2"].clone()).unwrap();
+    let label = read(&json_path);
+    let sh: facefit_sampler::Sh2 = serde_json::from_value(label["sh2"].clone()).unwrap();
     let want = 2.0 * std::f64::consts::PI.sqrt();
     for k in 0..3 {
         assert!((sh[0][k] - want).abs() < 1e-12 * want, "{sh:?}");
         for row in &sh[1..] {
             assert!(row[k].abs() < 1e-12 * want, "{sh:?}");
         }
+    }
+    // Exact coefficients light a diffuse sphere exactly, and the check says so within its
+    // own quadrature (7e-5 at 128 × 64), rather than measuring the two pixels' sampling
+    // (it read RMS 29%, worst 50%).
+    for field in ["irradiance_rms_fraction", "irradiance_worst_fraction"] {
+        let v = label[field].as_f64().unwrap();
+        assert!(v < 1e-3, "{field} {v}");
     }
 }
 

@@ -188,6 +188,25 @@ fn same_file(a: &std::path::Path, b: &std::path::Path) -> bool {
     }
 }
 
+/// The panorama at about 128 pixels wide for the irradiance check: box-filtered down
+/// ([`Panorama::downsampled`]), or, when narrower, each pixel repeated over a block (the
+/// same piecewise-constant sky the coefficients are exact for), since the check sums
+/// pixel centres and a panorama of a few pixels would measure its own sampling (a uniform
+/// 2 × 1 sky read as 50% off).
+fn about_128_wide(full: &Panorama) -> Result<Panorama> {
+    let (w, h) = (full.width(), full.height());
+    if w >= 128 {
+        return Ok(full.downsampled(128));
+    }
+    let k = 128usize.div_ceil(w);
+    let px: Vec<[f32; 3]> = full.texels(0.0).map(|t| t.1).collect();
+    let rgb = (0..h * k)
+        .flat_map(|j| (0..w * k).map(move |i| (j / k) * w + i / k))
+        .map(|n| px[n])
+        .collect();
+    Ok(Panorama::new(w * k, h * k, rgb)?)
+}
+
 /// Computes, prints and writes the coefficients.
 pub fn run(args: Args) -> Result<()> {
     if !args.rotation.is_finite() {
@@ -231,9 +250,9 @@ pub fn run(args: Args) -> Result<()> {
     let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
     let sh = full.project_sh2(args.rotation, args.intensity, identity);
     // How well nine coefficients light a diffuse surface: against the exact irradiance
-    // of a 128-pixel-wide copy, over normals spread on the sphere, relative to the
+    // of a copy about 128 pixels wide, over normals spread on the sphere, relative to the
     // brightest exact irradiance.
-    let coarse = full.downsampled(128);
+    let coarse = about_128_wide(&full)?;
     let texels: Vec<_> = coarse.texels(args.rotation).collect();
     let (mut peak, mut worst, mut sum_sq) = (0.0f64, 0.0f64, 0.0f64);
     let normals = sphere_normals();
