@@ -1265,7 +1265,8 @@ fn write_uniform_hdr(path: &Path, w: usize, h: usize, rgbe: [u8; 4]) {
 }
 
 /// `facegen lighting` projects even a 2 × 1 panorama exactly: a uniform sky of 1 has
-/// `Y00 = 2√π` (the midpoint quadrature gave 5.5683) and no other term.
+/// `Y00 = 2√π` (the midpoint quadrature gave 5.5683) and no other term, and its
+/// irradiance check says so.
 #[test]
 fn lighting_command_is_exact_for_a_coarse_uniform_sky() {
     let tmp = tempfile::tempdir().unwrap();
@@ -1280,13 +1281,21 @@ fn lighting_command_is_exact_for_a_coarse_uniform_sky() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let sh: facefit_sampler::Sh2 = serde_json::from_value(read(&json_path)["sh2"].clone()).unwrap();
+    let label = read(&json_path);
+    let sh: facefit_sampler::Sh2 = serde_json::from_value(label["sh2"].clone()).unwrap();
     let want = 2.0 * std::f64::consts::PI.sqrt();
     for k in 0..3 {
         assert!((sh[0][k] - want).abs() < 1e-12 * want, "{sh:?}");
         for row in &sh[1..] {
             assert!(row[k].abs() < 1e-12 * want, "{sh:?}");
         }
+    }
+    // Exact coefficients light a diffuse sphere exactly, and the check says so within its
+    // own quadrature (7e-5 at 128 × 64), rather than measuring the two pixels' sampling
+    // (it read RMS 29%, worst 50%).
+    for field in ["irradiance_rms_fraction", "irradiance_worst_fraction"] {
+        let v = label[field].as_f64().unwrap();
+        assert!(v < 1e-3, "{field} {v}");
     }
 }
 
@@ -1457,6 +1466,100 @@ fn lighting_command_checks_its_outputs_first() {
         !picture.exists(),
         "the picture was written for a run that failed"
     );
+}
+
+/// An OpenEXR panorama holding negative radiance beyond compression noise (one pixel at
+/// −5 in a sky of 1, or a sky of −1e6 everywhere) is refused naming the file and the
+/// pixel; before, it was lit with negative light (an RMS error of 10^300 % for the second).
+/// A sky negative by 1e-4 of its brightest, as lossy EXRs are, is lit as before.
+#[test]
+fn lighting_command_refuses_negative_radiance() {
+    let tmp = tempfile::tempdir().unwrap();
+    let write = |name: &str, px: fn(usize, usize) -> f32| {
+        let path = tmp.path().join(name);
+        exr::prelude::write_rgb_file(&path, 16, 8, |x, y| {
+            let v = px(x, y);
+            (v, 1.0f32.max(v), 1.0f32)
+        })
+        .unwrap();
+        path
+    };
+    let cases = [
+        (
+            write("one.exr", |x, y| if (x, y) == (3, 2) { -5.0 } else { 1.0 }),
+            "pixel 3 of row 2",
+        ),
+        (write("all.exr", |_, _| -1e6), "pixel 0 of row 0"),
+    ];
+    for (path, at) in cases {
+        let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
+            .args(["lighting", "--hdri"])
+            .arg(&path)
+            .output()
+            .unwrap();
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{e}");
+        assert!(
+            e.contains(&path.display().to_string())
+                && e.contains(at)
+                && e.contains("negative radiance; expected values ≥ 0"),
+            "{e}"
+        );
+    }
+    let noisy = write("noisy.exr", |x, _| if x == 0 { -1e-4 } else { 1.0 });
+    let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
+        .args(["lighting", "--hdri"])
+        .arg(&noisy)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// `--out` naming the panorama itself (through another spelling of its path) or the
+/// picture is refused before any work, and both files are left as they were; before, the
+/// JSON was written over the panorama, or the picture over the JSON.
+#[test]
+fn lighting_command_refuses_to_write_over_its_panorama_or_its_picture() {
+    let tmp = tempfile::tempdir().unwrap();
+    let hdri = tmp.path().join("sky.hdr");
+    write_uniform_hdr(&hdri, 16, 8, [128, 128, 128, 129]);
+    let original = std::fs::read(&hdri).unwrap();
+    let picture = tmp.path().join("sky.png");
+    std::fs::write(&picture, "earlier picture").unwrap();
+    let run = |out: &Path, picture: Option<&Path>| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_facegen"));
+        c.args(["lighting", "--hdri"])
+            .arg(&hdri)
+            .arg("--out")
+            .arg(out);
+        if let Some(p) = picture {
+            c.arg("--picture").arg(p);
+        }
+        c.output().unwrap()
+    };
+    let dotted = tmp.path().join(".").join("sky.hdr");
+    for (out, pic, want) in [
+        (&hdri, None, "is the panorama given as --hdri"),
+        (&dotted, None, "is the panorama given as --hdri"),
+        (&picture, Some(&picture), "is also the --picture"),
+    ] {
+        let o = run(out, pic.map(PathBuf::as_path));
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{}: {e}", out.display());
+        assert!(
+            e.contains(&format!("--out {}", out.display())) && e.contains(want),
+            "{e}"
+        );
+        assert!(
+            o.stdout.is_empty(),
+            "{}",
+            String::from_utf8_lossy(&o.stdout)
+        );
+        assert_eq!(std::fs::read(&hdri).unwrap(), original);
+        assert_eq!(std::fs::read(&picture).unwrap(), b"earlier picture");
+    }
+    let o = run(&tmp.path().join("sky.json"), Some(&picture));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
 /// The pupil shader covers the aperture's rim and the back of the eyeball (the dark

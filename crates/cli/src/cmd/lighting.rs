@@ -28,7 +28,8 @@ pub struct Args {
     /// Scale of the radiance (a scene spec's illumination.intensity).
     #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
     pub intensity: f64,
-    /// Write the coefficients and the irradiance check as JSON here.
+    /// Write the coefficients and the irradiance check as JSON here (another file than
+    /// --hdri and --picture).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Write a picture here (PNG): the panorama, and below it a grey sphere seen from the
@@ -169,6 +170,43 @@ fn lighting_picture(
     img
 }
 
+/// Whether `a` and `b` name the same file: the same path once their folders are resolved
+/// (either may not exist yet), or, where both exist, the same file.
+fn same_file(a: &std::path::Path, b: &std::path::Path) -> bool {
+    let resolve = |p: &std::path::Path| {
+        p.canonicalize().ok().or_else(|| {
+            let dir = match p.parent() {
+                Some(d) if !d.as_os_str().is_empty() => d,
+                _ => std::path::Path::new("."),
+            };
+            Some(dir.canonicalize().ok()?.join(p.file_name()?))
+        })
+    };
+    match (resolve(a), resolve(b)) {
+        (Some(x), Some(y)) => x == y,
+        _ => a == b,
+    }
+}
+
+/// The panorama at about 128 pixels wide for the irradiance check: box-filtered down
+/// ([`Panorama::downsampled`]), or, when narrower, each pixel repeated over a block (the
+/// same piecewise-constant sky the coefficients are exact for), since the check sums
+/// pixel centres and a panorama of a few pixels would measure its own sampling (a uniform
+/// 2 × 1 sky read as 50% off).
+fn about_128_wide(full: &Panorama) -> Result<Panorama> {
+    let (w, h) = (full.width(), full.height());
+    if w >= 128 {
+        return Ok(full.downsampled(128));
+    }
+    let k = 128usize.div_ceil(w);
+    let px: Vec<[f32; 3]> = full.texels(0.0).map(|t| t.1).collect();
+    let rgb = (0..h * k)
+        .flat_map(|j| (0..w * k).map(move |i| (j / k) * w + i / k))
+        .map(|n| px[n])
+        .collect();
+    Ok(Panorama::new(w * k, h * k, rgb)?)
+}
+
 /// Computes, prints and writes the coefficients.
 pub fn run(args: Args) -> Result<()> {
     if !args.rotation.is_finite() {
@@ -188,15 +226,33 @@ pub fn run(args: Args) -> Result<()> {
     }
     if let Some(out) = &args.out {
         crate::check_output(out, "--out")?;
+        // Written over the panorama, the JSON would destroy it; written where the picture
+        // goes, the picture would replace it after it was reported written.
+        if same_file(out, &args.hdri) {
+            bail!(
+                "--out {}: is the panorama given as --hdri; name another file for the \
+                 coefficients (such as {})",
+                out.display(),
+                out.with_extension("json").display()
+            );
+        }
+        if let Some(p) = args.picture.as_deref().filter(|p| same_file(out, p)) {
+            bail!(
+                "--out {}: is also the --picture {}; name two files, the coefficients' \
+                 JSON and the PNG",
+                out.display(),
+                p.display()
+            );
+        }
     }
     let full = super::render::read_panorama(&args.hdri)?;
     // The annotations' computation: the whole panorama, each pixel over its patch.
     let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
     let sh = full.project_sh2(args.rotation, args.intensity, identity);
     // How well nine coefficients light a diffuse surface: against the exact irradiance
-    // of a 128-pixel-wide copy, over normals spread on the sphere, relative to the
+    // of a copy about 128 pixels wide, over normals spread on the sphere, relative to the
     // brightest exact irradiance.
-    let coarse = full.downsampled(128);
+    let coarse = about_128_wide(&full)?;
     let texels: Vec<_> = coarse.texels(args.rotation).collect();
     let (mut peak, mut worst, mut sum_sq) = (0.0f64, 0.0f64, 0.0f64);
     let normals = sphere_normals();
