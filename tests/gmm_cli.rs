@@ -428,7 +428,37 @@ fn truncated_or_integer_npy_is_refused() {
     std::fs::write(&trunc, &bytes[..500]).unwrap();
     let ints = dir.path().join("ints.npy");
     write_npy(&ints, 3, vec![1i32; 6]);
+    // A shape whose element count overflows 64 bits (npyz's own arithmetic overflows),
+    // and a header cut inside its dictionary.
+    let huge = dir.path().join("huge.npy");
+    let (from, to) = (&b"(200, 3, )"[..], &b"(18446744073709551615, 3, )"[..]);
+    let at = bytes[..header]
+        .windows(from.len())
+        .position(|w| w == from)
+        .expect("the shape in the header");
+    // The same header length: the longer shape takes the place of padding spaces.
+    let grow = to.len() - from.len();
+    let mut huge_bytes = [&bytes[..at], to, &bytes[at + from.len()..header - 1 - grow]].concat();
+    assert!(
+        bytes[header - 1 - grow..header - 1]
+            .iter()
+            .all(|&b| b == b' ')
+    );
+    huge_bytes.extend_from_slice(&bytes[header - 1..]);
+    assert_eq!(huge_bytes.len(), bytes.len());
+    std::fs::write(&huge, &huge_bytes).unwrap();
+    let cut = dir.path().join("cut.npy");
+    std::fs::write(&cut, &bytes[..30]).unwrap();
     for (file, expect) in [
+        (
+            &huge,
+            "huge.npy: shape [18446744073709551615, 3] holds more elements than 64 bits count"
+                .to_string(),
+        ),
+        (
+            &cut,
+            "cut.npy: not a .npy file (its header cannot be read)".to_string(),
+        ),
         (
             &trunc,
             format!(

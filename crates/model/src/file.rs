@@ -249,9 +249,11 @@ impl<R: Read + Seek> Reader<'_, R> {
         let path = self.path;
         let bad = |message: String| ModelError::invalid(path, name, message);
         let mut file = self.entry(name)?;
-        let header = npyz::NpyHeader::from_reader(&mut file).map_err(|e| {
+        let header = npy_header(&mut file).map_err(|e| {
             if is_checksum(&e) {
                 entry_error(path, name, &e)
+            } else if e.kind() == std::io::ErrorKind::FileTooLarge {
+                bad(format!("{e} (the file is corrupt)"))
             } else {
                 bad(format!("not a .npy array: {e}"))
             }
@@ -357,6 +359,70 @@ impl<R: Read + Seek> Reader<'_, R> {
 }
 
 /// Whether `e` is zip's report of a CRC-32 mismatch at an entry's end (in these words).
+/// The largest `.npy` header [`npy_header`] reads, bytes (numpy itself refuses headers
+/// over 10,000 bytes by default).
+pub const MAX_NPY_HEADER_BYTES: usize = 1 << 16;
+
+/// Reads a `.npy` header from `r`, leaving `r` at the first byte of the data.
+///
+/// Unlike [`npyz::NpyHeader::from_reader`], a header whose shape holds more elements than
+/// 64 bits count is an error (kind [`std::io::ErrorKind::FileTooLarge`], its message
+/// naming the shape) rather than an arithmetic overflow inside npyz (a panic in builds
+/// with overflow checks), and a header longer than [`MAX_NPY_HEADER_BYTES`] is refused
+/// before it is read. Other malformed headers give npyz's own errors.
+pub fn npy_header(r: &mut impl Read) -> std::io::Result<npyz::NpyHeader> {
+    let invalid = |m: String| std::io::Error::new(std::io::ErrorKind::InvalidData, m);
+    // Magic (6 bytes), major and minor version, then the header length: 2 bytes in
+    // version 1, 4 in versions 2 and 3.
+    let mut bytes = vec![0u8; 8];
+    r.read_exact(&mut bytes)?;
+    let len_bytes = match (&bytes[..6], bytes[6]) {
+        (b"\x93NUMPY", 1) => 2,
+        (b"\x93NUMPY", 2 | 3) => 4,
+        // npyz says what is wrong with the magic or the version.
+        _ => return npyz::NpyHeader::from_reader(&mut bytes.as_slice().chain(r)),
+    };
+    let mut len = [0u8; 4];
+    r.read_exact(&mut len[..len_bytes])?;
+    bytes.extend_from_slice(&len[..len_bytes]);
+    let n = u32::from_le_bytes(len) as usize;
+    if n > MAX_NPY_HEADER_BYTES {
+        return Err(invalid(format!(
+            "a .npy header of {n} bytes, expected at most {MAX_NPY_HEADER_BYTES}"
+        )));
+    }
+    let start = bytes.len();
+    bytes.resize(start + n, 0);
+    r.read_exact(&mut bytes[start..])?;
+    if let Some(shape) = npy_shape(&String::from_utf8_lossy(&bytes[start..]))
+        && shape
+            .iter()
+            .try_fold(1u64, |p, &d| p.checked_mul(d))
+            .is_none()
+    {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::FileTooLarge,
+            format!("shape {shape:?} holds more elements than 64 bits count"),
+        ));
+    }
+    npyz::NpyHeader::from_reader(&mut bytes.as_slice())
+}
+
+/// The `shape` tuple of a `.npy` header's dictionary, where it reads as non-negative
+/// integers (otherwise `None`, and npyz's parser says what is wrong).
+fn npy_shape(dict: &str) -> Option<Vec<u64>> {
+    let at = dict.find("'shape'").or_else(|| dict.find("\"shape\""))?;
+    let rest = &dict[at..];
+    let open = rest.find('(')?;
+    let close = open + rest[open..].find(')')?;
+    rest[open + 1..close]
+        .split(',')
+        .map(str::trim)
+        .filter(|d| !d.is_empty())
+        .map(|d| d.trim_end_matches('L').parse().ok())
+        .collect()
+}
+
 fn is_checksum(e: &std::io::Error) -> bool {
     e.to_string() == "Invalid checksum"
 }

@@ -449,8 +449,17 @@ fn data_beyond_the_shape_and_uncountable_shapes_are_refused() {
     load_error(
         dir.path(),
         &e,
-        &[
-            "template: shape [18446744073709551615, 3] of '<f4' needs more bytes than can be counted",
-        ],
+        &["template: shape [18446744073709551615, 3] holds more elements than 64 bits count"],
+    );
+    // Elements that 64 bits count, bytes that they do not.
+    let mut e = entries();
+    let npy = entry(&mut e, "template");
+    let (dict, body) = split(npy);
+    let dict = dict.replace("(26719, 3, )", "(4611686018427387904, 3, )");
+    *npy = join(&dict, body);
+    load_error(
+        dir.path(),
+        &e,
+        &["template: shape [4611686018427387904, 3] of '<f4' needs more bytes than can be counted"],
     );
 }

@@ -373,7 +373,12 @@ fn json_kind(v: &serde_json::Value) -> &'static str {
 /// A C-ordered 2-D float64 or float32 `.npy` array as (K, its N·K values as f64); the
 /// errors say what is wrong with the array (the caller names the file).
 fn read_npy_f64(bytes: &[u8]) -> Result<(usize, Vec<f64>)> {
-    let npy = npyz::NpyFile::new(bytes).context("not a .npy file (its header cannot be read)")?;
+    let mut data = bytes;
+    let npy = match facefit_model::file::npy_header(&mut data) {
+        Ok(header) => npyz::NpyFile::with_header(header, data),
+        Err(e) if e.kind() == std::io::ErrorKind::FileTooLarge => bail!("{e}"),
+        Err(e) => return Err(e).context("not a .npy file (its header cannot be read)"),
+    };
     let shape = npy.shape().to_vec();
     if shape.len() != 2 {
         bail!("shape {shape:?}, expected [N, K]");
