@@ -135,7 +135,7 @@ fn bad_params_fail_clearly_and_keep_the_old_output() {
             "pose.jaw: expected 3 angles [x, y, z] (radians), found 1",
         ),
         // An array would be read as the fields by position: `[]` posed the template.
-        ("[]", "a JSON array, expected an object"),
+        ("[]", "an array, expected an object"),
         (
             r#"{"expression": {"jawopen": 0.5}}"#,
             "expression.jawopen: no such expression in the model (did you mean jawOpen?)",

@@ -163,15 +163,15 @@ impl PoseParams {
     }
 }
 
-/// What a JSON value is, for a message: "a JSON array", "a number", ….
-fn json_kind(v: &serde_json::Value) -> &'static str {
+/// What a JSON value is, for a message: "an array", "a number", "null", ….
+pub fn json_kind(v: &serde_json::Value) -> &'static str {
     match v {
         serde_json::Value::Null => "null",
         serde_json::Value::Bool(_) => "a boolean",
         serde_json::Value::Number(_) => "a number",
         serde_json::Value::String(_) => "a string",
-        serde_json::Value::Array(_) => "a JSON array",
-        serde_json::Value::Object(_) => "a JSON object",
+        serde_json::Value::Array(_) => "an array",
+        serde_json::Value::Object(_) => "an object",
     }
 }
 
@@ -273,10 +273,7 @@ mod tests {
         // An array is not read as the struct's fields by position.
         std::fs::write(&path, "[]").unwrap();
         let shown = PoseParams::read(&path).unwrap_err().to_string();
-        assert!(
-            shown.contains("a JSON array, expected an object"),
-            "{shown}"
-        );
+        assert!(shown.contains("an array, expected an object"), "{shown}");
         std::fs::write(&path, r#"{"identity": [1e999]}"#).unwrap();
         let shown = PoseParams::read(&path).unwrap_err().to_string();
         assert!(

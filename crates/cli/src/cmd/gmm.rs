@@ -2,6 +2,7 @@
 //! initialisation, restarts, a covariance floor; BIC selection with `--components auto`).
 
 use anyhow::{Context, Result, bail};
+use facefit_model::params::json_kind;
 use facefit_sampler::{
     CovarianceType, GmmConfig, PriorFitSummary, max_supported_components, min_samples_per_component,
 };
@@ -356,18 +357,6 @@ pub fn read_coefficients(path: &Path) -> Result<Mat<f64>> {
         );
     }
     Ok(Mat::from_fn(n, k, |r, c| rows[r][c]))
-}
-
-/// What a JSON value is, for a message: `a string`, `an object`, `null`.
-fn json_kind(v: &serde_json::Value) -> &'static str {
-    match v {
-        serde_json::Value::Null => "null",
-        serde_json::Value::Bool(_) => "a boolean",
-        serde_json::Value::Number(_) => "a number",
-        serde_json::Value::String(_) => "a string",
-        serde_json::Value::Array(_) => "an array",
-        serde_json::Value::Object(_) => "an object",
-    }
 }
 
 /// A C-ordered 2-D float64 or float32 `.npy` array as (K, its N·K values as f64); the
