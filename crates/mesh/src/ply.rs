@@ -274,6 +274,14 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<Mesh, MeshError> {
             }
         }
     }
+    // What the header declares, for the messages about data beyond it.
+    let declared = || -> Vec<String> {
+        header
+            .elements
+            .values()
+            .map(|d| plural(&d.name, d.count))
+            .collect()
+    };
     if header.encoding == Encoding::Ascii {
         let extra = payload
             .split(|&b| b == b'\n')
@@ -282,11 +290,6 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<Mesh, MeshError> {
         if let Some((k, text)) = extra {
             let text = String::from_utf8_lossy(text);
             let words: Vec<&str> = text.split_ascii_whitespace().collect();
-            let declared: Vec<String> = header
-                .elements
-                .values()
-                .map(|d| plural(&d.name, d.count))
-                .collect();
             let hint = header
                 .elements
                 .values()
@@ -303,18 +306,13 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<Mesh, MeshError> {
                 format!(
                     "'{}' follows all the data the header declares ({}){hint}",
                     shorten(&text),
-                    declared.join(", ")
+                    declared().join(", ")
                 ),
             ));
         }
     } else if !payload.iter().all(u8::is_ascii_whitespace) {
         // Bytes after the last declared element are elements the header does not count
         // (a count written too low), which would be dropped without a word.
-        let declared: Vec<String> = header
-            .elements
-            .values()
-            .map(|d| plural(&d.name, d.count))
-            .collect();
         let hint = header
             .elements
             .values()
@@ -349,7 +347,7 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<Mesh, MeshError> {
                 "{} bytes follow all the data the header declares ({}); expected the file \
                  to end there{hint}",
                 payload.len(),
-                declared.join(", ")
+                declared().join(", ")
             ),
         ));
     }
