@@ -468,15 +468,7 @@ fn subdivide_refuses_files_that_are_not_meshes_and_levels_beyond_memory() {
     let renamed = d.join("renamed.obj");
     std::fs::copy(&ply, &renamed).unwrap();
     let garbage = d.join("garbage.obj");
-    let mut state = 0x9e37_79b9_7f4a_7c15u64;
-    let bytes: Vec<u8> = (0..2500)
-        .map(|_| {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 56) as u8
-        })
-        .collect();
+    let bytes = facefit_testdata::garbage_bytes(0x9e37_79b9_7f4a_7c15u64, 2500);
     std::fs::write(&garbage, bytes).unwrap();
     let empty = d.join("empty.obj");
     std::fs::write(&empty, "").unwrap();

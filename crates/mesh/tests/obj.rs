@@ -304,15 +304,7 @@ fn content_that_is_not_obj_is_refused_not_read_as_an_empty_mesh() {
     assert_refused(&ply, &["looks like a PLY file"]);
     assert_refused(b"ply\r\nformat ascii 1.0\r\n", &["looks like a PLY file"]);
     // Binary data: random bytes (NULs included), and control characters without a NUL.
-    let mut state = 0x2545_f491_4f6c_dd1du64;
-    let garbage: Vec<u8> = (0..2500)
-        .map(|_| {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 56) as u8
-        })
-        .collect();
+    let garbage = facefit_testdata::garbage_bytes(0x2545_f491_4f6c_dd1du64, 2500);
     assert_refused(&garbage, &["not a text OBJ file", "binary data"]);
     let controls: Vec<u8> = (0..400u32)
         .map(|i| [b'a', 0x01, 0x02, b' '][i as usize % 4])

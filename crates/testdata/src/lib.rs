@@ -93,3 +93,17 @@ pub fn ict_dir() -> PathBuf {
 pub fn ict_license() -> PathBuf {
     shared_dir().join("ict-facekit").join("LICENSE")
 }
+
+/// `n` pseudo-random bytes from `seed` (xorshift64; NULs and every other value occur), for
+/// tests that feed readers binary garbage.
+pub fn garbage_bytes(seed: u64, n: usize) -> Vec<u8> {
+    let mut state = seed.max(1);
+    (0..n)
+        .map(|_| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 56) as u8
+        })
+        .collect()
+}
