@@ -258,7 +258,8 @@ fn misshapen_coefficient_files_say_what_was_expected() {
 }
 
 /// `--out` is checked before the fit: a folder or a missing folder is refused naming the
-/// flag, and the coefficients file itself is never replaced by the prior.
+/// flag, and the coefficients file itself (by any name, a hard link too) is never replaced
+/// by the prior.
 #[test]
 fn out_is_checked_before_the_fit_and_never_replaces_the_coefficients() {
     let dir = tempfile::tempdir().unwrap();
@@ -270,6 +271,8 @@ fn out_is_checked_before_the_fit_and_never_replaces_the_coefficients() {
     std::fs::create_dir(&folder).unwrap();
     let missing = dir.path().join("no/prior.json");
     let same = dir.path().join(".").join("params.json");
+    let linked = dir.path().join("linked.json");
+    std::fs::hard_link(&coeffs, &linked).unwrap();
     for (out, expect) in [
         (
             &folder,
@@ -286,6 +289,10 @@ fn out_is_checked_before_the_fit_and_never_replaces_the_coefficients() {
         (
             &same,
             format!("--out {}: is the --coeffs file", same.display()),
+        ),
+        (
+            &linked,
+            format!("--out {}: is the --coeffs file", linked.display()),
         ),
     ] {
         let o = facefit(&[

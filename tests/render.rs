@@ -1538,9 +1538,13 @@ fn lighting_command_refuses_to_write_over_its_panorama_or_its_picture() {
         c.output().unwrap()
     };
     let dotted = tmp.path().join(".").join("sky.hdr");
+    // Another name for the same file: the JSON written there would replace the panorama.
+    let linked = tmp.path().join("linked.json");
+    std::fs::hard_link(&hdri, &linked).unwrap();
     for (out, pic, want) in [
         (&hdri, None, "is the panorama given as --hdri"),
         (&dotted, None, "is the panorama given as --hdri"),
+        (&linked, None, "is the panorama given as --hdri"),
         (&picture, Some(&picture), "is also the --picture"),
     ] {
         let o = run(out, pic.map(PathBuf::as_path));

@@ -127,6 +127,35 @@ pub fn check_mesh_output(path: &Path, flag: &str) -> Result<facefit_mesh::MeshFo
     facefit_mesh::check_mesh_destination(path).with_context(|| flag.to_string())
 }
 
+/// Whether `a` and `b` name the same file, so that writing one would destroy the other:
+/// where both exist, the same file on disk (on Unix the same device and inode, so a hard
+/// link counts; elsewhere the same resolved path); otherwise the same path once their
+/// folders are resolved (either may not exist yet).
+pub fn same_file(a: &Path, b: &Path) -> bool {
+    if let (Ok(x), Ok(y)) = (std::fs::metadata(a), std::fs::metadata(b)) {
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::MetadataExt;
+            return (x.dev(), x.ino()) == (y.dev(), y.ino());
+        }
+        #[cfg(not(unix))]
+        let _ = (x, y);
+    }
+    let resolve = |p: &Path| {
+        p.canonicalize().ok().or_else(|| {
+            let dir = match p.parent() {
+                Some(d) if !d.as_os_str().is_empty() => d,
+                _ => Path::new("."),
+            };
+            Some(dir.canonicalize().ok()?.join(p.file_name()?))
+        })
+    };
+    match (resolve(a), resolve(b)) {
+        (Some(x), Some(y)) => x == y,
+        _ => a == b,
+    }
+}
+
 /// Stages pretty JSON ([`facefit_mesh::stage`]): written beside `path`, in place once
 /// committed. The folder must exist.
 pub fn stage_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<facefit_mesh::Staged> {

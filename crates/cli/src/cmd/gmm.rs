@@ -107,7 +107,7 @@ pub fn run(args: Args) -> Result<()> {
     // Before the fit: a folder, a missing folder or the coefficients themselves at `--out`
     // are refused before any work, and before the prior replaces anything.
     crate::check_output(&args.out, "--out")?;
-    if same_file(&args.out, &args.coeffs) {
+    if crate::same_file(&args.out, &args.coeffs) {
         bail!(
             "--out {}: is the --coeffs file; the prior would replace the coefficients it is \
              fitted to: name another file",
@@ -226,14 +226,6 @@ pub fn run(args: Args) -> Result<()> {
         args.out.display()
     ));
     Ok(())
-}
-
-/// Whether `a` and `b` name the same existing file.
-fn same_file(a: &Path, b: &Path) -> bool {
-    match (a.canonicalize(), b.canonicalize()) {
-        (Ok(x), Ok(y)) => x == y,
-        _ => false,
-    }
 }
 
 /// Reads coefficients `[N, K]` from `.npy` or JSON; errors name the file and entry.

@@ -170,24 +170,6 @@ fn lighting_picture(
     img
 }
 
-/// Whether `a` and `b` name the same file: the same path once their folders are resolved
-/// (either may not exist yet), or, where both exist, the same file.
-fn same_file(a: &std::path::Path, b: &std::path::Path) -> bool {
-    let resolve = |p: &std::path::Path| {
-        p.canonicalize().ok().or_else(|| {
-            let dir = match p.parent() {
-                Some(d) if !d.as_os_str().is_empty() => d,
-                _ => std::path::Path::new("."),
-            };
-            Some(dir.canonicalize().ok()?.join(p.file_name()?))
-        })
-    };
-    match (resolve(a), resolve(b)) {
-        (Some(x), Some(y)) => x == y,
-        _ => a == b,
-    }
-}
-
 /// The panorama at about 128 pixels wide for the irradiance check: box-filtered down
 /// ([`Panorama::downsampled`]), or, when narrower, each pixel repeated over a block (the
 /// same piecewise-constant sky the coefficients are exact for), since the check sums
@@ -228,7 +210,7 @@ pub fn run(args: Args) -> Result<()> {
         crate::check_output(out, "--out")?;
         // Written over the panorama, the JSON would destroy it; written where the picture
         // goes, the picture would replace it after it was reported written.
-        if same_file(out, &args.hdri) {
+        if crate::same_file(out, &args.hdri) {
             bail!(
                 "--out {}: is the panorama given as --hdri; name another file for the \
                  coefficients (such as {})",
@@ -236,7 +218,7 @@ pub fn run(args: Args) -> Result<()> {
                 out.with_extension("json").display()
             );
         }
-        if let Some(p) = args.picture.as_deref().filter(|p| same_file(out, p)) {
+        if let Some(p) = args.picture.as_deref().filter(|p| crate::same_file(out, p)) {
             bail!(
                 "--out {}: is also the --picture {}; name two files, the coefficients' \
                  JSON and the PNG",

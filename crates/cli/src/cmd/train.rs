@@ -645,7 +645,7 @@ pub fn run(args: Args) -> Result<()> {
     let into_itself = args
         .resume
         .as_deref()
-        .is_some_and(|dir| same_folder(dir, &args.out));
+        .is_some_and(|dir| crate::same_file(dir, &args.out));
     if !present.is_empty() && !args.overwrite && !into_itself {
         let what = present.join(", ");
         let out = args.out.display();
@@ -998,14 +998,6 @@ fn remove_run_outputs(out: &Path) -> Result<()> {
     // Only where empty: a file of the user's in it stays.
     let _ = std::fs::remove_dir(out.join("report"));
     Ok(())
-}
-
-/// Whether `a` and `b` name the same existing folder.
-fn same_folder(a: &Path, b: &Path) -> bool {
-    match (a.canonicalize(), b.canonicalize()) {
-        (Ok(x), Ok(y)) => x == y,
-        _ => false,
-    }
 }
 
 /// For a run resumed at `iteration` into another folder: writes the lines of iterations
