@@ -421,8 +421,8 @@ fn thin_components_are_refused() {
     }
 }
 
-/// A .npy cut short says so, with the bytes it needs and finds; a dtype that is not a
-/// float is named.
+/// A .npy cut short, or with bytes after its data, says so, with the bytes it needs and
+/// finds; a dtype that is not a float is named.
 #[test]
 fn truncated_or_integer_npy_is_refused() {
     let dir = tempfile::tempdir().unwrap();
@@ -454,6 +454,9 @@ fn truncated_or_integer_npy_is_refused() {
     huge_bytes.extend_from_slice(&bytes[header - 1..]);
     assert_eq!(huge_bytes.len(), bytes.len());
     std::fs::write(&huge, &huge_bytes).unwrap();
+    // Bytes after the data: a shape that undercounts the rows, or two files run together.
+    let long = dir.path().join("long.npy");
+    std::fs::write(&long, [&bytes[..], &bytes[header..header + 24]].concat()).unwrap();
     let cut = dir.path().join("cut.npy");
     std::fs::write(&cut, &bytes[..30]).unwrap();
     for (file, expect) in [
@@ -473,6 +476,12 @@ fn truncated_or_integer_npy_is_refused() {
                  data after its header, found {}",
                 500 - header
             ),
+        ),
+        (
+            &long,
+            "long.npy: 24 bytes after the data: a '<f8' array of shape [200, 3] is 4800 bytes \
+             after its header, found 4824"
+                .to_string(),
         ),
         (
             &ints,

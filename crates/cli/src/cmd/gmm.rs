@@ -351,8 +351,8 @@ pub fn read_coefficients(path: &Path) -> Result<Mat<f64>> {
     Ok(Mat::from_fn(n, k, |r, c| rows[r][c]))
 }
 
-/// A C-ordered 2-D float64 or float32 `.npy` array as (K, its N·K values as f64); the
-/// errors say what is wrong with the array (the caller names the file).
+/// A C-ordered 2-D float64 or float32 `.npy` array as (K, its N·K values as f64), with no
+/// bytes after the data; the errors say what is wrong with the array (the caller names the file).
 fn read_npy_f64(bytes: &[u8]) -> Result<(usize, Vec<f64>)> {
     let mut data = bytes;
     let npy = match facefit_model::file::npy_header(&mut data) {
@@ -392,6 +392,17 @@ fn read_npy_f64(bytes: &[u8]) -> Result<(usize, Vec<f64>)> {
         bail!(
             "truncated: a {descr} array of shape {shape:?} needs {want} bytes of data after \
              its header, found {}",
+            data.len()
+        );
+    }
+    if (data.len() as u64) > want {
+        // numpy writes nothing after the array: more bytes mean a shape that undercounts
+        // the data (rows that would be silently left out) or two files run together.
+        bail!(
+            "{} bytes after the data: a {descr} array of shape {shape:?} is {want} bytes \
+             after its header, found {}; expected the file to end with the array, as \
+             np.save writes it",
+            data.len() as u64 - want,
             data.len()
         );
     }
