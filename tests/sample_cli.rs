@@ -233,8 +233,8 @@ fn sampling_again_never_mixes_two_batches() {
 
 /// A prior whose draws overflow (σ√Σ past f64) would give specs with `null` in place of
 /// numbers, which no reader takes back: refused before anything is written, even with
-/// `--overwrite`, naming the scene, the field and the inputs; an invalid configuration
-/// is named as its file.
+/// `--overwrite`, naming the scene, the field and the inputs; an invalid configuration,
+/// or one written for another model, is named as its file.
 #[test]
 fn overflowing_draws_write_nothing_and_config_errors_name_the_file() {
     let dir = tempfile::tempdir().unwrap();
@@ -306,4 +306,69 @@ fn overflowing_draws_write_nothing_and_config_errors_name_the_file() {
         "{err}"
     );
     assert!(!dir.path().join("000000.ply").exists());
+
+    // A configuration written for another model: its K and expression names are refused,
+    // its model path is replaced with a note.
+    let k = facefit_model::file::load(Path::new(&m)).unwrap();
+    let mc = Path::new(&m).canonicalize().unwrap().display().to_string();
+    let mut names = k.expression_names.clone();
+    names.swap(0, 1);
+    for (config, want) in [
+        (
+            format!(r#"{{"identity_dim": {}}}"#, k.n_identity() + 1),
+            format!(
+                "identity_dim is {}, but --model {} has K = {} identity modes",
+                k.n_identity() + 1,
+                mc,
+                k.n_identity()
+            ),
+        ),
+        (
+            serde_json::json!({ "expression_names": names }).to_string(),
+            format!(
+                "expression_names ({n} names) differ from --model {mc} ({n} names) at [0]: {:?} \
+                 there, {:?} in the model",
+                names[0],
+                k.expression_names[0],
+                n = names.len()
+            ),
+        ),
+    ] {
+        std::fs::write(&c, &config).unwrap();
+        let o = sample(&["--config", s(&c), "--overwrite"]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains(&format!("--config {}: {want}", c.display())),
+            "{config}: {err}"
+        );
+        assert_eq!(std::fs::read(out.join("000000.json")).unwrap(), before);
+    }
+    let same = serde_json::json!({
+        "model": { "path": "elsewhere/model.npz" },
+        "identity_dim": k.n_identity(),
+        "expression_names": k.expression_names,
+    });
+    std::fs::write(&c, same.to_string()).unwrap();
+    let o = sample(&["--config", s(&c), "--overwrite"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains(&format!(
+            "note: --config {} names the model elsewhere/model.npz; the scenes are sampled \
+             for --model",
+            c.display()
+        )),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    assert_eq!(std::fs::read(out.join("000000.json")).unwrap(), before);
+    // The same model, named as --model names it: no note.
+    let same = serde_json::json!({ "model": { "path": m } });
+    std::fs::write(&c, same.to_string()).unwrap();
+    let o = sample(&["--config", s(&c), "--overwrite"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        !String::from_utf8_lossy(&o.stdout).contains("note:"),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
 }

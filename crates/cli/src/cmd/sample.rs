@@ -35,6 +35,8 @@ pub struct Args {
     #[arg(long)]
     pub assets: Option<PathBuf>,
     /// Sampler configuration (JSON: every distribution); default: the documented defaults.
+    /// Its `model`, `identity_dim` and `expression_names` come from --model: where the file
+    /// sets the last two they must agree with it.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// HDR panoramas for the starter library (NAME.hdr); default `<repo>`/../shared/hdri.
@@ -169,6 +171,9 @@ pub fn config_for(
     // Absolute, so that the specs render from any working directory.
     let model_path = std::fs::canonicalize(model_path)
         .with_context(|| format!("--model {}", model_path.display()))?;
+    if let Some(p) = base {
+        check_config_matches_model(&c, model, p, &model_path)?;
+    }
     c.model = ModelRef {
         path: model_path.display().to_string(),
         hash: None,
@@ -191,6 +196,60 @@ pub fn config_for(
     clamp(&mut c.pose.gaze, EYE_L);
     clamp(&mut c.pose.jaw, JAW);
     Ok(c)
+}
+
+/// What a `--config` file says of the model must be true of `--model`, which fills these
+/// fields: a K or expression list of another model is refused (the file's distributions
+/// were written for that model), another model's path is replaced with a note.
+fn check_config_matches_model(
+    c: &SamplerConfig,
+    model: &FaceModel,
+    config: &Path,
+    model_path: &Path,
+) -> Result<()> {
+    let fix = "leave the field out (sample fills it from --model) or give the model the \
+               configuration was written for";
+    if c.identity_dim != 0 && c.identity_dim != model.n_identity() {
+        bail!(
+            "--config {}: identity_dim is {}, but --model {} has K = {} identity modes; {fix}",
+            config.display(),
+            c.identity_dim,
+            model_path.display(),
+            model.n_identity()
+        );
+    }
+    if !c.expression_names.is_empty() && c.expression_names != model.expression_names {
+        let (i, found, want) = (0..)
+            .map(|i| {
+                (
+                    i,
+                    c.expression_names.get(i).map(String::as_str),
+                    model.expression_names.get(i).map(String::as_str),
+                )
+            })
+            .find(|(_, a, b)| a != b)
+            .expect("the lists differ");
+        let word = |n: Option<&str>| n.map_or_else(|| "nothing".to_string(), |n| format!("{n:?}"));
+        bail!(
+            "--config {}: expression_names ({} names) differ from --model {} ({} names) at \
+             [{i}]: {} there, {} in the model; {fix}",
+            config.display(),
+            c.expression_names.len(),
+            model_path.display(),
+            model.expression_names.len(),
+            word(found),
+            word(want)
+        );
+    }
+    if !c.model.path.is_empty() && !crate::same_file(Path::new(&c.model.path), model_path) {
+        crate::say(&format!(
+            "note: --config {} names the model {}; the scenes are sampled for --model {}",
+            config.display(),
+            c.model.path,
+            model_path.display()
+        ));
+    }
+    Ok(())
 }
 
 /// The posed control mesh of a scene.
