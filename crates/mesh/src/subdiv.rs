@@ -88,8 +88,9 @@ impl Subdivider {
     /// When the topology has UVs, they are refined linearly and stored in the refined
     /// topology; its material groups are carried over to the child faces.
     ///
-    /// Errors: a face with fewer than 3 corners, a vertex index `>= n_vertices`, or UV
-    /// indices that do not match the corners or the UV list.
+    /// Errors: a face with fewer than 3 corners, a vertex index `>= n_vertices`, a face that
+    /// names one vertex at two corners ([`Topology::repeated_corner`]), or UV indices that
+    /// do not match the corners or the UV list.
     pub fn new(topology: &Topology, levels: usize, n_vertices: usize) -> Result<Self, MeshError> {
         validate(topology, n_vertices)?;
         let mut level = LevelTopology {
@@ -312,6 +313,13 @@ fn validate(t: &Topology, n_vertices: usize) -> Result<(), MeshError> {
     {
         return Err(invalid(format!(
             "corner {c} names vertex {v}, but there are {n_vertices} vertices"
+        )));
+    }
+    if let Some((f, v)) = t.repeated_corner() {
+        return Err(invalid(format!(
+            "face {f} names vertex {v} at more than one corner ({:?}); expected distinct \
+             vertices, as a polygon has",
+            t.face(f)
         )));
     }
     if !t.face_uvs.is_empty() {

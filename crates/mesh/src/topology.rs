@@ -55,6 +55,20 @@ impl Topology {
         &self.face_vertices[self.face_offsets[f]..self.face_offsets[f + 1]]
     }
 
+    /// The first face that names one vertex at more than one of its corners, with that
+    /// vertex (0-based). Catmull-Clark's rules, as Blender and OpenSubdiv apply them, take
+    /// a face's corners as distinct vertices: one named twice makes an edge from a vertex
+    /// to itself.
+    pub fn repeated_corner(&self) -> Option<(usize, u32)> {
+        let mut face = Vec::new();
+        (0..self.n_faces()).find_map(|f| {
+            face.clear();
+            face.extend_from_slice(self.face(f));
+            face.sort_unstable();
+            face.windows(2).find(|w| w[0] == w[1]).map(|w| (f, w[0]))
+        })
+    }
+
     /// Iterator over all faces as slices of vertex indices.
     pub fn faces(&self) -> impl Iterator<Item = &[u32]> + '_ {
         self.face_offsets

@@ -173,6 +173,7 @@ fn uvs_are_refined_linearly_per_corner() {
     }
 }
 
+/// Faces of under three corners, out-of-range vertices and repeated corners are errors.
 #[test]
 fn invalid_topology_is_an_error_not_a_panic() {
     let t = Topology::from_polygons(&[[0u32, 1, 7]]);
@@ -180,6 +181,17 @@ fn invalid_topology_is_an_error_not_a_panic() {
     assert!(err.contains("vertex 7"), "{err}");
     let t = Topology::from_polygons(&[[0u32, 1]]);
     assert!(Subdivider::new(&t, 1, 3).is_err());
+    // A vertex at two corners of one face (a triangle written as a quad), after a good face.
+    let t = Topology::from_polygons(&[vec![0u32, 1, 2], vec![1, 3, 2, 2]]);
+    assert_eq!(t.repeated_corner(), Some((1, 2)));
+    let err = Subdivider::new(&t, 1, 4).unwrap_err().to_string();
+    assert!(
+        err.contains("face 1 names vertex 2 at more than one corner ([1, 3, 2, 2])"),
+        "{err}"
+    );
+    let t = Topology::from_polygons(&[vec![0u32, 1, 2], vec![1, 3, 2]]);
+    assert_eq!(t.repeated_corner(), None);
+    assert!(Subdivider::new(&t, 1, 4).is_ok());
 }
 
 /// Minimal OBJ reader (v, vt and f lines) for the ICT template.

@@ -49,15 +49,6 @@ fn refined_counts(mesh: &facefit_mesh::Mesh, levels: usize) -> (f64, f64) {
     (v, f)
 }
 
-/// The first face that names a vertex at more than one of its corners, with that vertex.
-fn repeated_corner(topology: &facefit_mesh::Topology) -> Option<(usize, u32)> {
-    (0..topology.n_faces()).find_map(|f| {
-        let mut face = topology.face(f).to_vec();
-        face.sort_unstable();
-        face.windows(2).find(|w| w[0] == w[1]).map(|w| (f, w[0]))
-    })
-}
-
 /// The memory available now (Linux `MemAvailable`), if known.
 fn available_bytes() -> Option<f64> {
     let text = std::fs::read_to_string("/proc/meminfo").ok()?;
@@ -86,9 +77,8 @@ pub fn run(args: Args) -> Result<()> {
             mesh.n_vertices()
         );
     }
-    if let Some((f, v)) = repeated_corner(&mesh.topology) {
-        // Catmull-Clark's rules (and Blender, whose surface this is) take a face's corners
-        // as distinct vertices: one named twice makes an edge from a vertex to itself.
+    if let Some((f, v)) = mesh.topology.repeated_corner() {
+        // Refused by `Subdivider::new` too; here with the file and lines counted from 1.
         let corners: Vec<String> = mesh
             .topology
             .face(f)
