@@ -233,8 +233,8 @@ fn sampling_again_never_mixes_two_batches() {
 
 /// A prior whose draws overflow (σ√Σ past f64) would give specs with `null` in place of
 /// numbers, which no reader takes back: refused before anything is written, even with
-/// `--overwrite`, naming the scene, the field and the inputs; an invalid configuration,
-/// or one written for another model, is named as its file.
+/// `--overwrite` and however many scenes are asked for, naming the scene, the field and the
+/// inputs; an invalid configuration, or one written for another model, is named as its file.
 #[test]
 fn overflowing_draws_write_nothing_and_config_errors_name_the_file() {
     let dir = tempfile::tempdir().unwrap();
@@ -276,6 +276,29 @@ fn overflowing_draws_write_nothing_and_config_errors_name_the_file() {
         err.contains("scene 0: identity[3]: must be a finite number")
             && err.contains(&format!("--prior {}", p.display())),
         "{err}"
+    );
+    assert_eq!(std::fs::read(out.join("000000.json")).unwrap(), before);
+    // The checks hold nothing per scene: a count far past what memory could hold is
+    // refused at its first overflowing scene, not aborted allocating for every scene.
+    let o = facegen(&[
+        "sample",
+        "--model",
+        &m,
+        "--hdri-dir",
+        &h,
+        "--count",
+        "100000000000",
+        "--no-meshes",
+        "--prior",
+        s(&p),
+        "--out",
+        s(&out),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        o.status.code() == Some(1) && err.contains("scene 0: identity[3]: must be a finite number"),
+        "{:?}: {err}",
+        o.status
     );
     assert_eq!(std::fs::read(out.join("000000.json")).unwrap(), before);
 

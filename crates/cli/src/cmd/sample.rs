@@ -342,26 +342,34 @@ pub fn run(args: Args) -> Result<()> {
             None => e,
         })?;
     let sampler = SceneSampler::new(&config, &libraries)?;
-    let indices: Vec<u64> = (args.start..end).collect();
-    let specs: Vec<SceneSpec> = indices
-        .par_iter()
-        .map(|&i| sampler.sample(args.seed, i))
-        .collect();
+    let bar = ProgressBar::new(args.count).with_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} scenes, {per_sec}, ETA {eta}")
+            .expect("valid template"),
+    );
+    bar.set_message("checking");
+    // Scene `i` is a function of (seed, i) alone, so each pass samples it afresh: memory
+    // stays flat however many scenes are asked for, and nothing is written before every
+    // scene has been checked.
+    let scenes = || (args.start..end).into_par_iter();
     // A spec the renderer would refuse (a number that overflowed: a prior's mean, variance
     // or sigma, or a configured distribution, too large) is refused before anything is
     // written, naming the scene and the field.
-    if let Some((spec, e)) = specs
-        .par_iter()
-        .find_map_first(|spec| spec.validate().err().map(|e| (spec, e)))
-    {
+    if let Some((i, e)) = scenes().find_map_first(|i| {
+        bar.inc(1);
+        sampler
+            .sample(args.seed, i)
+            .validate()
+            .err()
+            .map(|e| (i, e))
+    }) {
+        bar.finish_and_clear();
         let inputs: Vec<String> = [("--prior", &args.prior), ("--config", &args.config)]
             .into_iter()
             .filter_map(|(flag, p)| p.as_ref().map(|p| format!("{flag} {}", p.display())))
             .collect();
         bail!(
-            "scene {}: {e}: a sampled value overflowed; a mean, variance, sigma or range in {} \
+            "scene {i}: {e}: a sampled value overflowed; a mean, variance, sigma or range in {} \
              is too large",
-            spec.index,
             if inputs.is_empty() {
                 "the defaults".to_string()
             } else {
@@ -369,8 +377,9 @@ pub fn run(args: Args) -> Result<()> {
             }
         );
     }
-    if !args.overwrite {
-        refuse_other_specs(&args.out, &specs)?;
+    if !args.overwrite && args.out.is_dir() {
+        refuse_other_specs(&args.out, &sampler, args.seed, args.start..end)
+            .inspect_err(|_| bar.finish_and_clear())?;
     }
     if args.assets.is_none() {
         write_starter_grooms(
@@ -385,13 +394,10 @@ pub fn run(args: Args) -> Result<()> {
             .with_context(|| format!("{}: cannot create", args.out.display()))?;
     }
     let ev = Evaluator::<f64>::new(&model);
-    let bar = ProgressBar::new(args.count).with_style(
-        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} scenes, {per_sec}, ETA {eta}")
-            .expect("valid template"),
-    );
+    bar.reset();
     bar.set_message("sampling");
-    specs.par_iter().try_for_each(|spec| -> Result<()> {
-        let i = spec.index;
+    scenes().try_for_each(|i| -> Result<()> {
+        let spec = &sampler.sample(args.seed, i);
         if !args.no_meshes {
             let path = args.out.join(&spec.mesh);
             let mesh = facefit_mesh::Mesh {
@@ -424,24 +430,29 @@ fn spec_file_name(index: u64) -> String {
     format!("{index:06}.json")
 }
 
-/// Refuses, before anything is written, an `out` folder holding a spec for one of these
-/// scenes that differs from it (sampled with another seed, model or library): replacing
-/// it would leave renders and specs of two batches side by side. Specs that are the same
-/// (the same command run again) are fine.
-fn refuse_other_specs(out: &Path, specs: &[SceneSpec]) -> Result<()> {
-    let clash = specs.par_iter().find_first(|spec| {
-        let path = out.join(spec_file_name(spec.index));
-        path.exists() && SceneSpec::from_json_file(&path).ok().as_ref() != Some(spec)
+/// Refuses, before anything is written, an `out` folder holding a spec for one of the
+/// scenes `indices` that differs from what `sampler` draws for it (sampled with another
+/// seed, model or library): replacing it would leave renders and specs of two batches side
+/// by side. Specs that are the same (the same command run again) are fine.
+fn refuse_other_specs(
+    out: &Path,
+    sampler: &SceneSampler,
+    seed: u64,
+    indices: std::ops::Range<u64>,
+) -> Result<()> {
+    let clash = indices.clone().into_par_iter().find_first(|&i| {
+        let path = out.join(spec_file_name(i));
+        path.exists()
+            && SceneSpec::from_json_file(&path).ok().as_ref() != Some(&sampler.sample(seed, i))
     });
-    if let Some(spec) = clash {
+    if let Some(i) = clash {
         bail!(
-            "{} already holds a different spec for scene {} (another seed, model or library); \
+            "{} already holds a different spec for scene {i} (another seed, model or library); \
              sample into another folder, or pass --overwrite to replace the specs of scenes \
              {}..{} (their renders are redone by the next facegen render)",
-            out.join(spec_file_name(spec.index)).display(),
-            spec.index,
-            specs[0].index,
-            specs[specs.len() - 1].index + 1
+            out.join(spec_file_name(i)).display(),
+            indices.start,
+            indices.end
         );
     }
     Ok(())
