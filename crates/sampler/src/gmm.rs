@@ -950,7 +950,7 @@ fn fit_checked(
     let mut resp = vec![0.0; n * n_comp];
     let mut best: Option<Kept> = None;
     let mut failure = None;
-    let mut lower_bounds = Vec::with_capacity(config.n_init);
+    let mut lower_bounds = Vec::new();
     let (mut init_seconds, mut em_seconds, mut total_iterations) = (0.0, 0.0, 0);
     for init in 0..config.n_init {
         let t0 = Instant::now();
