@@ -1160,6 +1160,18 @@ fn now_s() -> f64 {
         .map_or(0.0, |d| d.as_secs_f64())
 }
 
+/// Says on stderr that a scene failed: above the progress bar where one is drawn, and as a
+/// plain line where none is (stderr a file, as in a job array's logs).
+fn say_failed(bar: &ProgressBar, spec_path: &Path, msg: &str) {
+    let line = format!("failed {}: {msg}", spec_path.display());
+    if bar.is_hidden() {
+        use std::io::Write;
+        let _ = writeln!(std::io::stderr().lock(), "{line}");
+    } else {
+        bar.println(line);
+    }
+}
+
 /// Renders every scene of the shard that is not done yet.
 pub fn run(args: Args) -> Result<()> {
     // The scenes first: a folder without any is the caller's mistake, whatever is installed.
@@ -1282,7 +1294,7 @@ pub fn run(args: Args) -> Result<()> {
             Err(e) => {
                 failures += 1;
                 let msg = format!("{e:#}");
-                bar.println(format!("failed {}: {msg}", spec_path.display()));
+                say_failed(&bar, spec_path, &msg);
                 write_log(
                     json!({"event": "failed", "time": now_s(), "scene": spec_path, "error": msg}),
                 );
@@ -1326,7 +1338,7 @@ pub fn run(args: Args) -> Result<()> {
             Err(e) => {
                 failures += 1;
                 let msg = format!("{e:#}");
-                bar.println(format!("failed {}: {msg}", p.spec_path.display()));
+                say_failed(&bar, &p.spec_path, &msg);
                 write_log(
                     json!({"event": "failed", "time": now_s(), "scene": p.spec_path, "error": msg}),
                 );
