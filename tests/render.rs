@@ -207,6 +207,47 @@ fn preview_render_end_to_end_with_schemas() {
     validate("scene.schema.json", &tmp.path().join("scenes/a.json"));
 }
 
+/// An image size past Blender's 65,536 pixels a side, which bpy would clamp silently (the
+/// image no longer the size its intrinsics are for), is refused: as a flag by name, and
+/// where `--resolution` gives a tall spec a height past it, as that scene's failure,
+/// saying the widest it could take.
+#[test]
+fn sizes_past_blenders_limit_are_refused() {
+    if skip() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = write_scene(tmp.path(), "tall", 0, "studio", 64);
+    let mut v = read(&spec);
+    for key in ["render", "camera"] {
+        v[key]["resolution"] = json!([64, 128]);
+    }
+    v["camera"]["intrinsics_px"][1][2] = json!(64.0);
+    std::fs::write(&spec, v.to_string()).unwrap();
+    let (scenes, out) = (tmp.path().join("scenes"), tmp.path().join("out"));
+    for (flag, value) in [("--resolution", "65537"), ("--samples", "16777217")] {
+        let o = facegen(&scenes, &out, &[flag, value]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(flag), "{flag}: {err}");
+        assert!(!out.exists(), "{flag}");
+    }
+    let o = facegen(&scenes, &out, &["--resolution", "40000"]);
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        !o.status.success()
+            && text.contains(
+                "--resolution 40000: at the spec's 64 × 128 pixels the height would be 80000, \
+                 past Blender's 65536; give at most 32768"
+            ),
+        "{text}"
+    );
+    assert!(!out.join("tall").join("annotation.json").exists());
+}
+
 #[test]
 fn labels_agree_with_pixels_and_are_reproducible() {
     if skip() {

@@ -258,6 +258,15 @@ pub enum RenderDevice {
 /// The smallest image side Blender renders, pixels.
 pub const MIN_RESOLUTION: u32 = 4;
 
+/// The largest image side Blender renders, pixels (`RenderSettings.resolution_x`'s hard
+/// maximum: bpy clamps a larger value silently, so the image would not be the size the
+/// annotation's intrinsics are computed for).
+pub const MAX_RESOLUTION: u32 = 65_536;
+
+/// The most path-tracing samples per pixel Cycles takes (`CyclesRenderSettings.samples`'
+/// hard maximum, clamped silently by bpy above it).
+pub const MAX_SAMPLES: u32 = 1 << 24;
+
 /// Render settings copied into every scene.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -284,8 +293,8 @@ impl Default for RenderSettings {
 }
 
 impl RenderSettings {
-    /// Resolution at least [`MIN_RESOLUTION`] pixels a side and samples at least 1; errors
-    /// name `prefix.field`.
+    /// Resolution [`MIN_RESOLUTION`] to [`MAX_RESOLUTION`] pixels a side and samples 1 to
+    /// [`MAX_SAMPLES`]; errors name `prefix.field`.
     pub fn validate(&self, prefix: &str) -> Result<()> {
         if self.resolution.iter().any(|&r| r < MIN_RESOLUTION) {
             return Err(SamplerError::invalid(
@@ -294,6 +303,21 @@ impl RenderSettings {
                     "{:?}: Blender renders at least {MIN_RESOLUTION} × {MIN_RESOLUTION} pixels",
                     self.resolution
                 ),
+            ));
+        }
+        if self.resolution.iter().any(|&r| r > MAX_RESOLUTION) {
+            return Err(SamplerError::invalid(
+                format!("{prefix}.resolution"),
+                format!(
+                    "{:?}: Blender renders at most {MAX_RESOLUTION} pixels a side",
+                    self.resolution
+                ),
+            ));
+        }
+        if self.samples > MAX_SAMPLES {
+            return Err(SamplerError::invalid(
+                format!("{prefix}.samples"),
+                format!("{}: Cycles takes at most {MAX_SAMPLES}", self.samples),
             ));
         }
         if self.samples == 0 {

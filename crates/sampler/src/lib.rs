@@ -23,8 +23,8 @@ pub use assets::{
     HairColourConfig, HairLibrary, SHARED_HDRI_NAMES,
 };
 pub use camera::{
-    Camera, CameraConfig, Illumination, LightingConfig, MIN_RESOLUTION, RenderDevice,
-    RenderSettings,
+    Camera, CameraConfig, Illumination, LightingConfig, MAX_RESOLUTION, MAX_SAMPLES,
+    MIN_RESOLUTION, RenderDevice, RenderSettings,
 };
 pub use error::{Result, SamplerError};
 pub use expression::{ExpressionEntry, ExpressionLibrary};

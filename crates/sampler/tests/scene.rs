@@ -355,7 +355,7 @@ fn spec_checks_accept_sampled_specs_and_name_each_bad_field() {
     }
     let good = sampler.sample(3, 0);
     type Edit = fn(&mut SceneSpec);
-    let cases: [(&str, Edit); 14] = [
+    let cases: [(&str, Edit); 16] = [
         ("version", |s| s.version = 2),
         ("identity[1]", |s| s.identity[1] = f64::NAN),
         ("expression_weights.jawOpen", |s| {
@@ -389,6 +389,14 @@ fn spec_checks_accept_sampled_specs_and_name_each_bad_field() {
             s.camera.intrinsics_px[0][0] *= 1.01
         }),
         ("render.samples", |s| s.render.samples = 0),
+        ("render.samples", |s| {
+            s.render.samples = facefit_sampler::MAX_SAMPLES + 1
+        }),
+        ("render.resolution", |s| {
+            let r = [facefit_sampler::MAX_RESOLUTION + 1, 64];
+            s.render.resolution = r;
+            s.camera.resolution = r;
+        }),
         ("render.resolution", |s| {
             s.render.resolution = [3, 3];
             s.camera.resolution = [3, 3];

@@ -28,7 +28,9 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 use anyhow::{Context, Result, anyhow, bail};
 use facefit_model::groom::{Groom, GroomRegion, mirror_map};
 use facefit_model::{Evaluator, FaceModel};
-use facefit_sampler::{GroomChoice, MIN_RESOLUTION, RenderDevice, SceneSpec, SkyMoments};
+use facefit_sampler::{
+    GroomChoice, MAX_RESOLUTION, MAX_SAMPLES, MIN_RESOLUTION, RenderDevice, SceneSpec, SkyMoments,
+};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{Value, json};
 
@@ -93,11 +95,13 @@ pub struct Args {
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
-    /// Image width in pixels, at least 4 (the height keeps the spec's aspect ratio).
-    #[arg(long, value_parser = clap::value_parser!(u32).range(i64::from(MIN_RESOLUTION)..))]
+    /// Image width in pixels, 4 to 65,536 (the height keeps the spec's aspect ratio and
+    /// must stay within the same limits, Blender's).
+    #[arg(long, value_parser = clap::value_parser!(u32)
+        .range(i64::from(MIN_RESOLUTION)..=i64::from(MAX_RESOLUTION)))]
     pub resolution: Option<u32>,
-    /// Path-tracing samples per pixel (overrides the spec).
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+    /// Path-tracing samples per pixel, 1 to 16,777,216 (overrides the spec).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=i64::from(MAX_SAMPLES)))]
     pub samples: Option<u32>,
     /// Cycles device (overrides the spec; the spec's `gpu` means cuda).
     #[arg(long, value_enum)]
@@ -623,22 +627,33 @@ fn rendered_already(args: &Args, spec_path: &Path, dir: &Path) -> bool {
     };
     let (samples, denoise) = samples_and_denoise(args, &spec);
     annotation["scene_parameters"] == spec_json
-        && annotation["resolution"] == json!(render_resolution(args, &spec))
+        && render_resolution(args, &spec).is_ok_and(|r| annotation["resolution"] == json!(r))
         && annotation["subdivision_levels"] == json!(args.subdivision_levels)
         && annotation["render"]["samples"] == json!(samples)
         && annotation["render"]["denoise"] == json!(denoise)
 }
 
-fn render_resolution(args: &Args, spec: &SceneSpec) -> [u32; 2] {
+/// The image size a scene renders at: the spec's, or `--resolution` wide at the spec's
+/// aspect ratio, then scaled to 64 pixels for `--preview`. Errors where `--resolution`
+/// makes the height pass Blender's limit (which bpy would clamp silently, distorting the
+/// image against the intrinsics in the annotation).
+fn render_resolution(args: &Args, spec: &SceneSpec) -> Result<[u32; 2]> {
     let [w, h] = spec.render.resolution;
     let [w, h] = match args.resolution {
-        Some(r) => [
-            r,
-            ((f64::from(r) * f64::from(h) / f64::from(w)).round() as u32).max(MIN_RESOLUTION),
-        ],
+        Some(r) => {
+            let height = (f64::from(r) * f64::from(h) / f64::from(w)).round();
+            if height > f64::from(MAX_RESOLUTION) {
+                bail!(
+                    "--resolution {r}: at the spec's {w} × {h} pixels the height would be \
+                     {height}, past Blender's {MAX_RESOLUTION}; give at most {}",
+                    (f64::from(MAX_RESOLUTION) * f64::from(w) / f64::from(h)).floor()
+                );
+            }
+            [r, (height as u32).max(MIN_RESOLUTION)]
+        }
         None => [w, h],
     };
-    if args.preview && w.max(h) > 64 {
+    Ok(if args.preview && w.max(h) > 64 {
         let s = 64.0 / f64::from(w.max(h));
         [
             ((f64::from(w) * s).round() as u32).max(MIN_RESOLUTION),
@@ -646,7 +661,7 @@ fn render_resolution(args: &Args, spec: &SceneSpec) -> [u32; 2] {
         ]
     } else {
         [w, h]
-    }
+    })
 }
 
 /// What one batch loads once and every scene shares: the models, grooms and panoramas by
@@ -835,7 +850,7 @@ fn prepare(
     }
     let mut lighting = lighting_sh2(&mut shared.panoramas, &hdri, &spec)?;
 
-    let resolution = render_resolution(args, &spec);
+    let resolution = render_resolution(args, &spec)?;
     let cam = &spec.camera;
     let f_px = cam.focal_length_mm / cam.sensor_width_mm * f64::from(resolution[0]);
     let (r, t) = (
