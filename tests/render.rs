@@ -248,6 +248,29 @@ fn sizes_past_blenders_limit_are_refused() {
     assert!(!out.join("tall").join("annotation.json").exists());
 }
 
+/// A shard past the scenes (a job array larger than the batch) renders nothing and
+/// succeeds, saying so in its log rather than in silence.
+#[test]
+fn a_shard_without_scenes_succeeds_and_says_so() {
+    if skip() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    write_scene(tmp.path(), "a", 0, "studio", 64);
+    write_scene(tmp.path(), "b", 1, "studio", 64);
+    let out = tmp.path().join("out");
+    let o = facegen(&tmp.path().join("scenes"), &out, &["--shard", "3/5"]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success()
+            && stdout.contains("note: shard 3/5 holds none of the 2 scene(s)")
+            && stdout.contains("rendered 0, already done 0, failed 0"),
+        "{stdout}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(!out.join("a").exists() && !out.join("b").exists());
+}
+
 #[test]
 fn labels_agree_with_pixels_and_are_reproducible() {
     if skip() {

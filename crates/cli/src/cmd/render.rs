@@ -1229,12 +1229,22 @@ pub fn run(args: Args) -> Result<()> {
         devices.check(d.name(), &format!("--device {}", d.name()))?;
     }
     let (shard, n_shards) = resolve_shard(args.shard.as_deref(), args.shard_count)?;
+    let n_all = specs.len();
     let specs: Vec<PathBuf> = specs
         .into_iter()
         .enumerate()
         .filter(|(k, _)| k % n_shards == shard)
         .map(|(_, p)| p)
         .collect();
+    if specs.is_empty() {
+        // More shards than scenes (a job array larger than the batch): not an error, but
+        // worth a line in the job's log.
+        crate::say(&format!(
+            "note: shard {shard}/{n_shards} holds none of the {n_all} scene(s) in {} (scene k \
+             goes to shard k mod {n_shards})",
+            args.scenes.display()
+        ));
+    }
     let work = args.out.join(".facegen");
     std::fs::create_dir_all(&work).with_context(|| format!("creating {}", work.display()))?;
     let log_path = args.out.join(format!(
