@@ -1030,6 +1030,23 @@ fn fit_and_evaluate_refuse_mismatched_input_before_any_work() {
         "twice: scan_0000.obj and scan_0000.ply are one scan name in two files",
     );
     kept();
+    // fit: a scan in millimetres (10× the model's centimetres), refused naming it: fitted,
+    // its scale would be absorbed as identity.
+    let mm = d.join("mm");
+    std::fs::create_dir_all(&mm).unwrap();
+    std::fs::copy(d.join("train/scan_0000.ply"), mm.join("scan_0000.ply")).unwrap();
+    let mut mesh = facefit_mesh::read_mesh(d.join("train/scan_0001.ply")).unwrap();
+    for p in &mut mesh.positions {
+        *p = p.map(|x| 10.0 * x);
+    }
+    facefit_mesh::write_mesh(mm.join("scan_0001.ply"), &mesh).unwrap();
+    let e = refused(&mut fit(&mm, &keep), "scan_0001.ply: its vertices lie ");
+    assert!(
+        e.contains("× the model template's")
+            && e.contains("a scan in millimetres is 10× too large"),
+        "{e}"
+    );
+    kept();
     // fit: an output that is a folder, or in a folder that does not exist.
     refused(&mut fit(&d.join("train"), &twice), "--out: ");
     let e = refused(

@@ -33,13 +33,36 @@ pub use trainer::{
     model_fingerprint, scan_fingerprint,
 };
 
-/// Reads scans (OBJ or PLY) and checks each against the model's topology and for finite
-/// coordinates; the error names the file.
+/// A scan's size against the template's, as the ratio of their RMS distances from their
+/// centroids, must lie in `[1 / SCALE_LIMIT, SCALE_LIMIT]`: identities differ in size by
+/// tens of percent, a scan in millimetres is 10× the model's centimetres.
+pub const SCALE_LIMIT: f64 = 2.0;
+
+/// The centroid of `points` and their RMS distance from it.
+fn centroid_and_rms_radius(points: &[[f64; 3]]) -> ([f64; 3], f64) {
+    let n = points.len().max(1) as f64;
+    let mut c = [0.0; 3];
+    for p in points {
+        for a in 0..3 {
+            c[a] += p[a] / n;
+        }
+    }
+    let ss: f64 = points
+        .iter()
+        .map(|p| (0..3).map(|a| (p[a] - c[a]).powi(2)).sum::<f64>())
+        .sum();
+    (c, (ss / n).sqrt())
+}
+
+/// Reads scans (OBJ or PLY) and checks each against the model's topology, for finite
+/// coordinates, and for the model's units (a size within [`SCALE_LIMIT`] of the
+/// template's); the error names the file.
 pub fn read_scans(
     model: &facefit_model::FaceModel,
     paths: &[std::path::PathBuf],
 ) -> Result<Vec<Vec<[f64; 3]>>, FitError> {
     use rayon::prelude::*;
+    let (_, template_radius) = centroid_and_rms_radius(&model.template);
     paths
         .par_iter()
         .map(|p| {
@@ -61,6 +84,24 @@ pub fn read_scans(
                     p.display(),
                     mesh.n_vertices(),
                     model.n_vertices()
+                )));
+            }
+            let (c, radius) = centroid_and_rms_radius(&mesh.positions);
+            let ratio = radius / template_radius;
+            // Fitted as it is, a scan in other units trains a basis that absorbs the scale.
+            if !(1.0 / SCALE_LIMIT..=SCALE_LIMIT).contains(&ratio) {
+                let at = if c.iter().all(|x| x.abs() < 1e6) {
+                    format!("[{:.2}, {:.2}, {:.2}]", c[0], c[1], c[2])
+                } else {
+                    format!("[{:.3e}, {:.3e}, {:.3e}]", c[0], c[1], c[2])
+                };
+                return Err(FitError::Input(format!(
+                    "{}: its vertices lie {radius:.3} cm RMS from their centroid {at}, \
+                     {ratio:.3}× the model template's {template_radius:.3} cm; expected a \
+                     registered scan in the model's units (centimetres: a scan in millimetres \
+                     is 10× too large, one in metres 100× too small) within {SCALE_LIMIT}× of \
+                     its size",
+                    p.display()
                 )));
             }
             Ok(mesh.positions)
