@@ -1047,6 +1047,25 @@ fn fit_and_evaluate_refuse_mismatched_input_before_any_work() {
         "{e}"
     );
     kept();
+    // fit: a scan in other axes (z up: turned 90° about x), refused naming it: no pose
+    // within the neck's limits explains the turn, and the fit would end centimetres off.
+    let z_up = d.join("z_up");
+    std::fs::create_dir_all(&z_up).unwrap();
+    std::fs::copy(d.join("train/scan_0000.ply"), z_up.join("scan_0000.ply")).unwrap();
+    let mut mesh = facefit_mesh::read_mesh(d.join("train/scan_0001.ply")).unwrap();
+    for p in &mut mesh.positions {
+        *p = [p[0], -p[2], p[1]];
+    }
+    facefit_mesh::write_mesh(z_up.join("scan_0001.ply"), &mesh).unwrap();
+    let e = refused(
+        &mut fit(&z_up, &keep),
+        "scan_0001.ply: its best rigid alignment with the model's template turns it by [",
+    );
+    assert!(
+        e.contains("past what the model's neck reaches (x [") && e.contains("y up, z forward"),
+        "{e}"
+    );
+    kept();
     // fit: an output that is a folder, or in a folder that does not exist.
     refused(&mut fit(&d.join("train"), &twice), "--out: ");
     let e = refused(

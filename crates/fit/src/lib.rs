@@ -38,6 +38,12 @@ pub use trainer::{
 /// tens of percent, a scan in millimetres is 10× the model's centimetres.
 pub const SCALE_LIMIT: f64 = 2.0;
 
+/// How far past the neck's limits (per Euler angle) a scan's rigid alignment with the
+/// template may turn it (degrees): the rest of a pose (jaw, expression, identity) moves the
+/// whole-mesh alignment by a few degrees, a scan in other axes (z up, or facing −z) by 90°
+/// or more.
+pub const ROTATION_MARGIN_DEG: f64 = 15.0;
+
 /// The centroid of `points` and their RMS distance from it.
 fn centroid_and_rms_radius(points: &[[f64; 3]]) -> ([f64; 3], f64) {
     let n = points.len().max(1) as f64;
@@ -55,14 +61,16 @@ fn centroid_and_rms_radius(points: &[[f64; 3]]) -> ([f64; 3], f64) {
 }
 
 /// Reads scans (OBJ or PLY) and checks each against the model's topology, for finite
-/// coordinates, and for the model's units (a size within [`SCALE_LIMIT`] of the
-/// template's); the error names the file.
+/// coordinates, for the model's units (a size within [`SCALE_LIMIT`] of the template's)
+/// and for the model's axes (its rigid alignment with the template turns it by no more
+/// than the neck's limits, plus [`ROTATION_MARGIN_DEG`]); the error names the file.
 pub fn read_scans(
     model: &facefit_model::FaceModel,
     paths: &[std::path::PathBuf],
 ) -> Result<Vec<Vec<[f64; 3]>>, FitError> {
     use rayon::prelude::*;
     let (_, template_radius) = centroid_and_rms_radius(&model.template);
+    let neck = &model.skeleton.limits[facefit_model::skeleton::NECK];
     paths
         .par_iter()
         .map(|p| {
@@ -102,6 +110,34 @@ pub fn read_scans(
                      is 10× too large, one in metres 100× too small) within {SCALE_LIMIT}× of \
                      its size",
                     p.display()
+                )));
+            }
+            // Beyond the neck's reach no pose explains the turn: the fit would end far off,
+            // without a word on why.
+            let fit = facefit_model::rig::fit_rigid(&model.template, &mesh.positions);
+            let euler = facefit_model::rig::matrix_to_euler(&fit.rotation).map(f64::to_degrees);
+            let margin = ROTATION_MARGIN_DEG;
+            let past = (0..3).any(|a| {
+                let [lo, hi] = neck[a].map(f64::to_degrees);
+                euler[a] < lo - margin || euler[a] > hi + margin
+            });
+            if past {
+                let reach: Vec<String> = (0..3)
+                    .map(|a| {
+                        let [lo, hi] = neck[a].map(f64::to_degrees);
+                        format!("{} [{lo:.0}°, {hi:.0}°]", ["x", "y", "z"][a])
+                    })
+                    .collect();
+                return Err(FitError::Input(format!(
+                    "{}: its best rigid alignment with the model's template turns it by \
+                     [{:.1}°, {:.1}°, {:.1}°] (the model's Euler angles), past what the \
+                     model's neck reaches ({}, and {margin}° more); expected a scan in the \
+                     model's axes (x to the subject's left, y up, z forward out of the face)",
+                    p.display(),
+                    euler[0],
+                    euler[1],
+                    euler[2],
+                    reach.join(" ")
                 )));
             }
             Ok(mesh.positions)
