@@ -76,6 +76,30 @@ fn import_writes_model_report_and_picture() {
         t.contains("25836 quads, 548 triangles") && t.contains("eye_l") && t.contains("jawOpen"),
         "{t}"
     );
+    // A mesh: its counts and extent, the RMS distance from the centroid as computed here.
+    let posed = tempfile::tempdir().unwrap();
+    let mesh_path = posed.path().join("template.ply");
+    let o = facefit(&["pose", "--model", p(m), "--out", p(&mesh_path)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let mesh = facefit_mesh::read_mesh(&mesh_path).unwrap();
+    let n = mesh.positions.len() as f64;
+    let c: [f64; 3] = std::array::from_fn(|a| mesh.positions.iter().map(|q| q[a]).sum::<f64>() / n);
+    let rms = (mesh
+        .positions
+        .iter()
+        .map(|q| (0..3).map(|a| (q[a] - c[a]).powi(2)).sum::<f64>())
+        .sum::<f64>()
+        / n)
+        .sqrt();
+    let o = facefit(&["info", p(&mesh_path)]);
+    let t = text(&o);
+    assert!(
+        o.status.success()
+            && t.contains("(mesh)")
+            && t.contains("vertices 26719, faces 26384 (25836 quads, 548 triangles, 0 other)")
+            && t.contains(&format!("RMS distance from it {rms:.3}")),
+        "{t}"
+    );
 }
 
 #[test]

@@ -1,4 +1,5 @@
-//! `facefit info`: what a model file holds.
+//! `facefit info`: what a model file holds, or a mesh's counts and extent (so that a scan
+//! can be checked against a model's vertex count and units before a fit).
 
 use anyhow::Result;
 use facefit_model::skeleton::JOINT_NAMES;
@@ -6,14 +7,17 @@ use std::path::PathBuf;
 
 /// Arguments of `facefit info`.
 #[derive(clap::Args, Debug)]
-#[command(after_help = "Example:\n  facefit info base.npz")]
+#[command(after_help = "Examples:\n  facefit info base.npz\n  facefit info scans/scan_0000.ply")]
 pub struct Args {
-    /// Model file (.npz).
+    /// Model file (.npz), or a mesh (.obj, .ply) for its counts and extent.
     pub model: PathBuf,
 }
 
 /// Prints the summary.
 pub fn run(args: Args) -> Result<()> {
+    if facefit_mesh::MeshFormat::from_path(&args.model).is_ok() {
+        return mesh_info(&args.model);
+    }
     let m = facefit_model::file::load(&args.model)?;
     let t = &m.topology;
     let quads = t.faces().filter(|f| f.len() == 4).count();
@@ -58,5 +62,50 @@ pub fn run(args: Args) -> Result<()> {
         s += &format!("  note: {n}\n");
     }
     crate::say(s.trim_end());
+    Ok(())
+}
+
+/// A mesh's vertex and face counts, UVs, material groups and extent (in its own units;
+/// a scan for an ICT model is in centimetres).
+fn mesh_info(path: &std::path::Path) -> Result<()> {
+    let mesh = facefit_mesh::read_mesh(path)?;
+    let t = &mesh.topology;
+    let quads = t.faces().filter(|f| f.len() == 4).count();
+    let tris = t.faces().filter(|f| f.len() == 3).count();
+    let n = mesh.n_vertices().max(1) as f64;
+    let (mut lo, mut hi, mut c) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3], [0.0; 3]);
+    for p in &mesh.positions {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+            c[a] += p[a] / n;
+        }
+    }
+    let rms = (mesh
+        .positions
+        .iter()
+        .map(|p| (0..3).map(|a| (p[a] - c[a]).powi(2)).sum::<f64>())
+        .sum::<f64>()
+        / n)
+        .sqrt();
+    let mut s = format!(
+        "{} (mesh)\n  vertices {}, faces {} ({} quads, {} triangles, {} other), {} UVs, {} material groups",
+        path.display(),
+        mesh.n_vertices(),
+        t.n_faces(),
+        quads,
+        tris,
+        t.n_faces() - quads - tris,
+        t.uvs.len(),
+        t.groups.len()
+    );
+    if mesh.n_vertices() > 0 {
+        s += &format!(
+            "\n  extent x [{:.3}, {:.3}] y [{:.3}, {:.3}] z [{:.3}, {:.3}], centroid {:.3?}, RMS \
+             distance from it {rms:.3} (the file's units)",
+            lo[0], hi[0], lo[1], hi[1], lo[2], hi[2], c
+        );
+    }
+    crate::say(&s);
     Ok(())
 }
