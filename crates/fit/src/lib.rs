@@ -44,22 +44,6 @@ pub const SCALE_LIMIT: f64 = 2.0;
 /// or more.
 pub const ROTATION_MARGIN_DEG: f64 = 15.0;
 
-/// The centroid of `points` and their RMS distance from it.
-fn centroid_and_rms_radius(points: &[[f64; 3]]) -> ([f64; 3], f64) {
-    let n = points.len().max(1) as f64;
-    let mut c = [0.0; 3];
-    for p in points {
-        for a in 0..3 {
-            c[a] += p[a] / n;
-        }
-    }
-    let ss: f64 = points
-        .iter()
-        .map(|p| (0..3).map(|a| (p[a] - c[a]).powi(2)).sum::<f64>())
-        .sum();
-    (c, (ss / n).sqrt())
-}
-
 /// Reads scans (OBJ or PLY) and checks each against the model's topology, for finite
 /// coordinates, for the model's units (a size within [`SCALE_LIMIT`] of the template's)
 /// and for the model's axes (its rigid alignment with the template turns it by no more
@@ -69,7 +53,7 @@ pub fn read_scans(
     paths: &[std::path::PathBuf],
 ) -> Result<Vec<Vec<[f64; 3]>>, FitError> {
     use rayon::prelude::*;
-    let (_, template_radius) = centroid_and_rms_radius(&model.template);
+    let (_, template_radius) = facefit_mesh::centroid_and_rms_radius(&model.template);
     let neck = &model.skeleton.limits[facefit_model::skeleton::NECK];
     paths
         .par_iter()
@@ -94,7 +78,7 @@ pub fn read_scans(
                     model.n_vertices()
                 )));
             }
-            let (c, radius) = centroid_and_rms_radius(&mesh.positions);
+            let (c, radius) = facefit_mesh::centroid_and_rms_radius(&mesh.positions);
             let ratio = radius / template_radius;
             // Fitted as it is, a scan in other units trains a basis that absorbs the scale.
             if !(1.0 / SCALE_LIMIT..=SCALE_LIMIT).contains(&ratio) {

@@ -48,6 +48,36 @@ pub fn point_in_polygon(poly: &[[f64; 2]], p: [f64; 2]) -> bool {
     c
 }
 
+/// The centroid of `points` and their RMS distance from it (the points' units); the origin
+/// and 0 for no points. A translation-free measure of a mesh's size.
+pub fn centroid_and_rms_radius(points: &[[f64; 3]]) -> ([f64; 3], f64) {
+    let n = points.len().max(1) as f64;
+    let mut c = [0.0; 3];
+    for p in points {
+        for a in 0..3 {
+            c[a] += p[a] / n;
+        }
+    }
+    let ss: f64 = points
+        .iter()
+        .map(|p| (0..3).map(|a| (p[a] - c[a]).powi(2)).sum::<f64>())
+        .sum();
+    (c, (ss / n).sqrt())
+}
+
+/// The axis-aligned bounding box `(lo, hi)` of `points`; `lo` all +∞ and `hi` all −∞ for
+/// no points.
+pub fn bounding_box(points: impl IntoIterator<Item = [f64; 3]>) -> ([f64; 3], [f64; 3]) {
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    (lo, hi)
+}
+
 /// A polygon mesh: positions plus a shared [`Topology`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct Mesh {

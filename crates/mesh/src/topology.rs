@@ -55,6 +55,13 @@ impl Topology {
         &self.face_vertices[self.face_offsets[f]..self.face_offsets[f + 1]]
     }
 
+    /// The numbers of quads, triangles and other faces.
+    pub fn face_kinds(&self) -> (usize, usize, usize) {
+        let quads = self.faces().filter(|f| f.len() == 4).count();
+        let tris = self.faces().filter(|f| f.len() == 3).count();
+        (quads, tris, self.n_faces() - quads - tris)
+    }
+
     /// The first face that names one vertex at more than one of its corners, with that
     /// vertex (0-based). Catmull-Clark's rules, as Blender and OpenSubdiv apply them, take
     /// a face's corners as distinct vertices: one named twice makes an edge from a vertex

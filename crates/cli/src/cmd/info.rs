@@ -20,8 +20,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     let m = facefit_model::file::load(&args.model)?;
     let t = &m.topology;
-    let quads = t.faces().filter(|f| f.len() == 4).count();
-    let tris = t.faces().filter(|f| f.len() == 3).count();
+    let (quads, tris, other) = t.face_kinds();
     let ev = facefit_model::Evaluator::<f64>::new(&m);
     let mut s = format!(
         "{}\n  vertices V = {}, faces {} ({} quads, {} triangles, {} other), {} UVs, {} material groups\n  identity components K = {}, expressions E = {}, landmarks {}, units cm\n  joints (Euler R = Rx(a)·Ry(b)·Rz(c), radians):\n",
@@ -30,7 +29,7 @@ pub fn run(args: Args) -> Result<()> {
         t.n_faces(),
         quads,
         tris,
-        t.n_faces() - quads - tris,
+        other,
         t.uvs.len(),
         t.groups.len(),
         m.n_identity(),
@@ -70,24 +69,9 @@ pub fn run(args: Args) -> Result<()> {
 fn mesh_info(path: &std::path::Path) -> Result<()> {
     let mesh = facefit_mesh::read_mesh(path)?;
     let t = &mesh.topology;
-    let quads = t.faces().filter(|f| f.len() == 4).count();
-    let tris = t.faces().filter(|f| f.len() == 3).count();
-    let n = mesh.n_vertices().max(1) as f64;
-    let (mut lo, mut hi, mut c) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3], [0.0; 3]);
-    for p in &mesh.positions {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-            c[a] += p[a] / n;
-        }
-    }
-    let rms = (mesh
-        .positions
-        .iter()
-        .map(|p| (0..3).map(|a| (p[a] - c[a]).powi(2)).sum::<f64>())
-        .sum::<f64>()
-        / n)
-        .sqrt();
+    let (quads, tris, other) = t.face_kinds();
+    let (c, rms) = facefit_mesh::centroid_and_rms_radius(&mesh.positions);
+    let (lo, hi) = facefit_mesh::bounding_box(mesh.positions.iter().copied());
     let mut s = format!(
         "{} (mesh)\n  vertices {}, faces {} ({} quads, {} triangles, {} other), {} UVs, {} material groups",
         path.display(),
@@ -95,7 +79,7 @@ fn mesh_info(path: &std::path::Path) -> Result<()> {
         t.n_faces(),
         quads,
         tris,
-        t.n_faces() - quads - tris,
+        other,
         t.uvs.len(),
         t.groups.len()
     );

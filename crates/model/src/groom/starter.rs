@@ -346,16 +346,12 @@ pub fn starter_groom(
     // The scalp shell: the bounding ellipsoid of the scalp faces' vertices, centred at ear
     // height.
     let l0 = x[model.landmarks[0] as usize];
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for &f in &faces {
-        for &v in topo.face(f) {
-            for k in 0..3 {
-                lo[k] = lo[k].min(x[v as usize][k]);
-                hi[k] = hi[k].max(x[v as usize][k]);
-            }
-        }
-    }
+    let (lo, hi) = facefit_mesh::bounding_box(
+        faces
+            .iter()
+            .flat_map(|&f| topo.face(f))
+            .map(|&v| x[v as usize]),
+    );
     let centre = [0.0, l0[1], 0.5 * (lo[2] + hi[2])];
     let axes = [
         hi[0].abs().max(lo[0].abs()),

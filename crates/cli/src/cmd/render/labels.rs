@@ -167,15 +167,7 @@ fn eye_centre(model: &FaceModel, iris: &str) -> Option<[f64; 3]> {
     if vs.is_empty() {
         return None;
     }
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for &v in &vs {
-        let p = model.template[v as usize];
-        for k in 0..3 {
-            lo[k] = lo[k].min(p[k]);
-            hi[k] = hi[k].max(p[k]);
-        }
-    }
+    let (lo, hi) = facefit_mesh::bounding_box(vs.iter().map(|&v| model.template[v as usize]));
     Some([0, 1, 2].map(|k| 0.5 * (lo[k] + hi[k])))
 }
 
