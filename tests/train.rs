@@ -1032,14 +1032,19 @@ fn fit_and_evaluate_refuse_mismatched_input_before_any_work() {
     kept();
     // fit: a scan in millimetres (10× the model's centimetres), refused naming it: fitted,
     // its scale would be absorbed as identity.
-    let mm = d.join("mm");
-    std::fs::create_dir_all(&mm).unwrap();
-    std::fs::copy(d.join("train/scan_0000.ply"), mm.join("scan_0000.ply")).unwrap();
-    let mut mesh = facefit_mesh::read_mesh(d.join("train/scan_0001.ply")).unwrap();
-    for p in &mut mesh.positions {
-        *p = p.map(|x| 10.0 * x);
-    }
-    facefit_mesh::write_mesh(mm.join("scan_0001.ply"), &mesh).unwrap();
+    // A folder of the first training scan as it is and the second moved by `f`.
+    let moved = |name: &str, f: fn([f64; 3]) -> [f64; 3]| {
+        let dir = d.join(name);
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::copy(d.join("train/scan_0000.ply"), dir.join("scan_0000.ply")).unwrap();
+        let mut mesh = facefit_mesh::read_mesh(d.join("train/scan_0001.ply")).unwrap();
+        for p in &mut mesh.positions {
+            *p = f(*p);
+        }
+        facefit_mesh::write_mesh(dir.join("scan_0001.ply"), &mesh).unwrap();
+        dir
+    };
+    let mm = moved("mm", |p| p.map(|x| 10.0 * x));
     let e = refused(&mut fit(&mm, &keep), "scan_0001.ply: its vertices lie ");
     assert!(
         e.contains("× the model template's")
@@ -1049,14 +1054,7 @@ fn fit_and_evaluate_refuse_mismatched_input_before_any_work() {
     kept();
     // fit: a scan in other axes (z up: turned 90° about x), refused naming it: no pose
     // within the neck's limits explains the turn, and the fit would end centimetres off.
-    let z_up = d.join("z_up");
-    std::fs::create_dir_all(&z_up).unwrap();
-    std::fs::copy(d.join("train/scan_0000.ply"), z_up.join("scan_0000.ply")).unwrap();
-    let mut mesh = facefit_mesh::read_mesh(d.join("train/scan_0001.ply")).unwrap();
-    for p in &mut mesh.positions {
-        *p = [p[0], -p[2], p[1]];
-    }
-    facefit_mesh::write_mesh(z_up.join("scan_0001.ply"), &mesh).unwrap();
+    let z_up = moved("z_up", |p| [p[0], -p[2], p[1]]);
     let e = refused(
         &mut fit(&z_up, &keep),
         "scan_0001.ply: its best rigid alignment with the model's template turns it by [",
