@@ -1064,6 +1064,15 @@ fn fit_and_evaluate_refuse_mismatched_input_before_any_work() {
         "{e}"
     );
     kept();
+    // fit: a mirror image (x flipped, as a left-handed export writes it), refused naming
+    // it: no rotation fits it, and the basis would learn the flip.
+    let mirrored = moved("mirrored", |p| [-p[0], p[1], p[2]]);
+    let e = refused(
+        &mut fit(&mirrored, &keep),
+        "scan_0001.ply: it is a mirror image of the model's template",
+    );
+    assert!(e.contains("was one axis flipped on export?"), "{e}");
+    kept();
     // fit: an output that is a folder, or in a folder that does not exist.
     refused(&mut fit(&d.join("train"), &twice), "--out: ");
     let e = refused(

@@ -46,8 +46,9 @@ pub const ROTATION_MARGIN_DEG: f64 = 15.0;
 
 /// Reads scans (OBJ or PLY) and checks each against the model's topology, for finite
 /// coordinates, for the model's units (a size within [`SCALE_LIMIT`] of the template's)
-/// and for the model's axes (its rigid alignment with the template turns it by no more
-/// than the neck's limits, plus [`ROTATION_MARGIN_DEG`]); the error names the file.
+/// and for the model's axes (its rigid alignment with the template is a rotation, not a
+/// mirror image, and turns it by no more than the neck's limits, plus
+/// [`ROTATION_MARGIN_DEG`]); the error names the file.
 pub fn read_scans(
     model: &facefit_model::FaceModel,
     paths: &[std::path::PathBuf],
@@ -99,6 +100,19 @@ pub fn read_scans(
             // Beyond the neck's reach no pose explains the turn: the fit would end far off,
             // without a word on why.
             let fit = facefit_model::rig::fit_rigid(&model.template, &mesh.positions);
+            // A mirror image (one axis flipped by an exporter, or left and right swapped)
+            // fits no rotation: the identity basis would learn the flip.
+            if fit.mirrored {
+                return Err(FitError::Input(format!(
+                    "{}: it is a mirror image of the model's template (its best orthogonal \
+                     alignment with the template is a reflection, not a rotation; the nearest \
+                     rotation leaves {:.2} cm RMS); expected a scan in the model's \
+                     right-handed axes (x to the subject's left, y up, z forward out of the \
+                     face): was one axis flipped on export?",
+                    p.display(),
+                    fit.rms_residual
+                )));
+            }
             let euler = facefit_model::rig::matrix_to_euler(&fit.rotation).map(f64::to_degrees);
             let margin = ROTATION_MARGIN_DEG;
             let past = (0..3).any(|a| {

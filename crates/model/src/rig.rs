@@ -55,6 +55,10 @@ pub struct RigidFit {
     pub translation: [f64; 3],
     /// RMS residual `‖R p + t − q‖` (cm).
     pub rms_residual: f64,
+    /// Whether the best orthogonal map from `p` to `q` is a reflection (`det H < 0` for the
+    /// cross-covariance `H = Σ (p − p̄)(q − q̄)ᵀ`): `q` is a mirror image of `p`, which no
+    /// rotation fits (`rotation` is then the best proper rotation, with a large residual).
+    pub mirrored: bool,
 }
 
 /// Kabsch fit of `q ≈ R p + t` (at least 3 non-collinear pairs).
@@ -84,6 +88,7 @@ pub fn fit_rigid(p: &[[f64; 3]], q: &[[f64; 3]]) -> RigidFit {
         rotation: std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)])),
         translation: t.into(),
         rms_residual: (ss / n).sqrt(),
+        mirrored: h.determinant() < 0.0,
     }
 }
 
@@ -221,6 +226,40 @@ mod tests {
         for k in 0..3 {
             assert_abs_diff_eq!(h.axis[k], axis[k], epsilon = 1e-9);
             assert_abs_diff_eq!(h.pivot[k], pivot[k], epsilon = 1e-7);
+        }
+    }
+
+    proptest::proptest! {
+        /// A rigid motion of a point cloud is fitted exactly and is not a mirror; the same
+        /// cloud with any one axis flipped (or all three) is a mirror image.
+        #[test]
+        fn rigid_fit_tells_rotations_from_mirror_images(
+            e in proptest::array::uniform3(-3.0f64..3.0),
+            t in proptest::array::uniform3(-10.0f64..10.0),
+            seed in 0u64..1000,
+            flip in 0usize..4,
+        ) {
+            let mut x = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let mut next = || {
+                x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                (x >> 11) as f64 / (1u64 << 53) as f64 * 4.0 - 2.0
+            };
+            let pts: Vec<[f64; 3]> = (0..40).map(|_| [next(), next(), next()]).collect();
+            let r = euler_to_matrix(e);
+            let moved: Vec<[f64; 3]> = pts
+                .iter()
+                .map(|p| std::array::from_fn(|i| (0..3).map(|j| r[i][j] * p[j]).sum::<f64>() + t[i]))
+                .collect();
+            let fit = fit_rigid(&pts, &moved);
+            proptest::prop_assert!(!fit.mirrored);
+            proptest::prop_assert!(fit.rms_residual < 1e-9, "residual {}", fit.rms_residual);
+            let mirror: Vec<[f64; 3]> = moved
+                .iter()
+                .map(|q| std::array::from_fn(|i| if flip == 3 || i == flip { -q[i] } else { q[i] }))
+                .collect();
+            let fit = fit_rigid(&pts, &mirror);
+            proptest::prop_assert!(fit.mirrored);
+            proptest::prop_assert!(fit.rms_residual > 0.1, "residual {}", fit.rms_residual);
         }
     }
 
