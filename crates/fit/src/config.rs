@@ -102,12 +102,13 @@ pub struct TrainConfig {
     /// Iterations over which the relative decrease is measured.
     pub patience: usize,
     /// Alternating rounds of the initialisation (pose by Kabsch, then PCA and expression
-    /// least squares).
+    /// least squares), in [`INIT_ROUNDS`].
     pub init_rounds: usize,
     /// How Φ and θ start: `base` (register with the base model's identity basis, then PCA
     /// of the un-posed residuals) or `pca` (rigid alignment and PCA alone).
     pub init: Init,
-    /// Umbrella-smoothing steps applied to the un-posed residuals before PCA (denoising).
+    /// Umbrella-smoothing steps applied to the un-posed residuals before PCA (denoising),
+    /// in [`INIT_SMOOTHING`].
     pub init_smoothing: usize,
     /// Name of the region whose faces carry the normal and mesh-quality terms.
     pub surface_region: String,
@@ -121,6 +122,13 @@ pub struct TrainConfig {
     /// ([`crate::Problem::set_expression_floor`]); 0 is exact.
     pub expression_floor: f64,
 }
+
+/// The allowed `init_rounds` (each a pose alignment and a least-squares solve over every
+/// scan; 0 would silently run one).
+pub const INIT_ROUNDS: std::ops::RangeInclusive<usize> = 1..=100;
+
+/// The allowed `init_smoothing` (umbrella steps on the un-posed residuals).
+pub const INIT_SMOOTHING: std::ops::RangeInclusive<usize> = 0..=1000;
 
 /// For an unknown key that the built-in recipe holds in another place (a top-level key
 /// written below a `[table]` header belongs to that table in TOML), where it belongs.
@@ -215,6 +223,21 @@ impl TrainConfig {
         ] {
             if !(0.0..1.0).contains(&v) {
                 return Err(format!("{k} = {v}: must lie in [0, 1)"));
+            }
+        }
+        // The initialisation shows no progress and each round or step passes over every
+        // scan: a mistyped count would run for hours with nothing said. Its rounds settle
+        // within a few (4 in the recipe), and more smoothing only blurs the residuals.
+        for (k, v, range) in [
+            ("init_rounds", self.init_rounds, INIT_ROUNDS),
+            ("init_smoothing", self.init_smoothing, INIT_SMOOTHING),
+        ] {
+            if !range.contains(&v) {
+                return Err(format!(
+                    "{k} = {v}: must lie in [{}, {}]",
+                    range.start(),
+                    range.end()
+                ));
             }
         }
         Ok(())

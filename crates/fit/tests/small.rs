@@ -384,6 +384,29 @@ fn config_rejects_unknown_keys_and_negative_weights_naming_them() {
             && e.contains("put it above the first header"),
         "{e}"
     );
+    // Counts that would run the silent initialisation for hours, or skip it.
+    for (from, to, want) in [
+        (
+            "init_rounds = 4",
+            "init_rounds = 100000",
+            "init_rounds = 100000: must lie in [1, 100]",
+        ),
+        (
+            "init_rounds = 4",
+            "init_rounds = 0",
+            "init_rounds = 0: must lie in [1, 100]",
+        ),
+        (
+            "init_smoothing = 6",
+            "init_smoothing = 5000",
+            "init_smoothing = 5000: must lie in [0, 1000]",
+        ),
+    ] {
+        let e = TrainConfig::parse(&text.replace(from, to), path)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("recipe.toml") && e.contains(want), "{e}");
+    }
     let bad = text.replace("[adam]", "[adam]\nnormal = 0.1");
     let e = TrainConfig::parse(&bad, path).unwrap_err().to_string();
     assert!(e.contains("`normal` belongs in the [weights] table"), "{e}");
