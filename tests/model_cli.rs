@@ -927,7 +927,10 @@ fn info_refuses_files_that_are_not_models() {
     std::fs::create_dir(&folder).unwrap();
     for (path, expect) in [
         (d.join("missing.npz"), "missing.npz: No such file"),
-        (folder, "folder.npz: a directory, not a model file (.npz)"),
+        (
+            folder,
+            "folder.npz: a folder; expected a model file (.npz) or a mesh (.obj, .ply)",
+        ),
         (
             empty,
             "empty.npz: an empty file, expected a model file (.npz)",

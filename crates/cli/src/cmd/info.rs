@@ -18,6 +18,12 @@ pub fn run(args: Args) -> Result<()> {
     if facefit_mesh::MeshFormat::from_path(&args.model).is_ok() {
         return mesh_info(&args.model);
     }
+    if args.model.is_dir() {
+        anyhow::bail!(
+            "{}: a folder; expected a model file (.npz) or a mesh (.obj, .ply)",
+            args.model.display()
+        );
+    }
     let m = facefit_model::file::load(&args.model)?;
     let t = &m.topology;
     let (quads, tris, other) = t.face_kinds();
