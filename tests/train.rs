@@ -666,6 +666,7 @@ fn synth_refuses_impossible_ranges_naming_the_flag() {
         ("--noise-mm", "nan", "finite number ≥ 0"),
         ("--neck-deg", "-5", "finite number ≥ 0"),
         ("--translation-cm", "inf", "finite number ≥ 0"),
+        ("--translation-cm", "1e300", "within ±1000 cm (10 m)"),
         ("--expression-intensity", "1.5", "[0, 1]"),
         ("--active-expressions", "54", "53 expressions"),
     ] {

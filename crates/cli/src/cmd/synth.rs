@@ -50,7 +50,7 @@ pub struct Args {
     /// Eye pitch and yaw uniform in ±this (degrees).
     #[arg(long, default_value_t = 5.0)]
     pub eye_deg: f64,
-    /// Translation uniform in ±this per axis (cm).
+    /// Translation uniform in ±this per axis (cm; at most 1000).
     #[arg(long, default_value_t = 1.0)]
     pub translation_cm: f64,
     /// Neutral identities: no pose, expression, translation or noise (so none of the
@@ -228,8 +228,8 @@ fn number(x: f64) -> String {
 }
 
 /// Refuses ranges the draw cannot honour, naming the flag: every length and angle finite
-/// and `≥ 0`, expression weights in `[0, 1]`, no more active expressions than the model
-/// has. Says where an angle range reaches past the model's joint limits, to which the
+/// and `≥ 0`, translations within ten metres, expression weights in `[0, 1]`, no more
+/// active expressions than the model has. Says where an angle range reaches past the model's joint limits, to which the
 /// draws are clamped.
 fn check_ranges(args: &Args, model: &facefit_model::FaceModel) -> Result<()> {
     for (flag, v) in [
@@ -243,6 +243,16 @@ fn check_ranges(args: &Args, model: &facefit_model::FaceModel) -> Result<()> {
         if !v.is_finite() || v < 0.0 {
             bail!("{flag} {v}: must be a finite number ≥ 0");
         }
+    }
+    // Scans drawn that far off (about every axis) are no head in centimetres: the
+    // template import refuses such coordinates, and past ~1e12 the offset leaves no
+    // precision for the shape.
+    let far = facefit_model::ict::MAX_COORDINATE;
+    if args.translation_cm > far {
+        bail!(
+            "--translation-cm {}: translations lie within ±{far} cm (10 m) of the template",
+            args.translation_cm
+        );
     }
     if args.expression_intensity > 1.0 {
         bail!(
