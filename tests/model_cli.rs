@@ -929,7 +929,7 @@ fn info_refuses_files_that_are_not_models() {
         (d.join("missing.npz"), "missing.npz: No such file"),
         (
             folder,
-            "folder.npz: a folder; expected a model file (.npz) or a mesh (.obj, .ply)",
+            "folder.npz: a directory, not a model file (.npz) or a mesh (.obj, .ply)",
         ),
         (
             empty,

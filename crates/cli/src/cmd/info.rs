@@ -20,7 +20,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     if args.model.is_dir() {
         anyhow::bail!(
-            "{}: a folder; expected a model file (.npz) or a mesh (.obj, .ply)",
+            "{}: a directory, not a model file (.npz) or a mesh (.obj, .ply)",
             args.model.display()
         );
     }
