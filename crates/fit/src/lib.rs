@@ -97,8 +97,6 @@ pub fn read_scans(
                     p.display()
                 )));
             }
-            // Beyond the neck's reach no pose explains the turn: the fit would end far off,
-            // without a word on why.
             let fit = facefit_model::rig::fit_rigid(&model.template, &mesh.positions);
             // A mirror image (one axis flipped by an exporter, or left and right swapped)
             // fits no rotation: the identity basis would learn the flip.
@@ -113,6 +111,8 @@ pub fn read_scans(
                     fit.rms_residual
                 )));
             }
+            // Beyond the neck's reach no pose explains the turn: the fit would end far off,
+            // without a word on why.
             let euler = facefit_model::rig::matrix_to_euler(&fit.rotation).map(f64::to_degrees);
             let margin = ROTATION_MARGIN_DEG;
             let past = (0..3).any(|a| {

@@ -229,8 +229,8 @@ fn number(x: f64) -> String {
 
 /// Refuses ranges the draw cannot honour, naming the flag: every length and angle finite
 /// and `≥ 0`, translations within ten metres, expression weights in `[0, 1]`, no more
-/// active expressions than the model has. Says where an angle range reaches past the model's joint limits, to which the
-/// draws are clamped.
+/// active expressions than the model has. Says where an angle range reaches past the
+/// model's joint limits, to which the draws are clamped.
 fn check_ranges(args: &Args, model: &facefit_model::FaceModel) -> Result<()> {
     for (flag, v) in [
         ("--noise-mm", args.noise_mm),
