@@ -535,7 +535,8 @@ impl<'p> ObjParser<'p> {
     }
 
     fn vertex(&mut self, line: &mut Line<'_>) -> Result<(), MeshError> {
-        let idx = self.positions.len();
+        // Counted from 1, as the file's faces count them.
+        let idx = self.positions.len() + 1;
         let what = |axis: &'static str| move || format!("coordinate {axis} of vertex {idx}");
         let x = self.number(line, what("x"))?;
         let y = self.number(line, what("y"))?;
@@ -545,7 +546,7 @@ impl<'p> ObjParser<'p> {
     }
 
     fn texcoord(&mut self, line: &mut Line<'_>) -> Result<(), MeshError> {
-        let idx = self.uvs.len();
+        let idx = self.uvs.len() + 1;
         let what = |axis: &'static str| move || format!("coordinate {axis} of UV {idx}");
         let u = self.number(line, what("u"))?;
         line.skip_space();

@@ -133,7 +133,7 @@ fn float_parsing_equals_std_parse() {
     // What `str::parse` rejects is rejected too.
     for t in ["1e", "e5", ".", "-", "1.2.3", "0x10", "1,5", "1e5x", "--1"] {
         assert!(t.parse::<f64>().is_err());
-        assert_parse_error(&format!("v {t} 0 0\n"), 1, "coordinate x of vertex 0");
+        assert_parse_error(&format!("v {t} 0 0\n"), 1, "coordinate x of vertex 1");
     }
 }
 
@@ -187,7 +187,7 @@ vp 0.5
 
 #[test]
 fn malformed_vertex_line_names_file_and_line() {
-    assert_parse_error("v 0 0 0\nv 1 2\n", 2, "coordinate z of vertex 1");
+    assert_parse_error("v 0 0 0\nv 1 2\n", 2, "coordinate z of vertex 2");
     assert_parse_error("v 0 0 0\n\nv 1 abc 3\n", 3, "found 'abc'");
 }
 
@@ -197,11 +197,11 @@ fn non_finite_coordinates_are_rejected_with_the_line() {
     assert_parse_error(
         "# x\nv 0 inf 0\n",
         2,
-        "coordinate y of vertex 0 is not finite",
+        "coordinate y of vertex 1 is not finite",
     );
     assert_parse_error("v 0 0 -infinity\n", 1, "not finite");
     assert_parse_error("v 0 0 1e400\n", 1, "not finite");
-    assert_parse_error("v 0 0 0\nvt NaN 0\n", 2, "UV 0");
+    assert_parse_error("v 0 0 0\nvt NaN 0\n", 2, "coordinate u of UV 1 is not");
 }
 
 #[test]
