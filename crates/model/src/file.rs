@@ -525,6 +525,23 @@ pub fn load(path: &Path) -> Result<FaceModel, ModelError> {
         ),
     })?;
     let mut r = Reader { npz, path };
+    if !r.npz.file_names().any(|n| n == "metadata_json.npy") {
+        // Any other archive (a NumPy `savez`, a zip of something else): say what it holds.
+        let mut held: Vec<&str> = r.npz.file_names().collect();
+        held.sort_unstable();
+        let shown = match held.len() {
+            0 => "nothing".to_string(),
+            n if n <= 8 => held.join(", "),
+            n => format!("{}, … ({n} entries)", held[..8].join(", ")),
+        };
+        return Err(r.bad(
+            "metadata_json",
+            format!(
+                "array missing from the model file: an archive of {shown}, not a facefit \
+                 model (data_schema/model.md; `facefit import-ict` writes one)"
+            ),
+        ));
+    }
     let (meta_bytes, _) = r.read::<u8, u8>("metadata_json", &[None])?;
     let meta: Metadata =
         serde_json::from_slice(&meta_bytes).map_err(|e| r.bad("metadata_json", e.to_string()))?;

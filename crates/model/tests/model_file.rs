@@ -427,6 +427,32 @@ fn a_folder_is_said_to_be_one() {
     );
 }
 
+/// An archive without `metadata_json` (another program's `numpy.savez`) is refused as no
+/// facefit model, saying what it holds; before, it named only the missing array.
+#[test]
+fn another_archive_is_said_to_be_no_model_and_what_it_holds() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut e = entries();
+    e.retain(|(name, _)| name != "metadata_json");
+    let path = dir.path().join("arrays.npz");
+    write_npz(&path, &e[..2].to_vec(), zip::CompressionMethod::Stored);
+    let err = file::load(&path).unwrap_err().to_string();
+    let mut held: Vec<String> = e[..2].iter().map(|(n, _)| format!("{n}.npy")).collect();
+    held.sort();
+    assert_eq!(
+        err,
+        format!(
+            "{}: metadata_json: array missing from the model file: an archive of {}, not a \
+             facefit model (data_schema/model.md; `facefit import-ict` writes one)",
+            path.display(),
+            held.join(", ")
+        )
+    );
+    write_npz(&path, &e, zip::CompressionMethod::Stored);
+    let err = file::load(&path).unwrap_err().to_string();
+    assert!(err.contains(&format!("… ({} entries)", e.len())), "{err}");
+}
+
 /// An entry holding more data than its header's shape accounts for is refused (the reader
 /// reads no further than one byte past the shape's size), and a header whose size cannot
 /// be counted in 64 bits is refused before any data is read.
