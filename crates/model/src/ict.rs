@@ -34,6 +34,9 @@ use faer::Mat;
 use rayon::prelude::*;
 use std::path::Path;
 
+/// Number of identity modes ICT-FaceKit ships (`identity000.obj` to `identity099.obj`).
+pub const IDENTITY_MODES: usize = 100;
+
 /// ICT vertex regions (inclusive ranges, from the ICT-FaceKit README).
 pub const REGIONS: &[(&str, u32, u32)] = &[
     ("face", 0, 9408),
@@ -144,11 +147,11 @@ pub fn import(dir: &Path, n_identity: usize) -> Result<(FaceModel, RigReport), M
             std::io::Error::new(kind, format!("{what}; {expected}")),
         ));
     }
-    if n_identity > 100 {
+    if n_identity > IDENTITY_MODES {
         return Err(ModelError::invalid(
             dir,
             "identity_components",
-            format!("{n_identity} requested, ICT has 100 identity modes"),
+            format!("{n_identity} requested, ICT has {IDENTITY_MODES} identity modes"),
         ));
     }
     let json_path = dir.join("vertex_indices.json");

@@ -26,6 +26,19 @@ fn counts_match_the_ict_folder() {
     assert_eq!(m.landmarks.len(), 68);
 }
 
+/// More identity modes than ICT ships are refused naming the field, before any file is
+/// read (the CLI names its flag before calling the importer).
+#[test]
+fn more_identity_modes_than_ict_has_are_refused() {
+    let dir = facefit_testdata::ict_dir();
+    let e = ict::import(&dir, ict::IDENTITY_MODES + 1).unwrap_err();
+    let text = e.to_string();
+    assert!(
+        text.contains("identity_components: 101 requested, ICT has 100 identity modes"),
+        "{text}"
+    );
+}
+
 #[test]
 fn template_plus_basis_reproduces_the_original_objs() {
     let (m, _) = model();

@@ -42,6 +42,16 @@ pub const INFLUENCE_COLOURS: [[f64; 3]; N_INFLUENCES] = [
 
 /// Runs the import.
 pub fn run(args: Args) -> Result<()> {
+    // The flag before any work, named as the user gave it (the importer's own check names
+    // the folder's field).
+    if args.identity_components > ict::IDENTITY_MODES {
+        anyhow::bail!(
+            "--identity-components {}: expected 0 to {} (ICT has {} identity modes)",
+            args.identity_components,
+            ict::IDENTITY_MODES,
+            ict::IDENTITY_MODES
+        );
+    }
     // Every output before any work: extension, folder, not a folder.
     let npz = args
         .out
