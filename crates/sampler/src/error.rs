@@ -109,10 +109,31 @@ pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T
         file: path.to_path_buf(),
         error,
     })?;
-    serde_json::from_str(&text).map_err(|error| SamplerError::Json {
+    let json_error = |error| SamplerError::Json {
         file: Some(path.to_path_buf()),
         error,
-    })
+    };
+    // Every file the sampler reads is one JSON object. Another kind of document would be
+    // read as a struct's fields in order (an array) and named by its Rust type.
+    if !text.trim_start().starts_with('{') {
+        let value: serde_json::Value = serde_json::from_str(&text).map_err(json_error)?;
+        let kind = match value {
+            serde_json::Value::Array(_) => "an array",
+            serde_json::Value::String(_) => "a string",
+            serde_json::Value::Number(_) => "a number",
+            serde_json::Value::Bool(_) => "a boolean",
+            serde_json::Value::Null => "null",
+            serde_json::Value::Object(_) => return serde_json::from_str(&text).map_err(json_error),
+        };
+        return Err(SamplerError::Invalid {
+            file: Some(path.to_path_buf()),
+            field: "(the document)".into(),
+            message: format!(
+                "{kind}; expected a JSON object with the fields data_schema/ describes"
+            ),
+        });
+    }
+    serde_json::from_str(&text).map_err(json_error)
 }
 
 /// Writes `value` as pretty JSON to `path`, atomically: into a temporary file beside it,
@@ -180,5 +201,43 @@ mod tests {
         assert!(e.to_string().starts_with("expected value"), "{e}");
         let e = e.in_file(Path::new("p.json"));
         assert!(e.to_string().starts_with("p.json: expected value"), "{e}");
+    }
+
+    /// A document that is valid JSON but not an object is refused as such, naming the
+    /// file; before, an array was read as the struct's fields in order and named by its
+    /// Rust type ("expected struct ModelRef"). An object, and broken JSON, go on to serde.
+    #[test]
+    fn a_document_that_is_not_an_object_is_named_as_such() {
+        #[derive(serde::Deserialize, Debug)]
+        #[allow(dead_code)]
+        struct Two {
+            a: u32,
+            b: u32,
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let read = |name: &str, text: &str| {
+            let path = dir.path().join(name);
+            std::fs::write(&path, text).unwrap();
+            read_json::<Two>(&path).map_err(|e| e.to_string())
+        };
+        for (text, kind) in [
+            ("[1, 2]", "an array"),
+            ("  \"x\"", "a string"),
+            ("3", "a number"),
+            ("true", "a boolean"),
+            ("null", "null"),
+        ] {
+            let e = read("doc.json", text).unwrap_err();
+            assert!(
+                e.ends_with(&format!(
+                    "doc.json: (the document): {kind}; expected a JSON object with the fields \
+                     data_schema/ describes"
+                )),
+                "{text}: {e}"
+            );
+        }
+        assert!(read("ok.json", " {\"a\": 1, \"b\": 2}").is_ok());
+        let e = read("broken.json", "[1,").unwrap_err();
+        assert!(e.contains("broken.json: EOF while parsing"), "{e}");
     }
 }
