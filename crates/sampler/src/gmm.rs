@@ -1197,6 +1197,29 @@ impl GaussianMixture {
         ))
     }
 
+    /// The most likely component of each sample of `data` [N, D] (the largest
+    /// responsibility; sklearn's `predict`), each in `0..C`.
+    pub fn predict(&self, data: MatRef<'_, f64>) -> Result<Vec<usize>> {
+        self.check_dim(data)?;
+        let prec = Precisions::new(self.means.as_ref(), &self.covariances)?;
+        let c = self.n_components();
+        let mut resp = vec![0.0; data.nrows() * c];
+        e_step(
+            data,
+            &self.weights,
+            self.means.as_ref(),
+            &prec,
+            Some(&mut resp),
+        );
+        Ok(resp
+            .chunks(c)
+            .map(|row| {
+                // The first of equal maxima, as argmax does; a NaN row gives component 0.
+                (0..c).fold(0, |best, k| if row[k] > row[best] { k } else { best })
+            })
+            .collect())
+    }
+
     /// Mean log-likelihood per sample, nats (sklearn's `score`).
     pub fn score(&self, data: MatRef<'_, f64>) -> Result<f64> {
         self.check_dim(data)?;

@@ -91,6 +91,53 @@ fn recovers_means_of_a_well_separated_mixture() {
     }
 }
 
+/// `predict` puts each sample of a well-separated mixture in the component it came from:
+/// the samples it assigns to a component average to that component's mean, nearly every
+/// sample goes to the nearest mean, and data of another dimension is refused.
+#[test]
+fn predict_assigns_samples_to_their_component() {
+    let (x, _) = support::mixture_data(3_000, 4, 4, 6.0, 11);
+    let config = GmmConfig {
+        n_components: 4,
+        n_init: 3,
+        seed: 5,
+        ..GmmConfig::default()
+    };
+    let (mixture, _) = fit(x.as_ref(), &config).unwrap();
+    let labels = mixture.predict(x.as_ref()).unwrap();
+    assert_eq!(labels.len(), 3_000);
+    let mut sums = [[0.0f64; 4]; 4];
+    let mut counts = [0usize; 4];
+    let mut nearest = 0;
+    for (i, &k) in labels.iter().enumerate() {
+        assert!(k < 4);
+        counts[k] += 1;
+        for (j, sum) in sums[k].iter_mut().enumerate() {
+            *sum += x[(i, j)];
+        }
+        let d2 = |c: usize| {
+            (0..4)
+                .map(|j| (x[(i, j)] - mixture.means[(c, j)]).powi(2))
+                .sum::<f64>()
+        };
+        let closest = (0..4).fold(0, |b, c| if d2(c) < d2(b) { c } else { b });
+        nearest += usize::from(closest == k);
+    }
+    assert!(nearest >= 2_970, "{nearest} of 3000 at their nearest mean");
+    for (k, (sum, &count)) in sums.iter().zip(&counts).enumerate() {
+        assert!(count > 300, "component {k}: {count} samples");
+        for (j, &total) in sum.iter().enumerate() {
+            let avg = total / count as f64;
+            assert!(
+                (avg - mixture.means[(k, j)]).abs() < 0.1,
+                "component {k}, coordinate {j}: {avg} against {}",
+                mixture.means[(k, j)]
+            );
+        }
+    }
+    assert!(mixture.predict(Mat::<f64>::zeros(3, 5).as_ref()).is_err());
+}
+
 /// BIC picks the true number of components on well-separated data.
 #[test]
 fn bic_selects_the_true_component_count() {
