@@ -38,4 +38,5 @@ start=$(date +%s)
 $F train --model "$TRAIN_BASE" --scans "$W/train" --components 53 --config "$CONFIG" --out "$RUN" --overwrite
 echo "train wall time: $(( $(date +%s) - start )) s"
 $F evaluate --model "$RUN/model.npz" --base "$W/base.npz" --train-truth "$W/train/truth.json" \
-  --heldout "$W/heldout" --params "$RUN/params.json" --out "$RUN/acceptance.json"
+  --heldout "$W/heldout" --params "$RUN/params.json" --out "$RUN/acceptance.json" \
+  --picture "$RUN/heldout.png"

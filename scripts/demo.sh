@@ -45,7 +45,7 @@ done
 
 "$bin/facefit" synth --model "$model" --count 24 --seed 1 --out "$out/scans" --overwrite
 "$bin/facefit" train --model "$model" --scans "$out/scans" --components 12 --out "$out/run" --max-iters 5 --overwrite
-"$bin/facefit" gmm --coeffs "$out/run/params.json" --components 1 --out "$out/prior.json"
+"$bin/facefit" gmm --coeffs "$out/run/params.json" --components 1 --out "$out/prior.json" --picture "$out/prior.png"
 hdri="$root/../shared/hdri"
 if [ -f "$hdri/studio.hdr" ]; then
     "$bin/facegen" sample --model "$out/run/model.npz" --prior "$out/prior.json" --hdri-dir "$hdri" \

@@ -273,6 +273,10 @@ fn out_is_checked_before_the_fit_and_never_replaces_the_coefficients() {
     let same = dir.path().join(".").join("params.json");
     let linked = dir.path().join("linked.json");
     std::fs::hard_link(&coeffs, &linked).unwrap();
+    // Another of the project's files (a scan folder's ground truth) is not replaced either.
+    let truth = dir.path().join("truth.json");
+    let truth_text = r#"{"format": "facefit-synth-truth", "version": 1}"#;
+    std::fs::write(&truth, truth_text).unwrap();
     for (out, expect) in [
         (
             &folder,
@@ -294,6 +298,13 @@ fn out_is_checked_before_the_fit_and_never_replaces_the_coefficients() {
             &linked,
             format!("--out {}: is the --coeffs file", linked.display()),
         ),
+        (
+            &truth,
+            format!(
+                "--out {}: holds a \"facefit-synth-truth\" file, which this command would replace",
+                truth.display()
+            ),
+        ),
     ] {
         let o = facefit(&[
             "gmm",
@@ -312,6 +323,7 @@ fn out_is_checked_before_the_fit_and_never_replaces_the_coefficients() {
         );
     }
     assert_eq!(std::fs::read(&coeffs).unwrap(), before);
+    assert_eq!(std::fs::read_to_string(&truth).unwrap(), truth_text);
     assert!(!dir.path().join("no").exists());
 }
 
@@ -500,4 +512,81 @@ fn truncated_or_integer_npy_is_refused() {
         assert!(!err.contains("type-string"), "{err}");
         assert!(!out.exists());
     }
+}
+
+/// `--picture` draws the fit: one panel for K = 3 (coefficients 1 and 2), every component
+/// in its colour (PALETTE's first two: blue, orange) and the samples as lighter dots;
+/// refused before the fit where it cannot be drawn (K = 1) or would replace the prior or
+/// the coefficients, and an earlier picture is kept when the fit is refused.
+#[test]
+fn picture_draws_the_components_and_is_checked_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let npy = dir.path().join("alpha.npy");
+    write_npy(&npy, 400, data().iter().flatten().copied().collect());
+    let (out, png) = (dir.path().join("prior.json"), dir.path().join("prior.png"));
+    let args = |out: &std::path::Path, png: &std::path::Path, coeffs: &std::path::Path| {
+        facefit(&[
+            "gmm",
+            "--coeffs",
+            coeffs.to_str().unwrap(),
+            "--components",
+            "2",
+            "--out",
+            out.to_str().unwrap(),
+            "--picture",
+            png.to_str().unwrap(),
+        ])
+    };
+    let o = args(&out, &png, &npy);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let img = image::open(&png).unwrap().to_rgb8();
+    assert_eq!(img.dimensions(), (460, 544));
+    let count = |c: [u8; 3]| img.pixels().filter(|p| p.0 == c).count();
+    let (blue, orange) = ([31, 119, 180], [255, 127, 14]);
+    let light = |c: [u8; 3]| c.map(|v| ((u16::from(v) + 255) / 2) as u8);
+    for c in [blue, orange] {
+        assert!(count(c) > 200, "{c:?}: {} pixels", count(c));
+        assert!(
+            count(light(c)) > 50,
+            "{c:?} dots: {} pixels",
+            count(light(c))
+        );
+    }
+
+    // `facefit info` summarises the prior.
+    let o = facefit(&["info", out.to_str().unwrap()]);
+    let said = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        said.contains("(identity prior, version 1)")
+            && said.contains("2 component(s) over K = 3 coefficients, full covariances")
+            && said.contains("fitted to 400 samples"),
+        "{said}"
+    );
+
+    let picture = std::fs::read(&png).unwrap();
+    let refused = |o: std::process::Output, want: &str| {
+        let e = String::from_utf8_lossy(&o.stderr).into_owned();
+        assert!(!o.status.success() && e.contains(want), "{want}: {e}");
+        assert!(
+            o.stdout.is_empty(),
+            "{}",
+            String::from_utf8_lossy(&o.stdout)
+        );
+    };
+    refused(args(&out, &out, &npy), "--picture");
+    refused(args(&out, &npy, &npy), "pictures are written as PNG");
+    let same = dir.path().join("both.png");
+    refused(args(&same, &same, &npy), "is also the --out file");
+    let single = dir.path().join("single.npy");
+    write_npy(&single, 400, data().iter().map(|r| r[0]).collect());
+    refused(
+        args(&out, &png, &single),
+        "holds 1 coefficient per sample; the picture shows pairs",
+    );
+    // Too few samples for two components: the fit is refused, the picture kept.
+    let few = dir.path().join("few.npy");
+    write_npy(&few, 5, data()[..5].iter().flatten().copied().collect());
+    refused(args(&out, &png, &few), "cannot support");
+    assert_eq!(std::fs::read(&png).unwrap(), picture);
 }

@@ -457,28 +457,52 @@ fn bad_output_paths_are_refused_before_any_work_and_keep_earlier_outputs() {
     assert!(!names.iter().any(|n| n.ends_with(".tmp")), "{names:?}");
 }
 
+/// Parameters with a byte-order mark are read; a huge weight is noted compactly; a weight
+/// a few thousandths outside [0, 1], as the fits' soft barrier leaves them, is posed
+/// without a note, and one past the 0.01 slack is noted to four decimals; an angle whose
+/// degrees overflow is noted in radians.
 #[test]
-fn pose_reads_a_byte_order_mark_and_prints_huge_values_compactly() {
+fn pose_reads_a_byte_order_mark_and_notes_weights_past_the_slack() {
     let (dir, m) = model();
-    let params = dir.path().join("bom.json");
-    std::fs::write(&params, "\u{feff}{\"expression\": {\"jawOpen\": 1e300}}").unwrap();
-    let out = dir.path().join("huge.obj");
-    let o = facefit(&[
-        "pose",
-        "--model",
-        p(m),
-        "--params",
-        p(&params),
-        "--out",
-        p(&out),
-    ]);
-    let t = text(&o);
-    assert!(o.status.success(), "{t}");
-    assert!(
-        t.contains("jawOpen = 1.000e300 (weights lie in [0, 1])"),
-        "{t}"
-    );
-    assert!(t.lines().all(|l| l.len() < 300), "{t}");
+    let out = dir.path().join("posed.obj");
+    let params = dir.path().join("params.json");
+    for (text_in, noted) in [
+        (
+            "\u{feff}{\"expression\": {\"jawOpen\": 1e300}}",
+            Some("jawOpen = 1.000e300 (weights lie in [0, 1])"),
+        ),
+        (
+            r#"{"expression": {"jawOpen": -0.006, "mouthSmile_L": 1.004}}"#,
+            None,
+        ),
+        (
+            r#"{"expression": {"jawOpen": -0.0234567, "mouthSmile_L": 0.5}}"#,
+            Some("jawOpen = -0.0235 (weights lie in [0, 1])"),
+        ),
+        // Finite in radians, infinite in degrees: said in radians.
+        (
+            r#"{"pose": {"neck": [1e308, 0, 0]}, "expression": {"mouthSmile_L": 0.5}}"#,
+            Some("neck x = 1.000e308 rad (limits ["),
+        ),
+    ] {
+        std::fs::write(&params, text_in).unwrap();
+        let o = facefit(&[
+            "pose",
+            "--model",
+            p(m),
+            "--params",
+            p(&params),
+            "--out",
+            p(&out),
+        ]);
+        let t = text(&o);
+        assert!(o.status.success(), "{t}");
+        assert!(t.lines().all(|l| l.len() < 300), "{t}");
+        match noted {
+            None => assert!(!t.contains("note:"), "{t}"),
+            Some(want) => assert!(t.contains(want) && !t.contains("mouthSmile_L"), "{t}"),
+        }
+    }
 }
 
 #[test]
@@ -607,6 +631,45 @@ fn subdivide_refuses_a_face_with_a_repeated_vertex() {
             "earlier output\n"
         );
     }
+}
+
+/// The output may be given as `--out`, as every other command names it, with the same
+/// result as the positional OUTPUT; an output that is the input itself is refused and the
+/// control mesh kept (before, `subdivide a.obj a.obj` replaced it with its refinement).
+#[test]
+fn subdivide_takes_out_and_never_replaces_its_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let quad = dir.path().join("quad.obj");
+    let text_in = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf 1 2 4 3\n";
+    std::fs::write(&quad, text_in).unwrap();
+    let (a, b) = (dir.path().join("a.ply"), dir.path().join("b.ply"));
+    let o = facefit(&["subdivide", "--levels", "2", p(&quad), p(&a)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = facefit(&["subdivide", "--levels", "2", p(&quad), "--out", p(&b)]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+    // 1 quad → 4 → 16 faces; 4 + 4 + 1 vertices at level 1, 25 at level 2.
+    let mesh = facefit_mesh::read_mesh(&b).unwrap();
+    assert_eq!((mesh.n_vertices(), mesh.topology.n_faces()), (25, 16));
+    let same = dir.path().join(".").join("quad.obj");
+    for args in [
+        vec!["subdivide", p(&quad), p(&quad)],
+        vec!["subdivide", p(&quad), "--out", p(&same)],
+    ] {
+        let o = facefit(&args);
+        let t = text(&o);
+        assert!(
+            !o.status.success() && t.contains(": the same file as the input"),
+            "{t}"
+        );
+        assert_eq!(std::fs::read_to_string(&quad).unwrap(), text_in);
+    }
+    let o = facefit(&["subdivide", p(&quad), p(&a), "--out", p(&b)]);
+    assert!(
+        !o.status.success() && text(&o).contains("cannot be used with"),
+        "{}",
+        text(&o)
+    );
 }
 
 /// A variant of the ICT folder at `root/name`: every file a symbolic link to the real one
@@ -831,14 +894,14 @@ fn import_ict_refuses_bad_folders_and_keeps_the_earlier_model() {
             ict_variant(root, "word", &[(neutral, Some(word))]),
             &[],
             vec![format!(
-                "{neutral}:{word_line}: expected coordinate y of vertex 99, found '1.2x'"
+                "{neutral}:{word_line}: expected coordinate y of vertex 100, found '1.2x'"
             )],
         ),
         (
             ict_variant(root, "nan", &[(neutral, Some(nan))]),
             &[],
             vec![format!(
-                "{neutral}:{nan_line}: coordinate x of vertex 99 is not finite ('nan')"
+                "{neutral}:{nan_line}: coordinate x of vertex 100 is not finite ('nan')"
             )],
         ),
         (
@@ -869,7 +932,9 @@ fn import_ict_refuses_bad_folders_and_keeps_the_earlier_model() {
         (
             ict.clone(),
             &["--identity-components", "101"],
-            vec!["101 requested, ICT has 100".into()],
+            vec![
+                "--identity-components 101: expected 0 to 100 (ICT has 100 identity modes)".into(),
+            ],
         ),
         (
             ict_variant(root, "jaw_still", &[("jawOpen.obj", Some(n_bytes.clone()))]),
@@ -925,7 +990,20 @@ fn info_refuses_files_that_are_not_models() {
     std::fs::write(&zip, eocd).unwrap();
     let folder = d.join("folder.npz");
     std::fs::create_dir(&folder).unwrap();
+    let array = d.join("array.json");
+    std::fs::write(&array, "[[1, 2]]").unwrap();
+    let other = d.join("other.json");
+    std::fs::write(&other, r#"{"format": "facefit-checkpoint", "version": 1}"#).unwrap();
     for (path, expect) in [
+        (
+            array,
+            "array.json: JSON without a \"format\" field, and neither a prior nor a scene spec; \
+             expected per-scan parameters (params.json)",
+        ),
+        (
+            other,
+            "other.json: a \"facefit-checkpoint\" file, not one info describes",
+        ),
         (d.join("missing.npz"), "missing.npz: No such file"),
         (
             folder,
@@ -938,7 +1016,8 @@ fn info_refuses_files_that_are_not_models() {
         (text_file, "text.npz: not a model file (.npz"),
         (
             zip,
-            "zip.npz: metadata_json: array missing from the model file",
+            "zip.npz: metadata_json: array missing from the model file: an archive of \
+             nothing, not a facefit model",
         ),
     ] {
         let o = facefit(&["info", p(&path)]);

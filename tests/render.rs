@@ -790,6 +790,8 @@ fn a_folder_without_scenes_is_refused_naming_it() {
     let tmp = tempfile::tempdir().unwrap();
     let scenes = tmp.path().join("nothing-here");
     std::fs::create_dir_all(&scenes).unwrap();
+    // A hidden file is no scene (macOS leaves `._NAME` beside each file it copies).
+    std::fs::write(scenes.join("._000000.json"), b"\x00\x05\x16\x07").unwrap();
     let out = tmp.path().join("out");
     let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
         .args(["render", "--scenes"])
@@ -1415,7 +1417,7 @@ fn lighting_command_refuses_lighting_that_is_not_finite() {
 
 /// Bad panorama files are refused with a message that names the file, says what is wrong
 /// and what was expected (and says it once): empty, truncated, a header too large, the
-/// wrong kind of file, and not 2:1.
+/// wrong kind of file, not 2:1, and a folder.
 #[test]
 fn lighting_command_names_what_is_wrong_with_a_bad_panorama() {
     let tmp = tempfile::tempdir().unwrap();
@@ -1479,10 +1481,19 @@ fn lighting_command_names_what_is_wrong_with_a_bad_panorama() {
             png_bytes,
             vec!["not an OpenEXR file", "a PNG file"],
         ),
+        (
+            "folder.hdr",
+            vec![],
+            vec!["a folder, not a panorama", "facegen sample --hdri-dir"],
+        ),
     ];
     for (name, bytes, want) in cases {
         let path = dir.join(name);
-        std::fs::write(&path, bytes).unwrap();
+        if name == "folder.hdr" {
+            std::fs::create_dir(&path).unwrap();
+        } else {
+            std::fs::write(&path, bytes).unwrap();
+        }
         let o = Command::new(env!("CARGO_BIN_EXE_facegen"))
             .args(["lighting", "--hdri"])
             .arg(&path)

@@ -83,6 +83,19 @@ fn a_slice_agrees_with_the_batch_and_meshes_are_posed() {
     let mesh = facefit_mesh::read_mesh(all.join(&spec.mesh)).unwrap();
     assert_eq!(mesh.positions, want);
     assert!(mesh.topology.same_faces(&model.topology));
+    // `facefit info` checks the spec and shows it aspect by aspect.
+    let o = Command::new(env!("CARGO_BIN_EXE_facefit"))
+        .arg("info")
+        .arg(all.join("000004.json"))
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        said.contains("000004.json (scene spec, version 1): scene 4, seed 11")
+            && said.contains("\n  illumination {\"hdri_id\":"),
+        "{said}"
+    );
     // The scene is inside the model's joint limits.
     for (j, name) in facefit_model::skeleton::JOINT_NAMES.iter().enumerate() {
         let angles = spec.pose.joints[*name];

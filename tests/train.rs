@@ -120,6 +120,20 @@ fn check_report(run_dir: &Path, summary: &str, iterations: u64) {
     // The heatmap is the per-vertex RMS over scans, so the overall RMS lies within it.
     let rms = v["training_rms_mm"].as_f64().unwrap();
     assert!(rms <= max && rms > 0.0, "{v}");
+    // `facefit info` summarises the report and the parameters.
+    let said = run(facefit().arg("info").arg(report.join("report.json")));
+    assert!(
+        said.contains(&format!("iterations {iterations}, "))
+            && said.contains(&format!("training fit: RMS {rms:.3} mm")),
+        "{said}"
+    );
+    let said = run(facefit().arg("info").arg(run_dir.join("params.json")));
+    assert!(
+        said.contains("(per-scan parameters, facefit-scan-params v1)")
+            && said.contains("\n  neck   largest |angle| x ")
+            && said.contains("\n  fit error: RMS "),
+        "{said}"
+    );
     assert!(
         summary.contains(&format!("max {max:.2} mm, median {median:.2} mm")),
         "{summary}"
@@ -1008,9 +1022,78 @@ fn fit_and_evaluate_refuse_mismatched_input_before_any_work() {
         c
     };
     let fit = |scans: &Path, out: &Path| fit_with(&model, scans, out);
+    // `facefit info` summarises the ground truth.
+    let said = run(facefit().arg("info").arg(d.join("train/truth.json")));
+    assert!(
+        said.contains("(synth ground truth, facefit-synth-truth v1)")
+            && said.contains("seed 3: noise 0.5 mm")
+            && said.contains("scans 2 (scan_0000.ply … scan_0001.ply), identity K = 20"),
+        "{said}"
+    );
+    // pose --scan: synth's ground truth of a scan, posed with the base model, is the
+    // scan without its noise (0.5 mm per coordinate: about 0.87 mm RMS per vertex); by
+    // name, by stem and by index the same mesh.
+    let truth_json = d.join("train/truth.json");
+    let pose_scan = |scan: &str, out: &Path| {
+        let mut c = facefit();
+        c.args(["pose", "--model"])
+            .arg(&model)
+            .arg("--params")
+            .arg(&truth_json)
+            .args(["--scan", scan, "--out"])
+            .arg(out);
+        c
+    };
+    let (by_name, by_index) = (d.join("clean_name.ply"), d.join("clean_index.ply"));
+    run(&mut pose_scan("scan_0001.ply", &by_name));
+    run(&mut pose_scan("1", &by_index));
+    assert_eq!(
+        std::fs::read(&by_name).unwrap(),
+        std::fs::read(&by_index).unwrap()
+    );
+    run(&mut pose_scan("scan_0001", &by_index));
+    assert_eq!(
+        std::fs::read(&by_name).unwrap(),
+        std::fs::read(&by_index).unwrap()
+    );
+    let clean = facefit_mesh::read_mesh(&by_name).unwrap();
+    let noisy = facefit_mesh::read_mesh(d.join("train/scan_0001.ply")).unwrap();
+    let rms_mm = 10.0
+        * (clean
+            .positions
+            .iter()
+            .zip(&noisy.positions)
+            .map(|(a, b)| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>())
+            .sum::<f64>()
+            / clean.positions.len() as f64)
+            .sqrt();
+    assert!(
+        (0.75..1.0).contains(&rms_mm),
+        "clean against noisy scan: {rms_mm} mm RMS"
+    );
+    refused(
+        &mut pose_scan("scan_0007", &by_name),
+        "--scan scan_0007: not a scan of ",
+    );
+    let mut without = facefit();
+    without
+        .args(["pose", "--model"])
+        .arg(&model)
+        .arg("--params")
+        .arg(&truth_json)
+        .arg("--out")
+        .arg(&by_name);
+    refused(
+        &mut without,
+        "the parameters of 2 scan(s); choose one with --scan NAME",
+    );
     let params = d.join("params.json");
+    // A hidden file named like a scan (macOS's `._NAME` beside a copied file) is skipped.
+    let apple_double = d.join("train/._scan_0000.ply");
+    std::fs::write(&apple_double, b"\x00\x05\x16\x07\x00\x02\x00\x00").unwrap();
     let said = run(&mut fit(&d.join("train"), &params));
     assert!(said.contains("over 2 scans"), "{said}");
+    std::fs::remove_file(&apple_double).unwrap();
     let keep = d.join("keep.json");
     std::fs::write(&keep, "earlier output\n").unwrap();
     let kept = || assert_eq!(std::fs::read_to_string(&keep).unwrap(), "earlier output\n");
@@ -1085,6 +1168,31 @@ fn fit_and_evaluate_refuse_mismatched_input_before_any_work() {
         "{e}"
     );
     assert!(!d.join("no").exists());
+    // fit: an output that is one of its inputs or another kind of file, refused with the
+    // inputs kept (before, `--out scans/scan_0000.ply` replaced a scan with the parameters'
+    // JSON and `--out scans/truth.json` the ground truth).
+    let scan = d.join("train/scan_0000.ply");
+    let (scan_bytes, truth_bytes) = (
+        std::fs::read(&scan).unwrap(),
+        std::fs::read(d.join("train/truth.json")).unwrap(),
+    );
+    refused(
+        &mut fit(&d.join("train"), &scan),
+        "scan_0000.ply: a .ply name, but this output is JSON; expected a .json file",
+    );
+    refused(
+        &mut fit(&d.join("train"), &model),
+        "ict-lite.npz: is the --model file",
+    );
+    refused(
+        &mut fit(&d.join("train"), &d.join("train/truth.json")),
+        "truth.json: holds a \"facefit-synth-truth\" file, which this command would replace",
+    );
+    assert_eq!(std::fs::read(&scan).unwrap(), scan_bytes);
+    assert_eq!(
+        std::fs::read(d.join("train/truth.json")).unwrap(),
+        truth_bytes
+    );
     // A model with one vertex more than the scans (unused by its faces).
     let mut m = facefit_model::file::load(&model).unwrap();
     let v = m.n_vertices();
@@ -1124,7 +1232,64 @@ fn fit_and_evaluate_refuse_mismatched_input_before_any_work() {
     let truth = d.join("train/truth.json");
     let good = run(&mut evaluate(&model, &truth, &params, &d.join("eval.json")));
     assert!(good.contains("neck angles: max error"), "{good}");
+    // --picture: two rows of front and side views (learned basis, then clean PCA), each
+    // 512 pixels tall, coloured by their own errors.
+    let png = d.join("held.png");
+    let said = run(evaluate(&model, &truth, &params, &d.join("eval.json"))
+        .arg("--picture")
+        .arg(&png));
+    assert!(said.contains(&format!("wrote {}", png.display())), "{said}");
+    let img = image::open(&png).unwrap().to_rgb8();
+    assert!(
+        img.width() >= 1024 && img.height() >= 2 * 512,
+        "{:?}",
+        img.dimensions()
+    );
+    let picture = std::fs::read(&png).unwrap();
+    refused(
+        evaluate(&model, &truth, &params, &png)
+            .arg("--picture")
+            .arg(&png),
+        "is also the --out file",
+    );
+    refused(
+        evaluate(&model, &truth, &params, &d.join("eval.json"))
+            .arg("--picture")
+            .arg(d.join("held.jpg")),
+        "pictures are written as PNG",
+    );
+    // A failed evaluation keeps the earlier picture.
+    let _ = evaluate(
+        &d.join("no_model.npz"),
+        &truth,
+        &params,
+        &d.join("eval.json"),
+    )
+    .arg("--picture")
+    .arg(&png)
+    .output()
+    .unwrap();
+    assert_eq!(std::fs::read(&png).unwrap(), picture);
     refused(&mut evaluate(&model, &truth, &params, &twice), "--out: ");
+    // evaluate: the figures written over an input, or over parameters, refused.
+    refused(
+        &mut evaluate(&model, &truth, &params, &truth),
+        "truth.json: is the --train-truth file",
+    );
+    refused(
+        &mut evaluate(&model, &truth, &params, &params),
+        "params.json: is the --params file",
+    );
+    let other_params = d.join("params_copy.json");
+    std::fs::copy(&params, &other_params).unwrap();
+    refused(
+        &mut evaluate(&model, &truth, &params, &other_params),
+        "params_copy.json: holds a \"facefit-scan-params\" file",
+    );
+    assert_eq!(
+        std::fs::read(d.join("train/truth.json")).unwrap(),
+        truth_bytes
+    );
     refused(
         &mut evaluate(&model, &truth, &params, &d.join("no/eval.json")),
         "does not exist",

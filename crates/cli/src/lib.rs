@@ -116,10 +116,89 @@ pub fn read_json_format<T: serde::de::DeserializeOwned>(
     anyhow::bail!("{}: {found} ({what})", path.display())
 }
 
+/// `x` as a person reads it: plainly, or in exponent form where plain digits would run
+/// long (`1e300` rather than three hundred digits), to `digits` significant digits in
+/// that form where given.
+pub fn number(x: f64, digits: Option<usize>) -> String {
+    if x == 0.0 || !x.is_finite() || (1e-4..1e6).contains(&x.abs()) {
+        format!("{x}")
+    } else if let Some(d) = digits {
+        format!("{x:.*e}", d.saturating_sub(1))
+    } else {
+        format!("{x:e}")
+    }
+}
+
+/// `x` to `decimals` places, or as [`number`] with four significant digits where that
+/// would run past a million (a mesh posed ten kilometres away) or round to zero.
+pub fn fixed(x: f64, decimals: usize) -> String {
+    if x == 0.0 || !x.is_finite() || (1e-4..1e6).contains(&x.abs()) {
+        format!("{x:.decimals$}")
+    } else {
+        number(x, Some(4))
+    }
+}
+
 /// Checks an output path before any work ([`facefit_mesh::check_destination`]): its folder
 /// exists and it is not itself a folder. `flag` names the argument in the error.
 pub fn check_output(path: &Path, flag: &str) -> Result<()> {
     facefit_mesh::check_destination(path).with_context(|| flag.to_string())
+}
+
+/// [`check_output`] for a JSON output of a command that reads meshes and other files:
+/// it names none of `inputs` (`(path, flag)`: writing it would replace that input), it
+/// does not end in `.obj` or `.ply` (the JSON would replace a scan, or be read as one the
+/// next time its folder is), and a file already there is not one of this project's files
+/// of another kind (its `"format"` other than `writes`, such as a scan folder's
+/// `truth.json`, which `facefit fit --out scans/truth.json` replaced with fitted
+/// parameters).
+pub fn check_json_output(
+    path: &Path,
+    flag: &str,
+    inputs: &[(&Path, &str)],
+    writes: Option<&str>,
+) -> Result<()> {
+    check_output(path, flag)?;
+    if let Some((input, input_flag)) = inputs.iter().find(|(p, _)| same_file(path, p)) {
+        anyhow::bail!(
+            "{flag} {}: is the {input_flag} file {}; writing it would replace that input: \
+             name another file",
+            path.display(),
+            input.display()
+        );
+    }
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
+    if let Some(ext @ ("obj" | "ply")) = ext.as_deref() {
+        anyhow::bail!(
+            "{flag} {}: a .{ext} name, but this output is JSON; expected a .json file \
+             (a .{ext} beside the scans would be read as a scan)",
+            path.display()
+        );
+    }
+    if let Some(found) = json_format_of(path).filter(|f| Some(f.as_str()) != writes) {
+        let expected = writes.map_or(String::new(), |w| format!(" or an earlier {w:?} file"));
+        anyhow::bail!(
+            "{flag} {}: holds a {found:?} file, which this command would replace with \
+             another kind; expected a new path{expected}: name another file",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+/// The `"format"` of an existing JSON file of this project (at most 256 MiB), if it has one.
+fn json_format_of(path: &Path) -> Option<String> {
+    let len = std::fs::metadata(path).ok()?.len();
+    if len > 256 << 20 {
+        return None;
+    }
+    let bytes = std::fs::read(path).ok()?;
+    let value: serde_json::Value = serde_json::from_slice(&bytes).ok()?;
+    let format = value.get("format")?.as_str()?;
+    format.starts_with("facefit-").then(|| format.to_string())
 }
 
 /// [`check_output`] for a mesh, with its format (`.obj` or `.ply`) from the extension.
@@ -193,4 +272,35 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         .with_context(|| format!("{}: cannot create folder", dir.display()))?;
     facefit_mesh::write_atomic(path, |w| w.write_all(bytes))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{fixed, number};
+
+    /// Plain where plain is short; otherwise a short exponent form that reads back to the
+    /// value within its four significant digits (before, `info` printed a mesh posed at
+    /// 1e308 cm with three hundred digits per coordinate).
+    #[test]
+    fn numbers_stay_short_and_read_back() {
+        assert_eq!(fixed(-13.5694, 3), "-13.569");
+        assert_eq!(fixed(0.0, 3), "0.000");
+        assert_eq!(fixed(f64::INFINITY, 3), "inf");
+        assert_eq!(number(0.25, None), "0.25");
+        assert_eq!(number(1e300, None), "1e300");
+        assert_eq!(number(1e300, Some(4)), "1.000e300");
+        assert_eq!(number(-2.5e-300, Some(4)), "-2.500e-300");
+        assert_eq!(number(-0.25, Some(4)), "-0.25");
+        assert_eq!(fixed(57.29577951308232, 1), "57.3");
+        assert_eq!(fixed(5.7e301, 1), "5.700e301");
+        for exponent in [-300, -20, -5, 6, 7, 20, 300] {
+            for mantissa in [1.0, -2.5, 9.87654] {
+                let x = mantissa * 10f64.powi(exponent);
+                let shown = fixed(x, 3);
+                assert!(shown.contains('e') && shown.len() <= 12, "{x}: {shown}");
+                let back: f64 = shown.parse().unwrap();
+                assert!(((back - x) / x).abs() < 5e-4, "{x}: {shown}");
+            }
+        }
+    }
 }

@@ -1,7 +1,8 @@
 //! Charts for run reports, drawn with the built-in [`font`]: a line chart with
 //! a logarithmic y axis (decade ticks), a linear x axis (1-2-5 ticks), axis labels, a title
 //! and a legend ([`log_line_chart`]), and a figure that puts a vertical colour bar with
-//! labelled ticks beside a picture ([`with_colour_bar`]).
+//! labelled ticks beside a picture ([`with_colour_bar`]), and scatter panels with equal
+//! scales on both axes and the contours of 2-D Gaussians ([`scatter_panel`], [`ellipse`]).
 //!
 //! Data coordinates map to pixels linearly, `px = left + (x − x_lo) / (x_hi − x_lo) · width`
 //! with `x_lo`, `x_hi` the data's x range widened by 2% each side, and on the log axis
@@ -433,6 +434,181 @@ pub fn log_line_chart(chart: &LogChart) -> RgbImage {
     img
 }
 
+/// A closed curve of a [`Scatter`] panel: the polygon through `points` (data coordinates;
+/// the last back to the first), `width` pixels wide.
+#[derive(Clone, Debug)]
+pub struct Curve {
+    /// Points in drawing order; non-finite ones are skipped.
+    pub points: Vec<(f64, f64)>,
+    /// Line colour.
+    pub colour: Rgb<u8>,
+    /// Line width, pixels.
+    pub width: u32,
+}
+
+/// One panel of a scatter figure: points, closed curves and markers in data coordinates,
+/// drawn on linear axes with the same scale on both (so that a circle stays round).
+#[derive(Clone, Debug)]
+pub struct Scatter<'a> {
+    /// Title above the panel.
+    pub title: &'a str,
+    /// Label under the x axis.
+    pub x_label: &'a str,
+    /// Label beside the y axis (drawn bottom to top).
+    pub y_label: &'a str,
+    /// Points `(x, y, colour)`, drawn as dots 3 pixels wide; non-finite ones are skipped.
+    pub points: &'a [(f64, f64, Rgb<u8>)],
+    /// Closed curves, drawn over the points.
+    pub curves: &'a [Curve],
+    /// Markers `(x, y, colour)`, drawn as squares 9 pixels wide on top.
+    pub markers: &'a [(f64, f64, Rgb<u8>)],
+}
+
+/// Draws `panel` into `area` of `img` (the whole panel: title, tick labels and axis labels
+/// inside it). The view is the bounding square of everything drawn, widened by 5%.
+pub fn scatter_panel(img: &mut RgbImage, area: Frame, panel: &Scatter) {
+    let (_, line) = font::text_size("0", LABEL_SCALE);
+    let line = i64::from(line);
+    let title_h = i64::from(font::text_size("T", LABEL_SCALE).1);
+    let tick_w = i64::from(font::text_size("-00.0", LABEL_SCALE).0);
+    // The largest square that fits beside the labels.
+    let room_w = area.right - area.left - (line + 12 + tick_w + 10) - 10;
+    let room_h = area.bottom - area.top - (title_h + 16) - (12 + line + 12 + line + 8);
+    let side = room_w.min(room_h).max(10);
+    let left = area.left + line + 12 + tick_w + 10 + (room_w - side) / 2;
+    let top = area.top + title_h + 16;
+    let frame = Frame {
+        left,
+        top,
+        right: left + side,
+        bottom: top + side,
+    };
+    let everything = panel
+        .points
+        .iter()
+        .map(|p| (p.0, p.1))
+        .chain(panel.curves.iter().flat_map(|c| c.points.iter().copied()))
+        .chain(panel.markers.iter().map(|m| (m.0, m.1)))
+        .filter(|p| p.0.is_finite() && p.1.is_finite());
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for (x, y) in everything {
+        (lo[0], hi[0]) = (lo[0].min(x), hi[0].max(x));
+        (lo[1], hi[1]) = (lo[1].min(y), hi[1].max(y));
+    }
+    if !lo[0].is_finite() {
+        (lo, hi) = ([-1.0; 2], [1.0; 2]);
+    }
+    let span = ((hi[0] - lo[0]).max(hi[1] - lo[1]) * 1.05).max(1e-9);
+    let centre = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0];
+    let view_lo = [centre[0] - span / 2.0, centre[1] - span / 2.0];
+    let scale = side as f64 / span;
+    let to_px = |x: f64, y: f64| {
+        (
+            frame.left as f64 + (x - view_lo[0]) * scale,
+            frame.bottom as f64 - (y - view_lo[1]) * scale,
+        )
+    };
+
+    // Grid and ticks, the same on both axes.
+    for axis in 0..2 {
+        let (ticks, step) = nice_ticks(view_lo[axis], view_lo[axis] + span, 5, 0.0);
+        for &t in &ticks {
+            let text = format_tick(t, step);
+            if axis == 0 {
+                let x = to_px(t, view_lo[1]).0.round() as i64;
+                vline(img, x, frame.top, frame.bottom, GRID);
+                font::fill(img, x, frame.bottom, 1, 7, INK);
+                let y = frame.bottom + 12 + line / 2;
+                label(img, x, y, &text, LABEL_SCALE, Align::Centre);
+            } else {
+                let y = to_px(view_lo[0], t).1.round() as i64;
+                hline(img, frame.left, frame.right, y, GRID);
+                font::fill(img, frame.left - 7, y, 7, 1, INK);
+                label(img, frame.left - 10, y, &text, LABEL_SCALE, Align::Right);
+            }
+        }
+    }
+    rectangle(img, frame, INK);
+    let mid_x = (frame.left + frame.right) / 2;
+    label(
+        img,
+        mid_x,
+        area.top + title_h / 2 + 4,
+        panel.title,
+        LABEL_SCALE,
+        Align::Centre,
+    );
+    let x_label_y = frame.bottom + 12 + line + 12 + line / 2;
+    label(
+        img,
+        mid_x,
+        x_label_y,
+        panel.x_label,
+        LABEL_SCALE,
+        Align::Centre,
+    );
+    let (yl_w, _) = font::text_size(panel.y_label, LABEL_SCALE);
+    font::draw_text(
+        img,
+        frame.left - 10 - tick_w - 12 - line,
+        (frame.top + frame.bottom) / 2 - i64::from(yl_w) / 2,
+        panel.y_label,
+        LABEL_SCALE,
+        INK,
+        Direction::Up,
+    );
+
+    for &(x, y, colour) in panel.points {
+        if x.is_finite() && y.is_finite() {
+            brush(img, to_px(x, y), 3, colour, frame);
+        }
+    }
+    for curve in panel.curves {
+        let ok: Vec<(f64, f64)> = curve
+            .points
+            .iter()
+            .filter(|p| p.0.is_finite() && p.1.is_finite())
+            .map(|p| to_px(p.0, p.1))
+            .collect();
+        for (k, &a) in ok.iter().enumerate() {
+            segment(
+                img,
+                a,
+                ok[(k + 1) % ok.len()],
+                curve.width,
+                curve.colour,
+                frame,
+            );
+        }
+    }
+    for &(x, y, colour) in panel.markers {
+        if x.is_finite() && y.is_finite() {
+            brush(img, to_px(x, y), 9, INK, frame);
+            brush(img, to_px(x, y), 5, colour, frame);
+        }
+    }
+}
+
+/// The ellipse `{μ + L·u : ‖u‖ = k}` of a 2 × 2 covariance `[[a, b], [b, c]]` (its
+/// Cholesky factor `L`): the `k`-standard-deviation contour of N(μ, Σ), as `n` points.
+/// A covariance that is not positive definite gives no points.
+pub fn ellipse(mean: (f64, f64), cov: [[f64; 2]; 2], k: f64, n: usize) -> Vec<(f64, f64)> {
+    let [[a, b], [_, c]] = cov;
+    let l11 = a.sqrt();
+    let l21 = b / l11;
+    let l22 = (c - l21 * l21).sqrt();
+    if !(l11 > 0.0 && l22 > 0.0 && l21.is_finite()) {
+        return Vec::new();
+    }
+    (0..n)
+        .map(|i| {
+            let t = std::f64::consts::TAU * i as f64 / n as f64;
+            let (u, v) = (k * t.cos(), k * t.sin());
+            (mean.0 + l11 * u, mean.1 + l21 * u + l22 * v)
+        })
+        .collect()
+}
+
 /// [`TITLE_SCALE`], or [`LABEL_SCALE`] when the title would not fit in `width` pixels.
 fn fitting_scale(title: &str, width: u32) -> u32 {
     if font::text_size(title, TITLE_SCALE).0 <= width {
@@ -602,6 +778,101 @@ pub fn with_colour_bar(
 mod tests {
     use super::*;
     use crate::picture::{heat, to_srgb8};
+
+    /// Every point of `ellipse(μ, Σ, k)` lies at Mahalanobis distance k from μ, the points
+    /// go once around it, and a covariance that is not positive definite draws nothing.
+    #[test]
+    fn ellipse_points_lie_on_the_k_sigma_contour() {
+        let mut seed = 0x2545_f491_4f6c_dd1du64;
+        let mut uniform = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for _ in 0..200 {
+            let (a, b, c) = (
+                0.01 + 4.0 * uniform(),
+                2.0 * uniform() - 1.0,
+                0.01 + 4.0 * uniform(),
+            );
+            // Σ = A Aᵀ with A = [[a, 0], [b, c]]: positive definite.
+            let cov = [[a * a, a * b], [a * b, b * b + c * c]];
+            let det = cov[0][0] * cov[1][1] - cov[0][1] * cov[1][0];
+            let mean = (10.0 * uniform() - 5.0, 10.0 * uniform() - 5.0);
+            let k = 0.5 + 2.0 * uniform();
+            let points = ellipse(mean, cov, k, 64);
+            assert_eq!(points.len(), 64);
+            let mut turn = 0.0;
+            for (i, &(x, y)) in points.iter().enumerate() {
+                let (dx, dy) = (x - mean.0, y - mean.1);
+                let m2 =
+                    (cov[1][1] * dx * dx - 2.0 * cov[0][1] * dx * dy + cov[0][0] * dy * dy) / det;
+                assert!((m2.sqrt() - k).abs() < 1e-9 * k, "{m2} against {k}²");
+                let (nx, ny) = points[(i + 1) % points.len()];
+                let (ex, ey) = (nx - mean.0, ny - mean.1);
+                turn += (dx * ey - dy * ex).atan2(dx * ex + dy * ey);
+            }
+            assert!((turn.abs() - std::f64::consts::TAU).abs() < 1e-9, "{turn}");
+        }
+        assert!(ellipse((0.0, 0.0), [[1.0, 2.0], [2.0, 1.0]], 1.0, 8).is_empty());
+        assert!(ellipse((0.0, 0.0), [[0.0, 0.0], [0.0, 1.0]], 1.0, 8).is_empty());
+        assert!(ellipse((0.0, 0.0), [[f64::NAN, 0.0], [0.0, 1.0]], 1.0, 8).is_empty());
+    }
+
+    /// A scatter panel draws its points, curves and markers where the equal-scale view
+    /// puts them, inside its frame, and nothing outside its area.
+    #[test]
+    fn scatter_panel_draws_inside_its_area() {
+        let mut img = RgbImage::from_pixel(500, 500, BACKGROUND);
+        let red = Rgb([200, 0, 0]);
+        let blue = Rgb([0, 0, 200]);
+        let green = Rgb([0, 150, 0]);
+        let points = [(0.0, 0.0, red), (4.0, 4.0, red)];
+        let curves = [Curve {
+            points: ellipse((2.0, 2.0), [[1.0, 0.0], [0.0, 1.0]], 1.0, 64),
+            colour: blue,
+            width: 2,
+        }];
+        let markers = [(2.0, 2.0, green)];
+        let area = Frame {
+            left: 50,
+            top: 20,
+            right: 450,
+            bottom: 480,
+        };
+        let panel = Scatter {
+            title: "t",
+            x_label: "x",
+            y_label: "y",
+            points: &points,
+            curves: &curves,
+            markers: &markers,
+        };
+        scatter_panel(&mut img, area, &panel);
+        let count = |c: Rgb<u8>| img.pixels().filter(|p| **p == c).count();
+        assert!(count(red) >= 2 * 4, "two dots");
+        assert!(count(blue) > 64, "the circle");
+        assert!(count(green) >= 9, "the marker");
+        for (x, y, p) in img.enumerate_pixels() {
+            let inside = (50..=450).contains(&i64::from(x)) && (20..=480).contains(&i64::from(y));
+            assert!(
+                inside || *p == BACKGROUND,
+                "drawn at ({x}, {y}), outside the area"
+            );
+        }
+        // The circle is round: as wide as it is tall, in pixels.
+        let blues: Vec<(u32, u32)> = img
+            .enumerate_pixels()
+            .filter(|(_, _, p)| **p == blue)
+            .map(|(x, y, _)| (x, y))
+            .collect();
+        let span = |f: fn(&(u32, u32)) -> u32| {
+            let v: Vec<u32> = blues.iter().map(f).collect();
+            v.iter().max().unwrap() - v.iter().min().unwrap()
+        };
+        assert!(span(|p| p.0).abs_diff(span(|p| p.1)) <= 1);
+    }
 
     #[test]
     fn colour_bar_pixel_at_a_fraction_is_the_colour_map_there() {

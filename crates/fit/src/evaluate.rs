@@ -45,22 +45,58 @@ pub fn fit_rms_mm(
     basis: MatRef<'_, f64>,
     targets: &[Vec<[f64; 3]>],
 ) -> Result<Vec<f64>, FitError> {
+    Ok(fit_errors(template, basis, targets)?.per_target_mm)
+}
+
+/// The errors of the least-squares fit `V̄0 + B c` of a set of target meshes, mm.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FitErrors {
+    /// `[N]`: each target's RMS vertex error `√(Σ_v ‖y_v − ŷ_v‖² / V)`.
+    pub per_target_mm: Vec<f64>,
+    /// `[V]`: each vertex's RMS error over the targets `√(Σ_n ‖y_nv − ŷ_nv‖² / N)`.
+    pub per_vertex_mm: Vec<f64>,
+}
+
+/// [`fit_rms_mm`] with the per-vertex errors as well (for a picture of where a basis
+/// fails), from the same fit.
+pub fn fit_errors(
+    template: &[[f64; 3]],
+    basis: MatRef<'_, f64>,
+    targets: &[Vec<[f64; 3]>],
+) -> Result<FitErrors, FitError> {
     let nv = template.len();
-    let y = Mat::from_fn(3 * nv, targets.len(), |r, c| {
+    let n = targets.len();
+    let y = Mat::from_fn(3 * nv, n, |r, c| {
         targets[c][r / 3][r % 3] - template[r / 3][r % 3]
     });
     let c = lstsq(basis, y.as_ref(), 0.0)?;
     let fit = if basis.ncols() == 0 {
-        Mat::zeros(3 * nv, targets.len())
+        Mat::zeros(3 * nv, n)
     } else {
         a_b(basis, c.as_ref())
     };
-    Ok((0..targets.len())
+    let mut per_vertex = vec![0.0; nv];
+    let per_target_mm = (0..n)
         .map(|s| {
-            let ss: f64 = (0..3 * nv).map(|r| (y[(r, s)] - fit[(r, s)]).powi(2)).sum();
+            let mut ss = 0.0;
+            for (v, acc) in per_vertex.iter_mut().enumerate() {
+                let d2: f64 = (0..3)
+                    .map(|k| (y[(3 * v + k, s)] - fit[(3 * v + k, s)]).powi(2))
+                    .sum();
+                ss += d2;
+                *acc += d2;
+            }
             10.0 * (ss / nv as f64).sqrt()
         })
-        .collect())
+        .collect();
+    let per_vertex_mm = per_vertex
+        .iter()
+        .map(|e| 10.0 * (e / n.max(1) as f64).sqrt())
+        .collect();
+    Ok(FitErrors {
+        per_target_mm,
+        per_vertex_mm,
+    })
 }
 
 /// The clean-PCA reference: uncentred PCA (`K` components) of the noise-free neutral
@@ -99,5 +135,59 @@ pub fn scan_params(model: &FaceModel, p: &Params, s: usize) -> PoseParams {
         expression,
         pose,
         translation: std::array::from_fn(|c| p.translation.get(c, s)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Random targets about a random template: the per-target and per-vertex errors are
+    /// two sums of the same squared residuals (`V Σ_n e_n² = N Σ_v e_v²`), the mean face
+    /// leaves every offset, and a basis that spans the offsets fits them exactly.
+    #[test]
+    fn per_target_and_per_vertex_errors_share_their_residuals() {
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut uniform = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let (nv, n) = (40, 6);
+        let template: Vec<[f64; 3]> = (0..nv).map(|_| [uniform(), uniform(), uniform()]).collect();
+        let targets: Vec<Vec<[f64; 3]>> = (0..n)
+            .map(|_| template.iter().map(|p| p.map(|x| x + uniform())).collect())
+            .collect();
+        let basis = Mat::from_fn(3 * nv, 2, |_, _| uniform());
+        let e = fit_errors(&template, basis.as_ref(), &targets).unwrap();
+        assert_eq!((e.per_target_mm.len(), e.per_vertex_mm.len()), (n, nv));
+        let by_target: f64 = e.per_target_mm.iter().map(|x| x * x).sum::<f64>() * nv as f64;
+        let by_vertex: f64 = e.per_vertex_mm.iter().map(|x| x * x).sum::<f64>() * n as f64;
+        assert!(
+            (by_target - by_vertex).abs() < 1e-9 * by_target,
+            "{by_target} {by_vertex}"
+        );
+        assert_eq!(
+            e.per_target_mm,
+            fit_rms_mm(&template, basis.as_ref(), &targets).unwrap()
+        );
+        // K = 0: the residual is the offset itself.
+        let none = fit_errors(&template, Mat::<f64>::zeros(3 * nv, 0).as_ref(), &targets).unwrap();
+        for (s, t) in targets.iter().enumerate() {
+            let ss: f64 = t
+                .iter()
+                .zip(&template)
+                .map(|(a, b)| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>())
+                .sum();
+            let want = 10.0 * (ss / nv as f64).sqrt();
+            assert!((none.per_target_mm[s] - want).abs() < 1e-12 * want);
+        }
+        // The offsets themselves as the basis: no error left.
+        let exact = Mat::from_fn(3 * nv, n, |r, c| {
+            targets[c][r / 3][r % 3] - template[r / 3][r % 3]
+        });
+        let fitted = fit_errors(&template, exact.as_ref(), &targets).unwrap();
+        assert!(fitted.per_vertex_mm.iter().all(|&x| x < 1e-9), "{fitted:?}");
     }
 }

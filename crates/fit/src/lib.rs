@@ -143,13 +143,22 @@ pub fn read_scans(
         .collect()
 }
 
+/// Whether a path's file name starts with `.` (a hidden file on Unix and macOS).
+pub fn is_hidden(path: &std::path::Path) -> bool {
+    path.file_name()
+        .is_some_and(|n| n.to_string_lossy().starts_with('.'))
+}
+
 /// The mesh files (`.obj`, `.ply`) of a folder, sorted by name; errors name the folder when
-/// it is missing or holds none.
+/// it is missing or holds none. Hidden files (names that start with `.`, such as the
+/// `._scan.ply` that macOS leaves beside each file it copies) are skipped, as a shell's
+/// `*.ply` skips them.
 pub fn scan_files(dir: &std::path::Path) -> Result<Vec<std::path::PathBuf>, FitError> {
     let rd =
         std::fs::read_dir(dir).map_err(|e| FitError::Input(format!("{}: {e}", dir.display())))?;
     let mut out: Vec<_> = rd
         .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| !is_hidden(p))
         .filter(|p| {
             matches!(
                 p.extension()

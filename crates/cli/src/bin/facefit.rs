@@ -20,7 +20,7 @@ struct Cli {
 enum Command {
     /// Import the ICT-FaceKit FaceXModel folder as a model file, deriving a rig.
     ImportIct(cmd::import_ict::Args),
-    /// Print what a model file holds, or a mesh's counts and extent.
+    /// Print what a model file holds, a mesh's counts and extent, or a summary of the tools' JSON files.
     Info(cmd::info::Args),
     /// Evaluate the model for given parameters and write the mesh.
     Pose(cmd::pose::Args),

@@ -17,10 +17,11 @@ pub struct Args {
     #[arg(long)]
     pub model: PathBuf,
     /// Folder of registered scans (.ply/.obj, formats may be mixed) in the model's topology;
-    /// other files are left alone.
+    /// other files, and hidden ones (.name), are left alone.
     #[arg(long)]
     pub scans: PathBuf,
-    /// Output parameters (JSON); its folder must exist.
+    /// Output parameters (JSON); its folder must exist. Not an input, and not a file of
+    /// another kind (a scan folder's truth.json); an earlier parameters file is replaced.
     #[arg(long)]
     pub out: PathBuf,
     /// Recipe (TOML); without it, the built-in recipe (`fit/default.toml` of the source
@@ -34,8 +35,17 @@ pub struct Args {
 
 /// Fits and prints the errors.
 pub fn run(args: Args) -> Result<()> {
-    // The output before any work: its folder exists and it is not a folder.
-    crate::check_output(&args.out, "--out")?;
+    // The output before any work: its folder exists, it is not a folder, and it is none
+    // of the inputs (a scan named as --out was replaced by the parameters' JSON), nor
+    // another kind of file (a scan folder's truth.json).
+    let mut inputs = vec![(args.model.as_path(), "--model")];
+    inputs.extend(args.config.as_deref().map(|c| (c, "--config")));
+    crate::check_json_output(
+        &args.out,
+        "--out",
+        &inputs,
+        Some(super::train::PARAMS_FORMAT),
+    )?;
     let (model, mut config, files, scans) =
         prepare(&args.model, &args.scans, args.config.as_deref(), None)?;
     if let Some(m) = args.max_iters {

@@ -12,7 +12,8 @@ use std::path::{Path, PathBuf};
 /// Arguments of `facefit gmm`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Examples:\n  facefit gmm --coeffs run/params.json --components 4 --out prior.json\n  facefit gmm --coeffs alpha.npy --components auto --max-components 8 --out prior.json\n\nCoefficients: a .npy array [N, K] (f8 or f4), or JSON: [[...], ...], [{\"identity\": [...]}, ...],\nor {\"scans\": [{\"identity\": [...]} or {\"params\": {\"identity\": [...]}}, ...]}
+    after_help = "Examples:\n  facefit gmm --coeffs run/params.json --components 4 --out prior.json\n  facefit gmm --coeffs alpha.npy --components auto --max-components 8 --out prior.json\n  \
+    facefit gmm --coeffs run/params.json --components 3 --out prior.json --picture prior.png\n\nCoefficients: a .npy array [N, K] (f8 or f4), or JSON: [[...], ...], [{\"identity\": [...]}, ...],\nor {\"scans\": [{\"identity\": [...]} or {\"params\": {\"identity\": [...]}}, ...]}
 (the per-scan parameters facefit train and fit write).
 
 Samples per component: a full covariance over K coefficients needs more than K samples, a
@@ -57,6 +58,11 @@ pub struct Args {
     /// file already there is replaced only once the fit has succeeded.
     #[arg(long)]
     pub out: PathBuf,
+    /// Also draw the fit (PNG): the samples over the first coefficient pairs (1–2, 3–4,
+    /// 5–6, as many as K has), coloured by their most likely component, with each
+    /// component's mean and its 1σ and 2σ ellipses (of Σ, not the sampling σ²Σ).
+    #[arg(long)]
+    pub picture: Option<PathBuf>,
 }
 
 /// Covariance shape of each component.
@@ -114,8 +120,32 @@ pub fn run(args: Args) -> Result<()> {
             args.out.display()
         );
     }
+    crate::check_json_output(&args.out, "--out", &[], None)?;
+    if let Some(picture) = &args.picture {
+        crate::picture::check_png_path(picture, "--picture")?;
+        if crate::same_file(picture, &args.coeffs) {
+            bail!(
+                "--picture {}: is the --coeffs file; name another file",
+                picture.display()
+            );
+        }
+        if crate::same_file(picture, &args.out) {
+            bail!(
+                "--picture {}: is also the --out file; name two files, the prior's JSON and \
+                 the PNG",
+                picture.display()
+            );
+        }
+    }
     let data = read_coefficients(&args.coeffs)?;
     let (n, d) = (data.nrows(), data.ncols());
+    if args.picture.is_some() && d < 2 {
+        bail!(
+            "--picture: {} holds {d} coefficient per sample; the picture shows pairs of \
+             coefficients (at least 2)",
+            args.coeffs.display()
+        );
+    }
     let mut config = GmmConfig {
         covariance_type: match args.covariance {
             Covariance::Full => CovarianceType::Full,
@@ -208,8 +238,21 @@ pub fn run(args: Args) -> Result<()> {
     };
     let prior = gmm.to_prior(Some(args.sigma), Some(summary));
     prior.validate()?;
+    // The picture is staged first and put in place after the prior, so that a failure
+    // replaces neither.
+    let staged = match &args.picture {
+        Some(path) => {
+            let labels = gmm.predict(data.as_ref())?;
+            let img = prior_picture(data.as_ref(), &labels, &prior);
+            Some(crate::picture::stage_png(&img, path)?)
+        }
+        None => None,
+    };
     // Atomically: a prior already at `--out` stays whole until the new one replaces it.
     crate::write_json(&args.out, &prior)?;
+    if let Some(s) = staged {
+        s.commit()?;
+    }
     crate::say(&format!(
         "{} samples × {} dims → {} component(s), mean log-likelihood {:.4} nats, {} EM iterations ({}), {:.2} s; wrote {}",
         n,
@@ -225,7 +268,110 @@ pub fn run(args: Args) -> Result<()> {
         report.init_seconds + report.em_seconds,
         args.out.display()
     ));
+    if let Some(p) = &args.picture {
+        crate::say(&format!("wrote {}", p.display()));
+    }
     Ok(())
+}
+
+/// Width and height of one panel of [`prior_picture`], pixels.
+const PANEL: (u32, u32) = (440, 450);
+
+/// The fit drawn over the first coefficient pairs (up to three panels): each sample a dot
+/// in the colour of `labels` (its most likely component), each component's mean a square
+/// and its 1σ and 2σ ellipses (the marginal of Σ over the pair: the contours holding 39%
+/// and 86% of a 2-D Gaussian's mass), with a legend of the components' weights. Colours
+/// repeat past ten components.
+pub fn prior_picture(
+    data: faer::MatRef<'_, f64>,
+    labels: &[usize],
+    prior: &facefit_sampler::IdentityPrior,
+) -> image::RgbImage {
+    use crate::plot::{self, Frame, PALETTE, Scatter};
+    use facefit_sampler::CovarianceMatrix;
+    let pairs: Vec<(usize, usize)> = [(0, 1), (2, 3), (4, 5)]
+        .into_iter()
+        .filter(|&(_, j)| j < data.ncols())
+        .collect();
+    let (title_h, legend_h) = (50u32, 44u32);
+    let width = PANEL.0 * pairs.len() as u32 + 20;
+    let height = title_h + PANEL.1 + legend_h;
+    let mut img = image::RgbImage::from_pixel(width, height, plot::BACKGROUND);
+    let colour = |c: usize| PALETTE[c % PALETTE.len()];
+    // Dots half-way to white, so that the ellipses over them stay legible.
+    let light = |c: usize| image::Rgb(colour(c).0.map(|v| ((u16::from(v) + 255) / 2) as u8));
+    let title = format!(
+        "{} component(s) over K = {}, {} samples; ellipses 1 and 2 sigma",
+        prior.components.len(),
+        prior.dim,
+        data.nrows()
+    );
+    plot::label(
+        &mut img,
+        i64::from(width) / 2,
+        i64::from(title_h) / 2,
+        &title,
+        2,
+        plot::Align::Centre,
+    );
+    for (p, &(i, j)) in pairs.iter().enumerate() {
+        let points: Vec<(f64, f64, image::Rgb<u8>)> = (0..data.nrows())
+            .map(|r| (data[(r, i)], data[(r, j)], light(labels[r])))
+            .collect();
+        let mut curves = Vec::new();
+        let mut markers = Vec::new();
+        for (c, comp) in prior.components.iter().enumerate() {
+            let cov = match &comp.covariance {
+                CovarianceMatrix::Full(m) => [[m[i][i], m[i][j]], [m[j][i], m[j][j]]],
+                CovarianceMatrix::Diag(v) => [[v[i], 0.0], [0.0, v[j]]],
+            };
+            let mean = (comp.mean[i], comp.mean[j]);
+            for (k, w) in [(1.0, 1), (2.0, 2)] {
+                curves.push(plot::Curve {
+                    points: plot::ellipse(mean, cov, k, 96),
+                    colour: colour(c),
+                    width: w,
+                });
+            }
+            markers.push((mean.0, mean.1, colour(c)));
+        }
+        let (title, x, y) = (
+            format!("coefficients {} and {}", i + 1, j + 1),
+            format!("alpha {}", i + 1),
+            format!("alpha {}", j + 1),
+        );
+        let left = 10 + i64::from(PANEL.0) * p as i64;
+        let area = Frame {
+            left,
+            top: i64::from(title_h),
+            right: left + i64::from(PANEL.0),
+            bottom: i64::from(title_h + PANEL.1),
+        };
+        let panel = Scatter {
+            title: &title,
+            x_label: &x,
+            y_label: &y,
+            points: &points,
+            curves: &curves,
+            markers: &markers,
+        };
+        plot::scatter_panel(&mut img, area, &panel);
+    }
+    // Legend: one swatch and weight per component, in a row (as many as fit).
+    let y = i64::from(title_h + PANEL.1 + legend_h / 2);
+    let mut x = 20i64;
+    for (c, comp) in prior.components.iter().enumerate() {
+        let text = format!("{}: weight {:.2}", c + 1, comp.weight);
+        let (tw, _) = crate::font::text_size(&text, 2);
+        if x + 22 + i64::from(tw) > i64::from(width) - 10 {
+            plot::label(&mut img, x, y, "...", 2, plot::Align::Left);
+            break;
+        }
+        crate::font::fill(&mut img, x, y - 7, 14, 14, colour(c));
+        plot::label(&mut img, x + 20, y, &text, 2, plot::Align::Left);
+        x += 20 + i64::from(tw) + 24;
+    }
+    img
 }
 
 /// Reads coefficients `[N, K]` from `.npy` or JSON; errors name the file and entry.

@@ -1,15 +1,22 @@
-//! `facefit info`: what a model file holds, or a mesh's counts and extent (so that a scan
-//! can be checked against a model's vertex count and units before a fit).
+//! `facefit info`: what a model file holds, a mesh's counts and extent (so that a scan can
+//! be checked against a model's vertex count and units before a fit), or a summary of the
+//! JSON files the tools write: per-scan parameters, a synth truth.json, an identity prior,
+//! a training report and a scene spec.
 
 use anyhow::Result;
 use facefit_model::skeleton::JOINT_NAMES;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Arguments of `facefit info`.
 #[derive(clap::Args, Debug)]
-#[command(after_help = "Examples:\n  facefit info base.npz\n  facefit info scans/scan_0000.ply")]
+#[command(
+    after_help = "Examples:\n  facefit info base.npz\n  facefit info scans/scan_0000.ply\n  \
+    facefit info run/params.json\n  facefit info prior.json"
+)]
 pub struct Args {
-    /// Model file (.npz), or a mesh (.obj, .ply) for its counts and extent.
+    /// Model file (.npz), a mesh (.obj, .ply) for its counts and extent, or one of the
+    /// tools' JSON files (params.json, truth.json, a prior, report.json, a scene spec) for a
+    /// summary.
     pub model: PathBuf,
 }
 
@@ -23,6 +30,14 @@ pub fn run(args: Args) -> Result<()> {
             "{}: a directory, not a model file (.npz) or a mesh (.obj, .ply)",
             args.model.display()
         );
+    }
+    let json = args
+        .model
+        .extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case("json"));
+    if json {
+        return json_info(&args.model);
     }
     let m = facefit_model::file::load(&args.model)?;
     let t = &m.topology;
@@ -90,12 +105,242 @@ fn mesh_info(path: &std::path::Path) -> Result<()> {
         t.groups.len()
     );
     if mesh.n_vertices() > 0 {
+        let f = |x: f64| crate::fixed(x, 3);
         s += &format!(
-            "\n  extent x [{:.3}, {:.3}] y [{:.3}, {:.3}] z [{:.3}, {:.3}], centroid {:.3?}, RMS \
-             distance from it {rms:.3} (the file's units)",
-            lo[0], hi[0], lo[1], hi[1], lo[2], hi[2], c
+            "\n  extent x [{}, {}] y [{}, {}] z [{}, {}], centroid [{}, {}, {}], RMS distance \
+             from it {} (the file's units)",
+            f(lo[0]),
+            f(hi[0]),
+            f(lo[1]),
+            f(hi[1]),
+            f(lo[2]),
+            f(hi[2]),
+            f(c[0]),
+            f(c[1]),
+            f(c[2]),
+            f(rms)
         );
     }
     crate::say(&s);
     Ok(())
+}
+
+/// What `info` says of a JSON file it does not describe.
+const JSON_KINDS: &str = "per-scan parameters (params.json), a synth truth.json, an identity \
+     prior (facefit gmm), a training report (report.json) or a scene spec (facegen sample)";
+
+/// A summary of one of the tools' JSON files, told apart by its `format` (a prior has none:
+/// by its fields).
+fn json_info(path: &Path) -> Result<()> {
+    let value: serde_json::Value = crate::read_json(path)?;
+    let format = value.get("format").and_then(|f| f.as_str());
+    let text = match format {
+        Some(super::train::PARAMS_FORMAT) => {
+            let file: super::train::ScanParamsFile = crate::read_json_format(
+                path,
+                super::train::PARAMS_FORMAT,
+                "the params.json that train and fit write",
+            )?;
+            let errors: Vec<_> = file.scans.iter().map(|s| s.error).collect();
+            let params: Vec<_> = file.scans.iter().map(|s| (&s.file, &s.params)).collect();
+            let mut t = format!(
+                "{} (per-scan parameters, {})\n",
+                path.display(),
+                format_of(&value)
+            );
+            t += &params_summary(&params);
+            if !errors.is_empty() {
+                let n = errors.len() as f64;
+                let rms = (errors.iter().map(|e| e.rms_mm * e.rms_mm).sum::<f64>() / n).sqrt();
+                let max = errors.iter().fold(0.0f64, |m, e| m.max(e.max_mm));
+                t += &format!("\n  fit error: RMS {rms:.3} mm over the scans, max {max:.3} mm");
+            }
+            t
+        }
+        Some(super::synth::TRUTH_FORMAT) => {
+            let truth: super::synth::Truth = crate::read_json_format(
+                path,
+                super::synth::TRUTH_FORMAT,
+                "the truth.json that synth writes",
+            )?;
+            let params: Vec<_> = truth.scans.iter().map(|s| (&s.file, &s.params)).collect();
+            let o = &truth.options;
+            format!(
+                "{} (synth ground truth, {})\n  drawn from {} (units {}), seed {}: noise {} mm, \
+                 {} expression(s) of intensity {}, neck ±{}°, jaw {}°, eyes ±{}°, translation \
+                 ±{} cm{}\n{}",
+                path.display(),
+                format_of(&value),
+                truth.model,
+                truth.units,
+                o.seed,
+                o.noise_mm,
+                o.active_expressions,
+                o.expression_intensity,
+                o.neck_deg,
+                o.jaw_deg,
+                o.eye_deg,
+                o.translation_cm,
+                if o.neutral { ", neutral" } else { "" },
+                params_summary(&params)
+            )
+        }
+        Some("facefit-train-report") => {
+            let get = |k: &str| value.get(k).and_then(|v| v.as_f64());
+            let peak = get("peak_resident_bytes")
+                .map_or("unknown".to_string(), |b| format!("{:.2} GB", b / 1e9));
+            format!(
+                "{} (training report, {})\n  iterations {}, {} s, final loss {}\n  training fit: \
+                 RMS {} mm over every scan and vertex; peak memory {peak}",
+                path.display(),
+                format_of(&value),
+                get("iterations").map_or("?".into(), |v| v.to_string()),
+                get("seconds").map_or("?".into(), |v| format!("{v:.1}")),
+                get("final_loss").map_or("none".into(), |v| crate::fixed(v, 4)),
+                get("training_rms_mm").map_or("?".into(), |v| format!("{v:.3}")),
+            )
+        }
+        None if value.get("components").is_some() && value.get("dim").is_some() => {
+            let prior = facefit_sampler::IdentityPrior::from_json_file(path)?;
+            let weights: Vec<String> = prior
+                .components
+                .iter()
+                .map(|c| format!("{:.3}", c.weight))
+                .collect();
+            let mut t = format!(
+                "{} (identity prior, version {})\n  {} component(s) over K = {} coefficients, \
+                 {} covariances, sampling scale sigma {}\n  weights {}",
+                path.display(),
+                prior.version,
+                prior.components.len(),
+                prior.dim,
+                prior.covariance_type.as_str(),
+                prior.sigma.map_or("default".into(), |s| s.to_string()),
+                weights.join(", ")
+            );
+            if let Some(f) = &prior.fit {
+                t += &format!(
+                    "\n  fitted to {} samples: mean log-likelihood {:.4} nats, BIC {:.2}, {} EM \
+                     iterations ({}), {} restart(s)",
+                    f.n_samples,
+                    f.mean_log_likelihood,
+                    f.bic,
+                    f.n_iter,
+                    if f.converged {
+                        "converged"
+                    } else {
+                        "not converged"
+                    },
+                    f.n_init
+                );
+            }
+            t
+        }
+        None if value.get("camera").is_some() && value.get("illumination").is_some() => {
+            // Checked as `facegen render` checks it, then shown aspect by aspect.
+            facefit_sampler::SceneSpec::from_json_file(path)?;
+            let mut t = format!(
+                "{} (scene spec, version {}): scene {}, seed {}",
+                path.display(),
+                value["version"],
+                value["index"],
+                value["seed"]
+            );
+            for key in [
+                "model",
+                "identity",
+                "expression",
+                "pose",
+                "assets",
+                "illumination",
+                "camera",
+                "render",
+                "mesh",
+            ] {
+                if let Some(v) = value.get(key) {
+                    t += &format!("\n  {key:12} {}", shorten(&v.to_string(), 96));
+                }
+            }
+            t
+        }
+        Some(other) => anyhow::bail!(
+            "{}: a {other:?} file, not one info describes; expected {JSON_KINDS}",
+            path.display()
+        ),
+        None => anyhow::bail!(
+            "{}: JSON without a \"format\" field, and neither a prior nor a scene spec; expected \
+             {JSON_KINDS}",
+            path.display()
+        ),
+    };
+    crate::say(&text);
+    Ok(())
+}
+
+/// `text` cut to `max` characters, with `…` where it was cut.
+fn shorten(text: &str, max: usize) -> String {
+    match text.char_indices().nth(max) {
+        Some((at, _)) => format!("{}…", &text[..at]),
+        None => text.to_string(),
+    }
+}
+
+/// `"FORMAT vN"` of a file that has both fields.
+fn format_of(value: &serde_json::Value) -> String {
+    let f = value.get("format").and_then(|f| f.as_str()).unwrap_or("?");
+    let v = value.get("version").and_then(|v| v.as_u64()).unwrap_or(0);
+    format!("{f} v{v}")
+}
+
+/// The scans' names, identity dimension and spread, expressions in use and the largest
+/// angle of each joint, of `(file, params)` pairs.
+fn params_summary(scans: &[(&String, &facefit_model::params::PoseParams)]) -> String {
+    let n = scans.len();
+    let (Some(first), Some(last)) = (scans.first(), scans.last()) else {
+        return "  no scans".into();
+    };
+    let k = scans.iter().map(|s| s.1.identity.len()).max().unwrap_or(0);
+    let values: Vec<f64> = scans
+        .iter()
+        .flat_map(|s| s.1.identity.iter().copied())
+        .collect();
+    let rms = (values.iter().map(|a| a * a).sum::<f64>() / values.len().max(1) as f64).sqrt();
+    let mut used = std::collections::BTreeSet::new();
+    let mut largest = 0.0f64;
+    for (_, p) in scans {
+        for (name, &w) in &p.expression {
+            if w.abs() > 1e-3 {
+                used.insert(name.as_str());
+            }
+            largest = largest.max(w.abs());
+        }
+    }
+    let mut t = format!(
+        "  scans {n} ({} … {}), identity K = {k} (RMS coefficient {rms:.3})\n  expressions: {} \
+         non-zero (> 0.001) in some scan, largest weight {largest:.3}",
+        first.0,
+        last.0,
+        used.len()
+    );
+    for joint in JOINT_NAMES.iter().copied() {
+        let angles: Vec<[f64; 3]> = scans
+            .iter()
+            .filter_map(|s| s.1.pose.get(joint).copied())
+            .collect();
+        if angles.is_empty() {
+            continue;
+        }
+        let max = (0..3).map(|a| {
+            angles
+                .iter()
+                .fold(0.0f64, |m, g| m.max(g[a].abs()))
+                .to_degrees()
+        });
+        let max: Vec<String> = max.map(|d| format!("{d:.2}")).collect();
+        t += &format!(
+            "\n  {joint:6} largest |angle| x {}°, y {}°, z {}°",
+            max[0], max[1], max[2]
+        );
+    }
+    t
 }

@@ -226,6 +226,7 @@ pub fn run(args: Args) -> Result<()> {
                 p.display()
             );
         }
+        crate::check_json_output(out, "--out", &[], None)?;
     }
     let full = super::render::read_panorama(&args.hdri)?;
     // The annotations' computation: the whole panorama, each pixel over its patch.

@@ -10,15 +10,21 @@ use std::path::PathBuf;
 /// Arguments of `facefit pose`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Example:\n  echo '{\"expression\": {\"mouthSmile_L\": 0.8, \"mouthSmile_R\": 0.8}, \"pose\": {\"jaw\": [0.2, 0, 0]}}' > p.json\n  facefit pose --model base.npz --params p.json --out smile.obj --picture smile.png\n\nParameters (data_schema/pose_params.schema.json): identity [K], expression {name: w},\npose {neck|jaw|eye_l|eye_r: [x, y, z] radians}, translation [x, y, z] cm; absent = 0.\nExpression weights outside [0, 1], angles past the joint limits, identity coefficients past\n±5 (unit variance) and translations past ±10 m are posed as given, with a note; unknown\nnames, missing or extra numbers and values too large to pose are refused."
+    after_help = "Example:\n  echo '{\"expression\": {\"mouthSmile_L\": 0.8, \"mouthSmile_R\": 0.8}, \"pose\": {\"jaw\": [0.2, 0, 0]}}' > p.json\n  facefit pose --model base.npz --params p.json --out smile.obj --picture smile.png\n  \
+    facefit pose --model run/model.npz --params run/params.json --scan scan_0003 --out fit3.obj\n\nParameters (data_schema/pose_params.schema.json): identity [K], expression {name: w},\npose {neck|jaw|eye_l|eye_r: [x, y, z] radians}, translation [x, y, z] cm; absent = 0.\nExpression weights more than 0.01 outside [0, 1], angles past the joint limits, identity\ncoefficients past ±5 (unit variance) and translations past ±10 m are posed as given, with\na note; unknown names, missing or extra numbers and values too large to pose are refused.\nA per-scan file (params.json, truth.json) needs --scan: one of its scans, by name or index."
 )]
 pub struct Args {
     /// Model file (.npz).
     #[arg(long)]
     pub model: PathBuf,
-    /// Pose parameters (JSON); absent = all zero (the template).
+    /// Pose parameters (JSON); absent = all zero (the template). Also a per-scan file
+    /// (params.json of train or fit, synth's truth.json) with --scan.
     #[arg(long)]
     pub params: Option<PathBuf>,
+    /// The scan of a per-scan --params file to pose: its file name (scan_0003.ply), its
+    /// name without the extension, or its index in the file (from 0).
+    #[arg(long, requires = "params")]
+    pub scan: Option<String>,
     /// Output mesh (.obj or .ply).
     #[arg(long)]
     pub out: PathBuf,
@@ -36,7 +42,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     let model = facefit_model::file::load(&args.model)?;
     let params = match &args.params {
-        Some(p) => PoseParams::read(p)?,
+        Some(p) => read_params(p, args.scan.as_deref())?,
         None => PoseParams::default(),
     };
     let ev = Evaluator::<f64>::new(&model);
@@ -84,9 +90,85 @@ pub fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
+/// The parameters in `path`: a pose-parameters file, or with `scan` one entry of a
+/// per-scan file (params.json, truth.json). Either given where the other is needed is
+/// refused, saying what the file holds.
+fn read_params(path: &std::path::Path, scan: Option<&str>) -> Result<PoseParams> {
+    use super::{synth, train};
+    let Ok(value) = crate::read_json::<serde_json::Value>(path) else {
+        // Not JSON: the pose-parameters reader says where and what, in its words.
+        return Ok(PoseParams::read(path)?);
+    };
+    let format = value.get("format").and_then(|f| f.as_str());
+    let entries: Vec<(String, PoseParams)> = match format {
+        Some(train::PARAMS_FORMAT) => {
+            let what = "the params.json that train and fit write";
+            let file: train::ScanParamsFile =
+                crate::read_json_format(path, train::PARAMS_FORMAT, what)?;
+            file.scans.into_iter().map(|s| (s.file, s.params)).collect()
+        }
+        Some(synth::TRUTH_FORMAT) => {
+            let what = "the truth.json that synth writes";
+            let truth: synth::Truth = crate::read_json_format(path, synth::TRUTH_FORMAT, what)?;
+            truth
+                .scans
+                .into_iter()
+                .map(|s| (s.file, s.params))
+                .collect()
+        }
+        _ => {
+            if let Some(name) = scan {
+                anyhow::bail!(
+                    "--scan {name}: {} holds one set of pose parameters, not a scan per \
+                     entry (params.json of train or fit, or synth's truth.json); leave out \
+                     --scan",
+                    path.display()
+                );
+            }
+            return Ok(PoseParams::read(path)?);
+        }
+    };
+    let first = entries.first().map_or("none", |e| e.0.as_str());
+    let Some(name) = scan else {
+        anyhow::bail!(
+            "{}: the parameters of {} scan(s); choose one with --scan NAME (such as {first}) or \
+             its index, 0 to {}",
+            path.display(),
+            entries.len(),
+            entries.len().saturating_sub(1)
+        );
+    };
+    let stem = |f: &str| {
+        std::path::Path::new(f)
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+    };
+    let found = entries
+        .iter()
+        .position(|e| e.0 == name)
+        .or_else(|| {
+            entries
+                .iter()
+                .position(|e| stem(&e.0).as_deref() == Some(name))
+        })
+        .or_else(|| name.parse::<usize>().ok().filter(|&i| i < entries.len()));
+    match found {
+        Some(i) => Ok(entries.into_iter().nth(i).map(|e| e.1).unwrap_or_default()),
+        None => anyhow::bail!(
+            "--scan {name}: not a scan of {} ({} scan(s), such as {first}, or an index 0 to {})",
+            path.display(),
+            entries.len(),
+            entries.len().saturating_sub(1)
+        ),
+    }
+}
+
 /// Largest identity coefficient that [`note_outside_limits`] passes without a note, in
 /// standard deviations.
 const MAX_IDENTITY_SIGMA: f64 = 5.0;
+/// How far an expression weight may lie outside `[0, 1]` without a note: the fits' quartic
+/// barrier is soft, so fitted weights of a neutral scan lie a few thousandths below 0.
+const EXPRESSION_SLACK: f64 = 0.01;
 /// Largest translation component, cm, that passes without a note (import-ict's bound on
 /// coordinates).
 const MAX_COORDINATE: f64 = facefit_model::ict::MAX_COORDINATE;
@@ -106,9 +188,13 @@ fn note_outside_limits(
             let [lo, hi] = model.skeleton.limits[j][a];
             let v = theta.pose[j][a];
             if v < lo || v > hi {
+                // Past 3e306 rad the angle in degrees overflows: said in radians.
+                let shown = match v.to_degrees() {
+                    d if d.is_finite() => format!("{}°", crate::fixed(d, 1)),
+                    _ => format!("{} rad", crate::number(v, Some(4))),
+                };
                 outside.push(format!(
-                    "{name} {axis} = {}° (limits [{:.1}°, {:.1}°])",
-                    compact(v.to_degrees(), 1),
+                    "{name} {axis} = {shown} (limits [{:.1}°, {:.1}°])",
                     lo.to_degrees(),
                     hi.to_degrees()
                 ));
@@ -116,11 +202,11 @@ fn note_outside_limits(
         }
     }
     for (i, &w) in theta.expression.iter().enumerate() {
-        if !(0.0..=1.0).contains(&w) {
+        if !(-EXPRESSION_SLACK..=1.0 + EXPRESSION_SLACK).contains(&w) {
             outside.push(format!(
                 "{} = {} (weights lie in [0, 1])",
                 model.expression_names[i],
-                compact(w, usize::MAX)
+                crate::fixed(w, 4)
             ));
         }
     }
@@ -130,7 +216,7 @@ fn note_outside_limits(
         if a.abs() > MAX_IDENTITY_SIGMA {
             outside.push(format!(
                 "identity[{k}] = {} (coefficients have unit variance; |α| > {MAX_IDENTITY_SIGMA} is past {MAX_IDENTITY_SIGMA}σ)",
-                compact(a, usize::MAX)
+                crate::number(a, Some(4))
             ));
         }
     }
@@ -140,7 +226,7 @@ fn note_outside_limits(
         if t.abs() > MAX_COORDINATE {
             outside.push(format!(
                 "translation {axis} = {} cm (beyond ±{far} m of the origin)",
-                compact(t, usize::MAX)
+                crate::number(t, Some(4))
             ));
         }
     }
@@ -149,36 +235,5 @@ fn note_outside_limits(
             "note: outside the model's range, posed as given: {}",
             outside.join("; ")
         ));
-    }
-}
-
-/// `x` for a message: fixed-point with `decimals` (`usize::MAX`: the shortest form that
-/// reads back the same) from 1e-4 to 1e6, scientific notation beyond, where fixed-point
-/// would print hundreds of digits (1e300).
-fn compact(x: f64, decimals: usize) -> String {
-    if x == 0.0 || (1e-4..1e6).contains(&x.abs()) {
-        if decimals == usize::MAX {
-            format!("{x}")
-        } else {
-            format!("{x:.decimals$}")
-        }
-    } else {
-        format!("{x:.3e}")
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::compact;
-
-    #[test]
-    fn huge_and_tiny_values_print_in_scientific_notation() {
-        assert_eq!(compact(1e300, usize::MAX), "1.000e300");
-        assert_eq!(compact(-2.5e-300, usize::MAX), "-2.500e-300");
-        assert_eq!(compact(1.5, usize::MAX), "1.5");
-        assert_eq!(compact(-0.25, usize::MAX), "-0.25");
-        assert_eq!(compact(57.29577951308232, 1), "57.3");
-        assert_eq!(compact(5.7e301, 1), "5.700e301");
-        assert_eq!(compact(0.0, 1), "0.0");
     }
 }

@@ -89,7 +89,8 @@ impl Device {
     after_help = "Example:\n  scripts/setup-render.sh\n  facegen render --scenes scenes/ --out renders/ --workers 2\n  facegen render --scenes scenes/ --out renders/ --shard 3/10   # or SLURM_ARRAY_TASK_ID\n\nOutputs per scene (OUT/NAME/): image.png, passes.exr, segmentation.png, annotation.json\n(landmarks, camera, lighting coefficients, skin/iris/hair appearance;\ndata_schema/annotation.schema.json, written last). See docs/rendering.md.\n\n<repo> below is $FACEFIT_ROOT, else the checkout the binary was built from, else the\nnearest folder above the binary that holds scripts/render.py."
 )]
 pub struct Args {
-    /// Folder of scene specs (`*.json`, data_schema/scene.schema.json).
+    /// Folder of scene specs (`*.json`, data_schema/scene.schema.json; hidden files, .name,
+    /// are skipped).
     #[arg(long)]
     pub scenes: PathBuf,
     /// Output folder.
@@ -1194,6 +1195,7 @@ pub fn run(args: Args) -> Result<()> {
         .with_context(|| format!("reading {}", args.scenes.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.extension().is_some_and(|e| e == "json"))
+        .filter(|p| !facefit_fit::is_hidden(p))
         .collect();
     specs.sort();
     if specs.is_empty() {

@@ -3,12 +3,13 @@
 //! boundary smooth "All" and UV smooth "None").
 
 use anyhow::{Context, Result};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Arguments of `facefit subdivide`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Example:\n  facefit subdivide --levels 3 posed.obj posed_smooth.ply\n\n\
+    after_help = "Examples:\n  facefit subdivide --levels 3 posed.obj posed_smooth.ply\n  \
+    facefit subdivide --levels 3 posed.obj --out posed_smooth.ply\n\n\
     Each level multiplies the vertex count by about 4 and needs about 1 KB of memory per\n\
     output vertex (the 26,719-vertex ICT mesh: level 3 1.7 M vertices, 1.4 GB, 4 s; level 4\n\
     6.7 M vertices, 5.9 GB, 11 s). Levels whose estimate exceeds the memory available are\n\
@@ -20,8 +21,25 @@ pub struct Args {
     pub levels: usize,
     /// Input mesh (.obj or .ply): at least one face, each of distinct vertices.
     pub input: PathBuf,
-    /// Output mesh (.obj or .ply), written atomically.
-    pub output: PathBuf,
+    /// Output mesh (.obj or .ply), written atomically; not the input.
+    #[arg(required_unless_present = "out", conflicts_with = "out")]
+    pub output: Option<PathBuf>,
+    /// The output mesh as the other commands name it: the same as OUTPUT.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+impl Args {
+    /// The output path and how the user named it (for errors).
+    fn output(&self) -> Result<(&Path, &'static str)> {
+        match (&self.output, &self.out) {
+            (Some(p), None) => Ok((p, "OUTPUT")),
+            (None, Some(p)) => Ok((p, "--out")),
+            // clap refuses both and neither; this keeps `run` total for callers that build
+            // `Args` themselves.
+            _ => anyhow::bail!("give the output mesh once: as OUTPUT or as --out"),
+        }
+    }
 }
 
 /// Peak memory per refined vertex, measured on the ICT mesh (with UVs) at levels 2 to 4:
@@ -66,7 +84,16 @@ pub fn run(args: Args) -> Result<()> {
             args.levels
         );
     }
-    crate::check_mesh_output(&args.output, "OUTPUT")?;
+    let (output, flag) = args.output()?;
+    crate::check_mesh_output(output, flag)?;
+    if crate::same_file(output, &args.input) {
+        // The refined mesh would replace its control mesh, which cannot be recovered.
+        anyhow::bail!(
+            "{flag} {}: the same file as the input; expected a new path for the refined mesh \
+             (writing it would replace the control mesh)",
+            output.display()
+        );
+    }
     let mesh = facefit_mesh::read_mesh(&args.input)?;
     if mesh.topology.n_faces() == 0 {
         // Subdivision refines faces: vertices alone would be written back unchanged.
@@ -123,11 +150,11 @@ pub fn run(args: Args) -> Result<()> {
     let t0 = std::time::Instant::now();
     let out = facefit_mesh::subdivide(&mesh, args.levels)
         .with_context(|| format!("subdividing {}", args.input.display()))?;
-    facefit_mesh::write_mesh(&args.output, &out)?;
+    facefit_mesh::write_mesh(output, &out)?;
     crate::say(&format!(
         "{} → {}: {} → {} vertices, {} → {} faces, {} level(s) in {:.2} s",
         args.input.display(),
-        args.output.display(),
+        output.display(),
         mesh.n_vertices(),
         out.n_vertices(),
         mesh.topology.n_faces(),

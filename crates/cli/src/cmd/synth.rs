@@ -202,28 +202,19 @@ impl Truth {
             if let Some((name, w)) = p.expression.iter().find(|(_, w)| !(0.0..=1.0).contains(*w)) {
                 return Err(format!(
                     "{at}.expression.{name}: {}, expected a weight in [0, 1]",
-                    number(*w)
+                    crate::number(*w, None)
                 ));
             }
             for (joint, angles) in &p.pose {
                 if let Some(a) = angles.iter().position(|x| x.abs() > std::f64::consts::PI) {
                     return Err(format!(
                         "{at}.pose.{joint}[{a}]: {} rad, expected an angle within ±π",
-                        number(angles[a])
+                        crate::number(angles[a], None)
                     ));
                 }
             }
         }
         Ok(())
-    }
-}
-
-/// `x` for a message: in exponent form where plain digits would run long.
-fn number(x: f64) -> String {
-    if x != 0.0 && !(1e-4..1e6).contains(&x.abs()) {
-        format!("{x:e}")
-    } else {
-        format!("{x}")
     }
 }
 

@@ -14,7 +14,9 @@
 use super::synth::Truth;
 use crate::picture::{self, View};
 use anyhow::{Context, Result, bail};
-use facefit_fit::evaluate::{clean_pca_basis, error_stats, fit_rms_mm, scan_params};
+use facefit_fit::evaluate::{
+    FitErrors, clean_pca_basis, error_stats, fit_errors, fit_rms_mm, scan_params,
+};
 use facefit_fit::problem::{Basis, N_POSE, Params, Problem};
 use facefit_fit::{FitError, TrainConfig, Trainer};
 use facefit_model::PoseParams;
@@ -33,7 +35,8 @@ pub struct Args {
     /// Base model (.npz): template, expressions and rig are kept; the identity basis is learned.
     #[arg(long)]
     pub model: PathBuf,
-    /// Folder of registered scans (.ply/.obj) in the model's topology.
+    /// Folder of registered scans (.ply/.obj) in the model's topology; hidden files (.name)
+    /// are skipped.
     #[arg(long)]
     pub scans: PathBuf,
     /// Number of identity components K.
@@ -396,7 +399,7 @@ pub fn write_params(
     crate::write_json(
         path,
         &ScanParamsFile {
-            format: "facefit-scan-params".into(),
+            format: PARAMS_FORMAT.into(),
             version: 1,
             scans: entries,
         },
@@ -1096,7 +1099,8 @@ pub fn heldout_notes(held: &Truth, train: &Truth) -> Vec<String> {
 /// Arguments of `facefit evaluate`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Example:\n  facefit evaluate --model run/model.npz --base base.npz --train-truth scans/truth.json --heldout heldout/ --params run/params.json"
+    after_help = "Example:\n  facefit evaluate --model run/model.npz --base base.npz --train-truth scans/truth.json --heldout heldout/ --params run/params.json\n  \
+    (--out eval.json writes the figures, --picture heldout.png where the held-out fits fail)"
 )]
 pub struct EvaluateArgs {
     /// Learned model (.npz).
@@ -1115,16 +1119,39 @@ pub struct EvaluateArgs {
     /// of --train-truth, with --model's K identity coefficients.
     #[arg(long)]
     pub params: Option<PathBuf>,
-    /// Write the figures as JSON here (its folder must exist).
+    /// Write the figures as JSON here (its folder must exist; not an input, nor another of
+    /// the project's files such as a truth.json or params.json).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Also draw where the held-out fits fail (PNG): the per-vertex RMS error of the
+    /// learned basis above that of the clean-PCA reference, front and side, on one colour
+    /// scale.
+    #[arg(long)]
+    pub picture: Option<PathBuf>,
 }
 
 /// Computes and prints the acceptance figures.
 pub fn evaluate(args: EvaluateArgs) -> Result<()> {
     // Every input is read and checked before the fits, and the output's folder.
     if let Some(out) = &args.out {
-        crate::check_output(out, "--out")?;
+        // The figures written over --train-truth or --params would destroy them.
+        let mut inputs = vec![
+            (args.model.as_path(), "--model"),
+            (args.base.as_path(), "--base"),
+            (args.train_truth.as_path(), "--train-truth"),
+        ];
+        inputs.extend(args.params.as_deref().map(|p| (p, "--params")));
+        crate::check_json_output(out, "--out", &inputs, None)?;
+    }
+    if let Some(p) = &args.picture {
+        picture::check_png_path(p, "--picture")?;
+        if args.out.as_deref().is_some_and(|o| crate::same_file(o, p)) {
+            bail!(
+                "--picture {}: is also the --out file; name two files, the figures' JSON and \
+                 the PNG",
+                p.display()
+            );
+        }
     }
     let learned = facefit_model::file::load(&args.model)?;
     let base = facefit_model::file::load(&args.base)?;
@@ -1189,12 +1216,10 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
         .collect();
     let clean = clean_pca_basis(&base, &alphas, k)?;
     let oracle = base.identity_basis.subcols(0, k.min(base.n_identity()));
-    let r_learned = mean(&fit_rms_mm(
-        &base.template,
-        learned.identity_basis.as_ref(),
-        &held,
-    )?);
-    let r_clean = mean(&fit_rms_mm(&base.template, clean.as_ref(), &held)?);
+    let learned_fit = fit_errors(&base.template, learned.identity_basis.as_ref(), &held)?;
+    let clean_fit = fit_errors(&base.template, clean.as_ref(), &held)?;
+    let r_learned = mean(&learned_fit.per_target_mm);
+    let r_clean = mean(&clean_fit.per_target_mm);
     let r_oracle = mean(&fit_rms_mm(&base.template, oracle, &held)?);
     let r_mean = mean(&fit_rms_mm(
         &base.template,
@@ -1230,6 +1255,15 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
         ));
         neck = serde_json::json!({"max_deg": max, "rms_deg": rms});
     }
+    // The picture is staged and put in place after the figures, so that a failure
+    // replaces neither.
+    let staged = match &args.picture {
+        Some(p) => {
+            let img = heldout_picture(&base, &learned_fit, &clean_fit, (r_learned, r_clean));
+            Some(picture::stage_png(&img, p)?)
+        }
+        None => None,
+    };
     if let Some(out) = &args.out {
         crate::write_json(
             out,
@@ -1237,7 +1271,78 @@ pub fn evaluate(args: EvaluateArgs) -> Result<()> {
                 "oracle_mm": r_oracle, "mean_face_mm": r_mean, "neck": neck}),
         )?;
     }
+    if let Some(s) = staged {
+        s.commit()?;
+        if let Some(p) = &args.picture {
+            crate::say(&format!("wrote {}", p.display()));
+        }
+    }
     Ok(())
+}
+
+/// Where the held-out fits fail: the per-vertex RMS error over the held-out identities of
+/// the learned basis (top) and of the clean-PCA reference (bottom), front and side views
+/// of the base template, coloured on one scale (the larger of the two 99th percentiles),
+/// each row labelled with its overall RMS (`rms`, mm: learned, clean).
+fn heldout_picture(
+    base: &facefit_model::FaceModel,
+    learned: &FitErrors,
+    clean: &FitErrors,
+    rms: (f64, f64),
+) -> image::RgbImage {
+    let p99 = |e: &[f64]| {
+        let mut v = e.to_vec();
+        v.sort_by(f64::total_cmp);
+        v.get(((v.len().max(1) - 1) as f64 * 0.99).round() as usize)
+            .copied()
+            .unwrap_or(0.0)
+    };
+    let scale = p99(&learned.per_vertex_mm)
+        .max(p99(&clean.per_vertex_mm))
+        .max(1e-9);
+    let shell = super::import_ict::visible_shell(base);
+    let row = |e: &[f64]| {
+        let colours: Vec<[f64; 3]> = e.iter().map(|x| picture::heat(x / scale)).collect();
+        picture::render(
+            &base.template,
+            &shell,
+            &colours,
+            &[View::Front, View::Side],
+            512,
+        )
+    };
+    let (top, bottom) = (row(&learned.per_vertex_mm), row(&clean.per_vertex_mm));
+    let label_h = 36;
+    let (w, h) = (top.width(), top.height());
+    let mut img = image::RgbImage::from_pixel(w, 2 * (h + label_h), crate::plot::BACKGROUND);
+    for (k, (part, text)) in [
+        (&top, format!("learned basis: RMS {:.3} mm", rms.0)),
+        (&bottom, format!("clean PCA reference: RMS {:.3} mm", rms.1)),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let y0 = k as u32 * (h + label_h);
+        crate::plot::label(
+            &mut img,
+            i64::from(w) / 2,
+            i64::from(y0 + label_h / 2),
+            &text,
+            2,
+            crate::plot::Align::Centre,
+        );
+        image::imageops::replace(&mut img, part, 0, i64::from(y0 + label_h));
+    }
+    let n = learned.per_target_mm.len();
+    let (out, _) = crate::plot::with_colour_bar(
+        &img,
+        &format!("Per-vertex RMS error of the least-squares fit over {n} held-out identities (mm)"),
+        &format!("colour scale 0 to {scale:.2} mm (the larger 99th percentile of the two)"),
+        scale,
+        "mm",
+        picture::heat,
+    );
+    out
 }
 
 #[cfg(test)]

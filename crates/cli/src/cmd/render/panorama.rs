@@ -22,6 +22,12 @@ pub const PANORAMA_ASPECT: [f64; 2] = [1.5, 2.5];
 /// wide as it is tall ([`PANORAMA_ASPECT`]), and at most [`MAX_PANORAMA_PIXELS`].
 pub fn read_panorama(path: &Path) -> Result<Panorama> {
     let shown = path.display();
+    if path.is_dir() {
+        bail!(
+            "HDRI {shown}: a folder, not a panorama; expected a Radiance HDR (.hdr) or \
+             OpenEXR (.exr) file (a folder of them is `facegen sample --hdri-dir`)"
+        );
+    }
     let bytes = std::fs::read(path).map_err(|e| anyhow!("reading HDRI {shown}: {e}"))?;
     let exr = path
         .extension()
@@ -263,19 +269,6 @@ fn read_exr(path: &Path, bytes: &[u8], expected: &str) -> Result<(usize, usize, 
     bail!("HDRI {shown}: no {w} × {h} layer with R, G and B channels; expected {expected}")
 }
 
-/// `x` as a person reads it: plainly, or in exponent form where plain digits would run
-/// long (`1e300` rather than three hundred digits), to `digits` significant digits in
-/// that form where given.
-fn number(x: f64, digits: Option<usize>) -> String {
-    if x == 0.0 || (1e-4..1e6).contains(&x.abs()) {
-        format!("{x}")
-    } else if let Some(d) = digits {
-        format!("{x:.*e}", d.saturating_sub(1))
-    } else {
-        format!("{x:e}")
-    }
-}
-
 /// Refuses lighting that is not finite: the panorama's largest radiance `peak` scaled by
 /// `intensity` beyond the largest finite number, or any of `values` (the coefficients and
 /// what is computed from them) infinite or NaN. The error names the file and the
@@ -295,8 +288,8 @@ pub fn check_finite_lighting(
              (up to {}) scaled by it, or the coefficients of that, pass the largest finite \
              number (about 1.8e308) and would be infinite or NaN; use a smaller intensity",
             path.display(),
-            number(intensity, None),
-            number(peak, Some(4))
+            crate::number(intensity, None),
+            crate::number(peak, Some(4))
         );
     }
     Ok(())
