@@ -1,7 +1,7 @@
 //! The forward pass `V = F(θ, Φ)` as small pure functions, and [`Evaluator`], which holds
 //! the model's arrays converted once to `f32` or `f64` and poses one mesh or a batch.
 //!
-//! Steps, in order: [`blend_shapes`] `V̄ = V̄0 + [Φ Ψ]·[α; β]` (one dense product; for a
+//! Steps, in order: [`blend_shapes`] `V̄ = V̄0 + [Φ Ψ]·[α; β]` (a fixed-order column sum; for a
 //! batch one GEMM `[3V, K+E] × [K+E, N]`), joint positions `t = J V̄0 + (J Φ) α` (the
 //! regressor applied to the basis once, at construction), [`skeleton::rigid_transforms`],
 //! then [`skin`]: `V_v = Σ_i w_vi G_i V̄_v + τ`.
@@ -40,11 +40,32 @@ impl<T: Real> Theta<T> {
 
 /// `out = template + basis · coeffs` for one mesh; `template` and `out` are `[3V]`,
 /// `basis` is `[3V, C]`, `coeffs` is `[C]`.
+///
+/// One column at a time in a fixed order (`out += c_k · basis[:, k]`, zero coefficients
+/// skipped), so the result is the same bits whatever the buffers' addresses: a SIMD product
+/// may split its loops by alignment, and the same parameters posed in two processes then
+/// differed in the last digit. The product is bound by reading the basis either way.
 pub fn blend_shapes<T: Real>(template: &[T], basis: MatRef<'_, T>, coeffs: &[T], out: &mut [T]) {
+    assert_eq!(basis.nrows(), template.len(), "basis rows");
+    assert_eq!(basis.ncols(), coeffs.len(), "coefficient count");
     out.copy_from_slice(template);
-    let c = MatRef::from_column_major_slice(coeffs, coeffs.len(), 1);
-    let dst = faer::MatMut::from_column_major_slice_mut(out, template.len(), 1);
-    matmul(dst, Accum::Add, basis, c, T::of(1.0), Par::Seq);
+    for (k, &c) in coeffs.iter().enumerate() {
+        if c == T::default() {
+            continue;
+        }
+        match basis.col(k).try_as_col_major() {
+            Some(col) => {
+                for (o, &b) in out.iter_mut().zip(col.as_slice()) {
+                    *o += c * b;
+                }
+            }
+            None => {
+                for (r, o) in out.iter_mut().enumerate() {
+                    *o += c * basis[(r, k)];
+                }
+            }
+        }
+    }
 }
 
 /// Linear blend skinning of one mesh in place: `x_v ← Σ_i w_vi G_i x_v + τ` for the
