@@ -19,26 +19,22 @@ fn reference(template: &[f64], basis: &[f64], coeffs: &[f64]) -> Vec<f64> {
         .collect()
 }
 
+/// A `[rows]` template, a `[rows, cols]` basis (column-major) and `[cols]` coefficients.
+fn problem() -> impl Strategy<Value = (Vec<f64>, Vec<f64>, Vec<f64>)> {
+    (1usize..700, 1usize..40).prop_flat_map(|(rows, cols)| {
+        (
+            prop::collection::vec(-10.0f64..10.0, rows),
+            prop::collection::vec(-1.0f64..1.0, rows * cols),
+            prop::collection::vec(-3.0f64..3.0, cols),
+        )
+    })
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(64))]
     #[test]
-    fn the_same_bits_at_any_address(
-        rows in 1usize..700,
-        cols in 1usize..40,
-        offset in 1usize..8,
-        seed in any::<u64>(),
-    ) {
-        // A small deterministic generator: values of mixed sign and magnitude.
-        let mut s = seed | 1;
-        let mut next = || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
-        };
-        let template: Vec<f64> = (0..rows).map(|_| 10.0 * next()).collect();
-        let basis: Vec<f64> = (0..rows * cols).map(|_| next()).collect();
-        let coeffs: Vec<f64> = (0..cols).map(|_| 3.0 * next()).collect();
+    fn the_same_bits_at_any_address((template, basis, coeffs) in problem(), offset in 1usize..8) {
+        let (rows, cols) = (template.len(), coeffs.len());
         let want = reference(&template, &basis, &coeffs);
 
         // The basis and the output at element offsets 0 and `offset` of their buffers.
