@@ -33,6 +33,45 @@ pub const PALETTE: [Rgb<u8>; 10] = [
     Rgb([23, 190, 207]),
 ];
 
+/// The colour of series `k`: `PALETTE` for the first ten, then hues a golden angle apart
+/// (0.618 of a turn per step) at three lightness and three saturation levels in turn, so
+/// that colours do not repeat however many series a chart has (the first 64 stay at least
+/// 12 apart in RGB, the first 20 at least 25, and all well away from the white page).
+pub fn series_colour(k: usize) -> Rgb<u8> {
+    if let Some(&c) = PALETTE.get(k) {
+        return c;
+    }
+    let i = k - PALETTE.len();
+    let hue = (0.07 + i as f64 * 0.618_033_988_749_895).fract();
+    let lightness = [0.42, 0.58, 0.32][i % 3];
+    let saturation = [0.75, 0.65, 0.85][(i / 3) % 3];
+    hsl_to_rgb(hue, saturation, lightness)
+}
+
+/// HSL (each in [0, 1]; hue in turns) to 8-bit RGB.
+fn hsl_to_rgb(h: f64, s: f64, l: f64) -> Rgb<u8> {
+    let q = if l < 0.5 {
+        l * (1.0 + s)
+    } else {
+        l + s - l * s
+    };
+    let p = 2.0 * l - q;
+    let channel = |t: f64| {
+        let t = t.rem_euclid(1.0);
+        let v = if t < 1.0 / 6.0 {
+            p + (q - p) * 6.0 * t
+        } else if t < 0.5 {
+            q
+        } else if t < 2.0 / 3.0 {
+            p + (q - p) * (2.0 / 3.0 - t) * 6.0
+        } else {
+            p
+        };
+        (v * 255.0).round().clamp(0.0, 255.0) as u8
+    };
+    Rgb([channel(h + 1.0 / 3.0), channel(h), channel(h - 1.0 / 3.0)])
+}
+
 /// Font scale of tick values, axis labels and legend entries (5×7 glyphs drawn 10×14).
 const LABEL_SCALE: u32 = 2;
 /// Font scale of titles.
@@ -781,6 +820,40 @@ mod tests {
 
     /// Every point of `ellipse(μ, Σ, k)` lies at Mahalanobis distance k from μ, the points
     /// go once around it, and a covariance that is not positive definite draws nothing.
+    #[test]
+    fn series_colours_do_not_repeat() {
+        let dist = |a: Rgb<u8>, b: Rgb<u8>| {
+            (0..3)
+                .map(|c| (f64::from(a.0[c]) - f64::from(b.0[c])).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        };
+        let colours: Vec<Rgb<u8>> = (0..64).map(series_colour).collect();
+        assert_eq!(&colours[..10], &PALETTE[..]);
+        for i in 0..colours.len() {
+            assert!(
+                dist(colours[i], BACKGROUND) > 100.0,
+                "series {i}: {:?} is too close to the page",
+                colours[i]
+            );
+            for j in 0..i {
+                let d = dist(colours[i], colours[j]);
+                let floor = if i < 20 { 25.0 } else { 12.0 };
+                assert!(
+                    d >= floor,
+                    "series {j} and {i}: {:?} and {:?} only {d:.1} apart",
+                    colours[j],
+                    colours[i]
+                );
+            }
+        }
+        // The conversion itself: pure red, green and blue, and a grey.
+        assert_eq!(hsl_to_rgb(0.0, 1.0, 0.5), Rgb([255, 0, 0]));
+        assert_eq!(hsl_to_rgb(1.0 / 3.0, 1.0, 0.5), Rgb([0, 255, 0]));
+        assert_eq!(hsl_to_rgb(2.0 / 3.0, 1.0, 0.5), Rgb([0, 0, 255]));
+        assert_eq!(hsl_to_rgb(0.3, 0.0, 0.5), Rgb([128, 128, 128]));
+    }
+
     #[test]
     fn ellipse_points_lie_on_the_k_sigma_contour() {
         let mut seed = 0x2545_f491_4f6c_dd1du64;

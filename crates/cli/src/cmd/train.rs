@@ -458,7 +458,7 @@ pub const LOSS_PNG_SIZE: (u32, u32) = (900, 600);
 /// loss. Terms are listed by their last value, largest first (the legend then reads in the
 /// order the lines end); a term that is 0 throughout has no line and says so in the legend.
 pub fn loss_chart(records: &[LogRecord]) -> image::RgbImage {
-    use crate::plot::{INK, LogChart, PALETTE, Series, log_line_chart};
+    use crate::plot::{INK, LogChart, Series, log_line_chart, series_colour};
     let mut names: Vec<(String, f64)> = Vec::new();
     for r in records {
         for (n, v) in &r.terms {
@@ -493,7 +493,7 @@ pub fn loss_chart(records: &[LogRecord]) -> image::RgbImage {
             } else {
                 format!("{name} = 0")
             },
-            colour: PALETTE[k % PALETTE.len()],
+            colour: series_colour(k),
             width: 2,
             points,
         });
