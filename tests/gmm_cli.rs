@@ -590,3 +590,49 @@ fn picture_draws_the_components_and_is_checked_first() {
     refused(args(&out, &png, &few), "cannot support");
     assert_eq!(std::fs::read(&png).unwrap(), picture);
 }
+
+/// With more components than fit on one line the legend wraps into rows, and every
+/// component keeps a colour of its own: each of 14 components' 14 × 14 swatch is in the
+/// picture, in `plot::series_colour`'s colour, none repeated.
+#[test]
+fn picture_legend_lists_every_component() {
+    use facefit_cli::plot::series_colour;
+    let dir = tempfile::tempdir().unwrap();
+    let npy = dir.path().join("alpha.npy");
+    write_npy(&npy, 400, data().iter().flatten().copied().collect());
+    let (out, png) = (dir.path().join("prior.json"), dir.path().join("prior.png"));
+    let o = facefit(&[
+        "gmm",
+        "--coeffs",
+        npy.to_str().unwrap(),
+        "--components",
+        "14",
+        "--covariance",
+        "diag",
+        "--out",
+        out.to_str().unwrap(),
+        "--picture",
+        png.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let img = image::open(&png).unwrap().to_rgb8();
+    // One panel, 460 px wide: the 14 entries need more than one legend row.
+    assert_eq!(img.width(), 460);
+    assert!(img.height() > 544, "height {}", img.height());
+    let colours: Vec<image::Rgb<u8>> = (0..14).map(series_colour).collect();
+    for (c, colour) in colours.iter().enumerate() {
+        assert!(
+            !colours[..c].contains(colour),
+            "component {}: colour {colour:?} repeated",
+            c + 1
+        );
+        // A filled 14 × 14 square of this colour somewhere below the panel.
+        let below = 50 + 450;
+        let has_swatch = (below..img.height() - 14).any(|y| {
+            (0..img.width() - 14).any(|x| {
+                (0..14).all(|dy| (0..14).all(|dx| img.get_pixel(x + dx, y + dy) == colour))
+            })
+        });
+        assert!(has_swatch, "component {}: no legend swatch", c + 1);
+    }
+}

@@ -280,24 +280,38 @@ const PANEL: (u32, u32) = (440, 450);
 /// The fit drawn over the first coefficient pairs (up to three panels): each sample a dot
 /// in the colour of `labels` (its most likely component), each component's mean a square
 /// and its 1σ and 2σ ellipses (the marginal of Σ over the pair: the contours holding 39%
-/// and 86% of a 2-D Gaussian's mass), with a legend of the components' weights. Colours
-/// repeat past ten components.
+/// and 86% of a 2-D Gaussian's mass), with a legend of every component's weight in as
+/// many rows as it needs (colours from `plot::series_colour`, distinct however many
+/// components there are).
 pub fn prior_picture(
     data: faer::MatRef<'_, f64>,
     labels: &[usize],
     prior: &facefit_sampler::IdentityPrior,
 ) -> image::RgbImage {
-    use crate::plot::{self, Frame, PALETTE, Scatter};
+    use crate::plot::{self, Frame, Scatter};
     use facefit_sampler::CovarianceMatrix;
     let pairs: Vec<(usize, usize)> = [(0, 1), (2, 3), (4, 5)]
         .into_iter()
         .filter(|&(_, j)| j < data.ncols())
         .collect();
-    let (title_h, legend_h) = (50u32, 44u32);
+    let (title_h, row_h) = (50u32, 30u32);
     let width = PANEL.0 * pairs.len() as u32 + 20;
+    // Legend: one swatch and weight per component, left to right, wrapping into rows.
+    let mut legend = Vec::with_capacity(prior.components.len());
+    let (mut x, mut row) = (20i64, 0u32);
+    for (c, comp) in prior.components.iter().enumerate() {
+        let text = format!("{}: weight {:.2}", c + 1, comp.weight);
+        let entry_w = 20 + i64::from(crate::font::text_size(&text, 2).0);
+        if x > 20 && x + entry_w > i64::from(width) - 10 {
+            (x, row) = (20, row + 1);
+        }
+        legend.push((x, row, text));
+        x += entry_w + 24;
+    }
+    let legend_h = 14 + row_h * (row + 1);
     let height = title_h + PANEL.1 + legend_h;
     let mut img = image::RgbImage::from_pixel(width, height, plot::BACKGROUND);
-    let colour = |c: usize| PALETTE[c % PALETTE.len()];
+    let colour = plot::series_colour;
     // Dots half-way to white, so that the ellipses over them stay legible.
     let light = |c: usize| image::Rgb(colour(c).0.map(|v| ((u16::from(v) + 255) / 2) as u8));
     let title = format!(
@@ -357,19 +371,10 @@ pub fn prior_picture(
         };
         plot::scatter_panel(&mut img, area, &panel);
     }
-    // Legend: one swatch and weight per component, in a row (as many as fit).
-    let y = i64::from(title_h + PANEL.1 + legend_h / 2);
-    let mut x = 20i64;
-    for (c, comp) in prior.components.iter().enumerate() {
-        let text = format!("{}: weight {:.2}", c + 1, comp.weight);
-        let (tw, _) = crate::font::text_size(&text, 2);
-        if x + 22 + i64::from(tw) > i64::from(width) - 10 {
-            plot::label(&mut img, x, y, "...", 2, plot::Align::Left);
-            break;
-        }
-        crate::font::fill(&mut img, x, y - 7, 14, 14, colour(c));
-        plot::label(&mut img, x + 20, y, &text, 2, plot::Align::Left);
-        x += 20 + i64::from(tw) + 24;
+    for (c, (x, row, text)) in legend.iter().enumerate() {
+        let y = i64::from(title_h + PANEL.1 + 7 + row_h * row + row_h / 2);
+        crate::font::fill(&mut img, *x, y - 7, 14, 14, colour(c));
+        plot::label(&mut img, x + 20, y, text, 2, plot::Align::Left);
     }
     img
 }
