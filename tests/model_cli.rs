@@ -25,7 +25,9 @@ fn p(path: &Path) -> &str {
     path.to_str().unwrap()
 }
 
-/// One import (K = 10) shared by the tests of this binary.
+/// One import (K = 10) shared by the tests of this binary. Its folder is read, never
+/// written: the tests run in parallel threads, so each writes into a tempdir of its own
+/// (two that once wrote `posed.obj` beside the model read each other's meshes).
 fn model() -> &'static (tempfile::TempDir, PathBuf) {
     static M: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
     M.get_or_init(|| {
@@ -104,7 +106,8 @@ fn import_writes_model_report_and_picture() {
 
 #[test]
 fn pose_matches_the_library_forward_pass() {
-    let (dir, m) = model();
+    let (_, m) = model();
+    let dir = tempfile::tempdir().unwrap();
     let params = dir.path().join("p.json");
     std::fs::write(
         &params,
@@ -138,7 +141,8 @@ fn pose_matches_the_library_forward_pass() {
 
 #[test]
 fn bad_params_fail_clearly_and_keep_the_old_output() {
-    let (dir, m) = model();
+    let (_, m) = model();
+    let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("keep.obj");
     std::fs::write(&out, "previous output\n").unwrap();
     for (body, expect) in [
@@ -292,7 +296,7 @@ fn bad_params_fail_clearly_and_keep_the_old_output() {
 
 #[test]
 fn subdivide_gives_blenders_counts_and_rejects_bad_meshes() {
-    let (dir, _) = model();
+    let dir = tempfile::tempdir().unwrap();
     let ict = facefit_testdata::ict_dir();
     let out = dir.path().join("level1.ply");
     let neutral = ict.join("generic_neutral_mesh.obj");
@@ -375,7 +379,8 @@ fn inconsistent_model_files_are_refused_by_every_command() {
 
 #[test]
 fn bad_output_paths_are_refused_before_any_work_and_keep_earlier_outputs() {
-    let (dir, m) = model();
+    let (_, m) = model();
+    let dir = tempfile::tempdir().unwrap();
     let d = dir.path().join("outputs");
     std::fs::create_dir_all(d.join("picdir.png")).unwrap();
     let keep_obj = d.join("keep3.obj");
@@ -463,7 +468,8 @@ fn bad_output_paths_are_refused_before_any_work_and_keep_earlier_outputs() {
 /// degrees overflow is noted in radians.
 #[test]
 fn pose_reads_a_byte_order_mark_and_notes_weights_past_the_slack() {
-    let (dir, m) = model();
+    let (_, m) = model();
+    let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("posed.obj");
     let params = dir.path().join("params.json");
     for (text_in, noted) in [
@@ -507,7 +513,7 @@ fn pose_reads_a_byte_order_mark_and_notes_weights_past_the_slack() {
 
 #[test]
 fn subdivide_refuses_files_that_are_not_meshes_and_levels_beyond_memory() {
-    let (dir, _) = model();
+    let dir = tempfile::tempdir().unwrap();
     let d = dir.path().join("subdivide");
     std::fs::create_dir_all(&d).unwrap();
     let ply = d.join("level0.ply");
