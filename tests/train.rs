@@ -1094,6 +1094,43 @@ fn fit_and_evaluate_refuse_mismatched_input_before_any_work() {
     let said = run(&mut fit(&d.join("train"), &params));
     assert!(said.contains("over 2 scans"), "{said}");
     std::fs::remove_file(&apple_double).unwrap();
+    // fit --picture: the per-vertex error heatmap, front and side with a colour bar; its
+    // figures are those of the fits (the largest per-vertex RMS is at least the overall
+    // RMS); refused before any work where it is no PNG or is the --out file; kept whole
+    // when a later fit is refused.
+    let png = d.join("fit_error.png");
+    let said = run(fit(&d.join("train"), &params).arg("--picture").arg(&png));
+    let (w, h) = image::image_dimensions(&png).unwrap();
+    assert!(
+        w >= 2 * 512 + 60 && h >= 512 + 40,
+        "fit_error.png is {w}×{h}"
+    );
+    let figure = |key: &str| -> f64 {
+        let at = said.find(key).unwrap_or_else(|| panic!("{key}: {said}")) + key.len();
+        said[at..].split(' ').next().unwrap().parse().unwrap()
+    };
+    let (overall, max, median) = (
+        figure("overall: RMS "),
+        figure("per-vertex RMS error, max "),
+        figure("median "),
+    );
+    assert!(
+        0.0 < median && median <= max && overall <= max + 0.005,
+        "overall {overall}, max {max}, median {median}: {said}"
+    );
+    let picture = std::fs::read(&png).unwrap();
+    refused(
+        fit(&d.join("train"), &params)
+            .arg("--picture")
+            .arg(d.join("fit_error.jpg")),
+        "pictures are written as PNG",
+    );
+    let both = d.join("both.png");
+    refused(
+        fit(&d.join("train"), &both).arg("--picture").arg(&both),
+        "is also the --out file",
+    );
+    assert!(!both.exists());
     let keep = d.join("keep.json");
     std::fs::write(&keep, "earlier output\n").unwrap();
     let kept = || assert_eq!(std::fs::read_to_string(&keep).unwrap(), "earlier output\n");
@@ -1114,6 +1151,12 @@ fn fit_and_evaluate_refuse_mismatched_input_before_any_work() {
         "twice: scan_0000.obj and scan_0000.ply are one scan name in two files",
     );
     kept();
+    refused(
+        fit(&twice, &keep).arg("--picture").arg(&png),
+        "are one scan name in two files",
+    );
+    kept();
+    assert_eq!(std::fs::read(&png).unwrap(), picture);
     // fit: a scan in millimetres (10× the model's centimetres), refused naming it: fitted,
     // its scale would be absorbed as identity.
     // A folder of the first training scan as it is and the second moved by `f`.

@@ -1,16 +1,17 @@
 //! `facefit fit`: per-scan parameters `θ^k` with the model's identity basis fixed — the
 //! same initialisation and loss as training with `Φ` frozen — and the vertex error of
-//! each fit.
+//! each fit, with `--picture` as a per-vertex heatmap (the training report's
+//! `error.png`, over the fitted scans).
 
 use super::train::{optimise, prepare, write_params};
-use anyhow::Result;
+use anyhow::{Result, bail};
 use facefit_fit::problem::{Basis, Problem};
 use std::path::PathBuf;
 
 /// Arguments of `facefit fit`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Example:\n  facefit fit --model run/model.npz --scans scans/ --out params.json"
+    after_help = "Example:\n  facefit fit --model run/model.npz --scans scans/ --out params.json\n  facefit fit --model run/model.npz --scans scans/ --out params.json --picture fit_error.png\n  (the picture: per-vertex RMS error over the scans, mm, on the template, front and side)"
 )]
 pub struct Args {
     /// Model file (.npz).
@@ -31,6 +32,11 @@ pub struct Args {
     /// Override the recipe's max_iters (0: the closed-form initialisation alone).
     #[arg(long)]
     pub max_iters: Option<usize>,
+    /// Also draw the per-vertex RMS error of the fits over the scans (mm) as a heatmap on
+    /// the template, front and side (PNG). Written with the parameters, so a fit that
+    /// fails replaces neither.
+    #[arg(long)]
+    pub picture: Option<PathBuf>,
 }
 
 /// Fits and prints the errors.
@@ -46,6 +52,22 @@ pub fn run(args: Args) -> Result<()> {
         &inputs,
         Some(super::train::PARAMS_FORMAT),
     )?;
+    if let Some(p) = &args.picture {
+        crate::picture::check_png_path(p, "--picture")?;
+        for (other, flag, what) in [
+            (Some(args.out.as_path()), "--out", "the parameters' JSON"),
+            (Some(args.model.as_path()), "--model", "the model"),
+            (args.config.as_deref(), "--config", "the recipe"),
+        ] {
+            if other.is_some_and(|o| crate::same_file(o, p)) {
+                bail!(
+                    "--picture {}: is also the {flag} file ({what}); name another file for \
+                     the PNG",
+                    p.display()
+                );
+            }
+        }
+    }
     let (model, mut config, files, scans) =
         prepare(&args.model, &args.scans, args.config.as_deref(), None)?;
     if let Some(m) = args.max_iters {
@@ -62,6 +84,15 @@ pub fn run(args: Args) -> Result<()> {
     if !finished {
         return Err(crate::Interrupted.into());
     }
+    // The picture is staged first and put in place after the parameters, so that a failure
+    // replaces neither.
+    let staged = match &args.picture {
+        Some(p) => {
+            let (img, summary) = super::train::error_image(&trainer, "fitted scans");
+            Some((crate::picture::stage_png(&img, p)?, summary))
+        }
+        None => None,
+    };
     let stats = write_params(&trainer, &files, &args.out)?;
     for (f, s) in files.iter().zip(&stats) {
         crate::say(&format!(
@@ -81,5 +112,16 @@ pub fn run(args: Args) -> Result<()> {
         stats.len(),
         args.out.display()
     ));
+    if let (Some((staged, e)), Some(p)) = (staged, &args.picture) {
+        staged.commit()?;
+        crate::say(&format!(
+            "wrote {}: per-vertex RMS error, max {:.2} mm, median {:.2} mm (colour scale to \
+             {:.2} mm, the 99th percentile)",
+            p.display(),
+            e.max_mm,
+            e.median_mm,
+            e.colour_scale_mm
+        ));
+    }
     Ok(())
 }

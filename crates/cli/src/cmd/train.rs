@@ -555,7 +555,10 @@ pub fn per_vertex_rms_mm(posed: faer::MatRef<f64>, scans: faer::MatRef<f64>) -> 
         .collect()
 }
 
-fn error_picture(trainer: &Trainer, out: &Path) -> Result<ErrorSummary> {
+/// The per-vertex RMS error of the trainer's fits over its scans (`per_vertex_rms_mm`) as a
+/// heatmap on the template, front and side, with a colour bar from 0 to the 99th
+/// percentile; `scans` names them in the title ("training scans", "fitted scans").
+pub fn error_image(trainer: &Trainer, scans: &str) -> (image::RgbImage, ErrorSummary) {
     let err = per_vertex_rms_mm(trainer.posed().as_mat(), trainer.problem.scans.as_mat());
     let mut sorted = err.clone();
     sorted.sort_by(f64::total_cmp);
@@ -580,7 +583,7 @@ fn error_picture(trainer: &Trainer, out: &Path) -> Result<ErrorSummary> {
     let (img, _) = crate::plot::with_colour_bar(
         &views,
         &format!(
-            "Per-vertex RMS fit error over {} training scans (mm)",
+            "Per-vertex RMS fit error over {} {scans} (mm)",
             trainer.problem.n_scans()
         ),
         &format!(
@@ -591,8 +594,7 @@ fn error_picture(trainer: &Trainer, out: &Path) -> Result<ErrorSummary> {
         "mm",
         picture::heat,
     );
-    picture::save_png(&img, out)?;
-    Ok(summary)
+    (img, summary)
 }
 
 /// The process's peak resident memory (VmHWM of `/proc/self/status`), bytes; `None` where
@@ -850,7 +852,8 @@ pub fn run(args: Args) -> Result<()> {
     std::fs::create_dir_all(&report)?;
     let log = read_log(&args.out.join("train_log.jsonl"));
     picture::save_png(&loss_chart(&log), &report.join("loss.png"))?;
-    let vertex_error = error_picture(&trainer, &report.join("error.png"))?;
+    let (img, vertex_error) = error_image(&trainer, "training scans");
+    picture::save_png(&img, &report.join("error.png"))?;
     let rms = (stats.iter().map(|s| s.rms_mm * s.rms_mm).sum::<f64>() / stats.len() as f64).sqrt();
     let seconds = start.elapsed().as_secs_f64();
     // Measured last, so that it covers the report pictures as well as the training.
