@@ -245,9 +245,11 @@ fn sampling_again_never_mixes_two_batches() {
 }
 
 /// A prior whose draws overflow (σ√Σ past f64) would give specs with `null` in place of
-/// numbers, which no reader takes back: refused before anything is written, even with
-/// `--overwrite` and however many scenes are asked for, naming the scene, the field and the
-/// inputs; an invalid configuration, or one written for another model, is named as its file.
+/// numbers, which no reader takes back, and one whose finite draws move the vertices by
+/// more than the face's size gives no faces: both are refused before anything is written,
+/// even with `--overwrite` and however many scenes are asked for, naming the inputs and
+/// the spread; an invalid configuration, or one written for another model, is named as its
+/// file.
 #[test]
 fn overflowing_draws_write_nothing_and_config_errors_name_the_file() {
     let dir = tempfile::tempdir().unwrap();
@@ -285,14 +287,28 @@ fn overflowing_draws_write_nothing_and_config_errors_name_the_file() {
     let o = sample(&["--prior", s(&p), "--overwrite"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success(), "{err}");
+    let overflowing = format!(
+        "--prior {}: drawn at sigma 1.000e160, its identities would move the template's \
+         vertices by more than f64 holds RMS, more than the template's own size",
+        p.display()
+    );
+    assert!(err.contains(&overflowing), "{err}");
+    assert_eq!(std::fs::read(out.join("000000.json")).unwrap(), before);
+    // Finite but far too wide: the standard normal at σ = 100 moves ICT-lite's vertices by
+    // tens of centimetres. From the configuration's `identity_sigma`, it names --config.
+    let c = dir.path().join("wide_sigma.json");
+    std::fs::write(&c, r#"{"identity_sigma": 100}"#).unwrap();
+    let o = sample(&["--config", s(&c), "--overwrite"]);
+    let err = String::from_utf8_lossy(&o.stderr);
     assert!(
-        err.contains("scene 0: identity[3]: must be a finite number")
-            && err.contains(&format!("--prior {}", p.display())),
+        !o.status.success()
+            && err.contains(&format!("--config {}: drawn at sigma 100, ", c.display()))
+            && err.contains(" cm RMS, more than the template's own size ("),
         "{err}"
     );
     assert_eq!(std::fs::read(out.join("000000.json")).unwrap(), before);
     // The checks hold nothing per scene: a count far past what memory could hold is
-    // refused at its first overflowing scene, not aborted allocating for every scene.
+    // refused before any scene, not aborted allocating for every scene.
     let o = facegen(&[
         "sample",
         "--model",
@@ -309,7 +325,7 @@ fn overflowing_draws_write_nothing_and_config_errors_name_the_file() {
     ]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
-        o.status.code() == Some(1) && err.contains("scene 0: identity[3]: must be a finite number"),
+        o.status.code() == Some(1) && err.contains(&overflowing),
         "{:?}: {err}",
         o.status
     );

@@ -138,6 +138,42 @@ impl IdentityPrior {
         Ok(())
     }
 
+    /// `E‖Φα‖²` for α drawn from this prior at scale σ (component c: `N(μ_c, σ² Σ_c)` with
+    /// weight `w_c`), from the Gram matrix `G = ΦᵀΦ` `[K, K]` of the identity basis:
+    /// `Σ_c w_c (μ_cᵀ G μ_c + σ² tr(Σ_c G))`. With `Φ` in cm, cm² summed over the mesh's
+    /// `3V` coordinates. A σ² that overflows gives ∞ (never NaN) unless `tr(Σ_c G)` is 0.
+    pub fn expected_square_norm(&self, gram: faer::MatRef<'_, f64>, sigma: f64) -> f64 {
+        assert_eq!(
+            (gram.nrows(), gram.ncols()),
+            (self.dim, self.dim),
+            "Gram matrix"
+        );
+        let k = self.dim;
+        let mut total = 0.0;
+        for c in &self.components {
+            let mean_term: f64 = (0..k)
+                .map(|i| {
+                    (0..k)
+                        .map(|j| c.mean[i] * gram[(i, j)] * c.mean[j])
+                        .sum::<f64>()
+                })
+                .sum();
+            let trace: f64 = match &c.covariance {
+                CovarianceMatrix::Full(a) => (0..k)
+                    .map(|i| (0..k).map(|j| a[i][j] * gram[(j, i)]).sum::<f64>())
+                    .sum(),
+                CovarianceMatrix::Diag(v) => (0..k).map(|i| v[i] * gram[(i, i)]).sum(),
+            };
+            let spread = if trace == 0.0 {
+                0.0
+            } else {
+                sigma * sigma * trace
+            };
+            total += c.weight * (mean_term + spread);
+        }
+        total
+    }
+
     /// Mixing weights `[C]`.
     pub fn weights(&self) -> Vec<f64> {
         self.components.iter().map(|c| c.weight).collect()

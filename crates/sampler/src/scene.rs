@@ -512,6 +512,12 @@ impl SceneSampler {
         &self.config
     }
 
+    /// The identity prior's sampling scale σ: the configuration's `identity_sigma`, else
+    /// the prior's `sigma`, else [`crate::prior::SEED_SIGMA`].
+    pub fn identity_sigma(&self) -> f64 {
+        self.prior.sigma()
+    }
+
     /// Scene `index` of `seed`.
     pub fn sample(&self, seed: u64, index: u64) -> SceneSpec {
         let cfg = &self.config;

@@ -14,12 +14,63 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 
+/// Refuses a prior (or `identity_sigma`) whose identities would not be faces of this
+/// model: one that moves the template's vertices by more, RMS over the draws, than the
+/// template's own size (its RMS distance from its centroid). A facefit model's learned
+/// coefficients have unit variance, so a prior fitted to them moves the vertices by a
+/// small part of that (about 0.1 for ICT); a finite spread many times larger, or
+/// coefficients of another model, would only give meshes that overflow or explode.
+fn check_identity_spread(
+    model: &facefit_model::FaceModel,
+    prior: &facefit_sampler::IdentityPrior,
+    sigma: f64,
+    args: &Args,
+) -> Result<()> {
+    let phi = &model.identity_basis;
+    if phi.ncols() == 0 {
+        return Ok(());
+    }
+    let gram = phi.transpose() * phi;
+    let rms_cm = (prior.expected_square_norm(gram.as_ref(), sigma)
+        / model.n_vertices().max(1) as f64)
+        .sqrt();
+    let (_, size_cm) = facefit_mesh::centroid_and_rms_radius(&model.template);
+    if rms_cm > size_cm {
+        bail!(
+            "{}: drawn at sigma {}, its identities would move the template's vertices by {} \
+             RMS, more than the template's own size ({:.2} cm RMS from its centroid): its \
+             means, variances or sigma do not fit this model's identity coefficients (a \
+             facefit model's learned coefficients have unit variance)",
+            sampling_inputs(args).unwrap_or_else(|| "the default identity prior".into()),
+            crate::number(sigma, Some(4)),
+            if rms_cm.is_finite() {
+                format!("{} cm", crate::fixed(rms_cm, 2))
+            } else {
+                "more than f64 holds".to_string()
+            },
+            size_cm
+        );
+    }
+    Ok(())
+}
+
+/// `--prior P or --config C`, those of the two that were given: the inputs whose numbers
+/// set the sampled distributions.
+fn sampling_inputs(args: &Args) -> Option<String> {
+    let inputs: Vec<String> = [("--prior", &args.prior), ("--config", &args.config)]
+        .into_iter()
+        .filter_map(|(flag, p)| p.as_ref().map(|p| format!("{flag} {}", p.display())))
+        .collect();
+    (!inputs.is_empty()).then(|| inputs.join(" or "))
+}
+
 /// Arguments of `facegen sample`.
 #[derive(clap::Args, Debug)]
 #[command(
-    after_help = "Examples:\n  facegen sample --model base.npz --count 100 --seed 7 --out scenes/\n  facegen sample --model run/model.npz --prior prior.json --expressions lib.json \\\n      --assets assets/manifest.json --start 1000 --count 1000 --seed 7 --out scenes/\n\nWrites OUT/NNNNNN.json (data_schema/scene.schema.json) and OUT/meshes/NNNNNN.ply.\nWithout --assets, the built-in starter library is used: procedural skin, eye and mouth\nmaterials (`builtin:` assets), the starter grooms (short and medium hair, beard, eyebrows,\neyelashes; written to OUT/grooms/) and the 8 HDR panoramas of --hdri-dir.\nSampling again into OUT is safe: the same command rewrites nothing that differs, and an\nOUT holding other specs for these scenes (another seed, model or library) or other\ngrooms is refused unless --overwrite. A scene whose sampled numbers overflow (a prior's
-mean, variance or sigma, or a configured range, too large) is refused before anything is
-written."
+    after_help = "Examples:\n  facegen sample --model base.npz --count 100 --seed 7 --out scenes/\n  facegen sample --model run/model.npz --prior prior.json --expressions lib.json \\\n      --assets assets/manifest.json --start 1000 --count 1000 --seed 7 --out scenes/\n\nWrites OUT/NNNNNN.json (data_schema/scene.schema.json) and OUT/meshes/NNNNNN.ply.\nWithout --assets, the built-in starter library is used: procedural skin, eye and mouth\nmaterials (`builtin:` assets), the starter grooms (short and medium hair, beard, eyebrows,\neyelashes; written to OUT/grooms/) and the 8 HDR panoramas of --hdri-dir.\nSampling again into OUT is safe: the same command rewrites nothing that differs, and an\nOUT holding other specs for these scenes (another seed, model or library) or other\ngrooms is refused unless --overwrite. A prior (or identity_sigma) whose identities would
+move the template's vertices by more than its own size, and a scene whose sampled numbers
+overflow (a prior's mean, variance or sigma, or a configured range, too large), are
+refused before anything is written."
 )]
 pub struct Args {
     /// Model file (.npz).
@@ -342,6 +393,7 @@ pub fn run(args: Args) -> Result<()> {
             None => e,
         })?;
     let sampler = SceneSampler::new(&config, &libraries)?;
+    check_identity_spread(&model, &libraries.prior, sampler.identity_sigma(), &args)?;
     let bar = ProgressBar::new(args.count).with_style(
         ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} scenes, {per_sec}, ETA {eta}")
             .expect("valid template"),
@@ -363,18 +415,10 @@ pub fn run(args: Args) -> Result<()> {
             .map(|e| (i, e))
     }) {
         bar.finish_and_clear();
-        let inputs: Vec<String> = [("--prior", &args.prior), ("--config", &args.config)]
-            .into_iter()
-            .filter_map(|(flag, p)| p.as_ref().map(|p| format!("{flag} {}", p.display())))
-            .collect();
         bail!(
             "scene {i}: {e}: a sampled value overflowed; a mean, variance, sigma or range in {} \
              is too large",
-            if inputs.is_empty() {
-                "the defaults".to_string()
-            } else {
-                inputs.join(" or ")
-            }
+            sampling_inputs(&args).unwrap_or_else(|| "the defaults".into())
         );
     }
     if !args.overwrite && args.out.is_dir() {
