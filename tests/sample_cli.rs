@@ -294,6 +294,22 @@ fn overflowing_draws_write_nothing_and_config_errors_name_the_file() {
     );
     assert!(err.contains(&overflowing), "{err}");
     assert_eq!(std::fs::read(out.join("000000.json")).unwrap(), before);
+    // Means of ±1e200: the sum of μ_i G_ij μ_j overflows to +∞ and −∞ (NaN), refused too.
+    let mut far = facefit_sampler::IdentityPrior::standard_normal(20);
+    for (i, m) in far.components[0].mean.iter_mut().enumerate() {
+        *m = if i % 2 == 0 { 1e200 } else { -1e200 };
+    }
+    let pf = dir.path().join("far.json");
+    far.to_json_file(&pf).unwrap();
+    let o = sample(&["--prior", s(&pf), "--overwrite"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success()
+            && err.contains(&format!("--prior {}: drawn at sigma 0.8, ", pf.display()))
+            && err.contains("by more than f64 holds RMS"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(out.join("000000.json")).unwrap(), before);
     // Finite but far too wide: the standard normal at σ = 100 moves ICT-lite's vertices by
     // tens of centimetres. From the configuration's `identity_sigma`, it names --config.
     let c = dir.path().join("wide_sigma.json");

@@ -18,7 +18,8 @@ use std::path::{Path, PathBuf};
 /// model: one that moves the template's vertices by more, RMS over the draws, than the
 /// template's own size (its RMS distance from its centroid). A facefit model's learned
 /// coefficients have unit variance, so a prior fitted to them moves the vertices by a
-/// small part of that (about 0.1 for ICT); a finite spread many times larger, or
+/// small part of that (on ICT the standard normal at the default σ = 0.8, 0.47 cm against
+/// a 7.22 cm radius); a finite spread many times larger, or
 /// coefficients of another model, would only give meshes that overflow or explode.
 fn check_identity_spread(
     model: &facefit_model::FaceModel,
@@ -35,7 +36,8 @@ fn check_identity_spread(
         / model.n_vertices().max(1) as f64)
         .sqrt();
     let (_, size_cm) = facefit_mesh::centroid_and_rms_radius(&model.template);
-    if rms_cm > size_cm {
+    // Sums whose terms overflow to +∞ and −∞ give NaN: refused as well.
+    if rms_cm.is_nan() || rms_cm > size_cm {
         bail!(
             "{}: drawn at sigma {}, its identities would move the template's vertices by {} \
              RMS, more than the template's own size ({:.2} cm RMS from its centroid): its \
