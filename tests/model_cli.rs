@@ -162,6 +162,12 @@ fn bad_params_fail_clearly_and_keep_the_old_output() {
             r#"{"pose": {"jaw": [0.1]}}"#,
             "pose.jaw: expected 3 angles [x, y, z] (radians), found 1",
         ),
+        // A file of the tools with another format is none of the three kinds pose reads.
+        (
+            r#"{"format": "facefit-train-report", "version": 1}"#,
+            r#"format: "facefit-train-report", expected "facefit-scan-params""#,
+        ),
+        (r#"{"format": 3}"#, "format: 3, expected"),
         // An array would be read as the fields by position: `[]` posed the template.
         ("[]", "an array, expected an object"),
         (

@@ -99,15 +99,16 @@ fn read_params(path: &std::path::Path, scan: Option<&str>) -> Result<PoseParams>
         // Not JSON: the pose-parameters reader says where and what, in its words.
         return Ok(PoseParams::read(path)?);
     };
-    let format = value.get("format").and_then(|f| f.as_str());
+    let format = value.get("format");
+    let is = |f: &str| format.and_then(|v| v.as_str()) == Some(f);
     let entries: Vec<(String, PoseParams)> = match format {
-        Some(train::PARAMS_FORMAT) => {
+        Some(_) if is(train::PARAMS_FORMAT) => {
             let what = "the params.json that train and fit write";
             let file: train::ScanParamsFile =
                 crate::read_json_format(path, train::PARAMS_FORMAT, what)?;
             file.scans.into_iter().map(|s| (s.file, s.params)).collect()
         }
-        Some(synth::TRUTH_FORMAT) => {
+        Some(_) if is(synth::TRUTH_FORMAT) => {
             let what = "the truth.json that synth writes";
             let truth: synth::Truth = crate::read_json_format(path, synth::TRUTH_FORMAT, what)?;
             truth
@@ -116,7 +117,16 @@ fn read_params(path: &std::path::Path, scan: Option<&str>) -> Result<PoseParams>
                 .map(|s| (s.file, s.params))
                 .collect()
         }
-        _ => {
+        Some(other) => anyhow::bail!(
+            // One set of pose parameters has no `format`: a file with another is neither.
+            "{}: format: {other}, expected {:?} (the params.json that train and fit write) or \
+             {:?} (the truth.json that synth writes); a file of one set of pose parameters \
+             has no \"format\" field",
+            path.display(),
+            train::PARAMS_FORMAT,
+            synth::TRUTH_FORMAT
+        ),
+        None => {
             if let Some(name) = scan {
                 anyhow::bail!(
                     "--scan {name}: {} holds one set of pose parameters, not a scan per \
