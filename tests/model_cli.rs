@@ -1009,8 +1009,8 @@ fn info_refuses_files_that_are_not_models() {
     for (path, expect) in [
         (
             array,
-            "array.json: JSON without a \"format\" field, and neither a prior nor a scene spec; \
-             expected per-scan parameters (params.json)",
+            "array.json: JSON without a \"format\" field, and none of the kinds told apart by \
+             their fields; expected per-scan parameters (params.json)",
         ),
         (
             other,

@@ -205,6 +205,50 @@ fn preview_render_end_to_end_with_schemas() {
     assert_eq!(ann["landmarks"].as_array().unwrap().len(), 70);
     validate("annotation.schema.json", &dir.join("annotation.json"));
     validate("scene.schema.json", &tmp.path().join("scenes/a.json"));
+    // `facefit info` summarises the annotation from its fields: counts as in the file.
+    let info = |path: &Path| {
+        let o = Command::new(env!("CARGO_BIN_EXE_facefit"))
+            .arg("info")
+            .arg(path)
+            .output()
+            .unwrap();
+        let t =
+            String::from_utf8_lossy(&o.stdout).to_string() + &String::from_utf8_lossy(&o.stderr);
+        (o.status.success(), t)
+    };
+    let points = ann["landmarks"].as_array().unwrap();
+    let seen = points
+        .iter()
+        .filter(|l| {
+            l["visible"] == json!(true) && !l["name"].as_str().unwrap().starts_with("pupil")
+        })
+        .count();
+    let (ok, t) = info(&dir.join("annotation.json"));
+    assert!(
+        ok && t.contains("(render annotation, version 1): scene a")
+            && t.contains("64 × 64 pixels")
+            && t.contains(&format!("landmarks: {seen} of 68 visible"))
+            && t.contains("iris albedo [0.18, 0.32, 0.52]")
+            && t.contains("level 2; image.png, segmentation.png, passes.exr\n")
+            && !t.contains("missing"),
+        "{t}"
+    );
+    // An image taken away is said; a landmark without its visibility is refused by field.
+    std::fs::remove_file(dir.join("segmentation.png")).unwrap();
+    let (ok, t) = info(&dir.join("annotation.json"));
+    assert!(ok && t.contains("segmentation.png (missing)"), "{t}");
+    let mut broken = ann.clone();
+    broken["landmarks"][3]
+        .as_object_mut()
+        .unwrap()
+        .remove("visible");
+    let broken_path = tmp.path().join("broken.json");
+    std::fs::write(&broken_path, broken.to_string()).unwrap();
+    let (ok, t) = info(&broken_path);
+    assert!(
+        !ok && t.contains("broken.json") && t.contains("missing field `visible`"),
+        "{t}"
+    );
 }
 
 /// An image size past Blender's 65,536 pixels a side, which bpy would clamp silently (the
@@ -1180,6 +1224,22 @@ fn lighting_command_prints_the_annotation_coefficients() {
     // Nine coefficients light a diffuse surface within a few per cent of the sky itself.
     let rms = v["irradiance_rms_fraction"].as_f64().unwrap();
     assert!(rms > 0.0 && rms < 0.1, "{v}");
+    // `facefit info` reads the label back: the panorama, turn and constant term.
+    let o = Command::new(env!("CARGO_BIN_EXE_facefit"))
+        .arg("info")
+        .arg(&json_path)
+        .output()
+        .unwrap();
+    let t = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success()
+            && t.contains("(lighting label, model frame)")
+            && t.contains("sunset.hdr turned -1.2 rad, × 1.5")
+            && t.contains(&format!("L00 (R, G, B) {:.4}", want[0][0]))
+            && t.contains(&format!("RMS {:.1}%", 100.0 * rms)),
+        "{t}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     assert_eq!(image::image_dimensions(&png).unwrap(), (256, 256));
     for (flag, value, want) in [
         ("--intensity", "-1", "--intensity -1"),

@@ -1,7 +1,7 @@
 //! `facefit info`: what a model file holds, a mesh's counts and extent (so that a scan can
 //! be checked against a model's vertex count and units before a fit), or a summary of the
 //! JSON files the tools write: per-scan parameters, a synth truth.json, an identity prior,
-//! a training report and a scene spec.
+//! a training report, a scene spec, a lighting label and a render's annotation.
 
 use anyhow::Result;
 use facefit_model::skeleton::JOINT_NAMES;
@@ -11,12 +11,13 @@ use std::path::{Path, PathBuf};
 #[derive(clap::Args, Debug)]
 #[command(
     after_help = "Examples:\n  facefit info base.npz\n  facefit info scans/scan_0000.ply\n  \
-    facefit info run/params.json\n  facefit info prior.json"
+    facefit info run/params.json\n  facefit info prior.json\n  \
+    facefit info renders/000000/annotation.json"
 )]
 pub struct Args {
     /// Model file (.npz), a mesh (.obj, .ply) for its counts and extent, or one of the
-    /// tools' JSON files (params.json, truth.json, a prior, report.json, a scene spec) for a
-    /// summary.
+    /// tools' JSON files (params.json, truth.json, a prior, report.json, a scene spec, a
+    /// lighting label, a render's annotation.json) for a summary.
     pub model: PathBuf,
 }
 
@@ -127,7 +128,8 @@ fn mesh_info(path: &std::path::Path) -> Result<()> {
 
 /// What `info` says of a JSON file it does not describe.
 const JSON_KINDS: &str = "per-scan parameters (params.json), a synth truth.json, an identity \
-     prior (facefit gmm), a training report (report.json) or a scene spec (facegen sample)";
+     prior (facefit gmm), a training report (report.json), a scene spec (facegen sample), a \
+     lighting label (facegen lighting) or a render's annotation.json (facegen render)";
 
 /// A summary of one of the tools' JSON files, told apart by its `format` (a prior has none:
 /// by its fields).
@@ -263,18 +265,178 @@ fn json_info(path: &Path) -> Result<()> {
             }
             t
         }
+        None if value.get("sh2").is_some() && value.get("hdri").is_some() => {
+            lighting_summary(path)?
+        }
+        None if value.get("landmarks").is_some() && value.get("scene_parameters").is_some() => {
+            annotation_summary(path)?
+        }
         Some(other) => anyhow::bail!(
             "{}: a {other:?} file, not one info describes; expected {JSON_KINDS}",
             path.display()
         ),
         None => anyhow::bail!(
-            "{}: JSON without a \"format\" field, and neither a prior nor a scene spec; expected \
-             {JSON_KINDS}",
+            "{}: JSON without a \"format\" field, and none of the kinds told apart by their \
+             fields; expected {JSON_KINDS}",
             path.display()
         ),
     };
     crate::say(&text);
     Ok(())
+}
+
+/// A lighting label of `facegen lighting --out`, checked as written.
+fn lighting_summary(path: &Path) -> Result<String> {
+    let l: super::lighting::LightingLabel = crate::read_json(path)?;
+    let dc = l.sh2[0];
+    Ok(format!(
+        "{} (lighting label, {} frame)\n  {} turned {} rad, × {}: L00 (R, G, B) {:.4} {:.4} \
+         {:.4}\n  diffuse irradiance from the nine coefficients against the panorama's own: RMS \
+         {:.1}%, worst {:.1}% of the brightest",
+        path.display(),
+        l.frame,
+        l.hdri,
+        l.rotation_rad,
+        l.intensity,
+        dc[0],
+        dc[1],
+        dc[2],
+        100.0 * l.irradiance_rms_fraction,
+        100.0 * l.irradiance_worst_fraction
+    ))
+}
+
+/// The fields of a render's annotation.json that [`annotation_summary`] shows
+/// (data_schema/annotation.schema.json; the others are not read).
+#[derive(serde::Deserialize)]
+struct Annotation {
+    version: u32,
+    scene: String,
+    spec: String,
+    image: String,
+    segmentation: String,
+    depth: AnnotationPass,
+    resolution: [u32; 2],
+    subdivision_levels: u32,
+    render: AnnotationRender,
+    landmarks: Vec<AnnotationLandmark>,
+    appearance: AnnotationAppearance,
+    #[serde(default)]
+    hair: Vec<AnnotationHair>,
+    illumination_sh2: AnnotationLighting,
+}
+
+#[derive(serde::Deserialize)]
+struct AnnotationRender {
+    samples: u32,
+    device: String,
+    denoise: bool,
+}
+
+#[derive(serde::Deserialize)]
+struct AnnotationPass {
+    path: String,
+}
+
+#[derive(serde::Deserialize)]
+struct AnnotationLandmark {
+    name: String,
+    visible: bool,
+}
+
+#[derive(serde::Deserialize)]
+struct AnnotationAppearance {
+    skin_albedo: [f64; 3],
+    iris_albedo: [f64; 3],
+}
+
+#[derive(serde::Deserialize)]
+struct AnnotationHair {
+    id: String,
+    n_strands: u64,
+}
+
+#[derive(serde::Deserialize)]
+struct AnnotationLighting {
+    panorama: String,
+    camera: [[f64; 3]; 9],
+}
+
+/// A render's annotation: what was rendered, how many landmarks are visible, the compact
+/// appearance labels, and whether the images it names are beside it.
+fn annotation_summary(path: &Path) -> Result<String> {
+    let a: Annotation = crate::read_json(path)?;
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let (pupils, points): (Vec<_>, Vec<_>) = a
+        .landmarks
+        .iter()
+        .partition(|l| l.name.starts_with("pupil"));
+    let seen = |ls: &[&AnnotationLandmark]| ls.iter().filter(|l| l.visible).count();
+    let pupils_seen: Vec<&str> = pupils
+        .iter()
+        .filter(|l| l.visible)
+        .map(|l| l.name.as_str())
+        .collect();
+    let hair: Vec<String> = a
+        .hair
+        .iter()
+        .map(|h| format!("{} ({} strands)", h.id, h.n_strands))
+        .collect();
+    let files: Vec<String> = [&a.image, &a.segmentation, &a.depth.path]
+        .iter()
+        .map(|f| {
+            let there = if dir.join(f).is_file() {
+                ""
+            } else {
+                " (missing)"
+            };
+            format!("{f}{there}")
+        })
+        .collect();
+    let (s, i, dc) = (
+        a.appearance.skin_albedo,
+        a.appearance.iris_albedo,
+        a.illumination_sh2.camera[0],
+    );
+    Ok(format!(
+        "{} (render annotation, version {}): scene {} from {}\n  {} × {} pixels, {} samples on \
+         {}{}, subdivision level {}; {}\n  landmarks: {} of {} visible; pupils visible: {}\n  \
+         skin albedo [{:.2}, {:.2}, {:.2}], iris albedo [{:.2}, {:.2}, {:.2}]; hair: {}\n  \
+         lighting {}: L00 (R, G, B) {:.4} {:.4} {:.4}",
+        path.display(),
+        a.version,
+        a.scene,
+        a.spec,
+        a.resolution[0],
+        a.resolution[1],
+        a.render.samples,
+        a.render.device,
+        if a.render.denoise { ", denoised" } else { "" },
+        a.subdivision_levels,
+        files.join(", "),
+        seen(&points),
+        points.len(),
+        if pupils_seen.is_empty() {
+            "none".to_string()
+        } else {
+            pupils_seen.join(", ")
+        },
+        s[0],
+        s[1],
+        s[2],
+        i[0],
+        i[1],
+        i[2],
+        if hair.is_empty() {
+            "none".to_string()
+        } else {
+            hair.join(", ")
+        },
+        a.illumination_sh2.panorama,
+        dc[0],
+        dc[1],
+        dc[2]
+    ))
 }
 
 /// `text` cut to `max` characters, with `…` where it was cut.

@@ -9,9 +9,29 @@ use std::path::PathBuf;
 use anyhow::{Result, bail};
 use facefit_sampler::{Panorama, irradiance, irradiance_of_texels};
 use image::{Rgb, RgbImage};
-use serde_json::json;
 
 use crate::picture;
+
+/// The lighting label `--out` writes (data_schema/lighting.schema.json); `facefit info`
+/// reads it back.
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LightingLabel {
+    /// The panorama file.
+    pub hdri: String,
+    /// Turn about the vertical axis, radians.
+    pub rotation_rad: f64,
+    /// Scale of the radiance.
+    pub intensity: f64,
+    /// `"model"`: x towards the subject's left, y up, z out of the face.
+    pub frame: String,
+    /// `L_lm` per RGB channel, `[9][3]`, in annotation.schema.json's order.
+    pub sh2: [[f64; 3]; 9],
+    /// RMS over 642 normals of the irradiance difference, over the brightest irradiance.
+    pub irradiance_rms_fraction: f64,
+    /// The largest of those differences, over the brightest irradiance.
+    pub irradiance_worst_fraction: f64,
+}
 
 /// Arguments of `facegen lighting`.
 #[derive(clap::Args, Debug)]
@@ -298,15 +318,15 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(out) = &args.out {
         crate::write_json(
             out,
-            &json!({
-                "hdri": args.hdri.display().to_string(),
-                "rotation_rad": args.rotation,
-                "intensity": args.intensity,
-                "frame": "model",
-                "sh2": sh,
-                "irradiance_rms_fraction": rms,
-                "irradiance_worst_fraction": worst,
-            }),
+            &LightingLabel {
+                hdri: args.hdri.display().to_string(),
+                rotation_rad: args.rotation,
+                intensity: args.intensity,
+                frame: "model".into(),
+                sh2: sh,
+                irradiance_rms_fraction: rms,
+                irradiance_worst_fraction: worst,
+            },
         )?;
     }
     if let (Some(staged), Some(p)) = (picture, &args.picture) {
