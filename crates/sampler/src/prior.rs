@@ -59,14 +59,75 @@ pub struct PriorComponent {
     pub covariance: CovarianceMatrix,
 }
 
-/// A component covariance as stored in JSON.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+/// A component covariance as stored in JSON: an array of rows (full) or of numbers (diag),
+/// told apart by its first entry, so that a bad entry is named as such (an untagged enum
+/// would only say that the array matched neither).
+#[derive(Clone, Debug, PartialEq, Serialize)]
 #[serde(untagged)]
 pub enum CovarianceMatrix {
     /// `[K]``[K]`, row-major, symmetric positive definite.
     Full(Vec<Vec<f64>>),
     /// `[K]` positive variances.
     Diag(Vec<f64>),
+}
+
+impl<'de> Deserialize<'de> for CovarianceMatrix {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        /// One entry of the array: a variance or a row.
+        enum Entry {
+            Number(f64),
+            Row(Vec<f64>),
+        }
+        impl<'de> Deserialize<'de> for Entry {
+            fn deserialize<D: serde::Deserializer<'de>>(
+                d: D,
+            ) -> std::result::Result<Self, D::Error> {
+                struct V;
+                impl<'de> serde::de::Visitor<'de> for V {
+                    type Value = Entry;
+                    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                        f.write_str("a variance (number) or a covariance row (array of numbers)")
+                    }
+                    fn visit_f64<E>(self, v: f64) -> std::result::Result<Entry, E> {
+                        Ok(Entry::Number(v))
+                    }
+                    fn visit_i64<E>(self, v: i64) -> std::result::Result<Entry, E> {
+                        Ok(Entry::Number(v as f64))
+                    }
+                    fn visit_u64<E>(self, v: u64) -> std::result::Result<Entry, E> {
+                        Ok(Entry::Number(v as f64))
+                    }
+                    fn visit_seq<A: serde::de::SeqAccess<'de>>(
+                        self,
+                        mut seq: A,
+                    ) -> std::result::Result<Entry, A::Error> {
+                        let mut row = Vec::new();
+                        while let Some(x) = seq.next_element::<f64>()? {
+                            row.push(x);
+                        }
+                        Ok(Entry::Row(row))
+                    }
+                }
+                d.deserialize_any(V)
+            }
+        }
+        let entries = Vec::<Entry>::deserialize(d)?;
+        let (mut numbers, mut rows) = (Vec::new(), Vec::new());
+        for e in entries {
+            match e {
+                Entry::Number(x) => numbers.push(x),
+                Entry::Row(r) => rows.push(r),
+            }
+        }
+        match (numbers.len(), rows.len()) {
+            (_, 0) => Ok(CovarianceMatrix::Diag(numbers)),
+            (0, _) => Ok(CovarianceMatrix::Full(rows)),
+            (n, r) => Err(serde::de::Error::custom(format!(
+                "covariance: {r} row(s) and {n} number(s), expected rows only (full) or numbers \
+                 only (diag)"
+            ))),
+        }
+    }
 }
 
 /// Provenance of a fitted prior.

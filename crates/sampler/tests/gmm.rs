@@ -353,6 +353,70 @@ fn prior_file_errors_name_the_file() {
     assert_eq!(names(dir.path()), ["prior.json"]);
 }
 
+/// A covariance entry of the wrong kind is named as such, where it is: a string inside a
+/// row, a null row, rows mixed with variances.
+#[test]
+fn bad_covariance_entries_are_named_with_their_place() {
+    let text = serde_json::to_string_pretty(&prior_3d()).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let full = v["components"][1]["covariance"].clone();
+    assert!(
+        full[0].is_array(),
+        "prior_3d's second component is full: {full}"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("prior.json");
+    for (entry, value, expect) in [
+        (
+            Some(1),
+            serde_json::json!([1.0, "x", 0.0]),
+            "invalid type: string \"x\", expected f64",
+        ),
+        (
+            Some(2),
+            serde_json::Value::Null,
+            "invalid type: null, expected a variance (number) or a covariance row",
+        ),
+        (
+            Some(0),
+            serde_json::json!(1.0),
+            "covariance: 2 row(s) and 1 number(s), expected rows only (full) or numbers only",
+        ),
+        (None, serde_json::json!("abc"), "expected a sequence"),
+    ] {
+        let mut bad = v.clone();
+        let cov = &mut bad["components"][1]["covariance"];
+        match entry {
+            Some(i) => cov[i] = value,
+            None => *cov = value,
+        }
+        let bad_text = serde_json::to_string_pretty(&bad).unwrap();
+        std::fs::write(&path, &bad_text).unwrap();
+        let err = IdentityPrior::from_json_file(&path)
+            .unwrap_err()
+            .to_string();
+        // The line is the one of the second component's covariance (or past it).
+        let first_line = bad_text
+            .lines()
+            .enumerate()
+            .filter(|(_, l)| l.contains("\"covariance\""))
+            .nth(1)
+            .unwrap()
+            .0
+            + 1;
+        let line: usize = err
+            .split("at line ")
+            .nth(1)
+            .and_then(|t| t.split(' ').next())
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("no line in {err}"));
+        assert!(
+            err.contains("prior.json") && err.contains(expect) && line >= first_line,
+            "{err} (second covariance from line {first_line})"
+        );
+    }
+}
+
 /// A fitted mixture exported as a prior round-trips through JSON and validates.
 #[test]
 fn fitted_prior_round_trips_through_json() {
