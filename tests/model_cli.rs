@@ -184,7 +184,8 @@ fn bad_params_fail_clearly_and_keep_the_old_output() {
         ),
         (
             r#"{"identity": [0.5, -1e999]}"#,
-            "line 1 column 25: number out of range (beyond ±1.8e308), expected a finite number",
+            "line 1 column 25: identity[1]: number out of range (beyond ±1.8e308), expected a \
+             finite number",
         ),
         // Finite, but posing overflows to infinity.
         (
@@ -831,8 +832,7 @@ fn import_ict_refuses_bad_folders_and_keeps_the_earlier_model() {
             ),
             &[],
             vec![
-                "vertex_indices.json: json:".into(),
-                "line 1 column 3".into(),
+                "vertex_indices.json: line 1 column 3: key must be a string".into(),
             ],
         ),
         (
@@ -845,7 +845,7 @@ fn import_ict_refuses_bad_folders_and_keeps_the_earlier_model() {
                 )],
             ),
             &[],
-            vec!["vertex_indices.json: json: invalid type: integer `7`, expected a string".into()],
+            vec!["vertex_indices.json: line 1 column 59: expressions[3]: invalid type: integer `7`, expected a string".into()],
         ),
         (
             ict_variant(

@@ -80,18 +80,11 @@ pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     parse_json(&text, path)
 }
 
-/// Parses JSON text read from `path`; a number beyond f64's range says so.
+/// Parses JSON text read from `path`; the error names the file, the field and the line
+/// ([`facefit_model::JsonError`]).
 fn parse_json<T: serde::de::DeserializeOwned>(text: &str, path: &Path) -> Result<T> {
-    facefit_model::json_from_str(text).map_err(|e| {
-        let shown = e.to_string();
-        let shown = match shown.strip_prefix("number out of range") {
-            Some(rest) => {
-                format!("number out of range (beyond ±1.8e308), expected a finite number{rest}")
-            }
-            None => shown,
-        };
-        anyhow::anyhow!("{}: invalid: {shown}", path.display())
-    })
+    facefit_model::json_from_str(text)
+        .map_err(|e| anyhow::anyhow!("{}: invalid: {e}", path.display()))
 }
 
 /// [`read_json`] for a file that says what it is in a top-level `"format"`: a file of

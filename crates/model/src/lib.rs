@@ -52,11 +52,94 @@ impl Inconsistency {
 }
 
 /// `serde_json::from_str` after skipping a UTF-8 byte-order mark, which some editors write
-/// at the start of a file and which serde_json refuses as "expected value"; the JSON files
-/// this crate reads go through it.
-pub fn json_from_str<T: serde::de::DeserializeOwned>(text: &str) -> serde_json::Result<T> {
-    serde_json::from_str(text.strip_prefix('\u{feff}').unwrap_or(text))
+/// at the start of a file and which serde_json refuses as "expected value", with the path
+/// of the field where reading stopped ([`JsonError`]); the JSON files this crate and the
+/// command-line tools read go through it.
+///
+/// # Errors
+/// [`JsonError`]: the text is not JSON, or not a `T`.
+pub fn json_from_str<T: serde::de::DeserializeOwned>(text: &str) -> Result<T, JsonError> {
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    let mut de = serde_json::Deserializer::from_str(text);
+    let value = serde_path_to_error::deserialize(&mut de).map_err(|e| JsonError {
+        field: known_path(e.path()),
+        error: e.into_inner(),
+    })?;
+    // As `from_str`: nothing but white space may follow the document.
+    de.end().map_err(|error| JsonError {
+        field: String::new(),
+        error,
+    })?;
+    Ok(value)
 }
+
+/// `path` as text without what says nothing: `.` (the document itself) and a trailing `?`
+/// (a key not yet read when the text stopped being JSON).
+fn known_path(path: &serde_path_to_error::Path) -> String {
+    let p = path.to_string();
+    p.trim_end_matches('?').trim_end_matches('.').to_string()
+}
+
+/// A JSON document that did not read: serde_json's error (with its line and column) and
+/// the field where it happened, such as `camera.focal_length_mm` or `identity[3]`.
+///
+/// Shown as `field: message at line L column C`; without the field where it is the
+/// document itself or the message already begins with it (a field's own check), and with
+/// serde_json's "number out of range" saying which range.
+#[derive(Debug)]
+pub struct JsonError {
+    /// Path of the field, `""` for the document itself.
+    pub field: String,
+    /// The parser's error.
+    pub error: serde_json::Error,
+}
+
+impl JsonError {
+    /// The message without the position: the field, then what is wrong.
+    pub fn message(&self) -> String {
+        let mut message = self.error.to_string();
+        let at = format!(
+            " at line {} column {}",
+            self.error.line(),
+            self.error.column()
+        );
+        if let Some(m) = message.strip_suffix(&at) {
+            message = m.to_string();
+        }
+        if message.starts_with("number out of range") {
+            message = message.replacen(
+                "number out of range",
+                "number out of range (beyond ±1.8e308), expected a finite number",
+                1,
+            );
+        }
+        let named = message
+            .strip_prefix(self.field.as_str())
+            .is_some_and(|rest| rest.starts_with([':', '.', '[']));
+        if self.field.is_empty() || named {
+            message
+        } else {
+            format!("{}: {message}", self.field)
+        }
+    }
+
+    /// `line L column C`, or `None` where serde_json has no position.
+    pub fn position(&self) -> Option<String> {
+        (self.error.line() > 0)
+            .then(|| format!("line {} column {}", self.error.line(), self.error.column()))
+    }
+}
+
+impl std::fmt::Display for JsonError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.position() {
+            Some(at) => write!(f, "{} at {at}", self.message()),
+            None => f.write_str(&self.message()),
+        }
+    }
+}
+
+impl std::error::Error for JsonError {}
 
 /// A named, inclusive range of vertex indices (for example `"face"`, `0..=9408`).
 #[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -280,5 +363,79 @@ impl FaceModel {
             return bad("mtllib", "a line break in the name".into());
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::json_from_str;
+
+    #[derive(serde::Deserialize, Debug)]
+    #[serde(deny_unknown_fields)]
+    #[allow(dead_code)]
+    struct Doc {
+        name: String,
+        points: Vec<[f64; 3]>,
+        #[serde(default)]
+        inner: Option<Inner>,
+    }
+
+    #[derive(serde::Deserialize, Debug)]
+    #[serde(deny_unknown_fields)]
+    #[allow(dead_code)]
+    struct Inner {
+        #[serde(deserialize_with = "checked")]
+        scale: f64,
+    }
+
+    /// A field's own check that names the field itself.
+    fn checked<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        let x = <f64 as serde::Deserialize>::deserialize(d)?;
+        if x > 0.0 {
+            Ok(x)
+        } else {
+            Err(serde::de::Error::custom(format!(
+                "inner.scale: {x}, expected more than 0"
+            )))
+        }
+    }
+
+    fn shown(text: &str) -> String {
+        json_from_str::<Doc>(text).unwrap_err().to_string()
+    }
+
+    /// Errors say the path of the field, once, and the position; the document itself,
+    /// and text that stops being JSON before a key, have no field.
+    #[test]
+    fn errors_name_the_field_once_with_the_position() {
+        let at = |text: &str, want: &str| {
+            let e = shown(text);
+            let rest = e
+                .strip_prefix(want)
+                .unwrap_or_else(|| panic!("{want:?} in {e}"));
+            assert!(rest.starts_with(" at line 1 column "), "{e}");
+        };
+        at(
+            r#"{"name": "a", "points": [[0, 0, 0], [1, "x", 2]]}"#,
+            "points[1][1]: invalid type: string \"x\", expected f64",
+        );
+        at(
+            r#"{"name": "a", "points": [], "inner": {"scale": -2}}"#,
+            "inner.scale: -2, expected more than 0",
+        );
+        assert!(
+            shown(r#"{"name": "a", "pionts": []}"#).starts_with("pionts: unknown field `pionts`")
+        );
+        assert!(shown(r#"{"points": []}"#).starts_with("missing field `name` at line 1"));
+        assert!(shown("{ nope").starts_with("key must be a string at line 1 column "));
+        assert!(
+            shown(r#"{"name": "a", "points": [[1e999, 0, 0]]}"#).starts_with(
+                "points[0][0]: number out of range (beyond ±1.8e308), expected a finite number"
+            )
+        );
+        // Text after the document, as serde_json::from_str refuses it.
+        assert!(shown(r#"{"name": "a", "points": []} x"#).starts_with("trailing characters"));
+        // A byte-order mark is skipped.
+        assert!(json_from_str::<Doc>("\u{feff}{\"name\": \"a\", \"points\": []}").is_ok());
     }
 }

@@ -86,20 +86,9 @@ impl PoseParams {
                 ),
             ));
         }
-        crate::json_from_str(&text).map_err(|e| {
-            let mut shown = e.to_string();
-            if shown.starts_with("number out of range") {
-                shown = shown.replacen(
-                    "number out of range",
-                    "number out of range (beyond ±1.8e308), expected a finite number",
-                    1,
-                );
-            }
-            let at = format!(" at line {} column {}", e.line(), e.column());
-            match shown.strip_suffix(&at) {
-                Some(message) => ModelError::invalid(path, at.trim_start_matches(" at "), message),
-                None => ModelError::invalid(path, "pose parameters", shown),
-            }
+        crate::json_from_str(&text).map_err(|e| match e.position() {
+            Some(at) => ModelError::invalid(path, at, e.message()),
+            None => ModelError::invalid(path, "pose parameters", e.message()),
         })
     }
 
@@ -278,7 +267,8 @@ mod tests {
         let shown = PoseParams::read(&path).unwrap_err().to_string();
         assert!(
             shown.contains(
-                "line 1 column 19: number out of range (beyond ±1.8e308), expected a finite number"
+                "line 1 column 19: identity[0]: number out of range (beyond ±1.8e308), expected \
+                 a finite number"
             ),
             "{shown}"
         );

@@ -30,10 +30,13 @@ pub enum SamplerError {
         error: std::io::Error,
     },
     /// A document is not valid JSON or does not have the documented shape.
-    #[error("{}{error}", FilePrefix(.file.as_deref()))]
+    #[error("{}{}{error}", FilePrefix(.file.as_deref()), FieldPrefix(.field, .error))]
     Json {
         /// File the document came from; `None` for in-memory strings.
         file: Option<PathBuf>,
+        /// Path of the field where reading stopped (`camera.focal_length_mm`), `""` for the
+        /// document itself.
+        field: String,
         /// The parser's error (it carries line and column; in the message, not in
         /// `source()`, as for [`SamplerError::Io`]).
         error: serde_json::Error,
@@ -70,8 +73,13 @@ impl SamplerError {
                 field,
                 message,
             },
-            Self::Json { file: None, error } => Self::Json {
+            Self::Json {
+                file: None,
+                field,
+                error,
+            } => Self::Json {
                 file: Some(path.to_path_buf()),
+                field,
                 error,
             },
             other => other,
@@ -103,7 +111,42 @@ impl fmt::Display for FilePrefix<'_> {
     }
 }
 
-/// Reads a JSON document from `path` into `T`, naming the file in every error.
+/// `"<field>: "` before a JSON error, or nothing for the document itself or where the
+/// message already begins with the field (a field's own check names it).
+struct FieldPrefix<'a>(&'a str, &'a serde_json::Error);
+
+impl fmt::Display for FieldPrefix<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let named = self
+            .1
+            .to_string()
+            .strip_prefix(self.0)
+            .is_some_and(|rest| rest.starts_with([':', '.', '[']));
+        if self.0.is_empty() || named {
+            Ok(())
+        } else {
+            write!(f, "{}: ", self.0)
+        }
+    }
+}
+
+/// `T` from JSON text, with the path of the field where reading stopped.
+fn from_str_with_field<T: serde::de::DeserializeOwned>(
+    text: &str,
+) -> std::result::Result<T, (String, serde_json::Error)> {
+    let mut de = serde_json::Deserializer::from_str(text);
+    let value = serde_path_to_error::deserialize(&mut de).map_err(|e| {
+        // `.` is the document itself; a `?` segment (a key not yet read) says nothing.
+        let field = e.path().to_string();
+        let field = field.trim_end_matches('?').trim_end_matches('.');
+        (field.to_string(), e.into_inner())
+    })?;
+    de.end().map_err(|e| (String::new(), e))?;
+    Ok(value)
+}
+
+/// Reads a JSON document from `path` into `T`, naming the file in every error, and the
+/// field where the document does not have `T`'s shape.
 pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     let text = std::fs::read_to_string(path).map_err(|error| SamplerError::Io {
         file: path.to_path_buf(),
@@ -111,6 +154,12 @@ pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T
     })?;
     let json_error = |error| SamplerError::Json {
         file: Some(path.to_path_buf()),
+        field: String::new(),
+        error,
+    };
+    let field_error = |(field, error)| SamplerError::Json {
+        file: Some(path.to_path_buf()),
+        field,
         error,
     };
     // Every file the sampler reads is one JSON object. Another kind of document would be
@@ -123,7 +172,7 @@ pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T
             serde_json::Value::Number(_) => "a number",
             serde_json::Value::Bool(_) => "a boolean",
             serde_json::Value::Null => "null",
-            serde_json::Value::Object(_) => return serde_json::from_str(&text).map_err(json_error),
+            serde_json::Value::Object(_) => return from_str_with_field(&text).map_err(field_error),
         };
         return Err(SamplerError::Invalid {
             file: Some(path.to_path_buf()),
@@ -133,7 +182,7 @@ pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T
             ),
         });
     }
-    serde_json::from_str(&text).map_err(json_error)
+    from_str_with_field(&text).map_err(field_error)
 }
 
 /// Writes `value` as pretty JSON to `path`, atomically: into a temporary file beside it,
@@ -144,6 +193,7 @@ pub(crate) fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<
     static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let text = serde_json::to_string_pretty(value).map_err(|error| SamplerError::Json {
         file: Some(path.to_path_buf()),
+        field: String::new(),
         error,
     })?;
     let io = |error| SamplerError::Io {
@@ -196,6 +246,7 @@ mod tests {
         let json = serde_json::from_str::<u32>("x").unwrap_err();
         let e = SamplerError::Json {
             file: None,
+            field: String::new(),
             error: json,
         };
         assert!(e.to_string().starts_with("expected value"), "{e}");

@@ -187,6 +187,49 @@ fn specs_round_trip_through_json() {
     }
 }
 
+/// A spec file of the wrong shape is refused naming the file, the field's path and the
+/// line: a value of the wrong type deep inside, an unknown key, a missing field.
+#[test]
+fn spec_files_of_the_wrong_shape_name_the_field() {
+    let sampler = SceneSampler::new(&config(), &libraries()).unwrap();
+    let good: serde_json::Value = serde_json::to_value(sampler.sample(3, 0)).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("scene.json");
+    type Edit = fn(&mut serde_json::Value);
+    let cases: [(&str, Edit); 5] = [
+        ("camera.focal_length_mm: invalid type: string", |v| {
+            v["camera"]["focal_length_mm"] = "50".into()
+        }),
+        ("identity[2]: invalid type: null, expected f64", |v| {
+            v["identity"][2] = serde_json::Value::Null
+        }),
+        ("illumination.hdri_idd: unknown field `hdri_idd`", |v| {
+            let o = v["illumination"].as_object_mut().unwrap();
+            let id = o.remove("hdri_id").unwrap();
+            o.insert("hdri_idd".into(), id);
+        }),
+        ("camera: missing field `sensor_width_mm`", |v| {
+            v["camera"]
+                .as_object_mut()
+                .unwrap()
+                .remove("sensor_width_mm");
+        }),
+        ("pose.joints.neck: invalid length 2, expected", |v| {
+            v["pose"]["joints"]["neck"] = serde_json::json!([0.0, 0.0])
+        }),
+    ];
+    for (expect, edit) in cases {
+        let mut v = good.clone();
+        edit(&mut v);
+        std::fs::write(&path, serde_json::to_string_pretty(&v).unwrap()).unwrap();
+        let e = SceneSpec::from_json_file(&path).unwrap_err().to_string();
+        assert!(
+            e.starts_with(&format!("{}: {expect}", path.display())) && e.contains(" at line "),
+            "expected {expect:?} in: {e}"
+        );
+    }
+}
+
 /// The camera looks at the target: the target maps to the optical axis, in front.
 #[test]
 fn camera_extrinsics_look_at_the_target() {
