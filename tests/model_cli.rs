@@ -184,8 +184,8 @@ fn bad_params_fail_clearly_and_keep_the_old_output() {
         ),
         (
             r#"{"identity": [0.5, -1e999]}"#,
-            "line 1 column 25: identity[1]: number out of range (beyond ±1.8e308), expected a \
-             finite number",
+            "identity[1]: number out of range (beyond ±1.8e308), expected a finite number at \
+             line 1 column 25",
         ),
         // Finite, but posing overflows to infinity.
         (

@@ -95,10 +95,10 @@ pub fn run(args: Args) -> Result<()> {
 /// refused, saying what the file holds.
 fn read_params(path: &std::path::Path, scan: Option<&str>) -> Result<PoseParams> {
     use super::{synth, train};
-    let Ok(value) = crate::read_json::<serde_json::Value>(path) else {
-        // Not JSON: the pose-parameters reader says where and what, in its words.
-        return Ok(PoseParams::read(path)?);
-    };
+    // Not JSON: said as such, whichever of the three kinds the file was meant to be (the
+    // pose-parameters reader would name the first field it does not know, such as a
+    // truth.json's `format`).
+    let value: serde_json::Value = crate::read_json(path)?;
     let format = value.get("format");
     let is = |f: &str| format.and_then(|v| v.as_str()) == Some(f);
     let entries: Vec<(String, PoseParams)> = match format {
