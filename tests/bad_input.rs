@@ -1,5 +1,5 @@
 //! Property tests of the binaries on damaged input files: a file that the tools wrote (or
-//! that the documentation shows) is changed at random — a value somewhere replaced by one
+//! that the libraries give as the default) is changed at random — a value somewhere replaced by one
 //! of the wrong type or range, a field removed or added, the text cut short or a byte
 //! changed — and the command that reads it must either succeed or fail with a one-line
 //! `error:` that names the file. It must never panic, abort or hang.
@@ -29,7 +29,8 @@ fn p(path: &Path) -> &str {
 }
 
 /// The files the cases start from, made once: a K = 10 import of ICT, two synth scans
-/// with their truth.json, a pose-parameters file, an identity prior and a scene spec.
+/// with their truth.json, a pose-parameters file, an identity prior, a scene spec, the
+/// training recipe, and the sampler's default configuration and expression library.
 struct Inputs {
     _dir: tempfile::TempDir,
     model: PathBuf,
@@ -40,6 +41,8 @@ struct Inputs {
     scene: String,
     scan_ply: Vec<u8>,
     config: String,
+    sampler_config: String,
+    expressions: String,
 }
 
 fn inputs() -> &'static Inputs {
@@ -107,7 +110,17 @@ fn inputs() -> &'static Inputs {
             "translation": [0.0, 1.0, -2.0]
         });
         let read = |path: &Path| std::fs::read_to_string(path).unwrap();
+        // Every distribution at its default; what comes from --model left out.
+        let mut sampler_config =
+            serde_json::to_value(facefit_sampler::SamplerConfig::default()).unwrap();
+        for key in ["model", "identity_dim", "expression_names"] {
+            sampler_config.as_object_mut().unwrap().remove(key);
+        }
+        let names = facefit_model::file::load(&model).unwrap().expression_names;
+        let expressions = facefit_sampler::ExpressionLibrary::default_for(&names);
         Inputs {
+            sampler_config: serde_json::to_string_pretty(&sampler_config).unwrap(),
+            expressions: serde_json::to_string_pretty(&expressions).unwrap(),
             model,
             pose_params: serde_json::to_string_pretty(&pose_params).unwrap(),
             truth: read(&scans.join("truth.json")),
@@ -336,6 +349,28 @@ proptest! {
         let (dir, file) = damaged("prior.json", text.as_bytes());
         let out = dir.path().join("scenes");
         let o = run(FACEGEN, &["sample", "--model", p(&i.model), "--prior", p(&file), "--count", "2", "--no-meshes", "--out", p(&out)]);
+        acceptable(&o, &file)?;
+    }
+
+    /// `facegen sample --config` of a damaged sampler configuration.
+    #[test]
+    fn sampler_configuration(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
+        let i = inputs();
+        let text = if raw { text_change(&i.sampler_config, &cut) } else { changed_json(&i.sampler_config, &changes) };
+        let (dir, file) = damaged("sampler.json", text.as_bytes());
+        let out = dir.path().join("scenes");
+        let o = run(FACEGEN, &["sample", "--model", p(&i.model), "--config", p(&file), "--count", "2", "--no-meshes", "--out", p(&out)]);
+        acceptable(&o, &file)?;
+    }
+
+    /// `facegen sample --expressions` of a damaged expression library.
+    #[test]
+    fn expression_library(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
+        let i = inputs();
+        let text = if raw { text_change(&i.expressions, &cut) } else { changed_json(&i.expressions, &changes) };
+        let (dir, file) = damaged("expressions.json", text.as_bytes());
+        let out = dir.path().join("scenes");
+        let o = run(FACEGEN, &["sample", "--model", p(&i.model), "--expressions", p(&file), "--count", "2", "--no-meshes", "--out", p(&out)]);
         acceptable(&o, &file)?;
     }
 
