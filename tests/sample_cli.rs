@@ -411,6 +411,38 @@ fn overflowing_draws_write_nothing_and_config_errors_name_the_file() {
         );
         assert_eq!(std::fs::read(out.join("000000.json")).unwrap(), before);
     }
+    // Joint ranges are drawn inside the model's limits: one that is empty, or that misses
+    // them, is refused by field (it panicked in `f64::clamp`).
+    let defaults = facefit_sampler::SamplerConfig::default().pose;
+    let (mut jaw, mut neck) = (defaults.jaw, defaults.neck);
+    jaw.upper[0] = -1.0;
+    neck.lower[1] = 1.5;
+    neck.upper[1] = 2.0;
+    let [neck_lo, neck_hi] = k.skeleton.limits[facefit_model::skeleton::NECK][1];
+    for (config, want) in [
+        (
+            serde_json::json!({ "pose": { "jaw": jaw } }),
+            "pose.jaw: the x range [0, -1] rad is empty (lower > upper)".to_string(),
+        ),
+        (
+            serde_json::json!({ "pose": { "neck": neck } }),
+            format!(
+                "pose.neck: the y range [1.5, 2] rad leaves nothing inside the model's neck \
+                 limits [{neck_lo:.4}, {neck_hi:.4}] rad"
+            ),
+        ),
+    ] {
+        std::fs::write(&c, config.to_string()).unwrap();
+        let o = sample(&["--config", s(&c), "--overwrite"]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            o.status.code() == Some(1)
+                && !err.contains("panicked")
+                && err.contains(&format!("--config {}: {want}", c.display())),
+            "{config}: {err}"
+        );
+        assert_eq!(std::fs::read(out.join("000000.json")).unwrap(), before);
+    }
     let same = serde_json::json!({
         "model": { "path": "elsewhere/model.npz" },
         "identity_dim": k.n_identity(),

@@ -237,17 +237,40 @@ pub fn config_for(
     c.identity_dim = model.n_identity();
     c.expression_names = model.expression_names.clone();
     // Sample inside the model's own joint limits (the intersection with the configured ones).
-    let clamp = |d: &mut facefit_sampler::AngleDistribution, joint: usize| {
-        for a in 0..3 {
+    // A configured range that misses them, or is empty itself, leaves nothing to sample:
+    // said with the field (`f64::clamp` would panic on it).
+    let clamp = |d: &mut facefit_sampler::AngleDistribution, name: &str, joint: usize| {
+        for (a, axis) in ["x", "y", "z"].iter().enumerate() {
             let [lo, hi] = model.skeleton.limits[joint][a];
-            d.lower[a] = d.lower[a].max(lo);
-            d.upper[a] = d.upper[a].min(hi);
-            d.mean[a] = d.mean[a].clamp(d.lower[a], d.upper[a]);
+            let (lower, upper) = (d.lower[a].max(lo), d.upper[a].min(hi));
+            if lower > upper {
+                let file = base.map_or("the default configuration".into(), |p| {
+                    format!("--config {}", p.display())
+                });
+                let range = format!(
+                    "[{}, {}] rad",
+                    crate::number(d.lower[a], Some(4)),
+                    crate::number(d.upper[a], Some(4))
+                );
+                if d.lower[a] > d.upper[a] {
+                    bail!("{file}: pose.{name}: the {axis} range {range} is empty (lower > upper)");
+                }
+                bail!(
+                    "{file}: pose.{name}: the {axis} range {range} leaves nothing inside the \
+                     model's {} limits [{lo:.4}, {hi:.4}] rad; angles are drawn in the \
+                     intersection",
+                    JOINT_NAMES[joint]
+                );
+            }
+            d.lower[a] = lower;
+            d.upper[a] = upper;
+            d.mean[a] = d.mean[a].clamp(lower, upper);
         }
+        Ok(())
     };
-    clamp(&mut c.pose.neck, NECK);
-    clamp(&mut c.pose.gaze, EYE_L);
-    clamp(&mut c.pose.jaw, JAW);
+    clamp(&mut c.pose.neck, "neck", NECK)?;
+    clamp(&mut c.pose.gaze, "gaze", EYE_L)?;
+    clamp(&mut c.pose.jaw, "jaw", JAW)?;
     Ok(c)
 }
 
@@ -337,9 +360,14 @@ pub fn pose_scene(
     Ok(to_points(&ev.pose(&t)))
 }
 
-/// Samples and writes the scenes.
-pub fn run(args: Args) -> Result<()> {
-    let t0 = std::time::Instant::now();
+/// Every check of `sample` that needs no output folder: the model, configuration, prior,
+/// expression library and assets read and validated, the identity spread, and every scene
+/// of `--start`/`--count` sampled once and checked as `facegen render` checks a spec.
+/// `model` is `--model`'s, read by the caller. Nothing is written.
+///
+/// # Errors
+/// The first input that is wrong, naming its file and field.
+pub fn checked_sampler(args: &Args, model: &FaceModel) -> Result<SceneSampler> {
     let end = args.start.checked_add(args.count).with_context(|| {
         format!(
             "--start {} --count {}: the scene indices pass {}",
@@ -348,8 +376,7 @@ pub fn run(args: Args) -> Result<()> {
             u64::MAX
         )
     })?;
-    let model = facefit_model::file::load(&args.model)?;
-    let config = config_for(&model, &args.model, args.config.as_deref())?;
+    let config = config_for(model, &args.model, args.config.as_deref())?;
     let hdri_dir = args
         .hdri_dir
         .clone()
@@ -395,7 +422,7 @@ pub fn run(args: Args) -> Result<()> {
             None => e,
         })?;
     let sampler = SceneSampler::new(&config, &libraries)?;
-    check_identity_spread(&model, &libraries.prior, sampler.identity_sigma(), &args)?;
+    check_identity_spread(model, &libraries.prior, sampler.identity_sigma(), args)?;
     let bar = ProgressBar::new(args.count).with_style(
         ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} scenes, {per_sec}, ETA {eta}")
             .expect("valid template"),
@@ -420,9 +447,24 @@ pub fn run(args: Args) -> Result<()> {
         bail!(
             "scene {i}: {e}: a sampled value overflowed; a mean, variance, sigma or range in {} \
              is too large",
-            sampling_inputs(&args).unwrap_or_else(|| "the defaults".into())
+            sampling_inputs(args).unwrap_or_else(|| "the defaults".into())
         );
     }
+    bar.finish_and_clear();
+    Ok(sampler)
+}
+
+/// Samples and writes the scenes.
+pub fn run(args: Args) -> Result<()> {
+    let t0 = std::time::Instant::now();
+    let model = facefit_model::file::load(&args.model)?;
+    let sampler = checked_sampler(&args, &model)?;
+    let end = args.start + args.count;
+    let scenes = || (args.start..end).into_par_iter();
+    let bar = ProgressBar::new(args.count).with_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} scenes, {per_sec}, ETA {eta}")
+            .expect("valid template"),
+    );
     if !args.overwrite && args.out.is_dir() {
         refuse_other_specs(&args.out, &sampler, args.seed, args.start..end)
             .inspect_err(|_| bar.finish_and_clear())?;
