@@ -5,7 +5,10 @@
 //! `error:` that names the file. It must never panic, abort or hang.
 //!
 //! Each kind of file is one proptest over its changes; `PROPTEST_CASES` sets the number of
-//! cases (24 by default, so that the binary runs a few hundred times in all).
+//! cases (24 by default, so that the binary runs a few hundred times in all). The sampler's
+//! configuration, whose numbers bound ranges that other numbers must lie in, is also swept
+//! whole: every number in it replaced, one at a time, by each of a few values that break
+//! ranges, through `facegen sample`'s checks in this process.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -307,12 +310,25 @@ fn damaged(name: &str, bytes: &[u8]) -> (tempfile::TempDir, PathBuf) {
     (dir, path)
 }
 
-fn changed_json(text: &str, changes: &[JsonChange]) -> String {
-    let mut v: Value = serde_json::from_str(text).unwrap();
-    for c in changes {
-        apply(&mut v, c, 0);
-    }
-    serde_json::to_string_pretty(&v).unwrap()
+/// `text` (a JSON document) as `name` in a fresh tempdir, damaged: its text cut or edited
+/// (`raw`), or else its values changed.
+fn damaged_json(
+    text: &str,
+    name: &str,
+    changes: &[JsonChange],
+    cut: &ByteChange,
+    raw: bool,
+) -> (tempfile::TempDir, PathBuf) {
+    let text = if raw {
+        text_change(text, cut)
+    } else {
+        let mut v: Value = serde_json::from_str(text).unwrap();
+        for c in changes {
+            apply(&mut v, c, 0);
+        }
+        serde_json::to_string_pretty(&v).unwrap()
+    };
+    damaged(name, text.as_bytes())
 }
 
 proptest! {
@@ -322,8 +338,7 @@ proptest! {
     #[test]
     fn pose_parameters(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
         let i = inputs();
-        let text = if raw { text_change(&i.pose_params, &cut) } else { changed_json(&i.pose_params, &changes) };
-        let (dir, file) = damaged("params.json", text.as_bytes());
+        let (dir, file) = damaged_json(&i.pose_params, "params.json", &changes, &cut, raw);
         let out = dir.path().join("posed.obj");
         let o = run(FACEFIT, &["pose", "--model", p(&i.model), "--params", p(&file), "--out", p(&out)]);
         acceptable(&o, &file)?;
@@ -333,8 +348,7 @@ proptest! {
     #[test]
     fn synth_truth(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
         let i = inputs();
-        let text = if raw { text_change(&i.truth, &cut) } else { changed_json(&i.truth, &changes) };
-        let (dir, file) = damaged("truth.json", text.as_bytes());
+        let (dir, file) = damaged_json(&i.truth, "truth.json", &changes, &cut, raw);
         let out = dir.path().join("posed.obj");
         let o = run(FACEFIT, &["pose", "--model", p(&i.model), "--params", p(&file), "--scan", "scan_0001", "--out", p(&out)]);
         acceptable(&o, &file)?;
@@ -345,8 +359,7 @@ proptest! {
     #[test]
     fn identity_prior(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
         let i = inputs();
-        let text = if raw { text_change(&i.prior, &cut) } else { changed_json(&i.prior, &changes) };
-        let (dir, file) = damaged("prior.json", text.as_bytes());
+        let (dir, file) = damaged_json(&i.prior, "prior.json", &changes, &cut, raw);
         let out = dir.path().join("scenes");
         let o = run(FACEGEN, &["sample", "--model", p(&i.model), "--prior", p(&file), "--count", "2", "--no-meshes", "--out", p(&out)]);
         acceptable(&o, &file)?;
@@ -356,8 +369,7 @@ proptest! {
     #[test]
     fn sampler_configuration(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
         let i = inputs();
-        let text = if raw { text_change(&i.sampler_config, &cut) } else { changed_json(&i.sampler_config, &changes) };
-        let (dir, file) = damaged("sampler.json", text.as_bytes());
+        let (dir, file) = damaged_json(&i.sampler_config, "sampler.json", &changes, &cut, raw);
         let out = dir.path().join("scenes");
         let o = run(FACEGEN, &["sample", "--model", p(&i.model), "--config", p(&file), "--count", "2", "--no-meshes", "--out", p(&out)]);
         acceptable(&o, &file)?;
@@ -367,8 +379,7 @@ proptest! {
     #[test]
     fn expression_library(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
         let i = inputs();
-        let text = if raw { text_change(&i.expressions, &cut) } else { changed_json(&i.expressions, &changes) };
-        let (dir, file) = damaged("expressions.json", text.as_bytes());
+        let (dir, file) = damaged_json(&i.expressions, "expressions.json", &changes, &cut, raw);
         let out = dir.path().join("scenes");
         let o = run(FACEGEN, &["sample", "--model", p(&i.model), "--expressions", p(&file), "--count", "2", "--no-meshes", "--out", p(&out)]);
         acceptable(&o, &file)?;
@@ -378,8 +389,7 @@ proptest! {
     #[test]
     fn scene_spec(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
         let i = inputs();
-        let text = if raw { text_change(&i.scene, &cut) } else { changed_json(&i.scene, &changes) };
-        let (_dir, file) = damaged("000000.json", text.as_bytes());
+        let (_dir, file) = damaged_json(&i.scene, "000000.json", &changes, &cut, raw);
         acceptable(&run(FACEFIT, &["info", p(&file)]), &file)?;
     }
 
@@ -401,4 +411,89 @@ proptest! {
         let o = run(FACEFIT, &["fit", "--model", p(&i.model), "--scans", p(&i.scans), "--config", p(&file), "--out", p(&out)]);
         acceptable(&o, &file)?;
     }
+}
+
+/// `facegen sample`'s checks ([`facefit_cli::cmd::sample::checked_sampler`]) on the default
+/// configuration with each number replaced, one at a time, by each of a few values that
+/// make a range empty, inverted, huge or tiny: never a panic (one was `f64::clamp` on a
+/// joint range that missed the model's limits), and every refusal names the file.
+#[test]
+fn every_number_of_the_sampler_configuration_at_odd_values() {
+    use clap::Parser;
+    #[derive(Parser)]
+    struct Sample {
+        #[command(flatten)]
+        args: facefit_cli::cmd::sample::Args,
+    }
+    let i = inputs();
+    let model = facefit_model::file::load(&i.model).unwrap();
+    let base: Value = serde_json::from_str(&i.sampler_config).unwrap();
+    fn numbers(v: &Value, at: &mut Vec<Value>, path: Vec<Value>) {
+        match v {
+            Value::Object(m) => {
+                for (k, c) in m {
+                    let mut p = path.clone();
+                    p.push(json!(k));
+                    numbers(c, at, p);
+                }
+            }
+            Value::Array(a) => {
+                for (j, c) in a.iter().enumerate() {
+                    let mut p = path.clone();
+                    p.push(json!(j));
+                    numbers(c, at, p);
+                }
+            }
+            Value::Number(_) => at.push(Value::Array(path)),
+            _ => {}
+        }
+    }
+    let mut paths = Vec::new();
+    numbers(&base, &mut paths, Vec::new());
+    assert!(paths.len() > 50, "{} numbers", paths.len());
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("sampler.json");
+    let out = dir.path().join("scenes");
+    let (mut refused, mut total) = (0, 0);
+    for path in &paths {
+        for x in [-1.0, 0.0, 1.5, 1e6, -1e308, 1e308, 5e-324, -5e-324] {
+            let mut v = base.clone();
+            let mut at = &mut v;
+            for step in path.as_array().unwrap() {
+                at = match step {
+                    Value::String(k) => &mut at[k.as_str()],
+                    _ => &mut at[step.as_u64().unwrap() as usize],
+                };
+            }
+            *at = json!(x);
+            std::fs::write(&file, v.to_string()).unwrap();
+            let args = Sample::parse_from([
+                "sample",
+                "--model",
+                p(&i.model),
+                "--config",
+                p(&file),
+                "--count",
+                "2",
+                "--out",
+                p(&out),
+            ])
+            .args;
+            let r = std::panic::catch_unwind(|| {
+                facefit_cli::cmd::sample::checked_sampler(&args, &model)
+            });
+            let r = r.unwrap_or_else(|_| panic!("panicked at {path} = {x}"));
+            total += 1;
+            if let Err(e) = r {
+                refused += 1;
+                let e = format!("{e:#}");
+                assert!(e.contains("sampler.json"), "{path} = {x}: {e}");
+            }
+        }
+    }
+    // Most of these values break their range; some (a scale of 1.5) are fine.
+    assert!(
+        refused > total / 3 && refused < total,
+        "{refused} of {total} refused"
+    );
 }
