@@ -331,6 +331,36 @@ fn damaged_json(
     damaged(name, text.as_bytes())
 }
 
+/// `facegen sample FLAG FILE` of `text` damaged as [`damaged_json`] does.
+fn sample_with(
+    flag: &str,
+    text: &str,
+    name: &str,
+    changes: &[JsonChange],
+    cut: &ByteChange,
+    raw: bool,
+) -> Result<(), TestCaseError> {
+    let (dir, file) = damaged_json(text, name, changes, cut, raw);
+    let out = dir.path().join("scenes");
+    let model = p(&inputs().model);
+    let o = run(
+        FACEGEN,
+        &[
+            "sample",
+            "--model",
+            model,
+            flag,
+            p(&file),
+            "--count",
+            "2",
+            "--no-meshes",
+            "--out",
+            p(&out),
+        ],
+    );
+    acceptable(&o, &file)
+}
+
 proptest! {
     #![proptest_config(config())]
 
@@ -358,31 +388,19 @@ proptest! {
     /// `facegen sample --prior` of a damaged identity prior.
     #[test]
     fn identity_prior(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
-        let i = inputs();
-        let (dir, file) = damaged_json(&i.prior, "prior.json", &changes, &cut, raw);
-        let out = dir.path().join("scenes");
-        let o = run(FACEGEN, &["sample", "--model", p(&i.model), "--prior", p(&file), "--count", "2", "--no-meshes", "--out", p(&out)]);
-        acceptable(&o, &file)?;
+        sample_with("--prior", &inputs().prior, "prior.json", &changes, &cut, raw)?;
     }
 
     /// `facegen sample --config` of a damaged sampler configuration.
     #[test]
     fn sampler_configuration(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
-        let i = inputs();
-        let (dir, file) = damaged_json(&i.sampler_config, "sampler.json", &changes, &cut, raw);
-        let out = dir.path().join("scenes");
-        let o = run(FACEGEN, &["sample", "--model", p(&i.model), "--config", p(&file), "--count", "2", "--no-meshes", "--out", p(&out)]);
-        acceptable(&o, &file)?;
+        sample_with("--config", &inputs().sampler_config, "sampler.json", &changes, &cut, raw)?;
     }
 
     /// `facegen sample --expressions` of a damaged expression library.
     #[test]
     fn expression_library(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
-        let i = inputs();
-        let (dir, file) = damaged_json(&i.expressions, "expressions.json", &changes, &cut, raw);
-        let out = dir.path().join("scenes");
-        let o = run(FACEGEN, &["sample", "--model", p(&i.model), "--expressions", p(&file), "--count", "2", "--no-meshes", "--out", p(&out)]);
-        acceptable(&o, &file)?;
+        sample_with("--expressions", &inputs().expressions, "expressions.json", &changes, &cut, raw)?;
     }
 
     /// `facefit info` of a damaged scene spec (checked as `facegen render` checks it).
