@@ -472,3 +472,84 @@ fn overflowing_draws_write_nothing_and_config_errors_name_the_file() {
         String::from_utf8_lossy(&o.stdout)
     );
 }
+
+/// `--assets`: the scenes draw from the given manifest (its ids, its files resolved against
+/// its folder), no starter grooms are written, and `--no-meshes` into a folder that does not
+/// exist yet works (it failed: nothing made the folder). `facefit info` summarises the
+/// manifest and a groom.
+#[test]
+fn an_asset_manifest_is_sampled_from_as_given() {
+    let dir = tempfile::tempdir().unwrap();
+    let lib = dir.path().join("lib");
+    let m = facefit_model::file::load(Path::new(&model())).unwrap();
+    facefit_cli::cmd::sample::write_starter_grooms(&m, &lib.join("grooms"), 0.05, false).unwrap();
+    let mut manifest = facefit_cli::cmd::sample::starter_manifest(Path::new(&hdri()), "grooms");
+    manifest.eye_colours.truncate(2);
+    manifest.eye_colours[1].id = "violet".into();
+    manifest.hair.scalp.truncate(1);
+    let file = lib.join("manifest.json");
+    manifest.to_json_file(&file).unwrap();
+    let out = dir.path().join("new").join("scenes");
+    let o = facegen(&[
+        "sample",
+        "--model",
+        &model(),
+        "--assets",
+        s(&file),
+        "--count",
+        "12",
+        "--seed",
+        "3",
+        "--no-meshes",
+        "--out",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(!out.join("grooms").exists() && !out.join("meshes").exists());
+    let mut eyes = std::collections::BTreeSet::new();
+    for i in 0..12 {
+        let text = std::fs::read_to_string(out.join(format!("{i:06}.json"))).unwrap();
+        let spec: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let a = &spec["assets"];
+        eyes.insert(a["eye_colour"]["id"].as_str().unwrap().to_string());
+        let brows = lib.join("grooms/eyebrows.json");
+        assert_eq!(a["eyebrows"]["path"], s(&brows), "scene {i}");
+        if !a["scalp"].is_null() {
+            assert_eq!(a["scalp"]["id"], "short_hair", "scene {i}");
+        }
+    }
+    let both: std::collections::BTreeSet<String> = ["brown".into(), "violet".into()].into();
+    assert_eq!(
+        eyes, both,
+        "12 scenes draw both of the manifest's eye colours"
+    );
+
+    let info = |path: &Path| {
+        let o = Command::new(env!("CARGO_BIN_EXE_facefit"))
+            .args(["info", s(path)])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8(o.stdout).unwrap()
+    };
+    let shown = info(&file);
+    assert!(
+        shown.contains("(asset manifest, version 1)")
+            && shown.contains("3 face texture(s), 2 eye colour(s)")
+            && shown.contains("8 HDR panorama(s)")
+            && shown.contains("grooms: 1 scalp, 1 eyebrows, 1 beard, 1 eyelashes"),
+        "{shown}"
+    );
+    let groom = facefit_model::groom::Groom::read(&lib.join("grooms/eyebrows.json")).unwrap();
+    let shown = info(&lib.join("grooms/eyebrows.json"));
+    assert!(
+        shown.contains("(groom \"eyebrows\", version 1, eyebrows region)")
+            && shown.contains(&format!(
+                "{} strands of {} points",
+                groom.n_strands(),
+                groom.points_per_strand
+            ))
+            && shown.contains(&format!("roots on a mesh of {} vertices", m.n_vertices())),
+        "{shown}"
+    );
+}

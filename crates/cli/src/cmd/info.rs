@@ -1,7 +1,8 @@
 //! `facefit info`: what a model file holds, a mesh's counts and extent (so that a scan can
 //! be checked against a model's vertex count and units before a fit), or a summary of the
 //! JSON files the tools write: per-scan parameters, a synth truth.json, an identity prior,
-//! a training report, a scene spec, a lighting label and a render's annotation.
+//! a training report, a scene spec, a lighting label, a render's annotation, and the
+//! assets scenes name (a groom, an asset manifest).
 
 use anyhow::Result;
 use facefit_model::skeleton::JOINT_NAMES;
@@ -12,12 +13,13 @@ use std::path::{Path, PathBuf};
 #[command(
     after_help = "Examples:\n  facefit info base.npz\n  facefit info scans/scan_0000.ply\n  \
     facefit info run/params.json\n  facefit info prior.json\n  \
-    facefit info renders/000000/annotation.json"
+    facefit info renders/000000/annotation.json\n  facefit info scenes/grooms/beard.json"
 )]
 pub struct Args {
     /// Model file (.npz), a mesh (.obj, .ply) for its counts and extent, or one of the
     /// tools' JSON files (params.json, truth.json, a prior, report.json, a scene spec, a
-    /// lighting label, a render's annotation.json) for a summary.
+    /// lighting label, a render's annotation.json, a groom, an asset manifest) for a
+    /// summary.
     pub model: PathBuf,
 }
 
@@ -129,7 +131,8 @@ fn mesh_info(path: &std::path::Path) -> Result<()> {
 /// What `info` says of a JSON file it does not describe.
 const JSON_KINDS: &str = "per-scan parameters (params.json), a synth truth.json, an identity \
      prior (facefit gmm), a training report (report.json), a scene spec (facegen sample), a \
-     lighting label (facegen lighting) or a render's annotation.json (facegen render)";
+     lighting label (facegen lighting), a render's annotation.json (facegen render), a groom \
+     (data_schema/groom.md) or an asset manifest (data_schema/asset_manifest.schema.json)";
 
 /// A summary of one of the tools' JSON files, told apart by its `format` (a prior has none:
 /// by its fields).
@@ -271,6 +274,12 @@ fn json_info(path: &Path) -> Result<()> {
         None if value.get("landmarks").is_some() && value.get("scene_parameters").is_some() => {
             annotation_summary(path)?
         }
+        None if value.get("points_per_strand").is_some() && value.get("root_face").is_some() => {
+            groom_summary(path)?
+        }
+        None if value.get("textures").is_some() && value.get("hair").is_some() => {
+            manifest_summary(path)?
+        }
         Some(other) => anyhow::bail!(
             "{}: a {other:?} file, not one info describes; expected {JSON_KINDS}",
             path.display()
@@ -283,6 +292,53 @@ fn json_info(path: &Path) -> Result<()> {
     };
     crate::say(&text);
     Ok(())
+}
+
+/// A groom (data_schema/groom.md), checked as `facegen render` checks it before placing
+/// it: strand and point counts, the topology its roots refer to, lengths and radii.
+fn groom_summary(path: &Path) -> Result<String> {
+    let g = facefit_model::groom::Groom::read(path)?;
+    let region = serde_json::to_value(g.region)?;
+    Ok(format!(
+        "{} (groom {:?}, version {}, {} region)\n  {} strands of {} points, mean length {:.2} \
+         cm, radius {} cm at the root to {} cm at the tip\n  roots on a mesh of {} vertices \
+         and {} faces",
+        path.display(),
+        g.name,
+        g.version,
+        region.as_str().unwrap_or("?"),
+        g.n_strands(),
+        g.points_per_strand,
+        g.mean_strand_length_cm(),
+        g.root_radius_cm,
+        g.tip_radius_cm,
+        g.n_vertices,
+        g.n_faces
+    ))
+}
+
+/// An asset manifest (data_schema/asset_manifest.schema.json), checked as `facegen sample
+/// --assets` checks it (every file it names exists): how many assets of each kind.
+fn manifest_summary(path: &Path) -> Result<String> {
+    let m = facefit_sampler::AssetManifest::from_json_file(path)?;
+    let h = &m.hair;
+    Ok(format!(
+        "{} (asset manifest, version {})\n  {} face texture(s), {} eye colour(s), mouth {} / \
+         teeth {} / tongue {} texture(s), {} HDR panorama(s)\n  grooms: {} scalp, {} \
+         eyebrows, {} beard, {} eyelashes",
+        path.display(),
+        m.version,
+        m.textures.len(),
+        m.eye_colours.len(),
+        m.mouth_textures.len(),
+        m.teeth_textures.len(),
+        m.tongue_textures.len(),
+        m.hdris.len(),
+        h.scalp.len(),
+        h.eyebrows.len(),
+        h.beard.len(),
+        h.eyelashes.len()
+    ))
 }
 
 /// A lighting label of `facegen lighting --out`, checked as written.

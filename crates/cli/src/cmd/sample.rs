@@ -477,10 +477,13 @@ pub fn run(args: Args) -> Result<()> {
             args.overwrite,
         )?;
     }
-    if !args.no_meshes {
-        std::fs::create_dir_all(args.out.join("meshes"))
-            .with_context(|| format!("{}: cannot create", args.out.display()))?;
-    }
+    // The folder itself too: with --assets and --no-meshes nothing else makes it.
+    let dirs = if args.no_meshes {
+        args.out.clone()
+    } else {
+        args.out.join("meshes")
+    };
+    std::fs::create_dir_all(&dirs).with_context(|| format!("{}: cannot create", dirs.display()))?;
     let ev = Evaluator::<f64>::new(&model);
     bar.reset();
     bar.set_message("sampling");
