@@ -207,14 +207,13 @@ impl TrainConfig {
             ("learning_rates.expression", lr.expression),
             ("learning_rates.pose", lr.pose),
             ("learning_rates.translation", lr.translation),
-            ("final_fraction", self.final_fraction),
             ("tolerance", self.tolerance),
             ("adam.eps", self.adam.eps),
             ("expression_floor", self.expression_floor),
         ];
         for (k, v) in keys {
             if !v.is_finite() || v < 0.0 {
-                return Err(format!("{k} = {v}: must be a finite number ≥ 0"));
+                return Err(format!("{k} = {}: must be a finite number ≥ 0", shown(v)));
             }
         }
         for (k, v) in [
@@ -222,8 +221,17 @@ impl TrainConfig {
             ("adam.beta2", self.adam.beta2),
         ] {
             if !(0.0..1.0).contains(&v) {
-                return Err(format!("{k} = {v}: must lie in [0, 1)"));
+                return Err(format!("{k} = {}: must lie in [0, 1)", shown(v)));
             }
+        }
+        // The rate at the end as a fraction of the base rate: above 1 the schedule would
+        // raise the rate, not lower it.
+        if !(0.0..=1.0).contains(&self.final_fraction) {
+            return Err(format!(
+                "final_fraction = {}: must lie in [0, 1] (the last iteration's rate as a \
+                 fraction of the base rate)",
+                shown(self.final_fraction)
+            ));
         }
         // The initialisation shows no progress and each round or step passes over every
         // scan: a mistyped count would run for hours with nothing said. Its rounds settle
@@ -281,5 +289,15 @@ impl TrainConfig {
                 f + (1.0 - f) * 0.5 * (1.0 + (std::f64::consts::PI * x.min(1.0)).cos())
             }
         }
+    }
+}
+
+/// `v` as a recipe error shows it: as written for ordinary values, in exponent form for
+/// those that would print as hundreds of digits (`1e308`, `5e-324`).
+fn shown(v: f64) -> String {
+    if v.is_finite() && v != 0.0 && !(1e-5..1e16).contains(&v.abs()) {
+        format!("{v:e}")
+    } else {
+        format!("{v}")
     }
 }
