@@ -156,7 +156,7 @@ fn bad_params_fail_clearly_and_keep_the_old_output() {
         (r#"{"identity": [0,0,0,0,0,0,0,0,0,0,0,1]}"#, "K = 10"),
         (
             r#"{"translation": [1, 2, 3, 4]}"#,
-            "line 1 column 29: translation: expected 3 numbers [x, y, z] (cm), found 4",
+            "translation: expected 3 numbers [x, y, z] (cm), found 4 at line 1 column 29",
         ),
         (
             r#"{"pose": {"jaw": [0.1]}}"#,
@@ -832,7 +832,7 @@ fn import_ict_refuses_bad_folders_and_keeps_the_earlier_model() {
             ),
             &[],
             vec![
-                "vertex_indices.json: line 1 column 3: key must be a string".into(),
+                "vertex_indices.json: key must be a string at line 1 column 3".into(),
             ],
         ),
         (
@@ -845,7 +845,7 @@ fn import_ict_refuses_bad_folders_and_keeps_the_earlier_model() {
                 )],
             ),
             &[],
-            vec!["vertex_indices.json: line 1 column 59: expressions[3]: invalid type: integer `7`, expected a string".into()],
+            vec!["vertex_indices.json: expressions[3]: invalid type: integer `7`, expected a string at line 1 column 59".into()],
         ),
         (
             ict_variant(

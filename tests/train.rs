@@ -1441,7 +1441,7 @@ fn fit_and_evaluate_refuse_mismatched_input_before_any_work() {
     std::fs::write(&huge, format!("{}1e999,{}", &text[..at], &text[at..])).unwrap();
     refused(
         &mut evaluate(&model, &truth, &huge, &keep),
-        "huge.json: invalid: scans[0].params.pose.neck[0]: number out of range (beyond ±1.8e308), \
+        "huge.json: scans[0].params.pose.neck[0]: number out of range (beyond ±1.8e308), \
          expected a finite number at line 1",
     );
     kept();

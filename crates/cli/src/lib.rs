@@ -66,10 +66,39 @@ pub fn exit_code(result: Result<()>) -> std::process::ExitCode {
         Err(e) if e.is::<Interrupted>() => std::process::ExitCode::from(INTERRUPTED_STATUS),
         Err(e) => {
             use std::io::Write;
-            let _ = writeln!(std::io::stderr().lock(), "error: {e:#}");
+            let _ = writeln!(std::io::stderr().lock(), "{}", error_line(&e));
             std::process::ExitCode::FAILURE
         }
     }
+}
+
+/// The line the binaries print for an error: `error: ` and its chain, with every number
+/// that would print as dozens of digits (a value near ±1e308 or 5e-324 written out in
+/// full, wherever in the chain it was formatted) in exponent form.
+pub fn error_line(e: &anyhow::Error) -> String {
+    format!("error: {}", compact_numbers(&format!("{e:#}")))
+}
+
+/// `text` with each run of more than 24 digits and points that reads as a number written
+/// as `{:e}` (the same value, shortest form); other text as it was.
+fn compact_numbers(text: &str) -> String {
+    let number = |c: char| c.is_ascii_digit() || c == '.';
+    let mut out = String::with_capacity(text.len());
+    let mut rest = text;
+    while let Some(start) = rest.find(|c: char| c.is_ascii_digit()) {
+        let end = rest[start..]
+            .find(|c| !number(c))
+            .map_or(rest.len(), |n| start + n);
+        let run = &rest[start..end];
+        out.push_str(&rest[..start]);
+        match run.parse::<f64>() {
+            Ok(v) if run.len() > 24 => out.push_str(&format!("{v:e}")),
+            _ => out.push_str(run),
+        }
+        rest = &rest[end..];
+    }
+    out.push_str(rest);
+    out
 }
 
 /// Reads and parses a JSON file (a leading byte-order mark is skipped); errors name the
@@ -80,11 +109,10 @@ pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     parse_json(&text, path)
 }
 
-/// Parses JSON text read from `path`; the error names the file, the field and the line
-/// ([`facefit_model::JsonError`]).
+/// Parses JSON text read from `path`; the error is `file: field: message at line L column
+/// C` ([`facefit_model::JsonError`]), the shape of every JSON error of the tools.
 fn parse_json<T: serde::de::DeserializeOwned>(text: &str, path: &Path) -> Result<T> {
-    facefit_model::json_from_str(text)
-        .map_err(|e| anyhow::anyhow!("{}: invalid: {e}", path.display()))
+    facefit_model::json_from_str(text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
 /// [`read_json`] for a file that says what it is in a top-level `"format"`: a file of
@@ -269,7 +297,28 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::{fixed, number};
+    use super::{compact_numbers, fixed, number};
+
+    /// A number written out in full in an error comes out in exponent form, the same value;
+    /// other numbers, and digit runs that are not one number, are left as they were.
+    #[test]
+    fn error_lines_show_numbers_compactly() {
+        for v in [1e308, -1e308, 5e-324, 1.7976931348623157e308, 123456.75e200] {
+            let shown = compact_numbers(&format!("f.json: x = {v}: too large"));
+            let (head, tail) = shown.split_once(" = ").unwrap();
+            assert_eq!(head, "f.json: x");
+            let n = tail.strip_suffix(": too large").unwrap();
+            assert!(n.len() < 24, "{shown}");
+            assert_eq!(n.parse::<f64>().unwrap(), v, "{shown}");
+        }
+        for kept in [
+            "scan_0001.ply: line 12: 26719 vertices, 0.5 mm, 18446744073709551615",
+            "1.2.3.4.5.6.7.8.9.10.11.12.13.14",
+            "",
+        ] {
+            assert_eq!(compact_numbers(kept), kept);
+        }
+    }
 
     /// Plain where plain is short; otherwise a short exponent form that reads back to the
     /// value within its four significant digits (before, `info` printed a mesh posed at

@@ -27,6 +27,15 @@ pub enum ModelError {
         /// What was wrong and what was expected.
         message: String,
     },
+    /// A JSON file that is not JSON, or not the documented shape: shown as `file: field:
+    /// message at line L column C`, the one shape every JSON error of the tools has.
+    #[error("{path}: {error}")]
+    Json {
+        /// The file.
+        path: PathBuf,
+        /// The parser's error and the field where reading stopped.
+        error: crate::JsonError,
+    },
 }
 
 impl ModelError {
@@ -39,6 +48,12 @@ impl ModelError {
             path: path.into(),
             field: field.into(),
             message: message.into(),
+        }
+    }
+    pub(crate) fn json(path: impl Into<PathBuf>, error: crate::JsonError) -> Self {
+        ModelError::Json {
+            path: path.into(),
+            error,
         }
     }
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {

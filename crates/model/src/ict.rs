@@ -164,10 +164,8 @@ pub fn import(dir: &Path, n_identity: usize) -> Result<(FaceModel, RigReport), M
         };
         ModelError::io(&json_path, error)
     })?;
-    let idx: VertexIndices = crate::json_from_str(&text).map_err(|e| {
-        let at = e.position().unwrap_or_else(|| "json".into());
-        ModelError::invalid(&json_path, at, e.message())
-    })?;
+    let idx: VertexIndices =
+        crate::json_from_str(&text).map_err(|e| ModelError::json(&json_path, e))?;
     for (i, n) in idx.expressions.iter().enumerate() {
         if n.is_empty() || n == "." || n == ".." || n.contains(['/', '\\']) {
             return Err(ModelError::invalid(

@@ -69,8 +69,9 @@ impl PoseParams {
     /// file, the line and column, and the field where it is known.
     ///
     /// # Errors
-    /// [`ModelError::Io`] when the file cannot be read, [`ModelError::Invalid`] for JSON
-    /// that is not pose parameters.
+    /// [`ModelError::Io`] when the file cannot be read, [`ModelError::Invalid`] for a
+    /// document that is not an object, [`ModelError::Json`] for JSON that is not pose
+    /// parameters.
     pub fn read(path: &Path) -> Result<Self, ModelError> {
         let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
         // serde reads a struct from an array too, by position: `[]` would pose the template.
@@ -86,10 +87,7 @@ impl PoseParams {
                 ),
             ));
         }
-        crate::json_from_str(&text).map_err(|e| match e.position() {
-            Some(at) => ModelError::invalid(path, at, e.message()),
-            None => ModelError::invalid(path, "pose parameters", e.message()),
-        })
+        crate::json_from_str(&text).map_err(|e| ModelError::json(path, e))
     }
 
     /// Resolves names against `model`; the error names the offending field.
@@ -255,7 +253,7 @@ mod tests {
         assert_eq!(
             shown,
             format!(
-                "{}: line 1 column 29: translation: expected 3 numbers [x, y, z] (cm), found 4",
+                "{}: translation: expected 3 numbers [x, y, z] (cm), found 4 at line 1 column 29",
                 path.display()
             )
         );
@@ -267,8 +265,8 @@ mod tests {
         let shown = PoseParams::read(&path).unwrap_err().to_string();
         assert!(
             shown.contains(
-                "line 1 column 19: identity[0]: number out of range (beyond ±1.8e308), expected \
-                 a finite number"
+                "identity[0]: number out of range (beyond ±1.8e308), expected a finite number \
+                 at line 1 column 19"
             ),
             "{shown}"
         );

@@ -115,12 +115,18 @@ impl Groom {
     /// the field (or the line and column of a JSON syntax error).
     pub fn read(path: &Path) -> Result<Self, ModelError> {
         let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
+        // A field's error names the field; one of the document itself (another kind of
+        // file, a field missing) says what file was expected.
         let groom: Groom = crate::json_from_str(&text).map_err(|e| {
-            invalid(
-                path,
-                "groom",
-                format!("not a groom file (data_schema/groom.md): {e}"),
-            )
+            if e.field.is_empty() {
+                invalid(
+                    path,
+                    "not a groom file (data_schema/groom.md)",
+                    e.to_string(),
+                )
+            } else {
+                ModelError::json(path, e)
+            }
         })?;
         groom.validate(path)?;
         Ok(groom)
