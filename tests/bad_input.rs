@@ -2,26 +2,67 @@
 //! that the libraries give as the default) is changed at random — a value somewhere replaced by one
 //! of the wrong type or range, a field removed or added, the text cut short or a byte
 //! changed — and the command that reads it must either succeed or fail with a one-line
-//! `error:` that names the file. It must never panic, abort or hang.
+//! `error:` that names the file. It must never panic, abort or hang (a command still
+//! running after 300 s is killed, and the test fails).
 //!
-//! Each kind of file is one proptest over its changes; `PROPTEST_CASES` sets the number of
+//! Each kind of file is one proptest over its changes (the JSON files, a binary PLY scan,
+//! the TOML recipe, a groom, an asset manifest, a training checkpoint's header); `PROPTEST_CASES` sets the number of
 //! cases (24 by default, so that the binary runs a few hundred times in all). The sampler's
 //! configuration, whose numbers bound ranges that other numbers must lie in, is also swept
 //! whole: every number in it replaced, one at a time, by each of a few values that break
-//! ranges, through `facegen sample`'s checks in this process.
+//! ranges, through `facegen sample`'s checks in this process; so is the training recipe,
+//! through `facefit train` on two scans. And every JSON reader of
+//! the tools reports a value of the wrong type in one shape: `FILE: FIELD: invalid type:
+//! … at line L column C`.
 
+use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::{Command, Output, Stdio};
 use std::sync::OnceLock;
+use std::time::{Duration, Instant};
 
 use proptest::prelude::*;
 use serde_json::{Value, json};
 
-fn run(bin: &str, args: &[&str]) -> Output {
-    Command::new(bin)
+/// Longest a command may take before it is killed and the test fails: a hang on some
+/// input is a failure, not a stalled run.
+const LIMIT: Duration = Duration::from_secs(300);
+
+/// Runs `bin` with `args` (no standard input), killing it after [`LIMIT`].
+fn run<S: AsRef<std::ffi::OsStr> + std::fmt::Debug>(bin: &str, args: &[S]) -> Output {
+    let mut child = Command::new(bin)
         .args(args)
-        .output()
-        .expect("run the binary")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("run the binary");
+    // Read both pipes while waiting, so that a chatty command cannot block on a full one.
+    let drain = |mut pipe: Box<dyn Read + Send>| {
+        std::thread::spawn(move || {
+            let mut bytes = Vec::new();
+            pipe.read_to_end(&mut bytes).map(|_| bytes)
+        })
+    };
+    let stdout = drain(Box::new(child.stdout.take().unwrap()));
+    let stderr = drain(Box::new(child.stderr.take().unwrap()));
+    let start = Instant::now();
+    let status = loop {
+        if let Some(status) = child.try_wait().expect("wait for the binary") {
+            break status;
+        }
+        if start.elapsed() > LIMIT {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("{bin} {args:?}: still running after {LIMIT:?}, killed");
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    Output {
+        status,
+        stdout: stdout.join().unwrap().unwrap(),
+        stderr: stderr.join().unwrap().unwrap(),
+    }
 }
 
 const FACEFIT: &str = env!("CARGO_BIN_EXE_facefit");
@@ -33,11 +74,17 @@ fn p(path: &Path) -> &str {
 
 /// The files the cases start from, made once: a K = 10 import of ICT, two synth scans
 /// with their truth.json, a pose-parameters file, an identity prior, a scene spec, the
-/// training recipe, and the sampler's default configuration and expression library.
+/// training recipe, the sampler's default configuration and expression library, the
+/// starter asset manifest and eyelash groom, a lighting label, and a two-iteration training
+/// run (its checkpoint).
 struct Inputs {
     _dir: tempfile::TempDir,
     model: PathBuf,
     scans: PathBuf,
+    run: PathBuf,
+    groom: String,
+    manifest: String,
+    lighting: String,
     pose_params: String,
     truth: String,
     prior: String,
@@ -95,6 +142,37 @@ fn inputs() -> &'static Inputs {
                 p(&scenes),
             ],
         ));
+        let lighting = dir.path().join("lighting.json");
+        let hdri = facefit_testdata::shared_dir().join("hdri");
+        ok(run(
+            FACEGEN,
+            &[
+                "lighting",
+                "--hdri",
+                p(&hdri.join("studio.hdr")),
+                "--out",
+                p(&lighting),
+            ],
+        ));
+        let run_dir = dir.path().join("run");
+        ok(run(
+            FACEFIT,
+            &[
+                "train",
+                "--model",
+                p(&model),
+                "--scans",
+                p(&scans),
+                "--components",
+                "2",
+                "--max-iters",
+                "2",
+                "--out",
+                p(&run_dir),
+            ],
+        ));
+        let grooms = scenes.join("grooms");
+        let manifest = facefit_cli::cmd::sample::starter_manifest(&hdri, p(&grooms));
         let k = 10;
         let eye: Vec<Vec<f64>> = (0..k)
             .map(|i| (0..k).map(|j| f64::from(u8::from(i == j))).collect())
@@ -130,6 +208,10 @@ fn inputs() -> &'static Inputs {
             prior: serde_json::to_string_pretty(&prior).unwrap(),
             scene: read(&scenes.join("000000.json")),
             scan_ply: std::fs::read(scans.join("scan_0000.ply")).unwrap(),
+            groom: read(&grooms.join("eyelashes.json")),
+            manifest: serde_json::to_string_pretty(&manifest).unwrap(),
+            lighting: read(&lighting),
+            run: run_dir,
             config: read(&facefit_testdata::workspace_root().join("fit/default.toml")),
             scans,
             _dir: dir,
@@ -271,6 +353,12 @@ fn text_change(text: &str, c: &ByteChange) -> String {
     }
 }
 
+/// `text` shows a number as dozens of digits (`1e308` printed in full) where a few would do.
+fn long_number(text: &str) -> bool {
+    text.split(|c: char| !(c.is_ascii_digit() || c == '.'))
+        .any(|run| run.len() > 24)
+}
+
 /// The command's outcome is acceptable: success, or exit status 1 with one `error:` line
 /// that names `file` (by its file name). Never a panic, a signal or another status.
 fn acceptable(o: &Output, file: &Path) -> Result<(), TestCaseError> {
@@ -288,6 +376,7 @@ fn acceptable(o: &Output, file: &Path) -> Result<(), TestCaseError> {
         name,
         stderr
     );
+    prop_assert!(!long_number(last), "a number shown in full: {}", last);
     Ok(())
 }
 
@@ -297,7 +386,10 @@ fn config() -> ProptestConfig {
             .ok()
             .and_then(|c| c.parse().ok())
             .unwrap_or(24),
-        failure_persistence: None,
+        // A failure's seed is kept in tests/bad_input.proptest-regressions, re-run first.
+        failure_persistence: Some(Box::new(
+            proptest::test_runner::FileFailurePersistence::WithSource("proptest-regressions"),
+        )),
         ..ProptestConfig::default()
     }
 }
@@ -419,6 +511,60 @@ proptest! {
         acceptable(&run(FACEFIT, &["info", p(&file)]), &file)?;
     }
 
+    /// `facefit info` of a damaged groom (checked as `facegen render` checks it).
+    #[test]
+    fn groom(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
+        let (_dir, file) = damaged_json(&inputs().groom, "eyelashes.json", &changes, &cut, raw);
+        acceptable(&run(FACEFIT, &["info", p(&file)]), &file)?;
+    }
+
+    /// `facegen sample --assets` of a damaged asset manifest (the starter library's).
+    #[test]
+    fn asset_manifest(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
+        sample_with("--assets", &inputs().manifest, "manifest.json", &changes, &cut, raw)?;
+    }
+
+    /// `facefit info` of a damaged lighting label.
+    #[test]
+    fn lighting_label(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
+        let (_dir, file) = damaged_json(&inputs().lighting, "lighting.json", &changes, &cut, raw);
+        acceptable(&run(FACEFIT, &["info", p(&file)]), &file)?;
+    }
+
+    /// `facefit train --resume` of a run whose checkpoint has a damaged header (its JSON
+    /// line changed, or its text edited), or is cut short anywhere.
+    #[test]
+    fn training_checkpoint(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
+        let i = inputs();
+        let bytes = std::fs::read(i.run.join("checkpoint.bin")).unwrap();
+        let nl = bytes.iter().position(|&b| b == b'\n').unwrap();
+        let header = std::str::from_utf8(&bytes[..nl]).unwrap();
+        let (head, body) = match (&cut, raw) {
+            (ByteChange::Cut(at), true) => (Vec::new(), bytes[..at % bytes.len()].to_vec()),
+            (_, true) => (text_change(header, &cut).into_bytes(), bytes[nl..].to_vec()),
+            (_, false) => {
+                let mut v: Value = serde_json::from_str(header).unwrap();
+                for c in &changes {
+                    apply(&mut v, c, 0);
+                }
+                (v.to_string().into_bytes(), bytes[nl..].to_vec())
+            }
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let resumed = dir.path().join("run");
+        std::fs::create_dir(&resumed).unwrap();
+        for f in ["model.npz", "params.json", "train_log.jsonl"] {
+            std::fs::copy(i.run.join(f), resumed.join(f)).unwrap();
+        }
+        let file = resumed.join("checkpoint.bin");
+        std::fs::write(&file, [head, body].concat()).unwrap();
+        let o = run(FACEFIT, &[
+            "train", "--model", p(&i.model), "--scans", p(&i.scans), "--components", "2",
+            "--resume", p(&resumed), "--out", p(&dir.path().join("more")), "--max-iters", "3",
+        ]);
+        acceptable(&o, &file)?;
+    }
+
     /// `facefit fit --config` of a damaged training recipe (TOML), on the two scans.
     #[test]
     fn training_recipe(cut in byte_change()) {
@@ -434,7 +580,8 @@ proptest! {
 /// `facegen sample`'s checks ([`facefit_cli::cmd::sample::checked_sampler`]) on the default
 /// configuration with each number replaced, one at a time, by each of a few values that
 /// make a range empty, inverted, huge or tiny: never a panic (one was `f64::clamp` on a
-/// joint range that missed the model's limits), and every refusal names the file.
+/// joint range that missed the model's limits), every refusal names the file, and no
+/// number in it is shown as hundreds of digits.
 #[test]
 fn every_number_of_the_sampler_configuration_at_odd_values() {
     use clap::Parser;
@@ -506,6 +653,10 @@ fn every_number_of_the_sampler_configuration_at_odd_values() {
                 refused += 1;
                 let e = format!("{e:#}");
                 assert!(e.contains("sampler.json"), "{path} = {x}: {e}");
+                assert!(
+                    !long_number(&e),
+                    "{path} = {x}: a number shown in full: {e}"
+                );
             }
         }
     }
@@ -513,5 +664,283 @@ fn every_number_of_the_sampler_configuration_at_odd_values() {
     assert!(
         refused > total / 3 && refused < total,
         "{refused} of {total} refused"
+    );
+}
+
+/// Every JSON reader of the tools reports a value of the wrong type in one shape:
+/// `FILE: FIELD: invalid type: …, expected … at line L column C`, with FIELD the value's
+/// path and L the line it is on.
+#[test]
+fn json_errors_have_one_shape() {
+    let i = inputs();
+    let expressions: Value = serde_json::from_str(&i.expressions).unwrap();
+    let name = expressions["entries"][1]["weights"]
+        .as_object()
+        .unwrap()
+        .keys()
+        .next()
+        .unwrap()
+        .clone();
+    let pose = [
+        "pose",
+        "--model",
+        "{model}",
+        "--params",
+        "{file}",
+        "--out",
+        "{out}.obj",
+    ];
+    let sample = |flag| {
+        vec![
+            "sample",
+            "--model",
+            "{model}",
+            flag,
+            "{file}",
+            "--count",
+            "1",
+            "--no-meshes",
+            "--out",
+            "{out}",
+        ]
+    };
+    let info = vec!["info", "{file}"];
+    let cases: Vec<(&str, &str, Value, &str, Vec<&str>)> = vec![
+        (
+            "params.json",
+            &i.pose_params,
+            json!(["identity", 1]),
+            FACEFIT,
+            pose.to_vec(),
+        ),
+        (
+            "truth.json",
+            &i.truth,
+            json!(["scans", 1, "params", "pose", "neck", 0]),
+            FACEFIT,
+            [&pose[..], &["--scan", "scan_0001"]].concat(),
+        ),
+        (
+            "truth.json",
+            &i.truth,
+            json!(["options", "noise_mm"]),
+            FACEFIT,
+            info.clone(),
+        ),
+        (
+            "000000.json",
+            &i.scene,
+            json!(["camera", "focal_length_mm"]),
+            FACEFIT,
+            info.clone(),
+        ),
+        (
+            "lighting.json",
+            &i.lighting,
+            json!(["sh2", 2, 1]),
+            FACEFIT,
+            info.clone(),
+        ),
+        (
+            "eyelashes.json",
+            &i.groom,
+            json!(["root_radius_cm"]),
+            FACEFIT,
+            info.clone(),
+        ),
+        (
+            "prior.json",
+            &i.prior,
+            json!(["components", 1, "weight"]),
+            FACEGEN,
+            sample("--prior"),
+        ),
+        (
+            "sampler.json",
+            &i.sampler_config,
+            json!(["pose", "gaze", "lower", 0]),
+            FACEGEN,
+            sample("--config"),
+        ),
+        (
+            "expressions.json",
+            &i.expressions,
+            json!(["entries", 1, "weights", name]),
+            FACEGEN,
+            sample("--expressions"),
+        ),
+        (
+            "manifest.json",
+            &i.manifest,
+            json!(["hair", "beard", 0, "id"]),
+            FACEGEN,
+            sample("--assets"),
+        ),
+    ];
+    for (name, text, at, bin, args) in cases {
+        // The path as serde_path_to_error writes it: `entries[1].weights.jawOpen`.
+        let mut field = String::new();
+        for step in at.as_array().unwrap() {
+            match step {
+                Value::String(k) if field.is_empty() => field += k,
+                Value::String(k) => field += &format!(".{k}"),
+                _ => field += &format!("[{step}]"),
+            }
+        }
+        let mut v: Value = serde_json::from_str(text).unwrap();
+        let mut x = &mut v;
+        for step in at.as_array().unwrap() {
+            x = match step {
+                Value::String(k) => &mut x[k.as_str()],
+                _ => &mut x[step.as_u64().unwrap() as usize],
+            };
+        }
+        // A marker of the wrong type that occurs once in the text.
+        let (marker, found) = if x.is_string() {
+            (json!(123456789), "integer `123456789`")
+        } else {
+            (json!("wrong-type"), "string \"wrong-type\"")
+        };
+        *x = marker;
+        let text = serde_json::to_string_pretty(&v).unwrap();
+        let line = 1 + text
+            .lines()
+            .position(|l| l.contains("123456789") || l.contains("wrong-type"))
+            .unwrap();
+        let (dir, file) = damaged(name, text.as_bytes());
+        let out = dir.path().join("out");
+        let args: Vec<String> = args
+            .iter()
+            .map(|a| {
+                a.replace("{model}", p(&i.model))
+                    .replace("{file}", p(&file))
+                    .replace("{out}", p(&out))
+            })
+            .collect();
+        let o = run(bin, &args);
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        let last = stderr.trim_end().lines().last().unwrap_or("");
+        let head = format!(
+            "{}: {field}: invalid type: {found}, expected ",
+            file.display()
+        );
+        let tail = format!(" at line {line} column ");
+        assert!(
+            o.status.code() == Some(1)
+                && last.starts_with("error: ")
+                && last.contains(&head)
+                && last
+                    .split(&tail)
+                    .nth(1)
+                    .is_some_and(|c| c.parse::<u32>().is_ok()),
+            "{args:?}: expected a last line with `{head}…{tail}C`, got: {stderr}"
+        );
+    }
+}
+
+/// `facefit train --config` on the two scans with each number of the default recipe
+/// replaced, one at a time, by a value that breaks its range: −1 and 0 for the counts;
+/// −1, 0, 5e-324, 1e308, `nan` and `inf` for the rest. Each run trains, or stops with an
+/// `error:` line (status 1): one refused before any work names the recipe and the key; a
+/// run whose loss overflows says so. Never a panic, a signal or a hang.
+#[test]
+fn every_number_of_the_training_recipe_at_odd_values() {
+    let i = inputs();
+    let dir = tempfile::tempdir().unwrap();
+    let lines: Vec<&str> = i.config.lines().collect();
+    // (line, key, the value's text) of every `key = number`.
+    let numbers: Vec<(usize, &str, &str)> = lines
+        .iter()
+        .enumerate()
+        .filter_map(|(n, l)| {
+            let (key, rest) = l.split_once('=')?;
+            let value = rest.split('#').next()?.trim();
+            value.parse::<f64>().ok()?;
+            Some((n, key.trim(), value))
+        })
+        .collect();
+    assert!(
+        numbers.len() > 20,
+        "{} numbers in the recipe",
+        numbers.len()
+    );
+    let mut cases = Vec::new();
+    for &(n, key, value) in &numbers {
+        let odd: &[&str] = if value.parse::<i64>().is_ok() {
+            &["-1", "0"]
+        } else {
+            &["-1.0", "0.0", "5e-324", "1e308", "nan", "inf"]
+        };
+        for x in odd {
+            cases.push((n, key, *x));
+        }
+    }
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let refused = std::sync::atomic::AtomicUsize::new(0);
+    std::thread::scope(|scope| {
+        for worker in 0..2 {
+            let (cases, lines, next, refused) = (&cases, &lines, &next, &refused);
+            let dir = dir.path().join(format!("w{worker}"));
+            scope.spawn(move || {
+                std::fs::create_dir(&dir).unwrap();
+                let recipe = dir.join("recipe.toml");
+                loop {
+                    let c = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some(&(n, key, x)) = cases.get(c) else {
+                        break;
+                    };
+                    let mut text: Vec<String> = lines.iter().map(|l| l.to_string()).collect();
+                    text[n] = format!("{key} = {x}");
+                    std::fs::write(&recipe, text.join("\n")).unwrap();
+                    let out = dir.join(format!("run{c}"));
+                    let o = run(
+                        FACEFIT,
+                        &[
+                            "train",
+                            "--model",
+                            p(&i.model),
+                            "--scans",
+                            p(&i.scans),
+                            "--components",
+                            "2",
+                            "--config",
+                            p(&recipe),
+                            "--out",
+                            p(&out),
+                        ],
+                    );
+                    let stderr = String::from_utf8_lossy(&o.stderr);
+                    let last = stderr.trim_end().lines().last().unwrap_or("");
+                    assert!(!stderr.contains("panicked"), "{key} = {x}: {stderr}");
+                    assert!(
+                        !long_number(last),
+                        "{key} = {x}: a number shown in full: {last}"
+                    );
+                    if o.status.success() {
+                        continue;
+                    }
+                    assert!(
+                        o.status.code() == Some(1) && last.starts_with("error: "),
+                        "{key} = {x}: {:?}, {stderr}",
+                        o.status
+                    );
+                    // Refused before training: the recipe and the key are named.
+                    if !String::from_utf8_lossy(&o.stdout).contains("initialised in") {
+                        refused.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        let leaf = key.rsplit('.').next().unwrap();
+                        assert!(
+                            last.contains("recipe.toml") && last.contains(leaf),
+                            "{key} = {x}: expected the recipe and the key named: {last}"
+                        );
+                    }
+                }
+            });
+        }
+    });
+    let refused = refused.into_inner();
+    assert!(
+        refused > cases.len() / 3 && refused < cases.len(),
+        "{refused} of {} refused",
+        cases.len()
     );
 }
