@@ -1040,8 +1040,9 @@ pub fn carry_log(from: &Path, to: &Path, iteration: usize) -> Result<Option<Stri
             .map(|i| i.to_string())
             .collect();
         return Ok(Some(format!(
-            "note: {} lacks iteration {}{} of the {iteration} before the checkpoint, so it is not copied; {fresh}",
+            "note: {} lacks iteration{} {}{} of the {iteration} before the checkpoint, so it is not copied; {fresh}",
             from.display(),
+            if iteration - lines.len() > 1 { "s" } else { "" },
             missing.join(", "),
             if iteration - lines.len() > missing.len() {
                 ", …"
@@ -1473,6 +1474,10 @@ mod tests {
             "{said}"
         );
         assert!(!to.exists());
+        // Two missing: both named, in the plural.
+        std::fs::write(&from, &lines[0]).unwrap();
+        let said = carry_log(&from, &to, 3).unwrap().unwrap();
+        assert!(said.contains("lacks iterations 1, 2 of the 3"), "{said}");
         let said = carry_log(&dir.path().join("none.jsonl"), &to, 3)
             .unwrap()
             .unwrap();
