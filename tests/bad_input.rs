@@ -6,7 +6,8 @@
 //! running after 300 s is killed, and the test fails).
 //!
 //! Each kind of file is one proptest over its changes (the JSON files, a binary PLY scan,
-//! the TOML recipe, a groom, an asset manifest, a training checkpoint's header); `PROPTEST_CASES` sets the number of
+//! an OBJ mesh, the TOML recipe, a groom, an asset manifest, a training checkpoint's header
+//! and log); `PROPTEST_CASES` sets the number of
 //! cases (24 by default, so that the binary runs a few hundred times in all). The sampler's
 //! configuration, whose numbers bound ranges that other numbers must lie in, is also swept
 //! whole: every number in it replaced, one at a time, by each of a few values that break
@@ -75,8 +76,8 @@ fn p(path: &Path) -> &str {
 /// The files the cases start from, made once: a K = 10 import of ICT, two synth scans
 /// with their truth.json, a pose-parameters file, an identity prior, a scene spec, the
 /// training recipe, the sampler's default configuration and expression library, the
-/// starter asset manifest and eyelash groom, a lighting label, and a two-iteration training
-/// run (its checkpoint).
+/// starter asset manifest and eyelash groom, a lighting label, the template as OBJ, and a
+/// two-iteration training run (its checkpoint, log and params.json).
 struct Inputs {
     _dir: tempfile::TempDir,
     model: PathBuf,
@@ -85,6 +86,8 @@ struct Inputs {
     groom: String,
     manifest: String,
     lighting: String,
+    params: String,
+    obj: String,
     pose_params: String,
     truth: String,
     prior: String,
@@ -171,6 +174,21 @@ fn inputs() -> &'static Inputs {
                 p(&run_dir),
             ],
         ));
+        let obj = dir.path().join("neutral.obj");
+        let neutral = dir.path().join("neutral.json");
+        std::fs::write(&neutral, "{}").unwrap();
+        ok(run(
+            FACEFIT,
+            &[
+                "pose",
+                "--model",
+                p(&model),
+                "--params",
+                p(&neutral),
+                "--out",
+                p(&obj),
+            ],
+        ));
         let grooms = scenes.join("grooms");
         let manifest = facefit_cli::cmd::sample::starter_manifest(&hdri, p(&grooms));
         let k = 10;
@@ -211,6 +229,8 @@ fn inputs() -> &'static Inputs {
             groom: read(&grooms.join("eyelashes.json")),
             manifest: serde_json::to_string_pretty(&manifest).unwrap(),
             lighting: read(&lighting),
+            params: read(&run_dir.join("params.json")),
+            obj: read(&obj),
             run: run_dir,
             config: read(&facefit_testdata::workspace_root().join("fit/default.toml")),
             scans,
@@ -453,6 +473,45 @@ fn sample_with(
     acceptable(&o, &file)
 }
 
+/// `facefit train --resume` of a copy of the inputs' run with `file` (one of its files)
+/// replaced by `bytes`, continued for one more iteration into a new folder.
+fn resume_with(file: &str, bytes: &[u8]) -> Result<(), TestCaseError> {
+    let i = inputs();
+    let dir = tempfile::tempdir().unwrap();
+    let resumed = dir.path().join("run");
+    std::fs::create_dir(&resumed).unwrap();
+    for f in [
+        "checkpoint.bin",
+        "model.npz",
+        "params.json",
+        "train_log.jsonl",
+    ] {
+        std::fs::copy(i.run.join(f), resumed.join(f)).unwrap();
+    }
+    let damaged = resumed.join(file);
+    std::fs::write(&damaged, bytes).unwrap();
+    let more = dir.path().join("more");
+    let o = run(
+        FACEFIT,
+        &[
+            "train",
+            "--model",
+            p(&i.model),
+            "--scans",
+            p(&i.scans),
+            "--components",
+            "2",
+            "--resume",
+            p(&resumed),
+            "--out",
+            p(&more),
+            "--max-iters",
+            "3",
+        ],
+    );
+    acceptable(&o, &damaged)
+}
+
 proptest! {
     #![proptest_config(config())]
 
@@ -550,19 +609,39 @@ proptest! {
                 (v.to_string().into_bytes(), bytes[nl..].to_vec())
             }
         };
-        let dir = tempfile::tempdir().unwrap();
-        let resumed = dir.path().join("run");
-        std::fs::create_dir(&resumed).unwrap();
-        for f in ["model.npz", "params.json", "train_log.jsonl"] {
-            std::fs::copy(i.run.join(f), resumed.join(f)).unwrap();
-        }
-        let file = resumed.join("checkpoint.bin");
-        std::fs::write(&file, [head, body].concat()).unwrap();
-        let o = run(FACEFIT, &[
-            "train", "--model", p(&i.model), "--scans", p(&i.scans), "--components", "2",
-            "--resume", p(&resumed), "--out", p(&dir.path().join("more")), "--max-iters", "3",
-        ]);
+        resume_with("checkpoint.bin", &[head, body].concat())?;
+    }
+
+    /// `facefit train --resume` of a run whose training log (JSON lines, copied into the
+    /// continued run's log) is damaged.
+    #[test]
+    fn training_log(cut in byte_change()) {
+        let log = std::fs::read_to_string(inputs().run.join("train_log.jsonl")).unwrap();
+        resume_with("train_log.jsonl", text_change(&log, &cut).as_bytes())?;
+    }
+
+    /// `facefit gmm --coeffs`, `facefit pose --scan` and `facefit info` of a damaged
+    /// RUN/params.json.
+    #[test]
+    fn run_parameters(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
+        let i = inputs();
+        let (dir, file) = damaged_json(&i.params, "params.json", &changes, &cut, raw);
+        let prior = dir.path().join("prior.json");
+        acceptable(&run(FACEFIT, &["gmm", "--coeffs", p(&file), "--out", p(&prior)]), &file)?;
+        let posed = dir.path().join("posed.obj");
+        let o = run(FACEFIT, &["pose", "--model", p(&i.model), "--params", p(&file), "--scan", "scan_0000", "--out", p(&posed)]);
         acceptable(&o, &file)?;
+        acceptable(&run(FACEFIT, &["info", p(&file)]), &file)?;
+    }
+
+    /// `facefit info` and `facefit subdivide` of a damaged OBJ mesh.
+    #[test]
+    fn obj_mesh(cut in byte_change()) {
+        let i = inputs();
+        let (dir, file) = damaged("mesh.obj", text_change(&i.obj, &cut).as_bytes());
+        acceptable(&run(FACEFIT, &["info", p(&file)]), &file)?;
+        let out = dir.path().join("level1.ply");
+        acceptable(&run(FACEFIT, &["subdivide", "--levels", "1", p(&file), p(&out)]), &file)?;
     }
 
     /// `facefit fit --config` of a damaged training recipe (TOML), on the two scans.
