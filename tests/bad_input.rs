@@ -88,6 +88,7 @@ struct Inputs {
     lighting: String,
     params: String,
     obj: String,
+    grooms: PathBuf,
     pose_params: String,
     truth: String,
     prior: String,
@@ -140,6 +141,8 @@ fn inputs() -> &'static Inputs {
                 p(&model),
                 "--count",
                 "1",
+                "--hair-density",
+                "0.05",
                 "--no-meshes",
                 "--out",
                 p(&scenes),
@@ -232,6 +235,7 @@ fn inputs() -> &'static Inputs {
             params: read(&run_dir.join("params.json")),
             obj: read(&obj),
             run: run_dir,
+            grooms: grooms.clone(),
             config: read(&facefit_testdata::workspace_root().join("fit/default.toml")),
             scans,
             _dir: dir,
@@ -512,6 +516,52 @@ fn resume_with(file: &str, bytes: &[u8]) -> Result<(), TestCaseError> {
     acceptable(&o, &damaged)
 }
 
+/// `facegen render` of the scene spec `spec` in `scenes`, beside a copy of the inputs'
+/// grooms (`eyelashes.json` replaced by `groom` where given), with a Python that is not
+/// Blender's, `/bin/false`: the Rust side — reading and checking the spec, posing it,
+/// reading, checking and placing its grooms — runs on every case, then the scene fails.
+/// The command exits 0 or 1, a failed scene is named, and nothing panics.
+fn render_with(scenes: &Path, spec: &Path, groom: Option<&Path>) -> Result<(), TestCaseError> {
+    let i = inputs();
+    let copy = scenes.join("grooms");
+    std::fs::create_dir(&copy).unwrap();
+    for g in std::fs::read_dir(&i.grooms).unwrap() {
+        let g = g.unwrap().path();
+        std::fs::copy(&g, copy.join(g.file_name().unwrap())).unwrap();
+    }
+    if let Some(groom) = groom {
+        std::fs::copy(groom, copy.join("eyelashes.json")).unwrap();
+    }
+    let out = tempfile::tempdir().unwrap();
+    let o = run(
+        FACEGEN,
+        &[
+            "render",
+            "--scenes",
+            p(scenes),
+            "--out",
+            p(out.path()),
+            "--preview",
+            "--python",
+            "/bin/false",
+        ],
+    );
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    prop_assert!(!stderr.contains("panicked"), "panic: {}", stderr);
+    prop_assert!(
+        matches!(o.status.code(), Some(0 | 1)),
+        "{:?}: {}",
+        o.status,
+        stderr
+    );
+    if !o.status.success() {
+        let named = format!("failed {}", spec.display());
+        prop_assert!(stderr.contains(&named), "{}", stderr);
+    }
+    prop_assert!(!long_number(&stderr), "a number shown in full: {}", stderr);
+    Ok(())
+}
+
 proptest! {
     #![proptest_config(config())]
 
@@ -560,6 +610,24 @@ proptest! {
         let i = inputs();
         let (_dir, file) = damaged_json(&i.scene, "000000.json", &changes, &cut, raw);
         acceptable(&run(FACEFIT, &["info", p(&file)]), &file)?;
+    }
+
+    /// `facegen render` of a damaged scene spec (beside its grooms).
+    #[test]
+    fn render_scene_spec(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
+        let (dir, file) = damaged_json(&inputs().scene, "000000.json", &changes, &cut, raw);
+        render_with(dir.path(), &file, None)?;
+    }
+
+    /// `facegen render` of a scene spec whose eyelash groom is damaged (read, checked
+    /// against the model's topology and placed on the posed mesh as render does).
+    #[test]
+    fn render_groom(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
+        let (dir, file) = damaged_json(&inputs().groom, "eyelashes.json", &changes, &cut, raw);
+        let spec = dir.path().join("scenes").join("000000.json");
+        std::fs::create_dir(spec.parent().unwrap()).unwrap();
+        std::fs::write(&spec, &inputs().scene).unwrap();
+        render_with(spec.parent().unwrap(), &spec, Some(&file))?;
     }
 
     /// `facefit info` of a damaged binary PLY scan.

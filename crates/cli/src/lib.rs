@@ -72,11 +72,16 @@ pub fn exit_code(result: Result<()>) -> std::process::ExitCode {
     }
 }
 
-/// The line the binaries print for an error: `error: ` and its chain, with every number
-/// that would print as dozens of digits (a value near ±1e308 or 5e-324 written out in
-/// full, wherever in the chain it was formatted) in exponent form.
+/// The line the binaries print for an error: `error: ` and [`error_text`].
 pub fn error_line(e: &anyhow::Error) -> String {
-    format!("error: {}", compact_numbers(&format!("{e:#}")))
+    format!("error: {}", error_text(e))
+}
+
+/// An error's chain (`a: b: c`) as the tools show it, on stderr and in logs: every number
+/// that would print as dozens of digits (a value near ±1e308 or 5e-324 written out in full,
+/// wherever in the chain it was formatted) in exponent form.
+pub fn error_text(e: &anyhow::Error) -> String {
+    compact_numbers(&format!("{e:#}"))
 }
 
 /// `text` with each run of more than 24 digits and points that reads as a number written

@@ -1320,7 +1320,7 @@ pub fn run(args: Args) -> Result<()> {
             }
             Err(e) => {
                 failures += 1;
-                let msg = format!("{e:#}");
+                let msg = crate::error_text(&e);
                 say_failed(&bar, spec_path, &msg);
                 write_log(
                     json!({"event": "failed", "time": now_s(), "scene": spec_path, "error": msg}),
@@ -1364,7 +1364,7 @@ pub fn run(args: Args) -> Result<()> {
             }
             Err(e) => {
                 failures += 1;
-                let msg = format!("{e:#}");
+                let msg = crate::error_text(&e);
                 say_failed(&bar, &p.spec_path, &msg);
                 write_log(
                     json!({"event": "failed", "time": now_s(), "scene": p.spec_path, "error": msg}),
