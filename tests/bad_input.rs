@@ -76,8 +76,9 @@ fn p(path: &Path) -> &str {
 /// The files the cases start from, made once: a K = 10 import of ICT, two synth scans
 /// with their truth.json, a pose-parameters file, an identity prior, a scene spec, the
 /// training recipe, the sampler's default configuration and expression library, the
-/// starter asset manifest and eyelash groom, a lighting label, the template as OBJ, and a
-/// two-iteration training run (its checkpoint, log and params.json).
+/// starter asset manifest and eyelash groom, a lighting label, the template as OBJ, a
+/// two-iteration training run (its checkpoint, log and params.json) and two held-out
+/// neutral scans.
 struct Inputs {
     _dir: tempfile::TempDir,
     model: PathBuf,
@@ -89,6 +90,7 @@ struct Inputs {
     params: String,
     obj: String,
     grooms: PathBuf,
+    heldout: PathBuf,
     pose_params: String,
     truth: String,
     prior: String,
@@ -192,6 +194,22 @@ fn inputs() -> &'static Inputs {
                 p(&obj),
             ],
         ));
+        let heldout = dir.path().join("heldout");
+        ok(run(
+            FACEFIT,
+            &[
+                "synth",
+                "--model",
+                p(&model),
+                "--count",
+                "2",
+                "--seed",
+                "9",
+                "--neutral",
+                "--out",
+                p(&heldout),
+            ],
+        ));
         let grooms = scenes.join("grooms");
         let manifest = facefit_cli::cmd::sample::starter_manifest(&hdri, p(&grooms));
         let k = 10;
@@ -236,6 +254,7 @@ fn inputs() -> &'static Inputs {
             obj: read(&obj),
             run: run_dir,
             grooms: grooms.clone(),
+            heldout,
             config: read(&facefit_testdata::workspace_root().join("fit/default.toml")),
             scans,
             _dir: dir,
@@ -700,6 +719,27 @@ proptest! {
         let o = run(FACEFIT, &["pose", "--model", p(&i.model), "--params", p(&file), "--scan", "scan_0000", "--out", p(&posed)]);
         acceptable(&o, &file)?;
         acceptable(&run(FACEFIT, &["info", p(&file)]), &file)?;
+    }
+
+    /// `facefit evaluate` of the training run against the held-out scans, with a damaged
+    /// `--params` (RUN/params.json) or `--train-truth` (the training scans' truth.json).
+    #[test]
+    fn evaluation_inputs(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>(), truth in any::<bool>()) {
+        let i = inputs();
+        let (text, name) = if truth { (&i.truth, "truth.json") } else { (&i.params, "params.json") };
+        let (dir, file) = damaged_json(text, name, &changes, &cut, raw);
+        let (truth_file, params) = if truth {
+            (file.clone(), i.run.join("params.json"))
+        } else {
+            (i.scans.join("truth.json"), file.clone())
+        };
+        let out = dir.path().join("eval.json");
+        let o = run(FACEFIT, &[
+            "evaluate", "--model", p(&i.run.join("model.npz")), "--base", p(&i.model),
+            "--train-truth", p(&truth_file), "--heldout", p(&i.heldout),
+            "--params", p(&params), "--out", p(&out),
+        ]);
+        acceptable(&o, &file)?;
     }
 
     /// `facefit info` and `facefit subdivide` of a damaged OBJ mesh.
