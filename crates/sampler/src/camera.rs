@@ -16,7 +16,7 @@ use rand::{Rng, RngExt};
 use serde::{Deserialize, Serialize};
 
 use crate::assets::AssetManifest;
-use crate::error::{Num, Result, SamplerError};
+use crate::error::{Result, SamplerError};
 use crate::truncated::TruncatedNormal;
 
 /// Camera distributions.
@@ -64,11 +64,7 @@ fn check_range(r: [f64; 2], field: &str) -> Result<()> {
     if !(r[0].is_finite() && r[1].is_finite() && r[0] > 0.0 && r[0] <= r[1]) {
         return Err(SamplerError::invalid(
             field,
-            format!(
-                "[{}, {}] is not a positive range [min, max]",
-                Num(r[0]),
-                Num(r[1])
-            ),
+            format!("[{}, {}] is not a positive range [min, max]", r[0], r[1]),
         ));
     }
     Ok(())

@@ -100,21 +100,6 @@ pub type Result<T, E = SamplerError> = std::result::Result<T, E>;
 
 /// `"<file>: "` before a message, or nothing for a value that came from no file: the caller
 /// that knows the file attaches it with [`SamplerError::in_file`].
-/// A number as an error message shows it: as Rust prints it for ordinary magnitudes, in
-/// exponent form where that would be hundreds of digits (`1e308`, `5e-324`).
-pub(crate) struct Num(pub f64);
-
-impl fmt::Display for Num {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let v = self.0;
-        if v.is_finite() && v != 0.0 && !(1e-5..1e16).contains(&v.abs()) {
-            write!(f, "{v:e}")
-        } else {
-            write!(f, "{v}")
-        }
-    }
-}
-
 struct FilePrefix<'a>(Option<&'a Path>);
 
 impl fmt::Display for FilePrefix<'_> {

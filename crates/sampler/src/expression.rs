@@ -12,7 +12,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Num, Result, SamplerError, read_json, write_json};
+use crate::error::{Result, SamplerError, read_json, write_json};
 
 /// Intensities of the single-blendshape entries of [`ExpressionLibrary::default_for`].
 pub const DEFAULT_INTENSITIES: [f64; 4] = [0.25, 0.5, 0.75, 1.0];
@@ -214,7 +214,7 @@ impl ExpressionLibrary {
                 if !(0.0..=1.0).contains(&w) {
                     return Err(SamplerError::invalid(
                         field,
-                        format!("entry '{}': weight {} is not in [0, 1]", entry.name, Num(w)),
+                        format!("entry '{}': weight {w} is not in [0, 1]", entry.name),
                     ));
                 }
             }

@@ -25,7 +25,7 @@ use rand::{Rng, RngExt};
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Num, Result, SamplerError};
+use crate::error::{Result, SamplerError};
 use crate::truncated::TruncatedNormal;
 
 /// The model's joints, in the design's order.
@@ -184,7 +184,7 @@ impl PoseConfig {
         if !(0.0..=1.0).contains(&e.probability) {
             return Err(SamplerError::invalid(
                 format!("{prefix}.eyelid.probability"),
-                format!("{} is not in [0, 1]", Num(e.probability)),
+                format!("{} is not in [0, 1]", e.probability),
             ));
         }
         for (list, field) in [

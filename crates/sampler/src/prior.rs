@@ -14,7 +14,7 @@ use rand::{Rng, RngExt};
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Num, Result, SamplerError, read_json, write_json};
+use crate::error::{Result, SamplerError, read_json, write_json};
 use crate::gmm::CovarianceType;
 
 /// The seed paper's sampling scale σ for identities.
@@ -326,7 +326,7 @@ impl PriorSampler {
             if !(0.0..=1.0).contains(&comp.weight) {
                 return Err(SamplerError::invalid(
                     field("weight"),
-                    format!("{} is not in [0, 1]", Num(comp.weight)),
+                    format!("{} is not in [0, 1]", comp.weight),
                 ));
             }
             total += comp.weight;

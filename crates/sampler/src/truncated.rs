@@ -10,7 +10,7 @@
 use rand::{Rng, RngExt};
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Num, Result, SamplerError};
+use crate::error::{Result, SamplerError};
 
 /// Standard normal CDF Φ(x).
 pub fn normal_cdf(x: f64) -> f64 {
@@ -118,7 +118,7 @@ impl TruncatedNormal {
         if self.std < 0.0 {
             return Err(SamplerError::invalid(
                 format!("{field}.std"),
-                format!("{} is negative", Num(self.std)),
+                format!("{} is negative", self.std),
             ));
         }
         if !(self.lower <= self.mean && self.mean <= self.upper) {
@@ -126,9 +126,7 @@ impl TruncatedNormal {
                 field,
                 format!(
                     "mean {} must lie within the limits [{}, {}]",
-                    Num(self.mean),
-                    Num(self.lower),
-                    Num(self.upper)
+                    self.mean, self.lower, self.upper
                 ),
             ));
         }
