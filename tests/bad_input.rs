@@ -496,6 +496,18 @@ fn sample_with(
     acceptable(&o, &file)
 }
 
+/// `facefit info` of `text` damaged as [`damaged_json`] does.
+fn info_of(
+    text: &str,
+    name: &str,
+    changes: &[JsonChange],
+    cut: &ByteChange,
+    raw: bool,
+) -> Result<(), TestCaseError> {
+    let (_dir, file) = damaged_json(text, name, changes, cut, raw);
+    acceptable(&run(FACEFIT, &["info", p(&file)]), &file)
+}
+
 /// `facefit train --resume` of a copy of the inputs' run with `file` (one of its files)
 /// replaced by `bytes`, continued for one more iteration into a new folder.
 fn resume_with(file: &str, bytes: &[u8]) -> Result<(), TestCaseError> {
@@ -626,9 +638,7 @@ proptest! {
     /// `facefit info` of a damaged scene spec (checked as `facegen render` checks it).
     #[test]
     fn scene_spec(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
-        let i = inputs();
-        let (_dir, file) = damaged_json(&i.scene, "000000.json", &changes, &cut, raw);
-        acceptable(&run(FACEFIT, &["info", p(&file)]), &file)?;
+        info_of(&inputs().scene, "000000.json", &changes, &cut, raw)?;
     }
 
     /// `facegen render` of a damaged scene spec (beside its grooms).
@@ -660,8 +670,7 @@ proptest! {
     /// `facefit info` of a damaged groom (checked as `facegen render` checks it).
     #[test]
     fn groom(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
-        let (_dir, file) = damaged_json(&inputs().groom, "eyelashes.json", &changes, &cut, raw);
-        acceptable(&run(FACEFIT, &["info", p(&file)]), &file)?;
+        info_of(&inputs().groom, "eyelashes.json", &changes, &cut, raw)?;
     }
 
     /// `facegen sample --assets` of a damaged asset manifest (the starter library's).
@@ -673,8 +682,7 @@ proptest! {
     /// `facefit info` of a damaged lighting label.
     #[test]
     fn lighting_label(changes in prop::collection::vec(json_change(), 1..4), cut in byte_change(), raw in any::<bool>()) {
-        let (_dir, file) = damaged_json(&inputs().lighting, "lighting.json", &changes, &cut, raw);
-        acceptable(&run(FACEFIT, &["info", p(&file)]), &file)?;
+        info_of(&inputs().lighting, "lighting.json", &changes, &cut, raw)?;
     }
 
     /// `facefit train --resume` of a run whose checkpoint has a damaged header (its JSON
@@ -838,7 +846,8 @@ fn every_number_of_the_sampler_configuration_at_odd_values() {
             total += 1;
             if let Err(e) = r {
                 refused += 1;
-                let e = format!("{e:#}");
+                // As the binary prints it.
+                let e = facefit_cli::error_text(&e);
                 assert!(e.contains("sampler.json"), "{path} = {x}: {e}");
                 assert!(
                     !long_number(&e),

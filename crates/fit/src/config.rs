@@ -213,7 +213,7 @@ impl TrainConfig {
         ];
         for (k, v) in keys {
             if !v.is_finite() || v < 0.0 {
-                return Err(format!("{k} = {}: must be a finite number ≥ 0", shown(v)));
+                return Err(format!("{k} = {v}: must be a finite number ≥ 0"));
             }
         }
         for (k, v) in [
@@ -221,7 +221,7 @@ impl TrainConfig {
             ("adam.beta2", self.adam.beta2),
         ] {
             if !(0.0..1.0).contains(&v) {
-                return Err(format!("{k} = {}: must lie in [0, 1)", shown(v)));
+                return Err(format!("{k} = {v}: must lie in [0, 1)"));
             }
         }
         // The rate at the end as a fraction of the base rate: above 1 the schedule would
@@ -230,7 +230,7 @@ impl TrainConfig {
             return Err(format!(
                 "final_fraction = {}: must lie in [0, 1] (the last iteration's rate as a \
                  fraction of the base rate)",
-                shown(self.final_fraction)
+                self.final_fraction
             ));
         }
         // The initialisation shows no progress and each round or step passes over every
@@ -289,15 +289,5 @@ impl TrainConfig {
                 f + (1.0 - f) * 0.5 * (1.0 + (std::f64::consts::PI * x.min(1.0)).cos())
             }
         }
-    }
-}
-
-/// `v` as a recipe error shows it: as written for ordinary values, in exponent form for
-/// those that would print as hundreds of digits (`1e308`, `5e-324`).
-fn shown(v: f64) -> String {
-    if v.is_finite() && v != 0.0 && !(1e-5..1e16).contains(&v.abs()) {
-        format!("{v:e}")
-    } else {
-        format!("{v}")
     }
 }
