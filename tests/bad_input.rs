@@ -396,6 +396,17 @@ fn text_change(text: &str, c: &ByteChange) -> String {
     }
 }
 
+/// The value of `v` at `path`, a JSON array of keys and indices (`["camera", "yaw", 0]`).
+fn value_at<'a>(v: &'a mut Value, path: &Value) -> &'a mut Value {
+    path.as_array()
+        .unwrap()
+        .iter()
+        .fold(v, |at, step| match step {
+            Value::String(k) => &mut at[k.as_str()],
+            _ => &mut at[step.as_u64().unwrap() as usize],
+        })
+}
+
 /// `text` shows a number as dozens of digits (`1e308` printed in full) where a few would do.
 fn long_number(text: &str) -> bool {
     text.split(|c: char| !(c.is_ascii_digit() || c == '.'))
@@ -818,14 +829,7 @@ fn every_number_of_the_sampler_configuration_at_odd_values() {
     for path in &paths {
         for x in [-1.0, 0.0, 1.5, 1e6, -1e308, 1e308, 5e-324, -5e-324] {
             let mut v = base.clone();
-            let mut at = &mut v;
-            for step in path.as_array().unwrap() {
-                at = match step {
-                    Value::String(k) => &mut at[k.as_str()],
-                    _ => &mut at[step.as_u64().unwrap() as usize],
-                };
-            }
-            *at = json!(x);
+            *value_at(&mut v, path) = json!(x);
             std::fs::write(&file, v.to_string()).unwrap();
             let args = Sample::parse_from([
                 "sample",
@@ -984,13 +988,7 @@ fn json_errors_have_one_shape() {
             }
         }
         let mut v: Value = serde_json::from_str(text).unwrap();
-        let mut x = &mut v;
-        for step in at.as_array().unwrap() {
-            x = match step {
-                Value::String(k) => &mut x[k.as_str()],
-                _ => &mut x[step.as_u64().unwrap() as usize],
-            };
-        }
+        let x = value_at(&mut v, &at);
         // A marker of the wrong type that occurs once in the text.
         let (marker, found) = if x.is_string() {
             (json!(123456789), "integer `123456789`")
